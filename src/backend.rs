@@ -1,0 +1,125 @@
+//! The scoring-backend seam: one trait, a CPU (nalgebra) and a GPU (wgpu/WGSL) implementation.
+
+use crate::controller::Gates;
+use crate::error::{Result, TriageError};
+use crate::model::EngineSpec;
+
+/// Inputs of one fused control step for a batch of `n` environments (row-major arrays).
+#[derive(Debug, Clone, Copy)]
+pub struct StepInput<'a> {
+    /// Raw (sensor) observations o_raw_t, `n x obs_dim`.
+    pub obs_raw: &'a [f32],
+    /// The recovered observations, used where the recovery gate fires, `n x obs_dim`.
+    pub obs_recovered: &'a [f32],
+    /// The previous step's used observation o_used_{t-1}, `n x obs_dim`.
+    pub prev_obs: &'a [f32],
+    /// The previous step's applied action a'_{t-1}, `n x act_dim`.
+    pub prev_act: &'a [f32],
+    /// False at t = 0: epis is undefined (NaN) and no epistemic gate fires.
+    pub has_prev: bool,
+    /// The method's gates and thresholds.
+    pub gates: Gates,
+}
+
+/// Outputs of one fused control step; the vectors are resized to the batch, not reallocated.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct StepOutput {
+    pub alea: Vec<f32>,
+    pub epis: Vec<f32>,
+    pub recovered: Vec<bool>,
+    pub dampened: Vec<bool>,
+    /// Applied actions a'_t, `n x act_dim`.
+    pub actions: Vec<f32>,
+}
+
+impl StepOutput {
+    pub fn resize(&mut self, n: usize, act_dim: usize) {
+        self.alea.resize(n, f32::NAN);
+        self.epis.resize(n, f32::NAN);
+        self.recovered.resize(n, false);
+        self.dampened.resize(n, false);
+        self.actions.resize(n * act_dim, f32::NAN);
+    }
+}
+
+/// A batched scorer: configured once from an [`EngineSpec`], then fed batches of up to
+/// `capacity()` environments.
+pub trait ScoringBackend {
+    /// A human-readable name, e.g. `cpu (nalgebra)` or `gpu (NVIDIA H100, Vulkan)`.
+    fn name(&self) -> String;
+    /// The spec the backend was configured with.
+    fn spec(&self) -> &EngineSpec;
+    /// The largest batch accepted.
+    fn capacity(&self) -> usize;
+    /// `alea[i]` = Mahalanobis distance of `obs` row i over the active dims.
+    fn aleatoric(&mut self, obs: &[f32], alea: &mut [f32]) -> Result<()>;
+    /// `epis[i]` = RMS over G of (ensemble-mean predicted Delta o_A - observed Delta o_A);
+    /// `pred`, if given, receives the ensemble-mean prediction `n x |A|` in original units.
+    fn epistemic(
+        &mut self,
+        prev_obs: &[f32],
+        prev_act: &[f32],
+        obs: &[f32],
+        epis: &mut [f32],
+        pred: Option<&mut [f32]>,
+    ) -> Result<()>;
+    /// The policy's actions for a batch of observations, `n x act_dim`.
+    fn policy(&mut self, obs: &[f32], actions: &mut [f32]) -> Result<()>;
+    /// One fused control step (DESIGN.md steps 2 to 7): scores, gates, observation selection,
+    /// policy and dampening.
+    fn step(&mut self, input: &StepInput<'_>, out: &mut StepOutput) -> Result<()>;
+}
+
+/// Checks that `data` holds whole rows of `width` and returns the number of rows.
+pub fn rows_of(what: &str, data: &[f32], width: usize) -> Result<usize> {
+    if width == 0 || data.len() % width != 0 {
+        return Err(TriageError::Shape(format!(
+            "{what}: {} values is not a whole number of {width}-wide rows",
+            data.len()
+        )));
+    }
+    Ok(data.len() / width)
+}
+
+/// Checks that every array of a call has `n` rows and `n` fits the capacity.
+pub fn check_rows(what: &str, data: &[f32], width: usize, n: usize, capacity: usize) -> Result<()> {
+    let rows = rows_of(what, data, width)?;
+    if rows != n {
+        return Err(TriageError::Shape(format!("{what}: {rows} rows, expected {n}")));
+    }
+    if n > capacity {
+        return Err(TriageError::Capacity { requested: n, capacity });
+    }
+    Ok(())
+}
+
+/// Validates the arrays of a fused step against the spec and returns the batch size.
+pub fn check_step(spec: &EngineSpec, input: &StepInput<'_>, capacity: usize) -> Result<usize> {
+    let n = rows_of("obs_raw", input.obs_raw, spec.obs_dim)?;
+    check_rows("obs_raw", input.obs_raw, spec.obs_dim, n, capacity)?;
+    check_rows("obs_recovered", input.obs_recovered, spec.obs_dim, n, capacity)?;
+    check_rows("prev_obs", input.prev_obs, spec.obs_dim, n, capacity)?;
+    check_rows("prev_act", input.prev_act, spec.act_dim, n, capacity)?;
+    Ok(n)
+}
+
+/// Validates the arrays of an epistemic call and returns the batch size.
+pub fn check_epistemic(
+    spec: &EngineSpec,
+    prev_obs: &[f32],
+    prev_act: &[f32],
+    obs: &[f32],
+    epis: &[f32],
+    pred: Option<&[f32]>,
+    capacity: usize,
+) -> Result<usize> {
+    let n = rows_of("obs", obs, spec.obs_dim)?;
+    check_rows("obs", obs, spec.obs_dim, n, capacity)?;
+    check_rows("prev_obs", prev_obs, spec.obs_dim, n, capacity)?;
+    check_rows("prev_act", prev_act, spec.act_dim, n, capacity)?;
+    check_rows("epis", epis, 1, n, capacity)?;
+    if let Some(p) = pred {
+        check_rows("pred", p, spec.obs_model.dim(), n, capacity)?;
+    }
+    Ok(n)
+}

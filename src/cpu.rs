@@ -1,0 +1,215 @@
+//! The CPU scoring backend (nalgebra): the reference every other backend is checked against.
+//!
+//! The Mahalanobis distance is computed in f64 by forward substitution with the Cholesky factor;
+//! the MLPs in f32 through nalgebra's matrix products.
+
+use crate::backend::{check_epistemic, check_rows, check_step, rows_of, ScoringBackend, StepInput, StepOutput};
+use crate::error::Result;
+use crate::model::{Dense, EngineSpec, Mlp};
+use nalgebra::{DMatrixView, DMatrixViewMut};
+
+/// The nalgebra backend. Scratch buffers grow to the largest batch seen and are reused.
+pub struct CpuBackend {
+    spec: EngineSpec,
+    capacity: usize,
+    scratch_a: Vec<f32>,
+    scratch_b: Vec<f32>,
+    ens_in: Vec<f32>,
+    pred: Vec<f32>,
+    used: Vec<f32>,
+}
+
+impl CpuBackend {
+    /// Validates the spec and creates the backend for batches of up to `capacity`.
+    pub fn new(spec: EngineSpec, capacity: usize) -> Result<Self> {
+        spec.validate()?;
+        Ok(CpuBackend {
+            spec,
+            capacity,
+            scratch_a: Vec::new(),
+            scratch_b: Vec::new(),
+            ens_in: Vec::new(),
+            pred: Vec::new(),
+            used: Vec::new(),
+        })
+    }
+
+    fn aleatoric_into(&self, obs: &[f32], alea: &mut [f32]) {
+        let m = &self.spec.obs_model;
+        let d = m.dim();
+        let od = self.spec.obs_dim;
+        let mut z = vec![0.0f64; d];
+        for (row, out) in obs.chunks_exact(od).zip(alea.iter_mut()) {
+            let mut acc = 0.0f64;
+            for i in 0..d {
+                let mut s = row[m.active[i]] as f64 - m.mean[i];
+                for j in 0..i {
+                    s -= m.chol[i * d + j] * z[j];
+                }
+                z[i] = s / m.chol[i * d + i];
+                acc += z[i] * z[i];
+            }
+            *out = acc.sqrt() as f32;
+        }
+    }
+
+    /// Ensemble-mean prediction of Delta o_A into `self.pred` (`n x |A|`).
+    fn predict(&mut self, prev_obs: &[f32], prev_act: &[f32], n: usize) {
+        let spec = &self.spec;
+        let active = &spec.obs_model.active;
+        let d = active.len();
+        let width = d + spec.act_dim;
+        self.ens_in.resize(n * width, 0.0);
+        for i in 0..n {
+            let o = &prev_obs[i * spec.obs_dim..(i + 1) * spec.obs_dim];
+            let a = &prev_act[i * spec.act_dim..(i + 1) * spec.act_dim];
+            let dst = &mut self.ens_in[i * width..(i + 1) * width];
+            for (j, &aj) in active.iter().enumerate() {
+                dst[j] = o[aj];
+            }
+            dst[d..].copy_from_slice(a);
+        }
+        self.pred.clear();
+        self.pred.resize(n * d, 0.0);
+        let inv_k = 1.0 / spec.ensemble.len() as f32;
+        for member in &spec.ensemble {
+            mlp_forward(member, &self.ens_in, n, &mut self.scratch_a, &mut self.scratch_b);
+            for (p, y) in self.pred.iter_mut().zip(&self.scratch_a) {
+                *p += y * inv_k;
+            }
+        }
+    }
+
+    fn epis_from_pred(&self, prev_obs: &[f32], obs: &[f32], epis: &mut [f32]) {
+        let spec = &self.spec;
+        let active = &spec.obs_model.active;
+        let d = active.len();
+        let od = spec.obs_dim;
+        let g = spec.reliable.len() as f32;
+        for (i, e) in epis.iter_mut().enumerate() {
+            let mut s = 0.0f32;
+            for &j in &spec.reliable {
+                let a = active[j];
+                let observed = obs[i * od + a] - prev_obs[i * od + a];
+                let r = self.pred[i * d + j] - observed;
+                s += r * r;
+            }
+            *e = (s / g).sqrt();
+        }
+    }
+}
+
+/// One dense layer through nalgebra: `y = act(x W + b)`, `x` row-major `n x inputs`.
+fn dense_forward(layer: &Dense, x: &[f32], n: usize, y: &mut Vec<f32>) {
+    y.resize(n * layer.outputs, 0.0);
+    // A row-major (rows x cols) slice is a column-major (cols x rows) matrix: y^T = W^T x^T.
+    let xt = DMatrixView::from_slice(&x[..n * layer.inputs], layer.inputs, n);
+    let wt = DMatrixView::from_slice(&layer.weight, layer.outputs, layer.inputs);
+    let mut yt = DMatrixViewMut::from_slice(&mut y[..], layer.outputs, n);
+    yt.gemm(1.0, &wt, &xt, 0.0);
+    for row in y.chunks_exact_mut(layer.outputs) {
+        for (v, b) in row.iter_mut().zip(&layer.bias) {
+            *v = layer.activation.apply(*v + b);
+        }
+    }
+}
+
+/// A whole MLP: the result ends in `a`; `b` is scratch.
+fn mlp_forward(mlp: &Mlp, x: &[f32], n: usize, a: &mut Vec<f32>, b: &mut Vec<f32>) {
+    let width = mlp.inputs();
+    a.clear();
+    match &mlp.input_norm {
+        Some(norm) => a.extend(x[..n * width].iter().enumerate().map(|(i, &v)| norm.apply(i % width, v))),
+        None => a.extend_from_slice(&x[..n * width]),
+    }
+    for layer in &mlp.layers {
+        dense_forward(layer, a, n, b);
+        std::mem::swap(a, b);
+    }
+    if let Some(dn) = &mlp.output_denorm {
+        let w = mlp.outputs();
+        for (i, v) in a.iter_mut().enumerate() {
+            *v = *v * dn.scale[i % w] + dn.shift[i % w];
+        }
+    }
+}
+
+impl ScoringBackend for CpuBackend {
+    fn name(&self) -> String {
+        "cpu (nalgebra)".into()
+    }
+
+    fn spec(&self) -> &EngineSpec {
+        &self.spec
+    }
+
+    fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    fn aleatoric(&mut self, obs: &[f32], alea: &mut [f32]) -> Result<()> {
+        let n = rows_of("obs", obs, self.spec.obs_dim)?;
+        check_rows("obs", obs, self.spec.obs_dim, n, self.capacity)?;
+        check_rows("alea", alea, 1, n, self.capacity)?;
+        self.aleatoric_into(obs, alea);
+        Ok(())
+    }
+
+    fn epistemic(
+        &mut self,
+        prev_obs: &[f32],
+        prev_act: &[f32],
+        obs: &[f32],
+        epis: &mut [f32],
+        pred: Option<&mut [f32]>,
+    ) -> Result<()> {
+        let n = check_epistemic(&self.spec, prev_obs, prev_act, obs, epis, pred.as_deref(), self.capacity)?;
+        self.predict(prev_obs, prev_act, n);
+        self.epis_from_pred(prev_obs, obs, epis);
+        if let Some(p) = pred {
+            p.copy_from_slice(&self.pred);
+        }
+        Ok(())
+    }
+
+    fn policy(&mut self, obs: &[f32], actions: &mut [f32]) -> Result<()> {
+        let n = rows_of("obs", obs, self.spec.obs_dim)?;
+        check_rows("obs", obs, self.spec.obs_dim, n, self.capacity)?;
+        check_rows("actions", actions, self.spec.act_dim, n, self.capacity)?;
+        mlp_forward(&self.spec.policy, obs, n, &mut self.scratch_a, &mut self.scratch_b);
+        actions.copy_from_slice(&self.scratch_a);
+        Ok(())
+    }
+
+    fn step(&mut self, input: &StepInput<'_>, out: &mut StepOutput) -> Result<()> {
+        let n = check_step(&self.spec, input, self.capacity)?;
+        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim);
+        out.resize(n, ad);
+        self.aleatoric_into(input.obs_raw, &mut out.alea);
+        if input.has_prev {
+            self.predict(input.prev_obs, input.prev_act, n);
+            self.epis_from_pred(input.prev_obs, input.obs_raw, &mut out.epis);
+        } else {
+            out.epis.fill(f32::NAN);
+        }
+        let g = input.gates;
+        self.used.resize(n * od, 0.0);
+        for i in 0..n {
+            let r = g.recover.fires(out.alea[i], out.epis[i], g.tau_alea, g.tau_epis);
+            let d = g.dampen.fires(out.alea[i], out.epis[i], g.tau_alea, g.tau_epis);
+            out.recovered[i] = r;
+            out.dampened[i] = d;
+            let src = if r { input.obs_recovered } else { input.obs_raw };
+            self.used[i * od..(i + 1) * od].copy_from_slice(&src[i * od..(i + 1) * od]);
+        }
+        mlp_forward(&self.spec.policy, &self.used, n, &mut self.scratch_a, &mut self.scratch_b);
+        let keep = 1.0 - g.alpha;
+        for i in 0..n {
+            let factor = if out.dampened[i] { keep } else { 1.0 };
+            for j in 0..ad {
+                out.actions[i * ad + j] = self.scratch_a[i * ad + j] * factor;
+            }
+        }
+        Ok(())
+    }
+}

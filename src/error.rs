@@ -1,0 +1,31 @@
+//! Library errors.
+
+use thiserror::Error;
+
+/// Errors of the TRIAGE library; each message names the problem and, where there is one, the fix.
+#[derive(Debug, Error)]
+pub enum TriageError {
+    #[error("shape mismatch: {0}")]
+    Shape(String),
+    #[error("numeric problem: {0}")]
+    Numeric(String),
+    #[error("configuration error: {0}")]
+    Config(String),
+    #[error("no GPU adapter: {0}")]
+    NoAdapter(String),
+    #[error("GPU error: {0}")]
+    Gpu(String),
+    #[error("batch of {requested} environments exceeds the backend's capacity of {capacity}; create the backend with a larger capacity")]
+    Capacity { requested: usize, capacity: usize },
+    #[error("worker error: {0}")]
+    Worker(String),
+    #[error("I/O error on {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Library result type.
+pub type Result<T, E = TriageError> = std::result::Result<T, E>;

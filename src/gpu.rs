@@ -1,0 +1,794 @@
+//! The GPU scoring backend: WGSL compute shaders through wgpu.
+//!
+//! Everything is allocated once at creation: the weights are uploaded once into a single
+//! storage buffer, every intermediate has a buffer sized for the capacity, every dispatch has
+//! its own bind group and parameter block. A step is one queue submission (the uploads, all
+//! dispatches and one copy into a staging buffer) and one mapped readback.
+
+use crate::backend::{check_epistemic, check_rows, check_step, rows_of, ScoringBackend, StepInput, StepOutput};
+use crate::error::{Result, TriageError};
+use crate::model::{EngineSpec, Mlp};
+use bytemuck::{Pod, Zeroable};
+use std::sync::mpsc;
+
+const DENSE_WGSL: &str = include_str!("../shaders/dense.wgsl");
+const COMMON_WGSL: &str = include_str!("../shaders/common.wgsl");
+const SCORES_WGSL: &str = include_str!("../shaders/scores.wgsl");
+const GATES_WGSL: &str = include_str!("../shaders/gates.wgsl");
+
+/// Largest number of active dims the Mahalanobis kernel holds per invocation.
+pub const MAX_ACTIVE_DIMS: usize = 64;
+const TILE: u32 = 64;
+const LINEAR_GROUP: u32 = 64;
+
+/// How to choose the adapter.
+#[derive(Debug, Clone, Default)]
+pub struct GpuOptions {
+    /// Case-insensitive substring of the adapter's name (e.g. `H100`, `llvmpipe`).
+    pub adapter: Option<String>,
+    /// Accept a software adapter (lavapipe/llvmpipe, WARP) when no hardware one exists.
+    pub allow_software: bool,
+}
+
+/// What was found: one line per adapter.
+#[derive(Debug, Clone)]
+pub struct AdapterSummary {
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+    pub software: bool,
+}
+
+impl std::fmt::Display for AdapterSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} ({}, {}, driver {})", self.name, self.backend, self.device_type, self.driver)
+    }
+}
+
+fn summary(info: &wgpu::AdapterInfo) -> AdapterSummary {
+    AdapterSummary {
+        name: info.name.clone(),
+        backend: format!("{:?}", info.backend),
+        device_type: format!("{:?}", info.device_type),
+        driver: format!("{} {}", info.driver, info.driver_info).trim().to_string(),
+        software: info.device_type == wgpu::DeviceType::Cpu,
+    }
+}
+
+fn instance() -> (wgpu::Instance, wgpu::Backends) {
+    let desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+    let backends = desc.backends;
+    (wgpu::Instance::new(desc), backends)
+}
+
+/// Lists the adapters wgpu finds (honouring `WGPU_BACKEND`).
+pub fn list_adapters() -> Vec<AdapterSummary> {
+    let (inst, backends) = instance();
+    pollster::block_on(inst.enumerate_adapters(backends)).iter().map(|a| summary(&a.get_info())).collect()
+}
+
+fn rank(info: &wgpu::AdapterInfo) -> (u32, u32) {
+    let t = match info.device_type {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    };
+    let b = match info.backend {
+        wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 0,
+        _ => 1,
+    };
+    (t, b)
+}
+
+/// Picks an adapter per `opts`; the error lists what exists and how to choose.
+pub fn select_adapter(opts: &GpuOptions) -> Result<wgpu::Adapter> {
+    let (inst, backends) = instance();
+    let mut adapters = pollster::block_on(inst.enumerate_adapters(backends));
+    let found: Vec<String> = adapters.iter().map(|a| summary(&a.get_info()).to_string()).collect();
+    let listing = if found.is_empty() { "none".to_string() } else { found.join("; ") };
+    if let Some(want) = &opts.adapter {
+        let w = want.to_ascii_lowercase();
+        adapters.retain(|a| a.get_info().name.to_ascii_lowercase().contains(&w));
+        if adapters.is_empty() {
+            return Err(TriageError::NoAdapter(format!(
+                "no adapter's name contains '{want}' (found: {listing}); run `triage adapters` to list them"
+            )));
+        }
+    } else if !opts.allow_software {
+        adapters.retain(|a| a.get_info().device_type != wgpu::DeviceType::Cpu);
+        if adapters.is_empty() {
+            return Err(TriageError::NoAdapter(format!(
+                "no hardware GPU adapter (found: {listing}). Use `--backend cpu`, or accept a software \
+                 adapter with `--allow-software` (install Mesa's lavapipe: apt-get install mesa-vulkan-drivers), \
+                 or pick one by name with `--adapter NAME`; WGPU_BACKEND=vulkan|gl restricts the APIs tried"
+            )));
+        }
+    }
+    adapters.sort_by_key(|a| rank(&a.get_info()));
+    adapters.into_iter().next().ok_or_else(|| {
+        TriageError::NoAdapter(format!(
+            "wgpu found no adapter at all (WGPU_BACKEND={}). Install a Vulkan driver (for software: \
+             apt-get install mesa-vulkan-drivers) or use `--backend cpu`",
+            std::env::var("WGPU_BACKEND").unwrap_or_else(|_| "unset".into())
+        ))
+    })
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable, Default, Debug)]
+struct DenseParams {
+    m: u32,
+    k: u32,
+    n: u32,
+    act: u32,
+    x_stride: u32,
+    x_member: u32,
+    y_stride: u32,
+    y_member: u32,
+    w_off: u32,
+    w_member: u32,
+    b_off: u32,
+    b_member: u32,
+    in_shift_off: u32,
+    in_scale_off: u32,
+    in_member: u32,
+    flags: u32,
+    out_scale_off: u32,
+    out_shift_off: u32,
+    out_member: u32,
+    clip: f32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable, Default, Debug)]
+struct MiscParams {
+    n: u32,
+    obs_dim: u32,
+    a_dim: u32,
+    act_dim: u32,
+    members: u32,
+    g_count: u32,
+    active_off: u32,
+    mean_off: u32,
+    chol_off: u32,
+    reliable_off: u32,
+    ens_stride: u32,
+    has_prev: u32,
+    recover_rule: u32,
+    dampen_rule: u32,
+    tau_alea: f32,
+    tau_epis: f32,
+    keep: f32,
+    out_stride: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+/// One dense-layer dispatch (possibly batched over members).
+struct LayerPass {
+    params: DenseParams,
+    uniform: wgpu::Buffer,
+    bind: wgpu::BindGroup,
+    out_cols: u32,
+    members: u32,
+}
+
+/// Packs all weights into one f32 array and remembers offsets.
+#[derive(Default)]
+struct Packer {
+    data: Vec<f32>,
+}
+
+impl Packer {
+    fn push(&mut self, v: &[f32]) -> u32 {
+        let off = self.data.len() as u32;
+        self.data.extend_from_slice(v);
+        off
+    }
+}
+
+/// Offsets of one stacked layer (all members) in the weight buffer.
+struct StackedLayer {
+    k: usize,
+    n: usize,
+    act: u32,
+    w_off: u32,
+    b_off: u32,
+    norm: Option<(u32, u32, Option<f32>)>,
+    denorm: Option<(u32, u32)>,
+}
+
+/// Stacks the same layer of several same-shaped MLPs. `expand` maps member input columns
+/// to wider ones (zero rows elsewhere), used to feed the full observation to the ensemble.
+fn stack_layers(p: &mut Packer, members: &[&Mlp], expand: Option<(&[usize], usize)>) -> Vec<StackedLayer> {
+    let first = members[0];
+    let mut out = Vec::new();
+    for (li, layer0) in first.layers.iter().enumerate() {
+        let k_native = layer0.inputs;
+        let (k, map): (usize, Vec<usize>) = match (li, expand) {
+            (0, Some((cols, width))) => (width, cols.to_vec()),
+            _ => (k_native, (0..k_native).collect()),
+        };
+        let n = layer0.outputs;
+        let mut w = Vec::with_capacity(members.len() * k * n);
+        let mut b = Vec::with_capacity(members.len() * n);
+        for m in members {
+            let l = &m.layers[li];
+            let mut wm = vec![0.0f32; k * n];
+            for (src, &dst) in map.iter().enumerate() {
+                wm[dst * n..(dst + 1) * n].copy_from_slice(&l.weight[src * n..(src + 1) * n]);
+            }
+            w.extend(wm);
+            b.extend_from_slice(&l.bias);
+        }
+        let w_off = p.push(&w);
+        let b_off = p.push(&b);
+        let norm = if li == 0 {
+            first.input_norm.as_ref().map(|n0| {
+                let mut sh = Vec::new();
+                let mut sc = Vec::new();
+                for m in members {
+                    let nm = m.input_norm.as_ref().expect("validated: all members alike");
+                    let mut s = vec![0.0f32; k];
+                    let mut c = vec![0.0f32; k];
+                    for (src, &dst) in map.iter().enumerate() {
+                        s[dst] = nm.shift[src];
+                        c[dst] = nm.scale[src];
+                    }
+                    sh.extend(s);
+                    sc.extend(c);
+                }
+                (p.push(&sh), p.push(&sc), n0.clip)
+            })
+        } else {
+            None
+        };
+        let denorm = if li + 1 == first.layers.len() {
+            first.output_denorm.as_ref().map(|_| {
+                let mut sc = Vec::new();
+                let mut sh = Vec::new();
+                for m in members {
+                    let d = m.output_denorm.as_ref().expect("validated: all members alike");
+                    sc.extend_from_slice(&d.scale);
+                    sh.extend_from_slice(&d.shift);
+                }
+                (p.push(&sc), p.push(&sh))
+            })
+        } else {
+            None
+        };
+        out.push(StackedLayer { k, n, act: layer0.activation.code(), w_off, b_off, norm, denorm });
+    }
+    out
+}
+
+/// The wgpu backend.
+pub struct GpuBackend {
+    spec: EngineSpec,
+    capacity: usize,
+    adapter: AdapterSummary,
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    dense: wgpu::ComputePipeline,
+    mahalanobis: wgpu::ComputePipeline,
+    epistemic: wgpu::ComputePipeline,
+    select: wgpu::ComputePipeline,
+    finalize: wgpu::ComputePipeline,
+    misc_template: MiscParams,
+    misc: wgpu::Buffer,
+    obs_raw: wgpu::Buffer,
+    obs_rec: wgpu::Buffer,
+    ens_in: wgpu::Buffer,
+    used: wgpu::Buffer,
+    alea: wgpu::Buffer,
+    epis: wgpu::Buffer,
+    pred: wgpu::Buffer,
+    pol_out: wgpu::Buffer,
+    out: wgpu::Buffer,
+    staging: wgpu::Buffer,
+    scratch: Vec<wgpu::Buffer>,
+    mahal_bind: wgpu::BindGroup,
+    epis_bind: wgpu::BindGroup,
+    select_bind: wgpu::BindGroup,
+    finalize_bind: wgpu::BindGroup,
+    ens_passes: Vec<LayerPass>,
+    /// Policy layers reading the selected observation (fused step).
+    pol_passes_used: Vec<LayerPass>,
+    /// Policy layers reading `obs_raw` (the stand-alone policy call); shares outputs.
+    pol_passes_raw: Vec<LayerPass>,
+    last_n: usize,
+    host_in: Vec<f32>,
+    weight_bytes: u64,
+    buffer_bytes: u64,
+}
+
+fn storage(device: &wgpu::Device, label: &str, floats: usize, limits: &wgpu::Limits) -> Result<wgpu::Buffer> {
+    let bytes = (floats.max(1) * 4) as u64;
+    if bytes > limits.max_storage_buffer_binding_size as u64 || bytes > limits.max_buffer_size {
+        return Err(TriageError::Gpu(format!(
+            "buffer '{label}' needs {} MiB, over this adapter's limit of {} MiB per storage buffer; \
+             use a smaller capacity (--envs) or split the run",
+            bytes >> 20,
+            (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size) >> 20
+        )));
+    }
+    Ok(device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some(label),
+        size: bytes,
+        usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+        mapped_at_creation: false,
+    }))
+}
+
+fn uniform(device: &wgpu::Device, label: &str, bytes: u64) -> wgpu::Buffer {
+    device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some(label),
+        size: bytes,
+        usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    })
+}
+
+fn pipeline(device: &wgpu::Device, source: &str, entry: &str) -> wgpu::ComputePipeline {
+    let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+        label: Some(entry),
+        source: wgpu::ShaderSource::Wgsl(source.into()),
+    });
+    device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: Some(entry),
+        layout: None,
+        module: &module,
+        entry_point: Some(entry),
+        compilation_options: Default::default(),
+        cache: None,
+    })
+}
+
+fn bind(device: &wgpu::Device, pipe: &wgpu::ComputePipeline, entries: &[(u32, &wgpu::Buffer)]) -> wgpu::BindGroup {
+    let layout = pipe.get_bind_group_layout(0);
+    let e: Vec<wgpu::BindGroupEntry> =
+        entries.iter().map(|(b, buf)| wgpu::BindGroupEntry { binding: *b, resource: buf.as_entire_binding() }).collect();
+    device.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &layout, entries: &e })
+}
+
+fn groups(n: usize, size: u32) -> u32 {
+    (n as u32).div_ceil(size)
+}
+
+impl GpuBackend {
+    /// Chooses an adapter, creates the device, uploads the weights and allocates every buffer
+    /// for batches of up to `capacity` environments.
+    pub fn new(spec: EngineSpec, capacity: usize, opts: &GpuOptions) -> Result<Self> {
+        spec.validate()?;
+        if spec.obs_model.dim() > MAX_ACTIVE_DIMS {
+            return Err(TriageError::Shape(format!(
+                "{} active dims; the GPU Mahalanobis kernel holds at most {MAX_ACTIVE_DIMS}",
+                spec.obs_model.dim()
+            )));
+        }
+        if capacity == 0 {
+            return Err(TriageError::Config("capacity must be at least 1 environment".into()));
+        }
+        let adapter = select_adapter(opts)?;
+        let info = summary(&adapter.get_info());
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("triage"),
+            required_limits: limits.clone(),
+            ..Default::default()
+        }))
+        .map_err(|e| TriageError::Gpu(format!("could not open a device on {info}: {e}")))?;
+
+        let od = spec.obs_dim;
+        let ad = spec.act_dim;
+        let a = spec.obs_model.dim();
+        let k = spec.ensemble.len();
+        let cap = capacity;
+
+        // Weights, once.
+        let mut pack = Packer::default();
+        let active_f: Vec<f32> = spec.obs_model.active.iter().map(|&x| x as f32).collect();
+        let active_off = pack.push(&active_f);
+        let mean_off = pack.push(&spec.obs_model.mean.iter().map(|&x| x as f32).collect::<Vec<_>>());
+        let chol_off = pack.push(&spec.obs_model.chol.iter().map(|&x| x as f32).collect::<Vec<_>>());
+        let reliable_off = pack.push(&spec.reliable.iter().map(|&x| x as f32).collect::<Vec<_>>());
+        let members: Vec<&Mlp> = spec.ensemble.iter().collect();
+        let ens_layers = stack_layers(&mut pack, &members, Some((&spec.obs_model.active_then_actions(od, ad), od + ad)));
+        let pol_layers = stack_layers(&mut pack, &[&spec.policy], None);
+        let weights = storage(&device, "weights", pack.data.len(), &limits)?;
+        queue.write_buffer(&weights, 0, bytemuck::cast_slice(&pack.data));
+        let weight_bytes = (pack.data.len() * 4) as u64;
+
+        let misc_template = MiscParams {
+            n: 0,
+            obs_dim: od as u32,
+            a_dim: a as u32,
+            act_dim: ad as u32,
+            members: k as u32,
+            g_count: spec.reliable.len() as u32,
+            active_off,
+            mean_off,
+            chol_off,
+            reliable_off,
+            ens_stride: (cap * a) as u32,
+            out_stride: (3 + ad) as u32,
+            ..Default::default()
+        };
+
+        let dense_pipe = pipeline(&device, DENSE_WGSL, "dense");
+        let scores_src = format!("{COMMON_WGSL}\n{SCORES_WGSL}");
+        let gates_src = format!("{COMMON_WGSL}\n{GATES_WGSL}");
+        let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis");
+        let epis_pipe = pipeline(&device, &scores_src, "epistemic");
+        let select_pipe = pipeline(&device, &gates_src, "select_obs");
+        let finalize_pipe = pipeline(&device, &gates_src, "finalize");
+
+        let mut buffer_bytes = weight_bytes;
+        let mut mk = |label: &str, floats: usize| -> Result<wgpu::Buffer> {
+            buffer_bytes += (floats * 4) as u64;
+            storage(&device, label, floats, &limits)
+        };
+        let obs_raw = mk("obs_raw", cap * od)?;
+        let obs_rec = mk("obs_rec", cap * od)?;
+        let ens_in = mk("ens_in", cap * (od + ad))?;
+        let used = mk("used", cap * od)?;
+        let alea = mk("alea", cap)?;
+        let epis = mk("epis", cap)?;
+        let flags = mk("flags", cap)?;
+        let pred = mk("pred", cap * a)?;
+        let out = mk("out", cap * (3 + ad))?;
+        let mut scratch = Vec::new();
+        for (i, l) in ens_layers.iter().enumerate() {
+            scratch.push(mk(&format!("ens_h{i}"), k * cap * l.n)?);
+        }
+        let pol_first = scratch.len();
+        for (i, l) in pol_layers.iter().enumerate() {
+            scratch.push(mk(&format!("pol_h{i}"), cap * l.n)?);
+        }
+        let staging_bytes = (cap * (3 + ad).max(a)) as u64 * 4;
+        buffer_bytes += staging_bytes;
+        let staging = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("staging"),
+            size: staging_bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let misc = uniform(&device, "misc", std::mem::size_of::<MiscParams>() as u64);
+
+        let make_passes = |layers: &[StackedLayer],
+                           first_in: &wgpu::Buffer,
+                           first_stride: usize,
+                           outs: &[wgpu::Buffer],
+                           members: usize,
+                           shared_input: bool|
+         -> Vec<LayerPass> {
+            layers
+                .iter()
+                .enumerate()
+                .map(|(i, l)| {
+                    let (x, xs, xm) = if i == 0 {
+                        (first_in, first_stride, if shared_input { 0 } else { cap * first_stride })
+                    } else {
+                        (&outs[i - 1], layers[i - 1].n, cap * layers[i - 1].n)
+                    };
+                    let mut flags = 0u32;
+                    let mut params = DenseParams {
+                        m: 0,
+                        k: l.k as u32,
+                        n: l.n as u32,
+                        act: l.act,
+                        x_stride: xs as u32,
+                        x_member: xm as u32,
+                        y_stride: l.n as u32,
+                        y_member: (cap * l.n) as u32,
+                        w_off: l.w_off,
+                        w_member: (l.k * l.n) as u32,
+                        b_off: l.b_off,
+                        b_member: l.n as u32,
+                        in_member: l.k as u32,
+                        out_member: l.n as u32,
+                        ..Default::default()
+                    };
+                    if let Some((sh, sc, clip)) = l.norm {
+                        flags |= 1;
+                        params.in_shift_off = sh;
+                        params.in_scale_off = sc;
+                        if let Some(c) = clip {
+                            flags |= 4;
+                            params.clip = c;
+                        }
+                    }
+                    if let Some((sc, sh)) = l.denorm {
+                        flags |= 2;
+                        params.out_scale_off = sc;
+                        params.out_shift_off = sh;
+                    }
+                    params.flags = flags;
+                    let ubuf = uniform(&device, "dense params", std::mem::size_of::<DenseParams>() as u64);
+                    let bg = bind(&device, &dense_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, &outs[i])]);
+                    LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32 }
+                })
+                .collect()
+        };
+        // The ensemble's last layer writes its own buffer (member stride cap * |A|).
+        let ens_passes = make_passes(&ens_layers, &ens_in, od + ad, &scratch[..pol_first], k, true);
+        let pol_passes_used = make_passes(&pol_layers, &used, od, &scratch[pol_first..], 1, true);
+        let pol_passes_raw = make_passes(&pol_layers, &obs_raw, od, &scratch[pol_first..], 1, true);
+        let ens_last = &scratch[pol_first - 1];
+        let pol_out = scratch[scratch.len() - 1].clone();
+
+        let mahal_bind = bind(&device, &mahal_pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (3, &alea)]);
+        let epis_bind = bind(
+            &device,
+            &epis_pipe,
+            &[(0, &misc), (1, &weights), (2, &obs_raw), (4, ens_last), (5, &ens_in), (6, &epis), (7, &pred)],
+        );
+        let select_bind = bind(
+            &device,
+            &select_pipe,
+            &[(0, &misc), (1, &alea), (2, &epis), (3, &obs_raw), (4, &obs_rec), (5, &used), (6, &flags)],
+        );
+        let finalize_bind = bind(
+            &device,
+            &finalize_pipe,
+            &[(0, &misc), (1, &alea), (2, &epis), (7, &flags), (8, &pol_out), (9, &out)],
+        );
+
+        Ok(GpuBackend {
+            spec,
+            capacity,
+            adapter: info,
+            device,
+            queue,
+            dense: dense_pipe,
+            mahalanobis: mahal_pipe,
+            epistemic: epis_pipe,
+            select: select_pipe,
+            finalize: finalize_pipe,
+            misc_template,
+            misc,
+            obs_raw,
+            obs_rec,
+            ens_in,
+            used,
+            alea,
+            epis,
+            pred,
+            pol_out,
+            out,
+            staging,
+            scratch,
+            mahal_bind,
+            epis_bind,
+            select_bind,
+            finalize_bind,
+            ens_passes,
+            pol_passes_used,
+            pol_passes_raw,
+            last_n: usize::MAX,
+            host_in: Vec::with_capacity(cap * (od + ad)),
+            weight_bytes,
+            buffer_bytes,
+        })
+    }
+
+    /// The adapter in use.
+    pub fn adapter(&self) -> &AdapterSummary {
+        &self.adapter
+    }
+
+    /// Bytes of weights and of all device buffers (weights included).
+    pub fn memory(&self) -> (u64, u64) {
+        (self.weight_bytes, self.buffer_bytes)
+    }
+
+    /// Fills every intermediate and output buffer with NaN (tests: a value not written shows).
+    pub fn poison(&mut self) {
+        let bufs: Vec<&wgpu::Buffer> =
+            [&self.used, &self.alea, &self.epis, &self.pred, &self.out].into_iter().chain(self.scratch.iter()).collect();
+        for b in bufs {
+            let nan = vec![f32::NAN; (b.size() / 4) as usize];
+            self.queue.write_buffer(b, 0, bytemuck::cast_slice(&nan));
+        }
+        self.queue.submit([]);
+    }
+
+    fn set_batch(&mut self, n: usize) {
+        if n == self.last_n {
+            return;
+        }
+        for p in self.ens_passes.iter_mut().chain(self.pol_passes_used.iter_mut()).chain(self.pol_passes_raw.iter_mut()) {
+            p.params.m = n as u32;
+            self.queue.write_buffer(&p.uniform, 0, bytemuck::bytes_of(&p.params));
+        }
+        self.last_n = n;
+    }
+
+    fn write_misc(&self, n: usize, has_prev: bool, gates: Option<&crate::controller::Gates>) {
+        let mut m = self.misc_template;
+        m.n = n as u32;
+        m.has_prev = has_prev as u32;
+        if let Some(g) = gates {
+            m.recover_rule = g.recover.code();
+            m.dampen_rule = g.dampen.code();
+            m.tau_alea = g.tau_alea;
+            m.tau_epis = g.tau_epis;
+            m.keep = 1.0 - g.alpha;
+        }
+        self.queue.write_buffer(&self.misc, 0, bytemuck::bytes_of(&m));
+    }
+
+    fn pack_ens_in(&mut self, prev_obs: &[f32], prev_act: &[f32], n: usize) {
+        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim);
+        self.host_in.clear();
+        for i in 0..n {
+            self.host_in.extend_from_slice(&prev_obs[i * od..(i + 1) * od]);
+            self.host_in.extend_from_slice(&prev_act[i * ad..(i + 1) * ad]);
+        }
+        self.queue.write_buffer(&self.ens_in, 0, bytemuck::cast_slice(&self.host_in));
+    }
+
+    fn encode_dense(&self, pass: &mut wgpu::ComputePass<'_>, layers: &[LayerPass], n: usize) {
+        pass.set_pipeline(&self.dense);
+        for l in layers {
+            pass.set_bind_group(0, &l.bind, &[]);
+            pass.dispatch_workgroups(l.out_cols.div_ceil(TILE), groups(n, TILE), l.members);
+        }
+    }
+
+    fn encode_linear(&self, pass: &mut wgpu::ComputePass<'_>, pipe: &wgpu::ComputePipeline, bg: &wgpu::BindGroup, n: usize) {
+        pass.set_pipeline(pipe);
+        pass.set_bind_group(0, bg, &[]);
+        pass.dispatch_workgroups(groups(n, LINEAR_GROUP), 1, 1);
+    }
+
+    /// Submits `encode`'s work plus a copy of `floats` values of `src` to staging, then reads them.
+    fn run_and_read(
+        &self,
+        encode: impl FnOnce(&mut wgpu::ComputePass<'_>),
+        src: &wgpu::Buffer,
+        dst: &mut [f32],
+    ) -> Result<()> {
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("triage"), timestamp_writes: None });
+            encode(&mut pass);
+        }
+        let bytes = (dst.len() * 4) as u64;
+        if bytes > 0 {
+            enc.copy_buffer_to_buffer(src, 0, &self.staging, 0, bytes);
+        }
+        self.queue.submit([enc.finish()]);
+        if bytes == 0 {
+            return Ok(());
+        }
+        let slice = self.staging.slice(0..bytes);
+        let (tx, rx) = mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| TriageError::Gpu(format!("waiting for the GPU failed: {e}")))?;
+        rx.recv()
+            .map_err(|_| TriageError::Gpu("the readback callback never ran".into()))?
+            .map_err(|e| TriageError::Gpu(format!("mapping the readback buffer failed: {e}")))?;
+        {
+            let view = slice.get_mapped_range().map_err(|e| TriageError::Gpu(format!("readback: {e}")))?;
+            dst.copy_from_slice(bytemuck::cast_slice(&view));
+        }
+        self.staging.unmap();
+        Ok(())
+    }
+}
+
+impl crate::model::ObservationModel {
+    /// Column in `[o (obs_dim), a (act_dim)]` of each ensemble input `[o_A, a]`.
+    pub fn active_then_actions(&self, obs_dim: usize, act_dim: usize) -> Vec<usize> {
+        self.active.iter().copied().chain((0..act_dim).map(|j| obs_dim + j)).collect()
+    }
+}
+
+impl ScoringBackend for GpuBackend {
+    fn name(&self) -> String {
+        format!("gpu ({})", self.adapter)
+    }
+
+    fn spec(&self) -> &EngineSpec {
+        &self.spec
+    }
+
+    fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    fn aleatoric(&mut self, obs: &[f32], alea: &mut [f32]) -> Result<()> {
+        let n = rows_of("obs", obs, self.spec.obs_dim)?;
+        check_rows("obs", obs, self.spec.obs_dim, n, self.capacity)?;
+        check_rows("alea", alea, 1, n, self.capacity)?;
+        self.write_misc(n, false, None);
+        self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
+        self.run_and_read(|p| self.encode_linear(p, &self.mahalanobis, &self.mahal_bind, n), &self.alea, alea)
+    }
+
+    fn epistemic(
+        &mut self,
+        prev_obs: &[f32],
+        prev_act: &[f32],
+        obs: &[f32],
+        epis: &mut [f32],
+        pred: Option<&mut [f32]>,
+    ) -> Result<()> {
+        let n = check_epistemic(&self.spec, prev_obs, prev_act, obs, epis, pred.as_deref(), self.capacity)?;
+        self.set_batch(n);
+        self.write_misc(n, true, None);
+        self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
+        self.pack_ens_in(prev_obs, prev_act, n);
+        let encode = |p: &mut wgpu::ComputePass<'_>| {
+            self.encode_dense(p, &self.ens_passes, n);
+            self.encode_linear(p, &self.epistemic, &self.epis_bind, n);
+        };
+        match pred {
+            None => self.run_and_read(encode, &self.epis, epis),
+            Some(pred) => {
+                self.run_and_read(encode, &self.pred, pred)?;
+                self.run_and_read(|_| {}, &self.epis, epis)
+            }
+        }
+    }
+
+    fn policy(&mut self, obs: &[f32], actions: &mut [f32]) -> Result<()> {
+        let n = rows_of("obs", obs, self.spec.obs_dim)?;
+        check_rows("obs", obs, self.spec.obs_dim, n, self.capacity)?;
+        check_rows("actions", actions, self.spec.act_dim, n, self.capacity)?;
+        self.set_batch(n);
+        self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
+        self.run_and_read(|p| self.encode_dense(p, &self.pol_passes_raw, n), &self.pol_out, actions)
+    }
+
+    fn step(&mut self, input: &StepInput<'_>, out: &mut StepOutput) -> Result<()> {
+        let n = check_step(&self.spec, input, self.capacity)?;
+        let ad = self.spec.act_dim;
+        self.set_batch(n);
+        self.write_misc(n, input.has_prev, Some(&input.gates));
+        self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(input.obs_raw));
+        self.queue.write_buffer(&self.obs_rec, 0, bytemuck::cast_slice(input.obs_recovered));
+        if input.has_prev {
+            self.pack_ens_in(input.prev_obs, input.prev_act, n);
+        }
+        let stride = 3 + ad;
+        let mut packed = std::mem::take(&mut self.host_in);
+        packed.resize(n * stride, 0.0);
+        let has_prev = input.has_prev;
+        let res = self.run_and_read(
+            |p| {
+                self.encode_linear(p, &self.mahalanobis, &self.mahal_bind, n);
+                if has_prev {
+                    self.encode_dense(p, &self.ens_passes, n);
+                    self.encode_linear(p, &self.epistemic, &self.epis_bind, n);
+                }
+                self.encode_linear(p, &self.select, &self.select_bind, n);
+                self.encode_dense(p, &self.pol_passes_used, n);
+                self.encode_linear(p, &self.finalize, &self.finalize_bind, n);
+            },
+            &self.out,
+            &mut packed,
+        );
+        if res.is_ok() {
+            out.resize(n, ad);
+            for (i, rec) in packed.chunks_exact(stride).enumerate() {
+                out.alea[i] = rec[0];
+                out.epis[i] = rec[1];
+                let f = rec[2] as u32;
+                out.recovered[i] = f & 1 != 0;
+                out.dampened[i] = f & 2 != 0;
+                out.actions[i * ad..(i + 1) * ad].copy_from_slice(&rec[3..]);
+            }
+        }
+        self.host_in = packed;
+        res
+    }
+}

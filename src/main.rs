@@ -1,0 +1,151 @@
+//! `triage`: the command-line front end of the TRIAGE engine.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use std::path::PathBuf;
+use triage::bench::{self, Repeats};
+use triage::gpu::GpuOptions;
+use triage::BackendKind;
+
+#[derive(Parser)]
+#[command(name = "triage", version, about = "TRIAGE engine: batched aleatoric/epistemic uncertainty scoring and routing around a frozen robot policy")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// List the GPU adapters wgpu finds (honours WGPU_BACKEND=vulkan|gl|...).
+    Adapters,
+    /// Benchmarks; each prints a table and can write JSON.
+    #[command(subcommand)]
+    Bench(BenchCmd),
+}
+
+#[derive(Args, Clone)]
+struct GpuArgs {
+    /// Use the adapter whose name contains this text (case-insensitive), e.g. H100 or llvmpipe.
+    #[arg(long)]
+    adapter: Option<String>,
+    /// Accept a software adapter (Mesa lavapipe/llvmpipe) when no hardware GPU exists.
+    #[arg(long, default_value_t = false)]
+    allow_software: bool,
+}
+
+impl GpuArgs {
+    fn options(&self) -> GpuOptions {
+        GpuOptions { adapter: self.adapter.clone(), allow_software: self.allow_software }
+    }
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Microseconds per step of the aleatoric, ensemble+epistemic, policy passes and the whole
+    /// fused step (upload to readback), with GFLOP/s, for the default shapes (36-dim observation,
+    /// 35 active dims, 8-dim action, K = 5 members 2 x 256 SiLU, policy 36-256-128-64-8 ELU).
+    Kernels {
+        /// Batch sizes (environments).
+        #[arg(long, value_delimiter = ',', default_value = "256,1024,4096,16384,65536")]
+        sizes: Vec<usize>,
+        /// Backends to measure: cpu, gpu (each must be available) or auto (every one present).
+        #[arg(long, value_delimiter = ',', default_value = "auto")]
+        backends: Vec<BackendKind>,
+        /// Warm-up runs before timing.
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        /// Minimum timed repetitions per cell.
+        #[arg(long, default_value_t = 5)]
+        min_reps: usize,
+        /// Time budget per cell in seconds (repetitions continue up to 200 within it).
+        #[arg(long, default_value_t = 1.5)]
+        budget_s: f64,
+        /// Seed of the random weights and inputs.
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Write the rows as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Write the Markdown table here as well as printing it.
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+        #[command(flatten)]
+        gpu: GpuArgs,
+    },
+}
+
+fn main() {
+    if let Err(e) = run() {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Adapters => {
+            let list = triage::gpu::list_adapters();
+            if list.is_empty() {
+                println!("no adapters found (WGPU_BACKEND={})", std::env::var("WGPU_BACKEND").unwrap_or_else(|_| "unset".into()));
+            }
+            for a in list {
+                println!("{a}{}", if a.software { "  [software]" } else { "" });
+            }
+            Ok(())
+        }
+        Cmd::Bench(BenchCmd::Kernels { sizes, backends, warmup, min_reps, budget_s, seed, json, markdown, gpu }) => {
+            if sizes.is_empty() || sizes.contains(&0) {
+                bail!("--sizes needs positive batch sizes");
+            }
+            let rep = Repeats { warmup, min_reps: min_reps.max(1), max_reps: 200, budget: std::time::Duration::from_secs_f64(budget_s) };
+            let cap = *sizes.iter().max().unwrap();
+            let opts = gpu.options();
+            let mut kinds = Vec::new();
+            for b in backends {
+                match b {
+                    BackendKind::Auto => {
+                        kinds.push(BackendKind::Cpu);
+                        let any = GpuOptions { allow_software: true, ..opts.clone() };
+                        match triage::gpu::select_adapter(&any) {
+                            Ok(a) => {
+                                eprintln!("bench: GPU adapter present: {}", a.get_info().name);
+                                kinds.push(BackendKind::Gpu)
+                            }
+                            Err(e) => eprintln!("bench: no GPU backend ({e})"),
+                        }
+                    }
+                    k => kinds.push(k),
+                }
+            }
+            kinds.dedup();
+            let mut rows = Vec::new();
+            for kind in kinds {
+                let spec = bench::default_spec(seed);
+                let o = if kind == BackendKind::Gpu && opts.adapter.is_none() {
+                    GpuOptions { allow_software: true, ..opts.clone() }
+                } else {
+                    opts.clone()
+                };
+                let mut backend = triage::make_backend(kind, spec, cap, &o).with_context(|| format!("creating the {kind:?} backend"))?;
+                eprintln!("bench: {}", backend.name());
+                for &n in &sizes {
+                    let r = bench::bench_backend_at(backend.as_mut(), n, rep, seed).with_context(|| format!("N = {n}"))?;
+                    for x in &r {
+                        eprintln!("  N={:>6} {:<20} {:>12.1} us  {:>8.1} GFLOP/s", x.n, x.pass, x.median_us, x.gflops);
+                    }
+                    rows.extend(r);
+                }
+            }
+            let table = bench::kernel_table(&rows);
+            println!("{table}");
+            if let Some(p) = json {
+                std::fs::write(&p, serde_json::to_string_pretty(&rows)?).with_context(|| format!("writing {}", p.display()))?;
+            }
+            if let Some(p) = markdown {
+                std::fs::write(&p, &table).with_context(|| format!("writing {}", p.display()))?;
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,314 @@
+//! Scoring backends: closed-form cases run on every device from one body each, and GPU-vs-CPU
+//! parity on fresh random weights and inputs with poisoned output buffers.
+
+mod common;
+
+use common::{check_close, Device};
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+use triage::backend::{StepInput, StepOutput};
+use triage::controller::{GateRule, Gates};
+use triage::model::{Activation, Dense, Destandardize, EngineSpec, Mlp, ObservationModel, SpecShape};
+use triage::{ScoringBackend, TriageError};
+
+fn rows(rng: &mut impl Rng, n: usize, w: usize, scale: f32) -> Vec<f32> {
+    (0..n * w).map(|_| rng.gen_range(-scale..scale)).collect()
+}
+
+/// A spec over a small observation: dims 0..obs_dim with `inactive` left out, the given
+/// covariance model, constant-output ensemble members and a random policy.
+fn small_spec(obs_dim: usize, act_dim: usize, model: ObservationModel, member_bias: &[Vec<f32>], rng: &mut impl Rng) -> EngineSpec {
+    let a = model.dim();
+    let ensemble = member_bias
+        .iter()
+        .map(|b| Mlp {
+            input_norm: None,
+            layers: vec![Dense {
+                inputs: a + act_dim,
+                outputs: a,
+                weight: vec![0.0; (a + act_dim) * a],
+                bias: b.clone(),
+                activation: Activation::Identity,
+            }],
+            output_denorm: Some(Destandardize { scale: vec![0.5; a], shift: vec![0.01; a] }),
+        })
+        .collect();
+    let policy = Mlp::random(&[obs_dim, 7, act_dim], Activation::Tanh, Activation::Identity, rng);
+    EngineSpec { obs_dim, act_dim, obs_model: model, ensemble, reliable: (0..a).collect(), policy }
+}
+
+/// Identity covariance: the Mahalanobis distance is the Euclidean norm of o_A - mu.
+fn identity_covariance_gives_euclidean_norm(device: Device) {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("identity_cov"));
+    let active = vec![0, 2, 3, 5];
+    let mean: Vec<f64> = (0..4).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let mut cov = vec![0.0; 16];
+    for i in 0..4 {
+        cov[i * 5] = 1.0;
+    }
+    let model = ObservationModel::from_covariance(active.clone(), mean.clone(), &cov, 0.0).unwrap();
+    let spec = small_spec(6, 2, model, &[vec![0.0; 4]], &mut rng);
+    let Some(mut b) = common::backend(device, spec, 100) else { return };
+    let n = 77;
+    let obs = rows(&mut rng, n, 6, 3.0);
+    let mut alea = vec![f32::NAN; n];
+    b.aleatoric(&obs, &mut alea).unwrap();
+    let want: Vec<f32> = (0..n)
+        .map(|i| {
+            active.iter().enumerate().map(|(j, &a)| (obs[i * 6 + a] as f64 - mean[j]).powi(2)).sum::<f64>().sqrt() as f32
+        })
+        .collect();
+    check_close("alea", &alea, &want, 1e-5, 1e-6);
+}
+
+/// A known 2-D covariance: d^T Sigma^-1 d with the closed-form 2 x 2 inverse.
+fn known_2d_covariance(device: Device) {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("cov2d"));
+    let (s11, s12, s22) = (4.0f64, 1.2f64, 1.0f64);
+    let mean = vec![0.3, -0.7];
+    let model = ObservationModel::from_covariance(vec![0, 2], mean.clone(), &[s11, s12, s12, s22], 0.0).unwrap();
+    let spec = small_spec(3, 1, model, &[vec![0.0; 2]], &mut rng);
+    let Some(mut b) = common::backend(device, spec, 64) else { return };
+    let n = 64;
+    let obs = rows(&mut rng, n, 3, 4.0);
+    let mut alea = vec![f32::NAN; n];
+    b.aleatoric(&obs, &mut alea).unwrap();
+    let det = s11 * s22 - s12 * s12;
+    let want: Vec<f32> = (0..n)
+        .map(|i| {
+            let x = obs[i * 3] as f64 - mean[0];
+            let y = obs[i * 3 + 2] as f64 - mean[1];
+            ((s22 * x * x - 2.0 * s12 * x * y + s11 * y * y) / det).sqrt() as f32
+        })
+        .collect();
+    check_close("alea", &alea, &want, 1e-5, 1e-6);
+}
+
+/// Members predicting constants: the ensemble mean is known, so the residual is too; it is
+/// zero when the observed change equals the mean prediction.
+fn epistemic_closed_form(device: Device) {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("epis_closed"));
+    let active = vec![0, 1, 3];
+    let model = ObservationModel::from_covariance(active.clone(), vec![0.0; 3], &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], 0.0).unwrap();
+    let biases = vec![vec![0.2, -0.4, 1.0], vec![0.6, 0.0, -0.2]];
+    // mean prediction in original units: 0.5 * mean(bias) + 0.01
+    let fbar: Vec<f32> = (0..3).map(|j| 0.5 * (biases[0][j] + biases[1][j]) / 2.0 + 0.01).collect();
+    let mut spec = small_spec(4, 2, model, &biases, &mut rng);
+    spec.reliable = vec![0, 2];
+    let Some(mut b) = common::backend(device, spec, 50) else { return };
+    let n = 33;
+    let prev = rows(&mut rng, n, 4, 1.0);
+    let act = rows(&mut rng, n, 2, 1.0);
+    let delta: Vec<f32> = rows(&mut rng, n, 3, 0.1);
+    let mut obs = prev.clone();
+    for i in 0..n {
+        for (j, &a) in active.iter().enumerate() {
+            obs[i * 4 + a] = prev[i * 4 + a] + fbar[j] + if i % 2 == 0 { 0.0 } else { delta[i * 3 + j] };
+        }
+    }
+    let mut epis = vec![f32::NAN; n];
+    let mut pred = vec![f32::NAN; n * 3];
+    b.epistemic(&prev, &act, &obs, &mut epis, Some(&mut pred)).unwrap();
+    for i in 0..n {
+        check_close("pred", &pred[i * 3..i * 3 + 3], &fbar, 1e-6, 1e-6);
+        let want = if i % 2 == 0 {
+            0.0
+        } else {
+            ((delta[i * 3].powi(2) + delta[i * 3 + 2].powi(2)) / 2.0).sqrt()
+        };
+        assert!((epis[i] - want).abs() <= 2e-6 * (1.0 + want), "epis[{i}] = {}, want {want}", epis[i]);
+    }
+}
+
+/// The fused step follows the gate table, uses the recovered observation where R fires, and
+/// dampening scales the policy's actions by exactly (1 - alpha), keeping every sign.
+fn step_gates_recovery_and_dampening(device: Device) {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("step_gates"));
+    let spec = EngineSpec::random(&SpecShape { ensemble_hidden: vec![32], policy_hidden: vec![16], ..SpecShape::default() }, &mut rng);
+    let Some(mut b) = common::backend(device, spec, 200) else { return };
+    let n = 130;
+    let raw = rows(&mut rng, n, 36, 1.0);
+    let rec = rows(&mut rng, n, 36, 0.2);
+    let prev = rows(&mut rng, n, 36, 1.0);
+    let act = rows(&mut rng, n, 8, 1.0);
+    let mut alea = vec![0.0; n];
+    b.aleatoric(&raw, &mut alea).unwrap();
+    let mut epis = vec![0.0; n];
+    b.epistemic(&prev, &act, &raw, &mut epis, None).unwrap();
+    let mut a_raw = vec![0.0; n * 8];
+    let mut a_rec = vec![0.0; n * 8];
+    b.policy(&raw, &mut a_raw).unwrap();
+    b.policy(&rec, &mut a_rec).unwrap();
+    let median = |v: &[f32]| {
+        let mut s = v.to_vec();
+        s.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        s[s.len() / 2]
+    };
+    let (ta, te) = (median(&alea), median(&epis));
+    let rules = [GateRule::Never, GateRule::Always, GateRule::AleaAbove, GateRule::EpisAbove, GateRule::Either];
+    for &has_prev in &[false, true] {
+        for &r in &rules {
+            for &d in &rules {
+                let gates = Gates { recover: r, dampen: d, tau_alea: ta, tau_epis: te, alpha: 0.3 };
+                let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev, gates };
+                let mut out = StepOutput::default();
+                b.step(&input, &mut out).unwrap();
+                for i in 0..n {
+                    let e = if has_prev { epis[i] } else { f32::NAN };
+                    assert_eq!(out.alea[i].to_bits(), alea[i].to_bits(), "alea differs from the stand-alone pass");
+                    if has_prev {
+                        assert_eq!(out.epis[i].to_bits(), epis[i].to_bits());
+                    } else {
+                        assert!(out.epis[i].is_nan(), "epis must be undefined at t = 0");
+                    }
+                    assert_eq!(out.recovered[i], r.fires(alea[i], e, ta, te), "{r:?} at env {i}");
+                    assert_eq!(out.dampened[i], d.fires(alea[i], e, ta, te), "{d:?} at env {i}");
+                    let base = if out.recovered[i] { &a_rec } else { &a_raw };
+                    let k = if out.dampened[i] { 0.7f32 } else { 1.0 };
+                    for j in 0..8 {
+                        let want = base[i * 8 + j] * k;
+                        assert_eq!(out.actions[i * 8 + j].to_bits(), want.to_bits(), "action {j} of env {i} ({r:?}/{d:?})");
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Mismatched shapes and over-capacity batches are errors, never panics.
+fn shape_errors(device: Device) {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("shape_errors"));
+    let shape = SpecShape { ensemble_hidden: vec![8], policy_hidden: vec![8], ..SpecShape::default() };
+    let spec = EngineSpec::random(&shape, &mut rng);
+    let mut bad = spec.clone();
+    bad.policy.layers[0].weight.pop();
+    let err = match device {
+        Device::Cpu => triage::cpu::CpuBackend::new(bad, 10).err(),
+        Device::Gpu => triage::gpu::GpuBackend::new(bad, 10, &triage::gpu::GpuOptions { allow_software: true, ..Default::default() }).err(),
+    };
+    assert!(matches!(err, Some(TriageError::Shape(_))), "a truncated weight must be refused: {err:?}");
+    let mut bad = spec.clone();
+    bad.reliable = vec![99];
+    assert!(bad.validate().is_err());
+    let Some(mut b) = common::backend(device, spec, 10) else { return };
+    let mut alea = vec![0.0; 3];
+    assert!(matches!(b.aleatoric(&[0.0; 35 * 3], &mut alea), Err(TriageError::Shape(_))));
+    assert!(matches!(b.aleatoric(&[0.0; 36 * 2], &mut alea), Err(TriageError::Shape(_))));
+    let mut big = vec![0.0; 11];
+    assert!(matches!(b.aleatoric(&vec![0.0; 36 * 11], &mut big), Err(TriageError::Capacity { .. })));
+    let mut actions = vec![0.0; 3 * 7];
+    assert!(b.policy(&[0.0; 36 * 3], &mut actions).is_err());
+    let mut epis = vec![0.0; 3];
+    assert!(b.epistemic(&[0.0; 36 * 3], &[0.0; 8 * 2], &[0.0; 36 * 3], &mut epis, None).is_err());
+}
+
+per_device!(identity_covariance_gives_euclidean_norm, known_2d_covariance, epistemic_closed_form, step_gates_recovery_and_dampening, shape_errors);
+
+/// GPU against CPU on fresh random weights and inputs at sizes around the workgroup size,
+/// with every device buffer poisoned with NaN before each call.
+fn parity(shape: SpecShape, sizes: &[usize], tag: &str) {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed(tag));
+    let spec = EngineSpec::random(&shape, &mut rng);
+    let cap = *sizes.iter().max().unwrap();
+    let Some(mut gpu) = common::gpu(spec.clone(), cap) else { return };
+    let mut cpu = triage::cpu::CpuBackend::new(spec.clone(), cap).unwrap();
+    let (od, ad, a) = (spec.obs_dim, spec.act_dim, spec.obs_model.dim());
+    for &n in sizes {
+        // Observations near the model's mean (so scores have realistic magnitudes) plus noise.
+        let mut raw = vec![0.0f32; n * od];
+        for i in 0..n {
+            for j in 0..od {
+                let z: f32 = StandardNormal.sample(&mut rng);
+                raw[i * od + j] = 0.2 * z;
+            }
+        }
+        let prev: Vec<f32> = raw.iter().map(|v| v + rng.gen_range(-0.05..0.05)).collect();
+        let rec = rows(&mut rng, n, od, 0.5);
+        let act = rows(&mut rng, n, ad, 1.0);
+        let what = |s: &str| format!("{tag} N={n} {s}");
+
+        let mut c = vec![0.0; n];
+        let mut g = vec![f32::NAN; n];
+        cpu.aleatoric(&raw, &mut c).unwrap();
+        gpu.poison();
+        gpu.aleatoric(&raw, &mut g).unwrap();
+        check_close(&what("alea"), &g, &c, 2e-5, 1e-6);
+
+        let (mut ce, mut ge) = (vec![0.0; n], vec![f32::NAN; n]);
+        let (mut cp, mut gp) = (vec![0.0; n * a], vec![f32::NAN; n * a]);
+        cpu.epistemic(&prev, &act, &raw, &mut ce, Some(&mut cp)).unwrap();
+        gpu.poison();
+        gpu.epistemic(&prev, &act, &raw, &mut ge, Some(&mut gp)).unwrap();
+        check_close(&what("pred"), &gp, &cp, 1e-4, 1e-5);
+        check_close(&what("epis"), &ge, &ce, 1e-4, 1e-5);
+
+        let (mut ca, mut ga) = (vec![0.0; n * ad], vec![f32::NAN; n * ad]);
+        cpu.policy(&raw, &mut ca).unwrap();
+        gpu.poison();
+        gpu.policy(&raw, &mut ga).unwrap();
+        check_close(&what("policy"), &ga, &ca, 1e-4, 1e-5);
+
+        let median = |v: &[f32]| {
+            let mut s = v.to_vec();
+            s.sort_by(|a, b| a.partial_cmp(b).unwrap());
+            s[s.len() / 2]
+        };
+        let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: median(&c) * 1.003, tau_epis: median(&ce) * 1.003, alpha: 0.3 };
+        let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, gates };
+        let (mut co, mut go) = (StepOutput::default(), StepOutput::default());
+        cpu.step(&input, &mut co).unwrap();
+        gpu.poison();
+        gpu.step(&input, &mut go).unwrap();
+        check_close(&what("step alea"), &go.alea, &co.alea, 2e-5, 1e-6);
+        check_close(&what("step epis"), &go.epis, &co.epis, 1e-4, 1e-5);
+        let mut compared = 0;
+        for i in 0..n {
+            // Scores within float32 noise of a threshold may fall either side of it.
+            let near = (c[i] - gates.tau_alea).abs() < 1e-4 * gates.tau_alea || (ce[i] - gates.tau_epis).abs() < 1e-3 * gates.tau_epis;
+            if near {
+                continue;
+            }
+            assert_eq!(go.recovered[i], co.recovered[i], "{} R of env {i}", what("step"));
+            assert_eq!(go.dampened[i], co.dampened[i], "{} D of env {i}", what("step"));
+            check_close(&what("step actions"), &go.actions[i * ad..(i + 1) * ad], &co.actions[i * ad..(i + 1) * ad], 1e-4, 1e-4);
+            compared += 1;
+        }
+        assert!(n < 10 || compared * 10 >= n * 9, "too few environments away from the thresholds");
+    }
+}
+
+#[test]
+fn gpu_cpu_parity_default_shapes() {
+    parity(SpecShape::default(), &[1, 63, 64, 65, 1000, 4097], "parity_default");
+}
+
+#[test]
+fn gpu_cpu_parity_odd_shapes() {
+    // Widths that are not multiples of the tile, other activations, 3 members, 2 inactive dims.
+    let shape = SpecShape {
+        obs_dim: 30,
+        act_dim: 5,
+        inactive: vec![3, 17],
+        members: 3,
+        ensemble_hidden: vec![100, 37, 70],
+        ensemble_act: Activation::Tanh,
+        policy_hidden: vec![65, 129],
+        policy_act: Activation::Relu,
+    };
+    parity(shape, &[1, 63, 64, 65, 1000], "parity_odd");
+}
+
+#[test]
+fn gpu_cpu_parity_elu_silu_identity() {
+    for (i, act) in [Activation::Elu, Activation::Silu, Activation::Identity].into_iter().enumerate() {
+        let shape = SpecShape {
+            ensemble_hidden: vec![48],
+            ensemble_act: act,
+            policy_hidden: vec![33],
+            policy_act: act,
+            members: 2,
+            ..SpecShape::default()
+        };
+        parity(shape, &[65, 200], &format!("parity_act{i}"));
+    }
+}
