@@ -109,3 +109,81 @@ pub fn kernel_table(rows: &[KernelRow]) -> String {
     }
     s
 }
+
+/// One measured (physics backend, N) cell of `bench physics`.
+#[derive(Debug, Clone, Serialize)]
+pub struct PhysicsRow {
+    pub backend: String,
+    pub n: usize,
+    pub steps: usize,
+    /// Seconds of the first reset plus warm-up steps (MJX compiles here).
+    pub warmup_s: f64,
+    pub wall_s: f64,
+    /// Seconds the worker reported inside physics (stepping and observation assembly).
+    pub physics_s: f64,
+    /// Environment control steps per second through the protocol (wall clock).
+    pub env_steps_per_s: f64,
+    /// The same counting only the worker's physics time.
+    pub physics_env_steps_per_s: f64,
+    pub invalid_envs: usize,
+    pub successes: usize,
+}
+
+/// Full episodes of uniformly random actions (a moving arm) at batch size `n`.
+pub fn bench_physics_at(
+    physics: &mut dyn crate::worker::Physics,
+    n: usize,
+    steps: usize,
+    warmup_steps: usize,
+    seed: u64,
+) -> Result<PhysicsRow> {
+    let ad = physics.info().act_dim;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let ones = vec![1.0f32; n];
+    let mut actions = vec![0.0f32; n * ad];
+    let t0 = Instant::now();
+    physics.reset(seed, &ones, &ones)?;
+    for _ in 0..warmup_steps {
+        actions.iter_mut().for_each(|a| *a = rng.gen_range(-1.0..1.0));
+        physics.step(&actions)?;
+    }
+    let warmup_s = t0.elapsed().as_secs_f64();
+    physics.reset(seed + 1, &ones, &ones)?;
+    let mut physics_s = 0.0;
+    let t1 = Instant::now();
+    let mut last = None;
+    for _ in 0..steps {
+        actions.iter_mut().for_each(|a| *a = rng.gen_range(-1.0..1.0));
+        let o = physics.step(&actions)?;
+        physics_s += o.physics_seconds as f64;
+        last = Some(o);
+    }
+    let wall_s = t1.elapsed().as_secs_f64();
+    let successes = last.map(|o| o.success.iter().filter(|s| **s).count()).unwrap_or(0);
+    Ok(PhysicsRow {
+        backend: physics.info().backend.clone(),
+        n,
+        steps,
+        warmup_s,
+        wall_s,
+        physics_s,
+        env_steps_per_s: (n * steps) as f64 / wall_s,
+        physics_env_steps_per_s: (n * steps) as f64 / physics_s.max(1e-12),
+        invalid_envs: physics.invalid_count(),
+        successes,
+    })
+}
+
+/// A Markdown table of physics rows.
+pub fn physics_table(rows: &[PhysicsRow]) -> String {
+    let mut s = String::from(
+        "| backend | N | steps | warm-up s | wall s | env-steps/s (wall) | env-steps/s (physics only) | invalid envs |\n|---|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "| {} | {} | {} | {:.2} | {:.2} | {:.0} | {:.0} | {} |\n",
+            r.backend, r.n, r.steps, r.warmup_s, r.wall_s, r.env_steps_per_s, r.physics_env_steps_per_s, r.invalid_envs
+        ));
+    }
+    s
+}

@@ -8,6 +8,7 @@ pub mod cpu;
 pub mod error;
 pub mod gpu;
 pub mod model;
+pub mod worker;
 
 pub use backend::{ScoringBackend, StepInput, StepOutput};
 pub use error::{Result, TriageError};

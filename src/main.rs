@@ -5,6 +5,7 @@ use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
 use triage::bench::{self, Repeats};
 use triage::gpu::GpuOptions;
+use triage::worker::{PhysicsKind, Worker, WorkerOptions};
 use triage::BackendKind;
 
 #[derive(Parser)]
@@ -72,6 +73,57 @@ enum BenchCmd {
         #[command(flatten)]
         gpu: GpuArgs,
     },
+    /// Environment steps per second of the physics worker: full episodes of random actions
+    /// (a moving arm), through the binary protocol, for each physics backend and batch size.
+    Physics {
+        /// Physics backends: mujoco (CPU thread pool) and/or mjx (JAX; meant for a GPU).
+        #[arg(long, value_delimiter = ',', default_value = "mujoco")]
+        physics: Vec<PhysicsKind>,
+        /// Batch sizes (environments).
+        #[arg(long, value_delimiter = ',', default_value = "256,1024,4096")]
+        sizes: Vec<usize>,
+        /// Control steps per timed episode (250 = one full 5 s episode).
+        #[arg(long, default_value_t = 250)]
+        steps: usize,
+        /// Untimed steps first (MJX compiles its step for each batch size here).
+        #[arg(long, default_value_t = 5)]
+        warmup_steps: usize,
+        /// Seed of the resets and the random actions.
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        #[command(flatten)]
+        worker: WorkerArgs,
+        /// Write the rows as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Write the Markdown table here as well as printing it.
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+    },
+}
+
+#[derive(Args, Clone)]
+struct WorkerArgs {
+    /// Python interpreter for the worker (default: TRIAGE_PYTHON, else python_env/.venv, created on first use).
+    #[arg(long)]
+    python: Option<PathBuf>,
+    /// Threads of the mujoco backend's pool (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Seconds of silence after which the worker counts as hung.
+    #[arg(long, default_value_t = 300.0)]
+    worker_timeout: f64,
+}
+
+impl WorkerArgs {
+    fn options(&self, physics: PhysicsKind) -> WorkerOptions {
+        WorkerOptions {
+            python: self.python.clone(),
+            physics,
+            threads: self.threads,
+            timeout: std::time::Duration::from_secs_f64(self.worker_timeout),
+        }
+    }
 }
 
 fn main() {
@@ -138,6 +190,31 @@ fn run() -> Result<()> {
                 }
             }
             let table = bench::kernel_table(&rows);
+            println!("{table}");
+            if let Some(p) = json {
+                std::fs::write(&p, serde_json::to_string_pretty(&rows)?).with_context(|| format!("writing {}", p.display()))?;
+            }
+            if let Some(p) = markdown {
+                std::fs::write(&p, &table).with_context(|| format!("writing {}", p.display()))?;
+            }
+            Ok(())
+        }
+        Cmd::Bench(BenchCmd::Physics { physics, sizes, steps, warmup_steps, seed, worker, json, markdown }) => {
+            if sizes.is_empty() || sizes.contains(&0) || steps == 0 {
+                bail!("--sizes needs positive batch sizes and --steps a positive count");
+            }
+            let mut rows = Vec::new();
+            for kind in physics {
+                let mut w = Worker::spawn(&worker.options(kind)).with_context(|| format!("starting the {} worker", kind.as_str()))?;
+                eprintln!("bench physics: worker {} ({} threads)", kind.as_str(), triage::worker::Physics::info(&w).threads);
+                for &n in &sizes {
+                    let r = bench::bench_physics_at(&mut w, n, steps, warmup_steps, seed).with_context(|| format!("{} at N = {n}", kind.as_str()))?;
+                    eprintln!("  N={:>6} {:>10.0} env-steps/s (warm-up {:.1} s, {} invalid)", n, r.env_steps_per_s, r.warmup_s, r.invalid_envs);
+                    rows.push(r);
+                }
+                w.close().context("closing the worker")?;
+            }
+            let table = bench::physics_table(&rows);
             println!("{table}");
             if let Some(p) = json {
                 std::fs::write(&p, serde_json::to_string_pretty(&rows)?).with_context(|| format!("writing {}", p.display()))?;

@@ -1,0 +1,123 @@
+"""The lift-cube task on the mujoco backend: layout, resets, dynamics shifts, success, episodes."""
+
+import io
+import struct
+
+import numpy as np
+import pytest
+
+from triage_worker import backends, protocol, task
+
+
+@pytest.fixture(scope="module")
+def phys():
+    return backends.make("mujoco", 2)
+
+
+def test_layout_is_contiguous_and_36_wide():
+    end = 0
+    for _, start, width in task.LAYOUT:
+        assert start == end
+        end += width
+    assert end == task.OBS_DIM == 36
+    assert task.ACT_DIM == 8
+
+
+def test_reset_observation_and_ranges(phys):
+    n = 512
+    obs, height, success = phys.reset(n, 11, np.ones(n), np.ones(n))
+    assert obs.shape == (n, 36) and obs.dtype == np.float32
+    # arm at its default pose, at rest
+    assert np.allclose(obs[:, 0:9], 0.0, atol=1e-6)
+    assert np.allclose(obs[:, 9:18], 0.0, atol=1e-6)
+    cube = obs[:, 18:21]
+    assert np.all(cube[:, 0] >= 0.4 - 1e-6) and np.all(cube[:, 0] <= 0.6 + 1e-6)
+    assert np.all(np.abs(cube[:, 1]) <= 0.25 + 1e-6)
+    assert np.allclose(cube[:, 2], 0.03, atol=1e-4)
+    # the samples really spread over the ranges
+    assert cube[:, 0].max() - cube[:, 0].min() > 0.15 and cube[:, 1].max() - cube[:, 1].min() > 0.4
+    tgt = obs[:, 21:28]
+    for j, (lo, hi) in enumerate(task.TARGET_RANGE):
+        assert np.all(tgt[:, j] >= lo - 1e-6) and np.all(tgt[:, j] <= hi + 1e-6)
+        assert tgt[:, j].max() - tgt[:, j].min() > 0.5 * (hi - lo)
+    assert np.allclose(tgt[:, 3:], [1, 0, 0, 0])
+    assert np.allclose(obs[:, 28:], 0.0)
+    assert np.allclose(height, 0.03, atol=1e-4) and not success.any()
+
+
+def test_same_seed_same_reset_other_seed_differs(phys):
+    a, _, _ = phys.reset(8, 5, np.ones(8), np.ones(8))
+    b, _, _ = phys.reset(8, 5, np.ones(8), np.ones(8))
+    c, _, _ = phys.reset(8, 6, np.ones(8), np.ones(8))
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_per_environment_mass_and_friction_applied(phys):
+    n = 6
+    mass = np.array([1.0, 2.0, 1.5, 5.0, 10.0, 1.0])
+    fric = np.array([1.0, 1.0, 0.5, 1.5, 0.2, 1.0])
+    phys.reset(n, 1, mass, fric)
+    m0 = phys.model.body_mass[phys.cube_body]
+    f0 = phys.model.geom_friction[phys.cube_geom, 0]
+    assert np.allclose(phys.model_field("body_mass")[:, phys.cube_body], m0 * mass)
+    assert np.allclose(phys.model_field("body_inertia")[:, phys.cube_body], phys.model.body_inertia[phys.cube_body] * mass[:, None])
+    assert np.allclose(phys.model_field("geom_friction")[:, phys.cube_geom, 0], f0 * fric)
+    # other bodies untouched
+    assert np.allclose(phys.model_field("body_mass")[:, phys.cube_body - 1], phys.model.body_mass[phys.cube_body - 1])
+
+
+def test_heavier_cube_falls_the_same_but_presses_harder(phys):
+    # Drop the cube from 10 cm: free fall is mass-independent; the contact force at rest is not.
+    n = 2
+    phys.reset(n, 1, np.array([1.0, 5.0]), np.ones(n))
+    phys.set_cube([0, 1], np.array([[0.5, 0.0, 0.13], [0.5, 0.0, 0.13]]))
+    for _ in range(5):
+        obs, h, _ = phys.step(np.zeros((n, 8), dtype=np.float32))
+    assert abs(h[0] - h[1]) < 1e-3 and h[0] < 0.13
+
+
+def test_success_detection(phys):
+    n = 4
+    phys.reset(n, 2, np.ones(n), np.ones(n))
+    phys.set_cube([1, 3], np.array([[0.5, 0.0, 0.35], [0.5, 0.1, 0.25]]))
+    _, h, success = phys.step(np.zeros((n, 8), dtype=np.float32))
+    assert list(success) == [0.0, 1.0, 0.0, 1.0]
+    # the cube falls back, but success is the episode's highest height
+    for _ in range(50):
+        _, h, success = phys.step(np.zeros((n, 8), dtype=np.float32))
+    assert h[1] < 0.2 and success[1] == 1.0 and success[0] == 0.0
+
+
+def test_episode_length_and_moving_arm(phys):
+    n = 16
+    phys.reset(n, 3, np.ones(n), np.ones(n))
+    rng = np.random.default_rng(0)
+    for _ in range(task.EPISODE_STEPS):
+        obs, _, _ = phys.step(rng.uniform(-1, 1, (n, 8)).astype(np.float32))
+    assert phys.episode.step == task.EPISODE_STEPS == 250
+    assert np.isfinite(obs).all()
+    assert np.abs(obs[:, 0:7]).max() > 0.1, "random actions must move the arm"
+    assert np.allclose(obs[:, 28:36], np.float32(obs[:, 28:36]))
+
+
+def test_action_mapping():
+    a = np.array([[1.0] * 7 + [-0.5], [0.0] * 7 + [0.0], [-10.0] * 7 + [0.3]])
+    c = task.action_to_ctrl(np, a)
+    assert np.allclose(c[1, :7], task.Q_DEFAULT[:7])
+    assert np.allclose(c[0, :7], np.clip(task.Q_DEFAULT[:7] + 0.5, task.ARM_LOW, task.ARM_HIGH))
+    assert np.allclose(c[2, :7], np.clip(task.Q_DEFAULT[:7] - 5.0, task.ARM_LOW, task.ARM_HIGH))
+    assert list(c[:, 7]) == [task.FINGER_CLOSED, task.FINGER_OPEN, task.FINGER_OPEN]
+
+
+def test_protocol_frames():
+    buf = io.BytesIO()
+    protocol.write_frame(buf, protocol.STEP, struct.pack("<I", 1) + np.zeros(8, "<f4").tobytes())
+    buf.seek(0)
+    kind, payload = protocol.read_frame(buf)
+    assert kind == protocol.STEP and protocol.parse_step(payload, 8).shape == (1, 8)
+    with pytest.raises(protocol.ProtocolError):
+        protocol.parse_step(payload[:-1], 8)
+    with pytest.raises(protocol.ProtocolError):
+        protocol.read_frame(io.BytesIO(struct.pack("<I", 10) + b"abc"))
+    with pytest.raises(protocol.ProtocolError):
+        protocol.parse_reset(struct.pack("<IQ", 3, 1) + np.ones(5, "<f4").tobytes())

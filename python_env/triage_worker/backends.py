@@ -1,0 +1,184 @@
+"""Two physics backends behind one interface: MuJoCo's C engine (mujoco.batch) and MJX (JAX).
+
+Both keep the episode's bookkeeping (target command, previous action, highest cube height) in
+`Episode` and assemble observations with `task.assemble_obs`.
+"""
+
+import time
+
+import mujoco
+import mujoco.batch
+import numpy as np
+
+from . import task
+
+
+class Episode:
+    """Per-environment episode state shared by both backends."""
+
+    def __init__(self, n, target):
+        self.n = n
+        self.step = 0
+        self.target = target.astype(np.float64)
+        self.prev_action = np.zeros((n, task.ACT_DIM))
+        self.max_height = np.full(n, -np.inf)
+
+    def observe(self, qpos, qvel):
+        obs = task.assemble_obs(np, qpos, qvel, self.target, self.prev_action)
+        height = qpos[:, task.CUBE_QPOS + 2].copy()
+        self.max_height = np.maximum(self.max_height, height)
+        success = (self.max_height > task.SUCCESS_HEIGHT).astype(np.float32)
+        return obs.astype(np.float32), height.astype(np.float32), success
+
+
+def _check_scales(n, mass_scale, friction_scale):
+    mass_scale = np.asarray(mass_scale, dtype=np.float64).reshape(-1)
+    friction_scale = np.asarray(friction_scale, dtype=np.float64).reshape(-1)
+    if mass_scale.shape != (n,) or friction_scale.shape != (n,):
+        raise ValueError(f"expected {n} mass and friction scales, got {mass_scale.shape} and {friction_scale.shape}")
+    if not (np.all(np.isfinite(mass_scale)) and np.all(mass_scale > 0) and np.all(np.isfinite(friction_scale)) and np.all(friction_scale > 0)):
+        raise ValueError("mass and friction scales must be finite and positive")
+    return mass_scale, friction_scale
+
+
+class MujocoBackend:
+    """MuJoCo 4's mujoco.batch.Batch: N persistent simulations on a thread pool."""
+
+    name = "mujoco"
+
+    def __init__(self, nthread=0):
+        self.model = mujoco.MjModel.from_xml_path(task.MODEL_PATH)
+        self.nthread = nthread
+        self.batch = None
+        self.episode = None
+        self.cube_body = self.model.body("cube").id
+        self.cube_geom = self.model.geom("cube").id
+
+    def threads(self):
+        return self.batch.nthread if self.batch is not None else self.nthread
+
+    def reset(self, n, seed, mass_scale, friction_scale):
+        mass_scale, friction_scale = _check_scales(n, mass_scale, friction_scale)
+        if self.batch is None or self.batch.nsim != n:
+            self.batch = mujoco.batch.Batch(self.model, n, nthread=self.nthread, persistent=True)
+            self.qpos = self.batch.bind("qpos")
+            self.qvel = self.batch.bind("qvel")
+            self.ctrl = self.batch.bind("ctrl")
+        b = self.batch
+        b.reset(keyframe=-1, stage=mujoco.mjtStage.mjSTAGE_NONE)
+        body = b.body("cube")
+        body.mass = (self.model.body_mass[self.cube_body] * mass_scale)[:, None]
+        body.inertia = self.model.body_inertia[self.cube_body][None, :] * mass_scale[:, None]
+        fr = np.tile(self.model.geom_friction[self.cube_geom], (n, 1))
+        fr[:, 0] *= friction_scale
+        b.geom("cube").friction = fr
+        b.set_const()
+        cube, target = task.sample_reset(n, seed)
+        self.qpos[:] = task.initial_qpos(self.model.qpos0, cube)
+        self.qvel[:] = 0.0
+        self.ctrl[:] = task.action_to_ctrl(np, np.zeros((n, task.ACT_DIM)))
+        b.forward()
+        self.episode = Episode(n, target)
+        return self.episode.observe(self.qpos, self.qvel)
+
+    def step(self, actions):
+        ep = self.episode
+        if ep is None:
+            raise RuntimeError("step before reset")
+        self.ctrl[:] = task.action_to_ctrl(np, actions.astype(np.float64))
+        self.batch.step(nstep=task.SUBSTEPS, stage=mujoco.mjtStage.mjSTAGE_VEL)
+        ep.prev_action = actions.astype(np.float64)
+        ep.step += 1
+        return ep.observe(self.qpos, self.qvel)
+
+    def set_cube(self, ids, pos):
+        """Places the cube of the given environments (tests)."""
+        self.qpos[ids, task.CUBE_QPOS:task.CUBE_QPOS + 3] = pos
+        self.batch.forward(ids)
+
+    def model_field(self, name):
+        """Per-simulation values of a model field (tests)."""
+        return self.batch.expanded(name)
+
+
+class MjxBackend:
+    """MJX: one jit-compiled, vmapped control step (4 substeps) with per-environment masses
+    and frictions as batched model fields."""
+
+    name = "mjx"
+
+    def __init__(self, nthread=0):
+        import jax
+        import jax.numpy as jnp
+        from mujoco import mjx
+
+        self.jax, self.jnp, self.mjx = jax, jnp, mjx
+        self.model = mujoco.MjModel.from_xml_path(task.MODEL_PATH)
+        self.mx = mjx.put_model(self.model)
+        self.cube_body = self.model.body("cube").id
+        self.cube_geom = self.model.geom("cube").id
+        self.episode = None
+        self.n = None
+        self.nthread = nthread
+
+        def control_step(m, d, actions):
+            ctrl = task.action_to_ctrl(jnp, actions)
+            d = d.replace(ctrl=ctrl)
+            for _ in range(task.SUBSTEPS):
+                d = mjx.step(m, d)
+            return d
+
+        self._step = jax.jit(jax.vmap(control_step, in_axes=(self._axes(), 0, 0)))
+
+        def init(m, qpos):
+            d = mjx.make_data(m).replace(qpos=qpos)
+            return mjx.forward(m, d)
+
+        self._init = jax.jit(jax.vmap(init, in_axes=(self._axes(), 0)))
+
+    def threads(self):
+        return self.nthread
+
+    def _axes(self):
+        axes = self.jax.tree_util.tree_map(lambda _: None, self.mx)
+        return axes.tree_replace({"body_mass": 0, "body_inertia": 0, "geom_friction": 0})
+
+    def reset(self, n, seed, mass_scale, friction_scale):
+        jnp = self.jnp
+        mass_scale, friction_scale = _check_scales(n, mass_scale, friction_scale)
+        bm = np.tile(self.model.body_mass, (n, 1))
+        bm[:, self.cube_body] *= mass_scale
+        bi = np.tile(self.model.body_inertia, (n, 1, 1))
+        bi[:, self.cube_body] *= mass_scale[:, None]
+        gf = np.tile(self.model.geom_friction, (n, 1, 1))
+        gf[:, self.cube_geom, 0] *= friction_scale
+        self.mb = self.mx.tree_replace({"body_mass": jnp.asarray(bm), "body_inertia": jnp.asarray(bi), "geom_friction": jnp.asarray(gf)})
+        cube, target = task.sample_reset(n, seed)
+        self.d = self._init(self.mb, jnp.asarray(task.initial_qpos(self.model.qpos0, cube)))
+        self.n = n
+        self.episode = Episode(n, target)
+        return self.episode.observe(np.asarray(self.d.qpos, dtype=np.float64), np.asarray(self.d.qvel, dtype=np.float64))
+
+    def step(self, actions):
+        ep = self.episode
+        if ep is None:
+            raise RuntimeError("step before reset")
+        self.d = self._step(self.mb, self.d, self.jnp.asarray(actions, dtype=self.d.qpos.dtype))
+        ep.prev_action = actions.astype(np.float64)
+        ep.step += 1
+        return ep.observe(np.asarray(self.d.qpos, dtype=np.float64), np.asarray(self.d.qvel, dtype=np.float64))
+
+
+BACKENDS = {"mujoco": MujocoBackend, "mjx": MjxBackend}
+
+
+def make(name, nthread=0):
+    if name not in BACKENDS:
+        raise ValueError(f"unknown physics backend '{name}': use one of {', '.join(BACKENDS)}")
+    return BACKENDS[name](nthread)
+
+
+def timed(fn, *args):
+    t = time.perf_counter()
+    out = fn(*args)
+    return out, time.perf_counter() - t

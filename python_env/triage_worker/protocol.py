@@ -1,0 +1,95 @@
+"""Length-prefixed binary frames between the Rust host and this worker.
+
+A frame is `u32 length (little-endian) | u8 kind | payload`, the length counting the kind byte
+and the payload. Arrays travel as raw little-endian float32. Kinds:
+
+host -> worker: RESET (u32 n, u64 seed, f32[n] mass scale, f32[n] friction scale),
+                STEP (u32 n, f32[n*act] actions), CLOSE.
+worker -> host: HELLO (UTF-8 JSON handshake), OBS (u32 n, u32 step, f32 physics seconds,
+                f32[n*obs] observations, f32[n] cube height, f32[n] success), BYE,
+                ERROR (UTF-8 message).
+"""
+
+import json
+import struct
+
+import numpy as np
+
+RESET, STEP, CLOSE = 0x01, 0x02, 0x03
+HELLO, OBS, BYE, ERROR = 0x10, 0x11, 0x12, 0x1F
+MAX_FRAME = 1 << 30
+
+
+class ProtocolError(Exception):
+    pass
+
+
+def read_exact(stream, n):
+    buf = bytearray()
+    while len(buf) < n:
+        chunk = stream.read(n - len(buf))
+        if not chunk:
+            return None if not buf else bytes(buf)
+        buf.extend(chunk)
+    return bytes(buf)
+
+
+def read_frame(stream):
+    """(kind, payload), or None at a clean end of stream."""
+    head = read_exact(stream, 4)
+    if head is None:
+        return None
+    if len(head) < 4:
+        raise ProtocolError("truncated frame header")
+    (length,) = struct.unpack("<I", head)
+    if length < 1 or length > MAX_FRAME:
+        raise ProtocolError(f"frame length {length} out of range")
+    body = read_exact(stream, length)
+    if body is None or len(body) < length:
+        raise ProtocolError(f"truncated frame: expected {length} bytes")
+    return body[0], body[1:]
+
+
+def write_frame(stream, kind, payload=b""):
+    stream.write(struct.pack("<IB", len(payload) + 1, kind))
+    stream.write(payload)
+    stream.flush()
+
+
+def hello(stream, info):
+    write_frame(stream, HELLO, json.dumps(info).encode())
+
+
+def error(stream, message):
+    write_frame(stream, ERROR, message.encode("utf-8", "replace"))
+
+
+def parse_reset(payload):
+    if len(payload) < 12:
+        raise ProtocolError("RESET payload shorter than its header")
+    n, seed = struct.unpack_from("<IQ", payload)
+    want = 12 + 8 * n
+    if len(payload) != want:
+        raise ProtocolError(f"RESET for {n} environments needs {want} bytes, got {len(payload)}")
+    scales = np.frombuffer(payload, dtype="<f4", offset=12)
+    return n, seed, scales[:n].astype(np.float64), scales[n:].astype(np.float64)
+
+
+def parse_step(payload, act_dim):
+    if len(payload) < 4:
+        raise ProtocolError("STEP payload shorter than its header")
+    (n,) = struct.unpack_from("<I", payload)
+    want = 4 + 4 * n * act_dim
+    if len(payload) != want:
+        raise ProtocolError(f"STEP for {n} environments needs {want} bytes, got {len(payload)}")
+    return np.frombuffer(payload, dtype="<f4", offset=4).reshape(n, act_dim)
+
+
+def obs_frame(stream, step, seconds, obs, height, success):
+    n = obs.shape[0]
+    head = struct.pack("<IIf", n, step, seconds)
+    write_frame(
+        stream,
+        OBS,
+        head + obs.astype("<f4").tobytes() + height.astype("<f4").tobytes() + success.astype("<f4").tobytes(),
+    )

@@ -1,0 +1,107 @@
+"""The lift-cube task: constants, observation assembly, resets and action mapping.
+
+Everything here is written against an array module `xp` (numpy or jax.numpy), so both physics
+backends assemble observations with the same code.
+"""
+
+import os
+
+import numpy as np
+
+MODEL_PATH = os.path.join(os.path.dirname(__file__), "model", "panda_lift.xml")
+
+OBS_DIM = 36
+ACT_DIM = 8
+N_ARM = 7
+N_JOINTS = 9  # 7 arm + 2 fingers
+SUBSTEPS = 4  # 4 x 5 ms = 20 ms: 50 Hz control
+EPISODE_STEPS = 250
+ACTION_SCALE = 0.5
+SUCCESS_HEIGHT = 0.2
+CUBE_QPOS = 9  # the cube's free joint starts after the 9 robot joints
+CUBE_QVEL = 9
+CUBE_REST = np.array([0.5, 0.0, 0.03])
+CUBE_XY_RANGE = ((-0.1, 0.1), (-0.25, 0.25))
+TARGET_RANGE = ((0.4, 0.6), (-0.25, 0.25), (0.25, 0.5))
+FINGER_OPEN = 0.04
+FINGER_CLOSED = 0.0
+
+# Isaac Lab's Franka default joint pose (7 arm joints, 2 fingers).
+Q_DEFAULT = np.array([0.0, -0.569, 0.0, -2.810, 0.0, 3.037, 0.741, 0.04, 0.04])
+
+# Observation layout: name, first index, width.
+LAYOUT = [
+    ("joint_pos_rel", 0, 9),
+    ("joint_vel", 9, 9),
+    ("cube_pos_base", 18, 3),
+    ("target_command", 21, 7),
+    ("prev_action", 28, 8),
+]
+
+# Arm joint ranges (for clipping targets).
+ARM_LOW = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
+ARM_HIGH = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+
+
+def assemble_obs(xp, qpos, qvel, target, prev_action):
+    """The 36-dim observation from the state (batched: leading dim N).
+
+    Joint positions minus default (9), joint velocities (9), cube position in the robot base
+    frame (3; the base is the world origin), target command (7), previous action (8).
+    """
+    q = qpos[:, :N_JOINTS] - xp.asarray(Q_DEFAULT, dtype=qpos.dtype)
+    dq = qvel[:, :N_JOINTS]
+    cube = qpos[:, CUBE_QPOS:CUBE_QPOS + 3]
+    return xp.concatenate([q, dq, cube, target.astype(qpos.dtype), prev_action.astype(qpos.dtype)], axis=1)
+
+
+def action_to_ctrl(xp, actions):
+    """Maps actions (N x 8) to actuator controls: arm target q_default + 0.5 a clipped to the
+    joint range; gripper open (0.04) for a >= 0, closed (0.0) for a < 0."""
+    arm = xp.clip(xp.asarray(Q_DEFAULT[:N_ARM]) + ACTION_SCALE * actions[:, :N_ARM], ARM_LOW, ARM_HIGH)
+    grip = xp.where(actions[:, N_ARM:N_ARM + 1] >= 0.0, FINGER_OPEN, FINGER_CLOSED)
+    return xp.concatenate([arm, grip], axis=1)
+
+
+def sample_reset(n, seed):
+    """Initial cube positions (N x 3) and target commands (N x 7) from a seed."""
+    rng = np.random.default_rng(seed)
+    cube = np.tile(CUBE_REST, (n, 1))
+    cube[:, 0] += rng.uniform(*CUBE_XY_RANGE[0], size=n)
+    cube[:, 1] += rng.uniform(*CUBE_XY_RANGE[1], size=n)
+    target = np.zeros((n, 7))
+    for j, (lo, hi) in enumerate(TARGET_RANGE):
+        target[:, j] = rng.uniform(lo, hi, size=n)
+    target[:, 3] = 1.0  # orientation quaternion (1, 0, 0, 0)
+    return cube, target
+
+
+def initial_qpos(model_qpos0, cube):
+    """Full qpos (N x nq): the arm at its default pose, the cube resting at `cube`."""
+    n = cube.shape[0]
+    qpos = np.tile(model_qpos0, (n, 1))
+    qpos[:, :N_JOINTS] = Q_DEFAULT
+    qpos[:, CUBE_QPOS:CUBE_QPOS + 3] = cube
+    qpos[:, CUBE_QPOS + 3:CUBE_QPOS + 7] = [1.0, 0.0, 0.0, 0.0]
+    return qpos
+
+
+def handshake(backend, nthread):
+    """The worker's self-description, sent as the first frame."""
+    from . import PROTOCOL_VERSION
+
+    return {
+        "protocol": PROTOCOL_VERSION,
+        "task": "franka_lift_cube",
+        "backend": backend,
+        "threads": nthread,
+        "obs_dim": OBS_DIM,
+        "act_dim": ACT_DIM,
+        "layout": [{"name": n, "start": s, "width": w} for n, s, w in LAYOUT],
+        "substeps": SUBSTEPS,
+        "timestep": 0.005,
+        "episode_steps": EPISODE_STEPS,
+        "success_height": SUCCESS_HEIGHT,
+        "action_scale": ACTION_SCALE,
+        "q_default": Q_DEFAULT.tolist(),
+    }

@@ -1,0 +1,529 @@
+//! The simulation worker client: spawns and owns the Python worker (`python_env/`), speaks its
+//! binary protocol, times out a silent worker, reports a dead one with the end of its stderr,
+//! and kills it on drop.
+//!
+//! Frames: `u32 length (LE) | u8 kind | payload`; arrays are raw little-endian f32.
+
+use crate::error::{Result, TriageError};
+use serde::Deserialize;
+use std::collections::VecDeque;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// Protocol version this host speaks.
+pub const PROTOCOL_VERSION: u32 = 1;
+pub const RESET: u8 = 0x01;
+pub const STEP: u8 = 0x02;
+pub const CLOSE: u8 = 0x03;
+pub const HELLO: u8 = 0x10;
+pub const OBS: u8 = 0x11;
+pub const BYE: u8 = 0x12;
+pub const ERROR: u8 = 0x1F;
+const MAX_FRAME: usize = 1 << 30;
+const STDERR_TAIL: usize = 4096;
+
+/// Which physics engine the worker runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PhysicsKind {
+    /// MuJoCo's C engine through mujoco.batch on a thread pool (CPU).
+    Mujoco,
+    /// MuJoCo MJX (JAX), jit of vmap over environments (meant for a GPU).
+    Mjx,
+}
+
+impl PhysicsKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PhysicsKind::Mujoco => "mujoco",
+            PhysicsKind::Mjx => "mjx",
+        }
+    }
+}
+
+/// One named slice of the observation, as the worker states it.
+#[derive(Debug, Clone, Deserialize, serde::Serialize, PartialEq)]
+pub struct LayoutEntry {
+    pub name: String,
+    pub start: usize,
+    pub width: usize,
+}
+
+/// The worker's handshake.
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
+pub struct Handshake {
+    pub protocol: u32,
+    pub task: String,
+    pub backend: String,
+    pub threads: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub layout: Vec<LayoutEntry>,
+    pub substeps: usize,
+    pub timestep: f64,
+    pub episode_steps: usize,
+    pub success_height: f64,
+    pub action_scale: f64,
+    pub q_default: Vec<f64>,
+}
+
+/// How to start the worker.
+#[derive(Debug, Clone)]
+pub struct WorkerOptions {
+    /// Interpreter; default: `TRIAGE_PYTHON`, else `python_env/.venv/bin/python` (created on first use).
+    pub python: Option<PathBuf>,
+    pub physics: PhysicsKind,
+    /// mujoco thread pool size (0: all cores).
+    pub threads: usize,
+    /// A worker silent for this long is an error.
+    pub timeout: Duration,
+}
+
+impl Default for WorkerOptions {
+    fn default() -> Self {
+        WorkerOptions { python: None, physics: PhysicsKind::Mujoco, threads: 0, timeout: Duration::from_secs(120) }
+    }
+}
+
+/// One batch of observations from the worker, after the host's validity check.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Observation {
+    pub n: usize,
+    /// Control step within the episode (0 after reset).
+    pub step: u32,
+    /// Seconds the worker spent in physics for this step.
+    pub physics_seconds: f32,
+    /// `n x obs_dim`; rows of invalid environments are zeros, never NaN.
+    pub obs: Vec<f32>,
+    /// Current cube centre height.
+    pub height: Vec<f32>,
+    /// Highest cube height of the episode exceeded the success height.
+    pub success: Vec<bool>,
+    /// False once an environment produced a NaN or infinite value in this episode.
+    pub valid: Vec<bool>,
+}
+
+/// A physics seam: reset environments with per-environment dynamics, step them with actions.
+pub trait Physics {
+    /// The worker's handshake (dims, layout, backend).
+    fn info(&self) -> &Handshake;
+    /// Starts a new episode for `mass_scale.len()` environments.
+    fn reset(&mut self, seed: u64, mass_scale: &[f32], friction_scale: &[f32]) -> Result<Observation>;
+    /// Applies one action per environment (`n x act_dim`) for one control step.
+    fn step(&mut self, actions: &[f32]) -> Result<Observation>;
+    /// Environments marked invalid (non-finite state) since the last reset.
+    fn invalid_count(&self) -> usize;
+}
+
+/// The `python_env/` folder: `TRIAGE_PYTHON_ENV`, else the crate's, else `./python_env`.
+pub fn python_env_dir() -> PathBuf {
+    if let Ok(p) = std::env::var("TRIAGE_PYTHON_ENV") {
+        return PathBuf::from(p);
+    }
+    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("python_env");
+    if built.join("triage_worker").is_dir() {
+        return built;
+    }
+    PathBuf::from("python_env")
+}
+
+/// The interpreter to run the worker with, creating the virtual environment on first use.
+pub fn resolve_python(explicit: Option<&Path>) -> Result<PathBuf> {
+    if let Some(p) = explicit {
+        return Ok(p.to_path_buf());
+    }
+    if let Ok(p) = std::env::var("TRIAGE_PYTHON") {
+        return Ok(PathBuf::from(p));
+    }
+    let dir = python_env_dir();
+    let venv = dir.join(".venv/bin/python");
+    if venv.exists() {
+        return Ok(venv);
+    }
+    let setup = dir.join("setup.sh");
+    eprintln!("worker: no Python environment at {}; creating it with {} (first use, a few minutes)", venv.display(), setup.display());
+    let status = Command::new("bash").arg(&setup).status().map_err(|e| TriageError::Io { path: setup.display().to_string(), source: e })?;
+    if !status.success() || !venv.exists() {
+        return Err(TriageError::Worker(format!(
+            "creating the Python environment failed ({status}); run `bash {}` by hand, or point --python / TRIAGE_PYTHON at an interpreter with mujoco installed",
+            setup.display()
+        )));
+    }
+    Ok(venv)
+}
+
+/// Reads one frame; `Ok(None)` at a clean end of stream.
+pub fn read_frame(r: &mut impl Read) -> Result<Option<(u8, Vec<u8>)>> {
+    let mut head = [0u8; 4];
+    let mut got = 0;
+    while got < 4 {
+        match r.read(&mut head[got..]) {
+            Ok(0) if got == 0 => return Ok(None),
+            Ok(0) => return Err(TriageError::Worker(format!("truncated frame header ({got} of 4 bytes)"))),
+            Ok(k) => got += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(TriageError::Worker(format!("reading from the worker: {e}"))),
+        }
+    }
+    let len = u32::from_le_bytes(head) as usize;
+    if len == 0 || len > MAX_FRAME {
+        return Err(TriageError::Worker(format!("malformed frame: length {len} out of range")));
+    }
+    let mut body = vec![0u8; len];
+    r.read_exact(&mut body)
+        .map_err(|e| TriageError::Worker(format!("truncated frame: expected {len} bytes ({e})")))?;
+    let kind = body[0];
+    body.remove(0);
+    Ok(Some((kind, body)))
+}
+
+/// Encodes one frame.
+pub fn encode_frame(kind: u8, payload: &[u8]) -> Vec<u8> {
+    let mut v = Vec::with_capacity(payload.len() + 5);
+    v.extend_from_slice(&((payload.len() + 1) as u32).to_le_bytes());
+    v.push(kind);
+    v.extend_from_slice(payload);
+    v
+}
+
+fn f32s(bytes: &[u8]) -> Vec<f32> {
+    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+/// Decodes an OBS payload for `expected_n` environments of `obs_dim`.
+pub fn parse_obs(payload: &[u8], obs_dim: usize, expected_n: usize) -> Result<Observation> {
+    if payload.len() < 12 {
+        return Err(TriageError::Worker(format!("malformed OBS frame: {} bytes, shorter than its header", payload.len())));
+    }
+    let n = u32::from_le_bytes(payload[0..4].try_into().unwrap()) as usize;
+    let step = u32::from_le_bytes(payload[4..8].try_into().unwrap());
+    let secs = f32::from_le_bytes(payload[8..12].try_into().unwrap());
+    let want = 12 + 4 * n * (obs_dim + 2);
+    if payload.len() != want {
+        return Err(TriageError::Worker(format!("malformed OBS frame: {n} environments need {want} bytes, got {}", payload.len())));
+    }
+    if n != expected_n {
+        return Err(TriageError::Worker(format!("OBS frame for {n} environments, expected {expected_n}")));
+    }
+    let body = &payload[12..];
+    let obs = f32s(&body[..4 * n * obs_dim]);
+    let height = f32s(&body[4 * n * obs_dim..4 * n * (obs_dim + 1)]);
+    let success = f32s(&body[4 * n * (obs_dim + 1)..]).into_iter().map(|v| v > 0.5).collect();
+    Ok(Observation { n, step, physics_seconds: secs, obs, height, success, valid: vec![true; n] })
+}
+
+type FrameResult = Result<Option<(u8, Vec<u8>)>>;
+
+/// A running worker process.
+pub struct Worker {
+    child: Child,
+    stdin: Option<ChildStdin>,
+    frames: Receiver<FrameResult>,
+    stderr: Arc<Mutex<VecDeque<u8>>>,
+    hello: Handshake,
+    timeout: Duration,
+    n: usize,
+    valid: Vec<bool>,
+}
+
+impl Worker {
+    /// Starts the worker and checks its handshake.
+    pub fn spawn(opts: &WorkerOptions) -> Result<Self> {
+        let python = resolve_python(opts.python.as_deref())?;
+        let dir = python_env_dir();
+        let mut cmd = Command::new(&python);
+        cmd.arg("-m")
+            .arg("triage_worker")
+            .arg("--backend")
+            .arg(opts.physics.as_str())
+            .arg("--threads")
+            .arg(opts.threads.to_string())
+            .env("PYTHONPATH", match std::env::var("PYTHONPATH") {
+                Ok(p) if !p.is_empty() => format!("{}:{p}", dir.display()),
+                _ => dir.display().to_string(),
+            })
+            .env("PYTHONUNBUFFERED", "1")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        let mut child = cmd.spawn().map_err(|e| {
+            TriageError::Worker(format!("could not start the worker with '{}': {e}; set --python or TRIAGE_PYTHON", python.display()))
+        })?;
+        let mut stdout = child.stdout.take().expect("piped");
+        let mut stderr = child.stderr.take().expect("piped");
+        let tail = Arc::new(Mutex::new(VecDeque::with_capacity(STDERR_TAIL)));
+        let t2 = tail.clone();
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 1024];
+            while let Ok(k) = stderr.read(&mut buf) {
+                if k == 0 {
+                    break;
+                }
+                let mut t = t2.lock().unwrap_or_else(|p| p.into_inner());
+                for &b in &buf[..k] {
+                    if t.len() == STDERR_TAIL {
+                        t.pop_front();
+                    }
+                    t.push_back(b);
+                }
+            }
+        });
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || loop {
+            let r = read_frame(&mut stdout);
+            let stop = !matches!(r, Ok(Some(_)));
+            if tx.send(r).is_err() || stop {
+                break;
+            }
+        });
+        let stdin = child.stdin.take();
+        let mut w = Worker {
+            child,
+            stdin,
+            frames: rx,
+            stderr: tail,
+            hello: Handshake {
+                protocol: 0,
+                task: String::new(),
+                backend: String::new(),
+                threads: 0,
+                obs_dim: 0,
+                act_dim: 0,
+                layout: vec![],
+                substeps: 0,
+                timestep: 0.0,
+                episode_steps: 0,
+                success_height: 0.0,
+                action_scale: 0.0,
+                q_default: vec![],
+            },
+            timeout: opts.timeout,
+            n: 0,
+            valid: vec![],
+        };
+        let (kind, payload) = w.recv()?;
+        if kind != HELLO {
+            return Err(w.unexpected(kind, &payload, "HELLO"));
+        }
+        let hello: Handshake = serde_json::from_slice(&payload)
+            .map_err(|e| TriageError::Worker(format!("malformed handshake ({e}): {}", String::from_utf8_lossy(&payload))))?;
+        if hello.protocol != PROTOCOL_VERSION {
+            return Err(TriageError::Worker(format!(
+                "worker speaks protocol {} but this host speaks {PROTOCOL_VERSION}: the python_env/ and the triage binary come from different versions",
+                hello.protocol
+            )));
+        }
+        if hello.backend != opts.physics.as_str() {
+            return Err(TriageError::Worker(format!("asked for backend {} but the worker runs {}", opts.physics.as_str(), hello.backend)));
+        }
+        w.hello = hello;
+        Ok(w)
+    }
+
+    /// The child's process id (tests kill it to check the error path).
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    fn stderr_tail(&self) -> String {
+        let t = self.stderr.lock().unwrap_or_else(|p| p.into_inner());
+        let v: Vec<u8> = t.iter().copied().collect();
+        let s = String::from_utf8_lossy(&v).trim().to_string();
+        if s.is_empty() {
+            "(empty)".into()
+        } else {
+            s
+        }
+    }
+
+    fn dead(&mut self, what: &str) -> TriageError {
+        // Give the process a moment to finish writing stderr and exit.
+        let mut status = None;
+        for _ in 0..50 {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                status = Some(s);
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let status = status.map(|s| s.to_string()).unwrap_or_else(|| "still running".into());
+        TriageError::Worker(format!("the worker died ({what}; exit status: {status}). End of its stderr:\n{}", self.stderr_tail()))
+    }
+
+    fn unexpected(&mut self, kind: u8, payload: &[u8], want: &str) -> TriageError {
+        if kind == ERROR {
+            TriageError::Worker(format!("worker reported: {}", String::from_utf8_lossy(payload)))
+        } else {
+            TriageError::Worker(format!("expected a {want} frame, got kind 0x{kind:02x} ({} bytes)", payload.len()))
+        }
+    }
+
+    fn recv(&mut self) -> Result<(u8, Vec<u8>)> {
+        match self.frames.recv_timeout(self.timeout) {
+            Ok(Ok(Some(f))) => Ok(f),
+            Ok(Ok(None)) => Err(self.dead("it closed its output")),
+            Ok(Err(e)) => {
+                let tail = self.stderr_tail();
+                Err(TriageError::Worker(format!("{e}. End of the worker's stderr:\n{tail}")))
+            }
+            Err(RecvTimeoutError::Timeout) => Err(TriageError::Worker(format!(
+                "the worker sent nothing for {:.0} s (raise --worker-timeout for slow first compiles). End of its stderr:\n{}",
+                self.timeout.as_secs_f64(),
+                self.stderr_tail()
+            ))),
+            Err(RecvTimeoutError::Disconnected) => Err(self.dead("its output channel closed")),
+        }
+    }
+
+    /// Sends raw bytes (tests use it for malformed frames).
+    pub fn send_raw(&mut self, bytes: &[u8]) -> Result<()> {
+        let r = match self.stdin.as_mut() {
+            Some(s) => s.write_all(bytes).and_then(|_| s.flush()),
+            None => Err(std::io::Error::new(std::io::ErrorKind::BrokenPipe, "stdin closed")),
+        };
+        r.map_err(|e| self.dead(&format!("writing to it failed: {e}")))
+    }
+
+    fn request_obs(&mut self, frame: Vec<u8>) -> Result<Observation> {
+        self.send_raw(&frame)?;
+        let (kind, payload) = self.recv()?;
+        if kind != OBS {
+            return Err(self.unexpected(kind, &payload, "OBS"));
+        }
+        let mut o = parse_obs(&payload, self.hello.obs_dim, self.n)?;
+        self.mark_invalid(&mut o);
+        Ok(o)
+    }
+
+    /// Marks environments with non-finite values invalid for the episode and zeroes their rows.
+    fn mark_invalid(&mut self, o: &mut Observation) {
+        let d = self.hello.obs_dim;
+        for i in 0..o.n {
+            let row = &mut o.obs[i * d..(i + 1) * d];
+            if !row.iter().all(|v| v.is_finite()) || !o.height[i].is_finite() {
+                self.valid[i] = false;
+            }
+            if !self.valid[i] {
+                row.fill(0.0);
+                o.height[i] = 0.0;
+                o.success[i] = false;
+            }
+        }
+        o.valid.clone_from(&self.valid);
+    }
+
+    /// Sends CLOSE and waits for the worker to exit.
+    pub fn close(mut self) -> Result<()> {
+        self.send_raw(&encode_frame(CLOSE, &[]))?;
+        let (kind, payload) = self.recv()?;
+        if kind != BYE {
+            return Err(self.unexpected(kind, &payload, "BYE"));
+        }
+        let _ = self.child.wait();
+        Ok(())
+    }
+}
+
+impl Physics for Worker {
+    fn info(&self) -> &Handshake {
+        &self.hello
+    }
+
+    fn reset(&mut self, seed: u64, mass_scale: &[f32], friction_scale: &[f32]) -> Result<Observation> {
+        let n = mass_scale.len();
+        if n == 0 || friction_scale.len() != n {
+            return Err(TriageError::Shape(format!("reset: {} mass scales and {} friction scales", n, friction_scale.len())));
+        }
+        if mass_scale.iter().chain(friction_scale).any(|v| !(v.is_finite() && *v > 0.0)) {
+            return Err(TriageError::Config("mass and friction scales must be finite and positive".into()));
+        }
+        let mut p = Vec::with_capacity(12 + 8 * n);
+        p.extend_from_slice(&(n as u32).to_le_bytes());
+        p.extend_from_slice(&seed.to_le_bytes());
+        p.extend_from_slice(bytemuck::cast_slice(mass_scale));
+        p.extend_from_slice(bytemuck::cast_slice(friction_scale));
+        self.n = n;
+        self.valid = vec![true; n];
+        self.request_obs(encode_frame(RESET, &p))
+    }
+
+    fn step(&mut self, actions: &[f32]) -> Result<Observation> {
+        let ad = self.hello.act_dim;
+        if self.n == 0 {
+            return Err(TriageError::Config("step before reset".into()));
+        }
+        if actions.len() != self.n * ad {
+            return Err(TriageError::Shape(format!("step: {} action values for {} environments of {ad}", actions.len(), self.n)));
+        }
+        let mut p = Vec::with_capacity(4 + 4 * actions.len());
+        p.extend_from_slice(&(self.n as u32).to_le_bytes());
+        // A non-finite action would poison the simulation: send zeros for those environments'
+        // actions and mark them invalid instead.
+        let mut clean = actions.to_vec();
+        for i in 0..self.n {
+            if !clean[i * ad..(i + 1) * ad].iter().all(|v| v.is_finite()) {
+                self.valid[i] = false;
+            }
+            if !self.valid[i] {
+                clean[i * ad..(i + 1) * ad].fill(0.0);
+            }
+        }
+        p.extend_from_slice(bytemuck::cast_slice(&clean));
+        self.request_obs(encode_frame(STEP, &p))
+    }
+
+    fn invalid_count(&self) -> usize {
+        self.valid.iter().filter(|v| !**v).count()
+    }
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        drop(self.stdin.take());
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+        }
+        let _ = self.child.wait();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_round_trip_and_malformed_frames_are_errors() {
+        let f = encode_frame(OBS, &[1, 2, 3]);
+        let (k, p) = read_frame(&mut &f[..]).unwrap().unwrap();
+        assert_eq!((k, p), (OBS, vec![1, 2, 3]));
+        assert!(read_frame(&mut &[][..]).unwrap().is_none());
+        assert!(read_frame(&mut &f[..2]).is_err(), "truncated header");
+        assert!(read_frame(&mut &f[..6]).is_err(), "truncated body");
+        assert!(read_frame(&mut &[0u8, 0, 0, 0][..]).is_err(), "zero length");
+        assert!(read_frame(&mut &[255u8, 255, 255, 255, 1][..]).is_err(), "huge length");
+    }
+
+    #[test]
+    fn obs_payload_checks() {
+        let n = 3;
+        let d = 4;
+        let mut p = Vec::new();
+        p.extend_from_slice(&(n as u32).to_le_bytes());
+        p.extend_from_slice(&7u32.to_le_bytes());
+        p.extend_from_slice(&0.5f32.to_le_bytes());
+        let vals: Vec<f32> = (0..n * (d + 2)).map(|i| i as f32).collect();
+        p.extend_from_slice(bytemuck::cast_slice(&vals));
+        let o = parse_obs(&p, d, n).unwrap();
+        assert_eq!(o.step, 7);
+        assert_eq!(o.obs, vals[..n * d].to_vec());
+        assert_eq!(o.height, vals[n * d..n * d + n].to_vec());
+        assert!(parse_obs(&p[..p.len() - 1], d, n).is_err());
+        assert!(parse_obs(&p, d + 1, n).is_err());
+        assert!(parse_obs(&p, d, n + 1).is_err());
+        assert!(parse_obs(&p[..5], d, n).is_err());
+    }
+}
