@@ -10,6 +10,7 @@ struct Dense {
   w_off: u32, w_member: u32, b_off: u32, b_member: u32,
   in_shift_off: u32, in_scale_off: u32, in_member: u32, flags: u32,
   out_scale_off: u32, out_shift_off: u32, out_member: u32, clip: f32,
+  y_off: u32, _pad0: u32, _pad1: u32, _pad2: u32,
 }
 
 const FLAG_IN_NORM: u32 = 1u;
@@ -104,7 +105,7 @@ fn dense(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wi
     workgroupBarrier();
   }
 
-  let ybase = z * p.y_member;
+  let ybase = p.y_off + z * p.y_member;
   let bbase = p.b_off + z * p.b_member;
   let obase = z * p.out_member;
   for (var i = 0u; i < 4u; i++) {

@@ -28,6 +28,9 @@ pub struct GpuOptions {
     pub adapter: Option<String>,
     /// Accept a software adapter (lavapipe/llvmpipe, WARP) when no hardware one exists.
     pub allow_software: bool,
+    /// At most this many ensemble members per dispatch (default: as many as the adapter's
+    /// storage-binding limit allows at the capacity).
+    pub members_per_dispatch: Option<usize>,
 }
 
 /// What was found: one line per adapter.
@@ -140,6 +143,10 @@ struct DenseParams {
     out_shift_off: u32,
     out_member: u32,
     clip: f32,
+    y_off: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 #[repr(C)]
@@ -426,9 +433,9 @@ impl GpuBackend {
         let select_pipe = pipeline(&device, &gates_src, "select_obs");
         let finalize_pipe = pipeline(&device, &gates_src, "finalize");
 
-        let mut buffer_bytes = weight_bytes;
-        let mut mk = |label: &str, floats: usize| -> Result<wgpu::Buffer> {
-            buffer_bytes += (floats * 4) as u64;
+        let buffer_bytes = std::cell::Cell::new(weight_bytes);
+        let mk = |label: &str, floats: usize| -> Result<wgpu::Buffer> {
+            buffer_bytes.set(buffer_bytes.get() + (floats * 4) as u64);
             storage(&device, label, floats, &limits)
         };
         let obs_raw = mk("obs_raw", cap * od)?;
@@ -440,16 +447,8 @@ impl GpuBackend {
         let flags = mk("flags", cap)?;
         let pred = mk("pred", cap * a)?;
         let out = mk("out", cap * (3 + ad))?;
-        let mut scratch = Vec::new();
-        for (i, l) in ens_layers.iter().enumerate() {
-            scratch.push(mk(&format!("ens_h{i}"), k * cap * l.n)?);
-        }
-        let pol_first = scratch.len();
-        for (i, l) in pol_layers.iter().enumerate() {
-            scratch.push(mk(&format!("pol_h{i}"), cap * l.n)?);
-        }
         let staging_bytes = (cap * (3 + ad).max(a)) as u64 * 4;
-        buffer_bytes += staging_bytes;
+        buffer_bytes.set(buffer_bytes.get() + staging_bytes);
         let staging = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("staging"),
             size: staging_bytes,
@@ -458,23 +457,28 @@ impl GpuBackend {
         });
         let misc = uniform(&device, "misc", std::mem::size_of::<MiscParams>() as u64);
 
+        // One dispatch per layer per chunk of members; a chunk's hidden buffers must fit the
+        // adapter's storage-binding limit (lavapipe: 128 MiB), so large batches use more chunks.
         let make_passes = |layers: &[StackedLayer],
                            first_in: &wgpu::Buffer,
                            first_stride: usize,
                            outs: &[wgpu::Buffer],
-                           members: usize,
-                           shared_input: bool|
+                           final_out: Option<(&wgpu::Buffer, usize)>,
+                           chunk: (usize, usize)|
          -> Vec<LayerPass> {
+            let (start, members) = chunk;
             layers
                 .iter()
                 .enumerate()
                 .map(|(i, l)| {
-                    let (x, xs, xm) = if i == 0 {
-                        (first_in, first_stride, if shared_input { 0 } else { cap * first_stride })
-                    } else {
-                        (&outs[i - 1], layers[i - 1].n, cap * layers[i - 1].n)
+                    let last = i + 1 == layers.len();
+                    let (x, xs, xm) = if i == 0 { (first_in, first_stride, 0) } else { (&outs[i - 1], layers[i - 1].n, cap * layers[i - 1].n) };
+                    let (y, y_off) = match (last, final_out) {
+                        (true, Some((buf, stride))) => (buf, start * stride),
+                        _ => (&outs[i], 0),
                     };
                     let mut flags = 0u32;
+                    let s = start as u32;
                     let mut params = DenseParams {
                         m: 0,
                         k: l.k as u32,
@@ -484,18 +488,19 @@ impl GpuBackend {
                         x_member: xm as u32,
                         y_stride: l.n as u32,
                         y_member: (cap * l.n) as u32,
-                        w_off: l.w_off,
+                        w_off: l.w_off + s * (l.k * l.n) as u32,
                         w_member: (l.k * l.n) as u32,
-                        b_off: l.b_off,
+                        b_off: l.b_off + s * l.n as u32,
                         b_member: l.n as u32,
                         in_member: l.k as u32,
                         out_member: l.n as u32,
+                        y_off: y_off as u32,
                         ..Default::default()
                     };
                     if let Some((sh, sc, clip)) = l.norm {
                         flags |= 1;
-                        params.in_shift_off = sh;
-                        params.in_scale_off = sc;
+                        params.in_shift_off = sh + s * l.k as u32;
+                        params.in_scale_off = sc + s * l.k as u32;
                         if let Some(c) = clip {
                             flags |= 4;
                             params.clip = c;
@@ -503,22 +508,52 @@ impl GpuBackend {
                     }
                     if let Some((sc, sh)) = l.denorm {
                         flags |= 2;
-                        params.out_scale_off = sc;
-                        params.out_shift_off = sh;
+                        params.out_scale_off = sc + s * l.n as u32;
+                        params.out_shift_off = sh + s * l.n as u32;
                     }
                     params.flags = flags;
                     let ubuf = uniform(&device, "dense params", std::mem::size_of::<DenseParams>() as u64);
-                    let bg = bind(&device, &dense_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, &outs[i])]);
+                    let bg = bind(&device, &dense_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]);
                     LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32 }
                 })
                 .collect()
         };
-        // The ensemble's last layer writes its own buffer (member stride cap * |A|).
-        let ens_passes = make_passes(&ens_layers, &ens_in, od + ad, &scratch[..pol_first], k, true);
-        let pol_passes_used = make_passes(&pol_layers, &used, od, &scratch[pol_first..], 1, true);
-        let pol_passes_raw = make_passes(&pol_layers, &obs_raw, od, &scratch[pol_first..], 1, true);
-        let ens_last = &scratch[pol_first - 1];
-        let pol_out = scratch[scratch.len() - 1].clone();
+        let ens_out = mk("ens_out", k * cap * a)?;
+        let widest = ens_layers.iter().map(|l| l.n).max().unwrap_or(1);
+        let limit = (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
+        let per_member = (cap * widest * 4) as u64;
+        if per_member > limit {
+            return Err(TriageError::Gpu(format!(
+                "one member's hidden layer at capacity {cap} needs {} MiB, over this adapter's {} MiB storage-binding limit; use a smaller capacity",
+                per_member >> 20,
+                limit >> 20
+            )));
+        }
+        let chunk_members = ((limit / per_member) as usize).min(opts.members_per_dispatch.unwrap_or(k)).clamp(1, k);
+        let mut ens_passes = Vec::new();
+        let mut scratch = Vec::new();
+        let mut start = 0;
+        while start < k {
+            let members = chunk_members.min(k - start);
+            let mut outs = Vec::new();
+            for (i, l) in ens_layers.iter().enumerate() {
+                let floats = if i + 1 == ens_layers.len() { 1 } else { members * cap * l.n };
+                outs.push(mk(&format!("ens_h{i}_m{start}"), floats)?);
+            }
+            ens_passes.extend(make_passes(&ens_layers, &ens_in, od + ad, &outs, Some((&ens_out, cap * a)), (start, members)));
+            scratch.extend(outs);
+            start += members;
+        }
+        let mut pol_bufs = Vec::new();
+        for (i, l) in pol_layers.iter().enumerate() {
+            pol_bufs.push(mk(&format!("pol_h{i}"), cap * l.n)?);
+        }
+        let pol_passes_used = make_passes(&pol_layers, &used, od, &pol_bufs, None, (0, 1));
+        let pol_passes_raw = make_passes(&pol_layers, &obs_raw, od, &pol_bufs, None, (0, 1));
+        let ens_last = &ens_out;
+        let pol_out = pol_bufs[pol_bufs.len() - 1].clone();
+        scratch.extend(pol_bufs);
+        scratch.push(ens_out.clone());
 
         let mahal_bind = bind(&device, &mahal_pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (3, &alea)]);
         let epis_bind = bind(
@@ -571,7 +606,7 @@ impl GpuBackend {
             last_n: usize::MAX,
             host_in: Vec::with_capacity(cap * (od + ad)),
             weight_bytes,
-            buffer_bytes,
+            buffer_bytes: buffer_bytes.get(),
         })
     }
 

@@ -388,6 +388,20 @@ impl Worker {
         r.map_err(|e| self.dead(&format!("writing to it failed: {e}")))
     }
 
+    /// Reads the next frame; an ERROR frame becomes an error (tests use it after `send_raw`).
+    pub fn recv_reply(&mut self) -> Result<(u8, Vec<u8>)> {
+        let (kind, payload) = self.recv()?;
+        if kind == ERROR {
+            return Err(self.unexpected(kind, &payload, "reply"));
+        }
+        Ok((kind, payload))
+    }
+
+    /// Closes the worker's input (it then sees the end of the stream).
+    pub fn close_input(&mut self) {
+        drop(self.stdin.take());
+    }
+
     fn request_obs(&mut self, frame: Vec<u8>) -> Result<Observation> {
         self.send_raw(&frame)?;
         let (kind, payload) = self.recv()?;

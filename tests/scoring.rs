@@ -207,10 +207,14 @@ per_device!(identity_covariance_gives_euclidean_norm, known_2d_covariance, epist
 /// GPU against CPU on fresh random weights and inputs at sizes around the workgroup size,
 /// with every device buffer poisoned with NaN before each call.
 fn parity(shape: SpecShape, sizes: &[usize], tag: &str) {
+    parity_chunked(shape, sizes, tag, None)
+}
+
+fn parity_chunked(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>) {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed(tag));
     let spec = EngineSpec::random(&shape, &mut rng);
     let cap = *sizes.iter().max().unwrap();
-    let Some(mut gpu) = common::gpu(spec.clone(), cap) else { return };
+    let Some(mut gpu) = common::gpu_with(spec.clone(), cap, members) else { return };
     let mut cpu = triage::cpu::CpuBackend::new(spec.clone(), cap).unwrap();
     let (od, ad, a) = (spec.obs_dim, spec.act_dim, spec.obs_model.dim());
     for &n in sizes {
@@ -283,6 +287,12 @@ fn gpu_cpu_parity_default_shapes() {
 }
 
 #[test]
+fn gpu_cpu_parity_members_split_over_dispatches() {
+    // 5 members in dispatches of 2, 2 and 1, as on an adapter with a small binding limit.
+    parity_chunked(SpecShape { ensemble_hidden: vec![96, 80], ..SpecShape::default() }, &[65, 300], "parity_chunked", Some(2));
+}
+
+#[test]
 fn gpu_cpu_parity_odd_shapes() {
     // Widths that are not multiples of the tile, other activations, 3 members, 2 inactive dims.
     let shape = SpecShape {
@@ -310,5 +320,15 @@ fn gpu_cpu_parity_elu_silu_identity() {
             ..SpecShape::default()
         };
         parity(shape, &[65, 200], &format!("parity_act{i}"));
+    }
+}
+
+/// CI sets TRIAGE_REQUIRE_GPU=1: then an adapter (lavapipe at least) must be found.
+#[test]
+fn an_adapter_is_found_when_required() {
+    let list = triage::gpu::list_adapters();
+    eprintln!("adapters: {list:?}");
+    if common::gpu_required() {
+        assert!(!list.is_empty(), "TRIAGE_REQUIRE_GPU=1 but wgpu found no adapter: install mesa-vulkan-drivers");
     }
 }

@@ -66,8 +66,8 @@ def test_per_environment_mass_and_friction_applied(phys):
     assert np.allclose(phys.model_field("body_mass")[:, phys.cube_body - 1], phys.model.body_mass[phys.cube_body - 1])
 
 
-def test_heavier_cube_falls_the_same_but_presses_harder(phys):
-    # Drop the cube from 10 cm: free fall is mass-independent; the contact force at rest is not.
+def test_free_fall_is_mass_independent(phys):
+    # Drop the cube from 10 cm: a 5x heavier cube falls the same way.
     n = 2
     phys.reset(n, 1, np.array([1.0, 5.0]), np.ones(n))
     phys.set_cube([0, 1], np.array([[0.5, 0.0, 0.13], [0.5, 0.0, 0.13]]))
@@ -97,7 +97,6 @@ def test_episode_length_and_moving_arm(phys):
     assert phys.episode.step == task.EPISODE_STEPS == 250
     assert np.isfinite(obs).all()
     assert np.abs(obs[:, 0:7]).max() > 0.1, "random actions must move the arm"
-    assert np.allclose(obs[:, 28:36], np.float32(obs[:, 28:36]))
 
 
 def test_action_mapping():

@@ -1,0 +1,109 @@
+//! The real worker on the `mujoco` backend, through the binary protocol.
+
+use triage::worker::{encode_frame, Physics, PhysicsKind, Worker, WorkerOptions, STEP};
+
+fn spawn() -> Worker {
+    Worker::spawn(&WorkerOptions { physics: PhysicsKind::Mujoco, threads: 2, ..Default::default() }).expect("worker starts")
+}
+
+fn episode(w: &mut Worker, seed: u64, n: usize, steps: usize) -> Vec<Vec<f32>> {
+    let ones = vec![1.0f32; n];
+    let o = w.reset(seed, &ones, &ones).unwrap();
+    let mut all = vec![o.obs];
+    for t in 0..steps {
+        // A deterministic moving-arm action sequence.
+        let a: Vec<f32> = (0..n * 8).map(|i| (((i * 7 + t * 13) % 17) as f32 / 8.0 - 1.0) * 0.8).collect();
+        let o = w.step(&a).unwrap();
+        assert_eq!(o.step as usize, t + 1);
+        all.push(o.obs);
+    }
+    all
+}
+
+#[test]
+fn sixteen_envs_sixty_steps_sane_and_reproducible() {
+    let mut w = spawn();
+    let h = w.info().clone();
+    assert_eq!((h.obs_dim, h.act_dim, h.substeps, h.episode_steps), (36, 8, 4, 250));
+    assert_eq!(h.layout.iter().map(|l| l.width).sum::<usize>(), 36);
+    let a = episode(&mut w, 42, 16, 60);
+    for (t, obs) in a.iter().enumerate() {
+        assert_eq!(obs.len(), 16 * 36);
+        assert!(obs.iter().all(|v| v.is_finite() && v.abs() < 100.0), "step {t}");
+    }
+    let last = &a[60];
+    // the arm moved, the cube is near the table, the target is in range
+    assert!(last.chunks(36).any(|r| r[..7].iter().any(|v| v.abs() > 0.05)));
+    for r in last.chunks(36) {
+        assert!(r[20] > -0.01 && r[20] < 1.0, "cube height {}", r[20]);
+        assert!((0.4..=0.6).contains(&r[21]) && (0.25..=0.5).contains(&r[23]));
+        assert_eq!(&r[24..28], &[1.0, 0.0, 0.0, 0.0]);
+    }
+    let b = episode(&mut w, 42, 16, 60);
+    assert_eq!(a, b, "same seed, same actions: identical observations");
+    let c = episode(&mut w, 43, 16, 3);
+    assert_ne!(a[0], c[0], "another seed: other resets");
+    assert_eq!(w.invalid_count(), 0);
+    w.close().unwrap();
+}
+
+#[test]
+fn malformed_and_truncated_frames_are_errors() {
+    let mut w = spawn();
+    let ones = vec![1.0f32; 4];
+    w.reset(1, &ones, &ones).unwrap();
+    // a STEP whose payload is too short: the worker answers with an error frame and goes on
+    w.send_raw(&encode_frame(STEP, &[4, 0, 0, 0, 1, 2])).unwrap();
+    let msg = w.recv_reply().unwrap_err().to_string();
+    assert!(msg.contains("STEP for 4 environments needs"), "{msg}");
+    // an unknown frame kind
+    w.send_raw(&encode_frame(0x7E, &[])).unwrap();
+    let msg = w.recv_reply().unwrap_err().to_string();
+    assert!(msg.contains("unknown frame kind"), "{msg}");
+    // the worker is still in step with the host
+    assert_eq!(w.step(&[0.0; 32]).unwrap().step, 1);
+    // wrong number of actions is refused on the host side
+    assert!(w.step(&[0.0; 31]).is_err());
+    // a truncated frame: the header promises 41 bytes, 20 arrive, then the input closes
+    let mut f = encode_frame(STEP, &[0u8; 40]);
+    f.truncate(20);
+    w.send_raw(&f).unwrap();
+    w.close_input();
+    let msg = w.recv_reply().unwrap_err().to_string();
+    assert!(msg.contains("truncated frame"), "{msg}");
+    // and then it is gone: the next request is an error, not a hang or a panic
+    let msg = w.step(&[0.0; 32]).unwrap_err().to_string();
+    assert!(msg.contains("died"), "{msg}");
+}
+
+#[test]
+fn killed_worker_gives_an_error_quoting_its_stderr() {
+    let mut w = spawn();
+    let ones = vec![1.0f32; 8];
+    w.reset(3, &ones, &ones).unwrap();
+    w.step(&[0.1; 64]).unwrap();
+    let pid = w.pid();
+    std::process::Command::new("kill").arg("-9").arg(pid.to_string()).status().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(200));
+    let err = w.step(&[0.1; 64]).unwrap_err().to_string();
+    assert!(err.contains("died"), "{err}");
+    assert!(err.contains("triage_worker: ready"), "the error quotes the end of stderr: {err}");
+}
+
+#[test]
+fn non_finite_action_marks_only_that_environment_invalid() {
+    let mut w = spawn();
+    let ones = vec![1.0f32; 4];
+    w.reset(9, &ones, &ones).unwrap();
+    let mut a = vec![0.2f32; 32];
+    a[8 * 2 + 3] = f32::NAN;
+    let o = w.step(&a).unwrap();
+    assert_eq!(o.valid, vec![true, true, false, true]);
+    assert!(o.obs.iter().all(|v| v.is_finite()), "no NaN is passed on");
+    assert!(o.obs[2 * 36..3 * 36].iter().all(|v| *v == 0.0));
+    let o = w.step(&[0.2f32; 32]).unwrap();
+    assert_eq!(o.valid, vec![true, true, false, true], "invalid for the rest of the episode");
+    assert_eq!(w.invalid_count(), 1);
+    let o = w.reset(9, &ones, &ones).unwrap();
+    assert!(o.valid.iter().all(|v| *v));
+}
