@@ -122,3 +122,88 @@ fn dense(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wi
     }
   }
 }
+
+// The wide variant for layers of 128 or more outputs: a 128 x 128 workgroup tile, each
+// invocation accumulating an 8 x 8 block (twice the arithmetic per workgroup-memory load).
+const WM: u32 = 128u;
+const WN: u32 = 128u;
+const WK: u32 = 16u;
+
+var<workgroup> wa_tile: array<f32, 2048>; // [WK][WM]
+var<workgroup> wb_tile: array<f32, 2048>; // [WK][WN]
+
+@compute @workgroup_size(16, 16, 1)
+fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+  let z = wid.z;
+  let row0 = wid.y * WM;
+  let col0 = wid.x * WN;
+  let tid = lid.y * 16u + lid.x;
+  let xbase = z * p.x_member;
+  let wbase = p.w_off + z * p.w_member;
+  let nbase = z * p.in_member;
+  var acc: array<f32, 64>;
+  for (var i = 0u; i < 64u; i++) { acc[i] = 0.0; }
+
+  for (var kt = 0u; kt < p.k; kt += WK) {
+    for (var i = 0u; i < 8u; i++) {
+      let e = tid + i * 256u;
+      let r = e / WK;
+      let kk = e % WK;
+      let gr = row0 + r;
+      let gk = kt + kk;
+      var v = 0.0;
+      if (gr < p.m && gk < p.k) {
+        v = x[xbase + gr * p.x_stride + gk];
+        if ((p.flags & FLAG_IN_NORM) != 0u) {
+          v = (v - wts[p.in_shift_off + nbase + gk]) * wts[p.in_scale_off + nbase + gk];
+          if ((p.flags & FLAG_CLIP) != 0u) { v = clamp(v, -p.clip, p.clip); }
+        }
+      }
+      wa_tile[kk * WM + r] = v;
+    }
+    for (var i = 0u; i < 8u; i++) {
+      let e = tid + i * 256u;
+      let kk = e / WN;
+      let c = e % WN;
+      let gk = kt + kk;
+      let gc = col0 + c;
+      var v = 0.0;
+      if (gk < p.k && gc < p.n) { v = wts[wbase + gk * p.n + gc]; }
+      wb_tile[kk * WN + c] = v;
+    }
+    workgroupBarrier();
+    for (var kk = 0u; kk < WK; kk++) {
+      var a: array<f32, 8>;
+      var b: array<f32, 8>;
+      let ar = kk * WM + lid.y * 8u;
+      let br = kk * WN + lid.x;
+      for (var i = 0u; i < 8u; i++) {
+        a[i] = wa_tile[ar + i];
+        b[i] = wb_tile[br + i * 16u];
+      }
+      for (var i = 0u; i < 8u; i++) {
+        for (var j = 0u; j < 8u; j++) {
+          acc[i * 8u + j] = fma(a[i], b[j], acc[i * 8u + j]);
+        }
+      }
+    }
+    workgroupBarrier();
+  }
+
+  let ybase = p.y_off + z * p.y_member;
+  let bbase = p.b_off + z * p.b_member;
+  let obase = z * p.out_member;
+  for (var i = 0u; i < 8u; i++) {
+    let gr = row0 + lid.y * 8u + i;
+    if (gr >= p.m) { continue; }
+    for (var j = 0u; j < 8u; j++) {
+      let gc = col0 + lid.x + j * 16u;
+      if (gc >= p.n) { continue; }
+      var v = activate(acc[i * 8u + j] + wts[bbase + gc], p.act);
+      if ((p.flags & FLAG_OUT_AFFINE) != 0u) {
+        v = v * wts[p.out_scale_off + obase + gc] + wts[p.out_shift_off + obase + gc];
+      }
+      y[ybase + gr * p.y_stride + gc] = v;
+    }
+  }
+}

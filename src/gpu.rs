@@ -19,6 +19,9 @@ const GATES_WGSL: &str = include_str!("../shaders/gates.wgsl");
 /// Largest number of active dims the Mahalanobis kernel holds per invocation.
 pub const MAX_ACTIVE_DIMS: usize = 64;
 const TILE: u32 = 64;
+const WIDE_TILE: u32 = 128;
+/// Layers with at least this many outputs use the 128 x 128 tile kernel.
+const WIDE_MIN_OUTPUTS: usize = 128;
 const LINEAR_GROUP: u32 = 64;
 
 /// How to choose the adapter.
@@ -181,6 +184,8 @@ struct LayerPass {
     bind: wgpu::BindGroup,
     out_cols: u32,
     members: u32,
+    /// Uses the 128 x 128 tile kernel.
+    wide: bool,
 }
 
 /// Packs all weights into one f32 array and remembers offsets.
@@ -280,6 +285,7 @@ pub struct GpuBackend {
     device: wgpu::Device,
     queue: wgpu::Queue,
     dense: wgpu::ComputePipeline,
+    dense_wide: wgpu::ComputePipeline,
     mahalanobis: wgpu::ComputePipeline,
     epistemic: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
@@ -426,6 +432,7 @@ impl GpuBackend {
         };
 
         let dense_pipe = pipeline(&device, DENSE_WGSL, "dense");
+        let dense_wide_pipe = pipeline(&device, DENSE_WGSL, "dense_wide");
         let scores_src = format!("{COMMON_WGSL}\n{SCORES_WGSL}");
         let gates_src = format!("{COMMON_WGSL}\n{GATES_WGSL}");
         let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis");
@@ -513,8 +520,10 @@ impl GpuBackend {
                     }
                     params.flags = flags;
                     let ubuf = uniform(&device, "dense params", std::mem::size_of::<DenseParams>() as u64);
-                    let bg = bind(&device, &dense_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]);
-                    LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32 }
+                    let wide = l.n >= WIDE_MIN_OUTPUTS;
+                    let pipe = if wide { &dense_wide_pipe } else { &dense_pipe };
+                    let bg = bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]);
+                    LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32, wide }
                 })
                 .collect()
         };
@@ -579,6 +588,7 @@ impl GpuBackend {
             device,
             queue,
             dense: dense_pipe,
+            dense_wide: dense_wide_pipe,
             mahalanobis: mahal_pipe,
             epistemic: epis_pipe,
             select: select_pipe,
@@ -667,10 +677,11 @@ impl GpuBackend {
     }
 
     fn encode_dense(&self, pass: &mut wgpu::ComputePass<'_>, layers: &[LayerPass], n: usize) {
-        pass.set_pipeline(&self.dense);
         for l in layers {
+            let tile = if l.wide { WIDE_TILE } else { TILE };
+            pass.set_pipeline(if l.wide { &self.dense_wide } else { &self.dense });
             pass.set_bind_group(0, &l.bind, &[]);
-            pass.dispatch_workgroups(l.out_cols.div_ceil(TILE), groups(n, TILE), l.members);
+            pass.dispatch_workgroups(l.out_cols.div_ceil(tile), groups(n, tile), l.members);
         }
     }
 

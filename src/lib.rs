@@ -8,6 +8,10 @@ pub mod cpu;
 pub mod error;
 pub mod gpu;
 pub mod model;
+pub mod policy;
+pub mod rollout;
+pub mod sensor;
+pub mod tensors;
 pub mod worker;
 
 pub use backend::{ScoringBackend, StepInput, StepOutput};

@@ -22,6 +22,43 @@ enum Cmd {
     /// Benchmarks; each prints a table and can write JSON.
     #[command(subcommand)]
     Bench(BenchCmd),
+    /// Run the frozen policy with no intervention over episodes under named conditions and
+    /// report its success rate with a 95% Wilson interval.
+    Rollout {
+        /// Policy weights (its manifest `.json` must sit beside them).
+        #[arg(long, default_value_os_t = triage::policy::default_path())]
+        policy: PathBuf,
+        /// Conditions: nominal, sensor, mass<k> (mass2), friction<k>, compound, compound-<shift>.
+        #[arg(long, value_delimiter = ',', default_value = "nominal,sensor,mass2")]
+        conditions: Vec<String>,
+        /// Episodes per condition.
+        #[arg(long, default_value_t = 1000)]
+        episodes: usize,
+        /// Parallel environments.
+        #[arg(long, default_value_t = 500)]
+        envs: usize,
+        /// Control steps per episode.
+        #[arg(long, default_value_t = 250)]
+        steps: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Scoring backend running the policy.
+        #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
+        backend: BackendKind,
+        /// Physics backend of the worker.
+        #[arg(long, value_enum, default_value_t = PhysicsKind::Mujoco)]
+        physics: PhysicsKind,
+        #[command(flatten)]
+        worker: WorkerArgs,
+        #[command(flatten)]
+        gpu: GpuArgs,
+        /// Write the outcomes as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Write a Markdown table here.
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+    },
 }
 
 #[derive(Args, Clone)]
@@ -190,6 +227,35 @@ fn run() -> Result<()> {
                 }
             }
             let table = bench::kernel_table(&rows);
+            println!("{table}");
+            if let Some(p) = json {
+                std::fs::write(&p, serde_json::to_string_pretty(&rows)?).with_context(|| format!("writing {}", p.display()))?;
+            }
+            if let Some(p) = markdown {
+                std::fs::write(&p, &table).with_context(|| format!("writing {}", p.display()))?;
+            }
+            Ok(())
+        }
+        Cmd::Rollout { policy, conditions, episodes, envs, steps, seed, backend, physics, worker, gpu, json, markdown } => {
+            let conds = conditions.iter().map(|c| triage::rollout::Condition::parse(c)).collect::<Result<Vec<_>, _>>()?;
+            let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
+            let spec = triage::model::EngineSpec::policy_only(pol.mlp.clone());
+            let mut b = triage::make_backend(backend, spec, envs, &gpu.options()).context("creating the scoring backend")?;
+            eprintln!("rollout: policy {} (sha256 {}), backend {}", policy.display(), &pol.sha256[..12], b.name());
+            let mut w = Worker::spawn(&worker.options(physics)).context("starting the worker")?;
+            let mut rows = Vec::new();
+            for c in &conds {
+                let mut ctl = triage::rollout::PolicyOnly::new(b.as_mut());
+                let o = triage::rollout::run_episodes(&mut w, &mut ctl, c, episodes, envs, steps, seed, |d, t| eprint!("\r  {}: {d}/{t} episodes", c.name))
+                    .with_context(|| format!("condition {}", c.name))?;
+                eprintln!("\r  {}: success {:.1}% [{:.1}, {:.1}] over {} episodes ({} invalid), {:.0} env-steps/s", c.name, 100.0 * o.success_rate, 100.0 * o.ci95.0, 100.0 * o.ci95.1, o.episodes, o.invalid, o.env_steps_per_s);
+                rows.push(o);
+            }
+            w.close().context("closing the worker")?;
+            let mut table = String::from("| condition | episodes | success % | 95% Wilson interval | invalid | env-steps/s | wall s |\n|---|---:|---:|---|---:|---:|---:|\n");
+            for o in &rows {
+                table.push_str(&format!("| {} | {} | {:.1} | [{:.1}, {:.1}] | {} | {:.0} | {:.1} |\n", o.condition, o.episodes, 100.0 * o.success_rate, 100.0 * o.ci95.0, 100.0 * o.ci95.1, o.invalid, o.env_steps_per_s, o.wall_s));
+            }
             println!("{table}");
             if let Some(p) = json {
                 std::fs::write(&p, serde_json::to_string_pretty(&rows)?).with_context(|| format!("writing {}", p.display()))?;

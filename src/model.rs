@@ -386,6 +386,26 @@ impl EngineSpec {
         (alea, ens, self.policy.macs_per_row())
     }
 
+    /// A spec that only runs `policy` (for rollouts before calibration): a placeholder
+    /// identity observation model over dim 0 and a one-layer zero ensemble.
+    pub fn policy_only(policy: Mlp) -> Self {
+        let obs_dim = policy.inputs();
+        let act_dim = policy.outputs();
+        let member = Mlp {
+            input_norm: None,
+            layers: vec![Dense { inputs: 1 + act_dim, outputs: 1, weight: vec![0.0; 1 + act_dim], bias: vec![0.0], activation: Activation::Identity }],
+            output_denorm: None,
+        };
+        EngineSpec {
+            obs_dim,
+            act_dim,
+            obs_model: ObservationModel { active: vec![0], mean: vec![0.0], chol: vec![1.0] },
+            ensemble: vec![member],
+            reliable: vec![0],
+            policy,
+        }
+    }
+
     /// A random spec of the given shapes, for tests and benchmarks.
     pub fn random(shape: &SpecShape, rng: &mut impl rand::Rng) -> Self {
         use rand_distr::{Distribution, StandardNormal};

@@ -56,11 +56,11 @@ def assemble_obs(xp, qpos, qvel, target, prev_action):
 
 
 def action_to_ctrl(xp, actions):
-    """Maps actions (N x 8) to actuator controls: arm target q_default + 0.5 a clipped to the
+    """Maps actions (..., 8) to actuator controls: arm target q_default + 0.5 a clipped to the
     joint range; gripper open (0.04) for a >= 0, closed (0.0) for a < 0."""
-    arm = xp.clip(xp.asarray(Q_DEFAULT[:N_ARM]) + ACTION_SCALE * actions[:, :N_ARM], ARM_LOW, ARM_HIGH)
-    grip = xp.where(actions[:, N_ARM:N_ARM + 1] >= 0.0, FINGER_OPEN, FINGER_CLOSED)
-    return xp.concatenate([arm, grip], axis=1)
+    arm = xp.clip(xp.asarray(Q_DEFAULT[:N_ARM]) + ACTION_SCALE * actions[..., :N_ARM], ARM_LOW, ARM_HIGH)
+    grip = xp.where(actions[..., N_ARM:N_ARM + 1] >= 0.0, FINGER_OPEN, FINGER_CLOSED)
+    return xp.concatenate([arm, grip], axis=-1)
 
 
 def sample_reset(n, seed):

@@ -1,0 +1,148 @@
+//! Closed-loop episodes: the worker's physics, the sensor model and a controller, in lockstep
+//! over a batch of environments.
+
+use crate::error::{Result, TriageError};
+use crate::sensor::{wilson95, SensorModel, SensorNoise};
+use crate::worker::Physics;
+use crate::ScoringBackend;
+use serde::{Deserialize, Serialize};
+
+/// A perturbation condition: sensor noise and dynamics shift.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Condition {
+    pub name: String,
+    /// Multiplier of the task's sensor sigmas (0 = clean).
+    pub sensor_scale: f32,
+    pub mass_scale: f32,
+    pub friction_scale: f32,
+}
+
+impl Condition {
+    /// Named conditions: nominal, sensor, mass2 (or massX.Y), friction0.5 ..., and
+    /// compound-<shift> (sensor plus the shift); `compound` is sensor + mass x2.
+    pub fn parse(name: &str) -> Result<Self> {
+        let bad = || TriageError::Config(format!("unknown condition '{name}': use nominal, sensor, mass<k>, friction<k>, compound or compound-<shift>"));
+        let shift = |s: &str| -> Result<(f32, f32)> {
+            if let Some(v) = s.strip_prefix("mass") {
+                let k: f32 = if v.is_empty() { 2.0 } else { v.parse().map_err(|_| bad())? };
+                Ok((k, 1.0))
+            } else if let Some(v) = s.strip_prefix("friction") {
+                let k: f32 = v.parse().map_err(|_| bad())?;
+                Ok((1.0, k))
+            } else {
+                Err(bad())
+            }
+        };
+        let (sensor, (m, f)) = match name {
+            "nominal" => (0.0, (1.0, 1.0)),
+            "sensor" => (1.0, (1.0, 1.0)),
+            "compound" => (1.0, (2.0, 1.0)),
+            n if n.starts_with("compound-") => (1.0, shift(&n["compound-".len()..])?),
+            n => (0.0, shift(n)?),
+        };
+        if !(m > 0.0 && f > 0.0 && m.is_finite() && f.is_finite()) {
+            return Err(bad());
+        }
+        Ok(Condition { name: name.to_string(), sensor_scale: sensor, mass_scale: m, friction_scale: f })
+    }
+
+    pub fn sensor(&self, obs_dim: usize) -> SensorModel {
+        if self.sensor_scale == 0.0 {
+            SensorModel::clean(obs_dim)
+        } else {
+            SensorModel::lift_task(self.sensor_scale)
+        }
+    }
+}
+
+/// Chooses the actions of one control step for the whole batch.
+pub trait Controller {
+    /// A new batch of episodes starts.
+    fn begin(&mut self, n: usize);
+    /// `obs_phys` is the clean observation; `noise` the sensor model's per-environment streams.
+    fn act(&mut self, t: usize, obs_phys: &[f32], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()>;
+}
+
+/// The frozen policy on raw (sensor) observations, with no intervention.
+pub struct PolicyOnly<'a> {
+    pub backend: &'a mut dyn ScoringBackend,
+    raw: Vec<f32>,
+}
+
+impl<'a> PolicyOnly<'a> {
+    pub fn new(backend: &'a mut dyn ScoringBackend) -> Self {
+        PolicyOnly { backend, raw: Vec::new() }
+    }
+}
+
+impl Controller for PolicyOnly<'_> {
+    fn begin(&mut self, _n: usize) {}
+    fn act(&mut self, _t: usize, obs_phys: &[f32], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()> {
+        self.raw.resize(obs_phys.len(), 0.0);
+        noise.corrupt(obs_phys, &mut self.raw);
+        self.backend.policy(&self.raw, actions)
+    }
+}
+
+/// Outcome of a set of episodes.
+#[derive(Debug, Clone, Serialize)]
+pub struct Outcome {
+    pub condition: String,
+    pub episodes: usize,
+    pub successes: usize,
+    pub invalid: usize,
+    pub success_rate: f64,
+    pub ci95: (f64, f64),
+    pub wall_s: f64,
+    pub env_steps_per_s: f64,
+}
+
+/// Runs `episodes` episodes of `steps` control steps in batches of up to `envs`.
+/// Batch b resets with seed `seed + b`; environment i of it draws sensor stream `b * envs + i`.
+pub fn run_episodes(
+    physics: &mut dyn Physics,
+    controller: &mut dyn Controller,
+    cond: &Condition,
+    episodes: usize,
+    envs: usize,
+    steps: usize,
+    seed: u64,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Outcome> {
+    if envs == 0 || episodes == 0 {
+        return Err(TriageError::Config("episodes and environments must be positive".into()));
+    }
+    let (od, ad) = (physics.info().obs_dim, physics.info().act_dim);
+    let t0 = std::time::Instant::now();
+    let (mut done, mut successes, mut invalid, mut batch) = (0usize, 0usize, 0usize, 0u64);
+    while done < episodes {
+        let n = envs.min(episodes - done);
+        let mass = vec![cond.mass_scale; n];
+        let fric = vec![cond.friction_scale; n];
+        let mut o = physics.reset(seed.wrapping_add(batch), &mass, &fric)?;
+        let mut noise = SensorNoise::new(cond.sensor(od), seed, batch * envs as u64, n);
+        controller.begin(n);
+        let mut actions = vec![0.0f32; n * ad];
+        for t in 0..steps {
+            controller.act(t, &o.obs, &mut noise, &mut actions)?;
+            o = physics.step(&actions)?;
+        }
+        successes += o.success.iter().zip(&o.valid).filter(|(s, v)| **s && **v).count();
+        invalid += physics.invalid_count();
+        done += n;
+        batch += 1;
+        progress(done, episodes);
+    }
+    let wall_s = t0.elapsed().as_secs_f64();
+    let valid = episodes - invalid;
+    Ok(Outcome {
+        condition: cond.name.clone(),
+        episodes,
+        successes,
+        invalid,
+        success_rate: successes as f64 / valid.max(1) as f64,
+        ci95: wilson95(successes, valid),
+        wall_s,
+        env_steps_per_s: (episodes * steps) as f64 / wall_s,
+    })
+}
