@@ -202,7 +202,7 @@ fn shape_errors(device: Device) {
     assert!(b.epistemic(&[0.0; 36 * 3], &[0.0; 8 * 2], &[0.0; 36 * 3], &mut epis, None).is_err());
 }
 
-per_device!(identity_covariance_gives_euclidean_norm, known_2d_covariance, epistemic_closed_form, step_gates_recovery_and_dampening, shape_errors);
+per_device_tests!(identity_covariance_gives_euclidean_norm, known_2d_covariance, epistemic_closed_form, step_gates_recovery_and_dampening, shape_errors);
 
 /// GPU against CPU on fresh random weights and inputs at sizes around the workgroup size,
 /// with every device buffer poisoned with NaN before each call.

@@ -58,7 +58,7 @@ pub fn backend(device: Device, spec: EngineSpec, capacity: usize) -> Option<Box<
 
 /// Instantiates each generic test body `fn name(Device)` once per device.
 #[macro_export]
-macro_rules! per_device {
+macro_rules! per_device_tests {
     ($($name:ident),* $(,)?) => {
         mod on_cpu {
             $( #[test] fn $name() { super::$name($crate::common::Device::Cpu) } )*

@@ -1,0 +1,26 @@
+"""A short behaviour-cloning run really reduces the imitation loss; the expert solves the task."""
+
+import jax
+import numpy as np
+
+from triage_worker import backends, expert, train_policy
+
+
+def test_short_bc_run_reduces_imitation_loss():
+    phys = backends.make("mujoco", 2)
+    X, Y, _ = expert.rollout(phys, 4, seed=3, steps=80)  # 320 labelled states
+    assert X.shape == (320, 36) and Y.shape == (320, 8)
+    mean, std = train_policy.normaliser(X)
+    params = train_policy.init_params(jax.random.PRNGKey(0), (36, 256, 128, 64, 8))
+    opt, step = train_policy.make_trainer(1e-3, 300)
+    state = opt.init(params)
+    before = float(train_policy.loss_fn(params, mean, std, X, Y))
+    params, state, losses = train_policy.train(params, state, step, mean, std, X, Y, 300, 64, np.random.default_rng(0))
+    after = float(train_policy.loss_fn(params, mean, std, X, Y))
+    assert after < 0.2 * before, (before, after)
+
+
+def test_expert_lifts_most_cubes():
+    phys = backends.make("mujoco", 2)
+    _, _, success = expert.rollout(phys, 32, seed=5)
+    assert success.mean() >= 0.9, success.mean()

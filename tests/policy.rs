@@ -1,0 +1,84 @@
+//! The shipped policy: Rust forward (CPU and GPU backends) against JAX's forward on a recorded
+//! batch, and refusal of mismatched or damaged policy files.
+
+mod common;
+
+use common::{check_close, Device};
+use std::path::{Path, PathBuf};
+use triage::model::EngineSpec;
+use triage::{policy, tensors};
+
+fn shipped() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/policy/lift_policy.safetensors")
+}
+
+fn fixture() -> (Vec<f32>, Vec<f32>) {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/policy_forward.safetensors");
+    let bytes = tensors::read_bytes(&p).unwrap();
+    let st = tensors::parse(&bytes, &p).unwrap();
+    (tensors::f32_tensor(&st, "obs", &p).unwrap().0, tensors::f32_tensor(&st, "actions", &p).unwrap().0)
+}
+
+fn forward_matches_jax(device: Device) {
+    let pol = policy::load(&shipped(), 36, 8).expect("the shipped policy loads");
+    let (obs, want) = fixture();
+    let n = obs.len() / 36;
+    let Some(mut b) = common::backend(device, EngineSpec::policy_only(pol.mlp), n) else { return };
+    let mut got = vec![f32::NAN; n * 8];
+    b.policy(&obs, &mut got).unwrap();
+    check_close("policy vs JAX", &got, &want, 1e-4, 1e-4);
+}
+
+per_device_tests!(forward_matches_jax);
+
+fn copy_policy(dir: &Path) -> PathBuf {
+    let w = dir.join("p.safetensors");
+    std::fs::copy(shipped(), &w).unwrap();
+    std::fs::copy(policy::manifest_path(&shipped()), dir.join("p.json")).unwrap();
+    w
+}
+
+fn tmpdir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("triage-policy-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn edit_manifest(w: &Path, f: impl FnOnce(&mut serde_json::Value)) {
+    let m = policy::manifest_path(w);
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&m).unwrap()).unwrap();
+    f(&mut v);
+    std::fs::write(&m, serde_json::to_vec(&v).unwrap()).unwrap();
+}
+
+#[test]
+fn damaged_or_mismatched_policies_are_refused() {
+    let d = tmpdir("refuse");
+    let w = copy_policy(&d);
+    assert!(policy::load(&w, 36, 8).is_ok());
+    let err = |w: &Path, o: usize, a: usize| policy::load(w, o, a).unwrap_err().to_string();
+    // other task dims
+    assert!(err(&w, 35, 8).contains("36 -> 8"), "{}", err(&w, 35, 8));
+    // another format version
+    edit_manifest(&w, |v| v["format_version"] = 99.into());
+    assert!(err(&w, 36, 8).contains("format version"));
+    // not a policy manifest at all
+    edit_manifest(&w, |v| v["format"] = "something-else".into());
+    assert!(err(&w, 36, 8).contains("not a TRIAGE policy manifest"));
+    // missing manifest
+    std::fs::remove_file(policy::manifest_path(&w)).unwrap();
+    assert!(err(&w, 36, 8).contains("manifest"));
+    // truncated weights
+    let w = copy_policy(&d);
+    let bytes = std::fs::read(&w).unwrap();
+    std::fs::write(&w, &bytes[..bytes.len() / 2]).unwrap();
+    assert!(err(&w, 36, 8).contains("sha256"));
+    // manifest architecture that does not match the tensors
+    let w = copy_policy(&d);
+    edit_manifest(&w, |v| {
+        v["architecture"]["hidden"] = serde_json::json!([256, 128, 32]);
+    });
+    assert!(policy::load(&w, 36, 8).is_err());
+    let _ = std::fs::remove_dir_all(&d);
+}
