@@ -124,13 +124,23 @@ fn dense(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wi
 }
 
 // The wide variant for layers of 128 or more outputs: a 128 x 128 workgroup tile, each
-// invocation accumulating an 8 x 8 block (twice the arithmetic per workgroup-memory load).
+// invocation accumulating an 8 x 8 block in 16 vec4 registers (written out, so that no
+// private array is indexed at run time), with vec4 reads of workgroup memory.
 const WM: u32 = 128u;
 const WN: u32 = 128u;
 const WK: u32 = 16u;
 
-var<workgroup> wa_tile: array<f32, 2048>; // [WK][WM]
-var<workgroup> wb_tile: array<f32, 2048>; // [WK][WN]
+var<workgroup> wa: array<vec4<f32>, 512>; // [WK][WM / 4]
+var<workgroup> wb: array<vec4<f32>, 512>; // [WK][WN / 4]
+
+fn store_out(gr: u32, gc: u32, v: f32, ybase: u32, bbase: u32, obase: u32) {
+  if (gr >= p.m || gc >= p.n) { return; }
+  var o = activate(v + wts[bbase + gc], p.act);
+  if ((p.flags & FLAG_OUT_AFFINE) != 0u) {
+    o = o * wts[p.out_scale_off + obase + gc] + wts[p.out_shift_off + obase + gc];
+  }
+  y[ybase + gr * p.y_stride + gc] = o;
+}
 
 @compute @workgroup_size(16, 16, 1)
 fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
@@ -141,8 +151,14 @@ fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
   let xbase = z * p.x_member;
   let wbase = p.w_off + z * p.w_member;
   let nbase = z * p.in_member;
-  var acc: array<f32, 64>;
-  for (var i = 0u; i < 64u; i++) { acc[i] = 0.0; }
+  var c00 = vec4<f32>(0.0); var c01 = vec4<f32>(0.0);
+  var c10 = vec4<f32>(0.0); var c11 = vec4<f32>(0.0);
+  var c20 = vec4<f32>(0.0); var c21 = vec4<f32>(0.0);
+  var c30 = vec4<f32>(0.0); var c31 = vec4<f32>(0.0);
+  var c40 = vec4<f32>(0.0); var c41 = vec4<f32>(0.0);
+  var c50 = vec4<f32>(0.0); var c51 = vec4<f32>(0.0);
+  var c60 = vec4<f32>(0.0); var c61 = vec4<f32>(0.0);
+  var c70 = vec4<f32>(0.0); var c71 = vec4<f32>(0.0);
 
   for (var kt = 0u; kt < p.k; kt += WK) {
     for (var i = 0u; i < 8u; i++) {
@@ -159,7 +175,7 @@ fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
           if ((p.flags & FLAG_CLIP) != 0u) { v = clamp(v, -p.clip, p.clip); }
         }
       }
-      wa_tile[kk * WM + r] = v;
+      wa[kk * 32u + r / 4u][r % 4u] = v;
     }
     for (var i = 0u; i < 8u; i++) {
       let e = tid + i * 256u;
@@ -169,23 +185,22 @@ fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
       let gc = col0 + c;
       var v = 0.0;
       if (gk < p.k && gc < p.n) { v = wts[wbase + gk * p.n + gc]; }
-      wb_tile[kk * WN + c] = v;
+      wb[kk * 32u + c / 4u][c % 4u] = v;
     }
     workgroupBarrier();
     for (var kk = 0u; kk < WK; kk++) {
-      var a: array<f32, 8>;
-      var b: array<f32, 8>;
-      let ar = kk * WM + lid.y * 8u;
-      let br = kk * WN + lid.x;
-      for (var i = 0u; i < 8u; i++) {
-        a[i] = wa_tile[ar + i];
-        b[i] = wb_tile[br + i * 16u];
-      }
-      for (var i = 0u; i < 8u; i++) {
-        for (var j = 0u; j < 8u; j++) {
-          acc[i * 8u + j] = fma(a[i], b[j], acc[i * 8u + j]);
-        }
-      }
+      let alo = wa[kk * 32u + lid.y * 2u];
+      let ahi = wa[kk * 32u + lid.y * 2u + 1u];
+      let b0 = wb[kk * 32u + lid.x];
+      let b1 = wb[kk * 32u + 16u + lid.x];
+      c00 = fma(vec4<f32>(alo.x), b0, c00); c01 = fma(vec4<f32>(alo.x), b1, c01);
+      c10 = fma(vec4<f32>(alo.y), b0, c10); c11 = fma(vec4<f32>(alo.y), b1, c11);
+      c20 = fma(vec4<f32>(alo.z), b0, c20); c21 = fma(vec4<f32>(alo.z), b1, c21);
+      c30 = fma(vec4<f32>(alo.w), b0, c30); c31 = fma(vec4<f32>(alo.w), b1, c31);
+      c40 = fma(vec4<f32>(ahi.x), b0, c40); c41 = fma(vec4<f32>(ahi.x), b1, c41);
+      c50 = fma(vec4<f32>(ahi.y), b0, c50); c51 = fma(vec4<f32>(ahi.y), b1, c51);
+      c60 = fma(vec4<f32>(ahi.z), b0, c60); c61 = fma(vec4<f32>(ahi.z), b1, c61);
+      c70 = fma(vec4<f32>(ahi.w), b0, c70); c71 = fma(vec4<f32>(ahi.w), b1, c71);
     }
     workgroupBarrier();
   }
@@ -193,17 +208,71 @@ fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
   let ybase = p.y_off + z * p.y_member;
   let bbase = p.b_off + z * p.b_member;
   let obase = z * p.out_member;
-  for (var i = 0u; i < 8u; i++) {
-    let gr = row0 + lid.y * 8u + i;
-    if (gr >= p.m) { continue; }
-    for (var j = 0u; j < 8u; j++) {
-      let gc = col0 + lid.x + j * 16u;
-      if (gc >= p.n) { continue; }
-      var v = activate(acc[i * 8u + j] + wts[bbase + gc], p.act);
-      if ((p.flags & FLAG_OUT_AFFINE) != 0u) {
-        v = v * wts[p.out_scale_off + obase + gc] + wts[p.out_shift_off + obase + gc];
-      }
-      y[ybase + gr * p.y_stride + gc] = v;
-    }
-  }
+  let r0 = row0 + lid.y * 8u;
+  let ca = col0 + lid.x * 4u;
+  let cb = col0 + 64u + lid.x * 4u;
+  store_out(r0 + 0u, ca + 0u, c00.x, ybase, bbase, obase);
+  store_out(r0 + 0u, ca + 1u, c00.y, ybase, bbase, obase);
+  store_out(r0 + 0u, ca + 2u, c00.z, ybase, bbase, obase);
+  store_out(r0 + 0u, ca + 3u, c00.w, ybase, bbase, obase);
+  store_out(r0 + 0u, cb + 0u, c01.x, ybase, bbase, obase);
+  store_out(r0 + 0u, cb + 1u, c01.y, ybase, bbase, obase);
+  store_out(r0 + 0u, cb + 2u, c01.z, ybase, bbase, obase);
+  store_out(r0 + 0u, cb + 3u, c01.w, ybase, bbase, obase);
+  store_out(r0 + 1u, ca + 0u, c10.x, ybase, bbase, obase);
+  store_out(r0 + 1u, ca + 1u, c10.y, ybase, bbase, obase);
+  store_out(r0 + 1u, ca + 2u, c10.z, ybase, bbase, obase);
+  store_out(r0 + 1u, ca + 3u, c10.w, ybase, bbase, obase);
+  store_out(r0 + 1u, cb + 0u, c11.x, ybase, bbase, obase);
+  store_out(r0 + 1u, cb + 1u, c11.y, ybase, bbase, obase);
+  store_out(r0 + 1u, cb + 2u, c11.z, ybase, bbase, obase);
+  store_out(r0 + 1u, cb + 3u, c11.w, ybase, bbase, obase);
+  store_out(r0 + 2u, ca + 0u, c20.x, ybase, bbase, obase);
+  store_out(r0 + 2u, ca + 1u, c20.y, ybase, bbase, obase);
+  store_out(r0 + 2u, ca + 2u, c20.z, ybase, bbase, obase);
+  store_out(r0 + 2u, ca + 3u, c20.w, ybase, bbase, obase);
+  store_out(r0 + 2u, cb + 0u, c21.x, ybase, bbase, obase);
+  store_out(r0 + 2u, cb + 1u, c21.y, ybase, bbase, obase);
+  store_out(r0 + 2u, cb + 2u, c21.z, ybase, bbase, obase);
+  store_out(r0 + 2u, cb + 3u, c21.w, ybase, bbase, obase);
+  store_out(r0 + 3u, ca + 0u, c30.x, ybase, bbase, obase);
+  store_out(r0 + 3u, ca + 1u, c30.y, ybase, bbase, obase);
+  store_out(r0 + 3u, ca + 2u, c30.z, ybase, bbase, obase);
+  store_out(r0 + 3u, ca + 3u, c30.w, ybase, bbase, obase);
+  store_out(r0 + 3u, cb + 0u, c31.x, ybase, bbase, obase);
+  store_out(r0 + 3u, cb + 1u, c31.y, ybase, bbase, obase);
+  store_out(r0 + 3u, cb + 2u, c31.z, ybase, bbase, obase);
+  store_out(r0 + 3u, cb + 3u, c31.w, ybase, bbase, obase);
+  store_out(r0 + 4u, ca + 0u, c40.x, ybase, bbase, obase);
+  store_out(r0 + 4u, ca + 1u, c40.y, ybase, bbase, obase);
+  store_out(r0 + 4u, ca + 2u, c40.z, ybase, bbase, obase);
+  store_out(r0 + 4u, ca + 3u, c40.w, ybase, bbase, obase);
+  store_out(r0 + 4u, cb + 0u, c41.x, ybase, bbase, obase);
+  store_out(r0 + 4u, cb + 1u, c41.y, ybase, bbase, obase);
+  store_out(r0 + 4u, cb + 2u, c41.z, ybase, bbase, obase);
+  store_out(r0 + 4u, cb + 3u, c41.w, ybase, bbase, obase);
+  store_out(r0 + 5u, ca + 0u, c50.x, ybase, bbase, obase);
+  store_out(r0 + 5u, ca + 1u, c50.y, ybase, bbase, obase);
+  store_out(r0 + 5u, ca + 2u, c50.z, ybase, bbase, obase);
+  store_out(r0 + 5u, ca + 3u, c50.w, ybase, bbase, obase);
+  store_out(r0 + 5u, cb + 0u, c51.x, ybase, bbase, obase);
+  store_out(r0 + 5u, cb + 1u, c51.y, ybase, bbase, obase);
+  store_out(r0 + 5u, cb + 2u, c51.z, ybase, bbase, obase);
+  store_out(r0 + 5u, cb + 3u, c51.w, ybase, bbase, obase);
+  store_out(r0 + 6u, ca + 0u, c60.x, ybase, bbase, obase);
+  store_out(r0 + 6u, ca + 1u, c60.y, ybase, bbase, obase);
+  store_out(r0 + 6u, ca + 2u, c60.z, ybase, bbase, obase);
+  store_out(r0 + 6u, ca + 3u, c60.w, ybase, bbase, obase);
+  store_out(r0 + 6u, cb + 0u, c61.x, ybase, bbase, obase);
+  store_out(r0 + 6u, cb + 1u, c61.y, ybase, bbase, obase);
+  store_out(r0 + 6u, cb + 2u, c61.z, ybase, bbase, obase);
+  store_out(r0 + 6u, cb + 3u, c61.w, ybase, bbase, obase);
+  store_out(r0 + 7u, ca + 0u, c70.x, ybase, bbase, obase);
+  store_out(r0 + 7u, ca + 1u, c70.y, ybase, bbase, obase);
+  store_out(r0 + 7u, ca + 2u, c70.z, ybase, bbase, obase);
+  store_out(r0 + 7u, ca + 3u, c70.w, ybase, bbase, obase);
+  store_out(r0 + 7u, cb + 0u, c71.x, ybase, bbase, obase);
+  store_out(r0 + 7u, cb + 1u, c71.y, ybase, bbase, obase);
+  store_out(r0 + 7u, cb + 2u, c71.z, ybase, bbase, obase);
+  store_out(r0 + 7u, cb + 3u, c71.w, ybase, bbase, obase);
 }

@@ -1,10 +1,13 @@
 //! TRIAGE engine: batched aleatoric/epistemic uncertainty scoring and routing around a frozen
 //! robot policy, with a CPU (nalgebra) and a GPU (wgpu/WGSL) scoring backend.
 
+pub mod aleatoric;
 pub mod backend;
+pub mod calibration;
 pub mod bench;
 pub mod controller;
 pub mod cpu;
+pub mod epistemic;
 pub mod error;
 pub mod gpu;
 pub mod model;

@@ -22,6 +22,87 @@ enum Cmd {
     /// Benchmarks; each prints a table and can write JSON.
     #[command(subcommand)]
     Bench(BenchCmd),
+    /// Calibrate the uncertainty layer for a policy: nominal data, the Mahalanobis model, the
+    /// noise-augmented dynamics ensemble (trained in python_env/), reliable dims, runtime and
+    /// offline thresholds; writes a bundle directory.
+    Calibrate {
+        #[arg(long, default_value_os_t = triage::policy::default_path())]
+        policy: PathBuf,
+        /// Bundle directory to write.
+        #[arg(long, default_value_os_t = triage::calibration::default_bundle_dir())]
+        out: PathBuf,
+        /// Nominal transitions to collect (N_cal).
+        #[arg(long, default_value_t = 256_000)]
+        transitions: usize,
+        /// Parallel environments for collection and the runtime calibration.
+        #[arg(long, default_value_t = 1024)]
+        envs: usize,
+        /// Control steps per collection episode.
+        #[arg(long, default_value_t = 250)]
+        steps: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Aleatoric threshold multiplier m_a.
+        #[arg(long, default_value_t = 1.0)]
+        m_a: f32,
+        /// Epistemic threshold multiplier m_e.
+        #[arg(long, default_value_t = 1.5)]
+        m_e: f32,
+        /// Closed-loop nominal steps of the runtime calibration (T_cal).
+        #[arg(long, default_value_t = 300)]
+        runtime_steps: usize,
+        /// Ensemble members K.
+        #[arg(long, default_value_t = 5)]
+        members: usize,
+        /// Hidden widths of each member.
+        #[arg(long, value_delimiter = ',', default_value = "256,256")]
+        hidden: Vec<usize>,
+        /// Hidden activation of the members (silu, elu, relu, tanh).
+        #[arg(long, default_value = "silu")]
+        activation: String,
+        /// Most training epochs (early stopping on the validation split ends sooner).
+        #[arg(long, default_value_t = 12)]
+        epochs: usize,
+        #[arg(long, default_value_t = 1024)]
+        batch: usize,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        /// Epochs without validation improvement before a member stops.
+        #[arg(long, default_value_t = 3)]
+        patience: usize,
+        /// Train on clean inputs only (no noise augmentation), for comparisons.
+        #[arg(long, default_value_t = false)]
+        no_augmentation: bool,
+        #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
+        backend: BackendKind,
+        #[command(flatten)]
+        worker: WorkerArgs,
+        #[command(flatten)]
+        gpu: GpuArgs,
+    },
+    /// Print a calibration bundle for a person.
+    Inspect {
+        /// Bundle directory.
+        dir: PathBuf,
+    },
+    /// Score recorded transitions (safetensors with obs, act, next_obs): writes alea (of
+    /// next_obs) and epis (of obs, act -> next_obs) per row.
+    Score {
+        #[arg(long)]
+        bundle: PathBuf,
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long, value_enum, default_value_t = BackendKind::Cpu)]
+        backend: BackendKind,
+        /// Output safetensors file with alea and epis.
+        #[arg(long)]
+        out: PathBuf,
+        /// Batch size for scoring.
+        #[arg(long, default_value_t = 4096)]
+        batch: usize,
+        #[command(flatten)]
+        gpu: GpuArgs,
+    },
     /// Run the frozen policy with no intervention over episodes under named conditions and
     /// report its success rate with a 95% Wilson interval.
     Rollout {
@@ -238,6 +319,59 @@ fn run() -> Result<()> {
             if let Some(p) = markdown {
                 std::fs::write(&p, &table).with_context(|| format!("writing {}", p.display()))?;
             }
+            Ok(())
+        }
+        Cmd::Calibrate {
+            policy, out, transitions, envs, steps, seed, m_a, m_e, runtime_steps, members, hidden, activation, epochs, batch, lr, patience,
+            no_augmentation, backend, worker, gpu,
+        } => {
+            if transitions == 0 || envs == 0 || steps == 0 || runtime_steps < 2 || members == 0 {
+                bail!("--transitions, --envs, --steps, --members must be positive and --runtime-steps at least 2");
+            }
+            triage::model::Activation::parse(&activation)?;
+            let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
+            let cfg = triage::calibration::CalibrationConfig {
+                transitions,
+                envs,
+                steps,
+                seed,
+                m_a,
+                m_e,
+                runtime_steps,
+                heldout_fraction: 0.1,
+                val_fraction: 0.05,
+                ensemble: triage::epistemic::EnsembleTraining { members, hidden, activation, epochs, batch, lr, patience, seed, augmentation: !no_augmentation },
+            };
+            let mut w = Worker::spawn(&worker.options(PhysicsKind::Mujoco)).context("starting the worker")?;
+            let python = triage::worker::resolve_python(worker.python.as_deref())?;
+            let opts = gpu.options();
+            let mut mk = |spec: triage::model::EngineSpec, cap: usize| triage::make_backend(backend, spec, cap, &opts);
+            let b = triage::calibration::calibrate(&cfg, &pol, &mut w, &python, &mut mk, &out).context("calibration")?;
+            w.close().context("closing the worker")?;
+            println!("{}", triage::calibration::describe(&out, &b));
+            Ok(())
+        }
+        Cmd::Inspect { dir } => {
+            let b = triage::calibration::load_bundle(&dir, 36, 8, None).with_context(|| format!("loading {}", dir.display()))?;
+            println!("{}", triage::calibration::describe(&dir, &b));
+            Ok(())
+        }
+        Cmd::Score { bundle, input, backend, out, batch, gpu } => {
+            let b = triage::calibration::load_bundle(&bundle, 36, 8, None).with_context(|| format!("loading {}", bundle.display()))?;
+            let data = triage::calibration::CalData::load(&input, 36, 8).with_context(|| format!("reading {}", input.display()))?;
+            let n = data.len(36);
+            if data.obs.iter().chain(&data.act).chain(&data.next_obs).any(|v| !v.is_finite()) {
+                bail!("{} contains NaN or infinite values; remove those rows first", input.display());
+            }
+            let probe = triage::model::Mlp::random(&[36, 1, 8], triage::model::Activation::Identity, triage::model::Activation::Identity, &mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0));
+            let mut be = triage::make_backend(backend, b.spec(&probe), batch.max(1).min(n.max(1)), &gpu.options())?;
+            eprintln!("score: {n} transitions on {}", be.name());
+            let (alea, epis) = triage::calibration::score(be.as_mut(), &data)?;
+            let mut t = std::collections::BTreeMap::new();
+            t.insert("alea".to_string(), (alea, vec![n]));
+            t.insert("epis".to_string(), (epis, vec![n]));
+            triage::tensors::write_f32(&out, &t).with_context(|| format!("writing {}", out.display()))?;
+            eprintln!("score: wrote {}", out.display());
             Ok(())
         }
         Cmd::Rollout { policy, conditions, episodes, envs, steps, seed, backend, physics, worker, gpu, json, markdown } => {

@@ -59,8 +59,11 @@ impl Condition {
 pub trait Controller {
     /// A new batch of episodes starts.
     fn begin(&mut self, n: usize);
-    /// `obs_phys` is the clean observation; `noise` the sensor model's per-environment streams.
-    fn act(&mut self, t: usize, obs_phys: &[f32], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()>;
+    /// `obs_phys` is the clean observation; `noise` the sensor model's per-environment streams;
+    /// `valid` marks environments whose state is still finite.
+    fn act(&mut self, t: usize, obs_phys: &[f32], valid: &[bool], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()>;
+    /// The batch's last observation, after its last step.
+    fn end(&mut self, _obs_phys: &[f32], _valid: &[bool]) {}
 }
 
 /// The frozen policy on raw (sensor) observations, with no intervention.
@@ -77,7 +80,7 @@ impl<'a> PolicyOnly<'a> {
 
 impl Controller for PolicyOnly<'_> {
     fn begin(&mut self, _n: usize) {}
-    fn act(&mut self, _t: usize, obs_phys: &[f32], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()> {
+    fn act(&mut self, _t: usize, obs_phys: &[f32], _valid: &[bool], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()> {
         self.raw.resize(obs_phys.len(), 0.0);
         noise.corrupt(obs_phys, &mut self.raw);
         self.backend.policy(&self.raw, actions)
@@ -124,9 +127,10 @@ pub fn run_episodes(
         controller.begin(n);
         let mut actions = vec![0.0f32; n * ad];
         for t in 0..steps {
-            controller.act(t, &o.obs, &mut noise, &mut actions)?;
+            controller.act(t, &o.obs, &o.valid, &mut noise, &mut actions)?;
             o = physics.step(&actions)?;
         }
+        controller.end(&o.obs, &o.valid);
         successes += o.success.iter().zip(&o.valid).filter(|(s, v)| **s && **v).count();
         invalid += physics.invalid_count();
         done += n;
@@ -145,4 +149,95 @@ pub fn run_episodes(
         wall_s,
         env_steps_per_s: (episodes * steps) as f64 / wall_s,
     })
+}
+
+/// Scores recorded per step: alea, epis (t >= 1), and the gates, over valid environments.
+#[derive(Debug, Clone, Default)]
+pub struct StepRecord {
+    pub alea: Vec<f32>,
+    /// Paired with `alea_at_epis`: epis where defined (t >= 1).
+    pub epis: Vec<f32>,
+    pub alea_at_epis: Vec<f32>,
+    pub steps: usize,
+    pub recovered: usize,
+    pub dampened: usize,
+}
+
+/// The TRIAGE loop (DESIGN.md's order of operations) on a scoring backend with a method's gates.
+pub struct TriageController<'a> {
+    pub backend: &'a mut dyn ScoringBackend,
+    pub gates: crate::controller::Gates,
+    /// Samples averaged by oracle recovery.
+    pub recovery_samples: usize,
+    pub record: StepRecord,
+    raw: Vec<f32>,
+    rec: Vec<f32>,
+    prev_used: Vec<f32>,
+    prev_act: Vec<f32>,
+    out: crate::backend::StepOutput,
+}
+
+impl<'a> TriageController<'a> {
+    pub fn new(backend: &'a mut dyn ScoringBackend, gates: crate::controller::Gates, recovery_samples: usize) -> Self {
+        TriageController {
+            backend,
+            gates,
+            recovery_samples,
+            record: StepRecord::default(),
+            raw: vec![],
+            rec: vec![],
+            prev_used: vec![],
+            prev_act: vec![],
+            out: Default::default(),
+        }
+    }
+}
+
+impl Controller for TriageController<'_> {
+    fn begin(&mut self, _n: usize) {}
+
+    fn act(&mut self, t: usize, obs_phys: &[f32], valid: &[bool], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()> {
+        let (od, ad) = (self.backend.spec().obs_dim, self.backend.spec().act_dim);
+        let n = obs_phys.len() / od;
+        self.raw.resize(obs_phys.len(), 0.0);
+        self.rec.resize(obs_phys.len(), 0.0);
+        noise.corrupt(obs_phys, &mut self.raw);
+        if self.gates.recover == crate::controller::GateRule::Never {
+            self.rec.copy_from_slice(&self.raw);
+        } else {
+            noise.recover(obs_phys, self.recovery_samples, &mut self.rec);
+        }
+        if t == 0 {
+            self.prev_used = self.raw.clone();
+            self.prev_act = vec![0.0; n * ad];
+        }
+        let input = crate::backend::StepInput {
+            obs_raw: &self.raw,
+            obs_recovered: &self.rec,
+            prev_obs: &self.prev_used,
+            prev_act: &self.prev_act,
+            has_prev: t > 0,
+            gates: self.gates,
+        };
+        self.backend.step(&input, &mut self.out)?;
+        for i in 0..n {
+            let src = if self.out.recovered[i] { &self.rec } else { &self.raw };
+            self.prev_used[i * od..(i + 1) * od].copy_from_slice(&src[i * od..(i + 1) * od]);
+            if !valid[i] {
+                continue;
+            }
+            let r = &mut self.record;
+            r.alea.push(self.out.alea[i]);
+            if t > 0 {
+                r.epis.push(self.out.epis[i]);
+                r.alea_at_epis.push(self.out.alea[i]);
+            }
+            r.steps += 1;
+            r.recovered += self.out.recovered[i] as usize;
+            r.dampened += self.out.dampened[i] as usize;
+        }
+        self.prev_act.copy_from_slice(&self.out.actions);
+        actions.copy_from_slice(&self.out.actions);
+        Ok(())
+    }
 }

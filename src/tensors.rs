@@ -44,3 +44,25 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     let d = sha2::Sha256::digest(bytes);
     d.iter().map(|b| format!("{b:02x}")).collect()
 }
+
+/// An f64 tensor's values and shape from a parsed file.
+pub fn f64_tensor(st: &SafeTensors<'_>, name: &str, file: &Path) -> Result<(Vec<f64>, Vec<usize>)> {
+    let t = st.tensor(name).map_err(|e| TriageError::Config(format!("{}: tensor '{name}': {e}", file.display())))?;
+    if t.dtype() != Dtype::F64 {
+        return Err(TriageError::Config(format!("{}: tensor '{name}' is {:?}, expected F64", file.display(), t.dtype())));
+    }
+    let v = t.data().chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect();
+    Ok((v, t.shape().to_vec()))
+}
+
+/// Writes f64 tensors (name -> (values, shape)).
+pub fn write_f64(path: &Path, tensors: &BTreeMap<String, (Vec<f64>, Vec<usize>)>) -> Result<()> {
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
+        .iter()
+        .map(|(k, (v, shape))| {
+            let bytes: &[u8] = bytemuck::cast_slice(v);
+            (k.clone(), safetensors::tensor::TensorView::new(Dtype::F64, shape.clone(), bytes).expect("shape matches data"))
+        })
+        .collect();
+    safetensors::serialize_to_file(views, None, path).map_err(|e| TriageError::Config(format!("writing {}: {e}", path.display())))
+}

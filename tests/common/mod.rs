@@ -34,7 +34,7 @@ pub fn gpu(spec: EngineSpec, capacity: usize) -> Option<GpuBackend> {
 
 /// As [`gpu`], with at most `members` ensemble members per dispatch.
 pub fn gpu_with(spec: EngineSpec, capacity: usize, members: Option<usize>) -> Option<GpuBackend> {
-    let opts = GpuOptions { adapter: std::env::var("TRIAGE_TEST_ADAPTER").ok(), allow_software: true, members_per_dispatch: members };
+    let opts = GpuOptions { adapter: std::env::var("TRIAGE_TEST_ADAPTER").ok(), allow_software: true, members_per_dispatch: members, narrow_only: false };
     match GpuBackend::new(spec, capacity, &opts) {
         Ok(b) => {
             eprintln!("GPU test adapter: {}", b.adapter());

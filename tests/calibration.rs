@@ -1,0 +1,230 @@
+//! Calibration: the aleatoric fit against closed forms, the ensemble on a synthetic linear
+//! system (through the real Python trainer), and the bundle's round trip and refusals.
+
+mod common;
+
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+use triage::aleatoric;
+use triage::epistemic::{self, EnsembleTraining};
+use triage::model::{Activation, EngineSpec, Mlp, ObservationModel};
+use triage::ScoringBackend;
+
+fn normal(rng: &mut impl Rng) -> f64 {
+    StandardNormal.sample(rng)
+}
+
+#[test]
+fn mahalanobis_of_a_known_gaussian_matches_chi_quantile() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("chi_q95"));
+    // x = mu + L z in 5 dims, plus a constant dim (index 2) and an exact copy of dim 0 (index 6)
+    let d = 5;
+    let l = [[1.0, 0.0, 0.0, 0.0, 0.0], [0.5, 0.8, 0.0, 0.0, 0.0], [-0.3, 0.2, 0.4, 0.0, 0.0], [0.1, 0.0, 0.3, 2.0, 0.0], [0.0, 0.6, -0.2, 0.1, 0.05]];
+    let mu = [0.3, -1.0, 2.0, 0.0, 0.5];
+    let n = 40_000;
+    let mut data = Vec::with_capacity(n * 7);
+    for _ in 0..n {
+        let z: Vec<f64> = (0..d).map(|_| normal(&mut rng)).collect();
+        let x: Vec<f64> = (0..d).map(|i| mu[i] + (0..d).map(|j| l[i][j] * z[j]).sum::<f64>()).collect();
+        data.extend([x[0], x[1], 7.0, x[2], x[3], x[4], x[0]].iter().map(|v| *v as f32));
+    }
+    let m = aleatoric::fit(&data, 7, aleatoric::LAMBDA).unwrap();
+    assert_eq!(m.active, vec![0, 1, 3, 4, 5, 6], "the constant dim is dropped");
+    assert!(m.chol.iter().all(|v| v.is_finite()), "the duplicated dim stays finite thanks to lambda");
+    // Scores of the 5-dim part: a model without the duplicate, against the chi(5) distribution.
+    let data5: Vec<f32> = data.chunks(7).flat_map(|r| [r[0], r[1], r[3], r[4], r[5]]).collect();
+    let m5 = aleatoric::fit(&data5, 5, aleatoric::LAMBDA).unwrap();
+    for i in 0..5 {
+        assert!((m5.mean[i] - mu[[0, 1, 2, 3, 4][i]]).abs() < 0.05, "mean {i}");
+    }
+    let spec = EngineSpec { obs_dim: 5, act_dim: 1, ..EngineSpec::policy_only(Mlp::random(&[5, 3, 1], Activation::Tanh, Activation::Identity, &mut rng)) };
+    let spec = EngineSpec { obs_model: m5, ..spec };
+    let mut spec = spec;
+    spec.ensemble = vec![Mlp::random(&[6, 5], Activation::Identity, Activation::Identity, &mut rng)];
+    spec.reliable = vec![0];
+    let mut cpu = triage::cpu::CpuBackend::new(spec, n).unwrap();
+    let mut alea = vec![0.0; n];
+    cpu.aleatoric(&data5, &mut alea).unwrap();
+    let q95 = aleatoric::quantile(&alea, 0.95).unwrap() as f64;
+    // chi(5) 0.95 quantile = sqrt(chi2(5) 0.95 = 11.0705)
+    let chi = 11.0705f64.sqrt();
+    // sampling sd of the 0.95 quantile: sqrt(p (1-p) / n) / density; chi(5) density at 3.327 ~ 0.0928
+    let sd = (0.95f64 * 0.05 / n as f64).sqrt() / 0.0928;
+    assert!((q95 - chi).abs() < 4.0 * sd, "Q95 {q95} vs chi(5) quantile {chi} (sd {sd})");
+    // and the mean of the squared distance is the dimension
+    let m2 = alea.iter().map(|a| (*a as f64).powi(2)).sum::<f64>() / n as f64;
+    assert!((m2 - 5.0).abs() < 0.15, "E[d^2] = {m2}");
+}
+
+#[test]
+fn quantile_is_exact_on_small_sets() {
+    assert_eq!(aleatoric::quantile(&[3.0, 1.0, 2.0, 4.0, 5.0], 0.5).unwrap(), 3.0);
+    assert!((aleatoric::quantile(&[0.0, 10.0], 0.95).unwrap() - 9.5).abs() < 1e-6);
+    assert!(aleatoric::quantile(&[f32::NAN], 0.5).is_err());
+}
+
+/// A linear system: state s (4 dims) with Delta s = M s + N a, plus 2 dims of pure noise.
+fn linear_system(rng: &mut impl Rng, n: usize, sigma_in: f32) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mm = [[-0.2, 0.1, 0.0, 0.05], [0.0, -0.1, 0.2, 0.0], [0.1, 0.0, -0.3, 0.1], [0.0, 0.2, 0.0, -0.15]];
+    let nn = [[0.5, 0.0], [0.0, 0.4], [0.2, -0.3], [-0.1, 0.2]];
+    let (mut obs, mut act, mut next) = (vec![], vec![], vec![]);
+    for _ in 0..n {
+        let s: Vec<f32> = (0..4).map(|_| normal(rng) as f32).collect();
+        let a: Vec<f32> = (0..2).map(|_| normal(rng) as f32).collect();
+        let noise: Vec<f32> = (0..2).map(|_| normal(rng) as f32).collect();
+        let mut o = s.clone();
+        o.extend([0.0, 0.0]);
+        let mut o2: Vec<f32> = (0..4).map(|i| s[i] + (0..4).map(|j| mm[i][j] * s[j]).sum::<f32>() + (0..2).map(|j| nn[i][j] * a[j]).sum::<f32>()).collect();
+        o2.extend(noise);
+        // observed inputs carry sensor noise on the state dims when asked
+        for v in o.iter_mut().take(4) {
+            *v += sigma_in * normal(rng) as f32;
+        }
+        obs.extend(o);
+        act.extend(a);
+        next.extend(o2);
+    }
+    (obs, act, next)
+}
+
+fn train_linear(tag: &str, augmentation: bool, seed: u64) -> Vec<Mlp> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let dir = std::env::temp_dir().join(format!("triage-lin-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let active: Vec<usize> = (0..6).collect();
+    let mk = |rng: &mut rand::rngs::StdRng, n: usize| {
+        let (o, a, o2) = linear_system(rng, n, 0.0);
+        let d = triage::calibration::CalData { obs: o, act: a, next_obs: o2 };
+        triage::calibration::ensemble_xy(&d, &active, 6, 2)
+    };
+    let (xt, yt) = mk(&mut rng, 6000);
+    let (xv, yv) = mk(&mut rng, 1000);
+    let sigma = vec![0.5, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0];
+    epistemic::write_split(&dir.join("t.safetensors"), xt, yt, sigma.clone(), 8, 6).unwrap();
+    epistemic::write_split(&dir.join("v.safetensors"), xv, yv, sigma, 8, 6).unwrap();
+    let python = triage::worker::resolve_python(None).unwrap();
+    let opts = EnsembleTraining { members: 3, hidden: vec![32], activation: "elu".into(), epochs: 25, batch: 256, lr: 3e-3, patience: 5, seed: 1, augmentation };
+    epistemic::train(&python, &dir.join("t.safetensors"), &dir.join("v.safetensors"), &dir.join("e.safetensors"), &opts).unwrap();
+    let e = epistemic::load(&dir.join("e.safetensors")).unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    e
+}
+
+fn backend_for(ensemble: Vec<Mlp>) -> triage::cpu::CpuBackend {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let eye: Vec<f64> = (0..36).map(|i| if i % 7 == 0 { 1.0 } else { 0.0 }).collect();
+    let spec = EngineSpec {
+        obs_dim: 6,
+        act_dim: 2,
+        obs_model: ObservationModel { active: (0..6).collect(), mean: vec![0.0; 6], chol: eye },
+        ensemble,
+        reliable: vec![0, 1, 2, 3],
+        policy: Mlp::random(&[6, 4, 2], Activation::Tanh, Activation::Identity, &mut rng),
+    };
+    triage::cpu::CpuBackend::new(spec, 5000).unwrap()
+}
+
+#[test]
+fn ensemble_on_a_linear_system_finds_the_predictable_dims_and_augmentation_helps_under_noise() {
+    let seed = common::seed("linear_ensemble");
+    let aug = train_linear("aug", true, seed);
+    let clean = train_linear("clean", false, seed);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 99);
+    // R^2 on clean held-out data
+    let (o, a, o2) = linear_system(&mut rng, 3000, 0.0);
+    let mut b = backend_for(clean.clone());
+    let (mut e, mut pred) = (vec![0.0; 3000], vec![0.0; 3000 * 6]);
+    b.epistemic(&o, &a, &o2, &mut e, Some(&mut pred)).unwrap();
+    let d = triage::calibration::CalData { obs: o.clone(), act: a.clone(), next_obs: o2.clone() };
+    let (_, y) = triage::calibration::ensemble_xy(&d, &(0..6).collect::<Vec<_>>(), 6, 2);
+    let r2 = epistemic::r2_per_dim(&pred, &y, 6);
+    eprintln!("R^2 per dim: {r2:?}");
+    for j in 0..4 {
+        assert!(r2[j] > 0.95, "predictable dim {j}: R^2 {}", r2[j]);
+    }
+    for j in 4..6 {
+        assert!(r2[j] < 0.1, "pure-noise dim {j}: R^2 {}", r2[j]);
+    }
+    assert_eq!(epistemic::reliable_dims(&r2, epistemic::R2_MIN), vec![0, 1, 2, 3]);
+
+    // Under input noise (sigma 0.5 on the state), the residual against the true change.
+    let (on, an, o2n) = linear_system(&mut rand::rngs::StdRng::seed_from_u64(seed ^ 7), 3000, 0.5);
+    let (oc, _, o2c) = linear_system(&mut rand::rngs::StdRng::seed_from_u64(seed ^ 7), 3000, 0.0);
+    // the same draws: on = oc + noise; the true change is o2c - oc
+    assert_eq!(o2n, o2c);
+    // squared error per sample (over the predictable dims)
+    let sq = |ens: Vec<Mlp>| {
+        let mut b = backend_for(ens);
+        let (mut e, mut p) = (vec![0.0; 3000], vec![0.0; 3000 * 6]);
+        b.epistemic(&on, &an, &o2n, &mut e, Some(&mut p)).unwrap();
+        (0..3000)
+            .map(|i| (0..4).map(|j| ((p[i * 6 + j] - (o2c[i * 6 + j] - oc[i * 6 + j])) as f64).powi(2)).sum::<f64>())
+            .collect::<Vec<f64>>()
+    };
+    let (e_aug, e_clean) = (sq(aug), sq(clean));
+    let rms = |v: &[f64]| (v.iter().sum::<f64>() / (4.0 * v.len() as f64)).sqrt();
+    eprintln!("residual under input noise: augmented {:.4}, clean-only {:.4}", rms(&e_aug), rms(&e_clean));
+    // "measurably lower": the paired mean difference exceeds 3 standard errors
+    let d: Vec<f64> = e_clean.iter().zip(&e_aug).map(|(c, a)| c - a).collect();
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    let sd = (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (d.len() - 1) as f64).sqrt();
+    let se = sd / (d.len() as f64).sqrt();
+    assert!(mean > 3.0 * se, "augmented is not measurably better: paired difference {mean} (standard error {se})");
+}
+
+#[test]
+fn bundle_round_trip_and_refusals() {
+    use triage::calibration::{calibrate, load_bundle, CalibrationConfig};
+    let weights = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/policy/lift_policy.safetensors");
+    let pol = triage::policy::load(&weights, 36, 8).unwrap();
+    let mut w = triage::worker::Worker::spawn(&Default::default()).unwrap();
+    let python = triage::worker::resolve_python(None).unwrap();
+    let cfg = CalibrationConfig {
+        transitions: 3000,
+        envs: 40,
+        steps: 100,
+        seed: 3,
+        m_a: 1.0,
+        m_e: 1.5,
+        runtime_steps: 20,
+        heldout_fraction: 0.1,
+        val_fraction: 0.05,
+        ensemble: EnsembleTraining { members: 2, hidden: vec![32], epochs: 10, batch: 128, lr: 3e-3, ..Default::default() },
+    };
+    let dir = std::env::temp_dir().join(format!("triage-bundle-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut mk = |spec: EngineSpec, cap: usize| triage::make_backend(triage::BackendKind::Cpu, spec, cap, &Default::default());
+    let made = calibrate(&cfg, &pol, &mut w, &python, &mut mk, &dir).unwrap();
+    let t = &made.manifest.thresholds;
+    assert!(t.tau_alea > 0.0 && t.tau_epis > 0.0 && t.tau_epis_offline > 0.0);
+    assert_eq!(made.manifest.transitions, 3000);
+    assert!(!made.manifest.active.contains(&24), "the target quaternion is constant and dropped");
+
+    let back = load_bundle(&dir, 36, 8, Some(&pol.sha256)).unwrap();
+    assert_eq!(back.manifest.thresholds, made.manifest.thresholds);
+    assert_eq!(back.obs_model, made.obs_model, "the f64 model survives the round trip exactly");
+    assert_eq!(back.ensemble, made.ensemble);
+
+    let msg = |r: triage::Result<triage::calibration::Bundle>| r.err().map(|e| e.to_string()).unwrap_or_else(|| "accepted".into());
+    assert!(msg(load_bundle(&dir, 36, 8, Some("0000"))).contains("not this one"));
+    assert!(msg(load_bundle(&dir, 35, 8, None)).contains("the task has 35"));
+    // another format version
+    let mp = dir.join("manifest.json");
+    let orig = std::fs::read(&mp).unwrap();
+    let mut v: serde_json::Value = serde_json::from_slice(&orig).unwrap();
+    v["format_version"] = 7.into();
+    std::fs::write(&mp, serde_json::to_vec(&v).unwrap()).unwrap();
+    assert!(msg(load_bundle(&dir, 36, 8, None)).contains("format version"));
+    std::fs::write(&mp, &orig).unwrap();
+    // a truncated file
+    let ep = dir.join("ensemble.safetensors");
+    let bytes = std::fs::read(&ep).unwrap();
+    std::fs::write(&ep, &bytes[..bytes.len() - 10]).unwrap();
+    assert!(msg(load_bundle(&dir, 36, 8, None)).contains("checksum"));
+    std::fs::write(&ep, &bytes).unwrap();
+    assert!(load_bundle(&dir, 36, 8, None).is_ok());
+    // no manifest
+    std::fs::remove_file(&mp).unwrap();
+    assert!(msg(load_bundle(&dir, 36, 8, None)).contains("manifest"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
