@@ -383,7 +383,7 @@ pub fn calibrate(
     let q95_epis_offline = aleatoric::quantile(&epis_held, 0.95)?;
     eprintln!("calibrate: runtime calibration, {} nominal closed-loop steps on {} environments", cfg.runtime_steps, cfg.envs);
     let t2 = std::time::Instant::now();
-    let mut ctl = TriageController::new(b.as_mut(), Gates::vanilla(), 5);
+    let mut ctl = TriageController::new(b.as_mut(), Gates::vanilla(), crate::rollout::Recovery::Oracle { samples: 5 });
     run_episodes(physics, &mut ctl, &nominal, cfg.envs, cfg.envs, cfg.runtime_steps, cfg.seed.wrapping_add(1 << 20), |_, _| {})?;
     seconds.insert("runtime".into(), t2.elapsed().as_secs_f64());
     let rec = ctl.record;

@@ -80,6 +80,43 @@ enum Cmd {
         #[command(flatten)]
         gpu: GpuArgs,
     },
+    /// Run an experiment: methods x conditions (x alphas) cells of episodes, each written
+    /// atomically under the results folder, then summary.md, cells.csv, metrics.json and plots.
+    /// Calibrates first when the bundle does not exist.
+    Evaluate {
+        /// Experiment file.
+        #[arg(long, default_value = "experiments/table1.toml")]
+        experiment: PathBuf,
+        /// Calibration bundle (created with default settings if missing).
+        #[arg(long, default_value_os_t = triage::calibration::default_bundle_dir())]
+        bundle: PathBuf,
+        #[arg(long, default_value_os_t = triage::policy::default_path())]
+        policy: PathBuf,
+        /// Results root: outputs go to <root>/<experiment name>/.
+        #[arg(long, default_value = "experiments/results")]
+        results: PathBuf,
+        /// Keep finished cells of an earlier, interrupted run and run only the others.
+        #[arg(long, default_value_t = false)]
+        resume: bool,
+        /// Override the experiment's episodes per cell.
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Override the experiment's parallel environments.
+        #[arg(long)]
+        envs: Option<usize>,
+        /// Override the experiment's steps per episode.
+        #[arg(long)]
+        steps: Option<usize>,
+        /// A label for the machine, written into the reports.
+        #[arg(long, default_value_t = default_machine())]
+        machine: String,
+        #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
+        backend: BackendKind,
+        #[command(flatten)]
+        worker: WorkerArgs,
+        #[command(flatten)]
+        gpu: GpuArgs,
+    },
     /// Print a calibration bundle for a person.
     Inspect {
         /// Bundle directory.
@@ -248,6 +285,19 @@ impl WorkerArgs {
     }
 }
 
+/// Prints to stdout; a closed pipe (e.g. `| head`) ends the output quietly instead of panicking.
+fn emit(text: &str) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{text}").and_then(|_| out.flush());
+}
+
+fn default_machine() -> String {
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default().trim().to_string();
+    format!("{cores}-core CPU host {host}")
+}
+
 fn main() {
     if let Err(e) = run() {
         eprintln!("error: {e:#}");
@@ -261,10 +311,10 @@ fn run() -> Result<()> {
         Cmd::Adapters => {
             let list = triage::gpu::list_adapters();
             if list.is_empty() {
-                println!("no adapters found (WGPU_BACKEND={})", std::env::var("WGPU_BACKEND").unwrap_or_else(|_| "unset".into()));
+                emit(&format!("no adapters found (WGPU_BACKEND={})", std::env::var("WGPU_BACKEND").unwrap_or_else(|_| "unset".into())));
             }
             for a in list {
-                println!("{a}{}", if a.software { "  [software]" } else { "" });
+                emit(&format!("{a}{}", if a.software { "  [software]" } else { "" }));
             }
             Ok(())
         }
@@ -312,7 +362,7 @@ fn run() -> Result<()> {
                 }
             }
             let table = bench::kernel_table(&rows);
-            println!("{table}");
+            emit(&table);
             if let Some(p) = json {
                 std::fs::write(&p, serde_json::to_string_pretty(&rows)?).with_context(|| format!("writing {}", p.display()))?;
             }
@@ -348,12 +398,59 @@ fn run() -> Result<()> {
             let mut mk = |spec: triage::model::EngineSpec, cap: usize| triage::make_backend(backend, spec, cap, &opts);
             let b = triage::calibration::calibrate(&cfg, &pol, &mut w, &python, &mut mk, &out).context("calibration")?;
             w.close().context("closing the worker")?;
-            println!("{}", triage::calibration::describe(&out, &b));
+            emit(&triage::calibration::describe(&out, &b));
+            Ok(())
+        }
+        Cmd::Evaluate { experiment, bundle, policy, results, resume, episodes, envs, steps, machine, backend, worker, gpu } => {
+            let mut exp = triage::evaluate::Experiment::load(&experiment)?;
+            if let Some(e) = episodes { exp.episodes = e; }
+            if let Some(e) = envs { exp.envs = e; }
+            if let Some(e) = steps { exp.steps = e; }
+            exp.validate()?;
+            let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
+            if !bundle.join("manifest.json").exists() {
+                eprintln!("evaluate: no calibration bundle at {}; calibrating first with the defaults of `triage calibrate`", bundle.display());
+                let status = std::process::Command::new(std::env::current_exe()?)
+                    .args(["calibrate", "--out"]).arg(&bundle).arg("--policy").arg(&policy)
+                    .args(["--backend", match backend { BackendKind::Cpu => "cpu", BackendKind::Gpu => "gpu", BackendKind::Auto => "auto" }])
+                    .status().context("running triage calibrate")?;
+                if !status.success() { bail!("calibration failed ({status})"); }
+            }
+            let b = triage::calibration::load_bundle(&bundle, 36, 8, Some(&pol.sha256)).with_context(|| format!("loading {}", bundle.display()))?;
+            let t = &b.manifest.thresholds;
+            let tau_alea = t.q95_alea * exp.m_a;
+            let tau_epis = if exp.offline_threshold { t.q95_epis_offline } else { t.q95_epis_runtime } * exp.m_e;
+            let mut be = triage::make_backend(backend, b.spec(&pol.mlp), exp.envs, &gpu.options()).context("creating the scoring backend")?;
+            eprintln!("evaluate: {} on {}; tau_alea {tau_alea:.4}, tau_epis {tau_epis:.5}", exp.name, be.name());
+            let dir = triage::evaluate::results_dir(&results, &exp);
+            let cdir = dir.join("cells");
+            std::fs::create_dir_all(&cdir).with_context(|| format!("creating {}", cdir.display()))?;
+            let mut w = Worker::spawn(&worker.options(PhysicsKind::Mujoco)).context("starting the worker")?;
+            let keys = exp.cells();
+            let t0 = std::time::Instant::now();
+            for (i, k) in keys.iter().enumerate() {
+                let path = cdir.join(k.file_name());
+                if resume && path.exists() {
+                    eprintln!("  cell {}/{} {} / {} / alpha {}: finished earlier, kept", i + 1, keys.len(), k.method.key(), k.condition, k.alpha);
+                    continue;
+                }
+                let ts = std::time::Instant::now();
+                let cell = triage::evaluate::run_cell(&exp, k, be.as_mut(), &mut w, tau_alea, tau_epis, |d, n| {
+                    eprint!("\r  cell {}/{} {} / {} / alpha {}: {d}/{n} episodes, {:.1} episodes/s   ", i + 1, keys.len(), k.method.key(), k.condition, k.alpha, d as f64 / ts.elapsed().as_secs_f64().max(1e-9));
+                }).with_context(|| format!("cell {} / {}", k.method.key(), k.condition))?;
+                eprintln!("\r  cell {}/{} {} / {} / alpha {}: success {:.1}%, alea trig {:.1}%, epis trig {:.1}%, {:.0} s            ", i + 1, keys.len(), k.method.key(), k.condition, k.alpha, 100.0 * cell.success_rate, 100.0 * cell.alea_trigger_rate, 100.0 * cell.epis_trigger_rate, cell.wall_s);
+                triage::evaluate::write_atomic(&path, serde_json::to_string(&cell)?.as_bytes())?;
+            }
+            w.close().context("closing the worker")?;
+            let cells = triage::evaluate::load_cells(&dir, &exp);
+            triage::report::write_all(&dir, &exp, &cells, &format!("{machine}, scoring on {}", be.name()))?;
+            eprintln!("evaluate: {} cells in {:.0} s; wrote {}", cells.len(), t0.elapsed().as_secs_f64(), dir.display());
+            emit(&std::fs::read_to_string(dir.join("summary.md"))?);
             Ok(())
         }
         Cmd::Inspect { dir } => {
             let b = triage::calibration::load_bundle(&dir, 36, 8, None).with_context(|| format!("loading {}", dir.display()))?;
-            println!("{}", triage::calibration::describe(&dir, &b));
+            emit(&triage::calibration::describe(&dir, &b));
             Ok(())
         }
         Cmd::Score { bundle, input, backend, out, batch, gpu } => {
@@ -394,7 +491,7 @@ fn run() -> Result<()> {
             for o in &rows {
                 table.push_str(&format!("| {} | {} | {:.1} | [{:.1}, {:.1}] | {} | {:.0} | {:.1} |\n", o.condition, o.episodes, 100.0 * o.success_rate, 100.0 * o.ci95.0, 100.0 * o.ci95.1, o.invalid, o.env_steps_per_s, o.wall_s));
             }
-            println!("{table}");
+            emit(&table);
             if let Some(p) = json {
                 std::fs::write(&p, serde_json::to_string_pretty(&rows)?).with_context(|| format!("writing {}", p.display()))?;
             }
@@ -419,7 +516,7 @@ fn run() -> Result<()> {
                 w.close().context("closing the worker")?;
             }
             let table = bench::physics_table(&rows);
-            println!("{table}");
+            emit(&table);
             if let Some(p) = json {
                 std::fs::write(&p, serde_json::to_string_pretty(&rows)?).with_context(|| format!("writing {}", p.display()))?;
             }

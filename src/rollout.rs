@@ -163,13 +163,39 @@ pub struct StepRecord {
     pub dampened: usize,
 }
 
+/// How the recovered observation is built.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Recovery {
+    /// The mean of n fresh sensor samples of the clean observation (needs the simulator's state).
+    Oracle { samples: usize },
+    /// A per-environment exponential filter of raw observations with this weight on the newest
+    /// one (uses raw observations only).
+    Filter { weight: f32 },
+}
+
+impl Recovery {
+    /// `oracle` (n = samples) or `filter`.
+    pub fn parse(name: &str, samples: usize) -> Result<Self> {
+        match name {
+            "oracle" => Ok(Recovery::Oracle { samples }),
+            "filter" => Ok(Recovery::Filter { weight: 0.3 }),
+            other => Err(TriageError::Config(format!("unknown recovery mode '{other}': use oracle or filter"))),
+        }
+    }
+}
+
 /// The TRIAGE loop (DESIGN.md's order of operations) on a scoring backend with a method's gates.
 pub struct TriageController<'a> {
     pub backend: &'a mut dyn ScoringBackend,
     pub gates: crate::controller::Gates,
-    /// Samples averaged by oracle recovery.
-    pub recovery_samples: usize,
+    pub recovery: Recovery,
     pub record: StepRecord,
+    /// Cube heights (obs dim 20) per step of the first `keep_heights` environments of the first batch.
+    pub heights: Vec<Vec<f32>>,
+    pub keep_heights: usize,
+    batches: usize,
+    filter: Vec<f32>,
     raw: Vec<f32>,
     rec: Vec<f32>,
     prev_used: Vec<f32>,
@@ -178,12 +204,16 @@ pub struct TriageController<'a> {
 }
 
 impl<'a> TriageController<'a> {
-    pub fn new(backend: &'a mut dyn ScoringBackend, gates: crate::controller::Gates, recovery_samples: usize) -> Self {
+    pub fn new(backend: &'a mut dyn ScoringBackend, gates: crate::controller::Gates, recovery: Recovery) -> Self {
         TriageController {
             backend,
             gates,
-            recovery_samples,
+            recovery,
             record: StepRecord::default(),
+            heights: vec![],
+            keep_heights: 0,
+            batches: 0,
+            filter: vec![],
             raw: vec![],
             rec: vec![],
             prev_used: vec![],
@@ -194,7 +224,12 @@ impl<'a> TriageController<'a> {
 }
 
 impl Controller for TriageController<'_> {
-    fn begin(&mut self, _n: usize) {}
+    fn begin(&mut self, n: usize) {
+        if self.batches == 0 {
+            self.heights = vec![Vec::new(); self.keep_heights.min(n)];
+        }
+        self.batches += 1;
+    }
 
     fn act(&mut self, t: usize, obs_phys: &[f32], valid: &[bool], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()> {
         let (od, ad) = (self.backend.spec().obs_dim, self.backend.spec().act_dim);
@@ -202,10 +237,24 @@ impl Controller for TriageController<'_> {
         self.raw.resize(obs_phys.len(), 0.0);
         self.rec.resize(obs_phys.len(), 0.0);
         noise.corrupt(obs_phys, &mut self.raw);
-        if self.gates.recover == crate::controller::GateRule::Never {
-            self.rec.copy_from_slice(&self.raw);
-        } else {
-            noise.recover(obs_phys, self.recovery_samples, &mut self.rec);
+        match self.recovery {
+            _ if self.gates.recover == crate::controller::GateRule::Never => self.rec.copy_from_slice(&self.raw),
+            Recovery::Oracle { samples } => noise.recover(obs_phys, samples, &mut self.rec),
+            Recovery::Filter { weight } => {
+                if t == 0 || self.filter.len() != self.raw.len() {
+                    self.filter = self.raw.clone();
+                } else {
+                    for (f, r) in self.filter.iter_mut().zip(&self.raw) {
+                        *f = (1.0 - weight) * *f + weight * r;
+                    }
+                }
+                self.rec.copy_from_slice(&self.filter);
+            }
+        }
+        if self.batches == 1 {
+            for (i, h) in self.heights.iter_mut().enumerate() {
+                h.push(obs_phys[i * od + 20]);
+            }
         }
         if t == 0 {
             self.prev_used = self.raw.clone();

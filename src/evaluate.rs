@@ -1,0 +1,378 @@
+//! Evaluation: methods x conditions cells from an experiment file, each cell written atomically,
+//! with metrics, a summary table, CSV, JSON and SVG plots.
+
+use crate::controller::{GateRule, Gates};
+use crate::error::{Result, TriageError};
+use crate::rollout::{run_episodes, Condition, TriageController};
+use crate::sensor::wilson95;
+use crate::worker::Physics;
+use crate::ScoringBackend;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The five controllers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, PartialOrd, Ord)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    Vanilla,
+    RecoveryOnly,
+    DampenOnly,
+    TotalU,
+    Decomposed,
+}
+
+impl Method {
+    pub const ALL: [Method; 5] = [Method::Vanilla, Method::RecoveryOnly, Method::DampenOnly, Method::TotalU, Method::Decomposed];
+
+    /// The gate table of DESIGN.md.
+    pub fn gates(self, tau_alea: f32, tau_epis: f32, alpha: f32) -> Gates {
+        use GateRule::*;
+        let (recover, dampen) = match self {
+            Method::Vanilla => (Never, Never),
+            Method::RecoveryOnly => (Always, Never),
+            Method::DampenOnly => (Never, Always),
+            Method::TotalU => (Either, Either),
+            Method::Decomposed => (AleaAbove, EpisAbove),
+        };
+        Gates { recover, dampen, tau_alea, tau_epis, alpha }
+    }
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Method::Vanilla => "Vanilla",
+            Method::RecoveryOnly => "Obs. recovery only",
+            Method::DampenOnly => "Dampen only",
+            Method::TotalU => "Total-U",
+            Method::Decomposed => "Decomposed",
+        }
+    }
+
+    pub fn key(self) -> &'static str {
+        match self {
+            Method::Vanilla => "vanilla",
+            Method::RecoveryOnly => "recovery_only",
+            Method::DampenOnly => "dampen_only",
+            Method::TotalU => "total_u",
+            Method::Decomposed => "decomposed",
+        }
+    }
+}
+
+/// An experiment file (`experiments/*.toml`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Experiment {
+    pub name: String,
+    pub methods: Vec<Method>,
+    /// Condition names (see `Condition::parse`).
+    pub conditions: Vec<String>,
+    #[serde(default = "d_episodes")]
+    pub episodes: usize,
+    #[serde(default = "d_envs")]
+    pub envs: usize,
+    #[serde(default = "d_steps")]
+    pub steps: usize,
+    #[serde(default = "d_seed")]
+    pub seed: u64,
+    /// Dampening factors; each alpha is its own set of cells.
+    #[serde(default = "d_alphas")]
+    pub alphas: Vec<f32>,
+    #[serde(default = "d_ma")]
+    pub m_a: f32,
+    #[serde(default = "d_me")]
+    pub m_e: f32,
+    /// `oracle` (mean of n fresh sensor samples of the clean observation) or `filter`
+    /// (per-environment exponential filter of raw observations, no clean state used).
+    #[serde(default = "d_recovery")]
+    pub recovery: String,
+    #[serde(default = "d_samples")]
+    pub recovery_samples: usize,
+    /// Use the offline epistemic threshold instead of the runtime one.
+    #[serde(default)]
+    pub offline_threshold: bool,
+    /// Episodes whose cube height trajectory is kept per cell.
+    #[serde(default = "d_traj")]
+    pub trajectories: usize,
+}
+
+fn d_episodes() -> usize {
+    1000
+}
+fn d_envs() -> usize {
+    500
+}
+fn d_steps() -> usize {
+    250
+}
+fn d_seed() -> u64 {
+    1
+}
+fn d_alphas() -> Vec<f32> {
+    vec![0.3]
+}
+fn d_ma() -> f32 {
+    1.0
+}
+fn d_me() -> f32 {
+    1.5
+}
+fn d_recovery() -> String {
+    "oracle".into()
+}
+fn d_samples() -> usize {
+    5
+}
+fn d_traj() -> usize {
+    4
+}
+
+impl Experiment {
+    /// Reads and checks an experiment file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| TriageError::Io { path: path.display().to_string(), source: e })?;
+        let e: Experiment = toml::from_str(&text).map_err(|e| TriageError::Config(format!("{}: {e}", path.display())))?;
+        e.validate().map_err(|err| TriageError::Config(format!("{}: {err}", path.display())))?;
+        Ok(e)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if self.methods.is_empty() || self.conditions.is_empty() || self.alphas.is_empty() {
+            return Err(TriageError::Config("methods, conditions and alphas must not be empty".into()));
+        }
+        if self.episodes == 0 || self.envs == 0 || self.steps < 2 {
+            return Err(TriageError::Config("episodes and envs must be positive and steps at least 2".into()));
+        }
+        for c in &self.conditions {
+            Condition::parse(c)?;
+        }
+        if self.alphas.iter().any(|a| !(0.0..1.0).contains(a)) {
+            return Err(TriageError::Config("alpha must be in [0, 1)".into()));
+        }
+        if !(self.m_a > 0.0 && self.m_e > 0.0) {
+            return Err(TriageError::Config("m_a and m_e must be positive".into()));
+        }
+        crate::rollout::Recovery::parse(&self.recovery, self.recovery_samples)?;
+        Ok(())
+    }
+
+    /// Every cell in a fixed order.
+    pub fn cells(&self) -> Vec<CellKey> {
+        let mut v = Vec::new();
+        for &alpha in &self.alphas {
+            for c in &self.conditions {
+                for &m in &self.methods {
+                    v.push(CellKey { method: m, condition: c.clone(), alpha });
+                }
+            }
+        }
+        v
+    }
+}
+
+/// One cell's identity.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CellKey {
+    pub method: Method,
+    pub condition: String,
+    pub alpha: f32,
+}
+
+impl CellKey {
+    pub fn file_name(&self) -> String {
+        format!("{}__{}__a{:.2}.json", self.method.key(), self.condition, self.alpha)
+    }
+}
+
+/// One finished cell.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Cell {
+    pub key: CellKey,
+    pub episodes: usize,
+    pub successes: usize,
+    pub invalid: usize,
+    pub success_rate: f64,
+    pub ci95: (f64, f64),
+    /// Share of steps with alea > tau_alea / epis > tau_epis (t >= 1 for epis).
+    pub alea_trigger_rate: f64,
+    pub epis_trigger_rate: f64,
+    pub recovery_rate: f64,
+    pub dampening_rate: f64,
+    /// Pearson r between alea and epis over this cell's steps (t >= 1).
+    pub pearson_r: f64,
+    pub steps_recorded: usize,
+    /// Sums for pooling r over cells: n, sx, sy, sxx, syy, sxy.
+    pub moments: [f64; 6],
+    /// A coarse 2-D histogram of (alea, epis) on fixed log-spaced bins.
+    pub hist2d: Vec<Vec<u32>>,
+    /// Cube height per step of the first few episodes.
+    pub heights: Vec<Vec<f32>>,
+    pub wall_s: f64,
+    pub env_steps_per_s: f64,
+    pub tau_alea: f32,
+    pub tau_epis: f32,
+}
+
+/// Histogram bins: log10 from -3 to 2 in 25 bins for both scores.
+pub const HIST_BINS: usize = 25;
+pub fn hist_bin(v: f32) -> usize {
+    let l = (v.max(1e-6) as f64).log10();
+    (((l + 3.0) / 5.0 * HIST_BINS as f64).floor().max(0.0) as usize).min(HIST_BINS - 1)
+}
+
+fn moments(x: &[f32], y: &[f32]) -> [f64; 6] {
+    let mut m = [0.0; 6];
+    for (a, b) in x.iter().zip(y) {
+        if !(a.is_finite() && b.is_finite()) {
+            continue;
+        }
+        let (a, b) = (*a as f64, *b as f64);
+        m[0] += 1.0;
+        m[1] += a;
+        m[2] += b;
+        m[3] += a * a;
+        m[4] += b * b;
+        m[5] += a * b;
+    }
+    m
+}
+
+/// Pearson r from pooled moments.
+pub fn pearson(m: &[f64; 6]) -> f64 {
+    let n = m[0];
+    if n < 2.0 {
+        return f64::NAN;
+    }
+    let cov = m[5] / n - (m[1] / n) * (m[2] / n);
+    let vx = m[3] / n - (m[1] / n).powi(2);
+    let vy = m[4] / n - (m[2] / n).powi(2);
+    cov / (vx * vy).sqrt()
+}
+
+/// Runs one cell.
+#[allow(clippy::too_many_arguments)]
+pub fn run_cell(
+    exp: &Experiment,
+    key: &CellKey,
+    backend: &mut dyn ScoringBackend,
+    physics: &mut dyn Physics,
+    tau_alea: f32,
+    tau_epis: f32,
+    progress: impl FnMut(usize, usize),
+) -> Result<Cell> {
+    let cond = Condition::parse(&key.condition)?;
+    let gates = key.method.gates(tau_alea, tau_epis, key.alpha);
+    let recovery = crate::rollout::Recovery::parse(&exp.recovery, exp.recovery_samples)?;
+    let mut ctl = TriageController::new(backend, gates, recovery);
+    ctl.keep_heights = exp.trajectories;
+    let o = run_episodes(physics, &mut ctl, &cond, exp.episodes, exp.envs, exp.steps, exp.seed, progress)?;
+    let heights = std::mem::take(&mut ctl.heights);
+    let r = ctl.record;
+    let mo = moments(&r.alea_at_epis, &r.epis);
+    let mut hist = vec![vec![0u32; HIST_BINS]; HIST_BINS];
+    for (a, e) in r.alea_at_epis.iter().zip(&r.epis) {
+        if a.is_finite() && e.is_finite() {
+            hist[hist_bin(*e)][hist_bin(*a)] += 1;
+        }
+    }
+    let rate = |v: &[f32], tau: f32| v.iter().filter(|x| **x > tau).count() as f64 / v.len().max(1) as f64;
+    let steps = r.steps.max(1) as f64;
+    Ok(Cell {
+        key: key.clone(),
+        episodes: o.episodes,
+        successes: o.successes,
+        invalid: o.invalid,
+        success_rate: o.success_rate,
+        ci95: wilson95(o.successes, o.episodes - o.invalid),
+        alea_trigger_rate: rate(&r.alea, tau_alea),
+        epis_trigger_rate: rate(&r.epis, tau_epis),
+        recovery_rate: r.recovered as f64 / steps,
+        dampening_rate: r.dampened as f64 / steps,
+        pearson_r: pearson(&mo),
+        steps_recorded: r.steps,
+        moments: mo,
+        hist2d: hist,
+        heights,
+        wall_s: o.wall_s,
+        env_steps_per_s: o.env_steps_per_s,
+        tau_alea,
+        tau_epis,
+    })
+}
+
+/// Writes `value` as JSON to `path` atomically (temp file, then rename).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| TriageError::Io { path: tmp.display().to_string(), source: e })?;
+    std::fs::rename(&tmp, path).map_err(|e| TriageError::Io { path: path.display().to_string(), source: e })
+}
+
+/// The output folder of an experiment.
+pub fn results_dir(root: &Path, exp: &Experiment) -> PathBuf {
+    root.join(&exp.name)
+}
+
+/// Loads the finished cells of an experiment (for `--resume` and reports).
+pub fn load_cells(dir: &Path, exp: &Experiment) -> Vec<Cell> {
+    exp.cells()
+        .iter()
+        .filter_map(|k| std::fs::read(dir.join("cells").join(k.file_name())).ok())
+        .filter_map(|b| serde_json::from_slice::<Cell>(&b).ok())
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Hand-made score sequences through each method's gates (t = 0 has undefined epis).
+    #[test]
+    fn gate_table_on_hand_made_sequences() {
+        let (ta, te) = (2.0, 0.5);
+        // (alea, epis): t0 undefined epis; quiet; sensor-like; dynamics-like; both
+        let seq = [(1.0, f32::NAN), (1.0, 0.1), (3.0, 0.1), (1.0, 0.9), (3.0, 0.9), (3.0, f32::NAN)];
+        let expect: [(Method, [(bool, bool); 6]); 5] = [
+            (Method::Vanilla, [(false, false); 6]),
+            (Method::RecoveryOnly, [(true, false); 6]),
+            (Method::DampenOnly, [(false, true); 6]),
+            (Method::TotalU, [(false, false), (false, false), (true, true), (true, true), (true, true), (true, true)]),
+            (Method::Decomposed, [(false, false), (false, false), (true, false), (false, true), (true, true), (true, false)]),
+        ];
+        for (m, want) in expect {
+            let g = m.gates(ta, te, 0.3);
+            for (i, ((a, e), (r, d))) in seq.iter().zip(want).enumerate() {
+                assert_eq!(g.recover.fires(*a, *e, ta, te), r, "{m:?} recover at {i}");
+                assert_eq!(g.dampen.fires(*a, *e, ta, te), d, "{m:?} dampen at {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn pooled_pearson_matches_direct() {
+        let x: Vec<f32> = (0..100).map(|i| i as f32).collect();
+        let y: Vec<f32> = x.iter().map(|v| 2.0 * v + ((v * 7.0) % 5.0)).collect();
+        let all = pearson(&moments(&x, &y));
+        let (a, b) = (moments(&x[..40], &y[..40]), moments(&x[40..], &y[40..]));
+        let mut m = [0.0; 6];
+        for i in 0..6 {
+            m[i] = a[i] + b[i];
+        }
+        assert!((pearson(&m) - all).abs() < 1e-12);
+        assert!(all > 0.99 && all < 1.0);
+    }
+
+    #[test]
+    fn experiment_files_parse_and_bad_ones_are_refused() {
+        for f in ["table1", "shifts", "alpha"] {
+            let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("experiments/{f}.toml"));
+            let e = Experiment::load(&p).unwrap();
+            assert_eq!(e.episodes, 1000);
+        }
+        let bad = |t: &str| toml::from_str::<Experiment>(t).map_err(|e| e.to_string()).and_then(|e| e.validate().map_err(|e| e.to_string()));
+        assert!(bad("name='x'\nmethods=['vanilla']\nconditions=['nominal']\nepisodes=0").is_err());
+        assert!(bad("name='x'\nmethods=['nope']\nconditions=['nominal']").is_err());
+        assert!(bad("name='x'\nmethods=['vanilla']\nconditions=['weird']").is_err());
+        assert!(bad("name='x'\nmethods=['vanilla']\nconditions=['nominal']\nrecovery='magic'").is_err());
+        assert!(bad("name='x'\nmethods=['vanilla']\nconditions=['nominal']\ntypo=1").is_err());
+        assert!(bad("name='x'\nmethods=['vanilla']\nconditions=['nominal']").is_ok());
+    }
+}

@@ -1,0 +1,284 @@
+//! Reports of an evaluation: the Markdown summary, CSV, JSON and SVG plots.
+
+use crate::evaluate::{pearson, Cell, Experiment, Method, HIST_BINS};
+use crate::error::{Result, TriageError};
+use std::fmt::Write;
+use std::path::Path;
+
+fn pct(x: f64) -> String {
+    format!("{:.1}", 100.0 * x)
+}
+
+fn find<'a>(cells: &'a [Cell], m: Method, c: &str, alpha: f32) -> Option<&'a Cell> {
+    cells.iter().find(|x| x.key.method == m && x.key.condition == c && (x.key.alpha - alpha).abs() < 1e-6)
+}
+
+/// Pooled Pearson r over the cells matching `pred`.
+pub fn pooled_r(cells: &[Cell], pred: impl Fn(&Cell) -> bool) -> f64 {
+    let mut m = [0.0; 6];
+    for c in cells.iter().filter(|c| pred(c)) {
+        for i in 0..6 {
+            m[i] += c.moments[i];
+        }
+    }
+    pearson(&m)
+}
+
+/// The Markdown summary.
+pub fn summary(exp: &Experiment, cells: &[Cell], machine: &str) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "# {}\n", exp.name);
+    let _ = writeln!(
+        s,
+        "{} episodes per cell of {} steps on {} parallel environments, seed {}, m_a {}, m_e {}, recovery `{}` (n = {}), {} epistemic threshold. Machine: {machine}.\n",
+        exp.episodes, exp.steps, exp.envs, exp.seed, exp.m_a, exp.m_e, exp.recovery, exp.recovery_samples, if exp.offline_threshold { "offline" } else { "runtime" }
+    );
+    for &alpha in &exp.alphas {
+        let _ = writeln!(s, "## Success rate (%), alpha = {alpha}, with 95% Wilson intervals\n");
+        let _ = write!(s, "| method |");
+        for c in &exp.conditions {
+            let _ = write!(s, " {c} |");
+        }
+        let _ = writeln!(s, "\n|---|{}", "---:|".repeat(exp.conditions.len()));
+        for &m in &exp.methods {
+            let _ = write!(s, "| {} |", m.label());
+            for c in &exp.conditions {
+                match find(cells, m, c, alpha) {
+                    Some(x) => {
+                        let _ = write!(s, " {} [{}, {}] |", pct(x.success_rate), pct(x.ci95.0), pct(x.ci95.1));
+                    }
+                    None => {
+                        let _ = write!(s, " not run |");
+                    }
+                }
+            }
+            let _ = writeln!(s);
+        }
+        let _ = writeln!(s, "\n## Trigger rates (% of steps), alpha = {alpha}: alea > tau_alea / epis > tau_epis / recovery applied / dampening applied\n");
+        let _ = write!(s, "| method |");
+        for c in &exp.conditions {
+            let _ = write!(s, " {c} |");
+        }
+        let _ = writeln!(s, "\n|---|{}", "---:|".repeat(exp.conditions.len()));
+        for &m in &exp.methods {
+            let _ = write!(s, "| {} |", m.label());
+            for c in &exp.conditions {
+                if let Some(x) = find(cells, m, c, alpha) {
+                    let _ = write!(s, " {} / {} / {} / {} |", pct(x.alea_trigger_rate), pct(x.epis_trigger_rate), pct(x.recovery_rate), pct(x.dampening_rate));
+                } else {
+                    let _ = write!(s, " |");
+                }
+            }
+            let _ = writeln!(s);
+        }
+    }
+    let _ = writeln!(s, "\n## Pearson r between sigma_alea and sigma_epis (all steps t >= 1)\n");
+    let _ = writeln!(s, "| condition | r |\n|---|---:|");
+    for c in &exp.conditions {
+        let _ = writeln!(s, "| {c} | {:.3} |", pooled_r(cells, |x| &x.key.condition == c));
+    }
+    let _ = writeln!(s, "| overall | {:.3} |", pooled_r(cells, |_| true));
+    let total: f64 = cells.iter().map(|c| c.wall_s).sum();
+    let steps: f64 = cells.iter().map(|c| (c.episodes * exp.steps) as f64).sum();
+    let _ = writeln!(s, "\nWall time of the cells: {:.0} s; {:.0} environment steps per second overall.", total, steps / total.max(1e-9));
+    if let Some(c) = cells.first() {
+        let _ = writeln!(s, "Thresholds: tau_alea = {:.4}, tau_epis = {:.5}.", c.tau_alea, c.tau_epis);
+    }
+    s
+}
+
+/// One row per cell.
+pub fn csv(cells: &[Cell]) -> String {
+    let mut s = String::from("method,condition,alpha,episodes,successes,invalid,success_rate,ci_low,ci_high,alea_trigger_rate,epis_trigger_rate,recovery_rate,dampening_rate,pearson_r,wall_s,env_steps_per_s,tau_alea,tau_epis\n");
+    for c in cells {
+        let _ = writeln!(
+            s,
+            "{},{},{},{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.2},{:.1},{:.6},{:.6}",
+            c.key.method.key(),
+            c.key.condition,
+            c.key.alpha,
+            c.episodes,
+            c.successes,
+            c.invalid,
+            c.success_rate,
+            c.ci95.0,
+            c.ci95.1,
+            c.alea_trigger_rate,
+            c.epis_trigger_rate,
+            c.recovery_rate,
+            c.dampening_rate,
+            c.pearson_r,
+            c.wall_s,
+            c.env_steps_per_s,
+            c.tau_alea,
+            c.tau_epis
+        );
+    }
+    s
+}
+
+const COLORS: [&str; 6] = ["#4477aa", "#ee6677", "#228833", "#ccbb44", "#66ccee", "#aa3377"];
+
+fn svg_open(w: f64, h: f64, title: &str) -> String {
+    format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\"><rect width=\"100%\" height=\"100%\" fill=\"white\"/><text x=\"{}\" y=\"18\" text-anchor=\"middle\" font-size=\"14\">{title}</text>\n", w / 2.0)
+}
+
+fn axes(s: &mut String, x0: f64, y0: f64, w: f64, h: f64, ymax: f64, ylabel: &str) {
+    let _ = writeln!(s, "<line x1=\"{x0}\" y1=\"{y0}\" x2=\"{}\" y2=\"{y0}\" stroke=\"black\"/><line x1=\"{x0}\" y1=\"{y0}\" x2=\"{x0}\" y2=\"{}\" stroke=\"black\"/>", x0 + w, y0 - h);
+    for i in 0..=4 {
+        let v = ymax * i as f64 / 4.0;
+        let y = y0 - h * i as f64 / 4.0;
+        let _ = writeln!(s, "<text x=\"{}\" y=\"{}\" text-anchor=\"end\">{v:.2}</text><line x1=\"{x0}\" y1=\"{y}\" x2=\"{}\" y2=\"{y}\" stroke=\"#ddd\"/>", x0 - 4.0, y + 4.0, x0 + w);
+    }
+    let _ = writeln!(s, "<text transform=\"translate(14,{}) rotate(-90)\" text-anchor=\"middle\">{ylabel}</text>", y0 - h / 2.0);
+}
+
+/// Trigger rates per condition (alea and epis, of the Decomposed method, or the first method),
+/// with binomial 95% error bars over steps.
+pub fn trigger_plot(exp: &Experiment, cells: &[Cell]) -> String {
+    let alpha = exp.alphas[0];
+    let m = if exp.methods.contains(&Method::Decomposed) { Method::Decomposed } else { exp.methods[0] };
+    let (w, h) = (120.0 * exp.conditions.len() as f64 + 120.0, 340.0);
+    let mut s = svg_open(w, h, &format!("Trigger rates per condition ({}, alpha {alpha}), 95% intervals", m.label()));
+    let (x0, y0, pw, ph) = (70.0, h - 50.0, w - 100.0, h - 100.0);
+    axes(&mut s, x0, y0, pw, ph, 1.0, "share of steps");
+    let slot = pw / exp.conditions.len() as f64;
+    for (i, c) in exp.conditions.iter().enumerate() {
+        let Some(x) = find(cells, m, c, alpha) else { continue };
+        for (j, (rate, color, name)) in [(x.alea_trigger_rate, COLORS[0], "alea"), (x.epis_trigger_rate, COLORS[1], "epis")].into_iter().enumerate() {
+            let n = x.steps_recorded.max(1);
+            let (lo, hi) = crate::sensor::wilson95((rate * n as f64).round() as usize, n);
+            let bx = x0 + slot * i as f64 + slot * 0.2 + j as f64 * slot * 0.3;
+            let bw = slot * 0.28;
+            let _ = writeln!(s, "<rect x=\"{bx:.1}\" y=\"{:.1}\" width=\"{bw:.1}\" height=\"{:.1}\" fill=\"{color}\"><title>{name} {:.3}</title></rect>", y0 - ph * rate, ph * rate, rate);
+            let cx = bx + bw / 2.0;
+            let _ = writeln!(s, "<line x1=\"{cx:.1}\" y1=\"{:.1}\" x2=\"{cx:.1}\" y2=\"{:.1}\" stroke=\"black\"/>", y0 - ph * lo, y0 - ph * hi);
+        }
+        let _ = writeln!(s, "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{c}</text>", x0 + slot * (i as f64 + 0.5), y0 + 16.0);
+    }
+    let _ = writeln!(s, "<rect x=\"{}\" y=\"30\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"39\">alea &gt; tau_alea</text>", w - 150.0, COLORS[0], w - 136.0);
+    let _ = writeln!(s, "<rect x=\"{}\" y=\"46\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"55\">epis &gt; tau_epis</text>", w - 150.0, COLORS[1], w - 136.0);
+    s.push_str("</svg>\n");
+    s
+}
+
+/// The first recorded cube-height trajectory of each method under one condition.
+pub fn height_plot(exp: &Experiment, cells: &[Cell], condition: &str) -> String {
+    let alpha = exp.alphas[0];
+    let (w, h) = (640.0, 360.0);
+    let mut s = svg_open(w, h, &format!("Cube height, first episode per method, {condition}"));
+    let (x0, y0, pw, ph) = (70.0, h - 50.0, w - 220.0, h - 100.0);
+    let ymax = 0.5;
+    axes(&mut s, x0, y0, pw, ph, ymax, "cube height (m)");
+    let _ = writeln!(s, "<line x1=\"{x0}\" y1=\"{:.1}\" x2=\"{}\" y2=\"{:.1}\" stroke=\"gray\" stroke-dasharray=\"4\"/>", y0 - ph * 0.2 / ymax, x0 + pw, y0 - ph * 0.2 / ymax);
+    for (k, &m) in exp.methods.iter().enumerate() {
+        let Some(x) = find(cells, m, condition, alpha) else { continue };
+        let Some(traj) = x.heights.first() else { continue };
+        let pts: Vec<String> = traj
+            .iter()
+            .enumerate()
+            .map(|(t, v)| format!("{:.1},{:.1}", x0 + pw * t as f64 / exp.steps as f64, y0 - ph * (*v as f64).clamp(0.0, ymax) / ymax))
+            .collect();
+        let _ = writeln!(s, "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"1.5\" points=\"{}\"/>", COLORS[k % 6], pts.join(" "));
+        let _ = writeln!(s, "<rect x=\"{}\" y=\"{}\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{}</text>", w - 140.0, 40.0 + 16.0 * k as f64, COLORS[k % 6], w - 126.0, 49.0 + 16.0 * k as f64, m.label());
+    }
+    let _ = writeln!(s, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">control step (success: height above 0.2 m, dashed)</text>", x0 + pw / 2.0, y0 + 30.0);
+    s.push_str("</svg>\n");
+    s
+}
+
+/// The 2-D histogram of (sigma_alea, sigma_epis) over all cells, log-spaced bins, with r.
+pub fn hist_plot(cells: &[Cell]) -> String {
+    let mut hist = vec![vec![0u64; HIST_BINS]; HIST_BINS];
+    for c in cells {
+        for (i, row) in c.hist2d.iter().enumerate() {
+            for (j, v) in row.iter().enumerate() {
+                hist[i][j] += *v as u64;
+            }
+        }
+    }
+    let max = hist.iter().flatten().copied().max().unwrap_or(1).max(1) as f64;
+    let r = pooled_r(cells, |_| true);
+    let (w, h) = (460.0, 460.0);
+    let mut s = svg_open(w, h, &format!("sigma_alea vs sigma_epis, all steps (Pearson r = {r:.3})"));
+    let (x0, y0, side) = (70.0, h - 60.0, 350.0);
+    let cell = side / HIST_BINS as f64;
+    for (i, row) in hist.iter().enumerate() {
+        for (j, v) in row.iter().enumerate() {
+            if *v == 0 {
+                continue;
+            }
+            let t = ((*v as f64).ln_1p() / max.ln_1p()).clamp(0.0, 1.0);
+            let shade = (255.0 * (1.0 - t)) as u8;
+            let _ = writeln!(s, "<rect x=\"{:.1}\" y=\"{:.1}\" width=\"{cell:.1}\" height=\"{cell:.1}\" fill=\"rgb({shade},{shade},255)\"><title>{v}</title></rect>", x0 + cell * j as f64, y0 - cell * (i + 1) as f64);
+        }
+    }
+    let _ = writeln!(s, "<rect x=\"{x0}\" y=\"{}\" width=\"{side}\" height=\"{side}\" fill=\"none\" stroke=\"black\"/>", y0 - side);
+    for k in 0..=5 {
+        let v = 10f64.powi(k - 3);
+        let p = side * k as f64 / 5.0;
+        let _ = writeln!(s, "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{v}</text><text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{v}</text>", x0 + p, y0 + 16.0, x0 - 4.0, y0 - p + 4.0);
+    }
+    let _ = writeln!(s, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">sigma_alea (log scale)</text>", x0 + side / 2.0, y0 + 34.0);
+    let _ = writeln!(s, "<text transform=\"translate(16,{}) rotate(-90)\" text-anchor=\"middle\">sigma_epis (log scale)</text>", y0 - side / 2.0);
+    s.push_str("</svg>\n");
+    s
+}
+
+/// Success versus alpha per method and condition (only when several alphas were run).
+pub fn alpha_plot(exp: &Experiment, cells: &[Cell]) -> String {
+    let (w, h) = (640.0, 360.0);
+    let mut s = svg_open(w, h, "Success rate versus dampening alpha");
+    let (x0, y0, pw, ph) = (70.0, h - 50.0, w - 260.0, h - 100.0);
+    axes(&mut s, x0, y0, pw, ph, 1.0, "success rate");
+    let amax = exp.alphas.iter().cloned().fold(0.0f32, f32::max).max(1e-3) as f64;
+    let mut k = 0;
+    for &m in &exp.methods {
+        for c in &exp.conditions {
+            let pts: Vec<String> = exp
+                .alphas
+                .iter()
+                .filter_map(|&a| find(cells, m, c, a).map(|x| format!("{:.1},{:.1}", x0 + pw * a as f64 / amax, y0 - ph * x.success_rate)))
+                .collect();
+            if pts.is_empty() {
+                continue;
+            }
+            let _ = writeln!(s, "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"2\" points=\"{}\"/>", COLORS[k % 6], pts.join(" "));
+            let _ = writeln!(s, "<rect x=\"{}\" y=\"{}\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{} / {c}</text>", w - 180.0, 40.0 + 16.0 * k as f64, COLORS[k % 6], w - 166.0, 49.0 + 16.0 * k as f64, m.label());
+            k += 1;
+        }
+    }
+    for &a in &exp.alphas {
+        let _ = writeln!(s, "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{a}</text>", x0 + pw * a as f64 / amax, y0 + 16.0);
+    }
+    s.push_str("</svg>\n");
+    s
+}
+
+fn write(path: &Path, text: &str) -> Result<()> {
+    crate::evaluate::write_atomic(path, text.as_bytes())
+}
+
+/// Writes summary.md, cells.csv, metrics.json and the plots into `dir`.
+pub fn write_all(dir: &Path, exp: &Experiment, cells: &[Cell], machine: &str) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| TriageError::Io { path: dir.display().to_string(), source: e })?;
+    write(&dir.join("summary.md"), &summary(exp, cells, machine))?;
+    write(&dir.join("cells.csv"), &csv(cells))?;
+    let per_condition: serde_json::Map<String, serde_json::Value> =
+        exp.conditions.iter().map(|c| (c.clone(), serde_json::json!(pooled_r(cells, |x| &x.key.condition == c)))).collect();
+    let metrics = serde_json::json!({
+        "experiment": exp,
+        "machine": machine,
+        "pearson_r": {"per_condition": per_condition, "overall": pooled_r(cells, |_| true)},
+        "cells": cells,
+    });
+    write(&dir.join("metrics.json"), &serde_json::to_string_pretty(&metrics).expect("serialisable"))?;
+    write(&dir.join("trigger_rates.svg"), &trigger_plot(exp, cells))?;
+    let cond = exp.conditions.iter().find(|c| c.starts_with("compound")).unwrap_or(&exp.conditions[0]);
+    write(&dir.join("heights.svg"), &height_plot(exp, cells, cond))?;
+    write(&dir.join("alea_epis_hist.svg"), &hist_plot(cells))?;
+    if exp.alphas.len() > 1 {
+        write(&dir.join("success_vs_alpha.svg"), &alpha_plot(exp, cells))?;
+    }
+    Ok(())
+}

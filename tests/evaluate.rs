@@ -1,0 +1,136 @@
+//! End to end through the real worker: a small calibration, cells of a few methods, identical
+//! reruns, and `--resume` after an interrupted run.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use triage::calibration::{calibrate, load_bundle, Bundle, CalibrationConfig};
+use triage::epistemic::EnsembleTraining;
+use triage::evaluate::{run_cell, CellKey, Experiment, Method};
+
+fn policy_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/policy/lift_policy.safetensors")
+}
+
+/// One small bundle shared by the tests of this file.
+fn bundle() -> &'static (PathBuf, Bundle) {
+    static B: OnceLock<(PathBuf, Bundle)> = OnceLock::new();
+    B.get_or_init(|| {
+        let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
+        let mut w = triage::worker::Worker::spawn(&Default::default()).unwrap();
+        let python = triage::worker::resolve_python(None).unwrap();
+        let cfg = CalibrationConfig {
+            transitions: 4000,
+            envs: 40,
+            steps: 100,
+            seed: 5,
+            m_a: 1.0,
+            m_e: 1.5,
+            runtime_steps: 30,
+            heldout_fraction: 0.1,
+            val_fraction: 0.05,
+            ensemble: EnsembleTraining { members: 2, hidden: vec![32], epochs: 8, batch: 128, lr: 3e-3, ..Default::default() },
+        };
+        let dir = std::env::temp_dir().join(format!("triage-eval-bundle-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut mk = |spec, cap| triage::make_backend(triage::BackendKind::Cpu, spec, cap, &Default::default());
+        calibrate(&cfg, &pol, &mut w, &python, &mut mk, &dir).unwrap();
+        let b = load_bundle(&dir, 36, 8, Some(&pol.sha256)).unwrap();
+        (dir, b)
+    })
+}
+
+fn small_experiment(name: &str) -> Experiment {
+    toml::from_str(&format!(
+        "name = '{name}'\nmethods = ['vanilla', 'total_u', 'decomposed']\nconditions = ['nominal', 'compound']\nepisodes = 24\nenvs = 16\nsteps = 40\nseed = 9\ntrajectories = 2\n"
+    ))
+    .unwrap()
+}
+
+fn run_all(exp: &Experiment) -> Vec<triage::evaluate::Cell> {
+    let (_, b) = bundle();
+    let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
+    let mut be = triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), exp.envs, &Default::default()).unwrap();
+    let mut w = triage::worker::Worker::spawn(&Default::default()).unwrap();
+    let t = &b.manifest.thresholds;
+    exp.cells().iter().map(|k| run_cell(exp, k, be.as_mut(), &mut w, t.tau_alea, t.tau_epis, |_, _| {}).unwrap()).collect()
+}
+
+fn strip(c: &triage::evaluate::Cell) -> serde_json::Value {
+    let mut v = serde_json::to_value(c).unwrap();
+    v.as_object_mut().unwrap().remove("wall_s");
+    v.as_object_mut().unwrap().remove("env_steps_per_s");
+    v
+}
+
+#[test]
+fn small_run_is_sane_and_a_rerun_is_identical() {
+    let exp = small_experiment("e2e");
+    let a = run_all(&exp);
+    assert_eq!(a.len(), 6);
+    for c in &a {
+        assert_eq!(c.episodes, 24);
+        assert!(c.steps_recorded > 0 && c.heights.len() == 2 && c.heights[0].len() == 40);
+        assert!((0.0..=1.0).contains(&c.success_rate));
+        match c.key.method {
+            Method::Vanilla => assert!(c.recovery_rate == 0.0 && c.dampening_rate == 0.0),
+            Method::Decomposed | Method::TotalU => assert!(c.recovery_rate <= 1.0),
+            _ => {}
+        }
+    }
+    // under the compound condition the aleatoric score fires far more than nominally
+    let rate = |m: Method, cond: &str| a.iter().find(|c| c.key.method == m && c.key.condition == cond).unwrap().alea_trigger_rate;
+    assert!(rate(Method::Vanilla, "compound") > 0.5 && rate(Method::Vanilla, "nominal") < 0.3);
+    let b = run_all(&exp);
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(strip(x), strip(y), "rerun of {:?} differs", x.key);
+    }
+}
+
+#[test]
+fn resume_after_an_interruption_gives_the_same_results() {
+    let (bdir, _) = bundle();
+    let root = std::env::temp_dir().join(format!("triage-resume-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let expf = root.join("small.toml");
+    std::fs::write(&expf, "name = 'small'\nmethods = ['vanilla', 'decomposed']\nconditions = ['nominal', 'sensor']\nepisodes = 16\nenvs = 16\nsteps = 30\nseed = 4\n").unwrap();
+    let run = |results: &Path, resume: bool| {
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_triage"));
+        cmd.args(["evaluate", "--backend", "cpu", "--experiment"]).arg(&expf).arg("--bundle").arg(bdir).arg("--results").arg(results);
+        if resume {
+            cmd.arg("--resume");
+        }
+        let out = cmd.output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stderr).to_string()
+    };
+    let whole = root.join("whole");
+    run(&whole, false);
+    let part = root.join("part");
+    run(&part, false);
+    // an interruption after two cells: the other cells' files never got written
+    let cells = part.join("small/cells");
+    let mut files: Vec<_> = std::fs::read_dir(&cells).unwrap().map(|e| e.unwrap().path()).collect();
+    files.sort();
+    for f in &files[2..] {
+        std::fs::remove_file(f).unwrap();
+    }
+    let log = run(&part, true);
+    assert_eq!(log.matches("finished earlier, kept").count(), 2, "{log}");
+    let csv = |d: &Path| {
+        std::fs::read_to_string(d.join("small/cells.csv"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let f: Vec<&str> = l.split(',').collect();
+                // drop wall_s and env_steps_per_s
+                [&f[..14], &f[16..]].concat().join(",")
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(csv(&whole), csv(&part));
+    for f in ["summary.md", "metrics.json", "trigger_rates.svg", "heights.svg", "alea_epis_hist.svg"] {
+        assert!(part.join("small").join(f).exists(), "{f}");
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}
