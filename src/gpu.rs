@@ -34,8 +34,9 @@ pub struct GpuOptions {
     /// At most this many ensemble members per dispatch (default: as many as the adapter's
     /// storage-binding limit allows at the capacity).
     pub members_per_dispatch: Option<usize>,
-    /// Use only the 64 x 64 tile kernel (benchmarks compare it with the 128 x 128 one).
-    pub narrow_only: bool,
+    /// Also use the 128 x 128 tile kernel for layers of 128 or more outputs (faster on lavapipe;
+    /// not yet measured on a hardware GPU, so off by default).
+    pub wide_tiles: bool,
 }
 
 /// What was found: one line per adapter.
@@ -315,7 +316,7 @@ pub struct GpuBackend {
     /// Policy layers reading `obs_raw` (the stand-alone policy call); shares outputs.
     pol_passes_raw: Vec<LayerPass>,
     last_n: usize,
-    narrow_only: bool,
+    wide_tiles: bool,
     host_in: Vec<f32>,
     weight_bytes: u64,
     buffer_bytes: u64,
@@ -523,7 +524,7 @@ impl GpuBackend {
                     }
                     params.flags = flags;
                     let ubuf = uniform(&device, "dense params", std::mem::size_of::<DenseParams>() as u64);
-                    let wide = l.n >= WIDE_MIN_OUTPUTS && !opts.narrow_only;
+                    let wide = l.n >= WIDE_MIN_OUTPUTS && opts.wide_tiles;
                     let pipe = if wide { &dense_wide_pipe } else { &dense_pipe };
                     let bg = bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]);
                     LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32, wide }
@@ -617,7 +618,7 @@ impl GpuBackend {
             pol_passes_used,
             pol_passes_raw,
             last_n: usize::MAX,
-            narrow_only: opts.narrow_only,
+            wide_tiles: opts.wide_tiles,
             host_in: Vec::with_capacity(cap * (od + ad)),
             weight_bytes,
             buffer_bytes: buffer_bytes.get(),
@@ -744,7 +745,7 @@ impl crate::model::ObservationModel {
 
 impl ScoringBackend for GpuBackend {
     fn name(&self) -> String {
-        let tiles = if self.narrow_only { ", 64x64 tiles only" } else { "" };
+        let tiles = if self.wide_tiles { ", 128x128 tiles for wide layers" } else { "" };
         format!("gpu ({}{tiles})", self.adapter)
     }
 

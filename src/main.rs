@@ -187,15 +187,15 @@ struct GpuArgs {
     /// Accept a software adapter (Mesa lavapipe/llvmpipe) when no hardware GPU exists.
     #[arg(long, default_value_t = false)]
     allow_software: bool,
-    /// Run every MLP layer with the 64 x 64 tile kernel (default: 128 x 128 tiles for layers
-    /// of 128 or more outputs).
+    /// Run layers of 128 or more outputs with the 128 x 128 tile kernel (default: every layer
+    /// on the 64 x 64 tile kernel, the one measured on an H100).
     #[arg(long, default_value_t = false)]
-    narrow_tiles: bool,
+    wide_tiles: bool,
 }
 
 impl GpuArgs {
     fn options(&self) -> GpuOptions {
-        GpuOptions { adapter: self.adapter.clone(), allow_software: self.allow_software, members_per_dispatch: None, narrow_only: self.narrow_tiles }
+        GpuOptions { adapter: self.adapter.clone(), allow_software: self.allow_software, members_per_dispatch: None, wide_tiles: self.wide_tiles }
     }
 }
 
