@@ -205,6 +205,31 @@ fn bundle_round_trip_and_refusals() {
     assert_eq!(back.obs_model, made.obs_model, "the f64 model survives the round trip exactly");
     assert_eq!(back.ensemble, made.ensemble);
 
+    // `triage score` on recorded transitions equals scoring them directly
+    let data = triage::calibration::CalData::load(&dir.join("data.safetensors"), 36, 8).unwrap();
+    let sub = triage::calibration::CalData { obs: data.obs[..50 * 36].to_vec(), act: data.act[..50 * 8].to_vec(), next_obs: data.next_obs[..50 * 36].to_vec() };
+    let input = dir.join("input.safetensors");
+    sub.save(&input, 36, 8).unwrap();
+    let scored = dir.join("scored.safetensors");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_triage"))
+        .args(["score", "--backend", "cpu", "--batch", "16", "--bundle"])
+        .arg(&dir)
+        .arg("--input")
+        .arg(&input)
+        .arg("--out")
+        .arg(&scored)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let bytes = std::fs::read(&scored).unwrap();
+    let st = triage::tensors::parse(&bytes, &scored).unwrap();
+    let alea = triage::tensors::f32_tensor(&st, "alea", &scored).unwrap().0;
+    let epis = triage::tensors::f32_tensor(&st, "epis", &scored).unwrap().0;
+    let mut b = triage::cpu::CpuBackend::new(back.spec(&pol.mlp), 16).unwrap(); // the same batching as --batch 16
+    let (a2, e2) = triage::calibration::score(&mut b, &sub).unwrap();
+    assert_eq!(alea, a2);
+    assert_eq!(epis, e2);
+
     let msg = |r: triage::Result<triage::calibration::Bundle>| r.err().map(|e| e.to_string()).unwrap_or_else(|| "accepted".into());
     assert!(msg(load_bundle(&dir, 36, 8, Some("0000"))).contains("not this one"));
     assert!(msg(load_bundle(&dir, 35, 8, None)).contains("the task has 35"));
