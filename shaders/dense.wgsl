@@ -46,6 +46,24 @@ fn activate(v: f32, a: u32) -> f32 {
   }
 }
 
+// One input element of the tile: row gr, column gk of member z's input, standardised
+// (and clipped) where the layer asks for it; zero outside the matrix.
+fn load_x(gr: u32, gk: u32, xbase: u32, nbase: u32) -> f32 {
+  if (gr >= p.m || gk >= p.k) { return 0.0; }
+  var v = x[xbase + gr * p.x_stride + gk];
+  if ((p.flags & FLAG_IN_NORM) != 0u) {
+    v = (v - wts[p.in_shift_off + nbase + gk]) * wts[p.in_scale_off + nbase + gk];
+    if ((p.flags & FLAG_CLIP) != 0u) { v = clamp(v, -p.clip, p.clip); }
+  }
+  return v;
+}
+
+// One weight of the tile; zero outside the matrix.
+fn load_w(gk: u32, gc: u32, wbase: u32) -> f32 {
+  if (gk >= p.k || gc >= p.n) { return 0.0; }
+  return wts[wbase + gk * p.n + gc];
+}
+
 @compute @workgroup_size(16, 16, 1)
 fn dense(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
   let z = wid.z;
@@ -63,26 +81,14 @@ fn dense(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wi
       let e = tid + i * 256u;
       let r = e / BK;
       let kk = e % BK;
-      let gr = row0 + r;
-      let gk = kt + kk;
-      var v = 0.0;
-      if (gr < p.m && gk < p.k) {
-        v = x[xbase + gr * p.x_stride + gk];
-        if ((p.flags & FLAG_IN_NORM) != 0u) {
-          v = (v - wts[p.in_shift_off + nbase + gk]) * wts[p.in_scale_off + nbase + gk];
-          if ((p.flags & FLAG_CLIP) != 0u) { v = clamp(v, -p.clip, p.clip); }
-        }
-      }
+      let v = load_x(row0 + r, kt + kk, xbase, nbase);
       a_tile[kk * BM + r] = v;
     }
     for (var i = 0u; i < 4u; i++) {
       let e = tid + i * 256u;
       let kk = e / BN;
       let c = e % BN;
-      let gk = kt + kk;
-      let gc = col0 + c;
-      var v = 0.0;
-      if (gk < p.k && gc < p.n) { v = wts[wbase + gk * p.n + gc]; }
+      let v = load_w(kt + kk, col0 + c, wbase);
       b_tile[kk * BN + c] = v;
     }
     workgroupBarrier();
@@ -165,26 +171,14 @@ fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
       let e = tid + i * 256u;
       let r = e / WK;
       let kk = e % WK;
-      let gr = row0 + r;
-      let gk = kt + kk;
-      var v = 0.0;
-      if (gr < p.m && gk < p.k) {
-        v = x[xbase + gr * p.x_stride + gk];
-        if ((p.flags & FLAG_IN_NORM) != 0u) {
-          v = (v - wts[p.in_shift_off + nbase + gk]) * wts[p.in_scale_off + nbase + gk];
-          if ((p.flags & FLAG_CLIP) != 0u) { v = clamp(v, -p.clip, p.clip); }
-        }
-      }
+      let v = load_x(row0 + r, kt + kk, xbase, nbase);
       wa[kk * 32u + r / 4u][r % 4u] = v;
     }
     for (var i = 0u; i < 8u; i++) {
       let e = tid + i * 256u;
       let kk = e / WN;
       let c = e % WN;
-      let gk = kt + kk;
-      let gc = col0 + c;
-      var v = 0.0;
-      if (gk < p.k && gc < p.n) { v = wts[wbase + gk * p.n + gc]; }
+      let v = load_w(kt + kk, col0 + c, wbase);
       wb[kk * 32u + c / 4u][c % 4u] = v;
     }
     workgroupBarrier();

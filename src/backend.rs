@@ -123,3 +123,19 @@ pub fn check_epistemic(
     }
     Ok(n)
 }
+
+/// Validates the arrays of an aleatoric call and returns the batch size.
+pub fn check_aleatoric(spec: &EngineSpec, obs: &[f32], alea: &[f32], capacity: usize) -> Result<usize> {
+    let n = rows_of("obs", obs, spec.obs_dim)?;
+    check_rows("obs", obs, spec.obs_dim, n, capacity)?;
+    check_rows("alea", alea, 1, n, capacity)?;
+    Ok(n)
+}
+
+/// Validates the arrays of a policy call and returns the batch size.
+pub fn check_policy(spec: &EngineSpec, obs: &[f32], actions: &[f32], capacity: usize) -> Result<usize> {
+    let n = rows_of("obs", obs, spec.obs_dim)?;
+    check_rows("obs", obs, spec.obs_dim, n, capacity)?;
+    check_rows("actions", actions, spec.act_dim, n, capacity)?;
+    Ok(n)
+}

@@ -3,7 +3,7 @@
 //! The Mahalanobis distance is computed in f64 by forward substitution with the Cholesky factor;
 //! the MLPs in f32 through nalgebra's matrix products.
 
-use crate::backend::{check_epistemic, check_rows, check_step, rows_of, ScoringBackend, StepInput, StepOutput};
+use crate::backend::{check_aleatoric, check_epistemic, check_policy, check_step, ScoringBackend, StepInput, StepOutput};
 use crate::error::Result;
 use crate::model::{Dense, EngineSpec, Mlp};
 use nalgebra::{DMatrixView, DMatrixViewMut};
@@ -148,9 +148,7 @@ impl ScoringBackend for CpuBackend {
     }
 
     fn aleatoric(&mut self, obs: &[f32], alea: &mut [f32]) -> Result<()> {
-        let n = rows_of("obs", obs, self.spec.obs_dim)?;
-        check_rows("obs", obs, self.spec.obs_dim, n, self.capacity)?;
-        check_rows("alea", alea, 1, n, self.capacity)?;
+        check_aleatoric(&self.spec, obs, alea, self.capacity)?;
         self.aleatoric_into(obs, alea);
         Ok(())
     }
@@ -173,9 +171,7 @@ impl ScoringBackend for CpuBackend {
     }
 
     fn policy(&mut self, obs: &[f32], actions: &mut [f32]) -> Result<()> {
-        let n = rows_of("obs", obs, self.spec.obs_dim)?;
-        check_rows("obs", obs, self.spec.obs_dim, n, self.capacity)?;
-        check_rows("actions", actions, self.spec.act_dim, n, self.capacity)?;
+        let n = check_policy(&self.spec, obs, actions, self.capacity)?;
         mlp_forward(&self.spec.policy, obs, n, &mut self.scratch_a, &mut self.scratch_b);
         actions.copy_from_slice(&self.scratch_a);
         Ok(())

@@ -5,7 +5,7 @@
 //! its own bind group and parameter block. A step is one queue submission (the uploads, all
 //! dispatches and one copy into a staging buffer) and one mapped readback.
 
-use crate::backend::{check_epistemic, check_rows, check_step, rows_of, ScoringBackend, StepInput, StepOutput};
+use crate::backend::{check_aleatoric, check_epistemic, check_policy, check_step, ScoringBackend, StepInput, StepOutput};
 use crate::error::{Result, TriageError};
 use crate::model::{EngineSpec, Mlp};
 use bytemuck::{Pod, Zeroable};
@@ -758,9 +758,7 @@ impl ScoringBackend for GpuBackend {
     }
 
     fn aleatoric(&mut self, obs: &[f32], alea: &mut [f32]) -> Result<()> {
-        let n = rows_of("obs", obs, self.spec.obs_dim)?;
-        check_rows("obs", obs, self.spec.obs_dim, n, self.capacity)?;
-        check_rows("alea", alea, 1, n, self.capacity)?;
+        let n = check_aleatoric(&self.spec, obs, alea, self.capacity)?;
         self.write_misc(n, false, None);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
         self.run_and_read(|p| self.encode_linear(p, &self.mahalanobis, &self.mahal_bind, n), &self.alea, alea)
@@ -793,9 +791,7 @@ impl ScoringBackend for GpuBackend {
     }
 
     fn policy(&mut self, obs: &[f32], actions: &mut [f32]) -> Result<()> {
-        let n = rows_of("obs", obs, self.spec.obs_dim)?;
-        check_rows("obs", obs, self.spec.obs_dim, n, self.capacity)?;
-        check_rows("actions", actions, self.spec.act_dim, n, self.capacity)?;
+        let n = check_policy(&self.spec, obs, actions, self.capacity)?;
         self.set_batch(n);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
         self.run_and_read(|p| self.encode_dense(p, &self.pol_passes_raw, n), &self.pol_out, actions)

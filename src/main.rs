@@ -292,6 +292,18 @@ fn emit(text: &str) {
     let _ = writeln!(out, "{text}").and_then(|_| out.flush());
 }
 
+/// Prints a table and writes it, and the rows as JSON, where asked.
+fn report<T: serde::Serialize>(rows: &T, table: &str, json: Option<PathBuf>, markdown: Option<PathBuf>) -> Result<()> {
+    emit(table);
+    if let Some(p) = json {
+        std::fs::write(&p, serde_json::to_string_pretty(rows)?).with_context(|| format!("writing {}", p.display()))?;
+    }
+    if let Some(p) = markdown {
+        std::fs::write(&p, table).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
 fn default_machine() -> String {
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default().trim().to_string();
@@ -362,14 +374,7 @@ fn run() -> Result<()> {
                 }
             }
             let table = bench::kernel_table(&rows);
-            emit(&table);
-            if let Some(p) = json {
-                std::fs::write(&p, serde_json::to_string_pretty(&rows)?).with_context(|| format!("writing {}", p.display()))?;
-            }
-            if let Some(p) = markdown {
-                std::fs::write(&p, &table).with_context(|| format!("writing {}", p.display()))?;
-            }
-            Ok(())
+            report(&rows, &table, json, markdown)
         }
         Cmd::Calibrate {
             policy, out, transitions, envs, steps, seed, m_a, m_e, runtime_steps, members, hidden, activation, epochs, batch, lr, patience,
@@ -491,14 +496,7 @@ fn run() -> Result<()> {
             for o in &rows {
                 table.push_str(&format!("| {} | {} | {:.1} | [{:.1}, {:.1}] | {} | {:.0} | {:.1} |\n", o.condition, o.episodes, 100.0 * o.success_rate, 100.0 * o.ci95.0, 100.0 * o.ci95.1, o.invalid, o.env_steps_per_s, o.wall_s));
             }
-            emit(&table);
-            if let Some(p) = json {
-                std::fs::write(&p, serde_json::to_string_pretty(&rows)?).with_context(|| format!("writing {}", p.display()))?;
-            }
-            if let Some(p) = markdown {
-                std::fs::write(&p, &table).with_context(|| format!("writing {}", p.display()))?;
-            }
-            Ok(())
+            report(&rows, &table, json, markdown)
         }
         Cmd::Bench(BenchCmd::Physics { physics, sizes, steps, warmup_steps, seed, worker, json, markdown }) => {
             if sizes.is_empty() || sizes.contains(&0) || steps == 0 {
@@ -516,14 +514,7 @@ fn run() -> Result<()> {
                 w.close().context("closing the worker")?;
             }
             let table = bench::physics_table(&rows);
-            emit(&table);
-            if let Some(p) = json {
-                std::fs::write(&p, serde_json::to_string_pretty(&rows)?).with_context(|| format!("writing {}", p.display()))?;
-            }
-            if let Some(p) = markdown {
-                std::fs::write(&p, &table).with_context(|| format!("writing {}", p.display()))?;
-            }
-            Ok(())
+            report(&rows, &table, json, markdown)
         }
     }
 }
