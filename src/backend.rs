@@ -68,6 +68,10 @@ pub trait ScoringBackend {
     /// One fused control step (DESIGN.md steps 2 to 7): scores, gates, observation selection,
     /// policy and dampening.
     fn step(&mut self, input: &StepInput<'_>, out: &mut StepOutput) -> Result<()>;
+    /// Bytes of device buffers the backend holds (0 for the CPU).
+    fn device_bytes(&self) -> u64 {
+        0
+    }
 }
 
 /// Checks that `data` holds whole rows of `width` and returns the number of rows.

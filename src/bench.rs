@@ -187,3 +187,91 @@ pub fn physics_table(rows: &[PhysicsRow]) -> String {
     }
     s
 }
+
+/// One measured N of `bench pipeline`: the evaluation loop (Decomposed, compound) per stage.
+#[derive(Debug, Clone, Serialize)]
+pub struct PipelineRow {
+    pub backend: String,
+    pub physics: String,
+    pub n: usize,
+    pub steps: usize,
+    pub wall_s: f64,
+    pub env_steps_per_s: f64,
+    /// Milliseconds per control step in each stage.
+    pub physics_ms: f64,
+    pub transfer_ms: f64,
+    pub sensor_ms: f64,
+    pub scoring_policy_ms: f64,
+    pub bookkeeping_ms: f64,
+    pub reset_other_ms: f64,
+    pub host_rss_mib: f64,
+    pub host_peak_mib: f64,
+    pub device_buffers_mib: f64,
+}
+
+/// Resident and peak resident memory of this process, MiB (Linux; 0 elsewhere).
+pub fn host_memory_mib() -> (f64, f64) {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let field = |k: &str| {
+        s.lines()
+            .find(|l| l.starts_with(k))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|v| v.parse::<f64>().ok())
+            .map(|kb| kb / 1024.0)
+            .unwrap_or(0.0)
+    };
+    (field("VmRSS:"), field("VmHWM:"))
+}
+
+/// The Decomposed loop under the compound condition for `steps` steps on `n` environments.
+pub fn bench_pipeline_at(
+    physics: &mut dyn crate::worker::Physics,
+    backend: &mut dyn ScoringBackend,
+    tau_alea: f32,
+    tau_epis: f32,
+    n: usize,
+    steps: usize,
+    seed: u64,
+) -> Result<PipelineRow> {
+    use crate::evaluate::Method;
+    use crate::rollout::{run_episodes, Condition, Recovery, TriageController};
+    let name = backend.name();
+    let device = backend.device_bytes();
+    let gates = Method::Decomposed.gates(tau_alea, tau_epis, 0.3);
+    let mut ctl = TriageController::new(backend, gates, Recovery::Oracle { samples: 5 });
+    let cond = Condition::parse("compound")?;
+    let o = run_episodes(physics, &mut ctl, &cond, n, n, steps, seed, |_, _| {})?;
+    let per = |s: f64| 1e3 * s / steps as f64;
+    let (rss, peak) = host_memory_mib();
+    Ok(PipelineRow {
+        backend: name,
+        physics: physics.info().backend.clone(),
+        n,
+        steps,
+        wall_s: o.wall_s,
+        env_steps_per_s: o.env_steps_per_s,
+        physics_ms: per(o.physics_s),
+        transfer_ms: per(o.worker_call_s - o.physics_s),
+        sensor_ms: per(ctl.sensor_s),
+        scoring_policy_ms: per(ctl.score_s),
+        bookkeeping_ms: per(o.controller_s - ctl.sensor_s - ctl.score_s),
+        reset_other_ms: per(o.wall_s - o.controller_s - o.worker_call_s),
+        host_rss_mib: rss,
+        host_peak_mib: peak,
+        device_buffers_mib: device as f64 / (1 << 20) as f64,
+    })
+}
+
+/// A Markdown table of pipeline rows.
+pub fn pipeline_table(rows: &[PipelineRow]) -> String {
+    let mut s = String::from(
+        "| backend | physics | N | env-steps/s | physics ms | transfer ms | sensor ms | scoring+policy ms | bookkeeping ms | reset/other ms | host RSS MiB (peak) | device buffers MiB |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "| {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.0} ({:.0}) | {:.1} |\n",
+            r.backend, r.physics, r.n, r.env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.scoring_policy_ms, r.bookkeeping_ms, r.reset_other_ms, r.host_rss_mib, r.host_peak_mib, r.device_buffers_mib
+        ));
+    }
+    s
+}

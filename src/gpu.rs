@@ -757,6 +757,10 @@ impl ScoringBackend for GpuBackend {
         self.capacity
     }
 
+    fn device_bytes(&self) -> u64 {
+        self.buffer_bytes
+    }
+
     fn aleatoric(&mut self, obs: &[f32], alea: &mut [f32]) -> Result<()> {
         let n = check_aleatoric(&self.spec, obs, alea, self.capacity)?;
         self.write_misc(n, false, None);

@@ -232,6 +232,34 @@ enum BenchCmd {
         #[command(flatten)]
         gpu: GpuArgs,
     },
+    /// The whole evaluation loop (Decomposed, compound condition) per stage: physics in the
+    /// worker, transfer both ways, sensor model, scoring+policy (one fused backend step), and
+    /// bookkeeping, with host memory and device buffer sizes.
+    Pipeline {
+        #[arg(long, value_delimiter = ',', default_value = "256,1024,4096,16384")]
+        sizes: Vec<usize>,
+        /// Control steps per measured episode.
+        #[arg(long, default_value_t = 100)]
+        steps: usize,
+        #[arg(long, default_value_os_t = triage::calibration::default_bundle_dir())]
+        bundle: PathBuf,
+        #[arg(long, default_value_os_t = triage::policy::default_path())]
+        policy: PathBuf,
+        #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
+        backend: BackendKind,
+        #[arg(long, value_enum, default_value_t = PhysicsKind::Mujoco)]
+        physics: PhysicsKind,
+        #[arg(long, default_value_t = 11)]
+        seed: u64,
+        #[command(flatten)]
+        worker: WorkerArgs,
+        #[command(flatten)]
+        gpu: GpuArgs,
+        #[arg(long)]
+        json: Option<PathBuf>,
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+    },
     /// Environment steps per second of the physics worker: full episodes of random actions
     /// (a moving arm), through the binary protocol, for each physics backend and batch size.
     Physics {
@@ -496,6 +524,30 @@ fn run() -> Result<()> {
             for o in &rows {
                 table.push_str(&format!("| {} | {} | {:.1} | [{:.1}, {:.1}] | {} | {:.0} | {:.1} |\n", o.condition, o.episodes, 100.0 * o.success_rate, 100.0 * o.ci95.0, 100.0 * o.ci95.1, o.invalid, o.env_steps_per_s, o.wall_s));
             }
+            report(&rows, &table, json, markdown)
+        }
+        Cmd::Bench(BenchCmd::Pipeline { sizes, steps, bundle, policy, backend, physics, seed, worker, gpu, json, markdown }) => {
+            if sizes.is_empty() || sizes.contains(&0) || steps < 2 {
+                bail!("--sizes needs positive batch sizes and --steps at least 2");
+            }
+            let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
+            let b = triage::calibration::load_bundle(&bundle, 36, 8, Some(&pol.sha256))
+                .with_context(|| format!("loading {} (run `triage calibrate` first)", bundle.display()))?;
+            let t = &b.manifest.thresholds;
+            let cap = *sizes.iter().max().unwrap();
+            let mut be = triage::make_backend(backend, b.spec(&pol.mlp), cap, &gpu.options()).context("creating the scoring backend")?;
+            let mut w = Worker::spawn(&worker.options(physics)).context("starting the worker")?;
+            eprintln!("bench pipeline: {} with the {} worker", be.name(), physics.as_str());
+            let mut rows = Vec::new();
+            for &n in &sizes {
+                // an untimed short run first (MJX compiles per batch size)
+                bench::bench_pipeline_at(&mut w, be.as_mut(), t.tau_alea, t.tau_epis, n, 2, seed)?;
+                let r = bench::bench_pipeline_at(&mut w, be.as_mut(), t.tau_alea, t.tau_epis, n, steps, seed).with_context(|| format!("N = {n}"))?;
+                eprintln!("  N={:>6} {:>9.0} env-steps/s (physics {:.2} ms, transfer {:.2} ms, scoring+policy {:.2} ms per step)", n, r.env_steps_per_s, r.physics_ms, r.transfer_ms, r.scoring_policy_ms);
+                rows.push(r);
+            }
+            w.close().context("closing the worker")?;
+            let table = bench::pipeline_table(&rows);
             report(&rows, &table, json, markdown)
         }
         Cmd::Bench(BenchCmd::Physics { physics, sizes, steps, warmup_steps, seed, worker, json, markdown }) => {

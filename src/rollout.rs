@@ -98,6 +98,12 @@ pub struct Outcome {
     pub ci95: (f64, f64),
     pub wall_s: f64,
     pub env_steps_per_s: f64,
+    /// Seconds the worker reported inside physics (stepping and observation assembly).
+    pub physics_s: f64,
+    /// Seconds of the host's step calls to the worker (physics plus both transfers).
+    pub worker_call_s: f64,
+    /// Seconds inside the controller (sensor model, scoring, policy, gates, bookkeeping).
+    pub controller_s: f64,
 }
 
 /// Runs `episodes` episodes of `steps` control steps in batches of up to `envs`.
@@ -118,6 +124,7 @@ pub fn run_episodes(
     let (od, ad) = (physics.info().obs_dim, physics.info().act_dim);
     let t0 = std::time::Instant::now();
     let (mut done, mut successes, mut invalid, mut batch) = (0usize, 0usize, 0usize, 0u64);
+    let (mut physics_s, mut worker_call_s, mut controller_s) = (0.0f64, 0.0f64, 0.0f64);
     while done < episodes {
         let n = envs.min(episodes - done);
         let mass = vec![cond.mass_scale; n];
@@ -127,8 +134,13 @@ pub fn run_episodes(
         controller.begin(n);
         let mut actions = vec![0.0f32; n * ad];
         for t in 0..steps {
+            let tc = std::time::Instant::now();
             controller.act(t, &o.obs, &o.valid, &mut noise, &mut actions)?;
+            let tw = std::time::Instant::now();
+            controller_s += (tw - tc).as_secs_f64();
             o = physics.step(&actions)?;
+            worker_call_s += tw.elapsed().as_secs_f64();
+            physics_s += o.physics_seconds as f64;
         }
         controller.end(&o.obs, &o.valid);
         successes += o.success.iter().zip(&o.valid).filter(|(s, v)| **s && **v).count();
@@ -148,6 +160,9 @@ pub fn run_episodes(
         ci95: wilson95(successes, valid),
         wall_s,
         env_steps_per_s: (episodes * steps) as f64 / wall_s,
+        physics_s,
+        worker_call_s,
+        controller_s,
     })
 }
 
@@ -194,6 +209,9 @@ pub struct TriageController<'a> {
     /// Cube heights (obs dim 20) per step of the first `keep_heights` environments of the first batch.
     pub heights: Vec<Vec<f32>>,
     pub keep_heights: usize,
+    /// Seconds spent in the sensor model (corruption and recovery) and in the backend's step.
+    pub sensor_s: f64,
+    pub score_s: f64,
     batches: usize,
     filter: Vec<f32>,
     raw: Vec<f32>,
@@ -212,6 +230,8 @@ impl<'a> TriageController<'a> {
             record: StepRecord::default(),
             heights: vec![],
             keep_heights: 0,
+            sensor_s: 0.0,
+            score_s: 0.0,
             batches: 0,
             filter: vec![],
             raw: vec![],
@@ -236,6 +256,7 @@ impl Controller for TriageController<'_> {
         let n = obs_phys.len() / od;
         self.raw.resize(obs_phys.len(), 0.0);
         self.rec.resize(obs_phys.len(), 0.0);
+        let t_sensor = std::time::Instant::now();
         noise.corrupt(obs_phys, &mut self.raw);
         match self.recovery {
             _ if self.gates.recover == crate::controller::GateRule::Never => self.rec.copy_from_slice(&self.raw),
@@ -251,6 +272,7 @@ impl Controller for TriageController<'_> {
                 self.rec.copy_from_slice(&self.filter);
             }
         }
+        self.sensor_s += t_sensor.elapsed().as_secs_f64();
         if self.batches == 1 {
             for (i, h) in self.heights.iter_mut().enumerate() {
                 h.push(obs_phys[i * od + 20]);
@@ -268,7 +290,9 @@ impl Controller for TriageController<'_> {
             has_prev: t > 0,
             gates: self.gates,
         };
+        let t_score = std::time::Instant::now();
         self.backend.step(&input, &mut self.out)?;
+        self.score_s += t_score.elapsed().as_secs_f64();
         for i in 0..n {
             let src = if self.out.recovered[i] { &self.rec } else { &self.raw };
             self.prev_used[i * od..(i + 1) * od].copy_from_slice(&src[i * od..(i + 1) * od]);
