@@ -320,6 +320,47 @@ pub fn load_cells(dir: &Path, exp: &Experiment) -> Vec<Cell> {
         .collect()
 }
 
+/// Copies the cells of shard results (`<root>/<name>/cells/`) into `out` and returns them in
+/// the experiment's order; a cell missing from every shard, or present twice with different
+/// numbers, is an error that names it.
+pub fn merge_shards(exp: &Experiment, roots: &[PathBuf], out: &Path) -> Result<Vec<Cell>> {
+    let odir = results_dir(out, exp).join("cells");
+    std::fs::create_dir_all(&odir).map_err(|e| TriageError::Io { path: odir.display().to_string(), source: e })?;
+    let mut cells = Vec::new();
+    let mut missing = Vec::new();
+    for k in exp.cells() {
+        let mut found: Option<(Vec<u8>, Cell)> = None;
+        for r in roots {
+            let p = results_dir(r, exp).join("cells").join(k.file_name());
+            let Ok(bytes) = std::fs::read(&p) else { continue };
+            let cell: Cell = serde_json::from_slice(&bytes)
+                .map_err(|e| TriageError::Config(format!("{}: not a cell file of this version ({e})", p.display())))?;
+            if let Some((_, prev)) = &found {
+                if prev.successes != cell.successes || prev.moments != cell.moments {
+                    return Err(TriageError::Config(format!("cell {} was run by two shards with different results", k.file_name())));
+                }
+            } else {
+                found = Some((bytes, cell));
+            }
+        }
+        match found {
+            Some((bytes, cell)) => {
+                write_atomic(&odir.join(k.file_name()), &bytes)?;
+                cells.push(cell);
+            }
+            None => missing.push(k.file_name()),
+        }
+    }
+    if !missing.is_empty() {
+        return Err(TriageError::Config(format!(
+            "{} cells are in none of the shard results: {}; run the missing shards (or `evaluate --resume`)",
+            missing.len(),
+            missing.join(", ")
+        )));
+    }
+    Ok(cells)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

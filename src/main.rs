@@ -98,6 +98,11 @@ enum Cmd {
         /// Keep finished cells of an earlier, interrupted run and run only the others.
         #[arg(long, default_value_t = false)]
         resume: bool,
+        /// Run only shard I of N (cells k with k mod N = I, 0-based), writing its cells and no
+        /// report; combine the shards with `triage merge`. Shards are independent processes,
+        /// e.g. the tasks of a Slurm job array (experiments/slurm/evaluate_array.sh).
+        #[arg(long, value_parser = parse_shard)]
+        shard: Option<(usize, usize)>,
         /// Override the experiment's episodes per cell.
         #[arg(long)]
         episodes: Option<usize>,
@@ -116,6 +121,21 @@ enum Cmd {
         worker: WorkerArgs,
         #[command(flatten)]
         gpu: GpuArgs,
+    },
+    /// Combine the cells of sharded runs (`evaluate --shard I/N`) into the reports an unsharded
+    /// run writes; refuses missing or conflicting cells.
+    Merge {
+        /// Experiment file the shards ran.
+        #[arg(long, default_value = "experiments/table1.toml")]
+        experiment: PathBuf,
+        /// Results roots of the shards (each holds <name>/cells/).
+        #[arg(long = "from", required = true, num_args = 1..)]
+        from: Vec<PathBuf>,
+        /// Results root to write the merged outputs to.
+        #[arg(long, default_value = "experiments/results")]
+        results: PathBuf,
+        #[arg(long, default_value_t = default_machine())]
+        machine: String,
     },
     /// Print a calibration bundle for a person.
     Inspect {
@@ -332,6 +352,15 @@ fn report<T: serde::Serialize>(rows: &T, table: &str, json: Option<PathBuf>, mar
     Ok(())
 }
 
+fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
+    let (i, n) = s.split_once('/').ok_or_else(|| format!("'{s}': write the shard as I/N, e.g. 0/4"))?;
+    let (i, n): (usize, usize) = (i.trim().parse().map_err(|_| format!("'{i}' is not a number"))?, n.trim().parse().map_err(|_| format!("'{n}' is not a number"))?);
+    if n == 0 || i >= n {
+        return Err(format!("shard {i}/{n}: need 0 <= I < N"));
+    }
+    Ok((i, n))
+}
+
 fn default_machine() -> String {
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default().trim().to_string();
@@ -434,7 +463,16 @@ fn run() -> Result<()> {
             emit(&triage::calibration::describe(&out, &b));
             Ok(())
         }
-        Cmd::Evaluate { experiment, bundle, policy, results, resume, episodes, envs, steps, machine, backend, worker, gpu } => {
+        Cmd::Merge { experiment, from, results, machine } => {
+            let exp = triage::evaluate::Experiment::load(&experiment)?;
+            let cells = triage::evaluate::merge_shards(&exp, &from, &results)?;
+            let dir = triage::evaluate::results_dir(&results, &exp);
+            triage::report::write_all(&dir, &exp, &cells, &format!("{machine} (merged from {} shard results)", from.len()))?;
+            eprintln!("merge: {} cells into {}", cells.len(), dir.display());
+            emit(&std::fs::read_to_string(dir.join("summary.md"))?);
+            Ok(())
+        }
+        Cmd::Evaluate { experiment, bundle, policy, results, resume, shard, episodes, envs, steps, machine, backend, worker, gpu } => {
             let mut exp = triage::evaluate::Experiment::load(&experiment)?;
             if let Some(e) = episodes { exp.episodes = e; }
             if let Some(e) = envs { exp.envs = e; }
@@ -459,7 +497,11 @@ fn run() -> Result<()> {
             let cdir = dir.join("cells");
             std::fs::create_dir_all(&cdir).with_context(|| format!("creating {}", cdir.display()))?;
             let mut w = Worker::spawn(&worker.options(PhysicsKind::Mujoco)).context("starting the worker")?;
-            let keys = exp.cells();
+            let all = exp.cells();
+            let keys: Vec<_> = match shard {
+                Some((i, n)) => all.into_iter().enumerate().filter(|(k, _)| k % n == i).map(|(_, c)| c).collect(),
+                None => all,
+            };
             let t0 = std::time::Instant::now();
             for (i, k) in keys.iter().enumerate() {
                 let path = cdir.join(k.file_name());
@@ -475,6 +517,10 @@ fn run() -> Result<()> {
                 triage::evaluate::write_atomic(&path, serde_json::to_string(&cell)?.as_bytes())?;
             }
             w.close().context("closing the worker")?;
+            if let Some((i, n)) = shard {
+                eprintln!("evaluate: shard {i}/{n} wrote {} cells to {} in {:.0} s; combine the shards with `triage merge`", keys.len(), cdir.display(), t0.elapsed().as_secs_f64());
+                return Ok(());
+            }
             let cells = triage::evaluate::load_cells(&dir, &exp);
             triage::report::write_all(&dir, &exp, &cells, &format!("{machine}, scoring on {}", be.name()))?;
             eprintln!("evaluate: {} cells in {:.0} s; wrote {}", cells.len(), t0.elapsed().as_secs_f64(), dir.display());

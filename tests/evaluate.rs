@@ -134,3 +134,54 @@ fn resume_after_an_interruption_gives_the_same_results() {
     }
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn shards_run_at_once_and_merged_equal_the_unsharded_run() {
+    let (bdir, _) = bundle();
+    let root = std::env::temp_dir().join(format!("triage-shard-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let expf = root.join("sh.toml");
+    std::fs::write(&expf, "name = 'sh'\nmethods = ['vanilla', 'total_u', 'decomposed']\nconditions = ['nominal', 'compound']\nepisodes = 16\nenvs = 16\nsteps = 30\nseed = 6\n").unwrap();
+    let cmd = |args: &[&str], results: &Path| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_triage"));
+        c.args(args).arg("--experiment").arg(&expf).arg("--results").arg(results);
+        c
+    };
+    let eval = |results: &Path, shard: Option<&str>| {
+        let mut c = cmd(&["evaluate", "--backend", "cpu"], results);
+        c.arg("--bundle").arg(bdir).args(["--threads", "1"]);
+        if let Some(s) = shard {
+            c.args(["--shard", s]);
+        }
+        c
+    };
+    let out = eval(&root.join("whole"), None).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // two shards as two processes at once, each with its own worker process
+    let mut a = eval(&root.join("s0"), Some("0/2")).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let mut b = eval(&root.join("s1"), Some("1/2")).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    assert!(a.wait().unwrap().success() && b.wait().unwrap().success());
+    // merging one shard alone is refused and names the missing cells
+    let lone = cmd(&["merge"], &root.join("m")).arg("--from").arg(root.join("s0")).output().unwrap();
+    assert!(!lone.status.success() && String::from_utf8_lossy(&lone.stderr).contains("in none of the shard results"));
+    let m = cmd(&["merge"], &root.join("m")).arg("--from").arg(root.join("s0")).arg(root.join("s1")).output().unwrap();
+    assert!(m.status.success(), "{}", String::from_utf8_lossy(&m.stderr));
+    let csv = |d: &Path| {
+        std::fs::read_to_string(d.join("sh/cells.csv"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let f: Vec<&str> = l.split(',').collect();
+                [&f[..14], &f[16..]].concat().join(",")
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(csv(&root.join("whole")), csv(&root.join("m")));
+    let tables = |d: &Path| {
+        let s = std::fs::read_to_string(d.join("sh/summary.md")).unwrap();
+        s.lines().filter(|l| l.starts_with('|')).map(String::from).collect::<Vec<_>>()
+    };
+    assert_eq!(tables(&root.join("whole")), tables(&root.join("m")));
+    let _ = std::fs::remove_dir_all(&root);
+}
