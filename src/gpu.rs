@@ -66,6 +66,11 @@ fn summary(info: &wgpu::AdapterInfo) -> AdapterSummary {
 }
 
 fn instance() -> (wgpu::Instance, wgpu::Backends) {
+    // The GL backend's EGL probe complains on stderr when XDG_RUNTIME_DIR is unset (headless
+    // servers, CI); point it at the temp dir rather than print a spurious error.
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
+    }
     let desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
     let backends = desc.backends;
     (wgpu::Instance::new(desc), backends)
