@@ -190,12 +190,8 @@ enum Cmd {
         worker: WorkerArgs,
         #[command(flatten)]
         gpu: GpuArgs,
-        /// Write the outcomes as JSON here.
-        #[arg(long)]
-        json: Option<PathBuf>,
-        /// Write a Markdown table here.
-        #[arg(long)]
-        markdown: Option<PathBuf>,
+        #[command(flatten)]
+        out: OutputArgs,
     },
 }
 
@@ -243,12 +239,8 @@ enum BenchCmd {
         /// Seed of the random weights and inputs.
         #[arg(long, default_value_t = 7)]
         seed: u64,
-        /// Write the rows as JSON here.
-        #[arg(long)]
-        json: Option<PathBuf>,
-        /// Write the Markdown table here as well as printing it.
-        #[arg(long)]
-        markdown: Option<PathBuf>,
+        #[command(flatten)]
+        out: OutputArgs,
         #[command(flatten)]
         gpu: GpuArgs,
     },
@@ -275,10 +267,8 @@ enum BenchCmd {
         worker: WorkerArgs,
         #[command(flatten)]
         gpu: GpuArgs,
-        #[arg(long)]
-        json: Option<PathBuf>,
-        #[arg(long)]
-        markdown: Option<PathBuf>,
+        #[command(flatten)]
+        out: OutputArgs,
     },
     /// Environment steps per second of the physics worker: full episodes of random actions
     /// (a moving arm), through the binary protocol, for each physics backend and batch size.
@@ -300,13 +290,19 @@ enum BenchCmd {
         seed: u64,
         #[command(flatten)]
         worker: WorkerArgs,
-        /// Write the rows as JSON here.
-        #[arg(long)]
-        json: Option<PathBuf>,
-        /// Write the Markdown table here as well as printing it.
-        #[arg(long)]
-        markdown: Option<PathBuf>,
+        #[command(flatten)]
+        out: OutputArgs,
     },
+}
+
+#[derive(Args, Clone)]
+struct OutputArgs {
+    /// Write the rows as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write the Markdown table here as well as printing it.
+    #[arg(long)]
+    markdown: Option<PathBuf>,
 }
 
 #[derive(Args, Clone)]
@@ -341,12 +337,12 @@ fn emit(text: &str) {
 }
 
 /// Prints a table and writes it, and the rows as JSON, where asked.
-fn report<T: serde::Serialize>(rows: &T, table: &str, json: Option<PathBuf>, markdown: Option<PathBuf>) -> Result<()> {
+fn report<T: serde::Serialize>(rows: &T, table: &str, out: OutputArgs) -> Result<()> {
     emit(table);
-    if let Some(p) = json {
+    if let Some(p) = out.json {
         std::fs::write(&p, serde_json::to_string_pretty(rows)?).with_context(|| format!("writing {}", p.display()))?;
     }
-    if let Some(p) = markdown {
+    if let Some(p) = out.markdown {
         std::fs::write(&p, table).with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(())
@@ -387,7 +383,7 @@ fn run() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Bench(BenchCmd::Kernels { sizes, backends, warmup, min_reps, budget_s, seed, json, markdown, gpu }) => {
+        Cmd::Bench(BenchCmd::Kernels { sizes, backends, warmup, min_reps, budget_s, seed, out, gpu }) => {
             if sizes.is_empty() || sizes.contains(&0) {
                 bail!("--sizes needs positive batch sizes");
             }
@@ -431,7 +427,7 @@ fn run() -> Result<()> {
                 }
             }
             let table = bench::kernel_table(&rows);
-            report(&rows, &table, json, markdown)
+            report(&rows, &table, out)
         }
         Cmd::Calibrate {
             policy, out, transitions, envs, steps, seed, m_a, m_e, runtime_steps, members, hidden, activation, epochs, batch, lr, patience,
@@ -550,7 +546,7 @@ fn run() -> Result<()> {
             eprintln!("score: wrote {}", out.display());
             Ok(())
         }
-        Cmd::Rollout { policy, conditions, episodes, envs, steps, seed, backend, physics, worker, gpu, json, markdown } => {
+        Cmd::Rollout { policy, conditions, episodes, envs, steps, seed, backend, physics, worker, gpu, out } => {
             let conds = conditions.iter().map(|c| triage::rollout::Condition::parse(c)).collect::<Result<Vec<_>, _>>()?;
             let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
             let spec = triage::model::EngineSpec::policy_only(pol.mlp.clone());
@@ -570,9 +566,9 @@ fn run() -> Result<()> {
             for o in &rows {
                 table.push_str(&format!("| {} | {} | {:.1} | [{:.1}, {:.1}] | {} | {:.0} | {:.1} |\n", o.condition, o.episodes, 100.0 * o.success_rate, 100.0 * o.ci95.0, 100.0 * o.ci95.1, o.invalid, o.env_steps_per_s, o.wall_s));
             }
-            report(&rows, &table, json, markdown)
+            report(&rows, &table, out)
         }
-        Cmd::Bench(BenchCmd::Pipeline { sizes, steps, bundle, policy, backend, physics, seed, worker, gpu, json, markdown }) => {
+        Cmd::Bench(BenchCmd::Pipeline { sizes, steps, bundle, policy, backend, physics, seed, worker, gpu, out }) => {
             if sizes.is_empty() || sizes.contains(&0) || steps < 2 {
                 bail!("--sizes needs positive batch sizes and --steps at least 2");
             }
@@ -594,9 +590,9 @@ fn run() -> Result<()> {
             }
             w.close().context("closing the worker")?;
             let table = bench::pipeline_table(&rows);
-            report(&rows, &table, json, markdown)
+            report(&rows, &table, out)
         }
-        Cmd::Bench(BenchCmd::Physics { physics, sizes, steps, warmup_steps, seed, worker, json, markdown }) => {
+        Cmd::Bench(BenchCmd::Physics { physics, sizes, steps, warmup_steps, seed, worker, out }) => {
             if sizes.is_empty() || sizes.contains(&0) || steps == 0 {
                 bail!("--sizes needs positive batch sizes and --steps a positive count");
             }
@@ -612,7 +608,7 @@ fn run() -> Result<()> {
                 w.close().context("closing the worker")?;
             }
             let table = bench::physics_table(&rows);
-            report(&rows, &table, json, markdown)
+            report(&rows, &table, out)
         }
     }
 }

@@ -24,6 +24,24 @@ pub fn pooled_r(cells: &[Cell], pred: impl Fn(&Cell) -> bool) -> f64 {
     pearson(&m)
 }
 
+/// A methods x conditions table of one value per cell.
+fn method_table(s: &mut String, exp: &Experiment, cells: &[Cell], alpha: f32, title: &str, absent: &str, value: impl Fn(&Cell) -> String) {
+    let _ = writeln!(s, "{title}");
+    let _ = write!(s, "| method |");
+    for c in &exp.conditions {
+        let _ = write!(s, " {c} |");
+    }
+    let _ = writeln!(s, "\n|---|{}", "---:|".repeat(exp.conditions.len()));
+    for &m in &exp.methods {
+        let _ = write!(s, "| {} |", m.label());
+        for c in &exp.conditions {
+            let v = find(cells, m, c, alpha).map(&value).unwrap_or_else(|| absent.to_string());
+            let _ = write!(s, " {v} |");
+        }
+        let _ = writeln!(s);
+    }
+}
+
 /// The Markdown summary.
 pub fn summary(exp: &Experiment, cells: &[Cell], machine: &str) -> String {
     let mut s = String::new();
@@ -34,43 +52,11 @@ pub fn summary(exp: &Experiment, cells: &[Cell], machine: &str) -> String {
         exp.episodes, exp.steps, exp.envs, exp.seed, exp.m_a, exp.m_e, exp.recovery, exp.recovery_samples, if exp.offline_threshold { "offline" } else { "runtime" }
     );
     for &alpha in &exp.alphas {
-        let _ = writeln!(s, "## Success rate (%), alpha = {alpha}, with 95% Wilson intervals\n");
-        let _ = write!(s, "| method |");
-        for c in &exp.conditions {
-            let _ = write!(s, " {c} |");
-        }
-        let _ = writeln!(s, "\n|---|{}", "---:|".repeat(exp.conditions.len()));
-        for &m in &exp.methods {
-            let _ = write!(s, "| {} |", m.label());
-            for c in &exp.conditions {
-                match find(cells, m, c, alpha) {
-                    Some(x) => {
-                        let _ = write!(s, " {} [{}, {}] |", pct(x.success_rate), pct(x.ci95.0), pct(x.ci95.1));
-                    }
-                    None => {
-                        let _ = write!(s, " not run |");
-                    }
-                }
-            }
-            let _ = writeln!(s);
-        }
-        let _ = writeln!(s, "\n## Trigger rates (% of steps), alpha = {alpha}: alea > tau_alea / epis > tau_epis / recovery applied / dampening applied\n");
-        let _ = write!(s, "| method |");
-        for c in &exp.conditions {
-            let _ = write!(s, " {c} |");
-        }
-        let _ = writeln!(s, "\n|---|{}", "---:|".repeat(exp.conditions.len()));
-        for &m in &exp.methods {
-            let _ = write!(s, "| {} |", m.label());
-            for c in &exp.conditions {
-                if let Some(x) = find(cells, m, c, alpha) {
-                    let _ = write!(s, " {} / {} / {} / {} |", pct(x.alea_trigger_rate), pct(x.epis_trigger_rate), pct(x.recovery_rate), pct(x.dampening_rate));
-                } else {
-                    let _ = write!(s, " |");
-                }
-            }
-            let _ = writeln!(s);
-        }
+        let success = |x: &Cell| format!("{} [{}, {}]", pct(x.success_rate), pct(x.ci95.0), pct(x.ci95.1));
+        method_table(&mut s, exp, cells, alpha, &format!("## Success rate (%), alpha = {alpha}, with 95% Wilson intervals\n"), "not run", success);
+        let rates = |x: &Cell| format!("{} / {} / {} / {}", pct(x.alea_trigger_rate), pct(x.epis_trigger_rate), pct(x.recovery_rate), pct(x.dampening_rate));
+        let title = format!("\n## Trigger rates (% of steps), alpha = {alpha}: alea > tau_alea / epis > tau_epis / recovery applied / dampening applied\n");
+        method_table(&mut s, exp, cells, alpha, &title, "", rates);
     }
     let _ = writeln!(s, "\n## Pearson r between sigma_alea and sigma_epis (all steps t >= 1)\n");
     let _ = writeln!(s, "| condition | r |\n|---|---:|");

@@ -62,6 +62,18 @@ fn strip(c: &triage::evaluate::Cell) -> serde_json::Value {
     v
 }
 
+/// cells.csv of a results root without the timing columns (wall_s, env_steps_per_s).
+fn csv_without_timing(d: &Path, name: &str) -> Vec<String> {
+    std::fs::read_to_string(d.join(name).join("cells.csv"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            [&f[..14], &f[16..]].concat().join(",")
+        })
+        .collect()
+}
+
 #[test]
 fn small_run_is_sane_and_a_rerun_is_identical() {
     let exp = small_experiment("e2e");
@@ -117,17 +129,7 @@ fn resume_after_an_interruption_gives_the_same_results() {
     }
     let log = run(&part, true);
     assert_eq!(log.matches("finished earlier, kept").count(), 2, "{log}");
-    let csv = |d: &Path| {
-        std::fs::read_to_string(d.join("small/cells.csv"))
-            .unwrap()
-            .lines()
-            .map(|l| {
-                let f: Vec<&str> = l.split(',').collect();
-                // drop wall_s and env_steps_per_s
-                [&f[..14], &f[16..]].concat().join(",")
-            })
-            .collect::<Vec<_>>()
-    };
+    let csv = |d: &Path| csv_without_timing(d, "small");
     assert_eq!(csv(&whole), csv(&part));
     for f in ["summary.md", "metrics.json", "trigger_rates.svg", "heights.svg", "alea_epis_hist.svg"] {
         assert!(part.join("small").join(f).exists(), "{f}");
@@ -167,16 +169,7 @@ fn shards_run_at_once_and_merged_equal_the_unsharded_run() {
     assert!(!lone.status.success() && String::from_utf8_lossy(&lone.stderr).contains("in none of the shard results"));
     let m = cmd(&["merge"], &root.join("m")).arg("--from").arg(root.join("s0")).arg(root.join("s1")).output().unwrap();
     assert!(m.status.success(), "{}", String::from_utf8_lossy(&m.stderr));
-    let csv = |d: &Path| {
-        std::fs::read_to_string(d.join("sh/cells.csv"))
-            .unwrap()
-            .lines()
-            .map(|l| {
-                let f: Vec<&str> = l.split(',').collect();
-                [&f[..14], &f[16..]].concat().join(",")
-            })
-            .collect::<Vec<_>>()
-    };
+    let csv = |d: &Path| csv_without_timing(d, "sh");
     assert_eq!(csv(&root.join("whole")), csv(&root.join("m")));
     let tables = |d: &Path| {
         let s = std::fs::read_to_string(d.join("sh/summary.md")).unwrap();
