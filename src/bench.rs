@@ -223,10 +223,12 @@ pub fn host_memory_mib() -> (f64, f64) {
     (field("VmRSS:"), field("VmHWM:"))
 }
 
-/// The Decomposed loop under the compound condition for `steps` steps on `n` environments.
+/// The Decomposed loop under the compound condition for `steps` steps on `n` environments,
+/// split into one group per (worker, backend) pair, the groups' physics and scoring overlapped
+/// (one group: the plain loop).
 pub fn bench_pipeline_at(
-    physics: &mut dyn crate::worker::Physics,
-    backend: &mut dyn ScoringBackend,
+    physics: &mut [&mut dyn crate::worker::Physics],
+    backends: &mut [Box<dyn ScoringBackend>],
     tau_alea: f32,
     tau_epis: f32,
     n: usize,
@@ -234,27 +236,34 @@ pub fn bench_pipeline_at(
     seed: u64,
 ) -> Result<PipelineRow> {
     use crate::evaluate::Method;
-    use crate::rollout::{run_episodes, Condition, Recovery, TriageController};
-    let name = backend.name();
-    let device = backend.device_bytes();
+    use crate::rollout::{run_episodes_grouped, Condition, Controller, Recovery, TriageController};
+    let groups = backends.len();
+    let name = if groups > 1 { format!("{} x{groups} groups", backends[0].name()) } else { backends[0].name() };
+    let device: u64 = backends.iter().map(|b| b.device_bytes()).sum();
     let gates = Method::Decomposed.gates(tau_alea, tau_epis, 0.3);
-    let mut ctl = TriageController::new(backend, gates, Recovery::Oracle { samples: 5 });
+    let mut ctls: Vec<TriageController<'_>> =
+        backends.iter_mut().map(|b| TriageController::new(b.as_mut(), gates, Recovery::Oracle { samples: 5 })).collect();
     let cond = Condition::parse("compound")?;
-    let o = run_episodes(physics, &mut ctl, &cond, n, n, steps, seed, |_, _| {})?;
+    let per_group = n.div_ceil(groups);
+    let mut refs: Vec<&mut dyn Controller> = ctls.iter_mut().map(|c| c as &mut dyn Controller).collect();
+    let o = run_episodes_grouped(physics, &mut refs, &cond, n, per_group, steps, seed, |_, _| {})?;
+    drop(refs);
+    let sensor_s: f64 = ctls.iter().map(|c| c.sensor_s).sum();
+    let score_s: f64 = ctls.iter().map(|c| c.score_s).sum();
     let per = |s: f64| 1e3 * s / steps as f64;
     let (rss, peak) = host_memory_mib();
     Ok(PipelineRow {
         backend: name,
-        physics: physics.info().backend.clone(),
+        physics: physics[0].info().backend.clone(),
         n,
         steps,
         wall_s: o.wall_s,
         env_steps_per_s: o.env_steps_per_s,
         physics_ms: per(o.physics_s),
-        transfer_ms: per(o.worker_call_s - o.physics_s),
-        sensor_ms: per(ctl.sensor_s),
-        scoring_policy_ms: per(ctl.score_s),
-        bookkeeping_ms: per(o.controller_s - ctl.sensor_s - ctl.score_s),
+        transfer_ms: per((o.worker_call_s - o.physics_s).max(0.0)),
+        sensor_ms: per(sensor_s),
+        scoring_policy_ms: per(score_s),
+        bookkeeping_ms: per(o.controller_s - sensor_s - score_s),
         reset_other_ms: per(o.wall_s - o.controller_s - o.worker_call_s),
         host_rss_mib: rss,
         host_peak_mib: peak,

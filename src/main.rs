@@ -263,6 +263,11 @@ enum BenchCmd {
         physics: PhysicsKind,
         #[arg(long, default_value_t = 11)]
         seed: u64,
+        /// Groups of environments in flight at once, each with its own worker and backend:
+        /// one group's physics runs while the host scores another (1: the plain loop). With
+        /// several groups the per-stage times overlap and add up to more than the wall time.
+        #[arg(long, default_value_t = 1)]
+        groups: usize,
         #[command(flatten)]
         worker: WorkerArgs,
         #[command(flatten)]
@@ -568,27 +573,37 @@ fn run() -> Result<()> {
             }
             report(&rows, &table, out)
         }
-        Cmd::Bench(BenchCmd::Pipeline { sizes, steps, bundle, policy, backend, physics, seed, worker, gpu, out }) => {
-            if sizes.is_empty() || sizes.contains(&0) || steps < 2 {
-                bail!("--sizes needs positive batch sizes and --steps at least 2");
+        Cmd::Bench(BenchCmd::Pipeline { sizes, steps, bundle, policy, backend, physics, seed, groups, worker, gpu, out }) => {
+            if sizes.is_empty() || sizes.contains(&0) || steps < 2 || groups == 0 {
+                bail!("--sizes needs positive batch sizes, --steps at least 2 and --groups at least 1");
             }
             let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
             let b = triage::calibration::load_bundle(&bundle, 36, 8, Some(&pol.sha256))
                 .with_context(|| format!("loading {} (run `triage calibrate` first)", bundle.display()))?;
             let t = &b.manifest.thresholds;
-            let cap = *sizes.iter().max().unwrap();
-            let mut be = triage::make_backend(backend, b.spec(&pol.mlp), cap, &gpu.options()).context("creating the scoring backend")?;
-            let mut w = Worker::spawn(&worker.options(physics)).context("starting the worker")?;
-            eprintln!("bench pipeline: {} with the {} worker", be.name(), physics.as_str());
+            let cap = sizes.iter().max().unwrap().div_ceil(groups);
+            let mut bes = (0..groups)
+                .map(|_| triage::make_backend(backend, b.spec(&pol.mlp), cap, &gpu.options()))
+                .collect::<Result<Vec<_>, _>>()
+                .context("creating the scoring backends")?;
+            let mut wopts = worker.options(physics);
+            if groups > 1 && wopts.threads == 0 {
+                wopts.threads = (std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) / groups).max(1);
+            }
+            let mut ws = (0..groups).map(|_| Worker::spawn(&wopts)).collect::<Result<Vec<_>, _>>().context("starting the workers")?;
+            eprintln!("bench pipeline: {} with {groups} {} worker(s)", bes[0].name(), physics.as_str());
             let mut rows = Vec::new();
             for &n in &sizes {
+                let mut wr: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();
                 // an untimed short run first (MJX compiles per batch size)
-                bench::bench_pipeline_at(&mut w, be.as_mut(), t.tau_alea, t.tau_epis, n, 2, seed)?;
-                let r = bench::bench_pipeline_at(&mut w, be.as_mut(), t.tau_alea, t.tau_epis, n, steps, seed).with_context(|| format!("N = {n}"))?;
+                bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, 2, seed)?;
+                let r = bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, steps, seed).with_context(|| format!("N = {n}"))?;
                 eprintln!("  N={:>6} {:>9.0} env-steps/s (physics {:.2} ms, transfer {:.2} ms, scoring+policy {:.2} ms per step)", n, r.env_steps_per_s, r.physics_ms, r.transfer_ms, r.scoring_policy_ms);
                 rows.push(r);
             }
-            w.close().context("closing the worker")?;
+            for w in ws {
+                w.close().context("closing a worker")?;
+            }
             let table = bench::pipeline_table(&rows);
             report(&rows, &table, out)
         }

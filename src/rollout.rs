@@ -108,6 +108,7 @@ pub struct Outcome {
 
 /// Runs `episodes` episodes of `steps` control steps in batches of up to `envs`.
 /// Batch b resets with seed `seed + b`; environment i of it draws sensor stream `b * envs + i`.
+#[allow(clippy::too_many_arguments)]
 pub fn run_episodes(
     physics: &mut dyn Physics,
     controller: &mut dyn Controller,
@@ -116,37 +117,76 @@ pub fn run_episodes(
     envs: usize,
     steps: usize,
     seed: u64,
+    progress: impl FnMut(usize, usize),
+) -> Result<Outcome> {
+    run_episodes_grouped(&mut [physics], &mut [controller], cond, episodes, envs, steps, seed, progress)
+}
+
+/// As [`run_episodes`], with G groups of environments in flight at once, each with its own
+/// worker and controller: while one group's worker steps its physics, the host runs the
+/// controllers of the others. Batch b (same seeds and sensor streams as in `run_episodes`)
+/// goes to group b mod G, so the results equal `run_episodes` with the same `envs`.
+#[allow(clippy::too_many_arguments)]
+pub fn run_episodes_grouped(
+    physics: &mut [&mut dyn Physics],
+    controllers: &mut [&mut dyn Controller],
+    cond: &Condition,
+    episodes: usize,
+    envs: usize,
+    steps: usize,
+    seed: u64,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Outcome> {
-    if envs == 0 || episodes == 0 {
-        return Err(TriageError::Config("episodes and environments must be positive".into()));
+    let groups = physics.len();
+    if envs == 0 || episodes == 0 || groups == 0 || controllers.len() != groups {
+        return Err(TriageError::Config("episodes, environments and groups must be positive, one controller per group".into()));
     }
-    let (od, ad) = (physics.info().obs_dim, physics.info().act_dim);
+    let (od, ad) = (physics[0].info().obs_dim, physics[0].info().act_dim);
     let t0 = std::time::Instant::now();
     let (mut done, mut successes, mut invalid, mut batch) = (0usize, 0usize, 0usize, 0u64);
     let (mut physics_s, mut worker_call_s, mut controller_s) = (0.0f64, 0.0f64, 0.0f64);
     while done < episodes {
-        let n = envs.min(episodes - done);
-        let mass = vec![cond.mass_scale; n];
-        let fric = vec![cond.friction_scale; n];
-        let mut o = physics.reset(seed.wrapping_add(batch), &mass, &fric)?;
-        let mut noise = SensorNoise::new(cond.sensor(od), seed, batch * envs as u64, n);
-        controller.begin(n);
-        let mut actions = vec![0.0f32; n * ad];
+        // one round: up to one batch per group
+        let mut live = Vec::new();
+        for g in 0..groups {
+            let n = envs.min(episodes - done);
+            if n == 0 {
+                break;
+            }
+            let mass = vec![cond.mass_scale; n];
+            let fric = vec![cond.friction_scale; n];
+            let o = physics[g].reset(seed.wrapping_add(batch), &mass, &fric)?;
+            let noise = SensorNoise::new(cond.sensor(od), seed, batch * envs as u64, n);
+            controllers[g].begin(n);
+            live.push((g, o, noise, vec![0.0f32; n * ad]));
+            done += n;
+            batch += 1;
+        }
         for t in 0..steps {
-            let tc = std::time::Instant::now();
-            controller.act(t, &o.obs, &o.valid, &mut noise, &mut actions)?;
+            for (g, o, noise, actions) in live.iter_mut() {
+                if t > 0 {
+                    let tw = std::time::Instant::now();
+                    *o = physics[*g].recv_step()?;
+                    worker_call_s += tw.elapsed().as_secs_f64();
+                    physics_s += o.physics_seconds as f64;
+                }
+                let tc = std::time::Instant::now();
+                controllers[*g].act(t, &o.obs, &o.valid, noise, actions)?;
+                let tw = std::time::Instant::now();
+                controller_s += (tw - tc).as_secs_f64();
+                physics[*g].send_step(actions)?;
+                worker_call_s += tw.elapsed().as_secs_f64();
+            }
+        }
+        for (g, o, _, _) in live.iter_mut() {
             let tw = std::time::Instant::now();
-            controller_s += (tw - tc).as_secs_f64();
-            o = physics.step(&actions)?;
+            *o = physics[*g].recv_step()?;
             worker_call_s += tw.elapsed().as_secs_f64();
             physics_s += o.physics_seconds as f64;
+            controllers[*g].end(&o.obs, &o.valid);
+            successes += o.success.iter().zip(&o.valid).filter(|(s, v)| **s && **v).count();
+            invalid += physics[*g].invalid_count();
         }
-        controller.end(&o.obs, &o.valid);
-        successes += o.success.iter().zip(&o.valid).filter(|(s, v)| **s && **v).count();
-        invalid += physics.invalid_count();
-        done += n;
-        batch += 1;
         progress(done, episodes);
     }
     let wall_s = t0.elapsed().as_secs_f64();

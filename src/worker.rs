@@ -114,7 +114,14 @@ pub trait Physics {
     /// Starts a new episode for `mass_scale.len()` environments.
     fn reset(&mut self, seed: u64, mass_scale: &[f32], friction_scale: &[f32]) -> Result<Observation>;
     /// Applies one action per environment (`n x act_dim`) for one control step.
-    fn step(&mut self, actions: &[f32]) -> Result<Observation>;
+    fn step(&mut self, actions: &[f32]) -> Result<Observation> {
+        self.send_step(actions)?;
+        self.recv_step()
+    }
+    /// Starts a step and returns at once: the worker steps while the host does other work.
+    fn send_step(&mut self, actions: &[f32]) -> Result<()>;
+    /// Waits for the observation of the step started by `send_step`.
+    fn recv_step(&mut self) -> Result<Observation>;
     /// Environments marked invalid (non-finite state) since the last reset.
     fn invalid_count(&self) -> usize;
 }
@@ -404,6 +411,10 @@ impl Worker {
 
     fn request_obs(&mut self, frame: Vec<u8>) -> Result<Observation> {
         self.send_raw(&frame)?;
+        self.read_obs()
+    }
+
+    fn read_obs(&mut self) -> Result<Observation> {
         let (kind, payload) = self.recv()?;
         if kind != OBS {
             return Err(self.unexpected(kind, &payload, "OBS"));
@@ -465,7 +476,7 @@ impl Physics for Worker {
         self.request_obs(encode_frame(RESET, &p))
     }
 
-    fn step(&mut self, actions: &[f32]) -> Result<Observation> {
+    fn send_step(&mut self, actions: &[f32]) -> Result<()> {
         let ad = self.hello.act_dim;
         if self.n == 0 {
             return Err(TriageError::Config("step before reset".into()));
@@ -487,7 +498,11 @@ impl Physics for Worker {
             }
         }
         p.extend_from_slice(bytemuck::cast_slice(&clean));
-        self.request_obs(encode_frame(STEP, &p))
+        self.send_raw(&encode_frame(STEP, &p))
+    }
+
+    fn recv_step(&mut self) -> Result<Observation> {
+        self.read_obs()
     }
 
     fn invalid_count(&self) -> usize {

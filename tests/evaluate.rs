@@ -178,3 +178,38 @@ fn shards_run_at_once_and_merged_equal_the_unsharded_run() {
     assert_eq!(tables(&root.join("whole")), tables(&root.join("m")));
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn grouped_loop_with_two_workers_equals_the_plain_loop() {
+    use triage::rollout::{run_episodes, run_episodes_grouped, Condition, Recovery, TriageController};
+    let (_, b) = bundle();
+    let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
+    let t = &b.manifest.thresholds;
+    let gates = Method::Decomposed.gates(t.tau_alea, t.tau_epis, 0.3);
+    let cond = Condition::parse("compound").unwrap();
+    let mk = || triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), 12, &Default::default()).unwrap();
+    let opts = triage::worker::WorkerOptions { threads: 1, ..Default::default() };
+    // plain: 3 batches of 12 one after the other
+    let mut be = mk();
+    let mut w = triage::worker::Worker::spawn(&opts).unwrap();
+    let mut plain = TriageController::new(be.as_mut(), gates, Recovery::Oracle { samples: 5 });
+    let p = run_episodes(&mut w, &mut plain, &cond, 36, 12, 25, 21, |_, _| {}).unwrap();
+    // grouped: the same batches on two workers at once (batches 0 and 2 in group 0, 1 in group 1)
+    let (mut b0, mut b1) = (mk(), mk());
+    let (mut w0, mut w1) = (triage::worker::Worker::spawn(&opts).unwrap(), triage::worker::Worker::spawn(&opts).unwrap());
+    let mut c0 = TriageController::new(b0.as_mut(), gates, Recovery::Oracle { samples: 5 });
+    let mut c1 = TriageController::new(b1.as_mut(), gates, Recovery::Oracle { samples: 5 });
+    let g = run_episodes_grouped(&mut [&mut w0, &mut w1], &mut [&mut c0, &mut c1], &cond, 36, 12, 25, 21, |_, _| {}).unwrap();
+    assert_eq!((p.successes, p.invalid, p.episodes), (g.successes, g.invalid, g.episodes));
+    // the per-step records: plain holds batches 0, 1, 2 in order; group 0 holds 0 and 2, group 1 holds 1
+    let per_batch = 12 * 25;
+    let (ra, r0, r1) = (&plain.record, &c0.record, &c1.record);
+    assert_eq!(ra.alea.len(), 3 * per_batch);
+    assert_eq!(&ra.alea[..per_batch], &r0.alea[..per_batch]);
+    assert_eq!(&ra.alea[per_batch..2 * per_batch], &r1.alea[..]);
+    assert_eq!(&ra.alea[2 * per_batch..], &r0.alea[per_batch..]);
+    let pe = 12 * 24;
+    assert_eq!(&ra.epis[..pe], &r0.epis[..pe]);
+    assert_eq!(&ra.epis[pe..2 * pe], &r1.epis[..]);
+    assert_eq!((ra.recovered, ra.dampened), (r0.recovered + r1.recovered, r0.dampened + r1.dampened));
+}
