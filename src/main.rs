@@ -26,6 +26,7 @@ enum Cmd {
     /// noise-augmented dynamics ensemble (trained in python_env/), reliable dims, runtime and
     /// offline thresholds; writes a bundle directory.
     Calibrate {
+        /// Policy weights; the manifest (.json) must sit beside them.
         #[arg(long, default_value_os_t = triage::policy::default_path())]
         policy: PathBuf,
         /// Bundle directory to write.
@@ -40,6 +41,7 @@ enum Cmd {
         /// Control steps per collection episode.
         #[arg(long, default_value_t = 250)]
         steps: usize,
+        /// Seed of resets, sensor noise and actions.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Aleatoric threshold multiplier m_a.
@@ -63,8 +65,10 @@ enum Cmd {
         /// Most training epochs (early stopping on the validation split ends sooner).
         #[arg(long, default_value_t = 12)]
         epochs: usize,
+        /// Batch size.
         #[arg(long, default_value_t = 1024)]
         batch: usize,
+        /// Adam learning rate of the ensemble.
         #[arg(long, default_value_t = 1e-3)]
         lr: f64,
         /// Epochs without validation improvement before a member stops.
@@ -73,6 +77,7 @@ enum Cmd {
         /// Train on clean inputs only (no noise augmentation), for comparisons.
         #[arg(long, default_value_t = false)]
         no_augmentation: bool,
+        /// Scoring backend: cpu, gpu, or auto (the GPU when a hardware adapter exists).
         #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
         backend: BackendKind,
         #[command(flatten)]
@@ -90,6 +95,7 @@ enum Cmd {
         /// Calibration bundle (created with default settings if missing).
         #[arg(long, default_value_os_t = triage::calibration::default_bundle_dir())]
         bundle: PathBuf,
+        /// Policy weights; the manifest (.json) must sit beside them.
         #[arg(long, default_value_os_t = triage::policy::default_path())]
         policy: PathBuf,
         /// Results root: outputs go to <root>/<experiment name>/.
@@ -115,6 +121,7 @@ enum Cmd {
         /// A label for the machine, written into the reports.
         #[arg(long, default_value_t = default_machine())]
         machine: String,
+        /// Scoring backend: cpu, gpu, or auto (the GPU when a hardware adapter exists).
         #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
         backend: BackendKind,
         #[command(flatten)]
@@ -145,10 +152,13 @@ enum Cmd {
     /// Score recorded transitions (safetensors with obs, act, next_obs): writes alea (of
     /// next_obs) and epis (of obs, act -> next_obs) per row.
     Score {
+        /// Calibration bundle directory (`triage calibrate` writes it).
         #[arg(long)]
         bundle: PathBuf,
+        /// Transitions to score: safetensors with obs, act, next_obs.
         #[arg(long)]
         input: PathBuf,
+        /// Scoring backend: cpu, gpu, or auto (the GPU when a hardware adapter exists).
         #[arg(long, value_enum, default_value_t = BackendKind::Cpu)]
         backend: BackendKind,
         /// Output safetensors file with alea and epis.
@@ -178,6 +188,7 @@ enum Cmd {
         /// Control steps per episode.
         #[arg(long, default_value_t = 250)]
         steps: usize,
+        /// Seed of resets, sensor noise and actions.
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Scoring backend running the policy.
@@ -248,19 +259,25 @@ enum BenchCmd {
     /// worker, transfer both ways, sensor model, scoring+policy (one fused backend step), and
     /// bookkeeping, with host memory and device buffer sizes.
     Pipeline {
+        /// Batch sizes (environments).
         #[arg(long, value_delimiter = ',', default_value = "256,1024,4096,16384")]
         sizes: Vec<usize>,
         /// Control steps per measured episode.
         #[arg(long, default_value_t = 100)]
         steps: usize,
+        /// Calibration bundle directory (`triage calibrate` writes it).
         #[arg(long, default_value_os_t = triage::calibration::default_bundle_dir())]
         bundle: PathBuf,
+        /// Policy weights; the manifest (.json) must sit beside them.
         #[arg(long, default_value_os_t = triage::policy::default_path())]
         policy: PathBuf,
+        /// Scoring backend: cpu, gpu, or auto (the GPU when a hardware adapter exists).
         #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
         backend: BackendKind,
+        /// Physics backend of the worker: mujoco (CPU) or mjx (JAX, for a GPU).
         #[arg(long, value_enum, default_value_t = PhysicsKind::Mujoco)]
         physics: PhysicsKind,
+        /// Seed of resets, sensor noise and actions.
         #[arg(long, default_value_t = 11)]
         seed: u64,
         /// Groups of environments in flight at once, each with its own worker and backend:
