@@ -11,7 +11,7 @@ pub const LAMBDA: f64 = 1e-6;
 /// Fits the model to `rows` observations of width `dim`: A = dims with variance above
 /// [`ACTIVE_EPS`], mean and 1/N covariance in f64, Cholesky of `cov + lambda I`.
 pub fn fit(data: &[f32], dim: usize, lambda: f64) -> Result<ObservationModel> {
-    if dim == 0 || data.len() % dim != 0 || data.len() < 2 * dim {
+    if dim == 0 || !data.len().is_multiple_of(dim) || data.len() < 2 * dim {
         return Err(TriageError::Shape(format!("aleatoric fit: {} values do not form at least two rows of {dim}", data.len())));
     }
     if data.iter().any(|v| !v.is_finite()) {

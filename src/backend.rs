@@ -76,7 +76,7 @@ pub trait ScoringBackend {
 
 /// Checks that `data` holds whole rows of `width` and returns the number of rows.
 pub fn rows_of(what: &str, data: &[f32], width: usize) -> Result<usize> {
-    if width == 0 || data.len() % width != 0 {
+    if width == 0 || !data.len().is_multiple_of(width) {
         return Err(TriageError::Shape(format!(
             "{what}: {} values is not a whole number of {width}-wide rows",
             data.len()

@@ -329,12 +329,12 @@ pub struct GpuBackend {
 
 fn storage(device: &wgpu::Device, label: &str, floats: usize, limits: &wgpu::Limits) -> Result<wgpu::Buffer> {
     let bytes = (floats.max(1) * 4) as u64;
-    if bytes > limits.max_storage_buffer_binding_size as u64 || bytes > limits.max_buffer_size {
+    if bytes > limits.max_storage_buffer_binding_size || bytes > limits.max_buffer_size {
         return Err(TriageError::Gpu(format!(
             "buffer '{label}' needs {} MiB, over this adapter's limit of {} MiB per storage buffer; \
              use a smaller capacity (--envs) or split the run",
             bytes >> 20,
-            (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size) >> 20
+            limits.max_storage_buffer_binding_size.min(limits.max_buffer_size) >> 20
         )));
     }
     Ok(device.create_buffer(&wgpu::BufferDescriptor {

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use triage::calibration::{calibrate, load_bundle, Bundle, CalibrationConfig};
 use triage::epistemic::EnsembleTraining;
-use triage::evaluate::{run_cell, CellKey, Experiment, Method};
+use triage::evaluate::{run_cell, Experiment, Method};
 
 fn policy_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/policy/lift_policy.safetensors")
