@@ -445,7 +445,8 @@ pub fn calibrate(
 }
 
 /// Loads a bundle, refusing another format version, other dims, another policy (when
-/// `policy_sha256` is given) or any file whose checksum differs from the manifest's.
+/// `policy_sha256` is given) or any file whose checksum differs from the manifest's. The
+/// calibration data file may be absent (a slim copy); the model files may not.
 pub fn load_bundle(dir: &Path, obs_dim: usize, act_dim: usize, policy_sha256: Option<&str>) -> Result<Bundle> {
     let mp = dir.join("manifest.json");
     let bytes = std::fs::read(&mp).map_err(|e| TriageError::Config(format!("{} has no readable manifest.json ({e}); run `triage calibrate --out {}`", dir.display(), dir.display())))?;
@@ -480,6 +481,11 @@ pub fn load_bundle(dir: &Path, obs_dim: usize, act_dim: usize, policy_sha256: Op
     }
     for (f, sha) in &manifest.files {
         let p = dir.join(f);
+        if f == DATA_FILE && !p.exists() {
+            // the calibration transitions are a record, not needed for scoring: a copy of the
+            // bundle without them (e.g. shipped to a GPU machine) still loads
+            continue;
+        }
         let got = sha_file(&p)?;
         if &got != sha {
             return Err(TriageError::Config(format!("{}: checksum differs from the manifest (truncated or modified); recalibrate", p.display())));
@@ -505,7 +511,8 @@ pub fn describe(dir: &Path, b: &Bundle) -> String {
     s.push_str(&format!("TRIAGE calibration bundle {}\n", dir.display()));
     s.push_str(&format!("  format {} v{}, triage {}, python requirements sha256 {}\n", m.format, m.format_version, m.triage_version, &m.python_requirements_sha256[..12.min(m.python_requirements_sha256.len())]));
     s.push_str(&format!("  policy {} (sha256 {})\n", m.policy_path, m.policy_sha256));
-    s.push_str(&format!("  data: {} nominal transitions (sha256 {})\n", m.transitions, m.data_sha256));
+    let slim = if dir.join(DATA_FILE).exists() { "" } else { "; the file is absent from this copy" };
+    s.push_str(&format!("  data: {} nominal transitions (sha256 {}){slim}\n", m.transitions, m.data_sha256));
     s.push_str(&format!("  observation {} dims, action {} dims; active dims A ({}): {:?}\n", m.obs_dim, m.act_dim, m.active.len(), m.active));
     s.push_str(&format!("  aleatoric: Gaussian over A, 1/N covariance + {} I, Cholesky factor\n", m.lambda));
     s.push_str(&format!(

@@ -3,7 +3,7 @@
 
 use crate::controller::{GateRule, Gates};
 use crate::error::{Result, TriageError};
-use crate::rollout::{run_episodes, Condition, TriageController};
+use crate::rollout::{run_episodes_grouped, Condition, TriageController};
 use crate::sensor::wilson95;
 use crate::worker::Physics;
 use crate::ScoringBackend;
@@ -253,8 +253,8 @@ pub fn pearson(m: &[f64; 6]) -> f64 {
 pub fn run_cell(
     exp: &Experiment,
     key: &CellKey,
-    backend: &mut dyn ScoringBackend,
-    physics: &mut dyn Physics,
+    backends: &mut [&mut dyn ScoringBackend],
+    physics: &mut [&mut dyn Physics],
     tau_alea: f32,
     tau_epis: f32,
     progress: impl FnMut(usize, usize),
@@ -262,11 +262,14 @@ pub fn run_cell(
     let cond = Condition::parse(&key.condition)?;
     let gates = key.method.gates(tau_alea, tau_epis, key.alpha);
     let recovery = crate::rollout::Recovery::parse(&exp.recovery, exp.recovery_samples)?;
-    let mut ctl = TriageController::new(backend, gates, recovery);
-    ctl.keep_heights = exp.trajectories;
-    let o = run_episodes(physics, &mut ctl, &cond, exp.episodes, exp.envs, exp.steps, exp.seed, progress)?;
-    let heights = std::mem::take(&mut ctl.heights);
-    let r = ctl.record;
+    let mut ctls: Vec<TriageController<'_>> = backends.iter_mut().map(|b| TriageController::new(&mut **b, gates, recovery)).collect();
+    ctls[0].keep_heights = exp.trajectories;
+    let mut refs: Vec<&mut dyn crate::rollout::Controller> = ctls.iter_mut().map(|c| c as &mut dyn crate::rollout::Controller).collect();
+    let o = run_episodes_grouped(physics, &mut refs, &cond, exp.episodes, exp.envs, exp.steps, exp.seed, progress)?;
+    drop(refs);
+    // group 0 ran batch 0, whose first environments' heights are kept
+    let heights = std::mem::take(&mut ctls[0].heights);
+    let r = crate::rollout::StepRecord::merge(ctls.into_iter().map(|c| c.record));
     let mo = moments(&r.alea_at_epis, &r.epis);
     let mut hist = vec![vec![0u32; HIST_BINS]; HIST_BINS];
     for (a, e) in r.alea_at_epis.iter().zip(&r.epis) {

@@ -37,6 +37,9 @@ pub struct GpuOptions {
     /// Also use the 128 x 128 tile kernel for layers of 128 or more outputs (faster on lavapipe;
     /// not yet measured on a hardware GPU, so off by default).
     pub wide_tiles: bool,
+    /// The adapter on this PCI bus id (any spelling [`normalise_pci_bus_id`] reads): how one
+    /// host with several GPUs gives each its own backend.
+    pub pci_bus_id: Option<String>,
 }
 
 /// What was found: one line per adapter.
@@ -47,11 +50,19 @@ pub struct AdapterSummary {
     pub device_type: String,
     pub driver: String,
     pub software: bool,
+    /// `dddd:bb:dd.f`, or empty where the driver does not say.
+    pub pci_bus_id: String,
+    /// The PCI vendor id (0x10de for NVIDIA).
+    pub vendor: u32,
 }
 
 impl std::fmt::Display for AdapterSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{} ({}, {}, driver {})", self.name, self.backend, self.device_type, self.driver)
+        write!(f, "{} ({}, {}, driver {}", self.name, self.backend, self.device_type, self.driver)?;
+        if !self.pci_bus_id.is_empty() {
+            write!(f, ", PCI {}", self.pci_bus_id)?;
+        }
+        write!(f, ")")
     }
 }
 
@@ -62,7 +73,64 @@ fn summary(info: &wgpu::AdapterInfo) -> AdapterSummary {
         device_type: format!("{:?}", info.device_type),
         driver: format!("{} {}", info.driver, info.driver_info).trim().to_string(),
         software: info.device_type == wgpu::DeviceType::Cpu,
+        pci_bus_id: normalise_pci_bus_id(&info.device_pci_bus_id).unwrap_or_default(),
+        vendor: info.vendor,
     }
+}
+
+/// A PCI bus id in the one spelling this crate compares: `dddd:bb:dd.f`, lower-case hex.
+/// Reads Vulkan's `0000:18:00.0`, nvidia-smi's `00000000:18:00.0` and a bare `18:00.0`.
+pub fn normalise_pci_bus_id(s: &str) -> Option<String> {
+    let s = s.trim();
+    let (head, func) = s.rsplit_once('.')?;
+    let parts: Vec<&str> = head.split(':').collect();
+    let (domain, bus, dev) = match parts.as_slice() {
+        [d, b, v] => (*d, *b, *v),
+        [b, v] => ("0", *b, *v),
+        _ => return None,
+    };
+    let hex = |x: &str, max: u64| u64::from_str_radix(x, 16).ok().filter(|v| *v <= max && !x.is_empty());
+    Some(format!("{:04x}:{:02x}:{:02x}.{:x}", hex(domain, u32::MAX as u64)?, hex(bus, 0xff)?, hex(dev, 0x1f)?, hex(func, 7)?))
+}
+
+/// One hardware GPU of this host, as wgpu sees it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GpuDevice {
+    pub name: String,
+    pub pci_bus_id: String,
+    /// The index CUDA gives this GPU under `CUDA_DEVICE_ORDER=PCI_BUS_ID` (NVIDIA GPUs only):
+    /// its rank by bus id among the host's NVIDIA GPUs.
+    pub cuda_index: Option<usize>,
+}
+
+/// NVIDIA PCI vendor id.
+pub const VENDOR_NVIDIA: u32 = 0x10de;
+
+/// The host's hardware GPUs, one per PCI bus id (an adapter seen through several APIs counts
+/// once), in bus-id order. GPUs whose driver reports no bus id are left out.
+pub fn gpu_devices_from(adapters: &[AdapterSummary]) -> Vec<GpuDevice> {
+    let mut seen: Vec<&AdapterSummary> = Vec::new();
+    for a in adapters.iter().filter(|a| !a.software && !a.pci_bus_id.is_empty()) {
+        if !seen.iter().any(|b| b.pci_bus_id == a.pci_bus_id) {
+            seen.push(a);
+        }
+    }
+    seen.sort_by(|a, b| a.pci_bus_id.cmp(&b.pci_bus_id));
+    let mut cuda = 0;
+    seen.into_iter()
+        .map(|a| {
+            let cuda_index = (a.vendor == VENDOR_NVIDIA).then(|| {
+                cuda += 1;
+                cuda - 1
+            });
+            GpuDevice { name: a.name.clone(), pci_bus_id: a.pci_bus_id.clone(), cuda_index }
+        })
+        .collect()
+}
+
+/// [`gpu_devices_from`] the adapters wgpu finds.
+pub fn gpu_devices() -> Vec<GpuDevice> {
+    gpu_devices_from(&list_adapters())
 }
 
 fn instance() -> (wgpu::Instance, wgpu::Backends) {
@@ -103,6 +171,16 @@ pub fn select_adapter(opts: &GpuOptions) -> Result<wgpu::Adapter> {
     let mut adapters = pollster::block_on(inst.enumerate_adapters(backends));
     let found: Vec<String> = adapters.iter().map(|a| summary(&a.get_info()).to_string()).collect();
     let listing = if found.is_empty() { "none".to_string() } else { found.join("; ") };
+    if let Some(bus) = &opts.pci_bus_id {
+        let want = normalise_pci_bus_id(bus)
+            .ok_or_else(|| TriageError::Config(format!("'{bus}' is not a PCI bus id (expected e.g. 0000:18:00.0)")))?;
+        adapters.retain(|a| normalise_pci_bus_id(&a.get_info().device_pci_bus_id).as_deref() == Some(want.as_str()));
+        if adapters.is_empty() {
+            return Err(TriageError::NoAdapter(format!(
+                "no adapter on PCI bus {want} (found: {listing}); run `triage adapters` to list them with their bus ids"
+            )));
+        }
+    }
     if let Some(want) = &opts.adapter {
         let w = want.to_ascii_lowercase();
         adapters.retain(|a| a.get_info().name.to_ascii_lowercase().contains(&w));

@@ -12,6 +12,7 @@ pub mod error;
 pub mod evaluate;
 pub mod gpu;
 pub mod model;
+pub mod placement;
 pub mod policy;
 pub mod report;
 pub mod rollout;

@@ -124,6 +124,11 @@ enum Cmd {
         /// Scoring backend: cpu, gpu, or auto (the GPU when a hardware adapter exists).
         #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
         backend: BackendKind,
+        /// Physics backend of the workers: mujoco (CPU) or mjx (JAX, for a GPU).
+        #[arg(long, value_enum, default_value_t = PhysicsKind::Mujoco)]
+        physics: PhysicsKind,
+        #[command(flatten)]
+        place: PlaceArgs,
         #[command(flatten)]
         worker: WorkerArgs,
         #[command(flatten)]
@@ -222,7 +227,7 @@ struct GpuArgs {
 
 impl GpuArgs {
     fn options(&self) -> GpuOptions {
-        GpuOptions { adapter: self.adapter.clone(), allow_software: self.allow_software, members_per_dispatch: None, wide_tiles: self.wide_tiles }
+        GpuOptions { adapter: self.adapter.clone(), allow_software: self.allow_software, members_per_dispatch: None, wide_tiles: self.wide_tiles, pci_bus_id: None }
     }
 }
 
@@ -280,11 +285,8 @@ enum BenchCmd {
         /// Seed of resets, sensor noise and actions.
         #[arg(long, default_value_t = 11)]
         seed: u64,
-        /// Groups of environments in flight at once, each with its own worker and backend:
-        /// one group's physics runs while the host scores another (1: the plain loop). With
-        /// several groups the per-stage times overlap and add up to more than the wall time.
-        #[arg(long, default_value_t = 1)]
-        groups: usize,
+        #[command(flatten)]
+        place: PlaceArgs,
         #[command(flatten)]
         worker: WorkerArgs,
         #[command(flatten)]
@@ -328,6 +330,34 @@ struct OutputArgs {
 }
 
 #[derive(Args, Clone)]
+struct PlaceArgs {
+    /// Groups of environments in flight at once (per GPU with --gpus), each with its own worker
+    /// and backend: one group's physics runs while the host scores another (1: the plain loop).
+    /// Batch b goes to group b mod G, so results equal the plain loop's. With several groups
+    /// the per-stage times overlap and add up to more than the wall time.
+    #[arg(long, default_value_t = 1)]
+    groups: usize,
+    /// Spread the groups over several GPUs of this host: `all`, or a comma list of indices
+    /// (as `triage adapters` numbers the GPUs) or PCI bus ids. Each GPU gets its own worker
+    /// (CUDA_VISIBLE_DEVICES) and wgpu adapter (matched by bus id); results are merged here.
+    #[arg(long)]
+    gpus: Option<String>,
+}
+
+impl PlaceArgs {
+    fn placements(&self) -> Result<Vec<triage::placement::Placement>> {
+        if self.groups == 0 {
+            bail!("--groups must be at least 1");
+        }
+        let gpus = match &self.gpus {
+            Some(arg) => triage::placement::parse_gpus(arg, &triage::gpu::gpu_devices())?,
+            None => Vec::new(),
+        };
+        Ok(triage::placement::placements(&gpus, self.groups))
+    }
+}
+
+#[derive(Args, Clone)]
 struct WorkerArgs {
     /// Python interpreter for the worker (default: TRIAGE_PYTHON, else python_env/.venv, created on first use).
     #[arg(long)]
@@ -347,6 +377,7 @@ impl WorkerArgs {
             physics,
             threads: self.threads,
             timeout: std::time::Duration::from_secs_f64(self.worker_timeout),
+            env: Vec::new(),
         }
     }
 }
@@ -400,8 +431,15 @@ fn run() -> Result<()> {
             if list.is_empty() {
                 emit(&format!("no adapters found (WGPU_BACKEND={})", std::env::var("WGPU_BACKEND").unwrap_or_else(|_| "unset".into())));
             }
-            for a in list {
+            for a in &list {
                 emit(&format!("{a}{}", if a.software { "  [software]" } else { "" }));
+            }
+            let gpus = triage::gpu::gpu_devices_from(&list);
+            if !gpus.is_empty() {
+                emit("GPUs for --gpus (index: name, PCI bus id, CUDA index under CUDA_DEVICE_ORDER=PCI_BUS_ID):");
+                for (i, g) in gpus.iter().enumerate() {
+                    emit(&format!("  {i}: {}, {}, CUDA {}", g.name, g.pci_bus_id, g.cuda_index.map(|c| c.to_string()).unwrap_or_else(|| "-".into())));
+                }
             }
             Ok(())
         }
@@ -490,12 +528,13 @@ fn run() -> Result<()> {
             emit(&std::fs::read_to_string(dir.join("summary.md"))?);
             Ok(())
         }
-        Cmd::Evaluate { experiment, bundle, policy, results, resume, shard, episodes, envs, steps, machine, backend, worker, gpu } => {
+        Cmd::Evaluate { experiment, bundle, policy, results, resume, shard, episodes, envs, steps, machine, backend, physics, place, worker, gpu } => {
             let mut exp = triage::evaluate::Experiment::load(&experiment)?;
             if let Some(e) = episodes { exp.episodes = e; }
             if let Some(e) = envs { exp.envs = e; }
             if let Some(e) = steps { exp.steps = e; }
             exp.validate()?;
+            let places = place.placements()?;
             let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
             if !bundle.join("manifest.json").exists() {
                 eprintln!("evaluate: no calibration bundle at {}; calibrating first with the defaults of `triage calibrate`", bundle.display());
@@ -509,12 +548,13 @@ fn run() -> Result<()> {
             let t = &b.manifest.thresholds;
             let tau_alea = t.q95_alea * exp.m_a;
             let tau_epis = if exp.offline_threshold { t.q95_epis_offline } else { t.q95_epis_runtime } * exp.m_e;
-            let mut be = triage::make_backend(backend, b.spec(&pol.mlp), exp.envs, &gpu.options()).context("creating the scoring backend")?;
-            eprintln!("evaluate: {} on {}; tau_alea {tau_alea:.4}, tau_epis {tau_epis:.5}", exp.name, be.name());
+            let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), exp.envs, &gpu.options(), &worker.options(physics))
+                .context("creating the groups' backends and workers")?;
+            let scoring = if bes.len() > 1 { format!("{} x{} groups", bes[0].name(), bes.len()) } else { bes[0].name() };
+            eprintln!("evaluate: {} on {scoring}, {} physics; tau_alea {tau_alea:.4}, tau_epis {tau_epis:.5}", exp.name, physics.as_str());
             let dir = triage::evaluate::results_dir(&results, &exp);
             let cdir = dir.join("cells");
             std::fs::create_dir_all(&cdir).with_context(|| format!("creating {}", cdir.display()))?;
-            let mut w = Worker::spawn(&worker.options(PhysicsKind::Mujoco)).context("starting the worker")?;
             let all = exp.cells();
             let keys: Vec<_> = match shard {
                 Some((i, n)) => all.into_iter().enumerate().filter(|(k, _)| k % n == i).map(|(_, c)| c).collect(),
@@ -528,19 +568,23 @@ fn run() -> Result<()> {
                     continue;
                 }
                 let ts = std::time::Instant::now();
-                let cell = triage::evaluate::run_cell(&exp, k, be.as_mut(), &mut w, tau_alea, tau_epis, |d, n| {
+                let mut brefs: Vec<&mut dyn triage::ScoringBackend> = bes.iter_mut().map(|b| b.as_mut() as &mut dyn triage::ScoringBackend).collect();
+                let mut wrefs: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();
+                let cell = triage::evaluate::run_cell(&exp, k, &mut brefs, &mut wrefs, tau_alea, tau_epis, |d, n| {
                     eprint!("\r  cell {}/{} {} / {} / alpha {}: {d}/{n} episodes, {:.1} episodes/s   ", i + 1, keys.len(), k.method.key(), k.condition, k.alpha, d as f64 / ts.elapsed().as_secs_f64().max(1e-9));
                 }).with_context(|| format!("cell {} / {}", k.method.key(), k.condition))?;
                 eprintln!("\r  cell {}/{} {} / {} / alpha {}: success {:.1}%, alea trig {:.1}%, epis trig {:.1}%, {:.0} s            ", i + 1, keys.len(), k.method.key(), k.condition, k.alpha, 100.0 * cell.success_rate, 100.0 * cell.alea_trigger_rate, 100.0 * cell.epis_trigger_rate, cell.wall_s);
                 triage::evaluate::write_atomic(&path, serde_json::to_string(&cell)?.as_bytes())?;
             }
-            w.close().context("closing the worker")?;
+            for w in ws {
+                w.close().context("closing a worker")?;
+            }
             if let Some((i, n)) = shard {
                 eprintln!("evaluate: shard {i}/{n} wrote {} cells to {} in {:.0} s; combine the shards with `triage merge`", keys.len(), cdir.display(), t0.elapsed().as_secs_f64());
                 return Ok(());
             }
             let cells = triage::evaluate::load_cells(&dir, &exp);
-            triage::report::write_all(&dir, &exp, &cells, &format!("{machine}, scoring on {}", be.name()))?;
+            triage::report::write_all(&dir, &exp, &cells, &format!("{machine}, scoring on {scoring}"))?;
             eprintln!("evaluate: {} cells in {:.0} s; wrote {}", cells.len(), t0.elapsed().as_secs_f64(), dir.display());
             emit(&std::fs::read_to_string(dir.join("summary.md"))?);
             Ok(())
@@ -590,25 +634,22 @@ fn run() -> Result<()> {
             }
             report(&rows, &table, out)
         }
-        Cmd::Bench(BenchCmd::Pipeline { sizes, steps, bundle, policy, backend, physics, seed, groups, worker, gpu, out }) => {
-            if sizes.is_empty() || sizes.contains(&0) || steps < 2 || groups == 0 {
-                bail!("--sizes needs positive batch sizes, --steps at least 2 and --groups at least 1");
+        Cmd::Bench(BenchCmd::Pipeline { sizes, steps, bundle, policy, backend, physics, seed, place, worker, gpu, out }) => {
+            if sizes.is_empty() || sizes.contains(&0) || steps < 2 {
+                bail!("--sizes needs positive batch sizes and --steps at least 2");
             }
+            let places = place.placements()?;
             let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
             let b = triage::calibration::load_bundle(&bundle, 36, 8, Some(&pol.sha256))
                 .with_context(|| format!("loading {} (run `triage calibrate` first)", bundle.display()))?;
             let t = &b.manifest.thresholds;
-            let cap = sizes.iter().max().unwrap().div_ceil(groups);
-            let mut bes = (0..groups)
-                .map(|_| triage::make_backend(backend, b.spec(&pol.mlp), cap, &gpu.options()))
-                .collect::<Result<Vec<_>, _>>()
-                .context("creating the scoring backends")?;
-            let mut wopts = worker.options(physics);
-            if groups > 1 && wopts.threads == 0 {
-                wopts.threads = (std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) / groups).max(1);
+            let cap = sizes.iter().max().unwrap().div_ceil(places.len());
+            let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), cap, &gpu.options(), &worker.options(physics))
+                .context("creating the groups' backends and workers")?;
+            eprintln!("bench pipeline: {} group(s) of {} with {} workers", places.len(), bes[0].name(), physics.as_str());
+            for p in places.iter().filter(|p| p.pci_bus_id.is_some()) {
+                eprintln!("  group on {}", p.label);
             }
-            let mut ws = (0..groups).map(|_| Worker::spawn(&wopts)).collect::<Result<Vec<_>, _>>().context("starting the workers")?;
-            eprintln!("bench pipeline: {} with {groups} {} worker(s)", bes[0].name(), physics.as_str());
             let mut rows = Vec::new();
             for &n in &sizes {
                 let mut wr: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();

@@ -218,6 +218,22 @@ pub struct StepRecord {
     pub dampened: usize,
 }
 
+impl StepRecord {
+    /// The records of several groups as one (the groups' steps one after another).
+    pub fn merge(records: impl IntoIterator<Item = StepRecord>) -> StepRecord {
+        let mut out = StepRecord::default();
+        for r in records {
+            out.alea.extend(r.alea);
+            out.epis.extend(r.epis);
+            out.alea_at_epis.extend(r.alea_at_epis);
+            out.steps += r.steps;
+            out.recovered += r.recovered;
+            out.dampened += r.dampened;
+        }
+        out
+    }
+}
+
 /// How the recovered observation is built.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -81,11 +81,13 @@ pub struct WorkerOptions {
     pub threads: usize,
     /// A worker silent for this long is an error.
     pub timeout: Duration,
+    /// Extra environment of the child (e.g. `CUDA_VISIBLE_DEVICES` to pin it to one GPU).
+    pub env: Vec<(String, String)>,
 }
 
 impl Default for WorkerOptions {
     fn default() -> Self {
-        WorkerOptions { python: None, physics: PhysicsKind::Mujoco, threads: 0, timeout: Duration::from_secs(120) }
+        WorkerOptions { python: None, physics: PhysicsKind::Mujoco, threads: 0, timeout: Duration::from_secs(120), env: Vec::new() }
     }
 }
 
@@ -254,6 +256,7 @@ impl Worker {
                 _ => dir.display().to_string(),
             })
             .env("PYTHONUNBUFFERED", "1")
+            .envs(opts.env.iter().map(|(k, v)| (k, v)))
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());

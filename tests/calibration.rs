@@ -172,9 +172,9 @@ fn ensemble_on_a_linear_system_finds_the_predictable_dims_and_augmentation_helps
     assert!(mean > 3.0 * se, "augmented is not measurably better: paired difference {mean} (standard error {se})");
 }
 
-#[test]
-fn bundle_round_trip_and_refusals() {
-    use triage::calibration::{calibrate, load_bundle, CalibrationConfig};
+/// A small bundle calibrated through the real worker and trainer (2 members, 3000 transitions).
+fn small_bundle(tag: &str) -> (std::path::PathBuf, triage::policy::Policy, triage::calibration::Bundle) {
+    use triage::calibration::{calibrate, CalibrationConfig};
     let weights = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/policy/lift_policy.safetensors");
     let pol = triage::policy::load(&weights, 36, 8).unwrap();
     let mut w = triage::worker::Worker::spawn(&Default::default()).unwrap();
@@ -191,10 +191,17 @@ fn bundle_round_trip_and_refusals() {
         val_fraction: 0.05,
         ensemble: EnsembleTraining { members: 2, hidden: vec![32], epochs: 10, batch: 128, lr: 3e-3, ..Default::default() },
     };
-    let dir = std::env::temp_dir().join(format!("triage-bundle-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("triage-bundle-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let mut mk = |spec: EngineSpec, cap: usize| triage::make_backend(triage::BackendKind::Cpu, spec, cap, &Default::default());
     let made = calibrate(&cfg, &pol, &mut w, &python, &mut mk, &dir).unwrap();
+    (dir, pol, made)
+}
+
+#[test]
+fn bundle_round_trip_and_refusals() {
+    use triage::calibration::load_bundle;
+    let (dir, pol, made) = small_bundle("roundtrip");
     let t = &made.manifest.thresholds;
     assert!(t.tau_alea > 0.0 && t.tau_epis > 0.0 && t.tau_epis_offline > 0.0);
     assert_eq!(made.manifest.transitions, 3000);
@@ -248,8 +255,113 @@ fn bundle_round_trip_and_refusals() {
     assert!(msg(load_bundle(&dir, 36, 8, None)).contains("checksum"));
     std::fs::write(&ep, &bytes).unwrap();
     assert!(load_bundle(&dir, 36, 8, None).is_ok());
+    // a slim copy without the calibration data still loads; without the ensemble it does not
+    std::fs::remove_file(dir.join("data.safetensors")).unwrap();
+    assert!(load_bundle(&dir, 36, 8, None).is_ok());
+    std::fs::rename(&ep, dir.join("moved")).unwrap();
+    assert!(msg(load_bundle(&dir, 36, 8, None)).contains("ensemble.safetensors"));
+    std::fs::rename(dir.join("moved"), &ep).unwrap();
     // no manifest
     std::fs::remove_file(&mp).unwrap();
     assert!(msg(load_bundle(&dir, 36, 8, None)).contains("manifest"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The pure-JAX reference (`python_env/triage_worker/jax_reference.py`, the benchmarks'
+/// comparator) makes the engine's decisions on the same inputs: recorded transitions of a real
+/// bundle, half of them with sensor noise, for every method; scores at float32 level, gates equal
+/// except where a score lies within float32 rounding of its threshold.
+#[test]
+fn jax_reference_makes_the_engines_decisions() {
+    use std::collections::BTreeMap;
+    use triage::evaluate::Method;
+    let (dir, pol, bundle) = small_bundle("jaxref");
+    let seed = common::seed("jax_reference_makes_the_engines_decisions");
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let data = triage::calibration::CalData::load(&dir.join("data.safetensors"), 36, 8).unwrap();
+    let n = 300;
+    let start = rng.gen_range(0..data.len(36) - n);
+    let sigma = &bundle.manifest.sensor_sigma;
+    let noisy = |rng: &mut rand::rngs::StdRng, rows: &[f32], scale: f32| -> Vec<f32> {
+        rows.iter().enumerate().map(|(i, v)| v + scale * sigma[i % 36] * normal(rng) as f32).collect()
+    };
+    let clean = &data.next_obs[start * 36..(start + n) * 36];
+    let mut obs_raw = noisy(&mut rng, clean, 1.0);
+    // the first half clean, so that both sides of tau_alea occur
+    obs_raw[..n / 2 * 36].copy_from_slice(&clean[..n / 2 * 36]);
+    let obs_rec = noisy(&mut rng, clean, 1.0 / 5f32.sqrt());
+    let prev_obs = data.obs[start * 36..(start + n) * 36].to_vec();
+    let prev_act = data.act[start * 8..(start + n) * 8].to_vec();
+    let input = dir.join("step_input.safetensors");
+    let mut t = BTreeMap::new();
+    t.insert("obs_raw".to_string(), (obs_raw.clone(), vec![n, 36]));
+    t.insert("obs_recovered".to_string(), (obs_rec.clone(), vec![n, 36]));
+    t.insert("prev_obs".to_string(), (prev_obs.clone(), vec![n, 36]));
+    t.insert("prev_act".to_string(), (prev_act.clone(), vec![n, 8]));
+    triage::tensors::write_f32(&input, &t).unwrap();
+
+    // the bundle's tau_alea; tau_epis at the engine's median epis, so both sides of it occur
+    // (the small test ensemble's own threshold may lie above all of these inputs)
+    let tau_alea = bundle.manifest.thresholds.tau_alea;
+    let mut cpu = triage::cpu::CpuBackend::new(bundle.spec(&pol.mlp), n).unwrap();
+    let python = triage::worker::resolve_python(None).unwrap();
+    let mut epis0 = vec![0.0; n];
+    cpu.epistemic(&prev_obs, &prev_act, &obs_raw, &mut epis0, None).unwrap();
+    epis0.sort_by(f32::total_cmp);
+    let tau_epis = epis0[n / 2];
+    let (mut fired_r, mut fired_d) = (0usize, 0usize);
+    for method in Method::ALL {
+        let gates = method.gates(tau_alea, tau_epis, 0.3);
+        let mut out = triage::backend::StepOutput::default();
+        let si = triage::backend::StepInput { obs_raw: &obs_raw, obs_recovered: &obs_rec, prev_obs: &prev_obs, prev_act: &prev_act, has_prev: true, gates };
+        cpu.step(&si, &mut out).unwrap();
+        let res = dir.join(format!("jax_{}.safetensors", method.key()));
+        let o = std::process::Command::new(&python)
+            .args(["-m", "triage_worker.jax_reference", "decide", "--method", method.key(), "--alpha", "0.3", "--bundle"])
+            .arg(&dir)
+            .arg("--tau-alea")
+            .arg(tau_alea.to_string())
+            .arg("--tau-epis")
+            .arg(tau_epis.to_string())
+            .arg("--policy")
+            .arg(&pol.weights_path)
+            .arg("--input")
+            .arg(&input)
+            .arg("--out")
+            .arg(&res)
+            .env("PYTHONPATH", triage::worker::python_env_dir())
+            .env("JAX_PLATFORMS", "cpu")
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "jax_reference failed: {}", String::from_utf8_lossy(&o.stderr));
+        let bytes = std::fs::read(&res).unwrap();
+        let st = triage::tensors::parse(&bytes, &res).unwrap();
+        let get = |k: &str| triage::tensors::f32_tensor(&st, k, &res).unwrap().0;
+        let (alea, epis, rec, damp, act) = (get("alea"), get("epis"), get("recovered"), get("dampened"), get("actions"));
+        let rel = |a: f32, b: f32| (a - b).abs() / b.abs().max(1e-3);
+        let near = |v: f32, tau: f32| rel(v, tau) < 1e-4;
+        let mut worst = (0.0f32, 0.0f32, 0.0f32);
+        for i in 0..n {
+            worst.0 = worst.0.max(rel(alea[i], out.alea[i]));
+            worst.1 = worst.1.max(rel(epis[i], out.epis[i]));
+            let ambiguous = near(out.alea[i], tau_alea) || near(out.epis[i], tau_epis);
+            if !ambiguous {
+                assert_eq!(rec[i] == 1.0, out.recovered[i], "{}: recovery gate of env {i} (alea {} / tau {})", method.key(), out.alea[i], tau_alea);
+                assert_eq!(damp[i] == 1.0, out.dampened[i], "{}: dampening gate of env {i} (epis {} / tau {})", method.key(), out.epis[i], tau_epis);
+                for j in 0..8 {
+                    let (a, b) = (act[i * 8 + j], out.actions[i * 8 + j]);
+                    worst.2 = worst.2.max((a - b).abs() / b.abs().max(1.0));
+                }
+            }
+            if method == Method::Decomposed {
+                fired_r += out.recovered[i] as usize;
+                fired_d += out.dampened[i] as usize;
+            }
+        }
+        eprintln!("{}: worst relative error alea {:.2e}, epis {:.2e}, actions {:.2e}", method.key(), worst.0, worst.1, worst.2);
+        assert!(worst.0 < 1e-4 && worst.1 < 1e-3 && worst.2 < 1e-4, "{}: JAX and the engine differ beyond float32 level: {worst:?}", method.key());
+    }
+    assert!(fired_r > 0 && fired_r < n, "the inputs exercise both sides of tau_alea ({fired_r} of {n} recovered)");
+    assert!(fired_d > 0 && fired_d < n, "the inputs exercise both sides of tau_epis ({fired_d} of {n} dampened)");
     let _ = std::fs::remove_dir_all(&dir);
 }

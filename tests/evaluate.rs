@@ -52,7 +52,7 @@ fn run_all(exp: &Experiment) -> Vec<triage::evaluate::Cell> {
     let mut be = triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), exp.envs, &Default::default()).unwrap();
     let mut w = triage::worker::Worker::spawn(&Default::default()).unwrap();
     let t = &b.manifest.thresholds;
-    exp.cells().iter().map(|k| run_cell(exp, k, be.as_mut(), &mut w, t.tau_alea, t.tau_epis, |_, _| {}).unwrap()).collect()
+    exp.cells().iter().map(|k| run_cell(exp, k, &mut [be.as_mut()], &mut [&mut w], t.tau_alea, t.tau_epis, |_, _| {}).unwrap()).collect()
 }
 
 fn strip(c: &triage::evaluate::Cell) -> serde_json::Value {
@@ -212,4 +212,35 @@ fn grouped_loop_with_two_workers_equals_the_plain_loop() {
     assert_eq!(&ra.epis[..pe], &r0.epis[..pe]);
     assert_eq!(&ra.epis[pe..2 * pe], &r1.epis[..]);
     assert_eq!((ra.recovered, ra.dampened), (r0.recovered + r1.recovered, r0.dampened + r1.dampened));
+}
+
+/// A cell run on two groups (two workers and two backends, as `--groups 2` or two GPUs) gives
+/// the one-group cell: the same episodes, gates and histograms; only the order in which the
+/// groups' score moments are summed differs.
+#[test]
+fn a_cell_on_two_groups_equals_the_cell_on_one() {
+    let (_, b) = bundle();
+    let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
+    let t = &b.manifest.thresholds;
+    let exp = small_experiment("two_groups");
+    let key = exp.cells().into_iter().find(|k| k.method == Method::Decomposed && k.condition == "compound").unwrap();
+    let mk = || triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), exp.envs, &Default::default()).unwrap();
+    let opts = triage::worker::WorkerOptions { threads: 1, ..Default::default() };
+    let mut be = mk();
+    let mut w = triage::worker::Worker::spawn(&opts).unwrap();
+    let one = run_cell(&exp, &key, &mut [be.as_mut()], &mut [&mut w], t.tau_alea, t.tau_epis, |_, _| {}).unwrap();
+    let (mut b0, mut b1) = (mk(), mk());
+    let (mut w0, mut w1) = (triage::worker::Worker::spawn(&opts).unwrap(), triage::worker::Worker::spawn(&opts).unwrap());
+    let two = run_cell(&exp, &key, &mut [b0.as_mut(), b1.as_mut()], &mut [&mut w0, &mut w1], t.tau_alea, t.tau_epis, |_, _| {}).unwrap();
+    assert!(one.steps_recorded > 0 && one.recovery_rate > 0.0);
+    assert_eq!((one.episodes, one.successes, one.invalid, one.steps_recorded), (two.episodes, two.successes, two.invalid, two.steps_recorded));
+    assert_eq!((one.alea_trigger_rate, one.epis_trigger_rate), (two.alea_trigger_rate, two.epis_trigger_rate));
+    assert_eq!((one.recovery_rate, one.dampening_rate), (two.recovery_rate, two.dampening_rate));
+    assert_eq!(one.hist2d, two.hist2d);
+    assert_eq!(one.heights, two.heights);
+    assert_eq!(one.moments[0], two.moments[0]);
+    for i in 1..6 {
+        assert!((one.moments[i] - two.moments[i]).abs() <= 1e-9 * one.moments[i].abs().max(1.0), "moment {i}");
+    }
+    assert!((one.pearson_r - two.pearson_r).abs() < 1e-9);
 }

@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# The GPU runs behind experiments/results/bench-h100.md, one part per device call (each fits in
+# the device's 10-minute limit). On the GPU machine, from the repository root:
+#
+#   source .device/env.sh && bash scripts/bench-gpu.sh engine    "$OUT"
+#       adapters, `bench kernels`, bare MJX through the worker, the engine's loop (1 and 2 groups)
+#   source .device/env.sh && bash scripts/bench-gpu.sh reference "$OUT"
+#       the pure-JAX reference loop and bare MJX stepping in one process, at the same sizes
+#   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
+#       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
+#
+# Environment: TRIAGE_BIN (default target/release/triage), BUNDLE (default .device-bundle: a copy
+# of experiments/bundles/default without data.safetensors, small enough to carry), SIZES
+# (default 256,1024,4096,16384), STEPS (default 100), TRIAGE_PYTHON (default python3); for a dry
+# run on a machine without a GPU: PHYSICS=mujoco GPU_FLAGS=--allow-software SIZES=64 STEPS=3.
+# Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
+# reported and the next one still runs.
+set -uo pipefail
+part=${1:?usage: bench-gpu.sh engine|reference|scaling OUT}
+out=${2:?usage: bench-gpu.sh engine|reference|scaling OUT}
+triage=${TRIAGE_BIN:-target/release/triage}
+bundle=${BUNDLE:-.device-bundle}
+sizes=${SIZES:-256,1024,4096,16384}
+steps=${STEPS:-100}
+physics=${PHYSICS:-mjx}
+read -r -a gflags <<<"${GPU_FLAGS:-}"
+export TRIAGE_PYTHON=${TRIAGE_PYTHON:-python3}
+export WGPU_BACKEND=${WGPU_BACKEND:-vulkan}
+mkdir -p "$out"
+
+run() {
+  local name=$1
+  shift
+  local t0=$SECONDS
+  echo "== $name: $*"
+  "$@" >"$out/$name.log" 2>&1
+  local rc=$?
+  echo "   rc $rc, $((SECONDS - t0)) s"
+  tail -n 4 "$out/$name.log"
+}
+
+nvidia-smi --query-gpu=index,name,pci.bus_id,memory.total,driver_version --format=csv >"$out/gpus.csv" 2>&1
+cat "$out/gpus.csv"
+pol=experiments/policy/lift_policy.safetensors
+case "$part" in
+  engine)
+    run adapters "$triage" adapters
+    run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "${KERNEL_SIZES:-256,1024,4096,16384,65536}" --json "$out/kernels.json" --markdown "$out/kernels.md"
+    run physics "$triage" bench physics --physics "$physics" --sizes "$sizes" --steps "$steps" --json "$out/physics.json"
+    run pipeline "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --bundle "$bundle" --sizes "$sizes" --steps "$steps" --json "$out/pipeline.json"
+    run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "${SIZES2:-4096,16384}" --steps "$steps" --json "$out/pipeline-2groups.json"
+    ;;
+  reference)
+    PYTHONPATH=python_env run jax-reference "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "$sizes" --steps "$steps" --json "$out/jax-reference.json"
+    ;;
+  scaling)
+    ngpu=$(nvidia-smi -L 2>/dev/null | wc -l)
+    for g in 1 2 4 8; do
+      [ "$g" -le "$ngpu" ] || break
+      list=$(seq -s, 0 $((g - 1)))
+      run "scaling-${g}gpu" "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --gpus "$list" --bundle "$bundle" --sizes $((4096 * g)) --steps "$steps" --json "$out/scaling-${g}gpu.json"
+    done
+    ;;
+  *)
+    echo "bench-gpu.sh: unknown part '$part' (engine, reference or scaling)" >&2
+    exit 2
+    ;;
+esac
