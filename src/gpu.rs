@@ -40,6 +40,10 @@ pub struct GpuOptions {
     /// The adapter on this PCI bus id (any spelling [`normalise_pci_bus_id`] reads): how one
     /// host with several GPUs gives each its own backend.
     pub pci_bus_id: Option<String>,
+    /// Build the shaders without wgpu's runtime checks (index clamping of workgroup and private
+    /// arrays, loop bounding, integer-division checks); not yet measured on a hardware GPU, so
+    /// off by default.
+    pub unchecked_shaders: bool,
 }
 
 /// What was found: one line per adapter.
@@ -400,6 +404,7 @@ pub struct GpuBackend {
     pol_passes_raw: Vec<LayerPass>,
     last_n: usize,
     wide_tiles: bool,
+    unchecked: bool,
     host_in: Vec<f32>,
     weight_bytes: u64,
     buffer_bytes: u64,
@@ -432,11 +437,17 @@ fn uniform(device: &wgpu::Device, label: &str, bytes: u64) -> wgpu::Buffer {
     })
 }
 
-fn pipeline(device: &wgpu::Device, source: &str, entry: &str) -> wgpu::ComputePipeline {
-    let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-        label: Some(entry),
-        source: wgpu::ShaderSource::Wgsl(source.into()),
-    });
+fn pipeline(device: &wgpu::Device, source: &str, entry: &str, unchecked: bool) -> wgpu::ComputePipeline {
+    let desc = wgpu::ShaderModuleDescriptor { label: Some(entry), source: wgpu::ShaderSource::Wgsl(source.into()) };
+    let module = if unchecked {
+        // SAFETY: every index into workgroup and private arrays in shaders/ is in range by
+        // construction (tile offsets below the tile sizes), every global read and write is
+        // guarded by an explicit row/column test against the uniform sizes the host checked
+        // against the buffers it allocated, and every loop is bounded by a uniform size.
+        unsafe { device.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked()) }
+    } else {
+        device.create_shader_module(desc)
+    };
     device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
         label: Some(entry),
         layout: None,
@@ -518,14 +529,14 @@ impl GpuBackend {
             ..Default::default()
         };
 
-        let dense_pipe = pipeline(&device, DENSE_WGSL, "dense");
-        let dense_wide_pipe = pipeline(&device, DENSE_WGSL, "dense_wide");
+        let dense_pipe = pipeline(&device, DENSE_WGSL, "dense", opts.unchecked_shaders);
+        let dense_wide_pipe = pipeline(&device, DENSE_WGSL, "dense_wide", opts.unchecked_shaders);
         let scores_src = format!("{COMMON_WGSL}\n{SCORES_WGSL}");
         let gates_src = format!("{COMMON_WGSL}\n{GATES_WGSL}");
-        let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis");
-        let epis_pipe = pipeline(&device, &scores_src, "epistemic");
-        let select_pipe = pipeline(&device, &gates_src, "select_obs");
-        let finalize_pipe = pipeline(&device, &gates_src, "finalize");
+        let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis", opts.unchecked_shaders);
+        let epis_pipe = pipeline(&device, &scores_src, "epistemic", opts.unchecked_shaders);
+        let select_pipe = pipeline(&device, &gates_src, "select_obs", opts.unchecked_shaders);
+        let finalize_pipe = pipeline(&device, &gates_src, "finalize", opts.unchecked_shaders);
 
         let buffer_bytes = std::cell::Cell::new(weight_bytes);
         let mk = |label: &str, floats: usize| -> Result<wgpu::Buffer> {
@@ -702,6 +713,7 @@ impl GpuBackend {
             pol_passes_raw,
             last_n: usize::MAX,
             wide_tiles: opts.wide_tiles,
+            unchecked: opts.unchecked_shaders,
             host_in: Vec::with_capacity(cap * (od + ad)),
             weight_bytes,
             buffer_bytes: buffer_bytes.get(),
@@ -829,7 +841,8 @@ impl crate::model::ObservationModel {
 impl ScoringBackend for GpuBackend {
     fn name(&self) -> String {
         let tiles = if self.wide_tiles { ", 128x128 tiles for wide layers" } else { "" };
-        format!("gpu ({}{tiles})", self.adapter)
+        let checks = if self.unchecked { ", unchecked shaders" } else { "" };
+        format!("gpu ({}{tiles}{checks})", self.adapter)
     }
 
     fn spec(&self) -> &EngineSpec {

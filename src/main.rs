@@ -223,11 +223,16 @@ struct GpuArgs {
     /// on the 64 x 64 tile kernel, the one measured on an H100).
     #[arg(long, default_value_t = false)]
     wide_tiles: bool,
+    /// Build the WGSL without wgpu's runtime checks (index clamping of workgroup and private
+    /// arrays, loop bounding, integer-division checks): the shaders' indices are in range by
+    /// construction. Not yet measured on a hardware GPU, so off by default.
+    #[arg(long, default_value_t = false)]
+    unchecked_shaders: bool,
 }
 
 impl GpuArgs {
     fn options(&self) -> GpuOptions {
-        GpuOptions { adapter: self.adapter.clone(), allow_software: self.allow_software, members_per_dispatch: None, wide_tiles: self.wide_tiles, pci_bus_id: None }
+        GpuOptions { adapter: self.adapter.clone(), allow_software: self.allow_software, members_per_dispatch: None, wide_tiles: self.wide_tiles, pci_bus_id: None, unchecked_shaders: self.unchecked_shaders }
     }
 }
 

@@ -305,10 +305,42 @@ def make_loop(bundle, policy, method, alpha, sensor_scale, samples):
     return reset, step_jit, jax.jit(bare)
 
 
+def bench_decide(bundle, policy, args):
+    """Milliseconds per jitted scoring+gates+policy step alone (no physics): the part of the
+    reference that the engine's scoring backend does."""
+    import jax
+    import jax.numpy as jnp
+
+    decide = jax.jit(make_decide(bundle, policy, args.alpha))
+    rules = jnp.asarray(METHODS[args.method], jnp.int32)
+    rng = np.random.default_rng(args.seed)
+    rows = []
+    for n in [int(s) for s in args.sizes.split(",")]:
+        obs = rng.normal(0.0, 0.2, (n, policy["obs_mean"].shape[0])).astype(np.float32)
+        inputs = [jnp.asarray(obs + rng.normal(0.0, 0.05, obs.shape).astype(np.float32)) for _ in range(3)]
+        act = jnp.asarray(rng.uniform(-1, 1, (n, 8)).astype(np.float32))
+        t0 = time.perf_counter()
+        jax.block_until_ready(decide(inputs[0], inputs[1], inputs[2], act, True, rules))
+        compile_s = time.perf_counter() - t0
+        times = []
+        for _ in range(args.steps):
+            t0 = time.perf_counter()
+            jax.block_until_ready(decide(inputs[0], inputs[1], inputs[2], act, True, rules))
+            times.append(time.perf_counter() - t0)
+        row = {"n": n, "reps": args.steps, "device": str(jax.devices()[0]), "compile_s": compile_s,
+               "decide_median_ms": 1e3 * float(np.median(times)), "decide_min_ms": 1e3 * float(np.min(times))}
+        print(json.dumps(row), file=sys.stderr, flush=True)
+        rows.append(row)
+    return rows
+
+
 def cmd_bench(args):
     import jax
 
     bundle, policy = load_bundle(args.bundle), load_policy(args.policy)
+    if args.decide_only:
+        _emit(bench_decide(bundle, policy, args), args.json)
+        return
     reset, step, bare = make_loop(bundle, policy, args.method, args.alpha, args.sensor_scale, args.samples)
     rows = []
     for n in [int(s) for s in args.sizes.split(",")]:
@@ -343,9 +375,13 @@ def cmd_bench(args):
         }
         print(json.dumps(row), file=sys.stderr, flush=True)
         rows.append(row)
+    _emit(rows, args.json)
+
+
+def _emit(rows, path):
     out = json.dumps({"rows": rows}, indent=2)
-    if args.json:
-        with open(args.json, "w") as f:
+    if path:
+        with open(path, "w") as f:
             f.write(out)
     print(out)
 
@@ -375,6 +411,7 @@ def main(argv=None):
     b.add_argument("--friction-scale", type=float, default=1.0)
     b.add_argument("--samples", type=int, default=5, help="sensor samples averaged by the oracle recovery (default 5)")
     b.add_argument("--json", help="also write the rows to this file")
+    b.add_argument("--decide-only", action="store_true", help="time only the jitted scoring, gates and policy (no MJX): the engine's scoring step")
     args = p.parse_args(argv)
     try:
         {"decide": cmd_decide, "bench": cmd_bench}[args.cmd](args)

@@ -29,13 +29,13 @@ pub fn gpu_required() -> bool {
 /// The GPU backend on any adapter (software allowed), or `None` (skip) when there is none and
 /// TRIAGE_REQUIRE_GPU is not set.
 pub fn gpu(spec: EngineSpec, capacity: usize) -> Option<GpuBackend> {
-    gpu_with(spec, capacity, None, false)
+    gpu_with(spec, capacity, None, false, false)
 }
 
-/// As [`gpu`], with at most `members` ensemble members per dispatch and optionally the
-/// 128 x 128 tile kernel for wide layers.
-pub fn gpu_with(spec: EngineSpec, capacity: usize, members: Option<usize>, wide_tiles: bool) -> Option<GpuBackend> {
-    let opts = GpuOptions { adapter: std::env::var("TRIAGE_TEST_ADAPTER").ok(), allow_software: true, members_per_dispatch: members, wide_tiles, pci_bus_id: None };
+/// As [`gpu`], with at most `members` ensemble members per dispatch, optionally the
+/// 128 x 128 tile kernel for wide layers, optionally without wgpu's shader runtime checks.
+pub fn gpu_with(spec: EngineSpec, capacity: usize, members: Option<usize>, wide_tiles: bool, unchecked_shaders: bool) -> Option<GpuBackend> {
+    let opts = GpuOptions { adapter: std::env::var("TRIAGE_TEST_ADAPTER").ok(), allow_software: true, members_per_dispatch: members, wide_tiles, pci_bus_id: None, unchecked_shaders };
     match GpuBackend::new(spec, capacity, &opts) {
         Ok(b) => {
             eprintln!("GPU test adapter: {}", b.adapter());
