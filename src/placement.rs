@@ -82,6 +82,9 @@ pub fn placements(gpus: &[GpuDevice], groups: usize) -> Vec<Placement> {
     out
 }
 
+/// The backends and workers of the groups, index for index.
+pub type Groups = (Vec<Box<dyn ScoringBackend>>, Vec<Worker>);
+
 /// A backend and a worker per placement. The mujoco workers share the host's cores (unless
 /// `worker.threads` says otherwise).
 pub fn spawn_groups(
@@ -91,7 +94,7 @@ pub fn spawn_groups(
     capacity: usize,
     gpu: &GpuOptions,
     worker: &WorkerOptions,
-) -> Result<(Vec<Box<dyn ScoringBackend>>, Vec<Worker>)> {
+) -> Result<Groups> {
     if places.iter().any(|p| p.pci_bus_id.is_some()) && kind == BackendKind::Cpu {
         return Err(TriageError::Config("--gpus places GPU backends: use --backend gpu or auto, or drop --gpus".into()));
     }
