@@ -5,7 +5,8 @@
 #   source .device/env.sh && bash scripts/bench-gpu.sh engine    "$OUT"
 #       adapters, `bench kernels`, bare MJX through the worker, the engine's loop (1 and 2 groups)
 #   source .device/env.sh && bash scripts/bench-gpu.sh reference "$OUT"
-#       the pure-JAX reference loop and bare MJX stepping in one process, at the same sizes
+#       the pure-JAX reference's scoring step alone, then its whole loop and bare MJX stepping in
+#       one process, at the same sizes
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
@@ -56,6 +57,7 @@ case "$part" in
     run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "${SIZES2:-4096,16384}" --steps "$steps" --json "$out/pipeline-2groups.json"
     ;;
   reference)
+    PYTHONPATH=python_env run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "$sizes,65536" --steps "$steps" --json "$out/jax-decide.json"
     PYTHONPATH=python_env run jax-reference "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "$sizes" --steps "$steps" --json "$out/jax-reference.json"
     ;;
   scaling)

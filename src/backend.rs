@@ -72,6 +72,11 @@ pub trait ScoringBackend {
     fn device_bytes(&self) -> u64 {
         0
     }
+    /// Seconds the device spent in the last call's compute pass, from GPU timestamps (None on
+    /// the CPU, or where the adapter has no timestamp queries).
+    fn last_device_seconds(&self) -> Option<f64> {
+        None
+    }
 }
 
 /// Checks that `data` holds whole rows of `width` and returns the number of rows.

@@ -18,6 +18,11 @@ pub struct KernelRow {
     pub min_us: f64,
     pub reps: usize,
     pub gflops: f64,
+    /// Median GPU time of the call's compute pass (timestamp queries), without the host's
+    /// packing, the uploads, the submission and the readback; None on the CPU or without
+    /// timestamp support.
+    pub device_median_us: Option<f64>,
+    pub device_gflops: Option<f64>,
 }
 
 /// Timing policy of a benchmark cell.
@@ -73,7 +78,16 @@ pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats
     let (m_alea, m_ens, m_pol) = spec.macs_per_env();
     let name = backend.name();
     let mut rows = Vec::new();
-    let mut push = |pass: &str, macs: usize, t: (f64, f64, usize)| {
+    // wall times, and the device times the backend reported for the same calls
+    let mut device: Vec<Option<f64>> = Vec::new();
+    let mut push = |pass: &str, macs: usize, t: (f64, f64, usize), device: &mut Vec<Option<f64>>| {
+        let timed: Option<Vec<f64>> = device[device.len() - t.2..].iter().map(|d| d.map(|s| s * 1e6)).collect();
+        device.clear();
+        let device_median_us = timed.map(|mut v| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        });
+        let flops = 2.0 * macs as f64 * n as f64;
         rows.push(KernelRow {
             backend: name.clone(),
             n,
@@ -81,30 +95,39 @@ pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats
             median_us: t.0,
             min_us: t.1,
             reps: t.2,
-            gflops: 2.0 * macs as f64 * n as f64 / (t.0 * 1e3),
+            gflops: flops / (t.0 * 1e3),
+            device_median_us,
+            device_gflops: device_median_us.map(|d| flops / (d * 1e3)),
         })
     };
     let mut alea = vec![0.0; n];
-    push("aleatoric", m_alea, time_it(rep, || backend.aleatoric(&obs, &mut alea))?);
+    let t = time_it(rep, || backend.aleatoric(&obs, &mut alea).map(|_| device.push(backend.last_device_seconds())))?;
+    push("aleatoric", m_alea, t, &mut device);
     let mut epis = vec![0.0; n];
     let _ = a;
-    push("ensemble+epistemic", m_ens, time_it(rep, || backend.epistemic(&prev, &act, &obs, &mut epis, None))?);
+    let t = time_it(rep, || backend.epistemic(&prev, &act, &obs, &mut epis, None).map(|_| device.push(backend.last_device_seconds())))?;
+    push("ensemble+epistemic", m_ens, t, &mut device);
     let mut actions = vec![0.0; n * ad];
-    push("policy", m_pol, time_it(rep, || backend.policy(&obs, &mut actions))?);
+    let t = time_it(rep, || backend.policy(&obs, &mut actions).map(|_| device.push(backend.last_device_seconds())))?;
+    push("policy", m_pol, t, &mut device);
     let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: 6.0, tau_epis: 0.5, alpha: 0.3 };
     let input = StepInput { obs_raw: &obs, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, gates };
     let mut out = StepOutput::default();
-    push("step", m_alea + m_ens + m_pol, time_it(rep, || backend.step(&input, &mut out))?);
+    let t = time_it(rep, || backend.step(&input, &mut out).map(|_| device.push(backend.last_device_seconds())))?;
+    push("step", m_alea + m_ens + m_pol, t, &mut device);
     Ok(rows)
 }
 
 /// A Markdown table of kernel rows.
 pub fn kernel_table(rows: &[KernelRow]) -> String {
-    let mut s = String::from("| backend | N | pass | median us/step | min us | reps | GFLOP/s |\n|---|---:|---|---:|---:|---:|---:|\n");
+    let mut s = String::from(
+        "| backend | N | pass | median us/step | min us | reps | GFLOP/s | device us (GPU timestamps) | device GFLOP/s |\n|---|---:|---|---:|---:|---:|---:|---:|---:|\n",
+    );
+    let opt = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
     for r in rows {
         s.push_str(&format!(
-            "| {} | {} | {} | {:.1} | {:.1} | {} | {:.1} |\n",
-            r.backend, r.n, r.pass, r.median_us, r.min_us, r.reps, r.gflops
+            "| {} | {} | {} | {:.1} | {:.1} | {} | {:.1} | {} | {} |\n",
+            r.backend, r.n, r.pass, r.median_us, r.min_us, r.reps, r.gflops, opt(r.device_median_us), opt(r.device_gflops)
         ));
     }
     s
@@ -202,6 +225,8 @@ pub struct PipelineRow {
     pub transfer_ms: f64,
     pub sensor_ms: f64,
     pub scoring_policy_ms: f64,
+    /// Of scoring+policy, the GPU's own time in the compute pass (timestamps; None on the CPU).
+    pub scoring_device_ms: Option<f64>,
     pub bookkeeping_ms: f64,
     pub reset_other_ms: f64,
     pub host_rss_mib: f64,
@@ -250,6 +275,7 @@ pub fn bench_pipeline_at(
     drop(refs);
     let sensor_s: f64 = ctls.iter().map(|c| c.sensor_s).sum();
     let score_s: f64 = ctls.iter().map(|c| c.score_s).sum();
+    let device_s: Option<f64> = ctls.iter().map(|c| c.device_s).sum();
     let per = |s: f64| 1e3 * s / steps as f64;
     let (rss, peak) = host_memory_mib();
     Ok(PipelineRow {
@@ -263,6 +289,7 @@ pub fn bench_pipeline_at(
         transfer_ms: per((o.worker_call_s - o.physics_s).max(0.0)),
         sensor_ms: per(sensor_s),
         scoring_policy_ms: per(score_s),
+        scoring_device_ms: device_s.map(per),
         bookkeeping_ms: per(o.controller_s - sensor_s - score_s),
         reset_other_ms: per(o.wall_s - o.controller_s - o.worker_call_s),
         host_rss_mib: rss,
@@ -274,11 +301,12 @@ pub fn bench_pipeline_at(
 /// A Markdown table of pipeline rows.
 pub fn pipeline_table(rows: &[PipelineRow]) -> String {
     let mut s = String::from(
-        "| backend | physics | N | env-steps/s | physics ms | transfer ms | sensor ms | scoring+policy ms | bookkeeping ms | reset/other ms | host RSS MiB (peak) | device buffers MiB |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| backend | physics | N | env-steps/s | physics ms | transfer ms | sensor ms | scoring+policy ms | of which GPU ms | bookkeeping ms | reset/other ms | host RSS MiB (peak) | device buffers MiB |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
+        let dev = r.scoring_device_ms.map(|d| format!("{d:.2}")).unwrap_or_else(|| "-".into());
         s.push_str(&format!(
-            "| {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.0} ({:.0}) | {:.1} |\n",
+            "| {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {dev} | {:.2} | {:.2} | {:.0} ({:.0}) | {:.1} |\n",
             r.backend, r.physics, r.n, r.env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.scoring_policy_ms, r.bookkeeping_ms, r.reset_other_ms, r.host_rss_mib, r.host_peak_mib, r.device_buffers_mib
         ));
     }

@@ -213,6 +213,17 @@ pub fn select_adapter(opts: &GpuOptions) -> Result<wgpu::Adapter> {
     })
 }
 
+/// Two u64 timestamps: the start and end of a submission's compute pass.
+const TIMESTAMP_BYTES: u64 = 16;
+
+/// The query set and resolve buffer of the GPU pass timer.
+struct Timer {
+    set: wgpu::QuerySet,
+    resolve: wgpu::Buffer,
+    /// Nanoseconds per timestamp tick.
+    period_ns: f64,
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable, Default, Debug)]
 struct DenseParams {
@@ -392,6 +403,8 @@ pub struct GpuBackend {
     pol_out: wgpu::Buffer,
     out: wgpu::Buffer,
     staging: wgpu::Buffer,
+    timer: Option<Timer>,
+    last_device_s: std::cell::Cell<Option<f64>>,
     scratch: Vec<wgpu::Buffer>,
     mahal_bind: wgpu::BindGroup,
     epis_bind: wgpu::BindGroup,
@@ -486,12 +499,25 @@ impl GpuBackend {
         let adapter = select_adapter(opts)?;
         let info = summary(&adapter.get_info());
         let limits = adapter.limits();
+        // GPU timestamps around each submission's compute pass, where the adapter has them
+        let timestamps = adapter.features().contains(wgpu::Features::TIMESTAMP_QUERY);
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("triage"),
             required_limits: limits.clone(),
+            required_features: if timestamps { wgpu::Features::TIMESTAMP_QUERY } else { wgpu::Features::empty() },
             ..Default::default()
         }))
         .map_err(|e| TriageError::Gpu(format!("could not open a device on {info}: {e}")))?;
+        let timer = timestamps.then(|| Timer {
+            set: device.create_query_set(&wgpu::QuerySetDescriptor { label: Some("pass time"), ty: wgpu::QueryType::Timestamp, count: 2 }),
+            resolve: device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("pass time"),
+                size: TIMESTAMP_BYTES,
+                usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+                mapped_at_creation: false,
+            }),
+            period_ns: queue.get_timestamp_period() as f64,
+        });
 
         let od = spec.obs_dim;
         let ad = spec.act_dim;
@@ -552,7 +578,8 @@ impl GpuBackend {
         let flags = mk("flags", cap)?;
         let pred = mk("pred", cap * a)?;
         let out = mk("out", cap * (3 + ad))?;
-        let staging_bytes = (cap * (3 + ad).max(a)) as u64 * 4;
+        // the largest readback, then room for the two timestamps at an 8-byte boundary
+        let staging_bytes = (cap * (3 + ad).max(a)) as u64 * 4 + 8 + TIMESTAMP_BYTES;
         buffer_bytes.set(buffer_bytes.get() + staging_bytes);
         let staging = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("staging"),
@@ -703,6 +730,8 @@ impl GpuBackend {
             pol_out,
             out,
             staging,
+            timer,
+            last_device_s: std::cell::Cell::new(None),
             scratch,
             mahal_bind,
             epis_bind,
@@ -723,6 +752,11 @@ impl GpuBackend {
     /// The adapter in use.
     pub fn adapter(&self) -> &AdapterSummary {
         &self.adapter
+    }
+
+    /// Whether the adapter has timestamp queries (then every call reports its device time).
+    pub fn has_timer(&self) -> bool {
+        self.timer.is_some()
     }
 
     /// Bytes of weights and of all device buffers (weights included).
@@ -799,19 +833,32 @@ impl GpuBackend {
         dst: &mut [f32],
     ) -> Result<()> {
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
+        let bytes = (dst.len() * 4) as u64;
+        // the timestamps travel in the same readback, after the data
+        let timer = self.timer.as_ref().filter(|_| bytes > 0);
+        let ts_off = bytes.div_ceil(8) * 8;
         {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("triage"), timestamp_writes: None });
+            let timestamp_writes = timer.map(|t| wgpu::ComputePassTimestampWrites {
+                query_set: &t.set,
+                beginning_of_pass_write_index: Some(0),
+                end_of_pass_write_index: Some(1),
+            });
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("triage"), timestamp_writes });
             encode(&mut pass);
         }
-        let bytes = (dst.len() * 4) as u64;
         if bytes > 0 {
             enc.copy_buffer_to_buffer(src, 0, &self.staging, 0, bytes);
+        }
+        if let Some(t) = timer {
+            enc.resolve_query_set(&t.set, 0..2, &t.resolve, 0);
+            enc.copy_buffer_to_buffer(&t.resolve, 0, &self.staging, ts_off, TIMESTAMP_BYTES);
         }
         self.queue.submit([enc.finish()]);
         if bytes == 0 {
             return Ok(());
         }
-        let slice = self.staging.slice(0..bytes);
+        let end = if timer.is_some() { ts_off + TIMESTAMP_BYTES } else { bytes };
+        let slice = self.staging.slice(0..end);
         let (tx, rx) = mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
@@ -824,7 +871,11 @@ impl GpuBackend {
             .map_err(|e| TriageError::Gpu(format!("mapping the readback buffer failed: {e}")))?;
         {
             let view = slice.get_mapped_range().map_err(|e| TriageError::Gpu(format!("readback: {e}")))?;
-            dst.copy_from_slice(bytemuck::cast_slice(&view));
+            dst.copy_from_slice(bytemuck::cast_slice(&view[..bytes as usize]));
+            if let Some(t) = timer {
+                let ts: &[u64] = bytemuck::cast_slice(&view[ts_off as usize..end as usize]);
+                self.last_device_s.set(Some(ts[1].saturating_sub(ts[0]) as f64 * t.period_ns * 1e-9));
+            }
         }
         self.staging.unmap();
         Ok(())
@@ -857,6 +908,10 @@ impl ScoringBackend for GpuBackend {
         self.buffer_bytes
     }
 
+    fn last_device_seconds(&self) -> Option<f64> {
+        self.last_device_s.get()
+    }
+
     fn aleatoric(&mut self, obs: &[f32], alea: &mut [f32]) -> Result<()> {
         let n = check_aleatoric(&self.spec, obs, alea, self.capacity)?;
         self.write_misc(n, false, None);
@@ -885,7 +940,10 @@ impl ScoringBackend for GpuBackend {
             None => self.run_and_read(encode, &self.epis, epis),
             Some(pred) => {
                 self.run_and_read(encode, &self.pred, pred)?;
-                self.run_and_read(|_| {}, &self.epis, epis)
+                let timed = self.last_device_s.get();
+                let r = self.run_and_read(|_| {}, &self.epis, epis);
+                self.last_device_s.set(timed);
+                r
             }
         }
     }

@@ -268,6 +268,8 @@ pub struct TriageController<'a> {
     /// Seconds spent in the sensor model (corruption and recovery) and in the backend's step.
     pub sensor_s: f64,
     pub score_s: f64,
+    /// Of `score_s`, the device's own time (GPU timestamps); None where the backend has none.
+    pub device_s: Option<f64>,
     batches: usize,
     filter: Vec<f32>,
     raw: Vec<f32>,
@@ -288,6 +290,7 @@ impl<'a> TriageController<'a> {
             keep_heights: 0,
             sensor_s: 0.0,
             score_s: 0.0,
+            device_s: Some(0.0),
             batches: 0,
             filter: vec![],
             raw: vec![],
@@ -349,6 +352,7 @@ impl Controller for TriageController<'_> {
         let t_score = std::time::Instant::now();
         self.backend.step(&input, &mut self.out)?;
         self.score_s += t_score.elapsed().as_secs_f64();
+        self.device_s = self.device_s.zip(self.backend.last_device_seconds()).map(|(a, b)| a + b);
         for i in 0..n {
             let src = if self.out.recovered[i] { &self.rec } else { &self.raw };
             self.prev_used[i * od..(i + 1) * od].copy_from_slice(&src[i * od..(i + 1) * od]);

@@ -342,3 +342,29 @@ fn an_adapter_is_found_when_required() {
         assert!(!list.is_empty(), "TRIAGE_REQUIRE_GPU=1 but wgpu found no adapter: install mesa-vulkan-drivers");
     }
 }
+
+/// The GPU timestamps of a call: present where the adapter has them, positive, and no longer
+/// than the call's wall time (a wrong tick period or swapped timestamps would show).
+#[test]
+fn gpu_device_time_is_positive_and_within_the_wall_time() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("gpu_device_time"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let n = 1000;
+    let Some(mut gpu) = common::gpu(spec.clone(), n) else { return };
+    let mut cpu = triage::cpu::CpuBackend::new(spec.clone(), n).unwrap();
+    assert_eq!(cpu.last_device_seconds(), None);
+    let obs = rows(&mut rng, n, spec.obs_dim, 0.5);
+    let act = rows(&mut rng, n, spec.act_dim, 1.0);
+    let mut actions = vec![0.0; n * spec.act_dim];
+    cpu.policy(&obs, &mut actions).unwrap();
+    for _ in 0..3 {
+        let t = std::time::Instant::now();
+        let mut epis = vec![0.0; n];
+        gpu.epistemic(&obs, &act, &obs, &mut epis, None).unwrap();
+        let wall = t.elapsed().as_secs_f64();
+        match gpu.last_device_seconds() {
+            Some(d) => assert!(d > 0.0 && d <= wall * 1.01 + 1e-5, "device {d} s against wall {wall} s"),
+            None => assert!(!gpu.has_timer(), "the adapter has timestamps but none came back"),
+        }
+    }
+}
