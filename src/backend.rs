@@ -17,6 +17,11 @@ pub struct StepInput<'a> {
     pub prev_act: &'a [f32],
     /// False at t = 0: epis is undefined (NaN) and no epistemic gate fires.
     pub has_prev: bool,
+    /// The caller promises that `prev_obs` and `prev_act` are exactly the o_used and a' of this
+    /// backend's previous `step` call (the closed loop's case): a backend that still holds them
+    /// on its device may use its copy instead of uploading them again. It must give the same
+    /// results either way, and ignores the promise when its copy is not from that call.
+    pub prev_is_last_step: bool,
     /// The method's gates and thresholds.
     pub gates: Gates,
 }

@@ -111,10 +111,16 @@ pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats
     let t = time_it(rep, || backend.policy(&obs, &mut actions).map(|_| device.push(backend.last_device_seconds())))?;
     push("policy", m_pol, t, &mut device);
     let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: 6.0, tau_epis: 0.5, alpha: 0.3 };
-    let input = StepInput { obs_raw: &obs, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, gates };
+    let input = StepInput { obs_raw: &obs, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
     let mut out = StepOutput::default();
     let t = time_it(rep, || backend.step(&input, &mut out).map(|_| device.push(backend.last_device_seconds())))?;
     push("step", m_alea + m_ens + m_pol, t, &mut device);
+    // the closed loop's step: the previous o_used and a' already on the device (the values
+    // differ from a real loop's, the work does not)
+    let looped = StepInput { prev_is_last_step: true, ..input };
+    backend.step(&input, &mut out)?;
+    let t = time_it(rep, || backend.step(&looped, &mut out).map(|_| device.push(backend.last_device_seconds())))?;
+    push("step in the loop", m_alea + m_ens + m_pol, t, &mut device);
     Ok(rows)
 }
 

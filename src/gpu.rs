@@ -416,6 +416,9 @@ pub struct GpuBackend {
     /// Policy layers reading `obs_raw` (the stand-alone policy call); shares outputs.
     pol_passes_raw: Vec<LayerPass>,
     last_n: usize,
+    /// The batch size of the last successful `step`, whose [o_used, a'] the ensemble input
+    /// buffer now holds (None after any other call writes that buffer).
+    carried: Option<usize>,
     wide_tiles: bool,
     unchecked: bool,
     host_in: Vec<f32>,
@@ -703,7 +706,7 @@ impl GpuBackend {
         let finalize_bind = bind(
             &device,
             &finalize_pipe,
-            &[(0, &misc), (1, &alea), (2, &epis), (7, &flags), (8, &pol_out), (9, &out)],
+            &[(0, &misc), (1, &alea), (2, &epis), (5, &used), (7, &flags), (8, &pol_out), (9, &out), (10, &ens_in)],
         );
 
         Ok(GpuBackend {
@@ -741,6 +744,7 @@ impl GpuBackend {
             pol_passes_used,
             pol_passes_raw,
             last_n: usize::MAX,
+            carried: None,
             wide_tiles: opts.wide_tiles,
             unchecked: opts.unchecked_shaders,
             host_in: Vec::with_capacity(cap * (od + ad)),
@@ -931,6 +935,7 @@ impl ScoringBackend for GpuBackend {
         self.set_batch(n);
         self.write_misc(n, true, None);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
+        self.carried = None;
         self.pack_ens_in(prev_obs, prev_act, n);
         let encode = |p: &mut wgpu::ComputePass<'_>| {
             self.encode_dense(p, &self.ens_passes, n);
@@ -961,10 +966,14 @@ impl ScoringBackend for GpuBackend {
         self.set_batch(n);
         self.write_misc(n, input.has_prev, Some(&input.gates));
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(input.obs_raw));
-        self.queue.write_buffer(&self.obs_rec, 0, bytemuck::cast_slice(input.obs_recovered));
-        if input.has_prev {
+        if input.gates.recover != crate::controller::GateRule::Never {
+            // read only where the recovery gate fires
+            self.queue.write_buffer(&self.obs_rec, 0, bytemuck::cast_slice(input.obs_recovered));
+        }
+        if input.has_prev && !(input.prev_is_last_step && self.carried == Some(n)) {
             self.pack_ens_in(input.prev_obs, input.prev_act, n);
         }
+        self.carried = None;
         let stride = 3 + ad;
         let mut packed = std::mem::take(&mut self.host_in);
         packed.resize(n * stride, 0.0);
@@ -993,6 +1002,7 @@ impl ScoringBackend for GpuBackend {
                 out.dampened[i] = f & 2 != 0;
                 out.actions[i * ad..(i + 1) * ad].copy_from_slice(&rec[3..]);
             }
+            self.carried = Some(n);
         }
         self.host_in = packed;
         res

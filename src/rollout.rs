@@ -347,6 +347,8 @@ impl Controller for TriageController<'_> {
             prev_obs: &self.prev_used,
             prev_act: &self.prev_act,
             has_prev: t > 0,
+            // prev_used and prev_act were set from this backend's previous step (below)
+            prev_is_last_step: t > 0,
             gates: self.gates,
         };
         let t_score = std::time::Instant::now();

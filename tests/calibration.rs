@@ -313,7 +313,7 @@ fn jax_reference_makes_the_engines_decisions() {
     for method in Method::ALL {
         let gates = method.gates(tau_alea, tau_epis, 0.3);
         let mut out = triage::backend::StepOutput::default();
-        let si = triage::backend::StepInput { obs_raw: &obs_raw, obs_recovered: &obs_rec, prev_obs: &prev_obs, prev_act: &prev_act, has_prev: true, gates };
+        let si = triage::backend::StepInput { obs_raw: &obs_raw, obs_recovered: &obs_rec, prev_obs: &prev_obs, prev_act: &prev_act, has_prev: true, prev_is_last_step: false, gates };
         cpu.step(&si, &mut out).unwrap();
         let res = dir.join(format!("jax_{}.safetensors", method.key()));
         let o = std::process::Command::new(&python)

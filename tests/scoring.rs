@@ -150,7 +150,7 @@ fn step_gates_recovery_and_dampening(device: Device) {
         for &r in &rules {
             for &d in &rules {
                 let gates = Gates { recover: r, dampen: d, tau_alea: ta, tau_epis: te, alpha: 0.3 };
-                let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev, gates };
+                let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev, prev_is_last_step: false, gates };
                 let mut out = StepOutput::default();
                 b.step(&input, &mut out).unwrap();
                 for i in 0..n {
@@ -268,7 +268,7 @@ fn parity_variant(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<
             s[s.len() / 2]
         };
         let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: median(&c) * 1.003, tau_epis: median(&ce) * 1.003, alpha: 0.3 };
-        let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, gates };
+        let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
         let (mut co, mut go) = (StepOutput::default(), StepOutput::default());
         cpu.step(&input, &mut co).unwrap();
         gpu.poison();
@@ -367,4 +367,69 @@ fn gpu_device_time_is_positive_and_within_the_wall_time() {
             None => assert!(!gpu.has_timer(), "the adapter has timestamps but none came back"),
         }
     }
+}
+
+/// The closed loop on the GPU with the previous step's o_used and a' kept on the device
+/// (`prev_is_last_step`) gives bit for bit what it gives when the host uploads them, also
+/// after another call overwrote the device's copy and under a method that never recovers;
+/// and the CPU on the same inputs agrees at float32 level.
+#[test]
+fn gpu_loop_with_the_previous_step_kept_on_the_device() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("gpu_loop_carry"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let (n, od, ad) = (300, spec.obs_dim, spec.act_dim);
+    let Some(mut carry) = common::gpu(spec.clone(), n) else { return };
+    let Some(mut upload) = common::gpu(spec.clone(), n) else { return };
+    let mut cpu = triage::cpu::CpuBackend::new(spec.clone(), n).unwrap();
+    let raws: Vec<Vec<f32>> = (0..8).map(|_| rows(&mut rng, n, od, 0.6)).collect();
+    let recs: Vec<Vec<f32>> = (0..8).map(|_| rows(&mut rng, n, od, 0.3)).collect();
+    // thresholds from the first step's scores, so that both sides of each occur
+    let mut probe = StepOutput::default();
+    let mut prev = raws[0].clone();
+    let mut act = rows(&mut rng, n, ad, 1.0);
+    let g0 = Gates { recover: GateRule::Never, dampen: GateRule::Never, tau_alea: 0.0, tau_epis: 0.0, alpha: 0.3 };
+    cpu.step(&StepInput { obs_raw: &raws[1], obs_recovered: &recs[1], prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates: g0 }, &mut probe).unwrap();
+    let median = |v: &[f32]| {
+        let mut s = v.to_vec();
+        s.sort_by(f32::total_cmp);
+        s[s.len() / 2]
+    };
+    let (ta, te) = (median(&probe.alea), median(&probe.epis));
+    let mut fired = (0, 0);
+    act.fill(0.0);
+    for t in 0..8 {
+        let recover = if t == 5 { GateRule::Never } else { GateRule::AleaAbove };
+        let gates = Gates { recover, dampen: GateRule::EpisAbove, tau_alea: ta, tau_epis: te, alpha: 0.3 };
+        let input = |reuse| StepInput { obs_raw: &raws[t], obs_recovered: &recs[t], prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: reuse, gates };
+        let (mut a, mut b, mut c) = (StepOutput::default(), StepOutput::default(), StepOutput::default());
+        if t == 3 {
+            // another call overwrites the device's copy: the promise must then be ignored
+            let mut e = vec![0.0; n];
+            carry.epistemic(&raws[0], &act, &raws[1], &mut e, None).unwrap();
+        }
+        carry.step(&input(t > 0), &mut a).unwrap();
+        upload.step(&input(false), &mut b).unwrap();
+        cpu.step(&input(t > 0), &mut c).unwrap();
+        let bits = |o: &StepOutput| -> (Vec<u32>, Vec<u32>, Vec<u32>, Vec<bool>, Vec<bool>) {
+            let b = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect();
+            (b(&o.alea), b(&o.epis), b(&o.actions), o.recovered.clone(), o.dampened.clone())
+        };
+        assert_eq!(bits(&a), bits(&b), "step {t}: kept on the device vs uploaded");
+        check_close(&format!("step {t} alea"), &a.alea, &c.alea, 2e-5, 1e-6);
+        if t > 0 {
+            check_close(&format!("step {t} epis"), &a.epis, &c.epis, 1e-4, 1e-5);
+        }
+        fired.0 += a.recovered.iter().filter(|r| **r).count();
+        fired.1 += a.dampened.iter().filter(|d| **d).count();
+        if t == 5 {
+            assert!(a.recovered.iter().all(|r| !r), "a method that never recovers recovered");
+        }
+        // the next step's previous observation and action: this step's o_used and a'
+        for i in 0..n {
+            let src = if a.recovered[i] { &recs[t] } else { &raws[t] };
+            prev[i * od..(i + 1) * od].copy_from_slice(&src[i * od..(i + 1) * od]);
+        }
+        act.copy_from_slice(&a.actions);
+    }
+    assert!(fired.0 > 0 && fired.1 > 0, "both gates fired somewhere: {fired:?}");
 }
