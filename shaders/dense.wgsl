@@ -136,7 +136,11 @@ const WM: u32 = 128u;
 const WN: u32 = 128u;
 const WK: u32 = 16u;
 
-var<workgroup> wa: array<vec4<f32>, 512>; // [WK][WM / 4]
+// The A tile's rows are padded by one vec4 (33 per kk row): the loads below store 16
+// consecutive kk of one row from 16 neighbouring invocations, which without the padding all
+// fall into one memory bank (a 16-way conflict); with it at most 2 share a bank.
+const WA_ROW: u32 = 33u;
+var<workgroup> wa: array<vec4<f32>, 528>; // [WK][WM / 4 + 1]
 var<workgroup> wb: array<vec4<f32>, 512>; // [WK][WN / 4]
 
 fn store_out(gr: u32, gc: u32, v: f32, ybase: u32, bbase: u32, obase: u32) {
@@ -172,7 +176,7 @@ fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
       let r = e / WK;
       let kk = e % WK;
       let v = load_x(row0 + r, kt + kk, xbase, nbase);
-      wa[kk * 32u + r / 4u][r % 4u] = v;
+      wa[kk * WA_ROW + r / 4u][r % 4u] = v;
     }
     for (var i = 0u; i < 8u; i++) {
       let e = tid + i * 256u;
@@ -183,8 +187,8 @@ fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     }
     workgroupBarrier();
     for (var kk = 0u; kk < WK; kk++) {
-      let alo = wa[kk * 32u + lid.y * 2u];
-      let ahi = wa[kk * 32u + lid.y * 2u + 1u];
+      let alo = wa[kk * WA_ROW + lid.y * 2u];
+      let ahi = wa[kk * WA_ROW + lid.y * 2u + 1u];
       let b0 = wb[kk * 32u + lid.x];
       let b1 = wb[kk * 32u + 16u + lid.x];
       c00 = fma(vec4<f32>(alo.x), b0, c00); c01 = fma(vec4<f32>(alo.x), b1, c01);
