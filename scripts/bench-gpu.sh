@@ -10,6 +10,9 @@
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
+# Then, on this machine, with the folders that came back:
+#   python3 scripts/bench_report.py OUT_engine OUT_reference [OUT_scaling] > experiments/results/bench-h100.md
+#
 # Environment: TRIAGE_BIN (default target/release/triage), BUNDLE (default .device-bundle: a copy
 # of experiments/bundles/default without data.safetensors, small enough to carry), SIZES
 # (default 256,1024,4096,16384), STEPS (default 100), TRIAGE_PYTHON (default python3); for a dry

@@ -1,0 +1,130 @@
+#!/usr/bin/env python3
+"""Builds the Markdown of the GPU benchmark results from what `scripts/bench-gpu.sh` wrote.
+
+    python3 scripts/bench_report.py DIR [DIR ...] > experiments/results/bench-h100.md
+
+DIRs are the OUT folders of the `engine`, `reference` and `scaling` parts (any subset). Every
+figure comes from their JSON files; nothing is typed in. Targets (issue: throughput): at
+N = 4096 the engine's loop at least 90% of bare MJX stepping and at least the JAX reference.
+"""
+
+import csv
+import glob
+import json
+import os
+import re
+import sys
+
+# Float32 (non-tensor) peaks, TFLOP/s, from NVIDIA's data sheets, by the name nvidia-smi prints.
+FP32_PEAK = {"NVIDIA H100 80GB HBM3": 66.9, "NVIDIA H100 PCIe": 51.2, "NVIDIA H200": 66.9}
+
+
+def load(dirs, pattern):
+    rows = []
+    for d in dirs:
+        for p in sorted(glob.glob(os.path.join(d, pattern))):
+            with open(p) as f:
+                v = json.load(f)
+            rows.extend(v["rows"] if isinstance(v, dict) else v)
+    return rows
+
+
+def card(dirs):
+    for d in dirs:
+        p = os.path.join(d, "gpus.csv")
+        if os.path.exists(p):
+            with open(p) as f:
+                r = list(csv.reader(f))
+            if len(r) > 1 and len(r[0]) > 1:
+                return [x.strip() for x in r[1]], len(r) - 1
+    return None, 0
+
+
+def fmt(v, nd=0):
+    return "-" if v is None else f"{v:,.{nd}f}"
+
+
+def main(dirs):
+    out = []
+    info, ngpu = card(dirs)
+    name = info[1] if info else "unknown card"
+    out.append(f"# The engine on a GPU: kernels, loop, JAX reference ({name})\n")
+    if info:
+        out.append(f"Card: {name}, PCI {info[2]}, {info[3]}, driver {info[4]}; {ngpu} GPU(s) on the host. "
+                   "Made by `scripts/bench-gpu.sh` and `scripts/bench_report.py` from the JSON beside this file.\n")
+    peak = FP32_PEAK.get(name)
+
+    kern = load(dirs, "kernels*.json")
+    if kern:
+        out.append("## Scoring kernels (us per call; device = GPU timestamps of the compute pass)\n")
+        variants = sorted({r["backend"] for r in kern})
+        out.append("| variant | N | pass | wall us | device us | device GFLOP/s |" + (" % of FP32 peak |" if peak else ""))
+        out.append("|---|---:|---|---:|---:|---:|" + ("---:|" if peak else ""))
+        for v in variants:
+            for r in (r for r in kern if r["backend"] == v):
+                g = r.get("device_gflops")
+                line = f"| {v} | {r['n']} | {r['pass']} | {fmt(r['median_us'], 1)} | {fmt(r.get('device_median_us'), 1)} | {fmt(g)} |"
+                if peak:
+                    line += f" {fmt(None if g is None else 100 * g / (1e3 * peak), 1)} |"
+                out.append(line)
+        out.append("\nFor the record (the issue's JAX/XLA figures on an H100, float32 HIGHEST): ensemble and "
+                   "Mahalanobis 217 us at N = 4096, 2.0 ms at N = 65536.\n")
+
+    dec = load(dirs, "jax-decide.json")
+    if dec:
+        out.append("## The JAX reference's scoring step alone (jitted, inputs on the device)\n")
+        out.append("| N | median ms | min ms |\n|---:|---:|---:|")
+        for r in dec:
+            out.append(f"| {r['n']} | {r['decide_median_ms']:.3f} | {r['decide_min_ms']:.3f} |")
+        out.append("")
+
+    pipe = load(dirs, "pipeline*.json")
+    phys = {r["n"]: r for r in load(dirs, "physics*.json")}
+    ref = {r["n"]: r for r in load(dirs, "jax-reference.json")}
+    if pipe or ref:
+        out.append("## The evaluation loop (Decomposed, compound condition), environment steps/s\n")
+        sizes = sorted({r["n"] for r in pipe} | set(ref) | set(phys))
+        one = {r["n"]: r for r in pipe if "groups" not in r["backend"]}
+        two = {r["n"]: r for r in pipe if "groups" in r["backend"]}
+        out.append("| N | bare MJX (in process) | MJX through the worker | engine loop | engine, 2 groups | JAX reference | best engine / bare | best engine / reference |")
+        out.append("|---:|---:|---:|---:|---:|---:|---:|---:|")
+        for n in sizes:
+            bare = ref.get(n, {}).get("bare_mjx_env_steps_per_s")
+            jr = ref.get(n, {}).get("reference_env_steps_per_s")
+            e1 = one.get(n, {}).get("env_steps_per_s")
+            e2 = two.get(n, {}).get("env_steps_per_s")
+            best = max([x for x in (e1, e2) if x is not None], default=None)
+            r1 = None if best is None or not bare else best / bare
+            r2 = None if best is None or not jr else best / jr
+            out.append(f"| {n} | {fmt(bare)} | {fmt(phys.get(n, {}).get('env_steps_per_s'))} | {fmt(e1)} | {fmt(e2)} | {fmt(jr)} | {fmt(r1, 2)} | {fmt(r2, 2)} |")
+        out.append("\nTargets at N = 4096: best engine / bare at least 0.90, best engine / reference at least 1.00.\n")
+        out.append("### Where the engine's time goes (ms per control step)\n")
+        out.append("| backend | N | physics | transfer | sensor | scoring+policy | of which GPU | bookkeeping | reset/other |")
+        out.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+        for r in pipe:
+            out.append(f"| {r['backend']} | {r['n']} | {r['physics_ms']:.2f} | {r['transfer_ms']:.2f} | {r['sensor_ms']:.2f} | {r['scoring_policy_ms']:.2f} | "
+                       f"{fmt(r.get('scoring_device_ms'), 2)} | {r['bookkeeping_ms']:.2f} | {r['reset_other_ms']:.2f} |")
+        out.append("")
+
+    scal = []
+    for p in (q for d in dirs for q in glob.glob(os.path.join(d, "scaling-*gpu.json"))):
+        g = int(re.fullmatch(r"scaling-(\d+)gpu\.json", os.path.basename(p)).group(1))
+        with open(p) as f:
+            for r in json.load(f):
+                scal.append((g, r))
+    if scal:
+        scal.sort(key=lambda x: x[0])
+        base = next((r["env_steps_per_s"] for g, r in scal if g == 1), None)
+        out.append("## Several GPUs of one host (4096 environments per GPU)\n")
+        out.append("| GPUs | N | env-steps/s | of linear scaling |\n|---:|---:|---:|---:|")
+        for g, r in scal:
+            eff = None if not base else r["env_steps_per_s"] / (g * base)
+            out.append(f"| {g} | {r['n']} | {fmt(r['env_steps_per_s'])} | {fmt(None if eff is None else 100 * eff, 1)}% |")
+        out.append("\nTarget: at least 90% of linear scaling.\n")
+    print("\n".join(out))
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 2:
+        sys.exit(__doc__)
+    main(sys.argv[1:])
