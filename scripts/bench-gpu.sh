@@ -51,10 +51,10 @@ case "$part" in
     run adapters "$triage" adapters
     # the four kernel variants one after another on the same card
     ks=${KERNEL_SIZES:-256,1024,4096,16384,65536}
-    run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$ks" --json "$out/kernels.json" --markdown "$out/kernels.md"
-    run kernels-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --unchecked-shaders --sizes "$ks" --json "$out/kernels-unchecked.json"
-    run kernels-wide "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --sizes "$ks" --json "$out/kernels-wide.json"
-    run kernels-wide-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --unchecked-shaders --sizes "$ks" --json "$out/kernels-wide-unchecked.json"
+    run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels.json" --markdown "$out/kernels.md"
+    run kernels-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-unchecked.json"
+    run kernels-wide "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide.json"
+    run kernels-wide-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide-unchecked.json"
     run physics "$triage" bench physics --physics "$physics" --sizes "$sizes" --steps "$steps" --json "$out/physics.json"
     run pipeline "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --bundle "$bundle" --sizes "$sizes" --steps "$steps" --json "$out/pipeline.json"
     run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "${SIZES2:-4096,16384}" --steps "$steps" --json "$out/pipeline-2groups.json"
