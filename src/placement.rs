@@ -98,6 +98,8 @@ pub fn spawn_groups(
     if places.iter().any(|p| p.pci_bus_id.is_some()) && kind == BackendKind::Cpu {
         return Err(TriageError::Config("--gpus places GPU backends: use --backend gpu or auto, or drop --gpus".into()));
     }
+    // a placement on a named GPU must not fall back to the CPU as `auto` otherwise would
+    let kind = if kind == BackendKind::Auto && places.iter().any(|p| p.pci_bus_id.is_some()) { BackendKind::Gpu } else { kind };
     let mut backends = Vec::with_capacity(places.len());
     let mut workers = Vec::with_capacity(places.len());
     for p in places {
