@@ -238,6 +238,8 @@ pub struct PipelineRow {
     pub host_rss_mib: f64,
     pub host_peak_mib: f64,
     pub device_buffers_mib: f64,
+    /// Where each group ran (`default`, or a GPU's name and PCI bus id); set by the caller.
+    pub placements: Vec<String>,
 }
 
 /// Resident and peak resident memory of this process, MiB (Linux; 0 elsewhere).
@@ -301,6 +303,7 @@ pub fn bench_pipeline_at(
         host_rss_mib: rss,
         host_peak_mib: peak,
         device_buffers_mib: device as f64 / (1 << 20) as f64,
+        placements: Vec::new(),
     })
 }
 

@@ -660,7 +660,8 @@ fn run() -> Result<()> {
                 let mut wr: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();
                 // an untimed short run first (MJX compiles per batch size)
                 bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, 2, seed)?;
-                let r = bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, steps, seed).with_context(|| format!("N = {n}"))?;
+                let mut r = bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, steps, seed).with_context(|| format!("N = {n}"))?;
+                r.placements = places.iter().map(|p| p.label.clone()).collect();
                 eprintln!("  N={:>6} {:>9.0} env-steps/s (physics {:.2} ms, transfer {:.2} ms, scoring+policy {:.2} ms per step)", n, r.env_steps_per_s, r.physics_ms, r.transfer_ms, r.scoring_policy_ms);
                 rows.push(r);
             }
