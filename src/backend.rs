@@ -77,6 +77,11 @@ pub trait ScoringBackend {
     fn device_bytes(&self) -> u64 {
         0
     }
+    /// One submission of an empty pass and a 4-byte readback: the fixed cost of every call
+    /// (nothing on the CPU).
+    fn round_trip(&mut self) -> Result<()> {
+        Ok(())
+    }
     /// Seconds the device spent in the last call's compute pass, from GPU timestamps (None on
     /// the CPU, or where the adapter has no timestamp queries).
     fn last_device_seconds(&self) -> Option<f64> {

@@ -100,6 +100,8 @@ pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats
             device_gflops: device_median_us.map(|d| flops / (d * 1e3)),
         })
     };
+    let t = time_it(rep, || backend.round_trip().map(|_| device.push(backend.last_device_seconds())))?;
+    push("round trip (empty pass, 4-byte readback)", 0, t, &mut device);
     let mut alea = vec![0.0; n];
     let t = time_it(rep, || backend.aleatoric(&obs, &mut alea).map(|_| device.push(backend.last_device_seconds())))?;
     push("aleatoric", m_alea, t, &mut device);

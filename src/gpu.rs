@@ -44,6 +44,9 @@ pub struct GpuOptions {
     /// arrays, loop bounding, integer-division checks); not yet measured on a hardware GPU, so
     /// off by default.
     pub unchecked_shaders: bool,
+    /// Wait for each readback by polling in a busy loop instead of blocking (lower latency per
+    /// call, one host core busy while the GPU works); not yet measured on a hardware GPU.
+    pub spin_wait: bool,
 }
 
 /// What was found: one line per adapter.
@@ -421,6 +424,7 @@ pub struct GpuBackend {
     carried: Option<usize>,
     wide_tiles: bool,
     unchecked: bool,
+    spin_wait: bool,
     host_in: Vec<f32>,
     weight_bytes: u64,
     buffer_bytes: u64,
@@ -747,6 +751,7 @@ impl GpuBackend {
             carried: None,
             wide_tiles: opts.wide_tiles,
             unchecked: opts.unchecked_shaders,
+            spin_wait: opts.spin_wait,
             host_in: Vec::with_capacity(cap * (od + ad)),
             weight_bytes,
             buffer_bytes: buffer_bytes.get(),
@@ -867,12 +872,24 @@ impl GpuBackend {
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| TriageError::Gpu(format!("waiting for the GPU failed: {e}")))?;
-        rx.recv()
-            .map_err(|_| TriageError::Gpu("the readback callback never ran".into()))?
-            .map_err(|e| TriageError::Gpu(format!("mapping the readback buffer failed: {e}")))?;
+        let mapped = if self.spin_wait {
+            // poll without blocking until the callback has run: no sleep and wake-up of this
+            // thread between the GPU finishing and the host reading (costs a busy core)
+            loop {
+                self.device.poll(wgpu::PollType::Poll).map_err(|e| TriageError::Gpu(format!("polling the GPU failed: {e}")))?;
+                match rx.try_recv() {
+                    Ok(r) => break r,
+                    Err(mpsc::TryRecvError::Empty) => std::hint::spin_loop(),
+                    Err(mpsc::TryRecvError::Disconnected) => return Err(TriageError::Gpu("the readback callback was dropped".into())),
+                }
+            }
+        } else {
+            self.device
+                .poll(wgpu::PollType::wait_indefinitely())
+                .map_err(|e| TriageError::Gpu(format!("waiting for the GPU failed: {e}")))?;
+            rx.recv().map_err(|_| TriageError::Gpu("the readback callback never ran".into()))?
+        };
+        mapped.map_err(|e| TriageError::Gpu(format!("mapping the readback buffer failed: {e}")))?;
         {
             let view = slice.get_mapped_range().map_err(|e| TriageError::Gpu(format!("readback: {e}")))?;
             dst.copy_from_slice(bytemuck::cast_slice(&view[..bytes as usize]));
@@ -897,7 +914,8 @@ impl ScoringBackend for GpuBackend {
     fn name(&self) -> String {
         let tiles = if self.wide_tiles { ", 128x128 tiles for wide layers" } else { "" };
         let checks = if self.unchecked { ", unchecked shaders" } else { "" };
-        format!("gpu ({}{tiles}{checks})", self.adapter)
+        let spin = if self.spin_wait { ", spin wait" } else { "" };
+        format!("gpu ({}{tiles}{checks}{spin})", self.adapter)
     }
 
     fn spec(&self) -> &EngineSpec {
@@ -914,6 +932,11 @@ impl ScoringBackend for GpuBackend {
 
     fn last_device_seconds(&self) -> Option<f64> {
         self.last_device_s.get()
+    }
+
+    fn round_trip(&mut self) -> Result<()> {
+        let mut one = [0.0f32];
+        self.run_and_read(|_| {}, &self.alea, &mut one)
     }
 
     fn aleatoric(&mut self, obs: &[f32], alea: &mut [f32]) -> Result<()> {

@@ -228,11 +228,15 @@ struct GpuArgs {
     /// construction. Not yet measured on a hardware GPU, so off by default.
     #[arg(long, default_value_t = false)]
     unchecked_shaders: bool,
+    /// Wait for each readback by polling in a busy loop instead of blocking: lower latency per
+    /// call, one host core busy while the GPU works. Not yet measured on a hardware GPU.
+    #[arg(long, default_value_t = false)]
+    spin_wait: bool,
 }
 
 impl GpuArgs {
     fn options(&self) -> GpuOptions {
-        GpuOptions { adapter: self.adapter.clone(), allow_software: self.allow_software, members_per_dispatch: None, wide_tiles: self.wide_tiles, pci_bus_id: None, unchecked_shaders: self.unchecked_shaders }
+        GpuOptions { adapter: self.adapter.clone(), allow_software: self.allow_software, members_per_dispatch: None, wide_tiles: self.wide_tiles, pci_bus_id: None, unchecked_shaders: self.unchecked_shaders, spin_wait: self.spin_wait }
     }
 }
 

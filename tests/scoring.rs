@@ -433,3 +433,24 @@ fn gpu_loop_with_the_previous_step_kept_on_the_device() {
     }
     assert!(fired.0 > 0 && fired.1 > 0, "both gates fired somewhere: {fired:?}");
 }
+
+/// Waiting for readbacks by spinning (`--spin-wait`) changes nothing in the results.
+#[test]
+fn gpu_spin_wait_gives_the_same_bits() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("gpu_spin_wait"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let n = 130;
+    let Some(mut blocking) = common::gpu(spec.clone(), n) else { return };
+    let opts = triage::gpu::GpuOptions { adapter: std::env::var("TRIAGE_TEST_ADAPTER").ok(), allow_software: true, spin_wait: true, ..Default::default() };
+    let mut spinning = triage::gpu::GpuBackend::new(spec.clone(), n, &opts).unwrap();
+    assert!(spinning.name().contains("spin wait"));
+    let (od, ad) = (spec.obs_dim, spec.act_dim);
+    let (raw, rec, prev, act) = (rows(&mut rng, n, od, 0.5), rows(&mut rng, n, od, 0.5), rows(&mut rng, n, od, 0.5), rows(&mut rng, n, ad, 1.0));
+    let gates = Gates { recover: GateRule::Always, dampen: GateRule::Always, tau_alea: 0.0, tau_epis: 0.0, alpha: 0.3 };
+    let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
+    let (mut a, mut b) = (StepOutput::default(), StepOutput::default());
+    blocking.step(&input, &mut a).unwrap();
+    spinning.step(&input, &mut b).unwrap();
+    assert_eq!(a, b);
+    assert!(a.alea.iter().chain(&a.epis).chain(&a.actions).all(|v| v.is_finite()));
+}

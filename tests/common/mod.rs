@@ -35,7 +35,7 @@ pub fn gpu(spec: EngineSpec, capacity: usize) -> Option<GpuBackend> {
 /// As [`gpu`], with at most `members` ensemble members per dispatch, optionally the
 /// 128 x 128 tile kernel for wide layers, optionally without wgpu's shader runtime checks.
 pub fn gpu_with(spec: EngineSpec, capacity: usize, members: Option<usize>, wide_tiles: bool, unchecked_shaders: bool) -> Option<GpuBackend> {
-    let opts = GpuOptions { adapter: std::env::var("TRIAGE_TEST_ADAPTER").ok(), allow_software: true, members_per_dispatch: members, wide_tiles, pci_bus_id: None, unchecked_shaders };
+    let opts = GpuOptions { adapter: std::env::var("TRIAGE_TEST_ADAPTER").ok(), allow_software: true, members_per_dispatch: members, wide_tiles, pci_bus_id: None, unchecked_shaders, spin_wait: false };
     match GpuBackend::new(spec, capacity, &opts) {
         Ok(b) => {
             eprintln!("GPU test adapter: {}", b.adapter());
