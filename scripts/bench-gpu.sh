@@ -3,7 +3,8 @@
 # the device's 10-minute limit). On the GPU machine, from the repository root:
 #
 #   source .device/env.sh && bash scripts/bench-gpu.sh engine    "$OUT"
-#       adapters, `bench kernels`, bare MJX through the worker, the engine's loop (1 and 2 groups)
+#       adapters, `bench kernels` in five variants, bare MJX through the worker, the engine's loop
+#       (default, with --unchecked-shaders --spin-wait, and with 2 groups)
 #   source .device/env.sh && bash scripts/bench-gpu.sh reference "$OUT"
 #       the pure-JAX reference's scoring step alone, then its whole loop and bare MJX stepping in
 #       one process, at the same sizes
@@ -55,8 +56,10 @@ case "$part" in
     run kernels-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-unchecked.json"
     run kernels-wide "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide.json"
     run kernels-wide-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide-unchecked.json"
+    run kernels-spin "$triage" bench kernels --backends gpu "${gflags[@]}" --spin-wait --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-spin.json"
     run physics "$triage" bench physics --physics "$physics" --sizes "$sizes" --steps "$steps" --json "$out/physics.json"
     run pipeline "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --bundle "$bundle" --sizes "$sizes" --steps "$steps" --json "$out/pipeline.json"
+    run pipeline-tuned "$triage" bench pipeline --backend gpu "${gflags[@]}" --unchecked-shaders --spin-wait --physics "$physics" --bundle "$bundle" --sizes "${SIZES2:-4096,16384}" --steps "$steps" --json "$out/pipeline-tuned.json"
     run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "${SIZES2:-4096,16384}" --steps "$steps" --json "$out/pipeline-2groups.json"
     ;;
   reference)

@@ -84,19 +84,21 @@ def main(dirs):
     if pipe or ref:
         out.append("## The evaluation loop (Decomposed, compound condition), environment steps/s\n")
         sizes = sorted({r["n"] for r in pipe} | set(ref) | set(phys))
-        one = {r["n"]: r for r in pipe if "groups" not in r["backend"]}
+        one = {r["n"]: r for r in pipe if "groups" not in r["backend"] and "spin wait" not in r["backend"]}
+        tuned = {r["n"]: r for r in pipe if "groups" not in r["backend"] and "spin wait" in r["backend"]}
         two = {r["n"]: r for r in pipe if "groups" in r["backend"]}
-        out.append("| N | bare MJX (in process) | MJX through the worker | engine loop | engine, 2 groups | JAX reference | best engine / bare | best engine / reference |")
-        out.append("|---:|---:|---:|---:|---:|---:|---:|---:|")
+        out.append("| N | bare MJX (in process) | MJX through the worker | engine loop | engine, unchecked + spin | engine, 2 groups | JAX reference | best engine / bare | best engine / reference |")
+        out.append("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for n in sizes:
             bare = ref.get(n, {}).get("bare_mjx_env_steps_per_s")
             jr = ref.get(n, {}).get("reference_env_steps_per_s")
             e1 = one.get(n, {}).get("env_steps_per_s")
             e2 = two.get(n, {}).get("env_steps_per_s")
-            best = max([x for x in (e1, e2) if x is not None], default=None)
+            et = tuned.get(n, {}).get("env_steps_per_s")
+            best = max([x for x in (e1, et, e2) if x is not None], default=None)
             r1 = None if best is None or not bare else best / bare
             r2 = None if best is None or not jr else best / jr
-            out.append(f"| {n} | {fmt(bare)} | {fmt(phys.get(n, {}).get('env_steps_per_s'))} | {fmt(e1)} | {fmt(e2)} | {fmt(jr)} | {fmt(r1, 2)} | {fmt(r2, 2)} |")
+            out.append(f"| {n} | {fmt(bare)} | {fmt(phys.get(n, {}).get('env_steps_per_s'))} | {fmt(e1)} | {fmt(et)} | {fmt(e2)} | {fmt(jr)} | {fmt(r1, 2)} | {fmt(r2, 2)} |")
         out.append("\nTargets at N = 4096: best engine / bare at least 0.90, best engine / reference at least 1.00.\n")
         out.append("### Where the engine's time goes (ms per control step)\n")
         out.append("| backend | N | physics | transfer | sensor | scoring+policy | of which GPU | bookkeeping | reset/other |")
