@@ -73,8 +73,7 @@ fn dense(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wi
   let xbase = z * p.x_member;
   let wbase = p.w_off + z * p.w_member;
   let nbase = z * p.in_member;
-  var acc: array<f32, 16>;
-  for (var i = 0u; i < 16u; i++) { acc[i] = 0.0; }
+  var acc: array<f32, 16>; // zero-initialised (WGSL), only ever indexed by constants
 
   for (var kt = 0u; kt < p.k; kt += BK) {
     for (var i = 0u; i < 4u; i++) {
@@ -111,22 +110,39 @@ fn dense(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wi
     workgroupBarrier();
   }
 
+  // written out with constant indices, so that `acc` is never indexed at run time (which
+  // can keep a private array out of registers)
   let ybase = p.y_off + z * p.y_member;
   let bbase = p.b_off + z * p.b_member;
   let obase = z * p.out_member;
-  for (var i = 0u; i < 4u; i++) {
-    let gr = row0 + lid.y * 4u + i;
-    if (gr >= p.m) { continue; }
-    for (var j = 0u; j < 4u; j++) {
-      let gc = col0 + lid.x + j * 16u;
-      if (gc >= p.n) { continue; }
-      var v = activate(acc[i * 4u + j] + wts[bbase + gc], p.act);
-      if ((p.flags & FLAG_OUT_AFFINE) != 0u) {
-        v = v * wts[p.out_scale_off + obase + gc] + wts[p.out_shift_off + obase + gc];
-      }
-      y[ybase + gr * p.y_stride + gc] = v;
-    }
+  let r = row0 + lid.y * 4u;
+  let c = col0 + lid.x;
+  store_out(r, c, acc[0], ybase, bbase, obase);
+  store_out(r, c + 16u, acc[1], ybase, bbase, obase);
+  store_out(r, c + 32u, acc[2], ybase, bbase, obase);
+  store_out(r, c + 48u, acc[3], ybase, bbase, obase);
+  store_out(r + 1u, c, acc[4], ybase, bbase, obase);
+  store_out(r + 1u, c + 16u, acc[5], ybase, bbase, obase);
+  store_out(r + 1u, c + 32u, acc[6], ybase, bbase, obase);
+  store_out(r + 1u, c + 48u, acc[7], ybase, bbase, obase);
+  store_out(r + 2u, c, acc[8], ybase, bbase, obase);
+  store_out(r + 2u, c + 16u, acc[9], ybase, bbase, obase);
+  store_out(r + 2u, c + 32u, acc[10], ybase, bbase, obase);
+  store_out(r + 2u, c + 48u, acc[11], ybase, bbase, obase);
+  store_out(r + 3u, c, acc[12], ybase, bbase, obase);
+  store_out(r + 3u, c + 16u, acc[13], ybase, bbase, obase);
+  store_out(r + 3u, c + 32u, acc[14], ybase, bbase, obase);
+  store_out(r + 3u, c + 48u, acc[15], ybase, bbase, obase);
+}
+
+// One output element: bias, activation and the optional affine map; nothing outside the matrix.
+fn store_out(gr: u32, gc: u32, v: f32, ybase: u32, bbase: u32, obase: u32) {
+  if (gr >= p.m || gc >= p.n) { return; }
+  var o = activate(v + wts[bbase + gc], p.act);
+  if ((p.flags & FLAG_OUT_AFFINE) != 0u) {
+    o = o * wts[p.out_scale_off + obase + gc] + wts[p.out_shift_off + obase + gc];
   }
+  y[ybase + gr * p.y_stride + gc] = o;
 }
 
 // The wide variant for layers of 128 or more outputs: a 128 x 128 workgroup tile, each
@@ -142,15 +158,6 @@ const WK: u32 = 16u;
 const WA_ROW: u32 = 33u;
 var<workgroup> wa: array<vec4<f32>, 528>; // [WK][WM / 4 + 1]
 var<workgroup> wb: array<vec4<f32>, 512>; // [WK][WN / 4]
-
-fn store_out(gr: u32, gc: u32, v: f32, ybase: u32, bbase: u32, obase: u32) {
-  if (gr >= p.m || gc >= p.n) { return; }
-  var o = activate(v + wts[bbase + gc], p.act);
-  if ((p.flags & FLAG_OUT_AFFINE) != 0u) {
-    o = o * wts[p.out_scale_off + obase + gc] + wts[p.out_shift_off + obase + gc];
-  }
-  y[ybase + gr * p.y_stride + gc] = o;
-}
 
 @compute @workgroup_size(16, 16, 1)
 fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
