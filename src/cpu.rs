@@ -8,30 +8,56 @@ use crate::error::Result;
 use crate::model::{Dense, EngineSpec, Mlp};
 use nalgebra::{DMatrixView, DMatrixViewMut};
 
-/// The nalgebra backend. Scratch buffers grow to the largest batch seen and are reused.
+/// Rows of one pass through a whole MLP (so that a pass's intermediates stay in the caches).
+const PASS_ROWS: usize = 2048;
+/// Fewer rows than this per thread are not worth a thread.
+const MIN_ROWS_PER_THREAD: usize = 512;
+
+/// One thread's intermediate buffers.
+#[derive(Default)]
+struct Scratch {
+    a: Vec<f32>,
+    b: Vec<f32>,
+}
+
+/// The nalgebra backend. The MLPs run on blocks of rows in parallel, one block per core (each
+/// row's arithmetic is the same whatever the blocking, so results do not depend on the core
+/// count); scratch buffers grow to the largest batch seen and are reused.
 pub struct CpuBackend {
     spec: EngineSpec,
     capacity: usize,
-    scratch_a: Vec<f32>,
-    scratch_b: Vec<f32>,
+    scratch: Vec<Scratch>,
     ens_in: Vec<f32>,
     pred: Vec<f32>,
     used: Vec<f32>,
+    policy_out: Vec<f32>,
 }
 
 impl CpuBackend {
-    /// Validates the spec and creates the backend for batches of up to `capacity`.
+    /// Validates the spec and creates the backend for batches of up to `capacity`, using every
+    /// core this process may run on.
     pub fn new(spec: EngineSpec, capacity: usize) -> Result<Self> {
+        let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        Self::with_threads(spec, capacity, threads)
+    }
+
+    /// As [`CpuBackend::new`] with at most `threads` threads (at least 1).
+    pub fn with_threads(spec: EngineSpec, capacity: usize, threads: usize) -> Result<Self> {
         spec.validate()?;
         Ok(CpuBackend {
             spec,
             capacity,
-            scratch_a: Vec::new(),
-            scratch_b: Vec::new(),
+            scratch: (0..threads.max(1)).map(|_| Scratch::default()).collect(),
             ens_in: Vec::new(),
             pred: Vec::new(),
             used: Vec::new(),
+            policy_out: Vec::new(),
         })
+    }
+
+    /// Threads this backend uses for large batches.
+    pub fn threads(&self) -> usize {
+        self.scratch.len()
     }
 
     fn aleatoric_into(&self, obs: &[f32], alea: &mut [f32]) {
@@ -72,12 +98,7 @@ impl CpuBackend {
         self.pred.clear();
         self.pred.resize(n * d, 0.0);
         let inv_k = 1.0 / spec.ensemble.len() as f32;
-        for member in &spec.ensemble {
-            mlp_forward(member, &self.ens_in, n, &mut self.scratch_a, &mut self.scratch_b);
-            for (p, y) in self.pred.iter_mut().zip(&self.scratch_a) {
-                *p += y * inv_k;
-            }
-        }
+        forward_sum(&spec.ensemble, inv_k, &self.ens_in, n, &mut self.pred, &mut self.scratch);
     }
 
     fn epis_from_pred(&self, prev_obs: &[f32], obs: &[f32], epis: &mut [f32]) {
@@ -112,6 +133,40 @@ fn dense_forward(layer: &Dense, x: &[f32], n: usize, y: &mut Vec<f32>) {
             *v = layer.activation.apply(*v + b);
         }
     }
+}
+
+/// `out = sum over mlps of scale * mlp(x)` (added in the order of `mlps` to `out`, which the
+/// caller zeroes), row blocks in parallel, one per scratch (thread), each in passes of
+/// `PASS_ROWS` rows.
+fn forward_sum(mlps: &[Mlp], scale: f32, x: &[f32], n: usize, out: &mut [f32], scratch: &mut [Scratch]) {
+    let (wi, wo) = (mlps[0].inputs(), mlps[0].outputs());
+    let threads = scratch.len().min(n.div_ceil(MIN_ROWS_PER_THREAD)).max(1);
+    let block = n.div_ceil(threads).max(1);
+    let run = |rows: usize, x: &[f32], out: &mut [f32], s: &mut Scratch| {
+        let mut r0 = 0;
+        while r0 < rows {
+            let r1 = (r0 + PASS_ROWS).min(rows);
+            for mlp in mlps {
+                mlp_forward(mlp, &x[r0 * wi..r1 * wi], r1 - r0, &mut s.a, &mut s.b);
+                for (o, y) in out[r0 * wo..r1 * wo].iter_mut().zip(&s.a) {
+                    *o += y * scale;
+                }
+            }
+            r0 = r1;
+        }
+    };
+    if threads == 1 {
+        run(n, &x[..n * wi], &mut out[..n * wo], &mut scratch[0]);
+        return;
+    }
+    std::thread::scope(|sc| {
+        for ((o, s), t) in out[..n * wo].chunks_mut(block * wo).zip(scratch.iter_mut()).zip(0..) {
+            let rows = o.len() / wo;
+            let xs = &x[t * block * wi..(t * block + rows) * wi];
+            let run = &run;
+            sc.spawn(move || run(rows, xs, o, s));
+        }
+    });
 }
 
 /// A whole MLP: the result ends in `a`; `b` is scratch.
@@ -172,8 +227,8 @@ impl ScoringBackend for CpuBackend {
 
     fn policy(&mut self, obs: &[f32], actions: &mut [f32]) -> Result<()> {
         let n = check_policy(&self.spec, obs, actions, self.capacity)?;
-        mlp_forward(&self.spec.policy, obs, n, &mut self.scratch_a, &mut self.scratch_b);
-        actions.copy_from_slice(&self.scratch_a);
+        actions.fill(0.0);
+        forward_sum(std::slice::from_ref(&self.spec.policy), 1.0, obs, n, actions, &mut self.scratch);
         Ok(())
     }
 
@@ -198,12 +253,14 @@ impl ScoringBackend for CpuBackend {
             let src = if r { input.obs_recovered } else { input.obs_raw };
             self.used[i * od..(i + 1) * od].copy_from_slice(&src[i * od..(i + 1) * od]);
         }
-        mlp_forward(&self.spec.policy, &self.used, n, &mut self.scratch_a, &mut self.scratch_b);
+        self.policy_out.clear();
+        self.policy_out.resize(n * ad, 0.0);
+        forward_sum(std::slice::from_ref(&self.spec.policy), 1.0, &self.used, n, &mut self.policy_out, &mut self.scratch);
         let keep = 1.0 - g.alpha;
         for i in 0..n {
             let factor = if out.dampened[i] { keep } else { 1.0 };
             for j in 0..ad {
-                out.actions[i * ad + j] = self.scratch_a[i * ad + j] * factor;
+                out.actions[i * ad + j] = self.policy_out[i * ad + j] * factor;
             }
         }
         Ok(())

@@ -454,3 +454,33 @@ fn gpu_spin_wait_gives_the_same_bits() {
     assert_eq!(a, b);
     assert!(a.alea.iter().chain(&a.epis).chain(&a.actions).all(|v| v.is_finite()));
 }
+
+/// The CPU backend's results do not depend on how many threads share the rows (each row's
+/// arithmetic is the same whatever the blocking): bit for bit, at sizes below, at and above
+/// the per-pass row count.
+#[test]
+fn cpu_results_do_not_depend_on_the_thread_count() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("cpu_threads"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let (od, ad) = (spec.obs_dim, spec.act_dim);
+    let cap = 5000;
+    let mut one = triage::cpu::CpuBackend::with_threads(spec.clone(), cap, 1).unwrap();
+    let mut three = triage::cpu::CpuBackend::with_threads(spec.clone(), cap, 3).unwrap();
+    assert_eq!((one.threads(), three.threads()), (1, 3));
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for n in [700, 2048, 5000] {
+        let (raw, rec, prev, act) = (rows(&mut rng, n, od, 0.5), rows(&mut rng, n, od, 0.5), rows(&mut rng, n, od, 0.5), rows(&mut rng, n, ad, 1.0));
+        let mut pa = vec![0.0; n * ad];
+        let mut pb = vec![1.0; n * ad];
+        one.policy(&raw, &mut pa).unwrap();
+        three.policy(&raw, &mut pb).unwrap();
+        assert_eq!(bits(&pa), bits(&pb), "policy N={n}");
+        let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: 5.0, tau_epis: 0.1, alpha: 0.3 };
+        let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
+        let (mut a, mut b) = (StepOutput::default(), StepOutput::default());
+        one.step(&input, &mut a).unwrap();
+        three.step(&input, &mut b).unwrap();
+        assert_eq!((bits(&a.alea), bits(&a.epis), bits(&a.actions)), (bits(&b.alea), bits(&b.epis), bits(&b.actions)), "step N={n}");
+        assert_eq!((&a.recovered, &a.dampened), (&b.recovered, &b.dampened));
+    }
+}
