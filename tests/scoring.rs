@@ -11,6 +11,12 @@ use triage::controller::{GateRule, Gates};
 use triage::model::{Activation, Dense, Destandardize, EngineSpec, Mlp, ObservationModel, SpecShape};
 use triage::{ScoringBackend, TriageError};
 
+/// Every output of a step as bits (NaN included), for exact comparisons.
+fn output_bits(o: &StepOutput) -> Vec<u32> {
+    let flags = o.recovered.iter().zip(&o.dampened).map(|(r, d)| *r as u32 | (*d as u32) << 1);
+    o.alea.iter().chain(&o.epis).chain(&o.actions).map(|x| x.to_bits()).chain(flags).collect()
+}
+
 fn rows(rng: &mut impl Rng, n: usize, w: usize, scale: f32) -> Vec<f32> {
     (0..n * w).map(|_| rng.gen_range(-scale..scale)).collect()
 }
@@ -410,11 +416,7 @@ fn gpu_loop_with_the_previous_step_kept_on_the_device() {
         carry.step(&input(t > 0), &mut a).unwrap();
         upload.step(&input(false), &mut b).unwrap();
         cpu.step(&input(t > 0), &mut c).unwrap();
-        let bits = |o: &StepOutput| -> (Vec<u32>, Vec<u32>, Vec<u32>, Vec<bool>, Vec<bool>) {
-            let b = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect();
-            (b(&o.alea), b(&o.epis), b(&o.actions), o.recovered.clone(), o.dampened.clone())
-        };
-        assert_eq!(bits(&a), bits(&b), "step {t}: kept on the device vs uploaded");
+        assert_eq!(output_bits(&a), output_bits(&b), "step {t}: kept on the device vs uploaded");
         check_close(&format!("step {t} alea"), &a.alea, &c.alea, 2e-5, 1e-6);
         if t > 0 {
             check_close(&format!("step {t} epis"), &a.epis, &c.epis, 1e-4, 1e-5);
@@ -480,7 +482,6 @@ fn cpu_results_do_not_depend_on_the_thread_count() {
         let (mut a, mut b) = (StepOutput::default(), StepOutput::default());
         one.step(&input, &mut a).unwrap();
         three.step(&input, &mut b).unwrap();
-        assert_eq!((bits(&a.alea), bits(&a.epis), bits(&a.actions)), (bits(&b.alea), bits(&b.epis), bits(&b.actions)), "step N={n}");
-        assert_eq!((&a.recovered, &a.dampened), (&b.recovered, &b.dampened));
+        assert_eq!(output_bits(&a), output_bits(&b), "step N={n}");
     }
 }
