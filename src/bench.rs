@@ -56,6 +56,30 @@ pub fn time_it(rep: Repeats, mut f: impl FnMut() -> Result<()>) -> Result<(f64, 
     Ok((t[t.len() / 2], t[0], t.len()))
 }
 
+/// A wall time per [`time_it`], and the median of the device times (us) the backend reported
+/// for the timed calls (None where it reports none).
+struct Timed {
+    wall: (f64, f64, usize),
+    device_median_us: Option<f64>,
+}
+
+/// Times `call` on `backend` per the policy, with the backend's device time of each timed call.
+fn time_backend(rep: Repeats, backend: &mut dyn ScoringBackend, mut call: impl FnMut(&mut dyn ScoringBackend) -> Result<()>) -> Result<Timed> {
+    let mut device: Vec<Option<f64>> = Vec::new();
+    let wall = time_it(rep, || {
+        call(&mut *backend)?;
+        device.push(backend.last_device_seconds());
+        Ok(())
+    })?;
+    // the last `reps` entries are the timed calls (the first ones are the warm-up)
+    let timed: Option<Vec<f64>> = device[device.len() - wall.2..].iter().map(|d| d.map(|s| s * 1e6)).collect();
+    let device_median_us = timed.map(|mut v| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    });
+    Ok(Timed { wall, device_median_us })
+}
+
 fn random_rows(rng: &mut impl Rng, n: usize, width: usize) -> Vec<f32> {
     (0..n * width).map(|_| rng.gen_range(-1.0f32..1.0)).collect()
 }
@@ -78,51 +102,37 @@ pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats
     let (m_alea, m_ens, m_pol) = spec.macs_per_env();
     let name = backend.name();
     let mut rows = Vec::new();
-    // wall times, and the device times the backend reported for the same calls
-    let mut device: Vec<Option<f64>> = Vec::new();
-    let mut push = |pass: &str, macs: usize, t: (f64, f64, usize), device: &mut Vec<Option<f64>>| {
-        let timed: Option<Vec<f64>> = device[device.len() - t.2..].iter().map(|d| d.map(|s| s * 1e6)).collect();
-        device.clear();
-        let device_median_us = timed.map(|mut v| {
-            v.sort_by(f64::total_cmp);
-            v[v.len() / 2]
-        });
+    let mut push = |pass: &str, macs: usize, t: Timed| {
         let flops = 2.0 * macs as f64 * n as f64;
         rows.push(KernelRow {
             backend: name.clone(),
             n,
             pass: pass.into(),
-            median_us: t.0,
-            min_us: t.1,
-            reps: t.2,
-            gflops: flops / (t.0 * 1e3),
-            device_median_us,
-            device_gflops: device_median_us.map(|d| flops / (d * 1e3)),
+            median_us: t.wall.0,
+            min_us: t.wall.1,
+            reps: t.wall.2,
+            gflops: flops / (t.wall.0 * 1e3),
+            device_median_us: t.device_median_us,
+            device_gflops: t.device_median_us.map(|d| flops / (d * 1e3)),
         })
     };
-    let t = time_it(rep, || backend.round_trip().map(|_| device.push(backend.last_device_seconds())))?;
-    push("round trip (empty pass, 4-byte readback)", 0, t, &mut device);
+    push("round trip (empty pass, 4-byte readback)", 0, time_backend(rep, backend, |b| b.round_trip())?);
     let mut alea = vec![0.0; n];
-    let t = time_it(rep, || backend.aleatoric(&obs, &mut alea).map(|_| device.push(backend.last_device_seconds())))?;
-    push("aleatoric", m_alea, t, &mut device);
+    push("aleatoric", m_alea, time_backend(rep, backend, |b| b.aleatoric(&obs, &mut alea))?);
     let mut epis = vec![0.0; n];
     let _ = a;
-    let t = time_it(rep, || backend.epistemic(&prev, &act, &obs, &mut epis, None).map(|_| device.push(backend.last_device_seconds())))?;
-    push("ensemble+epistemic", m_ens, t, &mut device);
+    push("ensemble+epistemic", m_ens, time_backend(rep, backend, |b| b.epistemic(&prev, &act, &obs, &mut epis, None))?);
     let mut actions = vec![0.0; n * ad];
-    let t = time_it(rep, || backend.policy(&obs, &mut actions).map(|_| device.push(backend.last_device_seconds())))?;
-    push("policy", m_pol, t, &mut device);
+    push("policy", m_pol, time_backend(rep, backend, |b| b.policy(&obs, &mut actions))?);
     let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: 6.0, tau_epis: 0.5, alpha: 0.3 };
     let input = StepInput { obs_raw: &obs, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
     let mut out = StepOutput::default();
-    let t = time_it(rep, || backend.step(&input, &mut out).map(|_| device.push(backend.last_device_seconds())))?;
-    push("step", m_alea + m_ens + m_pol, t, &mut device);
+    push("step", m_alea + m_ens + m_pol, time_backend(rep, backend, |b| b.step(&input, &mut out))?);
     // the closed loop's step: the previous o_used and a' already on the device (the values
     // differ from a real loop's, the work does not)
     let looped = StepInput { prev_is_last_step: true, ..input };
     backend.step(&input, &mut out)?;
-    let t = time_it(rep, || backend.step(&looped, &mut out).map(|_| device.push(backend.last_device_seconds())))?;
-    push("step in the loop", m_alea + m_ens + m_pol, t, &mut device);
+    push("step in the loop", m_alea + m_ens + m_pol, time_backend(rep, backend, |b| b.step(&looped, &mut out))?);
     Ok(rows)
 }
 
@@ -273,7 +283,7 @@ pub fn bench_pipeline_at(
     use crate::evaluate::Method;
     use crate::rollout::{run_episodes_grouped, Condition, Controller, Recovery, TriageController};
     let groups = backends.len();
-    let name = if groups > 1 { format!("{} x{groups} groups", backends[0].name()) } else { backends[0].name() };
+    let name = crate::placement::groups_label(backends);
     let device: u64 = backends.iter().map(|b| b.device_bytes()).sum();
     let gates = Method::Decomposed.gates(tau_alea, tau_epis, 0.3);
     let mut ctls: Vec<TriageController<'_>> =

@@ -559,7 +559,7 @@ fn run() -> Result<()> {
             let tau_epis = if exp.offline_threshold { t.q95_epis_offline } else { t.q95_epis_runtime } * exp.m_e;
             let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), exp.envs, &gpu.options(), &worker.options(physics))
                 .context("creating the groups' backends and workers")?;
-            let scoring = if bes.len() > 1 { format!("{} x{} groups", bes[0].name(), bes.len()) } else { bes[0].name() };
+            let scoring = triage::placement::groups_label(&bes);
             eprintln!("evaluate: {} on {scoring}, {} physics; tau_alea {tau_alea:.4}, tau_epis {tau_epis:.5}", exp.name, physics.as_str());
             let dir = triage::evaluate::results_dir(&results, &exp);
             let cdir = dir.join("cells");

@@ -82,6 +82,14 @@ pub fn placements(gpus: &[GpuDevice], groups: usize) -> Vec<Placement> {
     out
 }
 
+/// For people and reports: the backend's name, with the group count where there are several.
+pub fn groups_label(backends: &[Box<dyn ScoringBackend>]) -> String {
+    match backends {
+        [one] => one.name(),
+        _ => format!("{} x{} groups", backends[0].name(), backends.len()),
+    }
+}
+
 /// The backends and workers of the groups, index for index.
 pub type Groups = (Vec<Box<dyn ScoringBackend>>, Vec<Worker>);
 
