@@ -3,8 +3,9 @@
 # the device's 10-minute limit). On the GPU machine, from the repository root:
 #
 #   source .device/env.sh && bash scripts/bench-gpu.sh engine    "$OUT"
-#       adapters, `bench kernels` in five variants, bare MJX through the worker, the engine's loop
+#       adapters, `bench kernels` in seven variants, bare MJX through the worker, the engine's loop
 #       (default, with --unchecked-shaders --spin-wait, and with 2 groups)
+#   (or the same in two calls: part "kernels", the adapters and `bench kernels`; part "loop", the rest)
 #   source .device/env.sh && bash scripts/bench-gpu.sh reference "$OUT"
 #       the pure-JAX reference's scoring step alone, then its whole loop and bare MJX stepping in
 #       one process, at the same sizes
@@ -21,8 +22,8 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-part=${1:?usage: bench-gpu.sh engine|reference|scaling OUT}
-out=${2:?usage: bench-gpu.sh engine|reference|scaling OUT}
+part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|scaling OUT}
+out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|scaling OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
 bundle=${BUNDLE:-.device-bundle}
 sizes=${SIZES:-256,1024,4096,16384}
@@ -48,20 +49,32 @@ nvidia-smi --query-gpu=index,name,pci.bus_id,memory.total,driver_version --forma
 cat "$out/gpus.csv"
 pol=experiments/policy/lift_policy.safetensors
 case "$part" in
-  engine)
+  engine | kernels)
     run adapters "$triage" adapters
-    # the four kernel variants one after another on the same card
+    # the GPU-vs-CPU parity tests on this card, where their binary was carried along (built
+    # with `cargo test --release --no-run --test scoring`, copied to target/release/scoring-test)
+    if [ -x target/release/scoring-test ]; then
+      TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1
+    fi
+    # the kernel variants one after another on the same card
     ks=${KERNEL_SIZES:-256,1024,4096,16384,65536}
     run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels.json" --markdown "$out/kernels.md"
     run kernels-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-unchecked.json"
     run kernels-wide "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide.json"
     run kernels-wide-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide-unchecked.json"
+    run kernels-vec4 "$triage" bench kernels --backends gpu "${gflags[@]}" --vec4-tiles --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vec4.json"
+    run kernels-vec4-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --vec4-tiles --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vec4-unchecked.json"
     run kernels-spin "$triage" bench kernels --backends gpu "${gflags[@]}" --spin-wait --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-spin.json"
+    ;;
+esac
+case "$part" in
+  engine | loop)
     run physics "$triage" bench physics --physics "$physics" --sizes "$sizes" --steps "$steps" --json "$out/physics.json"
     run pipeline "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --bundle "$bundle" --sizes "$sizes" --steps "$steps" --json "$out/pipeline.json"
     run pipeline-tuned "$triage" bench pipeline --backend gpu "${gflags[@]}" --unchecked-shaders --spin-wait --physics "$physics" --bundle "$bundle" --sizes "${SIZES2:-4096,16384}" --steps "$steps" --json "$out/pipeline-tuned.json"
     run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "${SIZES2:-4096,16384}" --steps "$steps" --json "$out/pipeline-2groups.json"
     ;;
+  kernels | engine | loop) ;;
   reference)
     PYTHONPATH=python_env run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "$sizes,65536" --steps "$steps" --json "$out/jax-decide.json"
     PYTHONPATH=python_env run jax-reference "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "$sizes" --steps "$steps" --json "$out/jax-reference.json"
@@ -75,7 +88,7 @@ case "$part" in
     done
     ;;
   *)
-    echo "bench-gpu.sh: unknown part '$part' (engine, reference or scaling)" >&2
+    echo "bench-gpu.sh: unknown part '$part' (engine, kernels, loop, reference or scaling)" >&2
     exit 2
     ;;
 esac

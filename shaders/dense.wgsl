@@ -1,6 +1,7 @@
 // Dense layers of MLPs, batched over environments (rows) and ensemble members (z):
 //   Y[z] = act( norm(X[z]) W[z] + b[z] ) * out_scale[z] + out_shift[z]
-// X is row-major (rows x k), W row-major (k x n), Y row-major (rows x n).
+// X is row-major (rows x k), W row-major (k x n, rows w_stride apart: n rounded up to a
+// multiple of 4, zero-padded), Y row-major (rows x n).
 // Workgroup tile: 64 rows x 64 columns, k in steps of 16, staged in workgroup memory;
 // each of the 16 x 16 invocations accumulates a 4 x 4 block in registers.
 
@@ -10,7 +11,7 @@ struct Dense {
   w_off: u32, w_member: u32, b_off: u32, b_member: u32,
   in_shift_off: u32, in_scale_off: u32, in_member: u32, flags: u32,
   out_scale_off: u32, out_shift_off: u32, out_member: u32, clip: f32,
-  y_off: u32, _pad0: u32, _pad1: u32, _pad2: u32,
+  y_off: u32, w_stride: u32, _pad1: u32, _pad2: u32,
 }
 
 const FLAG_IN_NORM: u32 = 1u;
@@ -61,7 +62,7 @@ fn load_x(gr: u32, gk: u32, xbase: u32, nbase: u32) -> f32 {
 // One weight of the tile; zero outside the matrix.
 fn load_w(gk: u32, gc: u32, wbase: u32) -> f32 {
   if (gk >= p.k || gc >= p.n) { return 0.0; }
-  return wts[wbase + gk * p.n + gc];
+  return wts[wbase + gk * p.w_stride + gc];
 }
 
 @compute @workgroup_size(16, 16, 1)
@@ -210,74 +211,136 @@ fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     workgroupBarrier();
   }
 
+  store_block(row0 + lid.y * 8u, col0 + lid.x * 4u, col0 + 64u + lid.x * 4u, z,
+    c00, c01, c10, c11, c20, c21, c30, c31, c40, c41, c50, c51, c60, c61, c70, c71);
+}
+
+// An invocation's 8 x 8 block of the wide kernels: rows r0..r0+7, columns ca..ca+3 (ci0) and
+// cb..cb+3 (ci1), written out element by element (no private array indexed at run time).
+fn store_row(r: u32, ca: u32, cb: u32, lo: vec4<f32>, hi: vec4<f32>, ybase: u32, bbase: u32, obase: u32) {
+  store_out(r, ca + 0u, lo.x, ybase, bbase, obase);
+  store_out(r, ca + 1u, lo.y, ybase, bbase, obase);
+  store_out(r, ca + 2u, lo.z, ybase, bbase, obase);
+  store_out(r, ca + 3u, lo.w, ybase, bbase, obase);
+  store_out(r, cb + 0u, hi.x, ybase, bbase, obase);
+  store_out(r, cb + 1u, hi.y, ybase, bbase, obase);
+  store_out(r, cb + 2u, hi.z, ybase, bbase, obase);
+  store_out(r, cb + 3u, hi.w, ybase, bbase, obase);
+}
+
+fn store_block(r0: u32, ca: u32, cb: u32, z: u32,
+    c00: vec4<f32>, c01: vec4<f32>, c10: vec4<f32>, c11: vec4<f32>,
+    c20: vec4<f32>, c21: vec4<f32>, c30: vec4<f32>, c31: vec4<f32>,
+    c40: vec4<f32>, c41: vec4<f32>, c50: vec4<f32>, c51: vec4<f32>,
+    c60: vec4<f32>, c61: vec4<f32>, c70: vec4<f32>, c71: vec4<f32>) {
   let ybase = p.y_off + z * p.y_member;
   let bbase = p.b_off + z * p.b_member;
   let obase = z * p.out_member;
-  let r0 = row0 + lid.y * 8u;
-  let ca = col0 + lid.x * 4u;
-  let cb = col0 + 64u + lid.x * 4u;
-  store_out(r0 + 0u, ca + 0u, c00.x, ybase, bbase, obase);
-  store_out(r0 + 0u, ca + 1u, c00.y, ybase, bbase, obase);
-  store_out(r0 + 0u, ca + 2u, c00.z, ybase, bbase, obase);
-  store_out(r0 + 0u, ca + 3u, c00.w, ybase, bbase, obase);
-  store_out(r0 + 0u, cb + 0u, c01.x, ybase, bbase, obase);
-  store_out(r0 + 0u, cb + 1u, c01.y, ybase, bbase, obase);
-  store_out(r0 + 0u, cb + 2u, c01.z, ybase, bbase, obase);
-  store_out(r0 + 0u, cb + 3u, c01.w, ybase, bbase, obase);
-  store_out(r0 + 1u, ca + 0u, c10.x, ybase, bbase, obase);
-  store_out(r0 + 1u, ca + 1u, c10.y, ybase, bbase, obase);
-  store_out(r0 + 1u, ca + 2u, c10.z, ybase, bbase, obase);
-  store_out(r0 + 1u, ca + 3u, c10.w, ybase, bbase, obase);
-  store_out(r0 + 1u, cb + 0u, c11.x, ybase, bbase, obase);
-  store_out(r0 + 1u, cb + 1u, c11.y, ybase, bbase, obase);
-  store_out(r0 + 1u, cb + 2u, c11.z, ybase, bbase, obase);
-  store_out(r0 + 1u, cb + 3u, c11.w, ybase, bbase, obase);
-  store_out(r0 + 2u, ca + 0u, c20.x, ybase, bbase, obase);
-  store_out(r0 + 2u, ca + 1u, c20.y, ybase, bbase, obase);
-  store_out(r0 + 2u, ca + 2u, c20.z, ybase, bbase, obase);
-  store_out(r0 + 2u, ca + 3u, c20.w, ybase, bbase, obase);
-  store_out(r0 + 2u, cb + 0u, c21.x, ybase, bbase, obase);
-  store_out(r0 + 2u, cb + 1u, c21.y, ybase, bbase, obase);
-  store_out(r0 + 2u, cb + 2u, c21.z, ybase, bbase, obase);
-  store_out(r0 + 2u, cb + 3u, c21.w, ybase, bbase, obase);
-  store_out(r0 + 3u, ca + 0u, c30.x, ybase, bbase, obase);
-  store_out(r0 + 3u, ca + 1u, c30.y, ybase, bbase, obase);
-  store_out(r0 + 3u, ca + 2u, c30.z, ybase, bbase, obase);
-  store_out(r0 + 3u, ca + 3u, c30.w, ybase, bbase, obase);
-  store_out(r0 + 3u, cb + 0u, c31.x, ybase, bbase, obase);
-  store_out(r0 + 3u, cb + 1u, c31.y, ybase, bbase, obase);
-  store_out(r0 + 3u, cb + 2u, c31.z, ybase, bbase, obase);
-  store_out(r0 + 3u, cb + 3u, c31.w, ybase, bbase, obase);
-  store_out(r0 + 4u, ca + 0u, c40.x, ybase, bbase, obase);
-  store_out(r0 + 4u, ca + 1u, c40.y, ybase, bbase, obase);
-  store_out(r0 + 4u, ca + 2u, c40.z, ybase, bbase, obase);
-  store_out(r0 + 4u, ca + 3u, c40.w, ybase, bbase, obase);
-  store_out(r0 + 4u, cb + 0u, c41.x, ybase, bbase, obase);
-  store_out(r0 + 4u, cb + 1u, c41.y, ybase, bbase, obase);
-  store_out(r0 + 4u, cb + 2u, c41.z, ybase, bbase, obase);
-  store_out(r0 + 4u, cb + 3u, c41.w, ybase, bbase, obase);
-  store_out(r0 + 5u, ca + 0u, c50.x, ybase, bbase, obase);
-  store_out(r0 + 5u, ca + 1u, c50.y, ybase, bbase, obase);
-  store_out(r0 + 5u, ca + 2u, c50.z, ybase, bbase, obase);
-  store_out(r0 + 5u, ca + 3u, c50.w, ybase, bbase, obase);
-  store_out(r0 + 5u, cb + 0u, c51.x, ybase, bbase, obase);
-  store_out(r0 + 5u, cb + 1u, c51.y, ybase, bbase, obase);
-  store_out(r0 + 5u, cb + 2u, c51.z, ybase, bbase, obase);
-  store_out(r0 + 5u, cb + 3u, c51.w, ybase, bbase, obase);
-  store_out(r0 + 6u, ca + 0u, c60.x, ybase, bbase, obase);
-  store_out(r0 + 6u, ca + 1u, c60.y, ybase, bbase, obase);
-  store_out(r0 + 6u, ca + 2u, c60.z, ybase, bbase, obase);
-  store_out(r0 + 6u, ca + 3u, c60.w, ybase, bbase, obase);
-  store_out(r0 + 6u, cb + 0u, c61.x, ybase, bbase, obase);
-  store_out(r0 + 6u, cb + 1u, c61.y, ybase, bbase, obase);
-  store_out(r0 + 6u, cb + 2u, c61.z, ybase, bbase, obase);
-  store_out(r0 + 6u, cb + 3u, c61.w, ybase, bbase, obase);
-  store_out(r0 + 7u, ca + 0u, c70.x, ybase, bbase, obase);
-  store_out(r0 + 7u, ca + 1u, c70.y, ybase, bbase, obase);
-  store_out(r0 + 7u, ca + 2u, c70.z, ybase, bbase, obase);
-  store_out(r0 + 7u, ca + 3u, c70.w, ybase, bbase, obase);
-  store_out(r0 + 7u, cb + 0u, c71.x, ybase, bbase, obase);
-  store_out(r0 + 7u, cb + 1u, c71.y, ybase, bbase, obase);
-  store_out(r0 + 7u, cb + 2u, c71.z, ybase, bbase, obase);
-  store_out(r0 + 7u, cb + 3u, c71.w, ybase, bbase, obase);
+  store_row(r0 + 0u, ca, cb, c00, c01, ybase, bbase, obase);
+  store_row(r0 + 1u, ca, cb, c10, c11, ybase, bbase, obase);
+  store_row(r0 + 2u, ca, cb, c20, c21, ybase, bbase, obase);
+  store_row(r0 + 3u, ca, cb, c30, c31, ybase, bbase, obase);
+  store_row(r0 + 4u, ca, cb, c40, c41, ybase, bbase, obase);
+  store_row(r0 + 5u, ca, cb, c50, c51, ybase, bbase, obase);
+  store_row(r0 + 6u, ca, cb, c60, c61, ybase, bbase, obase);
+  store_row(r0 + 7u, ca, cb, c70, c71, ybase, bbase, obase);
+}
+
+// The vec4 variant of the 128 x 128 kernel, for layers whose input rows and weight rows are
+// whole vec4s (k, the input strides and the padded weight stride multiples of 4): every global
+// read is a vec4, and the next k-step's tiles are read into registers while the current one is
+// multiplied, so that the reads' latency hides behind the arithmetic.
+@group(0) @binding(4) var<storage, read> wts4: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> x4: array<vec4<f32>>;
+
+// Four consecutive inputs (gk a multiple of 4) of row gr, standardised where asked; zero
+// outside the matrix.
+fn load_x4(gr: u32, gk: u32, xbase: u32, nbase: u32) -> vec4<f32> {
+  if (gr >= p.m || gk >= p.k) { return vec4<f32>(0.0); }
+  var v = x4[(xbase + gr * p.x_stride + gk) / 4u];
+  if ((p.flags & FLAG_IN_NORM) != 0u) {
+    let s = p.in_shift_off + nbase + gk;
+    let c = p.in_scale_off + nbase + gk;
+    v = (v - vec4<f32>(wts[s], wts[s + 1u], wts[s + 2u], wts[s + 3u]))
+      * vec4<f32>(wts[c], wts[c + 1u], wts[c + 2u], wts[c + 3u]);
+    if ((p.flags & FLAG_CLIP) != 0u) { v = clamp(v, vec4<f32>(-p.clip), vec4<f32>(p.clip)); }
+  }
+  return v;
+}
+
+// Four consecutive weights (gc a multiple of 4) of row gk; zero outside the padded matrix.
+fn load_w4(gk: u32, gc: u32, wbase: u32) -> vec4<f32> {
+  if (gk >= p.k || gc >= p.w_stride) { return vec4<f32>(0.0); }
+  return wts4[(wbase + gk * p.w_stride + gc) / 4u];
+}
+
+@compute @workgroup_size(16, 16, 1)
+fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+  let z = wid.z;
+  let row0 = wid.y * WM;
+  let col0 = wid.x * WN;
+  let tid = lid.y * 16u + lid.x;
+  let xbase = z * p.x_member;
+  let wbase = p.w_off + z * p.w_member;
+  let nbase = z * p.in_member;
+  // which vec4s of the tiles this invocation reads: A rows ar0 and ar0 + 64 at k quad aq,
+  // B rows bk0 and bk0 + 8 at column quad bq
+  let ar0 = tid / 4u;
+  let aq = tid % 4u;
+  let bk0 = tid / 32u;
+  let bq = tid % 32u;
+  var pa0 = load_x4(row0 + ar0, aq * 4u, xbase, nbase);
+  var pa1 = load_x4(row0 + ar0 + 64u, aq * 4u, xbase, nbase);
+  var pb0 = load_w4(bk0, col0 + bq * 4u, wbase);
+  var pb1 = load_w4(bk0 + 8u, col0 + bq * 4u, wbase);
+  var c00 = vec4<f32>(0.0); var c01 = vec4<f32>(0.0);
+  var c10 = vec4<f32>(0.0); var c11 = vec4<f32>(0.0);
+  var c20 = vec4<f32>(0.0); var c21 = vec4<f32>(0.0);
+  var c30 = vec4<f32>(0.0); var c31 = vec4<f32>(0.0);
+  var c40 = vec4<f32>(0.0); var c41 = vec4<f32>(0.0);
+  var c50 = vec4<f32>(0.0); var c51 = vec4<f32>(0.0);
+  var c60 = vec4<f32>(0.0); var c61 = vec4<f32>(0.0);
+  var c70 = vec4<f32>(0.0); var c71 = vec4<f32>(0.0);
+
+  for (var kt = 0u; kt < p.k; kt += WK) {
+    // A is stored transposed ([k][row]), B as it is ([k][column quad])
+    let ka = aq * 4u;
+    let ra = ar0 / 4u;
+    let ca = ar0 % 4u;
+    wa[(ka + 0u) * WA_ROW + ra][ca] = pa0.x;
+    wa[(ka + 1u) * WA_ROW + ra][ca] = pa0.y;
+    wa[(ka + 2u) * WA_ROW + ra][ca] = pa0.z;
+    wa[(ka + 3u) * WA_ROW + ra][ca] = pa0.w;
+    wa[(ka + 0u) * WA_ROW + ra + 16u][ca] = pa1.x;
+    wa[(ka + 1u) * WA_ROW + ra + 16u][ca] = pa1.y;
+    wa[(ka + 2u) * WA_ROW + ra + 16u][ca] = pa1.z;
+    wa[(ka + 3u) * WA_ROW + ra + 16u][ca] = pa1.w;
+    wb[bk0 * 32u + bq] = pb0;
+    wb[(bk0 + 8u) * 32u + bq] = pb1;
+    workgroupBarrier();
+    let kn = kt + WK;
+    if (kn < p.k) {
+      pa0 = load_x4(row0 + ar0, kn + aq * 4u, xbase, nbase);
+      pa1 = load_x4(row0 + ar0 + 64u, kn + aq * 4u, xbase, nbase);
+      pb0 = load_w4(kn + bk0, col0 + bq * 4u, wbase);
+      pb1 = load_w4(kn + bk0 + 8u, col0 + bq * 4u, wbase);
+    }
+    for (var kk = 0u; kk < WK; kk++) {
+      let alo = wa[kk * WA_ROW + lid.y * 2u];
+      let ahi = wa[kk * WA_ROW + lid.y * 2u + 1u];
+      let b0 = wb[kk * 32u + lid.x];
+      let b1 = wb[kk * 32u + 16u + lid.x];
+      c00 = fma(vec4<f32>(alo.x), b0, c00); c01 = fma(vec4<f32>(alo.x), b1, c01);
+      c10 = fma(vec4<f32>(alo.y), b0, c10); c11 = fma(vec4<f32>(alo.y), b1, c11);
+      c20 = fma(vec4<f32>(alo.z), b0, c20); c21 = fma(vec4<f32>(alo.z), b1, c21);
+      c30 = fma(vec4<f32>(alo.w), b0, c30); c31 = fma(vec4<f32>(alo.w), b1, c31);
+      c40 = fma(vec4<f32>(ahi.x), b0, c40); c41 = fma(vec4<f32>(ahi.x), b1, c41);
+      c50 = fma(vec4<f32>(ahi.y), b0, c50); c51 = fma(vec4<f32>(ahi.y), b1, c51);
+      c60 = fma(vec4<f32>(ahi.z), b0, c60); c61 = fma(vec4<f32>(ahi.z), b1, c61);
+      c70 = fma(vec4<f32>(ahi.w), b0, c70); c71 = fma(vec4<f32>(ahi.w), b1, c71);
+    }
+    workgroupBarrier();
+  }
+  store_block(row0 + lid.y * 8u, col0 + lid.x * 4u, col0 + 64u + lid.x * 4u, z,
+    c00, c01, c10, c11, c20, c21, c30, c31, c40, c41, c50, c51, c60, c61, c70, c71);
 }

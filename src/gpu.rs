@@ -37,6 +37,9 @@ pub struct GpuOptions {
     /// Also use the 128 x 128 tile kernel for layers of 128 or more outputs (faster on lavapipe;
     /// not yet measured on a hardware GPU, so off by default).
     pub wide_tiles: bool,
+    /// Use the 128 x 128 tile kernel with vec4 global reads and register prefetch for layers
+    /// of 128 or more outputs whose inputs are whole vec4s (others keep their kernel).
+    pub vec4_tiles: bool,
     /// The adapter on this PCI bus id (any spelling [`normalise_pci_bus_id`] reads): how one
     /// host with several GPUs gives each its own backend.
     pub pci_bus_id: Option<String>,
@@ -251,7 +254,7 @@ struct DenseParams {
     out_member: u32,
     clip: f32,
     y_off: u32,
-    _pad0: u32,
+    w_stride: u32,
     _pad1: u32,
     _pad2: u32,
 }
@@ -288,8 +291,27 @@ struct LayerPass {
     bind: wgpu::BindGroup,
     out_cols: u32,
     members: u32,
-    /// Uses the 128 x 128 tile kernel.
-    wide: bool,
+    kernel: Kernel,
+}
+
+/// Which dense kernel a layer runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kernel {
+    /// 64 x 64 tiles, scalar reads.
+    Tile64,
+    /// 128 x 128 tiles, scalar reads.
+    Wide,
+    /// 128 x 128 tiles, vec4 reads, register prefetch.
+    Vec4,
+}
+
+impl Kernel {
+    fn tile(self) -> u32 {
+        match self {
+            Kernel::Tile64 => TILE,
+            Kernel::Wide | Kernel::Vec4 => WIDE_TILE,
+        }
+    }
 }
 
 /// Packs all weights into one f32 array and remembers offsets.
@@ -299,6 +321,14 @@ struct Packer {
 }
 
 impl Packer {
+    /// Pushes `v` at an offset that is a multiple of 4 floats (a whole vec4).
+    fn push_aligned(&mut self, v: &[f32]) -> u32 {
+        while self.data.len() % 4 != 0 {
+            self.data.push(0.0);
+        }
+        self.push(v)
+    }
+
     fn push(&mut self, v: &[f32]) -> u32 {
         let off = self.data.len() as u32;
         self.data.extend_from_slice(v);
@@ -310,6 +340,8 @@ impl Packer {
 struct StackedLayer {
     k: usize,
     n: usize,
+    /// Floats between weight rows: `n` rounded up to a multiple of 4 (zero columns after `n`).
+    w_stride: usize,
     act: u32,
     w_off: u32,
     b_off: u32,
@@ -329,18 +361,19 @@ fn stack_layers(p: &mut Packer, members: &[&Mlp], expand: Option<(&[usize], usiz
             _ => (k_native, (0..k_native).collect()),
         };
         let n = layer0.outputs;
-        let mut w = Vec::with_capacity(members.len() * k * n);
+        let ws = n.div_ceil(4) * 4;
+        let mut w = Vec::with_capacity(members.len() * k * ws);
         let mut b = Vec::with_capacity(members.len() * n);
         for m in members {
             let l = &m.layers[li];
-            let mut wm = vec![0.0f32; k * n];
+            let mut wm = vec![0.0f32; k * ws];
             for (src, &dst) in map.iter().enumerate() {
-                wm[dst * n..(dst + 1) * n].copy_from_slice(&l.weight[src * n..(src + 1) * n]);
+                wm[dst * ws..dst * ws + n].copy_from_slice(&l.weight[src * n..(src + 1) * n]);
             }
             w.extend(wm);
             b.extend_from_slice(&l.bias);
         }
-        let w_off = p.push(&w);
+        let w_off = p.push_aligned(&w);
         let b_off = p.push(&b);
         let norm = if li == 0 {
             first.input_norm.as_ref().map(|n0| {
@@ -376,7 +409,7 @@ fn stack_layers(p: &mut Packer, members: &[&Mlp], expand: Option<(&[usize], usiz
         } else {
             None
         };
-        out.push(StackedLayer { k, n, act: layer0.activation.code(), w_off, b_off, norm, denorm });
+        out.push(StackedLayer { k, n, w_stride: ws, act: layer0.activation.code(), w_off, b_off, norm, denorm });
     }
     out
 }
@@ -390,6 +423,7 @@ pub struct GpuBackend {
     queue: wgpu::Queue,
     dense: wgpu::ComputePipeline,
     dense_wide: wgpu::ComputePipeline,
+    dense_vec4: wgpu::ComputePipeline,
     mahalanobis: wgpu::ComputePipeline,
     epistemic: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
@@ -423,6 +457,7 @@ pub struct GpuBackend {
     /// buffer now holds (None after any other call writes that buffer).
     carried: Option<usize>,
     wide_tiles: bool,
+    vec4_tiles: bool,
     unchecked: bool,
     spin_wait: bool,
     host_in: Vec<f32>,
@@ -564,6 +599,7 @@ impl GpuBackend {
 
         let dense_pipe = pipeline(&device, DENSE_WGSL, "dense", opts.unchecked_shaders);
         let dense_wide_pipe = pipeline(&device, DENSE_WGSL, "dense_wide", opts.unchecked_shaders);
+        let dense_vec4_pipe = pipeline(&device, DENSE_WGSL, "dense_vec4", opts.unchecked_shaders);
         let scores_src = format!("{COMMON_WGSL}\n{SCORES_WGSL}");
         let gates_src = format!("{COMMON_WGSL}\n{GATES_WGSL}");
         let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis", opts.unchecked_shaders);
@@ -627,8 +663,9 @@ impl GpuBackend {
                         x_member: xm as u32,
                         y_stride: l.n as u32,
                         y_member: (cap * l.n) as u32,
-                        w_off: l.w_off + s * (l.k * l.n) as u32,
-                        w_member: (l.k * l.n) as u32,
+                        w_off: l.w_off + s * (l.k * l.w_stride) as u32,
+                        w_member: (l.k * l.w_stride) as u32,
+                        w_stride: l.w_stride as u32,
                         b_off: l.b_off + s * l.n as u32,
                         b_member: l.n as u32,
                         in_member: l.k as u32,
@@ -652,10 +689,19 @@ impl GpuBackend {
                     }
                     params.flags = flags;
                     let ubuf = uniform(&device, "dense params", std::mem::size_of::<DenseParams>() as u64);
-                    let wide = l.n >= WIDE_MIN_OUTPUTS && opts.wide_tiles;
-                    let pipe = if wide { &dense_wide_pipe } else { &dense_pipe };
-                    let bg = bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]);
-                    LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32, wide }
+                    let wide = l.n >= WIDE_MIN_OUTPUTS;
+                    let whole_vec4s = l.k % 4 == 0 && xs % 4 == 0 && xm % 4 == 0;
+                    let kernel = match (wide, opts.vec4_tiles && whole_vec4s, opts.wide_tiles) {
+                        (true, true, _) => Kernel::Vec4,
+                        (true, false, true) => Kernel::Wide,
+                        _ => Kernel::Tile64,
+                    };
+                    let bg = match kernel {
+                        Kernel::Tile64 => bind(&device, &dense_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
+                        Kernel::Wide => bind(&device, &dense_wide_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
+                        Kernel::Vec4 => bind(&device, &dense_vec4_pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y)]),
+                    };
+                    LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32, kernel }
                 })
                 .collect()
         };
@@ -721,6 +767,7 @@ impl GpuBackend {
             queue,
             dense: dense_pipe,
             dense_wide: dense_wide_pipe,
+            dense_vec4: dense_vec4_pipe,
             mahalanobis: mahal_pipe,
             epistemic: epis_pipe,
             select: select_pipe,
@@ -750,6 +797,7 @@ impl GpuBackend {
             last_n: usize::MAX,
             carried: None,
             wide_tiles: opts.wide_tiles,
+            vec4_tiles: opts.vec4_tiles,
             unchecked: opts.unchecked_shaders,
             spin_wait: opts.spin_wait,
             host_in: Vec::with_capacity(cap * (od + ad)),
@@ -821,8 +869,12 @@ impl GpuBackend {
 
     fn encode_dense(&self, pass: &mut wgpu::ComputePass<'_>, layers: &[LayerPass], n: usize) {
         for l in layers {
-            let tile = if l.wide { WIDE_TILE } else { TILE };
-            pass.set_pipeline(if l.wide { &self.dense_wide } else { &self.dense });
+            let tile = l.kernel.tile();
+            pass.set_pipeline(match l.kernel {
+                Kernel::Tile64 => &self.dense,
+                Kernel::Wide => &self.dense_wide,
+                Kernel::Vec4 => &self.dense_vec4,
+            });
             pass.set_bind_group(0, &l.bind, &[]);
             pass.dispatch_workgroups(l.out_cols.div_ceil(tile), groups(n, tile), l.members);
         }
@@ -912,7 +964,11 @@ impl crate::model::ObservationModel {
 
 impl ScoringBackend for GpuBackend {
     fn name(&self) -> String {
-        let tiles = if self.wide_tiles { ", 128x128 tiles for wide layers" } else { "" };
+        let tiles = match (self.vec4_tiles, self.wide_tiles) {
+            (true, _) => ", 128x128 vec4 tiles for wide layers",
+            (false, true) => ", 128x128 tiles for wide layers",
+            _ => "",
+        };
         let checks = if self.unchecked { ", unchecked shaders" } else { "" };
         let spin = if self.spin_wait { ", spin wait" } else { "" };
         format!("gpu ({}{tiles}{checks}{spin})", self.adapter)

@@ -223,6 +223,10 @@ struct GpuArgs {
     /// on the 64 x 64 tile kernel, the one measured on an H100).
     #[arg(long, default_value_t = false)]
     wide_tiles: bool,
+    /// Run layers of 128 or more outputs whose inputs are whole vec4s on the 128 x 128 tile
+    /// kernel with vec4 global reads and register prefetch (others keep their kernel).
+    #[arg(long, default_value_t = false)]
+    vec4_tiles: bool,
     /// Build the WGSL without wgpu's runtime checks (index clamping of workgroup and private
     /// arrays, loop bounding, integer-division checks): the shaders' indices are in range by
     /// construction. Not yet measured on a hardware GPU, so off by default.
@@ -236,7 +240,7 @@ struct GpuArgs {
 
 impl GpuArgs {
     fn options(&self) -> GpuOptions {
-        GpuOptions { adapter: self.adapter.clone(), allow_software: self.allow_software, members_per_dispatch: None, wide_tiles: self.wide_tiles, pci_bus_id: None, unchecked_shaders: self.unchecked_shaders, spin_wait: self.spin_wait }
+        GpuOptions { adapter: self.adapter.clone(), allow_software: self.allow_software, members_per_dispatch: None, wide_tiles: self.wide_tiles, vec4_tiles: self.vec4_tiles, pci_bus_id: None, unchecked_shaders: self.unchecked_shaders, spin_wait: self.spin_wait }
     }
 }
 

@@ -216,21 +216,22 @@ fn parity(shape: SpecShape, sizes: &[usize], tag: &str) {
     parity_chunked(shape, sizes, tag, None)
 }
 
-/// Both tile kernels, with and without wgpu's shader runtime checks, against the CPU.
+/// The three tile kernels (64 x 64, 128 x 128, 128 x 128 with vec4 reads), with and without
+/// wgpu's shader runtime checks, against the CPU.
 fn parity_chunked(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>) {
-    for wide in [false, true] {
+    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4] {
         for unchecked in [false, true] {
-            let name = format!("{tag}{}{}", if wide { "_wide" } else { "" }, if unchecked { "_unchecked" } else { "" });
-            parity_variant(shape.clone(), sizes, &name, members, wide, unchecked);
+            let name = format!("{tag}_{tiles:?}{}", if unchecked { "_unchecked" } else { "" });
+            parity_variant(shape.clone(), sizes, &name, members, tiles, unchecked);
         }
     }
 }
 
-fn parity_variant(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>, wide: bool, unchecked: bool) {
+fn parity_variant(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>, tiles: common::Tiles, unchecked: bool) {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed(tag));
     let spec = EngineSpec::random(&shape, &mut rng);
     let cap = *sizes.iter().max().unwrap();
-    let Some(mut gpu) = common::gpu_with(spec.clone(), cap, members, wide, unchecked) else { return };
+    let Some(mut gpu) = common::gpu_with(spec.clone(), cap, members, tiles, unchecked) else { return };
     let mut cpu = triage::cpu::CpuBackend::new(spec.clone(), cap).unwrap();
     let (od, ad, a) = (spec.obs_dim, spec.act_dim, spec.obs_model.dim());
     for &n in sizes {

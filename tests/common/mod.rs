@@ -29,13 +29,33 @@ pub fn gpu_required() -> bool {
 /// The GPU backend on any adapter (software allowed), or `None` (skip) when there is none and
 /// TRIAGE_REQUIRE_GPU is not set.
 pub fn gpu(spec: EngineSpec, capacity: usize) -> Option<GpuBackend> {
-    gpu_with(spec, capacity, None, false, false)
+    gpu_with(spec, capacity, None, Tiles::Small, false)
 }
 
-/// As [`gpu`], with at most `members` ensemble members per dispatch, optionally the
-/// 128 x 128 tile kernel for wide layers, optionally without wgpu's shader runtime checks.
-pub fn gpu_with(spec: EngineSpec, capacity: usize, members: Option<usize>, wide_tiles: bool, unchecked_shaders: bool) -> Option<GpuBackend> {
-    let opts = GpuOptions { adapter: std::env::var("TRIAGE_TEST_ADAPTER").ok(), allow_software: true, members_per_dispatch: members, wide_tiles, pci_bus_id: None, unchecked_shaders, spin_wait: false };
+/// Which dense kernel the wide layers of a test backend run on.
+#[derive(Debug, Clone, Copy)]
+pub enum Tiles {
+    /// 64 x 64 tiles (the default).
+    Small,
+    /// `--wide-tiles`.
+    Wide,
+    /// `--vec4-tiles`.
+    Vec4,
+}
+
+/// As [`gpu`], with at most `members` ensemble members per dispatch, the wide layers on the
+/// given kernel, optionally without wgpu's shader runtime checks.
+pub fn gpu_with(spec: EngineSpec, capacity: usize, members: Option<usize>, tiles: Tiles, unchecked_shaders: bool) -> Option<GpuBackend> {
+    let opts = GpuOptions {
+        adapter: std::env::var("TRIAGE_TEST_ADAPTER").ok(),
+        allow_software: true,
+        members_per_dispatch: members,
+        wide_tiles: matches!(tiles, Tiles::Wide),
+        vec4_tiles: matches!(tiles, Tiles::Vec4),
+        pci_bus_id: None,
+        unchecked_shaders,
+        spin_wait: false,
+    };
     match GpuBackend::new(spec, capacity, &opts) {
         Ok(b) => {
             eprintln!("GPU test adapter: {}", b.adapter());
