@@ -323,7 +323,7 @@ struct Packer {
 impl Packer {
     /// Pushes `v` at an offset that is a multiple of 4 floats (a whole vec4).
     fn push_aligned(&mut self, v: &[f32]) -> u32 {
-        while self.data.len() % 4 != 0 {
+        while !self.data.len().is_multiple_of(4) {
             self.data.push(0.0);
         }
         self.push(v)
