@@ -17,7 +17,8 @@
 #
 # Environment: TRIAGE_BIN (default target/release/triage), BUNDLE (default .device-bundle: a copy
 # of experiments/bundles/default without data.safetensors, small enough to carry), SIZES
-# (default 256,1024,4096,16384), STEPS (default 100), TRIAGE_PYTHON (default python3); for a dry
+# (default 256,1024,4096,16384), STEPS (default 100), TRIAGE_PYTHON (default python3), WIDE=1 (also
+# the scalar-read 128 x 128 kernels), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part); for a dry
 # run on a machine without a GPU: PHYSICS=mujoco GPU_FLAGS=--allow-software SIZES=64 STEPS=3.
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
@@ -32,6 +33,9 @@ physics=${PHYSICS:-mjx}
 read -r -a gflags <<<"${GPU_FLAGS:-}"
 export TRIAGE_PYTHON=${TRIAGE_PYTHON:-python3}
 export WGPU_BACKEND=${WGPU_BACKEND:-vulkan}
+# XLA's compilations kept on disk: runs at a batch size already compiled in this call skip MJX's
+# compile (about 20 s on an H100)
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/triage-jax-cache}
 mkdir -p "$out"
 
 run() {
@@ -60,8 +64,10 @@ case "$part" in
     ks=${KERNEL_SIZES:-256,1024,4096,16384,65536}
     run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels.json" --markdown "$out/kernels.md"
     run kernels-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-unchecked.json"
-    run kernels-wide "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide.json"
-    run kernels-wide-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide-unchecked.json"
+    if [ "${WIDE:-0}" = 1 ]; then
+      run kernels-wide "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide.json"
+      run kernels-wide-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide-unchecked.json"
+    fi
     run kernels-vec4 "$triage" bench kernels --backends gpu "${gflags[@]}" --vec4-tiles --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vec4.json"
     run kernels-vec4-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --vec4-tiles --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vec4-unchecked.json"
     run kernels-spin "$triage" bench kernels --backends gpu "${gflags[@]}" --spin-wait --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-spin.json"
@@ -69,10 +75,13 @@ case "$part" in
 esac
 case "$part" in
   engine | loop)
-    run physics "$triage" bench physics --physics "$physics" --sizes "$sizes" --steps "$steps" --json "$out/physics.json"
     run pipeline "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --bundle "$bundle" --sizes "$sizes" --steps "$steps" --json "$out/pipeline.json"
-    run pipeline-tuned "$triage" bench pipeline --backend gpu "${gflags[@]}" --unchecked-shaders --spin-wait --physics "$physics" --bundle "$bundle" --sizes "${SIZES2:-4096,16384}" --steps "$steps" --json "$out/pipeline-tuned.json"
+    run pipeline-tuned "$triage" bench pipeline --backend gpu "${gflags[@]}" --unchecked-shaders --spin-wait --vec4-tiles --physics "$physics" --bundle "$bundle" --sizes "${SIZES2:-4096,16384}" --steps "$steps" --json "$out/pipeline-tuned.json"
     run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "${SIZES2:-4096,16384}" --steps "$steps" --json "$out/pipeline-2groups.json"
+    # bare MJX through the worker (the reference part also times bare MJX, in its own process)
+    if [ "${PHYSICS_BENCH:-1}" = 1 ]; then
+      run physics "$triage" bench physics --physics "$physics" --sizes "$sizes" --steps "$steps" --json "$out/physics.json"
+    fi
     ;;
   kernels | engine | loop) ;;
   reference)
