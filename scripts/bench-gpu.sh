@@ -18,7 +18,9 @@
 # Environment: TRIAGE_BIN (default target/release/triage), BUNDLE (default .device-bundle: a copy
 # of experiments/bundles/default without data.safetensors, small enough to carry), SIZES
 # (default 256,1024,4096,16384), STEPS (default 100), TRIAGE_PYTHON (default python3), WIDE=1 (also
-# the scalar-read 128 x 128 kernels), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part); for a dry
+# the scalar-read 128 x 128 kernels), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part),
+# LOOP_SIZES and SIZES2 (the plain loop's sizes, and the tuned and grouped loops'; empty skips),
+# REF_SIZES (the full reference loop's sizes; default SIZES); for a dry
 # run on a machine without a GPU: PHYSICS=mujoco GPU_FLAGS=--allow-software SIZES=64 STEPS=3.
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
@@ -75,9 +77,12 @@ case "$part" in
 esac
 case "$part" in
   engine | loop)
-    run pipeline "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --bundle "$bundle" --sizes "$sizes" --steps "$steps" --json "$out/pipeline.json"
-    run pipeline-tuned "$triage" bench pipeline --backend gpu "${gflags[@]}" --unchecked-shaders --spin-wait --vec4-tiles --physics "$physics" --bundle "$bundle" --sizes "${SIZES2:-4096,16384}" --steps "$steps" --json "$out/pipeline-tuned.json"
-    run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "${SIZES2:-4096,16384}" --steps "$steps" --json "$out/pipeline-2groups.json"
+    # LOOP_SIZES= (empty) skips the plain loop, SIZES2= (empty) the tuned and grouped ones
+    loop_sizes=${LOOP_SIZES-$sizes}
+    sizes2=${SIZES2-4096,16384}
+    [ -n "$loop_sizes" ] && run pipeline "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --bundle "$bundle" --sizes "$loop_sizes" --steps "$steps" --json "$out/pipeline.json"
+    [ -n "$sizes2" ] && run pipeline-tuned "$triage" bench pipeline --backend gpu "${gflags[@]}" --unchecked-shaders --spin-wait --vec4-tiles --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-tuned.json"
+    [ -n "$sizes2" ] && run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-2groups.json"
     # bare MJX through the worker (the reference part also times bare MJX, in its own process)
     if [ "${PHYSICS_BENCH:-1}" = 1 ]; then
       run physics "$triage" bench physics --physics "$physics" --sizes "$sizes" --steps "$steps" --json "$out/physics.json"
@@ -86,7 +91,7 @@ case "$part" in
   kernels | engine | loop) ;;
   reference)
     PYTHONPATH=python_env run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "$sizes,65536" --steps "$steps" --json "$out/jax-decide.json"
-    PYTHONPATH=python_env run jax-reference "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "$sizes" --steps "$steps" --json "$out/jax-reference.json"
+    PYTHONPATH=python_env run jax-reference "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "${REF_SIZES:-$sizes}" --steps "$steps" --json "$out/jax-reference.json"
     ;;
   scaling)
     ngpu=$(nvidia-smi -L 2>/dev/null | wc -l)

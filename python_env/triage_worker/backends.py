@@ -102,7 +102,7 @@ class MujocoBackend:
 
 
 class MjxBackend:
-    """MJX: one jit-compiled, vmapped control step (4 substeps) with per-environment masses
+    """MJX: one jit-compiled, vmapped control step (a loop of 4 substeps) with per-environment masses
     and frictions as batched model fields."""
 
     name = "mjx"
@@ -124,9 +124,9 @@ class MjxBackend:
         def control_step(m, d, actions):
             ctrl = task.action_to_ctrl(jnp, actions)
             d = d.replace(ctrl=ctrl)
-            for _ in range(task.SUBSTEPS):
-                d = mjx.step(m, d)
-            return d
+            # a loop, not SUBSTEPS unrolled copies of the step: XLA compiles one copy (measured
+            # on this 2-core CPU at N = 2: 27 s against 100 s unrolled)
+            return jax.lax.fori_loop(0, task.SUBSTEPS, lambda _, dd: mjx.step(m, dd), d)
 
         self._step = jax.jit(jax.vmap(control_step, in_axes=(self._axes(), 0, 0)))
 
