@@ -4,9 +4,11 @@
 #
 #   source .device/env.sh && bash scripts/bench-gpu.sh engine    "$OUT"
 #       adapters, `bench kernels` in seven variants, bare MJX through the worker, the engine's loop
-#       (default, with --unchecked-shaders --spin-wait, and with 2 groups)
+#       (default, with --spin-wait, and with 2 groups)
 #   (or the same in two calls: part "kernels", the adapters and `bench kernels`; part "loop", the rest)
 #   source .device/env.sh && bash scripts/bench-gpu.sh reference "$OUT"
+# The device returns at most 8 files a call: pack $OUT into one archive at the end of the command
+# (tar czf "$OUT/all.tgz" -C "$OUT" --exclude all.tgz .) and the whole folder comes back.
 #       the pure-JAX reference's scoring step alone, then its whole loop and bare MJX stepping in
 #       one process, at the same sizes
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
@@ -18,7 +20,7 @@
 # Environment: TRIAGE_BIN (default target/release/triage), BUNDLE (default .device-bundle: a copy
 # of experiments/bundles/default without data.safetensors, small enough to carry), SIZES
 # (default 256,1024,4096,16384), STEPS (default 100), TRIAGE_PYTHON (default python3), WIDE=1 (also
-# the scalar-read 128 x 128 kernels), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part),
+# the scalar-read 128 x 128 kernel), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part),
 # LOOP_SIZES and SIZES2 (the plain loop's sizes, and the tuned and grouped loops'; empty skips),
 # REF_SIZES (the full reference loop's sizes; default SIZES); for a dry
 # run on a machine without a GPU: PHYSICS=mujoco GPU_FLAGS=--allow-software SIZES=64 STEPS=3.
@@ -64,14 +66,14 @@ case "$part" in
     fi
     # the kernel variants one after another on the same card
     ks=${KERNEL_SIZES:-256,1024,4096,16384,65536}
+    # default: auto tiles, unchecked shaders; then each kernel alone and wgpu's checks on
     run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels.json" --markdown "$out/kernels.md"
-    run kernels-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-unchecked.json"
+    run kernels-small "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles small --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-small.json"
+    run kernels-vec4 "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles vec4 --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vec4.json"
+    run kernels-checked "$triage" bench kernels --backends gpu "${gflags[@]}" --checked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-checked.json"
     if [ "${WIDE:-0}" = 1 ]; then
-      run kernels-wide "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide.json"
-      run kernels-wide-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --wide-tiles --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide-unchecked.json"
+      run kernels-wide "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles wide --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide.json"
     fi
-    run kernels-vec4 "$triage" bench kernels --backends gpu "${gflags[@]}" --vec4-tiles --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vec4.json"
-    run kernels-vec4-unchecked "$triage" bench kernels --backends gpu "${gflags[@]}" --vec4-tiles --unchecked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vec4-unchecked.json"
     run kernels-spin "$triage" bench kernels --backends gpu "${gflags[@]}" --spin-wait --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-spin.json"
     ;;
 esac
@@ -81,7 +83,7 @@ case "$part" in
     loop_sizes=${LOOP_SIZES-$sizes}
     sizes2=${SIZES2-4096,16384}
     [ -n "$loop_sizes" ] && run pipeline "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --bundle "$bundle" --sizes "$loop_sizes" --steps "$steps" --json "$out/pipeline.json"
-    [ -n "$sizes2" ] && run pipeline-tuned "$triage" bench pipeline --backend gpu "${gflags[@]}" --unchecked-shaders --spin-wait --vec4-tiles --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-tuned.json"
+    [ -n "$sizes2" ] && run pipeline-tuned "$triage" bench pipeline --backend gpu "${gflags[@]}" --spin-wait --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-tuned.json"
     [ -n "$sizes2" ] && run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-2groups.json"
     # bare MJX through the worker (the reference part also times bare MJX, in its own process)
     if [ "${PHYSICS_BENCH:-1}" = 1 ]; then
@@ -90,8 +92,8 @@ case "$part" in
     ;;
   kernels | engine | loop) ;;
   reference)
-    PYTHONPATH=python_env run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "$sizes,65536" --steps "$steps" --json "$out/jax-decide.json"
-    PYTHONPATH=python_env run jax-reference "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "${REF_SIZES:-$sizes}" --steps "$steps" --json "$out/jax-reference.json"
+    PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "$sizes,65536" --steps "$steps" --json "$out/jax-decide.json"
+    PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-reference "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "${REF_SIZES:-$sizes}" --steps "$steps" --json "$out/jax-reference.json"
     ;;
   scaling)
     ngpu=$(nvidia-smi -L 2>/dev/null | wc -l)

@@ -87,7 +87,7 @@ def main(dirs):
         one = {r["n"]: r for r in pipe if "groups" not in r["backend"] and "spin wait" not in r["backend"]}
         tuned = {r["n"]: r for r in pipe if "groups" not in r["backend"] and "spin wait" in r["backend"]}
         two = {r["n"]: r for r in pipe if "groups" in r["backend"]}
-        out.append("| N | bare MJX (in process) | MJX through the worker | engine loop | engine, unchecked + spin | engine, 2 groups | JAX reference | best engine / bare | best engine / reference |")
+        out.append("| N | bare MJX (in process) | MJX through the worker | engine loop | engine, spin wait | engine, 2 groups | JAX reference | best engine / bare | best engine / reference |")
         out.append("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for n in sizes:
             bare = ref.get(n, {}).get("bare_mjx_env_steps_per_s")

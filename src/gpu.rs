@@ -34,23 +34,41 @@ pub struct GpuOptions {
     /// At most this many ensemble members per dispatch (default: as many as the adapter's
     /// storage-binding limit allows at the capacity).
     pub members_per_dispatch: Option<usize>,
-    /// Also use the 128 x 128 tile kernel for layers of 128 or more outputs (faster on lavapipe;
-    /// not yet measured on a hardware GPU, so off by default).
-    pub wide_tiles: bool,
-    /// Use the 128 x 128 tile kernel with vec4 global reads and register prefetch for layers
-    /// of 128 or more outputs whose inputs are whole vec4s (others keep their kernel).
-    pub vec4_tiles: bool,
+    /// The dense kernel of layers with 128 or more outputs (others always use 64 x 64 tiles).
+    pub tiles: Tiles,
+    /// With `Tiles::Auto`, the batch size from which wide layers switch to the vec4 kernel
+    /// (default [`AUTO_VEC4_ROWS`]; the tests lower it to exercise the switch).
+    pub auto_vec4_rows: Option<usize>,
     /// The adapter on this PCI bus id (any spelling [`normalise_pci_bus_id`] reads): how one
     /// host with several GPUs gives each its own backend.
     pub pci_bus_id: Option<String>,
-    /// Build the shaders without wgpu's runtime checks (index clamping of workgroup and private
-    /// arrays, loop bounding, integer-division checks); not yet measured on a hardware GPU, so
-    /// off by default.
-    pub unchecked_shaders: bool,
+    /// Build the shaders with wgpu's runtime checks (index clamping of workgroup and private
+    /// arrays, loop bounding, integer-division checks). Off by default: every index is in
+    /// range by construction, and the checks cost 1.3-1.8x in kernel time on an H100.
+    pub checked_shaders: bool,
     /// Wait for each readback by polling in a busy loop instead of blocking (lower latency per
     /// call, one host core busy while the GPU works); not yet measured on a hardware GPU.
     pub spin_wait: bool,
 }
+
+/// The dense kernel for layers of 128 or more outputs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum Tiles {
+    /// 64 x 64 tiles below 16384 rows, 128 x 128 vec4 tiles from there (where the H100
+    /// measured each faster), per call.
+    #[default]
+    Auto,
+    /// 64 x 64 tiles, scalar reads.
+    Small,
+    /// 128 x 128 tiles, scalar reads.
+    Wide,
+    /// 128 x 128 tiles, vec4 reads and the next k-step read during the current one (layers
+    /// whose inputs are whole vec4s; others keep 64 x 64 tiles).
+    Vec4,
+}
+
+/// With `Tiles::Auto`, batches of at least this many rows run wide layers on the vec4 kernel.
+pub const AUTO_VEC4_ROWS: usize = 16384;
 
 /// What was found: one line per adapter.
 #[derive(Debug, Clone)]
@@ -143,15 +161,22 @@ pub fn gpu_devices() -> Vec<GpuDevice> {
     gpu_devices_from(&list_adapters())
 }
 
-fn instance() -> (wgpu::Instance, wgpu::Backends) {
-    // The GL backend's EGL probe complains on stderr when XDG_RUNTIME_DIR is unset (headless
-    // servers, CI); point it at the temp dir rather than print a spurious error.
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
-    }
-    let desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
-    let backends = desc.backends;
-    (wgpu::Instance::new(desc), backends)
+/// The process's one wgpu instance. Each backend used to make its own; on the NVIDIA Vulkan
+/// driver a process that had made about 15 of them (the parity tests) then found no adapter
+/// at all, so every backend and listing now shares this one.
+fn instance() -> (&'static wgpu::Instance, wgpu::Backends) {
+    static INSTANCE: std::sync::OnceLock<(wgpu::Instance, wgpu::Backends)> = std::sync::OnceLock::new();
+    let (inst, backends) = INSTANCE.get_or_init(|| {
+        // The GL backend's EGL probe complains on stderr when XDG_RUNTIME_DIR is unset
+        // (headless servers, CI); point it at the temp dir rather than print a spurious error.
+        if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+            std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
+        }
+        let desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        let backends = desc.backends;
+        (wgpu::Instance::new(desc), backends)
+    });
+    (inst, *backends)
 }
 
 /// Lists the adapters wgpu finds (honouring `WGPU_BACKEND`).
@@ -292,6 +317,8 @@ struct LayerPass {
     out_cols: u32,
     members: u32,
     kernel: Kernel,
+    /// With `Tiles::Auto`: the vec4 kernel's bind group, used from [`AUTO_VEC4_ROWS`] rows.
+    big: Option<wgpu::BindGroup>,
 }
 
 /// Which dense kernel a layer runs on.
@@ -456,9 +483,9 @@ pub struct GpuBackend {
     /// The batch size of the last successful `step`, whose [o_used, a'] the ensemble input
     /// buffer now holds (None after any other call writes that buffer).
     carried: Option<usize>,
-    wide_tiles: bool,
-    vec4_tiles: bool,
-    unchecked: bool,
+    tiles: Tiles,
+    auto_vec4_rows: usize,
+    checked: bool,
     spin_wait: bool,
     host_in: Vec<f32>,
     weight_bytes: u64,
@@ -597,15 +624,15 @@ impl GpuBackend {
             ..Default::default()
         };
 
-        let dense_pipe = pipeline(&device, DENSE_WGSL, "dense", opts.unchecked_shaders);
-        let dense_wide_pipe = pipeline(&device, DENSE_WGSL, "dense_wide", opts.unchecked_shaders);
-        let dense_vec4_pipe = pipeline(&device, DENSE_WGSL, "dense_vec4", opts.unchecked_shaders);
+        let dense_pipe = pipeline(&device, DENSE_WGSL, "dense", !opts.checked_shaders);
+        let dense_wide_pipe = pipeline(&device, DENSE_WGSL, "dense_wide", !opts.checked_shaders);
+        let dense_vec4_pipe = pipeline(&device, DENSE_WGSL, "dense_vec4", !opts.checked_shaders);
         let scores_src = format!("{COMMON_WGSL}\n{SCORES_WGSL}");
         let gates_src = format!("{COMMON_WGSL}\n{GATES_WGSL}");
-        let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis", opts.unchecked_shaders);
-        let epis_pipe = pipeline(&device, &scores_src, "epistemic", opts.unchecked_shaders);
-        let select_pipe = pipeline(&device, &gates_src, "select_obs", opts.unchecked_shaders);
-        let finalize_pipe = pipeline(&device, &gates_src, "finalize", opts.unchecked_shaders);
+        let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis", !opts.checked_shaders);
+        let epis_pipe = pipeline(&device, &scores_src, "epistemic", !opts.checked_shaders);
+        let select_pipe = pipeline(&device, &gates_src, "select_obs", !opts.checked_shaders);
+        let finalize_pipe = pipeline(&device, &gates_src, "finalize", !opts.checked_shaders);
 
         let buffer_bytes = std::cell::Cell::new(weight_bytes);
         let mk = |label: &str, floats: usize| -> Result<wgpu::Buffer> {
@@ -691,17 +718,19 @@ impl GpuBackend {
                     let ubuf = uniform(&device, "dense params", std::mem::size_of::<DenseParams>() as u64);
                     let wide = l.n >= WIDE_MIN_OUTPUTS;
                     let whole_vec4s = l.k % 4 == 0 && xs % 4 == 0 && xm % 4 == 0;
-                    let kernel = match (wide, opts.vec4_tiles && whole_vec4s, opts.wide_tiles) {
-                        (true, true, _) => Kernel::Vec4,
-                        (true, false, true) => Kernel::Wide,
+                    let kernel = match (wide, whole_vec4s, opts.tiles) {
+                        (true, true, Tiles::Vec4) => Kernel::Vec4,
+                        (true, _, Tiles::Wide) => Kernel::Wide,
                         _ => Kernel::Tile64,
                     };
-                    let bg = match kernel {
+                    let bind_for = |k: Kernel| match k {
                         Kernel::Tile64 => bind(&device, &dense_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
                         Kernel::Wide => bind(&device, &dense_wide_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
                         Kernel::Vec4 => bind(&device, &dense_vec4_pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y)]),
                     };
-                    LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32, kernel }
+                    let bg = bind_for(kernel);
+                    let big = (wide && whole_vec4s && opts.tiles == Tiles::Auto).then(|| bind_for(Kernel::Vec4));
+                    LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32, kernel, big }
                 })
                 .collect()
         };
@@ -796,9 +825,9 @@ impl GpuBackend {
             pol_passes_raw,
             last_n: usize::MAX,
             carried: None,
-            wide_tiles: opts.wide_tiles,
-            vec4_tiles: opts.vec4_tiles,
-            unchecked: opts.unchecked_shaders,
+            tiles: opts.tiles,
+            auto_vec4_rows: opts.auto_vec4_rows.unwrap_or(AUTO_VEC4_ROWS),
+            checked: opts.checked_shaders,
             spin_wait: opts.spin_wait,
             host_in: Vec::with_capacity(cap * (od + ad)),
             weight_bytes,
@@ -869,13 +898,17 @@ impl GpuBackend {
 
     fn encode_dense(&self, pass: &mut wgpu::ComputePass<'_>, layers: &[LayerPass], n: usize) {
         for l in layers {
-            let tile = l.kernel.tile();
-            pass.set_pipeline(match l.kernel {
+            let (kernel, bind) = match &l.big {
+                Some(b) if n >= self.auto_vec4_rows => (Kernel::Vec4, b),
+                _ => (l.kernel, &l.bind),
+            };
+            let tile = kernel.tile();
+            pass.set_pipeline(match kernel {
                 Kernel::Tile64 => &self.dense,
                 Kernel::Wide => &self.dense_wide,
                 Kernel::Vec4 => &self.dense_vec4,
             });
-            pass.set_bind_group(0, &l.bind, &[]);
+            pass.set_bind_group(0, bind, &[]);
             pass.dispatch_workgroups(l.out_cols.div_ceil(tile), groups(n, tile), l.members);
         }
     }
@@ -964,12 +997,13 @@ impl crate::model::ObservationModel {
 
 impl ScoringBackend for GpuBackend {
     fn name(&self) -> String {
-        let tiles = match (self.vec4_tiles, self.wide_tiles) {
-            (true, _) => ", 128x128 vec4 tiles for wide layers",
-            (false, true) => ", 128x128 tiles for wide layers",
-            _ => "",
+        let tiles = match self.tiles {
+            Tiles::Auto => "",
+            Tiles::Small => ", 64x64 tiles only",
+            Tiles::Wide => ", 128x128 tiles for wide layers",
+            Tiles::Vec4 => ", 128x128 vec4 tiles for wide layers",
         };
-        let checks = if self.unchecked { ", unchecked shaders" } else { "" };
+        let checks = if self.checked { ", checked shaders" } else { "" };
         let spin = if self.spin_wait { ", spin wait" } else { "" };
         format!("gpu ({}{tiles}{checks}{spin})", self.adapter)
     }

@@ -4,7 +4,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
 use triage::bench::{self, Repeats};
-use triage::gpu::GpuOptions;
+use triage::gpu::{GpuOptions, Tiles};
 use triage::worker::{PhysicsKind, Worker, WorkerOptions};
 use triage::BackendKind;
 
@@ -219,19 +219,16 @@ struct GpuArgs {
     /// Accept a software adapter (Mesa lavapipe/llvmpipe) when no hardware GPU exists.
     #[arg(long, default_value_t = false)]
     allow_software: bool,
-    /// Run layers of 128 or more outputs with the 128 x 128 tile kernel (default: every layer
-    /// on the 64 x 64 tile kernel, the one measured on an H100).
+    /// The dense kernel of layers with 128 or more outputs: auto (64 x 64 tiles below 16384
+    /// rows, 128 x 128 vec4 tiles from there: the faster of the two at each size on an H100),
+    /// small (64 x 64 only), wide (128 x 128, scalar reads) or vec4 (128 x 128, vec4 reads).
+    #[arg(long, value_enum, default_value_t = Tiles::Auto)]
+    tiles: Tiles,
+    /// Build the WGSL with wgpu's runtime checks (index clamping of workgroup and private
+    /// arrays, loop bounding, integer-division checks). Off by default: the shaders' indices
+    /// are in range by construction, and on an H100 the checks cost 1.3-1.8x in kernel time.
     #[arg(long, default_value_t = false)]
-    wide_tiles: bool,
-    /// Run layers of 128 or more outputs whose inputs are whole vec4s on the 128 x 128 tile
-    /// kernel with vec4 global reads and register prefetch (others keep their kernel).
-    #[arg(long, default_value_t = false)]
-    vec4_tiles: bool,
-    /// Build the WGSL without wgpu's runtime checks (index clamping of workgroup and private
-    /// arrays, loop bounding, integer-division checks): the shaders' indices are in range by
-    /// construction. Not yet measured on a hardware GPU, so off by default.
-    #[arg(long, default_value_t = false)]
-    unchecked_shaders: bool,
+    checked_shaders: bool,
     /// Wait for each readback by polling in a busy loop instead of blocking: lower latency per
     /// call, one host core busy while the GPU works. Not yet measured on a hardware GPU.
     #[arg(long, default_value_t = false)]
@@ -240,7 +237,16 @@ struct GpuArgs {
 
 impl GpuArgs {
     fn options(&self) -> GpuOptions {
-        GpuOptions { adapter: self.adapter.clone(), allow_software: self.allow_software, members_per_dispatch: None, wide_tiles: self.wide_tiles, vec4_tiles: self.vec4_tiles, pci_bus_id: None, unchecked_shaders: self.unchecked_shaders, spin_wait: self.spin_wait }
+        GpuOptions {
+            adapter: self.adapter.clone(),
+            allow_software: self.allow_software,
+            members_per_dispatch: None,
+            tiles: self.tiles,
+            auto_vec4_rows: None,
+            pci_bus_id: None,
+            checked_shaders: self.checked_shaders,
+            spin_wait: self.spin_wait,
+        }
     }
 }
 

@@ -216,22 +216,23 @@ fn parity(shape: SpecShape, sizes: &[usize], tag: &str) {
     parity_chunked(shape, sizes, tag, None)
 }
 
-/// The three tile kernels (64 x 64, 128 x 128, 128 x 128 with vec4 reads), with and without
-/// wgpu's shader runtime checks, against the CPU.
+/// Every tile kernel choice (64 x 64, 128 x 128, 128 x 128 with vec4 reads, and auto, which
+/// here switches to vec4 from 64 rows), with and without wgpu's shader runtime checks,
+/// against the CPU.
 fn parity_chunked(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>) {
-    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4] {
-        for unchecked in [false, true] {
-            let name = format!("{tag}_{tiles:?}{}", if unchecked { "_unchecked" } else { "" });
-            parity_variant(shape.clone(), sizes, &name, members, tiles, unchecked);
+    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Auto] {
+        for checked in [false, true] {
+            let name = format!("{tag}_{tiles:?}{}", if checked { "_checked" } else { "" });
+            parity_variant(shape.clone(), sizes, &name, members, tiles, checked);
         }
     }
 }
 
-fn parity_variant(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>, tiles: common::Tiles, unchecked: bool) {
+fn parity_variant(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>, tiles: common::Tiles, checked: bool) {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed(tag));
     let spec = EngineSpec::random(&shape, &mut rng);
     let cap = *sizes.iter().max().unwrap();
-    let Some(mut gpu) = common::gpu_with(spec.clone(), cap, members, tiles, unchecked) else { return };
+    let Some(mut gpu) = common::gpu_with(spec.clone(), cap, members, tiles, checked) else { return };
     let mut cpu = triage::cpu::CpuBackend::new(spec.clone(), cap).unwrap();
     let (od, ad, a) = (spec.obs_dim, spec.act_dim, spec.obs_model.dim());
     for &n in sizes {

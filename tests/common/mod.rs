@@ -2,6 +2,7 @@
 #![allow(dead_code)]
 
 use triage::gpu::{GpuBackend, GpuOptions};
+pub use triage::gpu::Tiles;
 use triage::model::EngineSpec;
 use triage::{ScoringBackend, TriageError};
 
@@ -29,31 +30,21 @@ pub fn gpu_required() -> bool {
 /// The GPU backend on any adapter (software allowed), or `None` (skip) when there is none and
 /// TRIAGE_REQUIRE_GPU is not set.
 pub fn gpu(spec: EngineSpec, capacity: usize) -> Option<GpuBackend> {
-    gpu_with(spec, capacity, None, Tiles::Small, false)
-}
-
-/// Which dense kernel the wide layers of a test backend run on.
-#[derive(Debug, Clone, Copy)]
-pub enum Tiles {
-    /// 64 x 64 tiles (the default).
-    Small,
-    /// `--wide-tiles`.
-    Wide,
-    /// `--vec4-tiles`.
-    Vec4,
+    gpu_with(spec, capacity, None, Tiles::Auto, false)
 }
 
 /// As [`gpu`], with at most `members` ensemble members per dispatch, the wide layers on the
-/// given kernel, optionally without wgpu's shader runtime checks.
-pub fn gpu_with(spec: EngineSpec, capacity: usize, members: Option<usize>, tiles: Tiles, unchecked_shaders: bool) -> Option<GpuBackend> {
+/// given kernel, optionally with wgpu's shader runtime checks.
+pub fn gpu_with(spec: EngineSpec, capacity: usize, members: Option<usize>, tiles: Tiles, checked_shaders: bool) -> Option<GpuBackend> {
     let opts = GpuOptions {
         adapter: std::env::var("TRIAGE_TEST_ADAPTER").ok(),
         allow_software: true,
         members_per_dispatch: members,
-        wide_tiles: matches!(tiles, Tiles::Wide),
-        vec4_tiles: matches!(tiles, Tiles::Vec4),
+        tiles,
+        // with Auto, switch to the vec4 kernel from 64 rows, so that the parity sizes run both
+        auto_vec4_rows: Some(64),
         pci_bus_id: None,
-        unchecked_shaders,
+        checked_shaders,
         spin_wait: false,
     };
     match GpuBackend::new(spec, capacity, &opts) {
