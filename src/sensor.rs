@@ -54,31 +54,31 @@ impl SensorNoise {
 
     /// `out = clean + eps`, row by row.
     pub fn corrupt(&mut self, clean: &[f32], out: &mut [f32]) {
-        let d = self.model.sigma.len();
         out.copy_from_slice(clean);
         if self.model.is_clean() {
             return;
         }
-        for (row, rng) in out.chunks_exact_mut(d).zip(self.rngs.iter_mut()) {
-            for (v, s) in row.iter_mut().zip(&self.model.sigma) {
+        let sigma = &self.model.sigma;
+        rows_in_parallel(out, sigma.len(), &mut self.rngs, |row, rng| {
+            for (v, s) in row.iter_mut().zip(sigma) {
                 if *s > 0.0 {
                     let z: f32 = StandardNormal.sample(rng);
                     *v += s * z;
                 }
             }
-        }
+        });
     }
 
     /// Oracle recovery: the mean of `k` fresh sensor samples of the clean observation.
     pub fn recover(&mut self, clean: &[f32], k: usize, out: &mut [f32]) {
-        let d = self.model.sigma.len();
         out.copy_from_slice(clean);
         if self.model.is_clean() || k == 0 {
             return;
         }
         let inv = 1.0 / k as f32;
-        for (row, rng) in out.chunks_exact_mut(d).zip(self.rngs.iter_mut()) {
-            for (v, s) in row.iter_mut().zip(&self.model.sigma) {
+        let sigma = &self.model.sigma;
+        rows_in_parallel(out, sigma.len(), &mut self.rngs, |row, rng| {
+            for (v, s) in row.iter_mut().zip(sigma) {
                 if *s > 0.0 {
                     let mut acc = 0.0f32;
                     for _ in 0..k {
@@ -88,8 +88,39 @@ impl SensorNoise {
                     *v += s * acc * inv;
                 }
             }
-        }
+        });
     }
+}
+
+/// Fewer rows than this per thread are not worth a thread.
+const MIN_ROWS_PER_THREAD: usize = 512;
+
+/// Runs `f` on each row of `out` (rows of `d`) with that row's environment stream, in row
+/// blocks on every core the process may use. Each row only touches its own stream, so the
+/// result is the same bits whatever the number of threads.
+fn rows_in_parallel<F>(out: &mut [f32], d: usize, rngs: &mut [rand::rngs::StdRng], f: F)
+where
+    F: Fn(&mut [f32], &mut rand::rngs::StdRng) + Sync,
+{
+    let n = rngs.len().min(out.len() / d.max(1));
+    let cores = std::thread::available_parallelism().map(|c| c.get()).unwrap_or(1);
+    let threads = cores.min(n.div_ceil(MIN_ROWS_PER_THREAD)).max(1);
+    let run = |rows: &mut [f32], streams: &mut [rand::rngs::StdRng]| {
+        for (row, rng) in rows.chunks_exact_mut(d).zip(streams.iter_mut()) {
+            f(row, rng);
+        }
+    };
+    if threads == 1 {
+        run(&mut out[..n * d], &mut rngs[..n]);
+        return;
+    }
+    let block = n.div_ceil(threads);
+    std::thread::scope(|sc| {
+        for (rows, streams) in out[..n * d].chunks_mut(block * d).zip(rngs[..n].chunks_mut(block)) {
+            let run = &run;
+            sc.spawn(move || run(rows, streams));
+        }
+    });
 }
 
 /// Wilson score interval for `k` successes in `n` trials at 95%.
@@ -141,6 +172,27 @@ mod tests {
                 assert!((vr / s2 - 1.0).abs() < 0.12, "dim {j}: {vr} vs {s2}");
                 assert!((vc * 5.0 / s2 - 1.0).abs() < 0.12, "dim {j}: recovered {vc} vs {}", s2 / 5.0);
             }
+        }
+    }
+
+    #[test]
+    fn threaded_rows_give_the_serial_bits() {
+        // 5000 rows run in several blocks (where there are cores); the serial reference draws
+        // each row's stream one environment at a time
+        let m = SensorModel::lift_task(1.0);
+        let n = 5000;
+        let clean: Vec<f32> = (0..n * 36).map(|i| (i % 11) as f32 * 0.05).collect();
+        let (mut raw, mut rec) = (vec![0.0; n * 36], vec![0.0; n * 36]);
+        let mut noise = SensorNoise::new(m.clone(), 21, 3, n);
+        noise.corrupt(&clean, &mut raw);
+        noise.recover(&clean, 4, &mut rec);
+        for i in [0usize, 1, 777, 2500, 4999] {
+            let mut one = SensorNoise::new(m.clone(), 21, 3 + i as u64, 1);
+            let (mut r1, mut c1) = (vec![0.0; 36], vec![0.0; 36]);
+            one.corrupt(&clean[i * 36..(i + 1) * 36], &mut r1);
+            one.recover(&clean[i * 36..(i + 1) * 36], 4, &mut c1);
+            assert_eq!(&raw[i * 36..(i + 1) * 36], &r1[..], "row {i}");
+            assert_eq!(&rec[i * 36..(i + 1) * 36], &c1[..], "row {i}");
         }
     }
 
