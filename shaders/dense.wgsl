@@ -169,14 +169,7 @@ fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
   let xbase = z * p.x_member;
   let wbase = p.w_off + z * p.w_member;
   let nbase = z * p.in_member;
-  var c00 = vec4<f32>(0.0); var c01 = vec4<f32>(0.0);
-  var c10 = vec4<f32>(0.0); var c11 = vec4<f32>(0.0);
-  var c20 = vec4<f32>(0.0); var c21 = vec4<f32>(0.0);
-  var c30 = vec4<f32>(0.0); var c31 = vec4<f32>(0.0);
-  var c40 = vec4<f32>(0.0); var c41 = vec4<f32>(0.0);
-  var c50 = vec4<f32>(0.0); var c51 = vec4<f32>(0.0);
-  var c60 = vec4<f32>(0.0); var c61 = vec4<f32>(0.0);
-  var c70 = vec4<f32>(0.0); var c71 = vec4<f32>(0.0);
+  var acc: Block8x8; // zero-initialised (WGSL)
 
   for (var kt = 0u; kt < p.k; kt += WK) {
     for (var i = 0u; i < 8u; i++) {
@@ -194,29 +187,41 @@ fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
       wb[kk * 32u + c / 4u][c % 4u] = v;
     }
     workgroupBarrier();
-    for (var kk = 0u; kk < WK; kk++) {
-      let alo = wa[kk * WA_ROW + lid.y * 2u];
-      let ahi = wa[kk * WA_ROW + lid.y * 2u + 1u];
-      let b0 = wb[kk * 32u + lid.x];
-      let b1 = wb[kk * 32u + 16u + lid.x];
-      c00 = fma(vec4<f32>(alo.x), b0, c00); c01 = fma(vec4<f32>(alo.x), b1, c01);
-      c10 = fma(vec4<f32>(alo.y), b0, c10); c11 = fma(vec4<f32>(alo.y), b1, c11);
-      c20 = fma(vec4<f32>(alo.z), b0, c20); c21 = fma(vec4<f32>(alo.z), b1, c21);
-      c30 = fma(vec4<f32>(alo.w), b0, c30); c31 = fma(vec4<f32>(alo.w), b1, c31);
-      c40 = fma(vec4<f32>(ahi.x), b0, c40); c41 = fma(vec4<f32>(ahi.x), b1, c41);
-      c50 = fma(vec4<f32>(ahi.y), b0, c50); c51 = fma(vec4<f32>(ahi.y), b1, c51);
-      c60 = fma(vec4<f32>(ahi.z), b0, c60); c61 = fma(vec4<f32>(ahi.z), b1, c61);
-      c70 = fma(vec4<f32>(ahi.w), b0, c70); c71 = fma(vec4<f32>(ahi.w), b1, c71);
-    }
+    multiply_tile(&acc, lid.x, lid.y);
     workgroupBarrier();
   }
 
-  store_block(row0 + lid.y * 8u, col0 + lid.x * 4u, col0 + 64u + lid.x * 4u, z,
-    c00, c01, c10, c11, c20, c21, c30, c31, c40, c41, c50, c51, c60, c61, c70, c71);
+  store_block(row0 + lid.y * 8u, col0 + lid.x * 4u, col0 + 64u + lid.x * 4u, z, &acc);
 }
 
-// An invocation's 8 x 8 block of the wide kernels: rows r0..r0+7, columns ca..ca+3 (ci0) and
-// cb..cb+3 (ci1), written out element by element (no private array indexed at run time).
+// An invocation's 8 x 8 block of the wide kernels, as 16 vec4 fields (named, so that no
+// private array is indexed at run time): row i, columns ca..ca+3 in ci0 and cb..cb+3 in ci1.
+struct Block8x8 {
+  c00: vec4<f32>, c01: vec4<f32>, c10: vec4<f32>, c11: vec4<f32>,
+  c20: vec4<f32>, c21: vec4<f32>, c30: vec4<f32>, c31: vec4<f32>,
+  c40: vec4<f32>, c41: vec4<f32>, c50: vec4<f32>, c51: vec4<f32>,
+  c60: vec4<f32>, c61: vec4<f32>, c70: vec4<f32>, c71: vec4<f32>,
+}
+
+// The block's products over one k-step of the tiles in workgroup memory (wa transposed,
+// padded rows; wb as it is).
+fn multiply_tile(acc: ptr<function, Block8x8>, lx: u32, ly: u32) {
+  for (var kk = 0u; kk < WK; kk++) {
+    let alo = wa[kk * WA_ROW + ly * 2u];
+    let ahi = wa[kk * WA_ROW + ly * 2u + 1u];
+    let b0 = wb[kk * 32u + lx];
+    let b1 = wb[kk * 32u + 16u + lx];
+    (*acc).c00 = fma(vec4<f32>(alo.x), b0, (*acc).c00); (*acc).c01 = fma(vec4<f32>(alo.x), b1, (*acc).c01);
+    (*acc).c10 = fma(vec4<f32>(alo.y), b0, (*acc).c10); (*acc).c11 = fma(vec4<f32>(alo.y), b1, (*acc).c11);
+    (*acc).c20 = fma(vec4<f32>(alo.z), b0, (*acc).c20); (*acc).c21 = fma(vec4<f32>(alo.z), b1, (*acc).c21);
+    (*acc).c30 = fma(vec4<f32>(alo.w), b0, (*acc).c30); (*acc).c31 = fma(vec4<f32>(alo.w), b1, (*acc).c31);
+    (*acc).c40 = fma(vec4<f32>(ahi.x), b0, (*acc).c40); (*acc).c41 = fma(vec4<f32>(ahi.x), b1, (*acc).c41);
+    (*acc).c50 = fma(vec4<f32>(ahi.y), b0, (*acc).c50); (*acc).c51 = fma(vec4<f32>(ahi.y), b1, (*acc).c51);
+    (*acc).c60 = fma(vec4<f32>(ahi.z), b0, (*acc).c60); (*acc).c61 = fma(vec4<f32>(ahi.z), b1, (*acc).c61);
+    (*acc).c70 = fma(vec4<f32>(ahi.w), b0, (*acc).c70); (*acc).c71 = fma(vec4<f32>(ahi.w), b1, (*acc).c71);
+  }
+}
+
 fn store_row(r: u32, ca: u32, cb: u32, lo: vec4<f32>, hi: vec4<f32>, ybase: u32, bbase: u32, obase: u32) {
   store_out(r, ca + 0u, lo.x, ybase, bbase, obase);
   store_out(r, ca + 1u, lo.y, ybase, bbase, obase);
@@ -228,22 +233,19 @@ fn store_row(r: u32, ca: u32, cb: u32, lo: vec4<f32>, hi: vec4<f32>, ybase: u32,
   store_out(r, cb + 3u, hi.w, ybase, bbase, obase);
 }
 
-fn store_block(r0: u32, ca: u32, cb: u32, z: u32,
-    c00: vec4<f32>, c01: vec4<f32>, c10: vec4<f32>, c11: vec4<f32>,
-    c20: vec4<f32>, c21: vec4<f32>, c30: vec4<f32>, c31: vec4<f32>,
-    c40: vec4<f32>, c41: vec4<f32>, c50: vec4<f32>, c51: vec4<f32>,
-    c60: vec4<f32>, c61: vec4<f32>, c70: vec4<f32>, c71: vec4<f32>) {
+fn store_block(r0: u32, ca: u32, cb: u32, z: u32, acc: ptr<function, Block8x8>) {
   let ybase = p.y_off + z * p.y_member;
   let bbase = p.b_off + z * p.b_member;
   let obase = z * p.out_member;
-  store_row(r0 + 0u, ca, cb, c00, c01, ybase, bbase, obase);
-  store_row(r0 + 1u, ca, cb, c10, c11, ybase, bbase, obase);
-  store_row(r0 + 2u, ca, cb, c20, c21, ybase, bbase, obase);
-  store_row(r0 + 3u, ca, cb, c30, c31, ybase, bbase, obase);
-  store_row(r0 + 4u, ca, cb, c40, c41, ybase, bbase, obase);
-  store_row(r0 + 5u, ca, cb, c50, c51, ybase, bbase, obase);
-  store_row(r0 + 6u, ca, cb, c60, c61, ybase, bbase, obase);
-  store_row(r0 + 7u, ca, cb, c70, c71, ybase, bbase, obase);
+  let c = *acc;
+  store_row(r0 + 0u, ca, cb, c.c00, c.c01, ybase, bbase, obase);
+  store_row(r0 + 1u, ca, cb, c.c10, c.c11, ybase, bbase, obase);
+  store_row(r0 + 2u, ca, cb, c.c20, c.c21, ybase, bbase, obase);
+  store_row(r0 + 3u, ca, cb, c.c30, c.c31, ybase, bbase, obase);
+  store_row(r0 + 4u, ca, cb, c.c40, c.c41, ybase, bbase, obase);
+  store_row(r0 + 5u, ca, cb, c.c50, c.c51, ybase, bbase, obase);
+  store_row(r0 + 6u, ca, cb, c.c60, c.c61, ybase, bbase, obase);
+  store_row(r0 + 7u, ca, cb, c.c70, c.c71, ybase, bbase, obase);
 }
 
 // The vec4 variant of the 128 x 128 kernel, for layers whose input rows and weight rows are
@@ -293,14 +295,7 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
   var pa1 = load_x4(row0 + ar0 + 64u, aq * 4u, xbase, nbase);
   var pb0 = load_w4(bk0, col0 + bq * 4u, wbase);
   var pb1 = load_w4(bk0 + 8u, col0 + bq * 4u, wbase);
-  var c00 = vec4<f32>(0.0); var c01 = vec4<f32>(0.0);
-  var c10 = vec4<f32>(0.0); var c11 = vec4<f32>(0.0);
-  var c20 = vec4<f32>(0.0); var c21 = vec4<f32>(0.0);
-  var c30 = vec4<f32>(0.0); var c31 = vec4<f32>(0.0);
-  var c40 = vec4<f32>(0.0); var c41 = vec4<f32>(0.0);
-  var c50 = vec4<f32>(0.0); var c51 = vec4<f32>(0.0);
-  var c60 = vec4<f32>(0.0); var c61 = vec4<f32>(0.0);
-  var c70 = vec4<f32>(0.0); var c71 = vec4<f32>(0.0);
+  var acc: Block8x8; // zero-initialised (WGSL)
 
   for (var kt = 0u; kt < p.k; kt += WK) {
     // A is stored transposed ([k][row]), B as it is ([k][column quad])
@@ -325,22 +320,8 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
       pb0 = load_w4(kn + bk0, col0 + bq * 4u, wbase);
       pb1 = load_w4(kn + bk0 + 8u, col0 + bq * 4u, wbase);
     }
-    for (var kk = 0u; kk < WK; kk++) {
-      let alo = wa[kk * WA_ROW + lid.y * 2u];
-      let ahi = wa[kk * WA_ROW + lid.y * 2u + 1u];
-      let b0 = wb[kk * 32u + lid.x];
-      let b1 = wb[kk * 32u + 16u + lid.x];
-      c00 = fma(vec4<f32>(alo.x), b0, c00); c01 = fma(vec4<f32>(alo.x), b1, c01);
-      c10 = fma(vec4<f32>(alo.y), b0, c10); c11 = fma(vec4<f32>(alo.y), b1, c11);
-      c20 = fma(vec4<f32>(alo.z), b0, c20); c21 = fma(vec4<f32>(alo.z), b1, c21);
-      c30 = fma(vec4<f32>(alo.w), b0, c30); c31 = fma(vec4<f32>(alo.w), b1, c31);
-      c40 = fma(vec4<f32>(ahi.x), b0, c40); c41 = fma(vec4<f32>(ahi.x), b1, c41);
-      c50 = fma(vec4<f32>(ahi.y), b0, c50); c51 = fma(vec4<f32>(ahi.y), b1, c51);
-      c60 = fma(vec4<f32>(ahi.z), b0, c60); c61 = fma(vec4<f32>(ahi.z), b1, c61);
-      c70 = fma(vec4<f32>(ahi.w), b0, c70); c71 = fma(vec4<f32>(ahi.w), b1, c71);
-    }
+    multiply_tile(&acc, lid.x, lid.y);
     workgroupBarrier();
   }
-  store_block(row0 + lid.y * 8u, col0 + lid.x * 4u, col0 + 64u + lid.x * 4u, z,
-    c00, c01, c10, c11, c20, c21, c30, c31, c40, c41, c50, c51, c60, c61, c70, c71);
+  store_block(row0 + lid.y * 8u, col0 + lid.x * 4u, col0 + 64u + lid.x * 4u, z, &acc);
 }
