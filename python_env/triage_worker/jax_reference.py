@@ -345,8 +345,13 @@ def cmd_bench(args):
     rows = []
     for n in [int(s) for s in args.sizes.split(",")]:
         mb, state = reset(n, args.seed, args.mass_scale, args.friction_scale)
+        # Two warm-up steps: the first step's output state differs from the reset state in
+        # its arrays' types (weak types of MJX's fresh data), so the second call compiles
+        # again. Timing from the second call on measured one compile as 100 steps' worth
+        # (478 ms a step at N = 4096 on an H100, where a step takes ~20 ms).
         t0 = time.perf_counter()
-        state, stats = step(mb, state)
+        for _ in range(2):
+            state, stats = step(mb, state)
         jax.block_until_ready(state)
         compile_s = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -358,6 +363,7 @@ def cmd_bench(args):
         rec, damp = (int(s) for s in stats)
         d, key = state[0], jax.random.PRNGKey(args.seed)
         d2, key = bare(mb, d, key)
+        d2, key = bare(mb, d2, key)
         jax.block_until_ready(d2)
         t0 = time.perf_counter()
         for _ in range(args.steps):
