@@ -7,8 +7,8 @@
 #       (default, with --spin-wait, and with 2 groups)
 #   (or the same in two calls: part "kernels", the adapters and `bench kernels`; part "loop", the rest)
 #   source .device/env.sh && bash scripts/bench-gpu.sh reference "$OUT"
-# The device returns at most 8 files a call: pack $OUT into one archive at the end of the command
-# (tar czf "$OUT/all.tgz" -C "$OUT" --exclude all.tgz .) and the whole folder comes back.
+# The device returns at most 8 files a call, so every part ends by packing OUT into OUT/all.tgz
+# (the last part of a command packs everything); unpack it here before bench_report.py.
 #       the pure-JAX reference's scoring step alone, then its whole loop and bare MJX stepping in
 #       one process, at the same sizes
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
@@ -108,3 +108,4 @@ case "$part" in
     exit 2
     ;;
 esac
+tar czf "$out/all.tgz.tmp" -C "$out" --exclude all.tgz --exclude all.tgz.tmp . && mv "$out/all.tgz.tmp" "$out/all.tgz"
