@@ -108,4 +108,5 @@ case "$part" in
     exit 2
     ;;
 esac
-tar czf "$out/all.tgz.tmp" -C "$out" --exclude all.tgz --exclude all.tgz.tmp . && mv "$out/all.tgz.tmp" "$out/all.tgz"
+pack=$(mktemp)
+tar czf "$pack" -C "$out" --exclude all.tgz . && mv "$pack" "$out/all.tgz"
