@@ -8,6 +8,25 @@ import traceback
 from . import backends, protocol, task
 
 
+def grow_pipes(*streams, size=1 << 20):
+    """Raises the kernel buffer of the pipes to the host to `size` bytes (or the system's
+    limit), so that an observation frame of a few thousand environments crosses in one piece
+    instead of 64 KiB at a time; anything that is not a pipe is left as it is."""
+    try:
+        import fcntl
+
+        with open("/proc/sys/fs/pipe-max-size") as f:
+            size = min(size, int(f.read()))
+        setsz = fcntl.F_SETPIPE_SZ
+    except (ImportError, OSError, ValueError, AttributeError):
+        return
+    for s in streams:
+        try:
+            fcntl.fcntl(s.fileno(), setsz, size)
+        except (OSError, ValueError):
+            pass
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="triage_worker", description=__doc__)
     ap.add_argument("--backend", default="mujoco", choices=sorted(backends.BACKENDS))
@@ -16,6 +35,7 @@ def main(argv=None):
     out = sys.stdout.buffer
     inp = sys.stdin.buffer
     sys.stdout = sys.stderr  # nothing but frames on the channel
+    grow_pipes(out, inp)
     try:
         phys = backends.make(args.backend, args.threads)
     except Exception as e:  # noqa: BLE001 - reported to the host
