@@ -65,30 +65,34 @@ fn load_w(gk: u32, gc: u32, wbase: u32) -> f32 {
   return wts[wbase + gk * p.w_stride + gc];
 }
 
+// Where a workgroup's tile lies: member z, first row and column, the invocation's index in the
+// workgroup, and member z's offsets into the input, the weights and the input normalisation.
+struct Origin { z: u32, row0: u32, col0: u32, tid: u32, xbase: u32, wbase: u32, nbase: u32 }
+
+fn tile_origin(wid: vec3<u32>, lid: vec3<u32>, rows: u32, cols: u32) -> Origin {
+  let z = wid.z;
+  return Origin(z, wid.y * rows, wid.x * cols, lid.y * 16u + lid.x,
+    z * p.x_member, p.w_off + z * p.w_member, z * p.in_member);
+}
+
 @compute @workgroup_size(16, 16, 1)
 fn dense(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let z = wid.z;
-  let row0 = wid.y * BM;
-  let col0 = wid.x * BN;
-  let tid = lid.y * 16u + lid.x;
-  let xbase = z * p.x_member;
-  let wbase = p.w_off + z * p.w_member;
-  let nbase = z * p.in_member;
+  let o = tile_origin(wid, lid, BM, BN);
   var acc: array<f32, 16>; // zero-initialised (WGSL), only ever indexed by constants
 
   for (var kt = 0u; kt < p.k; kt += BK) {
     for (var i = 0u; i < 4u; i++) {
-      let e = tid + i * 256u;
+      let e = o.tid + i * 256u;
       let r = e / BK;
       let kk = e % BK;
-      let v = load_x(row0 + r, kt + kk, xbase, nbase);
+      let v = load_x(o.row0 + r, kt + kk, o.xbase, o.nbase);
       a_tile[kk * BM + r] = v;
     }
     for (var i = 0u; i < 4u; i++) {
-      let e = tid + i * 256u;
+      let e = o.tid + i * 256u;
       let kk = e / BN;
       let c = e % BN;
-      let v = load_w(kt + kk, col0 + c, wbase);
+      let v = load_w(kt + kk, o.col0 + c, o.wbase);
       b_tile[kk * BN + c] = v;
     }
     workgroupBarrier();
@@ -113,11 +117,11 @@ fn dense(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wi
 
   // written out with constant indices, so that `acc` is never indexed at run time (which
   // can keep a private array out of registers)
-  let ybase = p.y_off + z * p.y_member;
-  let bbase = p.b_off + z * p.b_member;
-  let obase = z * p.out_member;
-  let r = row0 + lid.y * 4u;
-  let c = col0 + lid.x;
+  let ybase = p.y_off + o.z * p.y_member;
+  let bbase = p.b_off + o.z * p.b_member;
+  let obase = o.z * p.out_member;
+  let r = o.row0 + lid.y * 4u;
+  let c = o.col0 + lid.x;
   store_out(r, c, acc[0], ybase, bbase, obase);
   store_out(r, c + 16u, acc[1], ybase, bbase, obase);
   store_out(r, c + 32u, acc[2], ybase, bbase, obase);
@@ -162,28 +166,22 @@ var<workgroup> wb: array<vec4<f32>, 512>; // [WK][WN / 4]
 
 @compute @workgroup_size(16, 16, 1)
 fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let z = wid.z;
-  let row0 = wid.y * WM;
-  let col0 = wid.x * WN;
-  let tid = lid.y * 16u + lid.x;
-  let xbase = z * p.x_member;
-  let wbase = p.w_off + z * p.w_member;
-  let nbase = z * p.in_member;
+  let o = tile_origin(wid, lid, WM, WN);
   var acc: Block8x8; // zero-initialised (WGSL)
 
   for (var kt = 0u; kt < p.k; kt += WK) {
     for (var i = 0u; i < 8u; i++) {
-      let e = tid + i * 256u;
+      let e = o.tid + i * 256u;
       let r = e / WK;
       let kk = e % WK;
-      let v = load_x(row0 + r, kt + kk, xbase, nbase);
+      let v = load_x(o.row0 + r, kt + kk, o.xbase, o.nbase);
       wa[kk * WA_ROW + r / 4u][r % 4u] = v;
     }
     for (var i = 0u; i < 8u; i++) {
-      let e = tid + i * 256u;
+      let e = o.tid + i * 256u;
       let kk = e / WN;
       let c = e % WN;
-      let v = load_w(kt + kk, col0 + c, wbase);
+      let v = load_w(kt + kk, o.col0 + c, o.wbase);
       wb[kk * 32u + c / 4u][c % 4u] = v;
     }
     workgroupBarrier();
@@ -191,7 +189,7 @@ fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     workgroupBarrier();
   }
 
-  store_block(row0 + lid.y * 8u, col0 + lid.x * 4u, col0 + 64u + lid.x * 4u, z, &acc);
+  store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
 }
 
 // An invocation's 8 x 8 block of the wide kernels, as 16 vec4 fields (named, so that no
@@ -278,23 +276,17 @@ fn load_w4(gk: u32, gc: u32, wbase: u32) -> vec4<f32> {
 
 @compute @workgroup_size(16, 16, 1)
 fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let z = wid.z;
-  let row0 = wid.y * WM;
-  let col0 = wid.x * WN;
-  let tid = lid.y * 16u + lid.x;
-  let xbase = z * p.x_member;
-  let wbase = p.w_off + z * p.w_member;
-  let nbase = z * p.in_member;
+  let o = tile_origin(wid, lid, WM, WN);
   // which vec4s of the tiles this invocation reads: A rows ar0 and ar0 + 64 at k quad aq,
   // B rows bk0 and bk0 + 8 at column quad bq
-  let ar0 = tid / 4u;
-  let aq = tid % 4u;
-  let bk0 = tid / 32u;
-  let bq = tid % 32u;
-  var pa0 = load_x4(row0 + ar0, aq * 4u, xbase, nbase);
-  var pa1 = load_x4(row0 + ar0 + 64u, aq * 4u, xbase, nbase);
-  var pb0 = load_w4(bk0, col0 + bq * 4u, wbase);
-  var pb1 = load_w4(bk0 + 8u, col0 + bq * 4u, wbase);
+  let ar0 = o.tid / 4u;
+  let aq = o.tid % 4u;
+  let bk0 = o.tid / 32u;
+  let bq = o.tid % 32u;
+  var pa0 = load_x4(o.row0 + ar0, aq * 4u, o.xbase, o.nbase);
+  var pa1 = load_x4(o.row0 + ar0 + 64u, aq * 4u, o.xbase, o.nbase);
+  var pb0 = load_w4(bk0, o.col0 + bq * 4u, o.wbase);
+  var pb1 = load_w4(bk0 + 8u, o.col0 + bq * 4u, o.wbase);
   var acc: Block8x8; // zero-initialised (WGSL)
 
   for (var kt = 0u; kt < p.k; kt += WK) {
@@ -315,13 +307,13 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     workgroupBarrier();
     let kn = kt + WK;
     if (kn < p.k) {
-      pa0 = load_x4(row0 + ar0, kn + aq * 4u, xbase, nbase);
-      pa1 = load_x4(row0 + ar0 + 64u, kn + aq * 4u, xbase, nbase);
-      pb0 = load_w4(kn + bk0, col0 + bq * 4u, wbase);
-      pb1 = load_w4(kn + bk0 + 8u, col0 + bq * 4u, wbase);
+      pa0 = load_x4(o.row0 + ar0, kn + aq * 4u, o.xbase, o.nbase);
+      pa1 = load_x4(o.row0 + ar0 + 64u, kn + aq * 4u, o.xbase, o.nbase);
+      pb0 = load_w4(kn + bk0, o.col0 + bq * 4u, o.wbase);
+      pb1 = load_w4(kn + bk0 + 8u, o.col0 + bq * 4u, o.wbase);
     }
     multiply_tile(&acc, lid.x, lid.y);
     workgroupBarrier();
   }
-  store_block(row0 + lid.y * 8u, col0 + lid.x * 4u, col0 + 64u + lid.x * 4u, z, &acc);
+  store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
 }
