@@ -69,6 +69,7 @@ case "$part" in
     # default: auto tiles, unchecked shaders; then each kernel alone and wgpu's checks on
     run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels.json" --markdown "$out/kernels.md"
     run kernels-small "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles small --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-small.json"
+    run kernels-small4 "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles small4 --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-small4.json"
     run kernels-vec4 "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles vec4 --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vec4.json"
     run kernels-checked "$triage" bench kernels --backends gpu "${gflags[@]}" --checked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-checked.json"
     if [ "${WIDE:-0}" = 1 ]; then

@@ -75,6 +75,24 @@ fn tile_origin(wid: vec3<u32>, lid: vec3<u32>, rows: u32, cols: u32) -> Origin {
     z * p.x_member, p.w_off + z * p.w_member, z * p.in_member);
 }
 
+// Element i (of 4) of an invocation's share of a 64 x 16 input tile or a 16 x 64 weight tile
+// at k-step kt: its k and row (or column) within the tile, and its value.
+struct TileElem { k: u32, rc: u32, v: f32 }
+
+fn a_elem64(o: Origin, kt: u32, i: u32) -> TileElem {
+  let e = o.tid + i * 256u;
+  let r = e / BK;
+  let kk = e % BK;
+  return TileElem(kk, r, load_x(o.row0 + r, kt + kk, o.xbase, o.nbase));
+}
+
+fn b_elem64(o: Origin, kt: u32, i: u32) -> TileElem {
+  let e = o.tid + i * 256u;
+  let kk = e / BN;
+  let c = e % BN;
+  return TileElem(kk, c, load_w(kt + kk, o.col0 + c, o.wbase));
+}
+
 @compute @workgroup_size(16, 16, 1)
 fn dense(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
   let o = tile_origin(wid, lid, BM, BN);
@@ -82,18 +100,10 @@ fn dense(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wi
 
   for (var kt = 0u; kt < p.k; kt += BK) {
     for (var i = 0u; i < 4u; i++) {
-      let e = o.tid + i * 256u;
-      let r = e / BK;
-      let kk = e % BK;
-      let v = load_x(o.row0 + r, kt + kk, o.xbase, o.nbase);
-      a_tile[kk * BM + r] = v;
-    }
-    for (var i = 0u; i < 4u; i++) {
-      let e = o.tid + i * 256u;
-      let kk = e / BN;
-      let c = e % BN;
-      let v = load_w(kt + kk, o.col0 + c, o.wbase);
-      b_tile[kk * BN + c] = v;
+      let a = a_elem64(o, kt, i);
+      a_tile[a.k * BM + a.rc] = a.v;
+      let b = b_elem64(o, kt, i);
+      b_tile[b.k * BN + b.rc] = b.v;
     }
     workgroupBarrier();
     for (var kk = 0u; kk < BK; kk++) {
@@ -221,14 +231,8 @@ fn multiply_tile(acc: ptr<function, Block8x8>, lx: u32, ly: u32) {
 }
 
 fn store_row(r: u32, ca: u32, cb: u32, lo: vec4<f32>, hi: vec4<f32>, ybase: u32, bbase: u32, obase: u32) {
-  store_out(r, ca + 0u, lo.x, ybase, bbase, obase);
-  store_out(r, ca + 1u, lo.y, ybase, bbase, obase);
-  store_out(r, ca + 2u, lo.z, ybase, bbase, obase);
-  store_out(r, ca + 3u, lo.w, ybase, bbase, obase);
-  store_out(r, cb + 0u, hi.x, ybase, bbase, obase);
-  store_out(r, cb + 1u, hi.y, ybase, bbase, obase);
-  store_out(r, cb + 2u, hi.z, ybase, bbase, obase);
-  store_out(r, cb + 3u, hi.w, ybase, bbase, obase);
+  store_quad(r, ca, lo, ybase, bbase, obase);
+  store_quad(r, cb, hi, ybase, bbase, obase);
 }
 
 fn store_block(r0: u32, ca: u32, cb: u32, z: u32, acc: ptr<function, Block8x8>) {
@@ -316,4 +320,52 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     workgroupBarrier();
   }
   store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
+}
+
+// The 64 x 64 tile kernel with vec4 reads of workgroup memory: each invocation accumulates 4
+// rows x 4 consecutive columns, so that one k-step costs two vec4 reads per 16 products
+// instead of eight scalar reads. Any layer shape (the global reads stay scalar).
+const S4_ROW: u32 = 17u; // A tile rows padded by one vec4 against bank conflicts
+var<workgroup> a4: array<vec4<f32>, 272>; // [BK][BM / 4 + 1]
+var<workgroup> b4: array<vec4<f32>, 256>; // [BK][BN / 4]
+
+fn store_quad(r: u32, c: u32, v: vec4<f32>, ybase: u32, bbase: u32, obase: u32) {
+  store_out(r, c + 0u, v.x, ybase, bbase, obase);
+  store_out(r, c + 1u, v.y, ybase, bbase, obase);
+  store_out(r, c + 2u, v.z, ybase, bbase, obase);
+  store_out(r, c + 3u, v.w, ybase, bbase, obase);
+}
+
+@compute @workgroup_size(16, 16, 1)
+fn dense_small4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+  let o = tile_origin(wid, lid, BM, BN);
+  var c0 = vec4<f32>(0.0); var c1 = vec4<f32>(0.0);
+  var c2 = vec4<f32>(0.0); var c3 = vec4<f32>(0.0);
+  for (var kt = 0u; kt < p.k; kt += BK) {
+    for (var i = 0u; i < 4u; i++) {
+      let a = a_elem64(o, kt, i);
+      a4[a.k * S4_ROW + a.rc / 4u][a.rc % 4u] = a.v;
+      let b = b_elem64(o, kt, i);
+      b4[b.k * 16u + b.rc / 4u][b.rc % 4u] = b.v;
+    }
+    workgroupBarrier();
+    for (var kk = 0u; kk < BK; kk++) {
+      let a = a4[kk * S4_ROW + lid.y];
+      let b = b4[kk * 16u + lid.x];
+      c0 = fma(vec4<f32>(a.x), b, c0);
+      c1 = fma(vec4<f32>(a.y), b, c1);
+      c2 = fma(vec4<f32>(a.z), b, c2);
+      c3 = fma(vec4<f32>(a.w), b, c3);
+    }
+    workgroupBarrier();
+  }
+  let ybase = p.y_off + o.z * p.y_member;
+  let bbase = p.b_off + o.z * p.b_member;
+  let obase = o.z * p.out_member;
+  let r = o.row0 + lid.y * 4u;
+  let c = o.col0 + lid.x * 4u;
+  store_quad(r, c, c0, ybase, bbase, obase);
+  store_quad(r + 1u, c, c1, ybase, bbase, obase);
+  store_quad(r + 2u, c, c2, ybase, bbase, obase);
+  store_quad(r + 3u, c, c3, ybase, bbase, obase);
 }

@@ -66,6 +66,9 @@ pub enum Tiles {
     /// 128 x 128 tiles, vec4 reads and the next k-step read during the current one (layers
     /// whose inputs are whole vec4s; others keep 64 x 64 tiles).
     Vec4,
+    /// 64 x 64 tiles read from workgroup memory as vec4s (4 rows x 4 consecutive columns per
+    /// invocation), for every layer. Not yet measured on a hardware GPU.
+    Small4,
 }
 
 /// With `Tiles::Auto`, batches of at least this many rows run wide layers on the vec4 kernel.
@@ -331,12 +334,14 @@ enum Kernel {
     Wide,
     /// 128 x 128 tiles, vec4 reads, register prefetch.
     Vec4,
+    /// 64 x 64 tiles, vec4 reads of workgroup memory.
+    Small4,
 }
 
 impl Kernel {
     fn tile(self) -> u32 {
         match self {
-            Kernel::Tile64 => TILE,
+            Kernel::Tile64 | Kernel::Small4 => TILE,
             Kernel::Wide | Kernel::Vec4 => WIDE_TILE,
         }
     }
@@ -452,6 +457,7 @@ pub struct GpuBackend {
     dense: wgpu::ComputePipeline,
     dense_wide: wgpu::ComputePipeline,
     dense_vec4: wgpu::ComputePipeline,
+    dense_small4: wgpu::ComputePipeline,
     mahalanobis: wgpu::ComputePipeline,
     epistemic: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
@@ -628,6 +634,7 @@ impl GpuBackend {
         let dense_pipe = pipeline(&device, DENSE_WGSL, "dense", !opts.checked_shaders);
         let dense_wide_pipe = pipeline(&device, DENSE_WGSL, "dense_wide", !opts.checked_shaders);
         let dense_vec4_pipe = pipeline(&device, DENSE_WGSL, "dense_vec4", !opts.checked_shaders);
+        let dense_small4_pipe = pipeline(&device, DENSE_WGSL, "dense_small4", !opts.checked_shaders);
         let scores_src = format!("{COMMON_WGSL}\n{SCORES_WGSL}");
         let gates_src = format!("{COMMON_WGSL}\n{GATES_WGSL}");
         let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis", !opts.checked_shaders);
@@ -722,12 +729,14 @@ impl GpuBackend {
                     let kernel = match (wide, whole_vec4s, opts.tiles) {
                         (true, true, Tiles::Vec4) => Kernel::Vec4,
                         (true, _, Tiles::Wide) => Kernel::Wide,
+                        (_, _, Tiles::Small4) => Kernel::Small4,
                         _ => Kernel::Tile64,
                     };
                     let bind_for = |k: Kernel| match k {
                         Kernel::Tile64 => bind(&device, &dense_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
                         Kernel::Wide => bind(&device, &dense_wide_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
                         Kernel::Vec4 => bind(&device, &dense_vec4_pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y)]),
+                        Kernel::Small4 => bind(&device, &dense_small4_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
                     };
                     let bg = bind_for(kernel);
                     let big = (wide && whole_vec4s && opts.tiles == Tiles::Auto).then(|| bind_for(Kernel::Vec4));
@@ -798,6 +807,7 @@ impl GpuBackend {
             dense: dense_pipe,
             dense_wide: dense_wide_pipe,
             dense_vec4: dense_vec4_pipe,
+            dense_small4: dense_small4_pipe,
             mahalanobis: mahal_pipe,
             epistemic: epis_pipe,
             select: select_pipe,
@@ -908,6 +918,7 @@ impl GpuBackend {
                 Kernel::Tile64 => &self.dense,
                 Kernel::Wide => &self.dense_wide,
                 Kernel::Vec4 => &self.dense_vec4,
+                Kernel::Small4 => &self.dense_small4,
             });
             pass.set_bind_group(0, bind, &[]);
             pass.dispatch_workgroups(l.out_cols.div_ceil(tile), groups(n, tile), l.members);
@@ -1003,6 +1014,7 @@ impl ScoringBackend for GpuBackend {
             Tiles::Small => ", 64x64 tiles only",
             Tiles::Wide => ", 128x128 tiles for wide layers",
             Tiles::Vec4 => ", 128x128 vec4 tiles for wide layers",
+            Tiles::Small4 => ", 64x64 tiles with vec4 workgroup reads",
         };
         let checks = if self.checked { ", checked shaders" } else { "" };
         let spin = if self.spin_wait { ", spin wait" } else { "" };
