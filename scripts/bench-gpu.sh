@@ -3,7 +3,7 @@
 # the device's 10-minute limit). On the GPU machine, from the repository root:
 #
 #   source .device/env.sh && bash scripts/bench-gpu.sh engine    "$OUT"
-#       adapters, `bench kernels` in seven variants, bare MJX through the worker, the engine's loop
+#       adapters, the GPU parity tests, `bench kernels` in six variants, bare MJX through the worker, the engine's loop
 #       (default, with --spin-wait, and with 2 groups)
 #   (or the same in two calls: part "kernels", the adapters and `bench kernels`; part "loop", the rest)
 #   source .device/env.sh && bash scripts/bench-gpu.sh reference "$OUT"
@@ -91,7 +91,7 @@ case "$part" in
       run physics "$triage" bench physics --physics "$physics" --sizes "$sizes" --steps "$steps" --json "$out/physics.json"
     fi
     ;;
-  kernels | engine | loop) ;;
+  kernels) ;;
   reference)
     PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "$sizes,65536" --steps "$steps" --json "$out/jax-decide.json"
     PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-reference "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "${REF_SIZES:-$sizes}" --steps "$steps" --json "$out/jax-reference.json"

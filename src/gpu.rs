@@ -44,7 +44,7 @@ pub struct GpuOptions {
     pub pci_bus_id: Option<String>,
     /// Build the shaders with wgpu's runtime checks (index clamping of workgroup and private
     /// arrays, loop bounding, integer-division checks). Off by default: every index is in
-    /// range by construction, and the checks cost 1.3-1.8x in kernel time on an H100.
+    /// range by construction, and the checks cost 1.2-1.8x in kernel time on an H100.
     pub checked_shaders: bool,
     /// Wait for each readback by polling in a busy loop instead of blocking (lower latency per
     /// call, one host core busy while the GPU works): 42 us instead of 70 us for an empty call on
@@ -339,6 +339,18 @@ enum Kernel {
 }
 
 impl Kernel {
+    const ALL: [Kernel; 4] = [Kernel::Tile64, Kernel::Wide, Kernel::Vec4, Kernel::Small4];
+
+    /// The kernel's entry point in `dense.wgsl`.
+    fn entry(self) -> &'static str {
+        match self {
+            Kernel::Tile64 => "dense",
+            Kernel::Wide => "dense_wide",
+            Kernel::Vec4 => "dense_vec4",
+            Kernel::Small4 => "dense_small4",
+        }
+    }
+
     fn tile(self) -> u32 {
         match self {
             Kernel::Tile64 | Kernel::Small4 => TILE,
@@ -454,10 +466,8 @@ pub struct GpuBackend {
     adapter: AdapterSummary,
     device: wgpu::Device,
     queue: wgpu::Queue,
-    dense: wgpu::ComputePipeline,
-    dense_wide: wgpu::ComputePipeline,
-    dense_vec4: wgpu::ComputePipeline,
-    dense_small4: wgpu::ComputePipeline,
+    /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order.
+    dense: [wgpu::ComputePipeline; 4],
     mahalanobis: wgpu::ComputePipeline,
     epistemic: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
@@ -631,16 +641,14 @@ impl GpuBackend {
             ..Default::default()
         };
 
-        let dense_pipe = pipeline(&device, DENSE_WGSL, "dense", !opts.checked_shaders);
-        let dense_wide_pipe = pipeline(&device, DENSE_WGSL, "dense_wide", !opts.checked_shaders);
-        let dense_vec4_pipe = pipeline(&device, DENSE_WGSL, "dense_vec4", !opts.checked_shaders);
-        let dense_small4_pipe = pipeline(&device, DENSE_WGSL, "dense_small4", !opts.checked_shaders);
+        let unchecked = !opts.checked_shaders;
+        let dense_pipes = Kernel::ALL.map(|k| pipeline(&device, DENSE_WGSL, k.entry(), unchecked));
         let scores_src = format!("{COMMON_WGSL}\n{SCORES_WGSL}");
         let gates_src = format!("{COMMON_WGSL}\n{GATES_WGSL}");
-        let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis", !opts.checked_shaders);
-        let epis_pipe = pipeline(&device, &scores_src, "epistemic", !opts.checked_shaders);
-        let select_pipe = pipeline(&device, &gates_src, "select_obs", !opts.checked_shaders);
-        let finalize_pipe = pipeline(&device, &gates_src, "finalize", !opts.checked_shaders);
+        let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis", unchecked);
+        let epis_pipe = pipeline(&device, &scores_src, "epistemic", unchecked);
+        let select_pipe = pipeline(&device, &gates_src, "select_obs", unchecked);
+        let finalize_pipe = pipeline(&device, &gates_src, "finalize", unchecked);
 
         let buffer_bytes = std::cell::Cell::new(weight_bytes);
         let mk = |label: &str, floats: usize| -> Result<wgpu::Buffer> {
@@ -732,11 +740,14 @@ impl GpuBackend {
                         (_, _, Tiles::Small4) => Kernel::Small4,
                         _ => Kernel::Tile64,
                     };
-                    let bind_for = |k: Kernel| match k {
-                        Kernel::Tile64 => bind(&device, &dense_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
-                        Kernel::Wide => bind(&device, &dense_wide_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
-                        Kernel::Vec4 => bind(&device, &dense_vec4_pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y)]),
-                        Kernel::Small4 => bind(&device, &dense_small4_pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
+                    // the vec4 kernel reads the weights and the input as vec4 arrays (bindings 4, 5)
+                    let bind_for = |k: Kernel| {
+                        let pipe = &dense_pipes[k as usize];
+                        if k == Kernel::Vec4 {
+                            bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y)])
+                        } else {
+                            bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)])
+                        }
                     };
                     let bg = bind_for(kernel);
                     let big = (wide && whole_vec4s && opts.tiles == Tiles::Auto).then(|| bind_for(Kernel::Vec4));
@@ -804,10 +815,7 @@ impl GpuBackend {
             adapter: info,
             device,
             queue,
-            dense: dense_pipe,
-            dense_wide: dense_wide_pipe,
-            dense_vec4: dense_vec4_pipe,
-            dense_small4: dense_small4_pipe,
+            dense: dense_pipes,
             mahalanobis: mahal_pipe,
             epistemic: epis_pipe,
             select: select_pipe,
@@ -914,12 +922,7 @@ impl GpuBackend {
                 _ => (l.kernel, &l.bind),
             };
             let tile = kernel.tile();
-            pass.set_pipeline(match kernel {
-                Kernel::Tile64 => &self.dense,
-                Kernel::Wide => &self.dense_wide,
-                Kernel::Vec4 => &self.dense_vec4,
-                Kernel::Small4 => &self.dense_small4,
-            });
+            pass.set_pipeline(&self.dense[kernel as usize]);
             pass.set_bind_group(0, bind, &[]);
             pass.dispatch_workgroups(l.out_cols.div_ceil(tile), groups(n, tile), l.members);
         }

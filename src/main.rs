@@ -227,7 +227,7 @@ struct GpuArgs {
     tiles: Tiles,
     /// Build the WGSL with wgpu's runtime checks (index clamping of workgroup and private
     /// arrays, loop bounding, integer-division checks). Off by default: the shaders' indices
-    /// are in range by construction, and on an H100 the checks cost 1.3-1.8x in kernel time.
+    /// are in range by construction, and on an H100 the checks cost 1.2-1.8x in kernel time.
     #[arg(long, default_value_t = false)]
     checked_shaders: bool,
     /// Wait for each readback by polling in a busy loop instead of blocking (lower latency per
