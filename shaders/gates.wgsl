@@ -1,4 +1,4 @@
-// Gates, observation selection and dampening, one invocation per environment.
+// Gates, observation selection and dampening.
 //   select:   R, D from the method's rules; o_used = R ? o_recovered : o_raw.
 //   finalize: a' = D ? keep * a : a, packed with alea, epis and the flags into one record
 //             per environment [alea, epis, flags, a'_0 .. a'_{act-1}] for a single readback;
@@ -31,38 +31,43 @@ fn fires(rule: u32, a: f32, e: f32) -> bool {
   }
 }
 
+// Both kernels take one invocation per element (not per environment) and step through the
+// batch in strides of the whole dispatch, so that any batch fits in one dispatch.
 @compute @workgroup_size(64, 1, 1)
-fn select_obs(@builtin(global_invocation_id) gid: vec3<u32>) {
-  let i = gid.x;
-  if (i >= m.n) { return; }
-  let a = alea[i];
-  let e = epis[i];
-  let r = fires(m.recover_rule, a, e);
-  let d = fires(m.dampen_rule, a, e);
-  flags[i] = select(0u, 1u, r) | select(0u, 2u, d);
-  let base = i * m.obs_dim;
-  for (var j = 0u; j < m.obs_dim; j++) {
-    used[base + j] = select(obs_raw[base + j], obs_rec[base + j], r);
+fn select_obs(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+  let total = m.n * m.obs_dim;
+  for (var e = gid.x; e < total; e += nwg.x * 64u) {
+    let i = e / m.obs_dim;
+    let a = alea[i];
+    let ep = epis[i];
+    let r = fires(m.recover_rule, a, ep);
+    if (e % m.obs_dim == 0u) {
+      flags[i] = select(0u, 1u, r) | select(0u, 2u, fires(m.dampen_rule, a, ep));
+    }
+    used[e] = select(obs_raw[e], obs_rec[e], r);
   }
 }
 
 @compute @workgroup_size(64, 1, 1)
-fn finalize(@builtin(global_invocation_id) gid: vec3<u32>) {
-  let i = gid.x;
-  if (i >= m.n) { return; }
-  let f = flags_in[i];
-  let o = i * m.out_stride;
-  out[o] = alea[i];
-  out[o + 1u] = select(bitcast<f32>(0x7fc00000u), epis[i], m.has_prev != 0u);
-  out[o + 2u] = f32(f);
-  let factor = select(1.0, m.keep, (f & 2u) != 0u);
-  let e = i * (m.obs_dim + m.act_dim);
-  for (var j = 0u; j < m.act_dim; j++) {
-    let a = act[i * m.act_dim + j] * factor;
-    out[o + 3u + j] = a;
-    ens_next[e + m.obs_dim + j] = a;
-  }
-  for (var j = 0u; j < m.obs_dim; j++) {
-    ens_next[e + j] = used[i * m.obs_dim + j];
+fn finalize(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+  let width = m.obs_dim + m.act_dim;
+  let total = m.n * width;
+  for (var e = gid.x; e < total; e += nwg.x * 64u) {
+    let i = e / width;
+    let j = e % width;
+    let o = i * m.out_stride;
+    if (j < m.obs_dim) {
+      ens_next[e] = used[i * m.obs_dim + j];
+    } else {
+      let f = flags_in[i];
+      let a = act[i * m.act_dim + j - m.obs_dim] * select(1.0, m.keep, (f & 2u) != 0u);
+      out[o + 3u + j - m.obs_dim] = a;
+      ens_next[e] = a;
+    }
+    if (j == 0u) {
+      out[o] = alea[i];
+      out[o + 1u] = select(bitcast<f32>(0x7fc00000u), epis[i], m.has_prev != 0u);
+      out[o + 2u] = f32(flags_in[i]);
+    }
   }
 }

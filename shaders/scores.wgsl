@@ -1,12 +1,19 @@
-// Uncertainty scores, one invocation per environment.
-//   mahalanobis: alea = || L^-1 (o_A - mu) ||, by forward substitution with the Cholesky factor L.
+// Uncertainty scores. A workgroup holds ROWS environments, one lane per active dim (up to
+// 64), so that no invocation walks a row alone: a row's work is spread over its lanes and summed
+// in workgroup memory.
+//   mahalanobis: alea = || W (o_A - mu) || with the whitening matrix W = L^-1 (f64 on the host,
+//                stored transposed: lane r reads column r, so that a warp's reads are adjacent).
 //   epistemic:   fbar = mean over members of the predicted Delta o_A;
-//                epis = sqrt( mean_{j in G} (fbar_j - (o_t - o_{t-1})_{A_j})^2 ).
-// Index lists (A, G) are stored in the weight buffer as exact small floats.
+//                epis = sqrt( sum_j mult_j (fbar_j - (o_t - o_{t-1})_{A_j})^2 / |G| ),
+//                mult_j being how many times active dim j appears in G.
+// Index lists (A) and multiplicities are stored in the weight buffer as exact small floats.
+// Both kernels step through the batch in strides of the dispatched workgroups, so that any
+// batch fits in one dispatch.
 
 // struct Misc: see common.wgsl
 
-const MAX_A: u32 = 64u;
+const LANES: u32 = 64u;
+const ROWS: u32 = 4u;
 
 @group(0) @binding(0) var<uniform> m: Misc;
 @group(0) @binding(1) var<storage, read> wts: array<f32>;
@@ -17,47 +24,76 @@ const MAX_A: u32 = 64u;
 @group(0) @binding(6) var<storage, read_write> epis: array<f32>;
 @group(0) @binding(7) var<storage, read_write> pred: array<f32>;
 
-@compute @workgroup_size(64, 1, 1)
-fn mahalanobis(@builtin(global_invocation_id) gid: vec3<u32>) {
-  let i = gid.x;
-  if (i >= m.n) { return; }
-  var zv: array<f32, MAX_A>;
-  var acc = 0.0;
-  let row = i * m.obs_dim;
-  for (var r = 0u; r < m.a_dim; r++) {
-    let src = u32(wts[m.active_off + r]);
-    var s = obs[row + src] - wts[m.mean_off + r];
-    let lrow = m.chol_off + r * m.a_dim;
-    for (var c = 0u; c < r; c++) {
-      s = fma(-wts[lrow + c], zv[c], s);
+var<workgroup> dz: array<f32, 256>; // [ROWS][LANES]: the centred observation
+var<workgroup> red: array<f32, 256>; // [ROWS][LANES]: the values being summed
+
+// The sum of every lane's `v` in row `y` of the workgroup (a tree in workgroup memory; every
+// invocation of the workgroup must call it).
+fn row_sum(y: u32, j: u32, v: f32) -> f32 {
+  red[y * LANES + j] = v;
+  workgroupBarrier();
+  for (var s = LANES / 2u; s > 0u; s >>= 1u) {
+    if (j < s) {
+      red[y * LANES + j] += red[y * LANES + j + s];
     }
-    let zr = s / wts[lrow + r];
-    zv[r] = zr;
-    acc = fma(zr, zr, acc);
+    workgroupBarrier();
   }
-  alea[i] = sqrt(acc);
+  let total = red[y * LANES];
+  workgroupBarrier();
+  return total;
 }
 
-@compute @workgroup_size(64, 1, 1)
-fn epistemic(@builtin(global_invocation_id) gid: vec3<u32>) {
-  let i = gid.x;
-  if (i >= m.n) { return; }
-  let inv_k = 1.0 / f32(m.members);
-  for (var j = 0u; j < m.a_dim; j++) {
-    var f = 0.0;
-    for (var k = 0u; k < m.members; k++) {
-      f += ens_out[k * m.ens_stride + i * m.a_dim + j];
+@compute @workgroup_size(64, 4, 1)
+fn mahalanobis(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>,
+               @builtin(num_workgroups) nwg: vec3<u32>) {
+  let r = lid.x;
+  let y = lid.y;
+  for (var g = wid.x; g * ROWS < m.n; g += nwg.x) {
+    let i = g * ROWS + y;
+    let live = i < m.n && r < m.a_dim;
+    var d = 0.0;
+    if (live) {
+      d = obs[i * m.obs_dim + u32(wts[m.active_off + r])] - wts[m.mean_off + r];
     }
-    pred[i * m.a_dim + j] = f * inv_k;
+    dz[y * LANES + r] = d;
+    workgroupBarrier();
+    var z = 0.0;
+    if (live) {
+      for (var c = 0u; c <= r; c++) {
+        z = fma(wts[m.whiten_off + c * m.a_dim + r], dz[y * LANES + c], z);
+      }
+    }
+    let total = row_sum(y, r, z * z);
+    if (r == 0u && i < m.n) {
+      alea[i] = sqrt(total);
+    }
   }
+}
+
+@compute @workgroup_size(64, 4, 1)
+fn epistemic(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>,
+             @builtin(num_workgroups) nwg: vec3<u32>) {
+  let j = lid.x;
+  let y = lid.y;
+  let inv_k = 1.0 / f32(m.members);
   let in_stride = m.obs_dim + m.act_dim;
-  var s = 0.0;
-  for (var g = 0u; g < m.g_count; g++) {
-    let j = u32(wts[m.reliable_off + g]);
-    let a = u32(wts[m.active_off + j]);
-    let observed = obs[i * m.obs_dim + a] - ens_in[i * in_stride + a];
-    let r = pred[i * m.a_dim + j] - observed;
-    s = fma(r, r, s);
+  for (var g = wid.x; g * ROWS < m.n; g += nwg.x) {
+    let i = g * ROWS + y;
+    var sq = 0.0;
+    if (i < m.n && j < m.a_dim) {
+      var f = 0.0;
+      for (var k = 0u; k < m.members; k++) {
+        f += ens_out[k * m.ens_stride + i * m.a_dim + j];
+      }
+      let p = f * inv_k;
+      pred[i * m.a_dim + j] = p;
+      let a = u32(wts[m.active_off + j]);
+      let res = p - (obs[i * m.obs_dim + a] - ens_in[i * in_stride + a]);
+      sq = wts[m.g_mult_off + j] * res * res;
+    }
+    let total = row_sum(y, j, sq);
+    if (j == 0u && i < m.n) {
+      epis[i] = sqrt(total / f32(m.g_count));
+    }
   }
-  epis[i] = sqrt(s / f32(m.g_count));
 }

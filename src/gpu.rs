@@ -22,7 +22,12 @@ const TILE: u32 = 64;
 const WIDE_TILE: u32 = 128;
 /// Layers with at least this many outputs use the 128 x 128 tile kernel.
 const WIDE_MIN_OUTPUTS: usize = 128;
+/// Invocations of a workgroup of the element-wise gate kernels.
 const LINEAR_GROUP: u32 = 64;
+/// Environments per workgroup of the score kernels (one lane per active dim each).
+const SCORE_ROWS: u32 = 4;
+/// Workgroups of one dispatch of the striding kernels (Vulkan guarantees 65535 per dimension).
+const MAX_GROUPS: u32 = 65535;
 
 /// How to choose the adapter.
 #[derive(Debug, Clone, Default)]
@@ -50,6 +55,10 @@ pub struct GpuOptions {
     /// call, one host core busy while the GPU works): 42 us instead of 70 us for an empty call on
     /// an H100.
     pub spin_wait: bool,
+    /// At most this many workgroups per dispatch of the score and gate kernels, which then
+    /// stride through the batch (default 65535, Vulkan's guaranteed minimum; the tests lower it
+    /// to exercise the stride).
+    pub max_groups: Option<u32>,
 }
 
 /// The dense kernel for layers of 128 or more outputs.
@@ -299,8 +308,8 @@ struct MiscParams {
     g_count: u32,
     active_off: u32,
     mean_off: u32,
-    chol_off: u32,
-    reliable_off: u32,
+    whiten_off: u32,
+    g_mult_off: u32,
     ens_stride: u32,
     has_prev: u32,
     recover_rule: u32,
@@ -504,6 +513,7 @@ pub struct GpuBackend {
     auto_vec4_rows: usize,
     checked: bool,
     spin_wait: bool,
+    max_groups: u32,
     host_in: Vec<f32>,
     weight_bytes: u64,
     buffer_bytes: u64,
@@ -616,8 +626,17 @@ impl GpuBackend {
         let active_f: Vec<f32> = spec.obs_model.active.iter().map(|&x| x as f32).collect();
         let active_off = pack.push(&active_f);
         let mean_off = pack.push(&spec.obs_model.mean.iter().map(|&x| x as f32).collect::<Vec<_>>());
-        let chol_off = pack.push(&spec.obs_model.chol.iter().map(|&x| x as f32).collect::<Vec<_>>());
-        let reliable_off = pack.push(&spec.reliable.iter().map(|&x| x as f32).collect::<Vec<_>>());
+        // W = L^-1 transposed (column r of W is row r here), so that the lanes of a row read
+        // adjacent floats
+        let w = spec.obs_model.whitening();
+        let whiten_t: Vec<f32> = (0..a * a).map(|e| w[(e % a) * a + e / a] as f32).collect();
+        let whiten_off = pack.push(&whiten_t);
+        // how many times each active dim is one of G
+        let mut g_mult = vec![0.0f32; a];
+        for &j in &spec.reliable {
+            g_mult[j] += 1.0;
+        }
+        let g_mult_off = pack.push(&g_mult);
         let members: Vec<&Mlp> = spec.ensemble.iter().collect();
         let ens_layers = stack_layers(&mut pack, &members, Some((&spec.obs_model.active_then_actions(od, ad), od + ad)));
         let pol_layers = stack_layers(&mut pack, &[&spec.policy], None);
@@ -634,8 +653,8 @@ impl GpuBackend {
             g_count: spec.reliable.len() as u32,
             active_off,
             mean_off,
-            chol_off,
-            reliable_off,
+            whiten_off,
+            g_mult_off,
             ens_stride: (cap * a) as u32,
             out_stride: (3 + ad) as u32,
             ..Default::default()
@@ -848,6 +867,7 @@ impl GpuBackend {
             auto_vec4_rows: opts.auto_vec4_rows.unwrap_or(AUTO_VEC4_ROWS),
             checked: opts.checked_shaders,
             spin_wait: opts.spin_wait,
+            max_groups: opts.max_groups.unwrap_or(MAX_GROUPS).clamp(1, MAX_GROUPS),
             host_in: Vec::with_capacity(cap * (od + ad)),
             weight_bytes,
             buffer_bytes: buffer_bytes.get(),
@@ -928,10 +948,12 @@ impl GpuBackend {
         }
     }
 
-    fn encode_linear(&self, pass: &mut wgpu::ComputePass<'_>, pipe: &wgpu::ComputePipeline, bg: &wgpu::BindGroup, n: usize) {
+    /// One dispatch of a kernel that strides through the batch: `items` work items of which a
+    /// workgroup takes `per_group` at a time (at most `max_groups` workgroups; the kernel loops).
+    fn encode_linear(&self, pass: &mut wgpu::ComputePass<'_>, pipe: &wgpu::ComputePipeline, bg: &wgpu::BindGroup, items: usize, per_group: u32) {
         pass.set_pipeline(pipe);
         pass.set_bind_group(0, bg, &[]);
-        pass.dispatch_workgroups(groups(n, LINEAR_GROUP), 1, 1);
+        pass.dispatch_workgroups(groups(items, per_group).clamp(1, self.max_groups), 1, 1);
     }
 
     /// Submits `encode`'s work plus a copy of `floats` values of `src` to staging, then reads them.
@@ -1049,7 +1071,7 @@ impl ScoringBackend for GpuBackend {
         let n = check_aleatoric(&self.spec, obs, alea, self.capacity)?;
         self.write_misc(n, false, None);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
-        self.run_and_read(|p| self.encode_linear(p, &self.mahalanobis, &self.mahal_bind, n), &self.alea, alea)
+        self.run_and_read(|p| self.encode_linear(p, &self.mahalanobis, &self.mahal_bind, n, SCORE_ROWS), &self.alea, alea)
     }
 
     fn epistemic(
@@ -1068,7 +1090,7 @@ impl ScoringBackend for GpuBackend {
         self.pack_ens_in(prev_obs, prev_act, n);
         let encode = |p: &mut wgpu::ComputePass<'_>| {
             self.encode_dense(p, &self.ens_passes, n);
-            self.encode_linear(p, &self.epistemic, &self.epis_bind, n);
+            self.encode_linear(p, &self.epistemic, &self.epis_bind, n, SCORE_ROWS);
         };
         match pred {
             None => self.run_and_read(encode, &self.epis, epis),
@@ -1109,14 +1131,14 @@ impl ScoringBackend for GpuBackend {
         let has_prev = input.has_prev;
         let res = self.run_and_read(
             |p| {
-                self.encode_linear(p, &self.mahalanobis, &self.mahal_bind, n);
+                self.encode_linear(p, &self.mahalanobis, &self.mahal_bind, n, SCORE_ROWS);
                 if has_prev {
                     self.encode_dense(p, &self.ens_passes, n);
-                    self.encode_linear(p, &self.epistemic, &self.epis_bind, n);
+                    self.encode_linear(p, &self.epistemic, &self.epis_bind, n, SCORE_ROWS);
                 }
-                self.encode_linear(p, &self.select, &self.select_bind, n);
+                self.encode_linear(p, &self.select, &self.select_bind, n * self.spec.obs_dim, LINEAR_GROUP);
                 self.encode_dense(p, &self.pol_passes_used, n);
-                self.encode_linear(p, &self.finalize, &self.finalize_bind, n);
+                self.encode_linear(p, &self.finalize, &self.finalize_bind, n * (self.spec.obs_dim + self.spec.act_dim), LINEAR_GROUP);
             },
             &self.out,
             &mut packed,

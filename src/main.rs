@@ -248,6 +248,7 @@ impl GpuArgs {
             pci_bus_id: None,
             checked_shaders: self.checked_shaders,
             spin_wait: self.spin_wait,
+            max_groups: None,
         }
     }
 }

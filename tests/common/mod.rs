@@ -46,6 +46,8 @@ pub fn gpu_with(spec: EngineSpec, capacity: usize, members: Option<usize>, tiles
         pci_bus_id: None,
         checked_shaders,
         spin_wait: false,
+        // few workgroups per score and gate dispatch, so that the larger batches stride
+        max_groups: Some(7),
     };
     match GpuBackend::new(spec, capacity, &opts) {
         Ok(b) => {
