@@ -87,6 +87,11 @@ pub trait ScoringBackend {
     fn last_device_seconds(&self) -> Option<f64> {
         None
     }
+    /// Device seconds of each dispatch of the last call, labelled (GPU with profiling on;
+    /// empty otherwise).
+    fn last_profile(&self) -> Vec<(String, f64)> {
+        Vec::new()
+    }
 }
 
 /// Checks that `data` holds whole rows of `width` and returns the number of rows.

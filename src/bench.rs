@@ -61,23 +61,54 @@ pub fn time_it(rep: Repeats, mut f: impl FnMut() -> Result<()>) -> Result<(f64, 
 struct Timed {
     wall: (f64, f64, usize),
     device_median_us: Option<f64>,
+    /// Median device time (us) of each profiled dispatch, in order (empty without profiling).
+    dispatches: Vec<(String, f64)>,
+}
+
+/// One dispatch's median device time within a pass (`bench kernels --profile`).
+#[derive(Debug, Clone, Serialize)]
+pub struct DispatchRow {
+    pub backend: String,
+    pub n: usize,
+    pub pass: String,
+    /// Position of the dispatch in the pass (1-based).
+    pub index: usize,
+    pub dispatch: String,
+    pub device_median_us: f64,
+}
+
+/// Everything `bench kernels` measured for one backend at one batch size.
+pub struct BackendBench {
+    pub rows: Vec<KernelRow>,
+    pub dispatches: Vec<DispatchRow>,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }
 
 /// Times `call` on `backend` per the policy, with the backend's device time of each timed call.
 fn time_backend(rep: Repeats, backend: &mut dyn ScoringBackend, mut call: impl FnMut(&mut dyn ScoringBackend) -> Result<()>) -> Result<Timed> {
     let mut device: Vec<Option<f64>> = Vec::new();
+    let mut profiles: Vec<Vec<(String, f64)>> = Vec::new();
     let wall = time_it(rep, || {
         call(&mut *backend)?;
         device.push(backend.last_device_seconds());
+        profiles.push(backend.last_profile());
         Ok(())
     })?;
     // the last `reps` entries are the timed calls (the first ones are the warm-up)
     let timed: Option<Vec<f64>> = device[device.len() - wall.2..].iter().map(|d| d.map(|s| s * 1e6)).collect();
-    let device_median_us = timed.map(|mut v| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    });
-    Ok(Timed { wall, device_median_us })
+    let device_median_us = timed.map(median);
+    let timed = &profiles[profiles.len() - wall.2..];
+    let dispatches = match timed.first() {
+        Some(first) if timed.iter().all(|p| p.len() == first.len()) => (0..first.len())
+            .map(|i| (first[i].0.clone(), median(timed.iter().map(|p| p[i].1 * 1e6).collect())))
+            .collect(),
+        _ => Vec::new(),
+    };
+    Ok(Timed { wall, device_median_us, dispatches })
 }
 
 fn random_rows(rng: &mut impl Rng, n: usize, width: usize) -> Vec<f32> {
@@ -90,8 +121,9 @@ pub fn default_spec(seed: u64) -> EngineSpec {
     EngineSpec::random(&SpecShape::default(), &mut rng)
 }
 
-/// Times the four passes of one backend at one batch size.
-pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats, seed: u64) -> Result<Vec<KernelRow>> {
+/// Times the four passes of one backend at one batch size (and the step's dispatches, where the
+/// backend profiles them).
+pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats, seed: u64) -> Result<BackendBench> {
     let spec = backend.spec().clone();
     let (od, ad, a) = (spec.obs_dim, spec.act_dim, spec.obs_model.dim());
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ n as u64);
@@ -102,8 +134,19 @@ pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats
     let (m_alea, m_ens, m_pol) = spec.macs_per_env();
     let name = backend.name();
     let mut rows = Vec::new();
+    let mut dispatches = Vec::new();
     let mut push = |pass: &str, macs: usize, t: Timed| {
         let flops = 2.0 * macs as f64 * n as f64;
+        for (i, (label, us)) in t.dispatches.iter().enumerate() {
+            dispatches.push(DispatchRow {
+                backend: name.clone(),
+                n,
+                pass: pass.into(),
+                index: i + 1,
+                dispatch: label.clone(),
+                device_median_us: *us,
+            });
+        }
         rows.push(KernelRow {
             backend: name.clone(),
             n,
@@ -133,7 +176,43 @@ pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats
     let looped = StepInput { prev_is_last_step: true, ..input };
     backend.step(&input, &mut out)?;
     push("step in the loop", m_alea + m_ens + m_pol, time_backend(rep, backend, |b| b.step(&looped, &mut out))?);
-    Ok(rows)
+    Ok(BackendBench { rows, dispatches })
+}
+
+/// A Markdown table of the profiled dispatches of one pass: one row per dispatch, one column per
+/// batch size (device us, median).
+pub fn dispatch_table(rows: &[DispatchRow], pass: &str) -> String {
+    let rows: Vec<&DispatchRow> = rows.iter().filter(|r| r.pass == pass).collect();
+    let mut sizes: Vec<usize> = rows.iter().map(|r| r.n).collect();
+    sizes.sort_unstable();
+    sizes.dedup();
+    let mut backends: Vec<&str> = rows.iter().map(|r| r.backend.as_str()).collect();
+    backends.dedup();
+    let mut s = String::new();
+    for b in backends {
+        s.push_str(&format!("\n{b}, pass \"{pass}\": device us per dispatch (GPU timestamps, median)\n\n| # | dispatch |"));
+        for n in &sizes {
+            s.push_str(&format!(" N = {n} |"));
+        }
+        s.push_str("\n|---:|---|");
+        s.push_str(&"---:|".repeat(sizes.len()));
+        s.push('\n');
+        let mine: Vec<&&DispatchRow> = rows.iter().filter(|r| r.backend == b).collect();
+        let mut seen: Vec<(usize, &str)> = mine.iter().map(|r| (r.index, r.dispatch.as_str())).collect();
+        seen.sort_unstable();
+        seen.dedup();
+        for (index, label) in seen {
+            s.push_str(&format!("| {index} | {label} |"));
+            for n in &sizes {
+                match mine.iter().find(|r| r.n == *n && r.index == index && r.dispatch == label) {
+                    Some(r) => s.push_str(&format!(" {:.1} |", r.device_median_us)),
+                    None => s.push_str(" - |"),
+                }
+            }
+            s.push('\n');
+        }
+    }
+    s
 }
 
 /// A Markdown table of kernel rows.

@@ -59,6 +59,9 @@ pub struct GpuOptions {
     /// stride through the batch (default 65535, Vulkan's guaranteed minimum; the tests lower it
     /// to exercise the stride).
     pub max_groups: Option<u32>,
+    /// A GPU timestamp after every dispatch, so that `last_profile` says where a call's device
+    /// time goes. Needs an adapter with timestamps inside passes; adds a little to every call.
+    pub profile: bool,
 }
 
 /// The dense kernel for layers of 128 or more outputs.
@@ -259,6 +262,8 @@ pub fn select_adapter(opts: &GpuOptions) -> Result<wgpu::Adapter> {
 
 /// Two u64 timestamps: the start and end of a submission's compute pass.
 const TIMESTAMP_BYTES: u64 = 16;
+/// With `profile`, at most this many dispatches of one call get their own timestamp.
+const MAX_MARKS: u32 = 32;
 
 /// The query set and resolve buffer of the GPU pass timer.
 struct Timer {
@@ -266,6 +271,8 @@ struct Timer {
     resolve: wgpu::Buffer,
     /// Nanoseconds per timestamp tick.
     period_ns: f64,
+    /// Bytes of timestamps a call reads back: 2 per pass, or 1 + one per dispatch when profiling.
+    bytes: u64,
 }
 
 #[repr(C)]
@@ -514,6 +521,10 @@ pub struct GpuBackend {
     checked: bool,
     spin_wait: bool,
     max_groups: u32,
+    profile: bool,
+    /// With `profile`: the labels of the current call's dispatches, then their device times.
+    marks: std::cell::RefCell<Vec<String>>,
+    last_profile: std::cell::RefCell<Vec<(String, f64)>>,
     host_in: Vec<f32>,
     weight_bytes: u64,
     buffer_bytes: u64,
@@ -597,22 +608,34 @@ impl GpuBackend {
         let limits = adapter.limits();
         // GPU timestamps around each submission's compute pass, where the adapter has them
         let timestamps = adapter.features().contains(wgpu::Features::TIMESTAMP_QUERY);
+        let mut features = if timestamps { wgpu::Features::TIMESTAMP_QUERY } else { wgpu::Features::empty() };
+        if opts.profile {
+            let inside = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES;
+            if !adapter.features().contains(inside) {
+                return Err(TriageError::Config(format!(
+                    "--profile needs timestamp queries inside compute passes, which {info} does not offer; run without --profile"
+                )));
+            }
+            features |= inside;
+        }
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("triage"),
             required_limits: limits.clone(),
-            required_features: if timestamps { wgpu::Features::TIMESTAMP_QUERY } else { wgpu::Features::empty() },
+            required_features: features,
             ..Default::default()
         }))
         .map_err(|e| TriageError::Gpu(format!("could not open a device on {info}: {e}")))?;
+        let stamps = if opts.profile { MAX_MARKS + 1 } else { 2 };
         let timer = timestamps.then(|| Timer {
-            set: device.create_query_set(&wgpu::QuerySetDescriptor { label: Some("pass time"), ty: wgpu::QueryType::Timestamp, count: 2 }),
+            set: device.create_query_set(&wgpu::QuerySetDescriptor { label: Some("pass time"), ty: wgpu::QueryType::Timestamp, count: stamps }),
             resolve: device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("pass time"),
-                size: TIMESTAMP_BYTES,
+                size: stamps as u64 * 8,
                 usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
                 mapped_at_creation: false,
             }),
             period_ns: queue.get_timestamp_period() as f64,
+            bytes: stamps as u64 * 8,
         });
 
         let od = spec.obs_dim;
@@ -684,7 +707,7 @@ impl GpuBackend {
         let pred = mk("pred", cap * a)?;
         let out = mk("out", cap * (3 + ad))?;
         // the largest readback, then room for the two timestamps at an 8-byte boundary
-        let staging_bytes = (cap * (3 + ad).max(a)) as u64 * 4 + 8 + TIMESTAMP_BYTES;
+        let staging_bytes = (cap * (3 + ad).max(a)) as u64 * 4 + 8 + timer.as_ref().map_or(TIMESTAMP_BYTES, |t| t.bytes);
         buffer_bytes.set(buffer_bytes.get() + staging_bytes);
         let staging = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("staging"),
@@ -868,6 +891,9 @@ impl GpuBackend {
             checked: opts.checked_shaders,
             spin_wait: opts.spin_wait,
             max_groups: opts.max_groups.unwrap_or(MAX_GROUPS).clamp(1, MAX_GROUPS),
+            profile: opts.profile && timestamps,
+            marks: Default::default(),
+            last_profile: Default::default(),
             host_in: Vec::with_capacity(cap * (od + ad)),
             weight_bytes,
             buffer_bytes: buffer_bytes.get(),
@@ -935,8 +961,8 @@ impl GpuBackend {
         self.queue.write_buffer(&self.ens_in, 0, bytemuck::cast_slice(&self.host_in));
     }
 
-    fn encode_dense(&self, pass: &mut wgpu::ComputePass<'_>, layers: &[LayerPass], n: usize) {
-        for l in layers {
+    fn encode_dense(&self, pass: &mut wgpu::ComputePass<'_>, layers: &[LayerPass], n: usize, what: &str) {
+        for (i, l) in layers.iter().enumerate() {
             let (kernel, bind) = match &l.big {
                 Some(b) if n >= self.auto_vec4_rows => (Kernel::Vec4, b),
                 _ => (l.kernel, &l.bind),
@@ -945,15 +971,33 @@ impl GpuBackend {
             pass.set_pipeline(&self.dense[kernel as usize]);
             pass.set_bind_group(0, bind, &[]);
             pass.dispatch_workgroups(l.out_cols.div_ceil(tile), groups(n, tile), l.members);
+            self.mark(pass, || {
+                let m = if l.members > 1 { format!(", {} members", l.members) } else { String::new() };
+                format!("{what} layer {} ({}x{}{m}, {})", i + 1, l.params.k, l.params.n, kernel.entry())
+            });
         }
     }
 
+    /// With `profile`: a timestamp after the dispatch just encoded, labelled.
+    fn mark(&self, pass: &mut wgpu::ComputePass<'_>, label: impl FnOnce() -> String) {
+        let Some(t) = self.timer.as_ref().filter(|_| self.profile) else { return };
+        let mut marks = self.marks.borrow_mut();
+        if (marks.len() as u32) < MAX_MARKS {
+            marks.push(label());
+            pass.write_timestamp(&t.set, marks.len() as u32);
+        }
+    }
+
+
+
     /// One dispatch of a kernel that strides through the batch: `items` work items of which a
     /// workgroup takes `per_group` at a time (at most `max_groups` workgroups; the kernel loops).
-    fn encode_linear(&self, pass: &mut wgpu::ComputePass<'_>, pipe: &wgpu::ComputePipeline, bg: &wgpu::BindGroup, items: usize, per_group: u32) {
+    fn encode_linear(&self, pass: &mut wgpu::ComputePass<'_>, kernel: (&wgpu::ComputePipeline, &wgpu::BindGroup, &str), items: usize, per_group: u32) {
+        let (pipe, bg, label) = kernel;
         pass.set_pipeline(pipe);
         pass.set_bind_group(0, bg, &[]);
         pass.dispatch_workgroups(groups(items, per_group).clamp(1, self.max_groups), 1, 1);
+        self.mark(pass, || label.to_string());
     }
 
     /// Submits `encode`'s work plus a copy of `floats` values of `src` to staging, then reads them.
@@ -968,27 +1012,34 @@ impl GpuBackend {
         // the timestamps travel in the same readback, after the data
         let timer = self.timer.as_ref().filter(|_| bytes > 0);
         let ts_off = bytes.div_ceil(8) * 8;
+        self.marks.borrow_mut().clear();
         {
-            let timestamp_writes = timer.map(|t| wgpu::ComputePassTimestampWrites {
+            // profiling: a timestamp at the start and one after each dispatch (`mark`)
+            let timestamp_writes = timer.filter(|_| !self.profile).map(|t| wgpu::ComputePassTimestampWrites {
                 query_set: &t.set,
                 beginning_of_pass_write_index: Some(0),
                 end_of_pass_write_index: Some(1),
             });
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("triage"), timestamp_writes });
+            if let Some(t) = timer.filter(|_| self.profile) {
+                pass.write_timestamp(&t.set, 0);
+            }
             encode(&mut pass);
         }
         if bytes > 0 {
             enc.copy_buffer_to_buffer(src, 0, &self.staging, 0, bytes);
         }
+        let stamps = if self.profile { self.marks.borrow().len() as u32 + 1 } else { 2 };
+        let stamp_bytes = stamps as u64 * 8;
         if let Some(t) = timer {
-            enc.resolve_query_set(&t.set, 0..2, &t.resolve, 0);
-            enc.copy_buffer_to_buffer(&t.resolve, 0, &self.staging, ts_off, TIMESTAMP_BYTES);
+            enc.resolve_query_set(&t.set, 0..stamps, &t.resolve, 0);
+            enc.copy_buffer_to_buffer(&t.resolve, 0, &self.staging, ts_off, stamp_bytes);
         }
         self.queue.submit([enc.finish()]);
         if bytes == 0 {
             return Ok(());
         }
-        let end = if timer.is_some() { ts_off + TIMESTAMP_BYTES } else { bytes };
+        let end = if timer.is_some() { ts_off + stamp_bytes } else { bytes };
         let slice = self.staging.slice(0..end);
         let (tx, rx) = mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
@@ -1017,7 +1068,13 @@ impl GpuBackend {
             dst.copy_from_slice(bytemuck::cast_slice(&view[..bytes as usize]));
             if let Some(t) = timer {
                 let ts: &[u64] = bytemuck::cast_slice(&view[ts_off as usize..end as usize]);
-                self.last_device_s.set(Some(ts[1].saturating_sub(ts[0]) as f64 * t.period_ns * 1e-9));
+                let secs = |a: u64, b: u64| b.saturating_sub(a) as f64 * t.period_ns * 1e-9;
+                self.last_device_s.set(Some(secs(ts[0], ts[ts.len() - 1])));
+                if self.profile {
+                    let marks = self.marks.borrow();
+                    *self.last_profile.borrow_mut() =
+                        marks.iter().zip(ts.windows(2)).map(|(m, w)| (m.clone(), secs(w[0], w[1]))).collect();
+                }
             }
         }
         self.staging.unmap();
@@ -1062,6 +1119,10 @@ impl ScoringBackend for GpuBackend {
         self.last_device_s.get()
     }
 
+    fn last_profile(&self) -> Vec<(String, f64)> {
+        self.last_profile.borrow().clone()
+    }
+
     fn round_trip(&mut self) -> Result<()> {
         let mut one = [0.0f32];
         self.run_and_read(|_| {}, &self.alea, &mut one)
@@ -1071,7 +1132,7 @@ impl ScoringBackend for GpuBackend {
         let n = check_aleatoric(&self.spec, obs, alea, self.capacity)?;
         self.write_misc(n, false, None);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
-        self.run_and_read(|p| self.encode_linear(p, &self.mahalanobis, &self.mahal_bind, n, SCORE_ROWS), &self.alea, alea)
+        self.run_and_read(|p| self.encode_linear(p, (&self.mahalanobis, &self.mahal_bind, "mahalanobis"), n, SCORE_ROWS), &self.alea, alea)
     }
 
     fn epistemic(
@@ -1089,8 +1150,8 @@ impl ScoringBackend for GpuBackend {
         self.carried = None;
         self.pack_ens_in(prev_obs, prev_act, n);
         let encode = |p: &mut wgpu::ComputePass<'_>| {
-            self.encode_dense(p, &self.ens_passes, n);
-            self.encode_linear(p, &self.epistemic, &self.epis_bind, n, SCORE_ROWS);
+            self.encode_dense(p, &self.ens_passes, n, "ensemble");
+            self.encode_linear(p, (&self.epistemic, &self.epis_bind, "epistemic"), n, SCORE_ROWS);
         };
         match pred {
             None => self.run_and_read(encode, &self.epis, epis),
@@ -1108,7 +1169,7 @@ impl ScoringBackend for GpuBackend {
         let n = check_policy(&self.spec, obs, actions, self.capacity)?;
         self.set_batch(n);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
-        self.run_and_read(|p| self.encode_dense(p, &self.pol_passes_raw, n), &self.pol_out, actions)
+        self.run_and_read(|p| self.encode_dense(p, &self.pol_passes_raw, n, "policy"), &self.pol_out, actions)
     }
 
     fn step(&mut self, input: &StepInput<'_>, out: &mut StepOutput) -> Result<()> {
@@ -1131,14 +1192,14 @@ impl ScoringBackend for GpuBackend {
         let has_prev = input.has_prev;
         let res = self.run_and_read(
             |p| {
-                self.encode_linear(p, &self.mahalanobis, &self.mahal_bind, n, SCORE_ROWS);
+                self.encode_linear(p, (&self.mahalanobis, &self.mahal_bind, "mahalanobis"), n, SCORE_ROWS);
                 if has_prev {
-                    self.encode_dense(p, &self.ens_passes, n);
-                    self.encode_linear(p, &self.epistemic, &self.epis_bind, n, SCORE_ROWS);
+                    self.encode_dense(p, &self.ens_passes, n, "ensemble");
+                    self.encode_linear(p, (&self.epistemic, &self.epis_bind, "epistemic"), n, SCORE_ROWS);
                 }
-                self.encode_linear(p, &self.select, &self.select_bind, n * self.spec.obs_dim, LINEAR_GROUP);
-                self.encode_dense(p, &self.pol_passes_used, n);
-                self.encode_linear(p, &self.finalize, &self.finalize_bind, n * (self.spec.obs_dim + self.spec.act_dim), LINEAR_GROUP);
+                self.encode_linear(p, (&self.select, &self.select_bind, "select"), n * self.spec.obs_dim, LINEAR_GROUP);
+                self.encode_dense(p, &self.pol_passes_used, n, "policy");
+                self.encode_linear(p, (&self.finalize, &self.finalize_bind, "finalize"), n * (self.spec.obs_dim + self.spec.act_dim), LINEAR_GROUP);
             },
             &self.out,
             &mut packed,

@@ -235,6 +235,10 @@ struct GpuArgs {
     /// on an H100, off by default because it takes a core from the CPU backend and the worker.
     #[arg(long, default_value_t = false)]
     spin_wait: bool,
+    /// A GPU timestamp after every dispatch: `bench kernels` then adds each dispatch's device
+    /// time in the step (needs timestamps inside passes; Vulkan adapters usually have them).
+    #[arg(long, default_value_t = false)]
+    profile: bool,
 }
 
 impl GpuArgs {
@@ -249,6 +253,7 @@ impl GpuArgs {
             checked_shaders: self.checked_shaders,
             spin_wait: self.spin_wait,
             max_groups: None,
+            profile: self.profile,
         }
     }
 }
@@ -277,6 +282,9 @@ enum BenchCmd {
         /// Seed of the random weights and inputs.
         #[arg(long, default_value_t = 7)]
         seed: u64,
+        /// With --profile: also write each dispatch's device time (JSON rows) here.
+        #[arg(long)]
+        dispatches_json: Option<PathBuf>,
         #[command(flatten)]
         out: OutputArgs,
         #[command(flatten)]
@@ -465,7 +473,7 @@ fn run() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Bench(BenchCmd::Kernels { sizes, backends, warmup, min_reps, budget_s, seed, out, gpu }) => {
+        Cmd::Bench(BenchCmd::Kernels { sizes, backends, warmup, min_reps, budget_s, seed, dispatches_json, out, gpu }) => {
             if sizes.is_empty() || sizes.contains(&0) {
                 bail!("--sizes needs positive batch sizes");
             }
@@ -491,6 +499,7 @@ fn run() -> Result<()> {
             }
             kinds.dedup();
             let mut rows = Vec::new();
+            let mut dispatches = Vec::new();
             for kind in kinds {
                 let spec = bench::default_spec(seed);
                 let o = if kind == BackendKind::Gpu && opts.adapter.is_none() {
@@ -502,13 +511,23 @@ fn run() -> Result<()> {
                 eprintln!("bench: {}", backend.name());
                 for &n in &sizes {
                     let r = bench::bench_backend_at(backend.as_mut(), n, rep, seed).with_context(|| format!("N = {n}"))?;
-                    for x in &r {
+                    for x in &r.rows {
                         eprintln!("  N={:>6} {:<20} {:>12.1} us  {:>8.1} GFLOP/s", x.n, x.pass, x.median_us, x.gflops);
                     }
-                    rows.extend(r);
+                    rows.extend(r.rows);
+                    dispatches.extend(r.dispatches);
                 }
             }
-            let table = bench::kernel_table(&rows);
+            let mut table = bench::kernel_table(&rows);
+            if gpu.profile && dispatches.is_empty() {
+                eprintln!("bench: --profile gave no per-dispatch times (no GPU backend ran, or its adapter has no timestamps)");
+            }
+            if !dispatches.is_empty() {
+                table.push_str(&bench::dispatch_table(&dispatches, "step in the loop"));
+            }
+            if let Some(p) = dispatches_json {
+                std::fs::write(&p, serde_json::to_string_pretty(&dispatches)?).with_context(|| format!("writing {}", p.display()))?;
+            }
             report(&rows, &table, out)
         }
         Cmd::Calibrate {
