@@ -3,7 +3,7 @@
 # the device's 10-minute limit). On the GPU machine, from the repository root:
 #
 #   source .device/env.sh && bash scripts/bench-gpu.sh engine    "$OUT"
-#       adapters, the GPU parity tests, `bench kernels` in six variants, bare MJX through the worker, the engine's loop
+#       adapters, the GPU parity tests, `bench kernels` in six variants (four with every dispatch timed), bare MJX through the worker, the engine's loop
 #       (default, with --spin-wait, and with 2 groups)
 #   (or the same in two calls: part "kernels", the adapters and `bench kernels`; part "loop", the rest)
 #   source .device/env.sh && bash scripts/bench-gpu.sh reference "$OUT"
@@ -20,7 +20,7 @@
 # Environment: TRIAGE_BIN (default target/release/triage), BUNDLE (default .device-bundle: a copy
 # of experiments/bundles/default without data.safetensors, small enough to carry), SIZES
 # (default 256,1024,4096,16384), STEPS (default 100), TRIAGE_PYTHON (default python3), WIDE=1 (also
-# the scalar-read 128 x 128 kernel), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part),
+# the scalar-read 128 x 128 kernel), CHECKED=1 (also wgpu's checks on), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part),
 # LOOP_SIZES and SIZES2 (the plain loop's sizes, and the tuned and grouped loops'; empty skips),
 # REF_SIZES (the full reference loop's sizes; default SIZES); for a dry
 # run on a machine without a GPU: PHYSICS=mujoco GPU_FLAGS=--allow-software SIZES=64 STEPS=3.
@@ -66,16 +66,21 @@ case "$part" in
     fi
     # the kernel variants one after another on the same card
     ks=${KERNEL_SIZES:-256,1024,4096,16384,65536}
-    # default: auto tiles, unchecked shaders; then each kernel alone and wgpu's checks on
-    run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels.json" --markdown "$out/kernels.md"
-    run kernels-small "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles small --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-small.json"
-    run kernels-small4 "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles small4 --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-small4.json"
-    run kernels-vec4 "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles vec4 --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vec4.json"
-    run kernels-checked "$triage" bench kernels --backends gpu "${gflags[@]}" --checked-shaders --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-checked.json"
-    if [ "${WIDE:-0}" = 1 ]; then
-      run kernels-wide "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles wide --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-wide.json"
+    # default: auto tiles, unchecked shaders; then each kernel alone with every dispatch timed
+    # (--profile), and wgpu's checks on
+    kb=${KERNEL_BUDGET:-0.3}
+    run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$ks" --budget-s "$kb" --json "$out/kernels.json" --markdown "$out/kernels.md"
+    run kernels-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes "$ks" --budget-s "$kb" --json "$out/kernels-profile.json" --dispatches-json "$out/dispatches-auto.json" --markdown "$out/kernels-profile.md"
+    for t in small small4 vec4; do
+      run "kernels-$t" "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles "$t" --profile --sizes "$ks" --budget-s "$kb" --json "$out/kernels-$t.json" --dispatches-json "$out/dispatches-$t.json" --markdown "$out/kernels-$t.md"
+    done
+    if [ "${CHECKED:-0}" = 1 ]; then
+      run kernels-checked "$triage" bench kernels --backends gpu "${gflags[@]}" --checked-shaders --sizes "$ks" --budget-s "$kb" --json "$out/kernels-checked.json"
     fi
-    run kernels-spin "$triage" bench kernels --backends gpu "${gflags[@]}" --spin-wait --sizes "$ks" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-spin.json"
+    if [ "${WIDE:-0}" = 1 ]; then
+      run kernels-wide "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles wide --sizes "$ks" --budget-s "$kb" --json "$out/kernels-wide.json"
+    fi
+    run kernels-spin "$triage" bench kernels --backends gpu "${gflags[@]}" --spin-wait --sizes "$ks" --budget-s "$kb" --json "$out/kernels-spin.json"
     ;;
 esac
 case "$part" in

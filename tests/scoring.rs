@@ -9,6 +9,7 @@ use rand_distr::{Distribution, StandardNormal};
 use triage::backend::{StepInput, StepOutput};
 use triage::controller::{GateRule, Gates};
 use triage::model::{Activation, Dense, Destandardize, EngineSpec, Mlp, ObservationModel, SpecShape};
+use triage::gpu::GpuOptions;
 use triage::{ScoringBackend, TriageError};
 
 /// Every output of a step as bits (NaN included), for exact comparisons.
@@ -438,15 +439,16 @@ fn gpu_loop_with_the_previous_step_kept_on_the_device() {
     assert!(fired.0 > 0 && fired.1 > 0, "both gates fired somewhere: {fired:?}");
 }
 
-/// Waiting for readbacks by spinning (`--spin-wait`) changes nothing in the results.
+/// Waiting for readbacks by spinning (`--spin-wait`) and timing every dispatch (`--profile`)
+/// change nothing in the results; the profile names every dispatch of the step, and its times
+/// add up to no more than the pass's.
 #[test]
-fn gpu_spin_wait_gives_the_same_bits() {
+fn gpu_spin_wait_and_profile_give_the_same_bits() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("gpu_spin_wait"));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
     let n = 130;
     let Some(mut blocking) = common::gpu(spec.clone(), n) else { return };
-    let opts = triage::gpu::GpuOptions { adapter: std::env::var("TRIAGE_TEST_ADAPTER").ok(), allow_software: true, spin_wait: true, ..Default::default() };
-    let mut spinning = triage::gpu::GpuBackend::new(spec.clone(), n, &opts).unwrap();
+    let Some(mut spinning) = common::gpu_from(spec.clone(), n, &GpuOptions { spin_wait: true, ..common::gpu_options() }) else { return };
     assert!(spinning.name().contains("spin wait"));
     let (od, ad) = (spec.obs_dim, spec.act_dim);
     let (raw, rec, prev, act) = (rows(&mut rng, n, od, 0.5), rows(&mut rng, n, od, 0.5), rows(&mut rng, n, od, 0.5), rows(&mut rng, n, ad, 1.0));
@@ -457,6 +459,32 @@ fn gpu_spin_wait_gives_the_same_bits() {
     spinning.step(&input, &mut b).unwrap();
     assert_eq!(a, b);
     assert!(a.alea.iter().chain(&a.epis).chain(&a.actions).all(|v| v.is_finite()));
+    assert!(blocking.last_profile().is_empty(), "no profile unless asked for");
+
+    let opts = GpuOptions { profile: true, ..common::gpu_options() };
+    let mut profiled = match triage::gpu::GpuBackend::new(spec.clone(), n, &opts) {
+        Ok(p) => p,
+        Err(TriageError::Config(why)) => {
+            eprintln!("SKIPPED the profile half: {why}");
+            return;
+        }
+        Err(e) => panic!("{e}"),
+    };
+    let mut c = StepOutput::default();
+    profiled.step(&input, &mut c).unwrap();
+    assert_eq!(a, c);
+    let Some(total) = profiled.last_device_seconds() else { return };
+    let prof = profiled.last_profile();
+    let labels: Vec<&str> = prof.iter().map(|(l, _)| l.as_str()).collect();
+    let layers = |what: &str| labels.iter().filter(|l| l.starts_with(&format!("{what} layer"))).count();
+    assert_eq!(labels.first(), Some(&"mahalanobis"));
+    assert_eq!(labels.last(), Some(&"finalize"));
+    assert!(labels.contains(&"epistemic") && labels.contains(&"select"), "{labels:?}");
+    assert_eq!(layers("ensemble"), spec.ensemble[0].layers.len(), "{labels:?}");
+    assert_eq!(layers("policy"), spec.policy.layers.len(), "{labels:?}");
+    assert_eq!(labels.len(), 4 + layers("ensemble") + layers("policy"));
+    let sum: f64 = prof.iter().map(|(_, s)| s).sum();
+    assert!(prof.iter().all(|(_, s)| *s >= 0.0) && sum <= total * (1.0 + 1e-9) + 1e-12, "{sum} > {total}");
 }
 
 /// The CPU backend's results do not depend on how many threads share the rows (each row's

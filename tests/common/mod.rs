@@ -35,21 +35,27 @@ pub fn gpu(spec: EngineSpec, capacity: usize) -> Option<GpuBackend> {
 
 /// As [`gpu`], with at most `members` ensemble members per dispatch, the wide layers on the
 /// given kernel, optionally with wgpu's shader runtime checks.
-pub fn gpu_with(spec: EngineSpec, capacity: usize, members: Option<usize>, tiles: Tiles, checked_shaders: bool) -> Option<GpuBackend> {
-    let opts = GpuOptions {
+/// The GPU options of the tests: the adapter from `TRIAGE_TEST_ADAPTER`, software allowed, the
+/// vec4 switch from 64 rows (so that the parity sizes run both kernels of `Auto`), and few
+/// workgroups per score and gate dispatch (so that the larger batches stride).
+pub fn gpu_options() -> GpuOptions {
+    GpuOptions {
         adapter: std::env::var("TRIAGE_TEST_ADAPTER").ok(),
         allow_software: true,
-        members_per_dispatch: members,
-        tiles,
-        // with Auto, switch to the vec4 kernel from 64 rows, so that the parity sizes run both
         auto_vec4_rows: Some(64),
-        pci_bus_id: None,
-        checked_shaders,
-        spin_wait: false,
-        // few workgroups per score and gate dispatch, so that the larger batches stride
         max_groups: Some(7),
-    };
-    match GpuBackend::new(spec, capacity, &opts) {
+        ..Default::default()
+    }
+}
+
+pub fn gpu_with(spec: EngineSpec, capacity: usize, members: Option<usize>, tiles: Tiles, checked_shaders: bool) -> Option<GpuBackend> {
+    gpu_from(spec, capacity, &GpuOptions { members_per_dispatch: members, tiles, checked_shaders, ..gpu_options() })
+}
+
+/// The GPU backend with these options, or `None` (skipped) when no adapter exists and none is
+/// required.
+pub fn gpu_from(spec: EngineSpec, capacity: usize, opts: &GpuOptions) -> Option<GpuBackend> {
+    match GpuBackend::new(spec, capacity, opts) {
         Ok(b) => {
             eprintln!("GPU test adapter: {}", b.adapter());
             Some(b)
