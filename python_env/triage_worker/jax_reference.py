@@ -174,15 +174,15 @@ def _activation(jnp, name):
     }[name.lower()]
 
 
-def make_decide(bundle, policy, alpha, tau_alea=None, tau_epis=None):
-    """A jittable function of (obs_raw, obs_rec, prev_obs, prev_act, has_prev, rules) returning
-    alea, epis (NaN without a previous step), recovered, dampened and the applied actions; the
-    order of operations is DESIGN.md's, the arithmetic float32 with HIGHEST matmul precision."""
+def make_scores(bundle, precision=None):
+    """A jittable function of (obs_raw, prev_obs, prev_act) returning alea and the epistemic
+    score (Mahalanobis distance and the ensemble's RMS residual over G), float32 with the given
+    matmul precision (default HIGHEST)."""
     import jax
     import jax.numpy as jnp
     from jax.scipy.linalg import solve_triangular
 
-    hi = jax.lax.Precision.HIGHEST
+    hi = jax.lax.Precision.HIGHEST if precision is None else precision
     f32 = jnp.float32
     active = jnp.asarray(bundle["active"])
     mean = jnp.asarray(bundle["mean"], f32)
@@ -192,6 +192,36 @@ def make_decide(bundle, policy, alpha, tau_alea=None, tau_epis=None):
     ens_act = _activation(jnp, bundle["ens_activation"])
     in_mean, in_scale = jnp.asarray(bundle["in_mean"]), jnp.asarray(bundle["in_scale"])
     out_mean, out_std = jnp.asarray(bundle["out_mean"]), jnp.asarray(bundle["out_std"])
+
+    def scores(obs_raw, prev_obs, prev_act):
+        # aleatoric: || L^-1 (o_A - mu) ||
+        z = solve_triangular(chol, (obs_raw[:, active] - mean).T, lower=True)
+        alea = jnp.sqrt(jnp.sum(z * z, axis=0))
+        # epistemic: ensemble mean of Delta o_A from (o_used_{t-1}, a'_{t-1}) against the observed change
+        x = (jnp.concatenate([prev_obs[:, active], prev_act], axis=1) - in_mean) * in_scale
+        h = jnp.broadcast_to(x, (ens[0][0].shape[0],) + x.shape)
+        for i, (w, b) in enumerate(ens):
+            h = jnp.einsum("kni,kio->kno", h, w, precision=hi) + b[:, None, :]
+            if i + 1 < len(ens):
+                h = ens_act(h)
+        pred = jnp.mean(h * out_std + out_mean, axis=0)
+        observed = obs_raw[:, active] - prev_obs[:, active]
+        r = (pred - observed)[:, reliable]
+        return alea, jnp.sqrt(jnp.mean(r * r, axis=1))
+
+    return scores
+
+
+def make_decide(bundle, policy, alpha, tau_alea=None, tau_epis=None):
+    """A jittable function of (obs_raw, obs_rec, prev_obs, prev_act, has_prev, rules) returning
+    alea, epis (NaN without a previous step), recovered, dampened and the applied actions; the
+    order of operations is DESIGN.md's, the arithmetic float32 with HIGHEST matmul precision."""
+    import jax
+    import jax.numpy as jnp
+
+    hi = jax.lax.Precision.HIGHEST
+    f32 = jnp.float32
+    scores = make_scores(bundle)
     pol = [(jnp.asarray(w, f32), jnp.asarray(b, f32)) for w, b in policy["layers"]]
     pol_act = _activation(jnp, policy["activation"])
     pol_out = _activation(jnp, policy["output_activation"])
@@ -208,20 +238,8 @@ def make_decide(bundle, policy, alpha, tau_alea=None, tau_epis=None):
         )
 
     def decide(obs_raw, obs_rec, prev_obs, prev_act, has_prev, rules):
-        # aleatoric: || L^-1 (o_A - mu) ||
-        z = solve_triangular(chol, (obs_raw[:, active] - mean).T, lower=True)
-        alea = jnp.sqrt(jnp.sum(z * z, axis=0))
-        # epistemic: ensemble mean of Delta o_A from (o_used_{t-1}, a'_{t-1}) against the observed change
-        x = (jnp.concatenate([prev_obs[:, active], prev_act], axis=1) - in_mean) * in_scale
-        h = jnp.broadcast_to(x, (ens[0][0].shape[0],) + x.shape)
-        for i, (w, b) in enumerate(ens):
-            h = jnp.einsum("kni,kio->kno", h, w, precision=hi) + b[:, None, :]
-            if i + 1 < len(ens):
-                h = ens_act(h)
-        pred = jnp.mean(h * out_std + out_mean, axis=0)
-        observed = obs_raw[:, active] - prev_obs[:, active]
-        r = (pred - observed)[:, reliable]
-        epis = jnp.where(has_prev, jnp.sqrt(jnp.mean(r * r, axis=1)), jnp.nan)
+        alea, epis = scores(obs_raw, prev_obs, prev_act)
+        epis = jnp.where(has_prev, epis, jnp.nan)
         rec = fires(rules[0], alea, epis)
         damp = fires(rules[1], alea, epis)
         used = jnp.where(rec[:, None], obs_rec, obs_raw)
@@ -312,6 +330,8 @@ def bench_decide(bundle, policy, args):
     import jax.numpy as jnp
 
     decide = jax.jit(make_decide(bundle, policy, args.alpha))
+    scores_hi = jax.jit(make_scores(bundle))
+    scores_default = jax.jit(make_scores(bundle, jax.lax.Precision.DEFAULT))
     rules = jnp.asarray(METHODS[args.method], jnp.int32)
     rng = np.random.default_rng(args.seed)
     rows = []
@@ -329,6 +349,17 @@ def bench_decide(bundle, policy, args):
             times.append(time.perf_counter() - t0)
         row = {"n": n, "reps": args.steps, "device": str(jax.devices()[0]), "compile_s": compile_s,
                "decide_median_ms": 1e3 * float(np.median(times)), "decide_min_ms": 1e3 * float(np.min(times))}
+        # the scores alone (Mahalanobis + ensemble, as the issue's JAX figures), float32 HIGHEST
+        # and the default precision (TF32 on recent NVIDIA cards)
+        for name, fn in (("scores_highest", scores_hi), ("scores_default", scores_default)):
+            jax.block_until_ready(fn(inputs[0], inputs[2], act))
+            jax.block_until_ready(fn(inputs[0], inputs[2], act))
+            st = []
+            for _ in range(args.steps):
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn(inputs[0], inputs[2], act))
+                st.append(time.perf_counter() - t0)
+            row[f"{name}_median_ms"] = 1e3 * float(np.median(st))
         print(json.dumps(row), file=sys.stderr, flush=True)
         rows.append(row)
     return rows
