@@ -336,11 +336,38 @@ fn store_quad(r: u32, c: u32, v: vec4<f32>, ybase: u32, bbase: u32, obase: u32) 
   store_out(r, c + 3u, v.w, ybase, bbase, obase);
 }
 
+// An invocation's 4 x 4 block of the small4 kernels: rows r..r+3, columns c..c+3.
+struct Block4x4 { c0: vec4<f32>, c1: vec4<f32>, c2: vec4<f32>, c3: vec4<f32> }
+
+// The block's products over one k-step of the tiles in workgroup memory.
+fn multiply_tile4(acc: ptr<function, Block4x4>, lx: u32, ly: u32) {
+  for (var kk = 0u; kk < BK; kk++) {
+    let a = a4[kk * S4_ROW + ly];
+    let b = b4[kk * 16u + lx];
+    (*acc).c0 = fma(vec4<f32>(a.x), b, (*acc).c0);
+    (*acc).c1 = fma(vec4<f32>(a.y), b, (*acc).c1);
+    (*acc).c2 = fma(vec4<f32>(a.z), b, (*acc).c2);
+    (*acc).c3 = fma(vec4<f32>(a.w), b, (*acc).c3);
+  }
+}
+
+fn store_block4(o: Origin, lx: u32, ly: u32, acc: ptr<function, Block4x4>) {
+  let ybase = p.y_off + o.z * p.y_member;
+  let bbase = p.b_off + o.z * p.b_member;
+  let obase = o.z * p.out_member;
+  let r = o.row0 + ly * 4u;
+  let c = o.col0 + lx * 4u;
+  let v = *acc;
+  store_quad(r, c, v.c0, ybase, bbase, obase);
+  store_quad(r + 1u, c, v.c1, ybase, bbase, obase);
+  store_quad(r + 2u, c, v.c2, ybase, bbase, obase);
+  store_quad(r + 3u, c, v.c3, ybase, bbase, obase);
+}
+
 @compute @workgroup_size(16, 16, 1)
 fn dense_small4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
   let o = tile_origin(wid, lid, BM, BN);
-  var c0 = vec4<f32>(0.0); var c1 = vec4<f32>(0.0);
-  var c2 = vec4<f32>(0.0); var c3 = vec4<f32>(0.0);
+  var acc: Block4x4; // zero-initialised (WGSL)
   for (var kt = 0u; kt < p.k; kt += BK) {
     for (var i = 0u; i < 4u; i++) {
       let a = a_elem64(o, kt, i);
@@ -349,23 +376,44 @@ fn dense_small4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup
       b4[b.k * 16u + b.rc / 4u][b.rc % 4u] = b.v;
     }
     workgroupBarrier();
-    for (var kk = 0u; kk < BK; kk++) {
-      let a = a4[kk * S4_ROW + lid.y];
-      let b = b4[kk * 16u + lid.x];
-      c0 = fma(vec4<f32>(a.x), b, c0);
-      c1 = fma(vec4<f32>(a.y), b, c1);
-      c2 = fma(vec4<f32>(a.z), b, c2);
-      c3 = fma(vec4<f32>(a.w), b, c3);
-    }
+    multiply_tile4(&acc, lid.x, lid.y);
     workgroupBarrier();
   }
-  let ybase = p.y_off + o.z * p.y_member;
-  let bbase = p.b_off + o.z * p.b_member;
-  let obase = o.z * p.out_member;
-  let r = o.row0 + lid.y * 4u;
-  let c = o.col0 + lid.x * 4u;
-  store_quad(r, c, c0, ybase, bbase, obase);
-  store_quad(r + 1u, c, c1, ybase, bbase, obase);
-  store_quad(r + 2u, c, c2, ybase, bbase, obase);
-  store_quad(r + 3u, c, c3, ybase, bbase, obase);
+  store_block4(o, lid.x, lid.y, &acc);
+}
+
+// The small4 kernel for layers whose input rows and weight rows are whole vec4s (as the vec4
+// kernel): one vec4 of each tile per invocation and k-step, the next k-step's read into
+// registers while the current one is multiplied.
+@compute @workgroup_size(16, 16, 1)
+fn dense_small4v(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+  let o = tile_origin(wid, lid, BM, BN);
+  // this invocation's vec4s: A row ar at k quad aq, B row bk at column quad bq
+  let ar = o.tid / 4u;
+  let aq = o.tid % 4u;
+  let bk = o.tid / 16u;
+  let bq = o.tid % 16u;
+  var pa = load_x4(o.row0 + ar, aq * 4u, o.xbase, o.nbase);
+  var pb = load_w4(bk, o.col0 + bq * 4u, o.wbase);
+  var acc: Block4x4; // zero-initialised (WGSL)
+  for (var kt = 0u; kt < p.k; kt += BK) {
+    // A is stored transposed ([k][row quad][row % 4]), B as it is ([k][column quad])
+    let ka = aq * 4u;
+    let ra = ar / 4u;
+    let ca = ar % 4u;
+    a4[(ka + 0u) * S4_ROW + ra][ca] = pa.x;
+    a4[(ka + 1u) * S4_ROW + ra][ca] = pa.y;
+    a4[(ka + 2u) * S4_ROW + ra][ca] = pa.z;
+    a4[(ka + 3u) * S4_ROW + ra][ca] = pa.w;
+    b4[bk * 16u + bq] = pb;
+    workgroupBarrier();
+    let kn = kt + BK;
+    if (kn < p.k) {
+      pa = load_x4(o.row0 + ar, kn + aq * 4u, o.xbase, o.nbase);
+      pb = load_w4(kn + bk, o.col0 + bq * 4u, o.wbase);
+    }
+    multiply_tile4(&acc, lid.x, lid.y);
+    workgroupBarrier();
+  }
+  store_block4(o, lid.x, lid.y, &acc);
 }

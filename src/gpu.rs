@@ -79,7 +79,8 @@ pub enum Tiles {
     /// whose inputs are whole vec4s; others keep 64 x 64 tiles).
     Vec4,
     /// 64 x 64 tiles read from workgroup memory as vec4s (4 rows x 4 consecutive columns per
-    /// invocation), for every layer. Not yet measured on a hardware GPU.
+    /// invocation), for every layer; layers whose inputs are whole vec4s also read global
+    /// memory as vec4s, the next k-step during the current one.
     Small4,
 }
 
@@ -352,10 +353,12 @@ enum Kernel {
     Vec4,
     /// 64 x 64 tiles, vec4 reads of workgroup memory.
     Small4,
+    /// 64 x 64 tiles, vec4 reads of global and workgroup memory, register prefetch.
+    Small4V,
 }
 
 impl Kernel {
-    const ALL: [Kernel; 4] = [Kernel::Tile64, Kernel::Wide, Kernel::Vec4, Kernel::Small4];
+    const ALL: [Kernel; 5] = [Kernel::Tile64, Kernel::Wide, Kernel::Vec4, Kernel::Small4, Kernel::Small4V];
 
     /// The kernel's entry point in `dense.wgsl`.
     fn entry(self) -> &'static str {
@@ -364,12 +367,13 @@ impl Kernel {
             Kernel::Wide => "dense_wide",
             Kernel::Vec4 => "dense_vec4",
             Kernel::Small4 => "dense_small4",
+            Kernel::Small4V => "dense_small4v",
         }
     }
 
     fn tile(self) -> u32 {
         match self {
-            Kernel::Tile64 | Kernel::Small4 => TILE,
+            Kernel::Tile64 | Kernel::Small4 | Kernel::Small4V => TILE,
             Kernel::Wide | Kernel::Vec4 => WIDE_TILE,
         }
     }
@@ -483,7 +487,7 @@ pub struct GpuBackend {
     device: wgpu::Device,
     queue: wgpu::Queue,
     /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order.
-    dense: [wgpu::ComputePipeline; 4],
+    dense: [wgpu::ComputePipeline; 5],
     mahalanobis: wgpu::ComputePipeline,
     epistemic: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
@@ -779,13 +783,14 @@ impl GpuBackend {
                     let kernel = match (wide, whole_vec4s, opts.tiles) {
                         (true, true, Tiles::Vec4) => Kernel::Vec4,
                         (true, _, Tiles::Wide) => Kernel::Wide,
-                        (_, _, Tiles::Small4) => Kernel::Small4,
+                        (_, true, Tiles::Small4) => Kernel::Small4V,
+                        (_, false, Tiles::Small4) => Kernel::Small4,
                         _ => Kernel::Tile64,
                     };
-                    // the vec4 kernel reads the weights and the input as vec4 arrays (bindings 4, 5)
+                    // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
                     let bind_for = |k: Kernel| {
                         let pipe = &dense_pipes[k as usize];
-                        if k == Kernel::Vec4 {
+                        if matches!(k, Kernel::Vec4 | Kernel::Small4V) {
                             bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y)])
                         } else {
                             bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)])

@@ -222,7 +222,8 @@ struct GpuArgs {
     /// The dense kernel of layers with 128 or more outputs: auto (64 x 64 tiles below 16384
     /// rows, 128 x 128 vec4 tiles from there: the faster of the two at each size on an H100),
     /// small (64 x 64 only), wide (128 x 128, scalar reads), vec4 (128 x 128, vec4 reads) or
-    /// small4 (64 x 64 with vec4 workgroup reads, every layer; not yet measured on a GPU).
+    /// small4 (64 x 64 with vec4 workgroup reads, and vec4 global reads where the layer allows,
+    /// every layer).
     #[arg(long, value_enum, default_value_t = Tiles::Auto)]
     tiles: Tiles,
     /// Build the WGSL with wgpu's runtime checks (index clamping of workgroup and private
