@@ -182,12 +182,13 @@ pub fn read_frame(r: &mut impl Read) -> Result<Option<(u8, Vec<u8>)>> {
     if len == 0 || len > MAX_FRAME {
         return Err(TriageError::Worker(format!("malformed frame: length {len} out of range")));
     }
-    let mut body = vec![0u8; len];
-    r.read_exact(&mut body)
-        .map_err(|e| TriageError::Worker(format!("truncated frame: expected {len} bytes ({e})")))?;
-    let kind = body[0];
-    body.remove(0);
-    Ok(Some((kind, body)))
+    // the kind byte, then the payload straight into its own buffer (no shift of the payload)
+    let truncated = |e: std::io::Error| TriageError::Worker(format!("truncated frame: expected {len} bytes ({e})"));
+    let mut kind = [0u8; 1];
+    r.read_exact(&mut kind).map_err(truncated)?;
+    let mut body = vec![0u8; len - 1];
+    r.read_exact(&mut body).map_err(truncated)?;
+    Ok(Some((kind[0], body)))
 }
 
 /// Encodes one frame.

@@ -50,9 +50,13 @@ def read_frame(stream):
     return body[0], body[1:]
 
 
-def write_frame(stream, kind, payload=b""):
-    stream.write(struct.pack("<IB", len(payload) + 1, kind))
-    stream.write(payload)
+def write_frame(stream, kind, *parts):
+    """One frame whose payload is the concatenation of `parts` (bytes or C-contiguous arrays),
+    written piece by piece without joining them first."""
+    views = [memoryview(p).cast("B") for p in parts]
+    stream.write(struct.pack("<IB", sum(v.nbytes for v in views) + 1, kind))
+    for v in views:
+        stream.write(v)
     stream.flush()
 
 
@@ -88,8 +92,5 @@ def parse_step(payload, act_dim):
 def obs_frame(stream, step, seconds, obs, height, success):
     n = obs.shape[0]
     head = struct.pack("<IIf", n, step, seconds)
-    write_frame(
-        stream,
-        OBS,
-        head + obs.astype("<f4").tobytes() + height.astype("<f4").tobytes() + success.astype("<f4").tobytes(),
-    )
+    f4 = lambda a: np.ascontiguousarray(a, dtype="<f4")
+    write_frame(stream, OBS, head, f4(obs), f4(height), f4(success))
