@@ -70,13 +70,49 @@ def main(dirs):
         out.append("\nFor the record (the issue's JAX/XLA figures on an H100, float32 HIGHEST): ensemble and "
                    "Mahalanobis 217 us at N = 4096, 2.0 ms at N = 65536.\n")
 
+    for d in dirs:
+        for p in sorted(glob.glob(os.path.join(d, "dispatches-*.json"))):
+            with open(p) as f:
+                rows = [r for r in json.load(f) if r["pass"] == "step in the loop"]
+            if not rows:
+                continue
+            tiles = os.path.basename(p)[len("dispatches-"):-len(".json")]
+            sizes = sorted({r["n"] for r in rows})
+            out.append(f"### Device us per dispatch of the fused step, `--tiles {tiles}` (GPU timestamps, median)\n")
+            out.append("| # | dispatch | " + " | ".join(f"N = {n}" for n in sizes) + " |")
+            out.append("|---:|---|" + "---:|" * len(sizes))
+            for i in sorted({r["index"] for r in rows}):
+                cells = {r["n"]: r for r in rows if r["index"] == i}
+                labels = sorted({r["dispatch"] for r in cells.values()})
+                out.append(f"| {i} | {' / '.join(labels)} | " + " | ".join(fmt(cells[n]["device_median_us"] if n in cells else None, 1) for n in sizes) + " |")
+            out.append("")
+
     dec = load(dirs, "jax-decide.json")
     if dec:
-        out.append("## The JAX reference's scoring step alone (jitted, inputs on the device)\n")
-        out.append("| N | median ms | min ms |\n|---:|---:|---:|")
+        out.append("## JAX on the same card (jitted, inputs on the device; ms, median)\n")
+        out.append("`scores` is Mahalanobis + the ensemble's epistemic score (the issue's JAX computation); "
+                   "`decide` adds the gates and the policy (the engine's fused step).\n")
+        out.append("| N | scores, f32 HIGHEST | scores, default precision | decide, f32 HIGHEST (min) |\n|---:|---:|---:|---:|")
         for r in dec:
-            out.append(f"| {r['n']} | {r['decide_median_ms']:.3f} | {r['decide_min_ms']:.3f} |")
+            out.append(f"| {r['n']} | {fmt(r.get('scores_highest_median_ms'), 3)} | {fmt(r.get('scores_default_median_ms'), 3)} | "
+                       f"{r['decide_median_ms']:.3f} ({r['decide_min_ms']:.3f}) |")
         out.append("")
+        plain = [r for r in load(dirs, "kernels.json") if r.get("device_median_us") is not None]
+        if plain:
+            out.append("Against the engine (default kernels, device time of the aleatoric plus the ensemble+epistemic "
+                       "pass, and of the fused step in the loop), same card:\n")
+            out.append("| N | engine scores us | JAX scores f32 HIGHEST us | ratio | engine step us | JAX decide us | ratio |\n|---:|---:|---:|---:|---:|---:|---:|")
+            for r in dec:
+                cell = {x["pass"]: x["device_median_us"] for x in plain if x["n"] == r["n"]}
+                if "aleatoric" not in cell or "ensemble+epistemic" not in cell:
+                    continue
+                e = cell["aleatoric"] + cell["ensemble+epistemic"]
+                j = r.get("scores_highest_median_ms")
+                st = cell.get("step in the loop")
+                jd = r["decide_median_ms"] * 1e3
+                out.append(f"| {r['n']} | {e:.0f} | {fmt(None if j is None else 1e3 * j)} | {fmt(None if j is None else e / (1e3 * j), 2)} | "
+                           f"{fmt(st)} | {jd:.0f} | {fmt(None if st is None else st / jd, 2)} |")
+            out.append("\nA ratio below 1 means the engine is faster.\n")
 
     pipe = load(dirs, "pipeline*.json")
     phys = {r["n"]: r for r in load(dirs, "physics*.json")}

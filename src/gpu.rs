@@ -87,6 +87,29 @@ pub enum Tiles {
 /// With `Tiles::Auto`, batches of at least this many rows run wide layers on the vec4 kernel.
 pub const AUTO_VEC4_ROWS: usize = 16384;
 
+/// With `Tiles::Auto`, the 64 x 64 kernel of every layer below [`AUTO_VEC4_ROWS`] rows (and of
+/// narrow layers at any size).
+const AUTO_SMALL: SmallKernel = SmallKernel::Scalar;
+
+/// Which of the 64 x 64 kernels.
+#[derive(Clone, Copy)]
+#[allow(dead_code)]
+enum SmallKernel {
+    /// `dense`: scalar reads of workgroup memory.
+    Scalar,
+    /// `dense_small4` / `dense_small4v`: vec4 reads.
+    Vec4Reads,
+}
+
+impl SmallKernel {
+    fn pick(self, small4: Kernel) -> Kernel {
+        match self {
+            SmallKernel::Scalar => Kernel::Tile64,
+            SmallKernel::Vec4Reads => small4,
+        }
+    }
+}
+
 /// What was found: one line per adapter.
 #[derive(Debug, Clone)]
 pub struct AdapterSummary {
@@ -338,8 +361,8 @@ struct LayerPass {
     out_cols: u32,
     members: u32,
     kernel: Kernel,
-    /// With `Tiles::Auto`: the vec4 kernel's bind group, used from [`AUTO_VEC4_ROWS`] rows.
-    big: Option<wgpu::BindGroup>,
+    /// With `Tiles::Auto`: the kernel for batches from [`AUTO_VEC4_ROWS`] rows, and its bind group.
+    big: Option<(Kernel, wgpu::BindGroup)>,
 }
 
 /// Which dense kernel a layer runs on.
@@ -780,11 +803,12 @@ impl GpuBackend {
                     let ubuf = uniform(&device, "dense params", std::mem::size_of::<DenseParams>() as u64);
                     let wide = l.n >= WIDE_MIN_OUTPUTS;
                     let whole_vec4s = l.k % 4 == 0 && xs % 4 == 0 && xm % 4 == 0;
+                    let small4 = if whole_vec4s { Kernel::Small4V } else { Kernel::Small4 };
                     let kernel = match (wide, whole_vec4s, opts.tiles) {
                         (true, true, Tiles::Vec4) => Kernel::Vec4,
                         (true, _, Tiles::Wide) => Kernel::Wide,
-                        (_, true, Tiles::Small4) => Kernel::Small4V,
-                        (_, false, Tiles::Small4) => Kernel::Small4,
+                        (_, _, Tiles::Small4) => small4,
+                        (_, _, Tiles::Auto) => AUTO_SMALL.pick(small4),
                         _ => Kernel::Tile64,
                     };
                     // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
@@ -797,7 +821,7 @@ impl GpuBackend {
                         }
                     };
                     let bg = bind_for(kernel);
-                    let big = (wide && whole_vec4s && opts.tiles == Tiles::Auto).then(|| bind_for(Kernel::Vec4));
+                    let big = (wide && whole_vec4s && opts.tiles == Tiles::Auto).then(|| (Kernel::Vec4, bind_for(Kernel::Vec4)));
                     LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32, kernel, big }
                 })
                 .collect()
@@ -969,7 +993,7 @@ impl GpuBackend {
     fn encode_dense(&self, pass: &mut wgpu::ComputePass<'_>, layers: &[LayerPass], n: usize, what: &str) {
         for (i, l) in layers.iter().enumerate() {
             let (kernel, bind) = match &l.big {
-                Some(b) if n >= self.auto_vec4_rows => (Kernel::Vec4, b),
+                Some((k, b)) if n >= self.auto_vec4_rows => (*k, b),
                 _ => (l.kernel, &l.bind),
             };
             let tile = kernel.tile();
