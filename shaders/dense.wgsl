@@ -250,6 +250,17 @@ fn store_block(r0: u32, ca: u32, cb: u32, z: u32, acc: ptr<function, Block8x8>) 
   store_row(r0 + 7u, ca, cb, c.c70, c.c71, ybase, bbase, obase);
 }
 
+// Four consecutive k (from ka) of tile row r into the transposed A tile in `wa`, whose k rows
+// are `stride` vec4s apart.
+fn store_a_quad(ka: u32, stride: u32, r: u32, v: vec4<f32>) {
+  let q = r / 4u;
+  let c = r % 4u;
+  wa[(ka + 0u) * stride + q][c] = v.x;
+  wa[(ka + 1u) * stride + q][c] = v.y;
+  wa[(ka + 2u) * stride + q][c] = v.z;
+  wa[(ka + 3u) * stride + q][c] = v.w;
+}
+
 // The vec4 variant of the 128 x 128 kernel, for layers whose input rows and weight rows are
 // whole vec4s (k, the input strides and the padded weight stride multiples of 4): every global
 // read is a vec4, and the next k-step's tiles are read into registers while the current one is
@@ -295,17 +306,8 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
 
   for (var kt = 0u; kt < p.k; kt += WK) {
     // A is stored transposed ([k][row]), B as it is ([k][column quad])
-    let ka = aq * 4u;
-    let ra = ar0 / 4u;
-    let ca = ar0 % 4u;
-    wa[(ka + 0u) * WA_ROW + ra][ca] = pa0.x;
-    wa[(ka + 1u) * WA_ROW + ra][ca] = pa0.y;
-    wa[(ka + 2u) * WA_ROW + ra][ca] = pa0.z;
-    wa[(ka + 3u) * WA_ROW + ra][ca] = pa0.w;
-    wa[(ka + 0u) * WA_ROW + ra + 16u][ca] = pa1.x;
-    wa[(ka + 1u) * WA_ROW + ra + 16u][ca] = pa1.y;
-    wa[(ka + 2u) * WA_ROW + ra + 16u][ca] = pa1.z;
-    wa[(ka + 3u) * WA_ROW + ra + 16u][ca] = pa1.w;
+    store_a_quad(aq * 4u, WA_ROW, ar0, pa0);
+    store_a_quad(aq * 4u, WA_ROW, ar0 + 64u, pa1);
     wb[bk0 * 32u + bq] = pb0;
     wb[(bk0 + 8u) * 32u + bq] = pb1;
     workgroupBarrier();
@@ -325,9 +327,9 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
 // The 64 x 64 tile kernel with vec4 reads of workgroup memory: each invocation accumulates 4
 // rows x 4 consecutive columns, so that one k-step costs two vec4 reads per 16 products
 // instead of eight scalar reads. Any layer shape (the global reads stay scalar).
+// Their tiles live in the wide kernels' workgroup arrays: A as [BK][BM / 4 + 1] in `wa`, B as
+// [BK][BN / 4] in `wb`.
 const S4_ROW: u32 = 17u; // A tile rows padded by one vec4 against bank conflicts
-var<workgroup> a4: array<vec4<f32>, 272>; // [BK][BM / 4 + 1]
-var<workgroup> b4: array<vec4<f32>, 256>; // [BK][BN / 4]
 
 fn store_quad(r: u32, c: u32, v: vec4<f32>, ybase: u32, bbase: u32, obase: u32) {
   store_out(r, c + 0u, v.x, ybase, bbase, obase);
@@ -342,8 +344,8 @@ struct Block4x4 { c0: vec4<f32>, c1: vec4<f32>, c2: vec4<f32>, c3: vec4<f32> }
 // The block's products over one k-step of the tiles in workgroup memory.
 fn multiply_tile4(acc: ptr<function, Block4x4>, lx: u32, ly: u32) {
   for (var kk = 0u; kk < BK; kk++) {
-    let a = a4[kk * S4_ROW + ly];
-    let b = b4[kk * 16u + lx];
+    let a = wa[kk * S4_ROW + ly];
+    let b = wb[kk * 16u + lx];
     (*acc).c0 = fma(vec4<f32>(a.x), b, (*acc).c0);
     (*acc).c1 = fma(vec4<f32>(a.y), b, (*acc).c1);
     (*acc).c2 = fma(vec4<f32>(a.z), b, (*acc).c2);
@@ -371,9 +373,9 @@ fn dense_small4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup
   for (var kt = 0u; kt < p.k; kt += BK) {
     for (var i = 0u; i < 4u; i++) {
       let a = a_elem64(o, kt, i);
-      a4[a.k * S4_ROW + a.rc / 4u][a.rc % 4u] = a.v;
+      wa[a.k * S4_ROW + a.rc / 4u][a.rc % 4u] = a.v;
       let b = b_elem64(o, kt, i);
-      b4[b.k * 16u + b.rc / 4u][b.rc % 4u] = b.v;
+      wb[b.k * 16u + b.rc / 4u][b.rc % 4u] = b.v;
     }
     workgroupBarrier();
     multiply_tile4(&acc, lid.x, lid.y);
@@ -398,14 +400,8 @@ fn dense_small4v(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgrou
   var acc: Block4x4; // zero-initialised (WGSL)
   for (var kt = 0u; kt < p.k; kt += BK) {
     // A is stored transposed ([k][row quad][row % 4]), B as it is ([k][column quad])
-    let ka = aq * 4u;
-    let ra = ar / 4u;
-    let ca = ar % 4u;
-    a4[(ka + 0u) * S4_ROW + ra][ca] = pa.x;
-    a4[(ka + 1u) * S4_ROW + ra][ca] = pa.y;
-    a4[(ka + 2u) * S4_ROW + ra][ca] = pa.z;
-    a4[(ka + 3u) * S4_ROW + ra][ca] = pa.w;
-    b4[bk * 16u + bq] = pb;
+    store_a_quad(aq * 4u, S4_ROW, ar, pa);
+    wb[bk * 16u + bq] = pb;
     workgroupBarrier();
     let kn = kt + BK;
     if (kn < p.k) {

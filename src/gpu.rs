@@ -219,8 +219,18 @@ fn instance() -> (&'static wgpu::Instance, wgpu::Backends) {
     (inst, *backends)
 }
 
+/// Held while adapters are enumerated or dropped: the shared instance's GL backend makes its EGL
+/// context current on the calling thread, and two threads doing so at once made wgpu-hal panic
+/// (seen with the tests' parallel backends on lavapipe).
+static ENUMERATION: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn enumeration_lock() -> std::sync::MutexGuard<'static, ()> {
+    ENUMERATION.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 /// Lists the adapters wgpu finds (honouring `WGPU_BACKEND`).
 pub fn list_adapters() -> Vec<AdapterSummary> {
+    let _only_us = enumeration_lock();
     let (inst, backends) = instance();
     pollster::block_on(inst.enumerate_adapters(backends)).iter().map(|a| summary(&a.get_info())).collect()
 }
@@ -242,6 +252,8 @@ fn rank(info: &wgpu::AdapterInfo) -> (u32, u32) {
 
 /// Picks an adapter per `opts`; the error lists what exists and how to choose.
 pub fn select_adapter(opts: &GpuOptions) -> Result<wgpu::Adapter> {
+    // declared first, so that it is released after the adapters not chosen are dropped
+    let _only_us = enumeration_lock();
     let (inst, backends) = instance();
     let mut adapters = pollster::block_on(inst.enumerate_adapters(backends));
     let found: Vec<String> = adapters.iter().map(|a| summary(&a.get_info()).to_string()).collect();
