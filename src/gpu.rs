@@ -60,15 +60,18 @@ pub struct GpuOptions {
     /// to exercise the stride).
     pub max_groups: Option<u32>,
     /// A GPU timestamp after every dispatch, so that `last_profile` says where a call's device
-    /// time goes. Needs an adapter with timestamps inside passes; adds a little to every call.
+    /// time goes. Needs an adapter with timestamps inside passes; each timestamp costs about
+    /// 7 us of device time on an H100, so the dispatches' times come out that much high.
     pub profile: bool,
 }
 
-/// The dense kernel for layers of 128 or more outputs.
+/// The dense layers' kernels.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum Tiles {
-    /// 64 x 64 tiles below 16384 rows, 128 x 128 vec4 tiles from there (where the H100
-    /// measured each faster), per call.
+    /// Per layer and call, the kernel the H100 measured fastest for that layer's shape and the
+    /// batch size: layers of 64+ inputs on vec4-read 64 x 64 tiles below 16384 rows and, where
+    /// they have 128+ outputs, on the 128 x 128 vec4 kernel from there; the others on scalar
+    /// 64 x 64 tiles.
     #[default]
     Auto,
     /// 64 x 64 tiles, scalar reads.
@@ -84,30 +87,24 @@ pub enum Tiles {
     Small4,
 }
 
-/// With `Tiles::Auto`, batches of at least this many rows run wide layers on the vec4 kernel.
+/// With `Tiles::Auto`, batches of at least this many rows run deep wide layers on the 128 x 128
+/// vec4 kernel.
 pub const AUTO_VEC4_ROWS: usize = 16384;
 
-/// With `Tiles::Auto`, the 64 x 64 kernel of every layer below [`AUTO_VEC4_ROWS`] rows (and of
-/// narrow layers at any size).
-const AUTO_SMALL: SmallKernel = SmallKernel::Scalar;
+/// With `Tiles::Auto`, layers reading at least this many inputs per row (and whole vec4s) run on
+/// the vec4-read kernels; shallower ones (the first layers: 36 and 44 inputs) on the scalar
+/// 64 x 64 kernel, which the H100 measured fastest for them at every batch size.
+const AUTO_MIN_K: usize = 64;
 
-/// Which of the 64 x 64 kernels.
-#[derive(Clone, Copy)]
-#[allow(dead_code)]
-enum SmallKernel {
-    /// `dense`: scalar reads of workgroup memory.
-    Scalar,
-    /// `dense_small4` / `dense_small4v`: vec4 reads.
-    Vec4Reads,
-}
-
-impl SmallKernel {
-    fn pick(self, small4: Kernel) -> Kernel {
-        match self {
-            SmallKernel::Scalar => Kernel::Tile64,
-            SmallKernel::Vec4Reads => small4,
-        }
-    }
+/// `Tiles::Auto`'s kernel for a layer of `k` inputs and `n` outputs below and from
+/// [`AUTO_VEC4_ROWS`] rows (per-dispatch times on the H100, `experiments/results/kernels-h100.md`):
+/// below, 64 x 64 tiles with vec4 reads for deep layers, scalar reads for shallow ones; from
+/// there, the 128 x 128 vec4 kernel for deep wide layers and scalar 64 x 64 tiles for the rest.
+fn auto_kernels(k: usize, n: usize, whole_vec4s: bool) -> (Kernel, Kernel) {
+    let deep = whole_vec4s && k >= AUTO_MIN_K;
+    let below = if deep { Kernel::Small4V } else { Kernel::Tile64 };
+    let from = if deep && n >= WIDE_MIN_OUTPUTS { Kernel::Vec4 } else { Kernel::Tile64 };
+    (below, from)
 }
 
 /// What was found: one line per adapter.
@@ -820,7 +817,7 @@ impl GpuBackend {
                         (true, true, Tiles::Vec4) => Kernel::Vec4,
                         (true, _, Tiles::Wide) => Kernel::Wide,
                         (_, _, Tiles::Small4) => small4,
-                        (_, _, Tiles::Auto) => AUTO_SMALL.pick(small4),
+                        (_, _, Tiles::Auto) => auto_kernels(l.k, l.n, whole_vec4s).0,
                         _ => Kernel::Tile64,
                     };
                     // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
@@ -833,7 +830,11 @@ impl GpuBackend {
                         }
                     };
                     let bg = bind_for(kernel);
-                    let big = (wide && whole_vec4s && opts.tiles == Tiles::Auto).then(|| (Kernel::Vec4, bind_for(Kernel::Vec4)));
+                    // Auto: the kernel from AUTO_VEC4_ROWS rows, where it differs
+                    let big = match auto_kernels(l.k, l.n, whole_vec4s) {
+                        (below, from) if opts.tiles == Tiles::Auto && from != below => Some((from, bind_for(from))),
+                        _ => None,
+                    };
                     LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32, kernel, big }
                 })
                 .collect()

@@ -219,10 +219,11 @@ struct GpuArgs {
     /// Accept a software adapter (Mesa lavapipe/llvmpipe) when no hardware GPU exists.
     #[arg(long, default_value_t = false)]
     allow_software: bool,
-    /// The dense kernel of layers with 128 or more outputs: auto (64 x 64 tiles below 16384
-    /// rows, 128 x 128 vec4 tiles from there: the faster of the two at each size on an H100),
-    /// small (64 x 64 only), wide (128 x 128, scalar reads), vec4 (128 x 128, vec4 reads) or
-    /// small4 (64 x 64 with vec4 workgroup reads, and vec4 global reads where the layer allows,
+    /// The dense layers' kernels: auto (per layer and batch size, the kernel the H100 measured
+    /// fastest: vec4-read 64 x 64 tiles for layers of 64+ inputs below 16384 rows, the 128 x 128
+    /// vec4 kernel for those with 128+ outputs from there, scalar 64 x 64 tiles otherwise),
+    /// small (scalar 64 x 64 only), wide (128 x 128, scalar reads, layers of 128+ outputs),
+    /// vec4 (128 x 128, vec4 reads, layers of 128+ outputs) or small4 (64 x 64 with vec4 reads,
     /// every layer).
     #[arg(long, value_enum, default_value_t = Tiles::Auto)]
     tiles: Tiles,
@@ -238,6 +239,7 @@ struct GpuArgs {
     spin_wait: bool,
     /// A GPU timestamp after every dispatch: `bench kernels` then adds each dispatch's device
     /// time in the step (needs timestamps inside passes; Vulkan adapters usually have them).
+    /// Each timestamp adds about 7 us of device time on an H100.
     #[arg(long, default_value_t = false)]
     profile: bool,
 }
