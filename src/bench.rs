@@ -156,7 +156,8 @@ pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats
             reps: t.wall.2,
             gflops: flops / (t.wall.0 * 1e3),
             device_median_us: t.device_median_us,
-            device_gflops: t.device_median_us.map(|d| flops / (d * 1e3)),
+            // none for the empty round trip (no arithmetic: 0 / 0)
+            device_gflops: t.device_median_us.filter(|_| flops > 0.0).map(|d| flops / (d * 1e3)),
         })
     };
     push("round trip (empty pass, 4-byte readback)", 0, time_backend(rep, backend, |b| b.round_trip())?);
