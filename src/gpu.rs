@@ -296,7 +296,7 @@ pub fn select_adapter(opts: &GpuOptions) -> Result<wgpu::Adapter> {
 /// Two u64 timestamps: the start and end of a submission's compute pass.
 const TIMESTAMP_BYTES: u64 = 16;
 /// With `profile`, at most this many dispatches of one call get their own timestamp.
-const MAX_MARKS: u32 = 32;
+const MAX_MARKS: u32 = 255;
 
 /// The query set and resolve buffer of the GPU pass timer.
 struct Timer {
@@ -871,6 +871,13 @@ impl GpuBackend {
         }
         let pol_passes_used = make_passes(&pol_layers, &used, od, &pol_bufs, None, (0, 1));
         let pol_passes_raw = make_passes(&pol_layers, &obs_raw, od, &pol_bufs, None, (0, 1));
+        // the step's dispatches: 4 score and gate kernels, the ensemble's and the policy's layers
+        let dispatches = 4 + ens_passes.len() + pol_passes_used.len();
+        if opts.profile && dispatches > MAX_MARKS as usize {
+            return Err(TriageError::Config(format!(
+                "--profile times at most {MAX_MARKS} dispatches a call; this configuration's step has {dispatches} (members split over many dispatches); run without --profile"
+            )));
+        }
         let ens_last = &ens_out;
         let pol_out = pol_bufs[pol_bufs.len() - 1].clone();
         scratch.extend(pol_bufs);
