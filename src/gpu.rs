@@ -1037,8 +1037,6 @@ impl GpuBackend {
         }
     }
 
-
-
     /// One dispatch of a kernel that strides through the batch: `items` work items of which a
     /// workgroup takes `per_group` at a time (at most `max_groups` workgroups; the kernel loops).
     fn encode_linear(&self, pass: &mut wgpu::ComputePass<'_>, kernel: (&wgpu::ComputePipeline, &wgpu::BindGroup, &str), items: usize, per_group: u32) {
