@@ -71,7 +71,7 @@ case "$part" in
     kb=${KERNEL_BUDGET:-0.3}
     run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$ks" --budget-s "$kb" --json "$out/kernels.json" --markdown "$out/kernels.md"
     run kernels-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes "$ks" --budget-s "$kb" --json "$out/kernels-profile.json" --dispatches-json "$out/dispatches-auto.json" --markdown "$out/kernels-profile.md"
-    for t in small small4 vec4; do
+    for t in small small4 vec4 narrow; do
       run "kernels-$t" "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles "$t" --profile --sizes "$ks" --budget-s "$kb" --json "$out/kernels-$t.json" --dispatches-json "$out/dispatches-$t.json" --markdown "$out/kernels-$t.md"
     done
     if [ "${CHECKED:-0}" = 1 ]; then

@@ -66,12 +66,13 @@ fn load_w(gk: u32, gc: u32, wbase: u32) -> f32 {
 }
 
 // Where a workgroup's tile lies: member z, first row and column, the invocation's index in the
-// workgroup, and member z's offsets into the input, the weights and the input normalisation.
+// workgroup (`width` invocations a row), and member z's offsets into the input, the weights and
+// the input normalisation.
 struct Origin { z: u32, row0: u32, col0: u32, tid: u32, xbase: u32, wbase: u32, nbase: u32 }
 
-fn tile_origin(wid: vec3<u32>, lid: vec3<u32>, rows: u32, cols: u32) -> Origin {
+fn tile_origin(wid: vec3<u32>, lid: vec3<u32>, rows: u32, cols: u32, width: u32) -> Origin {
   let z = wid.z;
-  return Origin(z, wid.y * rows, wid.x * cols, lid.y * 16u + lid.x,
+  return Origin(z, wid.y * rows, wid.x * cols, lid.y * width + lid.x,
     z * p.x_member, p.w_off + z * p.w_member, z * p.in_member);
 }
 
@@ -95,7 +96,7 @@ fn b_elem64(o: Origin, kt: u32, i: u32) -> TileElem {
 
 @compute @workgroup_size(16, 16, 1)
 fn dense(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let o = tile_origin(wid, lid, BM, BN);
+  let o = tile_origin(wid, lid, BM, BN, 16u);
   var acc: array<f32, 16>; // zero-initialised (WGSL), only ever indexed by constants
 
   for (var kt = 0u; kt < p.k; kt += BK) {
@@ -176,7 +177,7 @@ var<workgroup> wb: array<vec4<f32>, 512>; // [WK][WN / 4]
 
 @compute @workgroup_size(16, 16, 1)
 fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let o = tile_origin(wid, lid, WM, WN);
+  let o = tile_origin(wid, lid, WM, WN, 16u);
   var acc: Block8x8; // zero-initialised (WGSL)
 
   for (var kt = 0u; kt < p.k; kt += WK) {
@@ -291,7 +292,7 @@ fn load_w4(gk: u32, gc: u32, wbase: u32) -> vec4<f32> {
 
 @compute @workgroup_size(16, 16, 1)
 fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let o = tile_origin(wid, lid, WM, WN);
+  let o = tile_origin(wid, lid, WM, WN, 16u);
   // which vec4s of the tiles this invocation reads: A rows ar0 and ar0 + 64 at k quad aq,
   // B rows bk0 and bk0 + 8 at column quad bq
   let ar0 = o.tid / 4u;
@@ -368,7 +369,7 @@ fn store_block4(o: Origin, lx: u32, ly: u32, acc: ptr<function, Block4x4>) {
 
 @compute @workgroup_size(16, 16, 1)
 fn dense_small4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let o = tile_origin(wid, lid, BM, BN);
+  let o = tile_origin(wid, lid, BM, BN, 16u);
   var acc: Block4x4; // zero-initialised (WGSL)
   for (var kt = 0u; kt < p.k; kt += BK) {
     for (var i = 0u; i < 4u; i++) {
@@ -389,7 +390,7 @@ fn dense_small4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup
 // registers while the current one is multiplied.
 @compute @workgroup_size(16, 16, 1)
 fn dense_small4v(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let o = tile_origin(wid, lid, BM, BN);
+  let o = tile_origin(wid, lid, BM, BN, 16u);
   // this invocation's vec4s: A row ar at k quad aq, B row bk at column quad bq
   let ar = o.tid / 4u;
   let aq = o.tid % 4u;
@@ -409,6 +410,47 @@ fn dense_small4v(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgrou
       pb = load_w4(kn + bk, o.col0 + bq * 4u, o.wbase);
     }
     multiply_tile4(&acc, lid.x, lid.y);
+    workgroupBarrier();
+  }
+  store_block4(o, lid.x, lid.y, &acc);
+}
+
+// The narrow kernel for layers of few outputs (the ensemble's 35, the policy's 8), which waste
+// most of a 64-column tile: 256 rows x 16 columns per workgroup, each invocation 4 rows x 4
+// consecutive columns, k in steps of 8, vec4 reads of workgroup memory. Any layer shape.
+const NM: u32 = 256u;
+const NN: u32 = 16u;
+const NK: u32 = 8u;
+const NA_ROW: u32 = 65u; // A tile rows padded by one vec4 against bank conflicts
+var<workgroup> na: array<vec4<f32>, 520>; // [NK][NM / 4 + 1]
+var<workgroup> nb: array<vec4<f32>, 32>; // [NK][NN / 4]
+
+@compute @workgroup_size(4, 64, 1)
+fn dense_narrow(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+  let o = tile_origin(wid, lid, NM, NN, 4u);
+  var acc: Block4x4; // zero-initialised (WGSL)
+  for (var kt = 0u; kt < p.k; kt += NK) {
+    // A: 256 rows x 8 k, 8 per invocation; B: 8 k x 16 columns, one each for the first 128
+    for (var i = 0u; i < 8u; i++) {
+      let e = o.tid + i * 256u;
+      let r = e / NK;
+      let kk = e % NK;
+      na[kk * NA_ROW + r / 4u][r % 4u] = load_x(o.row0 + r, kt + kk, o.xbase, o.nbase);
+    }
+    if (o.tid < NK * NN) {
+      let kk = o.tid / NN;
+      let c = o.tid % NN;
+      nb[kk * 4u + c / 4u][c % 4u] = load_w(kt + kk, o.col0 + c, o.wbase);
+    }
+    workgroupBarrier();
+    for (var kk = 0u; kk < NK; kk++) {
+      let a = na[kk * NA_ROW + lid.y];
+      let b = nb[kk * 4u + lid.x];
+      acc.c0 = fma(vec4<f32>(a.x), b, acc.c0);
+      acc.c1 = fma(vec4<f32>(a.y), b, acc.c1);
+      acc.c2 = fma(vec4<f32>(a.z), b, acc.c2);
+      acc.c3 = fma(vec4<f32>(a.w), b, acc.c3);
+    }
     workgroupBarrier();
   }
   store_block4(o, lid.x, lid.y, &acc);

@@ -20,6 +20,11 @@ const GATES_WGSL: &str = include_str!("../shaders/gates.wgsl");
 pub const MAX_ACTIVE_DIMS: usize = 64;
 const TILE: u32 = 64;
 const WIDE_TILE: u32 = 128;
+/// The narrow kernel's tile (`dense_narrow`).
+const NARROW_ROWS: u32 = 256;
+const NARROW_COLS: u32 = 16;
+/// `Tiles::Narrow` runs layers of at most this many outputs on the narrow kernel.
+const NARROW_MAX_OUTPUTS: usize = 48;
 /// Layers with at least this many outputs use the 128 x 128 tile kernel.
 const WIDE_MIN_OUTPUTS: usize = 128;
 /// Invocations of a workgroup of the element-wise gate kernels.
@@ -85,6 +90,10 @@ pub enum Tiles {
     /// invocation), for every layer; layers whose inputs are whole vec4s also read global
     /// memory as vec4s, the next k-step during the current one.
     Small4,
+    /// Layers of at most 48 outputs on 256 x 16 tiles (less of each tile wasted on the 35- and
+    /// 8-column output layers), the others on scalar 64 x 64 tiles. Not yet measured on a
+    /// hardware GPU.
+    Narrow,
 }
 
 /// With `Tiles::Auto`, batches of at least this many rows run deep wide layers on the 128 x 128
@@ -387,10 +396,12 @@ enum Kernel {
     Small4,
     /// 64 x 64 tiles, vec4 reads of global and workgroup memory, register prefetch.
     Small4V,
+    /// 256 rows x 16 columns, for layers of few outputs.
+    Narrow,
 }
 
 impl Kernel {
-    const ALL: [Kernel; 5] = [Kernel::Tile64, Kernel::Wide, Kernel::Vec4, Kernel::Small4, Kernel::Small4V];
+    const ALL: [Kernel; 6] = [Kernel::Tile64, Kernel::Wide, Kernel::Vec4, Kernel::Small4, Kernel::Small4V, Kernel::Narrow];
 
     /// The kernel's entry point in `dense.wgsl`.
     fn entry(self) -> &'static str {
@@ -400,13 +411,16 @@ impl Kernel {
             Kernel::Vec4 => "dense_vec4",
             Kernel::Small4 => "dense_small4",
             Kernel::Small4V => "dense_small4v",
+            Kernel::Narrow => "dense_narrow",
         }
     }
 
-    fn tile(self) -> u32 {
+    /// Rows and columns of one workgroup's tile.
+    fn tile(self) -> (u32, u32) {
         match self {
-            Kernel::Tile64 | Kernel::Small4 | Kernel::Small4V => TILE,
-            Kernel::Wide | Kernel::Vec4 => WIDE_TILE,
+            Kernel::Tile64 | Kernel::Small4 | Kernel::Small4V => (TILE, TILE),
+            Kernel::Wide | Kernel::Vec4 => (WIDE_TILE, WIDE_TILE),
+            Kernel::Narrow => (NARROW_ROWS, NARROW_COLS),
         }
     }
 }
@@ -519,7 +533,7 @@ pub struct GpuBackend {
     device: wgpu::Device,
     queue: wgpu::Queue,
     /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order.
-    dense: [wgpu::ComputePipeline; 5],
+    dense: [wgpu::ComputePipeline; 6],
     mahalanobis: wgpu::ComputePipeline,
     epistemic: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
@@ -817,6 +831,7 @@ impl GpuBackend {
                         (true, true, Tiles::Vec4) => Kernel::Vec4,
                         (true, _, Tiles::Wide) => Kernel::Wide,
                         (_, _, Tiles::Small4) => small4,
+                        (_, _, Tiles::Narrow) if l.n <= NARROW_MAX_OUTPUTS => Kernel::Narrow,
                         (_, _, Tiles::Auto) => auto_kernels(l.k, l.n, whole_vec4s).0,
                         _ => Kernel::Tile64,
                     };
@@ -1016,10 +1031,10 @@ impl GpuBackend {
                 Some((k, b)) if n >= self.auto_vec4_rows => (*k, b),
                 _ => (l.kernel, &l.bind),
             };
-            let tile = kernel.tile();
+            let (rows, cols) = kernel.tile();
             pass.set_pipeline(&self.dense[kernel as usize]);
             pass.set_bind_group(0, bind, &[]);
-            pass.dispatch_workgroups(l.out_cols.div_ceil(tile), groups(n, tile), l.members);
+            pass.dispatch_workgroups(l.out_cols.div_ceil(cols), groups(n, rows), l.members);
             self.mark(pass, || {
                 let m = if l.members > 1 { format!(", {} members", l.members) } else { String::new() };
                 format!("{what} layer {} ({}x{}{m}, {})", i + 1, l.params.k, l.params.n, kernel.entry())
@@ -1144,6 +1159,7 @@ impl ScoringBackend for GpuBackend {
             Tiles::Wide => ", 128x128 tiles for wide layers",
             Tiles::Vec4 => ", 128x128 vec4 tiles for wide layers",
             Tiles::Small4 => ", 64x64 tiles with vec4 workgroup reads",
+            Tiles::Narrow => ", 256x16 tiles for narrow layers",
         };
         let checks = if self.checked { ", checked shaders" } else { "" };
         let spin = if self.spin_wait { ", spin wait" } else { "" };

@@ -223,8 +223,9 @@ struct GpuArgs {
     /// fastest: vec4-read 64 x 64 tiles for layers of 64+ inputs below 16384 rows, the 128 x 128
     /// vec4 kernel for those with 128+ outputs from there, scalar 64 x 64 tiles otherwise),
     /// small (scalar 64 x 64 only), wide (128 x 128, scalar reads, layers of 128+ outputs),
-    /// vec4 (128 x 128, vec4 reads, layers of 128+ outputs) or small4 (64 x 64 with vec4 reads,
-    /// every layer).
+    /// vec4 (128 x 128, vec4 reads, layers of 128+ outputs), small4 (64 x 64 with vec4 reads,
+    /// every layer) or narrow (256 x 16 tiles for layers of at most 48 outputs; not yet measured
+    /// on a GPU).
     #[arg(long, value_enum, default_value_t = Tiles::Auto)]
     tiles: Tiles,
     /// Build the WGSL with wgpu's runtime checks (index clamping of workgroup and private

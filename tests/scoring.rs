@@ -221,7 +221,7 @@ fn parity(shape: SpecShape, sizes: &[usize], tag: &str) {
 /// switches to vec4 from 64 rows, and 64 x 64 with vec4 workgroup reads), with and without
 /// wgpu's shader runtime checks, against the CPU.
 fn parity_chunked(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>) {
-    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Auto, common::Tiles::Small4] {
+    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Auto, common::Tiles::Small4, common::Tiles::Narrow] {
         for checked in [false, true] {
             let name = format!("{tag}_{tiles:?}{}", if checked { "_checked" } else { "" });
             parity_variant(shape.clone(), sizes, &name, members, tiles, checked);
