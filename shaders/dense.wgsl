@@ -175,19 +175,24 @@ const WA_ROW: u32 = 33u;
 var<workgroup> wa: array<vec4<f32>, 528>; // [WK][WM / 4 + 1]
 var<workgroup> wb: array<vec4<f32>, 512>; // [WK][WN / 4]
 
+// The transposed A tile of k-step kt into `wa` (k rows `stride` vec4s apart): 2048 inputs,
+// `ksteps` consecutive k of 2048 / ksteps rows, 8 per invocation.
+fn load_a_tile(o: Origin, kt: u32, ksteps: u32, stride: u32) {
+  for (var i = 0u; i < 8u; i++) {
+    let e = o.tid + i * 256u;
+    let r = e / ksteps;
+    let kk = e % ksteps;
+    wa[kk * stride + r / 4u][r % 4u] = load_x(o.row0 + r, kt + kk, o.xbase, o.nbase);
+  }
+}
+
 @compute @workgroup_size(16, 16, 1)
 fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
   let o = tile_origin(wid, lid, WM, WN, 16u);
   var acc: Block8x8; // zero-initialised (WGSL)
 
   for (var kt = 0u; kt < p.k; kt += WK) {
-    for (var i = 0u; i < 8u; i++) {
-      let e = o.tid + i * 256u;
-      let r = e / WK;
-      let kk = e % WK;
-      let v = load_x(o.row0 + r, kt + kk, o.xbase, o.nbase);
-      wa[kk * WA_ROW + r / 4u][r % 4u] = v;
-    }
+    load_a_tile(o, kt, WK, WA_ROW);
     for (var i = 0u; i < 8u; i++) {
       let e = o.tid + i * 256u;
       let kk = e / WN;
@@ -342,11 +347,12 @@ fn store_quad(r: u32, c: u32, v: vec4<f32>, ybase: u32, bbase: u32, obase: u32) 
 // An invocation's 4 x 4 block of the small4 kernels: rows r..r+3, columns c..c+3.
 struct Block4x4 { c0: vec4<f32>, c1: vec4<f32>, c2: vec4<f32>, c3: vec4<f32> }
 
-// The block's products over one k-step of the tiles in workgroup memory.
-fn multiply_tile4(acc: ptr<function, Block4x4>, lx: u32, ly: u32) {
-  for (var kk = 0u; kk < BK; kk++) {
-    let a = wa[kk * S4_ROW + ly];
-    let b = wb[kk * 16u + lx];
+// The block's products over one k-step (`ksteps` k) of the tiles in workgroup memory: the
+// transposed A tile's k rows `a_stride` vec4s apart in `wa`, the B tile's `b_stride` in `wb`.
+fn multiply_tile4(acc: ptr<function, Block4x4>, lx: u32, ly: u32, ksteps: u32, a_stride: u32, b_stride: u32) {
+  for (var kk = 0u; kk < ksteps; kk++) {
+    let a = wa[kk * a_stride + ly];
+    let b = wb[kk * b_stride + lx];
     (*acc).c0 = fma(vec4<f32>(a.x), b, (*acc).c0);
     (*acc).c1 = fma(vec4<f32>(a.y), b, (*acc).c1);
     (*acc).c2 = fma(vec4<f32>(a.z), b, (*acc).c2);
@@ -379,7 +385,7 @@ fn dense_small4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup
       wb[b.k * 16u + b.rc / 4u][b.rc % 4u] = b.v;
     }
     workgroupBarrier();
-    multiply_tile4(&acc, lid.x, lid.y);
+    multiply_tile4(&acc, lid.x, lid.y, BK, S4_ROW, 16u);
     workgroupBarrier();
   }
   store_block4(o, lid.x, lid.y, &acc);
@@ -409,7 +415,7 @@ fn dense_small4v(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgrou
       pa = load_x4(o.row0 + ar, kn + aq * 4u, o.xbase, o.nbase);
       pb = load_w4(kn + bk, o.col0 + bq * 4u, o.wbase);
     }
-    multiply_tile4(&acc, lid.x, lid.y);
+    multiply_tile4(&acc, lid.x, lid.y, BK, S4_ROW, 16u);
     workgroupBarrier();
   }
   store_block4(o, lid.x, lid.y, &acc);
@@ -422,8 +428,8 @@ const NM: u32 = 256u;
 const NN: u32 = 16u;
 const NK: u32 = 8u;
 const NA_ROW: u32 = 65u; // A tile rows padded by one vec4 against bank conflicts
-var<workgroup> na: array<vec4<f32>, 520>; // [NK][NM / 4 + 1]
-var<workgroup> nb: array<vec4<f32>, 32>; // [NK][NN / 4]
+// Its tiles live in the wide kernels' arrays: A as [NK][NM / 4 + 1] in `wa`, B as [NK][NN / 4]
+// in `wb`.
 
 @compute @workgroup_size(4, 64, 1)
 fn dense_narrow(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
@@ -431,26 +437,14 @@ fn dense_narrow(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup
   var acc: Block4x4; // zero-initialised (WGSL)
   for (var kt = 0u; kt < p.k; kt += NK) {
     // A: 256 rows x 8 k, 8 per invocation; B: 8 k x 16 columns, one each for the first 128
-    for (var i = 0u; i < 8u; i++) {
-      let e = o.tid + i * 256u;
-      let r = e / NK;
-      let kk = e % NK;
-      na[kk * NA_ROW + r / 4u][r % 4u] = load_x(o.row0 + r, kt + kk, o.xbase, o.nbase);
-    }
+    load_a_tile(o, kt, NK, NA_ROW);
     if (o.tid < NK * NN) {
       let kk = o.tid / NN;
       let c = o.tid % NN;
-      nb[kk * 4u + c / 4u][c % 4u] = load_w(kt + kk, o.col0 + c, o.wbase);
+      wb[kk * 4u + c / 4u][c % 4u] = load_w(kt + kk, o.col0 + c, o.wbase);
     }
     workgroupBarrier();
-    for (var kk = 0u; kk < NK; kk++) {
-      let a = na[kk * NA_ROW + lid.y];
-      let b = nb[kk * 4u + lid.x];
-      acc.c0 = fma(vec4<f32>(a.x), b, acc.c0);
-      acc.c1 = fma(vec4<f32>(a.y), b, acc.c1);
-      acc.c2 = fma(vec4<f32>(a.z), b, acc.c2);
-      acc.c3 = fma(vec4<f32>(a.w), b, acc.c3);
-    }
+    multiply_tile4(&acc, lid.x, lid.y, NK, NA_ROW, NN / 4u);
     workgroupBarrier();
   }
   store_block4(o, lid.x, lid.y, &acc);
