@@ -128,37 +128,42 @@ fn dense(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wi
 
   // written out with constant indices, so that `acc` is never indexed at run time (which
   // can keep a private array out of registers)
-  let ybase = p.y_off + o.z * p.y_member;
-  let bbase = p.b_off + o.z * p.b_member;
-  let obase = o.z * p.out_member;
+  let ob = out_bases(o.z);
   let r = o.row0 + lid.y * 4u;
   let c = o.col0 + lid.x;
-  store_out(r, c, acc[0], ybase, bbase, obase);
-  store_out(r, c + 16u, acc[1], ybase, bbase, obase);
-  store_out(r, c + 32u, acc[2], ybase, bbase, obase);
-  store_out(r, c + 48u, acc[3], ybase, bbase, obase);
-  store_out(r + 1u, c, acc[4], ybase, bbase, obase);
-  store_out(r + 1u, c + 16u, acc[5], ybase, bbase, obase);
-  store_out(r + 1u, c + 32u, acc[6], ybase, bbase, obase);
-  store_out(r + 1u, c + 48u, acc[7], ybase, bbase, obase);
-  store_out(r + 2u, c, acc[8], ybase, bbase, obase);
-  store_out(r + 2u, c + 16u, acc[9], ybase, bbase, obase);
-  store_out(r + 2u, c + 32u, acc[10], ybase, bbase, obase);
-  store_out(r + 2u, c + 48u, acc[11], ybase, bbase, obase);
-  store_out(r + 3u, c, acc[12], ybase, bbase, obase);
-  store_out(r + 3u, c + 16u, acc[13], ybase, bbase, obase);
-  store_out(r + 3u, c + 32u, acc[14], ybase, bbase, obase);
-  store_out(r + 3u, c + 48u, acc[15], ybase, bbase, obase);
+  store_out(r, c, acc[0], ob);
+  store_out(r, c + 16u, acc[1], ob);
+  store_out(r, c + 32u, acc[2], ob);
+  store_out(r, c + 48u, acc[3], ob);
+  store_out(r + 1u, c, acc[4], ob);
+  store_out(r + 1u, c + 16u, acc[5], ob);
+  store_out(r + 1u, c + 32u, acc[6], ob);
+  store_out(r + 1u, c + 48u, acc[7], ob);
+  store_out(r + 2u, c, acc[8], ob);
+  store_out(r + 2u, c + 16u, acc[9], ob);
+  store_out(r + 2u, c + 32u, acc[10], ob);
+  store_out(r + 2u, c + 48u, acc[11], ob);
+  store_out(r + 3u, c, acc[12], ob);
+  store_out(r + 3u, c + 16u, acc[13], ob);
+  store_out(r + 3u, c + 32u, acc[14], ob);
+  store_out(r + 3u, c + 48u, acc[15], ob);
+}
+
+// Member z's offsets into the output, the biases and the output affine map.
+struct OutBases { y: u32, bias: u32, affine: u32 }
+
+fn out_bases(z: u32) -> OutBases {
+  return OutBases(p.y_off + z * p.y_member, p.b_off + z * p.b_member, z * p.out_member);
 }
 
 // One output element: bias, activation and the optional affine map; nothing outside the matrix.
-fn store_out(gr: u32, gc: u32, v: f32, ybase: u32, bbase: u32, obase: u32) {
+fn store_out(gr: u32, gc: u32, v: f32, ob: OutBases) {
   if (gr >= p.m || gc >= p.n) { return; }
-  var o = activate(v + wts[bbase + gc], p.act);
+  var o = activate(v + wts[ob.bias + gc], p.act);
   if ((p.flags & FLAG_OUT_AFFINE) != 0u) {
-    o = o * wts[p.out_scale_off + obase + gc] + wts[p.out_shift_off + obase + gc];
+    o = o * wts[p.out_scale_off + ob.affine + gc] + wts[p.out_shift_off + ob.affine + gc];
   }
-  y[ybase + gr * p.y_stride + gc] = o;
+  y[ob.y + gr * p.y_stride + gc] = o;
 }
 
 // The wide variant for layers of 128 or more outputs: a 128 x 128 workgroup tile, each
@@ -236,24 +241,22 @@ fn multiply_tile(acc: ptr<function, Block8x8>, lx: u32, ly: u32) {
   }
 }
 
-fn store_row(r: u32, ca: u32, cb: u32, lo: vec4<f32>, hi: vec4<f32>, ybase: u32, bbase: u32, obase: u32) {
-  store_quad(r, ca, lo, ybase, bbase, obase);
-  store_quad(r, cb, hi, ybase, bbase, obase);
+fn store_row(r: u32, ca: u32, cb: u32, lo: vec4<f32>, hi: vec4<f32>, ob: OutBases) {
+  store_quad(r, ca, lo, ob);
+  store_quad(r, cb, hi, ob);
 }
 
 fn store_block(r0: u32, ca: u32, cb: u32, z: u32, acc: ptr<function, Block8x8>) {
-  let ybase = p.y_off + z * p.y_member;
-  let bbase = p.b_off + z * p.b_member;
-  let obase = z * p.out_member;
+  let ob = out_bases(z);
   let c = *acc;
-  store_row(r0 + 0u, ca, cb, c.c00, c.c01, ybase, bbase, obase);
-  store_row(r0 + 1u, ca, cb, c.c10, c.c11, ybase, bbase, obase);
-  store_row(r0 + 2u, ca, cb, c.c20, c.c21, ybase, bbase, obase);
-  store_row(r0 + 3u, ca, cb, c.c30, c.c31, ybase, bbase, obase);
-  store_row(r0 + 4u, ca, cb, c.c40, c.c41, ybase, bbase, obase);
-  store_row(r0 + 5u, ca, cb, c.c50, c.c51, ybase, bbase, obase);
-  store_row(r0 + 6u, ca, cb, c.c60, c.c61, ybase, bbase, obase);
-  store_row(r0 + 7u, ca, cb, c.c70, c.c71, ybase, bbase, obase);
+  store_row(r0 + 0u, ca, cb, c.c00, c.c01, ob);
+  store_row(r0 + 1u, ca, cb, c.c10, c.c11, ob);
+  store_row(r0 + 2u, ca, cb, c.c20, c.c21, ob);
+  store_row(r0 + 3u, ca, cb, c.c30, c.c31, ob);
+  store_row(r0 + 4u, ca, cb, c.c40, c.c41, ob);
+  store_row(r0 + 5u, ca, cb, c.c50, c.c51, ob);
+  store_row(r0 + 6u, ca, cb, c.c60, c.c61, ob);
+  store_row(r0 + 7u, ca, cb, c.c70, c.c71, ob);
 }
 
 // Four consecutive k (from ka) of tile row r into the transposed A tile in `wa`, whose k rows
@@ -295,6 +298,14 @@ fn load_w4(gk: u32, gc: u32, wbase: u32) -> vec4<f32> {
   return wts4[(wbase + gk * p.w_stride + gc) / 4u];
 }
 
+// One vec4 of each tile at k-step kt, for the vec4-prefetch kernels: A row ar at k quad aq,
+// B row bk at column quad bq.
+struct Quads { a: vec4<f32>, b: vec4<f32> }
+
+fn load_quads(o: Origin, kt: u32, ar: u32, aq: u32, bk: u32, bq: u32) -> Quads {
+  return Quads(load_x4(o.row0 + ar, kt + aq * 4u, o.xbase, o.nbase), load_w4(kt + bk, o.col0 + bq * 4u, o.wbase));
+}
+
 @compute @workgroup_size(16, 16, 1)
 fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
   let o = tile_origin(wid, lid, WM, WN, 16u);
@@ -304,25 +315,21 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
   let aq = o.tid % 4u;
   let bk0 = o.tid / 32u;
   let bq = o.tid % 32u;
-  var pa0 = load_x4(o.row0 + ar0, aq * 4u, o.xbase, o.nbase);
-  var pa1 = load_x4(o.row0 + ar0 + 64u, aq * 4u, o.xbase, o.nbase);
-  var pb0 = load_w4(bk0, o.col0 + bq * 4u, o.wbase);
-  var pb1 = load_w4(bk0 + 8u, o.col0 + bq * 4u, o.wbase);
+  var q0 = load_quads(o, 0u, ar0, aq, bk0, bq);
+  var q1 = load_quads(o, 0u, ar0 + 64u, aq, bk0 + 8u, bq);
   var acc: Block8x8; // zero-initialised (WGSL)
 
   for (var kt = 0u; kt < p.k; kt += WK) {
     // A is stored transposed ([k][row]), B as it is ([k][column quad])
-    store_a_quad(aq * 4u, WA_ROW, ar0, pa0);
-    store_a_quad(aq * 4u, WA_ROW, ar0 + 64u, pa1);
-    wb[bk0 * 32u + bq] = pb0;
-    wb[(bk0 + 8u) * 32u + bq] = pb1;
+    store_a_quad(aq * 4u, WA_ROW, ar0, q0.a);
+    store_a_quad(aq * 4u, WA_ROW, ar0 + 64u, q1.a);
+    wb[bk0 * 32u + bq] = q0.b;
+    wb[(bk0 + 8u) * 32u + bq] = q1.b;
     workgroupBarrier();
     let kn = kt + WK;
     if (kn < p.k) {
-      pa0 = load_x4(o.row0 + ar0, kn + aq * 4u, o.xbase, o.nbase);
-      pa1 = load_x4(o.row0 + ar0 + 64u, kn + aq * 4u, o.xbase, o.nbase);
-      pb0 = load_w4(kn + bk0, o.col0 + bq * 4u, o.wbase);
-      pb1 = load_w4(kn + bk0 + 8u, o.col0 + bq * 4u, o.wbase);
+      q0 = load_quads(o, kn, ar0, aq, bk0, bq);
+      q1 = load_quads(o, kn, ar0 + 64u, aq, bk0 + 8u, bq);
     }
     multiply_tile(&acc, lid.x, lid.y);
     workgroupBarrier();
@@ -337,11 +344,11 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
 // [BK][BN / 4] in `wb`.
 const S4_ROW: u32 = 17u; // A tile rows padded by one vec4 against bank conflicts
 
-fn store_quad(r: u32, c: u32, v: vec4<f32>, ybase: u32, bbase: u32, obase: u32) {
-  store_out(r, c + 0u, v.x, ybase, bbase, obase);
-  store_out(r, c + 1u, v.y, ybase, bbase, obase);
-  store_out(r, c + 2u, v.z, ybase, bbase, obase);
-  store_out(r, c + 3u, v.w, ybase, bbase, obase);
+fn store_quad(r: u32, c: u32, v: vec4<f32>, ob: OutBases) {
+  store_out(r, c + 0u, v.x, ob);
+  store_out(r, c + 1u, v.y, ob);
+  store_out(r, c + 2u, v.z, ob);
+  store_out(r, c + 3u, v.w, ob);
 }
 
 // An invocation's 4 x 4 block of the small4 kernels: rows r..r+3, columns c..c+3.
@@ -361,16 +368,14 @@ fn multiply_tile4(acc: ptr<function, Block4x4>, lx: u32, ly: u32, ksteps: u32, a
 }
 
 fn store_block4(o: Origin, lx: u32, ly: u32, acc: ptr<function, Block4x4>) {
-  let ybase = p.y_off + o.z * p.y_member;
-  let bbase = p.b_off + o.z * p.b_member;
-  let obase = o.z * p.out_member;
+  let ob = out_bases(o.z);
   let r = o.row0 + ly * 4u;
   let c = o.col0 + lx * 4u;
   let v = *acc;
-  store_quad(r, c, v.c0, ybase, bbase, obase);
-  store_quad(r + 1u, c, v.c1, ybase, bbase, obase);
-  store_quad(r + 2u, c, v.c2, ybase, bbase, obase);
-  store_quad(r + 3u, c, v.c3, ybase, bbase, obase);
+  store_quad(r, c, v.c0, ob);
+  store_quad(r + 1u, c, v.c1, ob);
+  store_quad(r + 2u, c, v.c2, ob);
+  store_quad(r + 3u, c, v.c3, ob);
 }
 
 @compute @workgroup_size(16, 16, 1)
@@ -402,18 +407,16 @@ fn dense_small4v(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgrou
   let aq = o.tid % 4u;
   let bk = o.tid / 16u;
   let bq = o.tid % 16u;
-  var pa = load_x4(o.row0 + ar, aq * 4u, o.xbase, o.nbase);
-  var pb = load_w4(bk, o.col0 + bq * 4u, o.wbase);
+  var q = load_quads(o, 0u, ar, aq, bk, bq);
   var acc: Block4x4; // zero-initialised (WGSL)
   for (var kt = 0u; kt < p.k; kt += BK) {
     // A is stored transposed ([k][row quad][row % 4]), B as it is ([k][column quad])
-    store_a_quad(aq * 4u, S4_ROW, ar, pa);
-    wb[bk * 16u + bq] = pb;
+    store_a_quad(aq * 4u, S4_ROW, ar, q.a);
+    wb[bk * 16u + bq] = q.b;
     workgroupBarrier();
     let kn = kt + BK;
     if (kn < p.k) {
-      pa = load_x4(o.row0 + ar, kn + aq * 4u, o.xbase, o.nbase);
-      pb = load_w4(kn + bk, o.col0 + bq * 4u, o.wbase);
+      q = load_quads(o, kn, ar, aq, bk, bq);
     }
     multiply_tile4(&acc, lid.x, lid.y, BK, S4_ROW, 16u);
     workgroupBarrier();

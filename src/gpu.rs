@@ -44,9 +44,9 @@ pub struct GpuOptions {
     /// At most this many ensemble members per dispatch (default: as many as the adapter's
     /// storage-binding limit allows at the capacity).
     pub members_per_dispatch: Option<usize>,
-    /// The dense kernel of layers with 128 or more outputs (others always use 64 x 64 tiles).
+    /// The dense layers' kernels.
     pub tiles: Tiles,
-    /// With `Tiles::Auto`, the batch size from which wide layers switch to the vec4 kernel
+    /// With `Tiles::Auto`, the batch size from which layers switch to their large-batch kernel
     /// (default [`AUTO_VEC4_ROWS`]; the tests lower it to exercise the switch).
     pub auto_vec4_rows: Option<usize>,
     /// The adapter on this PCI bus id (any spelling [`normalise_pci_bus_id`] reads): how one
@@ -955,7 +955,8 @@ impl GpuBackend {
             checked: opts.checked_shaders,
             spin_wait: opts.spin_wait,
             max_groups: opts.max_groups.unwrap_or(MAX_GROUPS).clamp(1, MAX_GROUPS),
-            profile: opts.profile && timestamps,
+            // (new() refused `profile` above unless the adapter has timestamps)
+            profile: opts.profile,
             marks: Default::default(),
             last_profile: Default::default(),
             host_in: Vec::with_capacity(cap * (od + ad)),

@@ -218,8 +218,8 @@ fn parity(shape: SpecShape, sizes: &[usize], tag: &str) {
 }
 
 /// Every tile kernel choice (64 x 64, 128 x 128, 128 x 128 with vec4 reads, auto, which here
-/// switches to vec4 from 64 rows, and 64 x 64 with vec4 workgroup reads), with and without
-/// wgpu's shader runtime checks, against the CPU.
+/// switches kernels from 64 rows, 64 x 64 with vec4 reads, and 256 x 16 for narrow layers),
+/// with and without wgpu's shader runtime checks, against the CPU.
 fn parity_chunked(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>) {
     for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Auto, common::Tiles::Small4, common::Tiles::Narrow] {
         for checked in [false, true] {

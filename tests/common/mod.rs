@@ -33,8 +33,6 @@ pub fn gpu(spec: EngineSpec, capacity: usize) -> Option<GpuBackend> {
     gpu_with(spec, capacity, None, Tiles::Auto, false)
 }
 
-/// As [`gpu`], with at most `members` ensemble members per dispatch, the wide layers on the
-/// given kernel, optionally with wgpu's shader runtime checks.
 /// The GPU options of the tests: the adapter from `TRIAGE_TEST_ADAPTER`, software allowed, the
 /// vec4 switch from 64 rows (so that the parity sizes run both kernels of `Auto`), and few
 /// workgroups per score and gate dispatch (so that the larger batches stride).
@@ -48,6 +46,8 @@ pub fn gpu_options() -> GpuOptions {
     }
 }
 
+/// As [`gpu`], with at most `members` ensemble members per dispatch, the dense layers on the
+/// given kernels, optionally with wgpu's shader runtime checks.
 pub fn gpu_with(spec: EngineSpec, capacity: usize, members: Option<usize>, tiles: Tiles, checked_shaders: bool) -> Option<GpuBackend> {
     gpu_from(spec, capacity, &GpuOptions { members_per_dispatch: members, tiles, checked_shaders, ..gpu_options() })
 }
