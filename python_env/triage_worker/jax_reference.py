@@ -323,6 +323,16 @@ def make_loop(bundle, policy, method, alpha, sensor_scale, samples):
     return reset, step_jit, jax.jit(bare)
 
 
+def _call_times(jax, call, steps):
+    """Seconds of each of `steps` calls of `call` (no arguments), each waited for."""
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(call())
+        times.append(time.perf_counter() - t0)
+    return times
+
+
 def bench_decide(bundle, policy, args):
     """Milliseconds per jitted scoring+gates+policy step alone (no physics): the part of the
     reference that the engine's scoring backend does."""
@@ -339,27 +349,17 @@ def bench_decide(bundle, policy, args):
         obs = rng.normal(0.0, 0.2, (n, policy["obs_mean"].shape[0])).astype(np.float32)
         inputs = [jnp.asarray(obs + rng.normal(0.0, 0.05, obs.shape).astype(np.float32)) for _ in range(3)]
         act = jnp.asarray(rng.uniform(-1, 1, (n, 8)).astype(np.float32))
-        t0 = time.perf_counter()
-        jax.block_until_ready(decide(inputs[0], inputs[1], inputs[2], act, True, rules))
-        compile_s = time.perf_counter() - t0
-        times = []
-        for _ in range(args.steps):
-            t0 = time.perf_counter()
-            jax.block_until_ready(decide(inputs[0], inputs[1], inputs[2], act, True, rules))
-            times.append(time.perf_counter() - t0)
+        call = lambda: decide(inputs[0], inputs[1], inputs[2], act, True, rules)
+        (compile_s,) = _call_times(jax, call, 1)
+        times = _call_times(jax, call, args.steps)
         row = {"n": n, "reps": args.steps, "device": str(jax.devices()[0]), "compile_s": compile_s,
                "decide_median_ms": 1e3 * float(np.median(times)), "decide_min_ms": 1e3 * float(np.min(times))}
         # the scores alone (Mahalanobis + ensemble, as the issue's JAX figures), float32 HIGHEST
         # and the default precision (TF32 on recent NVIDIA cards)
         for name, fn in (("scores_highest", scores_hi), ("scores_default", scores_default)):
-            jax.block_until_ready(fn(inputs[0], inputs[2], act))
-            jax.block_until_ready(fn(inputs[0], inputs[2], act))
-            st = []
-            for _ in range(args.steps):
-                t0 = time.perf_counter()
-                jax.block_until_ready(fn(inputs[0], inputs[2], act))
-                st.append(time.perf_counter() - t0)
-            row[f"{name}_median_ms"] = 1e3 * float(np.median(st))
+            call = lambda: fn(inputs[0], inputs[2], act)  # noqa: B023 - called within this iteration
+            _call_times(jax, call, 2)  # compile and warm up
+            row[f"{name}_median_ms"] = 1e3 * float(np.median(_call_times(jax, call, args.steps)))
         print(json.dumps(row), file=sys.stderr, flush=True)
         rows.append(row)
     return rows
