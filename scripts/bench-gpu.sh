@@ -3,19 +3,22 @@
 # the device's 10-minute limit). On the GPU machine, from the repository root:
 #
 #   source .device/env.sh && bash scripts/bench-gpu.sh engine    "$OUT"
-#       adapters, the GPU parity tests, `bench kernels` in six variants (four with every dispatch timed), bare MJX through the worker, the engine's loop
-#       (default, with --spin-wait, and with 2 groups)
+#       adapters, the GPU parity tests, `bench kernels` in seven variants (five with every
+#       dispatch timed), bare MJX through the worker, the engine's loop (default, with
+#       --spin-wait, and with 2 groups)
 #   (or the same in two calls: part "kernels", the adapters and `bench kernels`; part "loop", the rest)
 #   source .device/env.sh && bash scripts/bench-gpu.sh reference "$OUT"
-# The device returns at most 8 files a call, so every part ends by packing OUT into OUT/all.tgz
-# (the last part of a command packs everything); unpack it here before bench_report.py.
 #       the pure-JAX reference's scoring step alone, then its whole loop and bare MJX stepping in
 #       one process, at the same sizes
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
+# The device returns at most 8 files a call, so every part ends by packing OUT into OUT/all.tgz
+# (the last part of a command packs everything); unpack it here before bench_report.py.
+#
 # Then, on this machine, with the folders that came back:
-#   python3 scripts/bench_report.py OUT_engine OUT_reference [OUT_scaling] > experiments/results/bench-h100.md
+#   python3 scripts/bench_report.py OUT_engine OUT_reference [OUT_scaling] > experiments/results/h100/<run>/report.md
+# (bench-h100.md and kernels-h100.md summarise those tables)
 #
 # Environment: TRIAGE_BIN (default target/release/triage), BUNDLE (default .device-bundle: a copy
 # of experiments/bundles/default without data.safetensors, small enough to carry), SIZES

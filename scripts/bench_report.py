@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Builds the Markdown of the GPU benchmark results from what `scripts/bench-gpu.sh` wrote.
 
-    python3 scripts/bench_report.py DIR [DIR ...] > experiments/results/bench-h100.md
+    python3 scripts/bench_report.py DIR [DIR ...] > experiments/results/h100/<run>/report.md
 
 DIRs are the OUT folders of the `engine`, `reference` and `scaling` parts (any subset). Every
 figure comes from their JSON files; nothing is typed in. Targets (issue: throughput): at
