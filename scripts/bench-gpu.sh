@@ -4,8 +4,9 @@
 #
 #   source .device/env.sh && bash scripts/bench-gpu.sh engine    "$OUT"
 #       adapters, the GPU parity tests, `bench kernels` in seven variants (five with every
-#       dispatch timed), bare MJX through the worker, the engine's loop (default, with
-#       --spin-wait, and with 2 groups)
+#       dispatch timed), bare MJX through the worker (shared file, and pipes), the engine's loop
+#       (default; with --spin-wait; with --spin-wait, the arrays through the pipes and the sensor
+#       draws on use, as stop 11 ran it; with 2 groups where GROUPS2=1)
 #   (or the same in two calls: part "kernels", the adapters and `bench kernels`; part "loop", the rest)
 #   source .device/env.sh && bash scripts/bench-gpu.sh reference "$OUT"
 #       the pure-JAX reference's scoring step alone, then its whole loop and bare MJX stepping in
@@ -24,7 +25,7 @@
 # of experiments/bundles/default without data.safetensors, small enough to carry), SIZES
 # (default 256,1024,4096,16384), STEPS (default 100), TRIAGE_PYTHON (default python3), WIDE=1 (also
 # the scalar-read 128 x 128 kernel), CHECKED=1 (also wgpu's checks on), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part),
-# LOOP_SIZES and SIZES2 (the plain loop's sizes, and the tuned and grouped loops'; empty skips),
+# LOOP_SIZES and SIZES2 (the plain loop's sizes, and the tuned ones'; empty skips), GROUPS2=1 (also 2 groups),
 # REF_SIZES (the full reference loop's sizes; default SIZES); for a dry
 # run on a machine without a GPU: PHYSICS=mujoco GPU_FLAGS=--allow-software SIZES=64 STEPS=3.
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
@@ -93,10 +94,15 @@ case "$part" in
     sizes2=${SIZES2-4096,16384}
     [ -n "$loop_sizes" ] && run pipeline "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --bundle "$bundle" --sizes "$loop_sizes" --steps "$steps" --json "$out/pipeline.json"
     [ -n "$sizes2" ] && run pipeline-tuned "$triage" bench pipeline --backend gpu "${gflags[@]}" --spin-wait --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-tuned.json"
-    [ -n "$sizes2" ] && run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-2groups.json"
+    # stop 11's tuned loop in the same run: arrays through the pipes, sensor draws on use
+    [ -n "$sizes2" ] && run pipeline-pipes "$triage" bench pipeline --backend gpu "${gflags[@]}" --spin-wait --transport pipe --draw-ahead false --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-pipes.json"
+    if [ "${GROUPS2:-0}" = 1 ] && [ -n "$sizes2" ]; then
+      run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-2groups.json"
+    fi
     # bare MJX through the worker (the reference part also times bare MJX, in its own process)
     if [ "${PHYSICS_BENCH:-1}" = 1 ]; then
       run physics "$triage" bench physics --physics "$physics" --sizes "$sizes" --steps "$steps" --json "$out/physics.json"
+      run physics-pipes "$triage" bench physics --physics "$physics" --transport pipe --sizes "$sizes" --steps "$steps" --json "$out/physics-pipes.json"
     fi
     ;;
   kernels) ;;

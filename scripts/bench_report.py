@@ -115,32 +115,39 @@ def main(dirs):
             out.append("\nA ratio below 1 means the engine is faster.\n")
 
     pipe = load(dirs, "pipeline*.json")
-    phys = {r["n"]: r for r in load(dirs, "physics*.json")}
+    phys = {r["n"]: r for r in load(dirs, "physics.json")}
+    physp = {r["n"]: r for r in load(dirs, "physics-pipes.json")}
     ref = {r["n"]: r for r in load(dirs, "jax-reference.json")}
     if pipe or ref:
         out.append("## The evaluation loop (Decomposed, compound condition), environment steps/s\n")
         sizes = sorted({r["n"] for r in pipe} | set(ref) | set(phys))
-        one = {r["n"]: r for r in pipe if "groups" not in r["backend"] and "spin wait" not in r["backend"]}
-        tuned = {r["n"]: r for r in pipe if "groups" not in r["backend"] and "spin wait" in r["backend"]}
-        two = {r["n"]: r for r in pipe if "groups" in r["backend"]}
-        out.append("| N | bare MJX (in process) | MJX through the worker | engine loop | engine, spin wait | engine, 2 groups | JAX reference | best engine / bare | best engine / reference |")
-        out.append("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        def variant(r):
+            if "groups" in r["backend"]:
+                return "groups"
+            spin = "spin wait" in r["backend"]
+            # rows from before the shared file and the draws ahead have neither field
+            old = r.get("transport", "pipe") == "pipe" and not r.get("draw_ahead", False)
+            return ("pipes" if old else "tuned") if spin else "plain"
+
+        by = {v: {r["n"]: r for r in pipe if variant(r) == v} for v in ("plain", "tuned", "pipes", "groups")}
+        out.append("| N | bare MJX (in process) | MJX through the worker (shared file / pipes) | engine loop | engine, spin wait | engine, spin wait, pipes, draws on use | engine, 2 groups | JAX reference | best engine / bare | best engine / reference |")
+        out.append("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for n in sizes:
             bare = ref.get(n, {}).get("bare_mjx_env_steps_per_s")
             jr = ref.get(n, {}).get("reference_env_steps_per_s")
-            e1 = one.get(n, {}).get("env_steps_per_s")
-            e2 = two.get(n, {}).get("env_steps_per_s")
-            et = tuned.get(n, {}).get("env_steps_per_s")
-            best = max([x for x in (e1, et, e2) if x is not None], default=None)
+            es = [by[v].get(n, {}).get("env_steps_per_s") for v in ("plain", "tuned", "pipes", "groups")]
+            best = max([x for x in es if x is not None], default=None)
             r1 = None if best is None or not bare else best / bare
             r2 = None if best is None or not jr else best / jr
-            out.append(f"| {n} | {fmt(bare)} | {fmt(phys.get(n, {}).get('env_steps_per_s'))} | {fmt(e1)} | {fmt(et)} | {fmt(e2)} | {fmt(jr)} | {fmt(r1, 2)} | {fmt(r2, 2)} |")
+            cells = " | ".join(fmt(x) for x in es)
+            out.append(f"| {n} | {fmt(bare)} | {fmt(phys.get(n, {}).get('env_steps_per_s'))} / {fmt(physp.get(n, {}).get('env_steps_per_s'))} | {cells} | {fmt(jr)} | {fmt(r1, 2)} | {fmt(r2, 2)} |")
         out.append("\nTargets at N = 4096: best engine / bare at least 0.90, best engine / reference at least 1.00.\n")
         out.append("### Where the engine's time goes (ms per control step)\n")
-        out.append("| backend | N | physics | transfer | sensor | scoring+policy | of which GPU | bookkeeping | reset/other |")
-        out.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+        out.append("| backend | transport | draw ahead | N | physics | transfer | sensor | sensor drawn ahead | scoring+policy | of which GPU | bookkeeping | reset/other |")
+        out.append("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for r in pipe:
-            out.append(f"| {r['backend']} | {r['n']} | {r['physics_ms']:.2f} | {r['transfer_ms']:.2f} | {r['sensor_ms']:.2f} | {r['scoring_policy_ms']:.2f} | "
+            out.append(f"| {r['backend']} | {r.get('transport', 'pipe')} | {'yes' if r.get('draw_ahead') else 'no'} | {r['n']} | {r['physics_ms']:.2f} | "
+                       f"{r['transfer_ms']:.2f} | {r['sensor_ms']:.2f} | {fmt(r.get('sensor_ahead_ms'), 2)} | {r['scoring_policy_ms']:.2f} | "
                        f"{fmt(r.get('scoring_device_ms'), 2)} | {r['bookkeeping_ms']:.2f} | {r['reset_other_ms']:.2f} |")
         out.append("")
 

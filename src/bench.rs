@@ -321,7 +321,10 @@ pub struct PipelineRow {
     /// Milliseconds per control step in each stage.
     pub physics_ms: f64,
     pub transfer_ms: f64,
+    /// The sensor model in the step (adding the draws, and the draws not taken ahead).
     pub sensor_ms: f64,
+    /// Sensor draws taken ahead, while the worker stepped the physics (hidden where shorter).
+    pub sensor_ahead_ms: f64,
     pub scoring_policy_ms: f64,
     /// Of scoring+policy, the GPU's own time in the compute pass (timestamps; None on the CPU).
     pub scoring_device_ms: Option<f64>,
@@ -332,6 +335,10 @@ pub struct PipelineRow {
     pub device_buffers_mib: f64,
     /// Where each group ran (`default`, or a GPU's name and PCI bus id); set by the caller.
     pub placements: Vec<String>,
+    /// How the arrays crossed to the workers (`shm` or `pipe`); set by the caller.
+    pub transport: String,
+    /// Whether the sensor draws were taken while the physics ran.
+    pub draw_ahead: bool,
 }
 
 /// Resident and peak resident memory of this process, MiB (Linux; 0 elsewhere).
@@ -350,7 +357,8 @@ pub fn host_memory_mib() -> (f64, f64) {
 
 /// The Decomposed loop under the compound condition for `steps` steps on `n` environments,
 /// split into one group per (worker, backend) pair, the groups' physics and scoring overlapped
-/// (one group: the plain loop).
+/// (one group: the plain loop); `draw_ahead` takes the sensor draws while the physics runs.
+#[allow(clippy::too_many_arguments)]
 pub fn bench_pipeline_at(
     physics: &mut [&mut dyn crate::worker::Physics],
     backends: &mut [Box<dyn ScoringBackend>],
@@ -359,6 +367,7 @@ pub fn bench_pipeline_at(
     n: usize,
     steps: usize,
     seed: u64,
+    draw_ahead: bool,
 ) -> Result<PipelineRow> {
     use crate::evaluate::Method;
     use crate::rollout::{run_episodes_grouped, Condition, Controller, Recovery, TriageController};
@@ -368,6 +377,7 @@ pub fn bench_pipeline_at(
     let gates = Method::Decomposed.gates(tau_alea, tau_epis, 0.3);
     let mut ctls: Vec<TriageController<'_>> =
         backends.iter_mut().map(|b| TriageController::new(b.as_mut(), gates, Recovery::Oracle { samples: 5 })).collect();
+    ctls.iter_mut().for_each(|c| c.draw_ahead = draw_ahead);
     let cond = Condition::parse("compound")?;
     let per_group = n.div_ceil(groups);
     let mut refs: Vec<&mut dyn Controller> = ctls.iter_mut().map(|c| c as &mut dyn Controller).collect();
@@ -388,27 +398,30 @@ pub fn bench_pipeline_at(
         physics_ms: per(o.physics_s),
         transfer_ms: per((o.worker_call_s - o.physics_s).max(0.0)),
         sensor_ms: per(sensor_s),
+        sensor_ahead_ms: per(o.ahead_s),
         scoring_policy_ms: per(score_s),
         scoring_device_ms: device_s.map(per),
         bookkeeping_ms: per(o.controller_s - sensor_s - score_s),
-        reset_other_ms: per(o.wall_s - o.controller_s - o.worker_call_s),
+        reset_other_ms: per(o.wall_s - o.controller_s - o.worker_call_s - o.ahead_s),
         host_rss_mib: rss,
         host_peak_mib: peak,
         device_buffers_mib: device as f64 / (1 << 20) as f64,
         placements: Vec::new(),
+        transport: String::new(),
+        draw_ahead,
     })
 }
 
 /// A Markdown table of pipeline rows.
 pub fn pipeline_table(rows: &[PipelineRow]) -> String {
     let mut s = String::from(
-        "| backend | physics | N | env-steps/s | physics ms | transfer ms | sensor ms | scoring+policy ms | of which GPU ms | bookkeeping ms | reset/other ms | host RSS MiB (peak) | device buffers MiB |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| backend | physics | transport | draw ahead | N | env-steps/s | physics ms | transfer ms | sensor ms | sensor drawn ahead ms | scoring+policy ms | of which GPU ms | bookkeeping ms | reset/other ms | host RSS MiB (peak) | device buffers MiB |\n|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let dev = r.scoring_device_ms.map(|d| format!("{d:.2}")).unwrap_or_else(|| "-".into());
         s.push_str(&format!(
-            "| {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {dev} | {:.2} | {:.2} | {:.0} ({:.0}) | {:.1} |\n",
-            r.backend, r.physics, r.n, r.env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.scoring_policy_ms, r.bookkeeping_ms, r.reset_other_ms, r.host_rss_mib, r.host_peak_mib, r.device_buffers_mib
+            "| {} | {} | {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {dev} | {:.2} | {:.2} | {:.0} ({:.0}) | {:.1} |\n",
+            r.backend, r.physics, r.transport, if r.draw_ahead { "yes" } else { "no" }, r.n, r.env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.sensor_ahead_ms, r.scoring_policy_ms, r.bookkeeping_ms, r.reset_other_ms, r.host_rss_mib, r.host_peak_mib, r.device_buffers_mib
         ));
     }
     s

@@ -319,6 +319,10 @@ enum BenchCmd {
         /// Seed of resets, sensor noise and actions.
         #[arg(long, default_value_t = 11)]
         seed: u64,
+        /// Take each step's sensor draws while the worker steps the physics (same bits as
+        /// drawing them on use; `false` measures the loop without this overlap).
+        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+        draw_ahead: bool,
         #[command(flatten)]
         place: PlaceArgs,
         #[command(flatten)]
@@ -402,6 +406,10 @@ struct WorkerArgs {
     /// Seconds of silence after which the worker counts as hung.
     #[arg(long, default_value_t = 300.0)]
     worker_timeout: f64,
+    /// How observations and actions cross: shm (a file both processes map, under /dev/shm;
+    /// falls back to pipe where it cannot be made) or pipe (in the frames).
+    #[arg(long, value_enum, default_value_t = triage::worker::Transport::Shm)]
+    transport: triage::worker::Transport,
 }
 
 impl WorkerArgs {
@@ -412,6 +420,7 @@ impl WorkerArgs {
             threads: self.threads,
             timeout: std::time::Duration::from_secs_f64(self.worker_timeout),
             env: Vec::new(),
+            transport: self.transport,
         }
     }
 }
@@ -679,7 +688,7 @@ fn run() -> Result<()> {
             }
             report(&rows, &table, out)
         }
-        Cmd::Bench(BenchCmd::Pipeline { sizes, steps, bundle, policy, backend, physics, seed, place, worker, gpu, out }) => {
+        Cmd::Bench(BenchCmd::Pipeline { sizes, steps, bundle, policy, backend, physics, seed, draw_ahead, place, worker, gpu, out }) => {
             if sizes.is_empty() || sizes.contains(&0) || steps < 2 {
                 bail!("--sizes needs positive batch sizes and --steps at least 2");
             }
@@ -699,10 +708,11 @@ fn run() -> Result<()> {
             for &n in &sizes {
                 let mut wr: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();
                 // an untimed short run first (MJX compiles per batch size)
-                bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, 2, seed)?;
-                let mut r = bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, steps, seed).with_context(|| format!("N = {n}"))?;
+                bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, 2, seed, draw_ahead)?;
+                let mut r = bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, steps, seed, draw_ahead).with_context(|| format!("N = {n}"))?;
                 r.placements = places.iter().map(|p| p.label.clone()).collect();
-                eprintln!("  N={:>6} {:>9.0} env-steps/s (physics {:.2} ms, transfer {:.2} ms, scoring+policy {:.2} ms per step)", n, r.env_steps_per_s, r.physics_ms, r.transfer_ms, r.scoring_policy_ms);
+                r.transport = ws[0].transport().as_str().to_string();
+                eprintln!("  N={:>6} {:>9.0} env-steps/s (physics {:.2} ms, transfer {:.2} ms, sensor {:.2} ms (+{:.2} ahead), scoring+policy {:.2} ms per step)", n, r.env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.sensor_ahead_ms, r.scoring_policy_ms);
                 rows.push(r);
             }
             for w in ws {

@@ -2,7 +2,7 @@
 //! over a batch of environments.
 
 use crate::error::{Result, TriageError};
-use crate::sensor::{wilson95, SensorModel, SensorNoise};
+use crate::sensor::{wilson95, Draw, SensorModel, SensorNoise};
 use crate::worker::Physics;
 use crate::ScoringBackend;
 use serde::{Deserialize, Serialize};
@@ -64,17 +64,22 @@ pub trait Controller {
     fn act(&mut self, t: usize, obs_phys: &[f32], valid: &[bool], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()>;
     /// The batch's last observation, after its last step.
     fn end(&mut self, _obs_phys: &[f32], _valid: &[bool]) {}
+    /// Called while the physics of the next step runs: take that step's sensor draws now
+    /// ([`SensorNoise::draw_ahead`]), so that `act` only adds them. Same bits either way.
+    fn draw_ahead(&mut self, _noise: &mut SensorNoise) {}
 }
 
 /// The frozen policy on raw (sensor) observations, with no intervention.
 pub struct PolicyOnly<'a> {
     pub backend: &'a mut dyn ScoringBackend,
+    /// Take each step's sensor draws while the physics runs (same bits; see [`Controller::draw_ahead`]).
+    pub draw_ahead: bool,
     raw: Vec<f32>,
 }
 
 impl<'a> PolicyOnly<'a> {
     pub fn new(backend: &'a mut dyn ScoringBackend) -> Self {
-        PolicyOnly { backend, raw: Vec::new() }
+        PolicyOnly { backend, draw_ahead: true, raw: Vec::new() }
     }
 }
 
@@ -82,8 +87,13 @@ impl Controller for PolicyOnly<'_> {
     fn begin(&mut self, _n: usize) {}
     fn act(&mut self, _t: usize, obs_phys: &[f32], _valid: &[bool], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()> {
         self.raw.resize(obs_phys.len(), 0.0);
-        noise.corrupt(obs_phys, &mut self.raw);
+        noise.corrupt(obs_phys, &mut self.raw)?;
         self.backend.policy(&self.raw, actions)
+    }
+    fn draw_ahead(&mut self, noise: &mut SensorNoise) {
+        if self.draw_ahead {
+            noise.draw_ahead(&[Draw::Corrupt]);
+        }
     }
 }
 
@@ -104,6 +114,8 @@ pub struct Outcome {
     pub worker_call_s: f64,
     /// Seconds inside the controller (sensor model, scoring, policy, gates, bookkeeping).
     pub controller_s: f64,
+    /// Seconds taking sensor draws ahead, while the worker stepped the physics.
+    pub ahead_s: f64,
 }
 
 /// Runs `episodes` episodes of `steps` control steps in batches of up to `envs`.
@@ -144,7 +156,7 @@ pub fn run_episodes_grouped(
     let (od, ad) = (physics[0].info().obs_dim, physics[0].info().act_dim);
     let t0 = std::time::Instant::now();
     let (mut done, mut successes, mut invalid, mut batch) = (0usize, 0usize, 0usize, 0u64);
-    let (mut physics_s, mut worker_call_s, mut controller_s) = (0.0f64, 0.0f64, 0.0f64);
+    let (mut physics_s, mut worker_call_s, mut controller_s, mut ahead_s) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
     while done < episodes {
         // one round: up to one batch per group
         let mut live = Vec::new();
@@ -175,7 +187,12 @@ pub fn run_episodes_grouped(
                 let tw = std::time::Instant::now();
                 controller_s += (tw - tc).as_secs_f64();
                 physics[*g].send_step(actions)?;
-                worker_call_s += tw.elapsed().as_secs_f64();
+                let ta = std::time::Instant::now();
+                worker_call_s += (ta - tw).as_secs_f64();
+                if t + 1 < steps {
+                    controllers[*g].draw_ahead(noise);
+                    ahead_s += ta.elapsed().as_secs_f64();
+                }
             }
         }
         for (g, o, _, _) in live.iter_mut() {
@@ -203,6 +220,7 @@ pub fn run_episodes_grouped(
         physics_s,
         worker_call_s,
         controller_s,
+        ahead_s,
     })
 }
 
@@ -262,12 +280,15 @@ pub struct TriageController<'a> {
     pub gates: crate::controller::Gates,
     pub recovery: Recovery,
     pub record: StepRecord,
+    /// Take each step's sensor draws while the physics runs (same bits; see [`Controller::draw_ahead`]).
+    pub draw_ahead: bool,
     /// Cube heights (obs dim 20) per step of the first `keep_heights` environments of the first batch.
     pub heights: Vec<Vec<f32>>,
     pub keep_heights: usize,
     /// Seconds spent in the sensor model (corruption and recovery) and in the backend's step.
     pub sensor_s: f64,
     pub score_s: f64,
+
     /// Of `score_s`, the device's own time (GPU timestamps); None where the backend has none.
     pub device_s: Option<f64>,
     batches: usize,
@@ -285,6 +306,7 @@ impl<'a> TriageController<'a> {
             backend,
             gates,
             recovery,
+            draw_ahead: true,
             record: StepRecord::default(),
             heights: vec![],
             keep_heights: 0,
@@ -316,10 +338,10 @@ impl Controller for TriageController<'_> {
         self.raw.resize(obs_phys.len(), 0.0);
         self.rec.resize(obs_phys.len(), 0.0);
         let t_sensor = std::time::Instant::now();
-        noise.corrupt(obs_phys, &mut self.raw);
+        noise.corrupt(obs_phys, &mut self.raw)?;
         match self.recovery {
             _ if self.gates.recover == crate::controller::GateRule::Never => self.rec.copy_from_slice(&self.raw),
-            Recovery::Oracle { samples } => noise.recover(obs_phys, samples, &mut self.rec),
+            Recovery::Oracle { samples } => noise.recover(obs_phys, samples, &mut self.rec)?,
             Recovery::Filter { weight } => {
                 if t == 0 || self.filter.len() != self.raw.len() {
                     self.filter = self.raw.clone();
@@ -374,5 +396,17 @@ impl Controller for TriageController<'_> {
         self.prev_act.copy_from_slice(&self.out.actions);
         actions.copy_from_slice(&self.out.actions);
         Ok(())
+    }
+
+    fn draw_ahead(&mut self, noise: &mut SensorNoise) {
+        if !self.draw_ahead {
+            return;
+        }
+        match self.recovery {
+            Recovery::Oracle { samples } if self.gates.recover != crate::controller::GateRule::Never => {
+                noise.draw_ahead(&[Draw::Corrupt, Draw::Recover(samples)])
+            }
+            _ => noise.draw_ahead(&[Draw::Corrupt]),
+        }
     }
 }

@@ -3,6 +3,7 @@
 
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
+use crate::error::{Result, TriageError};
 use serde::{Deserialize, Serialize};
 
 /// Per-dimension noise standard deviations of the sensor model.
@@ -33,10 +34,26 @@ impl SensorModel {
     }
 }
 
-/// One RNG stream per environment.
+/// Which draws one use of the sensor model takes from every environment's stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Draw {
+    /// One standard normal per noisy dim ([`SensorNoise::corrupt`]).
+    Corrupt,
+    /// `k` standard normals per noisy dim, summed ([`SensorNoise::recover`]).
+    Recover(usize),
+}
+
+/// One RNG stream per environment. Its draws depend only on the stream, never on the
+/// observation, so they can be taken ahead of time ([`SensorNoise::draw_ahead`]), while the
+/// physics of the step that will use them runs, with the same bits as drawing them on use.
 pub struct SensorNoise {
     model: SensorModel,
     rngs: Vec<rand::rngs::StdRng>,
+    /// Indices of the dims with sigma > 0.
+    noisy: Vec<usize>,
+    /// Draws taken ahead, oldest first: per environment, one value per noisy dim.
+    ahead: std::collections::VecDeque<(Draw, Vec<f32>)>,
+    spare: Vec<Vec<f32>>,
 }
 
 impl SensorNoise {
@@ -45,50 +62,112 @@ impl SensorNoise {
         let rngs = (0..n as u64)
             .map(|i| rand::rngs::StdRng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (first + i).wrapping_mul(0xD1B5_4A32_D192_ED03)))
             .collect();
-        SensorNoise { model, rngs }
+        let noisy = (0..model.sigma.len()).filter(|&j| model.sigma[j] > 0.0).collect();
+        SensorNoise { model, rngs, noisy, ahead: Default::default(), spare: vec![] }
     }
 
     pub fn model(&self) -> &SensorModel {
         &self.model
     }
 
-    /// `out = clean + eps`, row by row.
-    pub fn corrupt(&mut self, clean: &[f32], out: &mut [f32]) {
-        out.copy_from_slice(clean);
-        if self.model.is_clean() {
-            return;
+    /// Environments (streams).
+    pub fn len(&self) -> usize {
+        self.rngs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rngs.is_empty()
+    }
+
+    /// Takes the draws of the next uses, in order, from every stream now, on every core; the
+    /// next calls of [`corrupt`](Self::corrupt) and [`recover`](Self::recover) use them. A
+    /// call that does not match the plan is an error (the streams have moved on).
+    pub fn draw_ahead(&mut self, plan: &[Draw]) {
+        for &d in plan {
+            if d == Draw::Recover(0) || self.noisy.is_empty() {
+                continue;
+            }
+            let vals = self.draw(d);
+            self.ahead.push_back((d, vals));
         }
-        let sigma = &self.model.sigma;
-        rows_in_parallel(out, sigma.len(), &mut self.rngs, |row, rng| {
-            for (v, s) in row.iter_mut().zip(sigma) {
-                if *s > 0.0 {
+    }
+
+    /// Draws taken ahead and not yet used.
+    pub fn pending(&self) -> usize {
+        self.ahead.len()
+    }
+
+    fn draw(&mut self, d: Draw) -> Vec<f32> {
+        let m = self.noisy.len();
+        let mut vals = self.spare.pop().unwrap_or_default();
+        vals.resize(self.rngs.len() * m, 0.0);
+        let k = match d {
+            Draw::Corrupt => 1,
+            Draw::Recover(k) => k,
+        };
+        rows_in_parallel(&mut vals, m, &mut self.rngs, |row, rng| {
+            for v in row.iter_mut() {
+                let mut acc: f32 = StandardNormal.sample(rng);
+                for _ in 1..k {
                     let z: f32 = StandardNormal.sample(rng);
-                    *v += s * z;
+                    acc += z;
                 }
+                *v = acc;
             }
         });
+        vals
+    }
+
+    /// The draws for `d`: taken ahead, or now.
+    fn take(&mut self, d: Draw) -> Result<Vec<f32>> {
+        match self.ahead.pop_front() {
+            None => Ok(self.draw(d)),
+            Some((want, vals)) if want == d => Ok(vals),
+            Some((want, _)) => Err(TriageError::Config(format!(
+                "sensor noise was drawn ahead for {want:?} but {d:?} was asked: the controller's draw plan does not match its calls"
+            ))),
+        }
+    }
+
+    /// `out = clean + scale * draws` on the noisy dims, where the draws are sums of `k` normals.
+    fn apply(&mut self, d: Draw, clean: &[f32], out: &mut [f32]) -> Result<()> {
+        out.copy_from_slice(clean);
+        let k = match d {
+            Draw::Corrupt => 1,
+            Draw::Recover(k) => k,
+        };
+        if self.noisy.is_empty() || k == 0 {
+            return Ok(());
+        }
+        let dim = self.model.sigma.len();
+        if clean.len() != self.rngs.len() * dim {
+            return Err(TriageError::Shape(format!(
+                "sensor model for {} environments of {dim} dims got {} values",
+                self.rngs.len(),
+                clean.len()
+            )));
+        }
+        let vals = self.take(d)?;
+        let inv = 1.0 / k as f32;
+        let m = self.noisy.len();
+        for (row, z) in out.chunks_exact_mut(dim).zip(vals.chunks_exact(m)) {
+            for (&j, &acc) in self.noisy.iter().zip(z) {
+                let s = self.model.sigma[j];
+                row[j] += if k == 1 { s * acc } else { s * acc * inv };
+            }
+        }
+        self.spare.push(vals);
+        Ok(())
+    }
+
+    /// `out = clean + eps`, row by row.
+    pub fn corrupt(&mut self, clean: &[f32], out: &mut [f32]) -> Result<()> {
+        self.apply(Draw::Corrupt, clean, out)
     }
 
     /// Oracle recovery: the mean of `k` fresh sensor samples of the clean observation.
-    pub fn recover(&mut self, clean: &[f32], k: usize, out: &mut [f32]) {
-        out.copy_from_slice(clean);
-        if self.model.is_clean() || k == 0 {
-            return;
-        }
-        let inv = 1.0 / k as f32;
-        let sigma = &self.model.sigma;
-        rows_in_parallel(out, sigma.len(), &mut self.rngs, |row, rng| {
-            for (v, s) in row.iter_mut().zip(sigma) {
-                if *s > 0.0 {
-                    let mut acc = 0.0f32;
-                    for _ in 0..k {
-                        let z: f32 = StandardNormal.sample(rng);
-                        acc += z;
-                    }
-                    *v += s * acc * inv;
-                }
-            }
-        });
+    pub fn recover(&mut self, clean: &[f32], k: usize, out: &mut [f32]) -> Result<()> {
+        self.apply(Draw::Recover(k), clean, out)
     }
 }
 
@@ -158,8 +237,8 @@ mod tests {
         let mut noise = SensorNoise::new(m.clone(), 5, 0, n);
         let mut raw = vec![0.0; n * 36];
         let mut rec = vec![0.0; n * 36];
-        noise.corrupt(&clean, &mut raw);
-        noise.recover(&clean, 5, &mut rec);
+        noise.corrupt(&clean, &mut raw).unwrap();
+        noise.recover(&clean, 5, &mut rec).unwrap();
         for j in [0usize, 12, 19, 30] {
             let var = |x: &[f32]| (0..n).map(|i| ((x[i * 36 + j] - clean[i * 36 + j]) as f64).powi(2)).sum::<f64>() / n as f64;
             let s2 = (m.sigma[j] as f64).powi(2);
@@ -184,16 +263,52 @@ mod tests {
         let clean: Vec<f32> = (0..n * 36).map(|i| (i % 11) as f32 * 0.05).collect();
         let (mut raw, mut rec) = (vec![0.0; n * 36], vec![0.0; n * 36]);
         let mut noise = SensorNoise::new(m.clone(), 21, 3, n);
-        noise.corrupt(&clean, &mut raw);
-        noise.recover(&clean, 4, &mut rec);
+        noise.corrupt(&clean, &mut raw).unwrap();
+        noise.recover(&clean, 4, &mut rec).unwrap();
         for i in [0usize, 1, 777, 2500, 4999] {
             let mut one = SensorNoise::new(m.clone(), 21, 3 + i as u64, 1);
             let (mut r1, mut c1) = (vec![0.0; 36], vec![0.0; 36]);
-            one.corrupt(&clean[i * 36..(i + 1) * 36], &mut r1);
-            one.recover(&clean[i * 36..(i + 1) * 36], 4, &mut c1);
+            one.corrupt(&clean[i * 36..(i + 1) * 36], &mut r1).unwrap();
+            one.recover(&clean[i * 36..(i + 1) * 36], 4, &mut c1).unwrap();
             assert_eq!(&raw[i * 36..(i + 1) * 36], &r1[..], "row {i}");
             assert_eq!(&rec[i * 36..(i + 1) * 36], &c1[..], "row {i}");
         }
+    }
+
+    #[test]
+    fn draws_taken_ahead_give_the_bits_of_draws_on_use() {
+        let m = SensorModel::lift_task(1.0);
+        let n = 1500;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(77);
+        let steps: Vec<Vec<f32>> = (0..3).map(|_| (0..n * 36).map(|_| rand::Rng::gen_range(&mut rng, -1.0f32..1.0)).collect()).collect();
+        let run = |ahead: bool| {
+            let mut noise = SensorNoise::new(m.clone(), 4, 100, n);
+            let mut outs = vec![];
+            for clean in &steps {
+                if ahead {
+                    noise.draw_ahead(&[Draw::Corrupt, Draw::Recover(3)]);
+                    assert_eq!(noise.pending(), 2);
+                }
+                let (mut raw, mut rec) = (vec![0.0; n * 36], vec![0.0; n * 36]);
+                noise.corrupt(clean, &mut raw).unwrap();
+                noise.recover(clean, 3, &mut rec).unwrap();
+                outs.push((raw, rec));
+            }
+            outs
+        };
+        let (now, early) = (run(false), run(true));
+        assert!(now[0].0 != now[1].0, "fresh draws each step");
+        for (a, b) in now.iter().zip(&early) {
+            assert_eq!(a.0, b.0);
+            assert_eq!(a.1, b.1);
+        }
+        // a call that does not follow the plan is an error, not other noise
+        let mut noise = SensorNoise::new(m, 4, 100, n);
+        noise.draw_ahead(&[Draw::Recover(3)]);
+        let mut raw = vec![0.0; n * 36];
+        let err = noise.corrupt(&steps[0], &mut raw).unwrap_err().to_string();
+        assert!(err.contains("drawn ahead"), "{err}");
+        assert!(noise.corrupt(&steps[0][..36], &mut raw[..36]).is_err(), "wrong row count");
     }
 
     #[test]
@@ -201,9 +316,9 @@ mod tests {
         let m = SensorModel::lift_task(1.0);
         let clean = vec![0.0f32; 6 * 36];
         let mut all = vec![0.0; 6 * 36];
-        SensorNoise::new(m.clone(), 9, 10, 6).corrupt(&clean, &mut all);
+        SensorNoise::new(m.clone(), 9, 10, 6).corrupt(&clean, &mut all).unwrap();
         let mut tail = vec![0.0; 2 * 36];
-        SensorNoise::new(m, 9, 14, 2).corrupt(&clean[..72], &mut tail);
+        SensorNoise::new(m, 9, 14, 2).corrupt(&clean[..72], &mut tail).unwrap();
         assert_eq!(&all[4 * 36..], &tail[..]);
     }
 }

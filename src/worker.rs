@@ -15,12 +15,16 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// Protocol version this host speaks.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 pub const RESET: u8 = 0x01;
 pub const STEP: u8 = 0x02;
 pub const CLOSE: u8 = 0x03;
+/// STEP whose actions are in the shared-memory file (payload: u32 n).
+pub const STEP_SHM: u8 = 0x04;
 pub const HELLO: u8 = 0x10;
 pub const OBS: u8 = 0x11;
+/// OBS whose arrays are in the shared-memory file (payload: the 12-byte header only).
+pub const OBS_SHM: u8 = 0x13;
 pub const BYE: u8 = 0x12;
 pub const ERROR: u8 = 0x1F;
 const MAX_FRAME: usize = 1 << 30;
@@ -42,6 +46,90 @@ impl PhysicsKind {
             PhysicsKind::Mujoco => "mujoco",
             PhysicsKind::Mjx => "mjx",
         }
+    }
+}
+
+/// How actions and observations cross between the host and the worker. Control frames always
+/// go through the pipes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Transport {
+    /// In the frames on the worker's stdin and stdout.
+    Pipe,
+    /// In a file both processes map (under /dev/shm where it exists), the frames carrying only
+    /// headers; falls back to `pipe`, with a message, where the file cannot be made.
+    Shm,
+}
+
+impl Transport {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Transport::Pipe => "pipe",
+            Transport::Shm => "shm",
+        }
+    }
+}
+
+/// The memory-mapped file of the `shm` transport: `n x act` actions, then `n x obs`
+/// observations, `n` cube heights and `n` success flags, all f32. The host sizes it at each
+/// reset; the pipes order every access (one side writes before the frame that hands it over).
+struct SharedFile {
+    path: PathBuf,
+    file: std::fs::File,
+    map: Option<memmap2::MmapMut>,
+}
+
+impl SharedFile {
+    fn create() -> Result<Self> {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        static NEXT: AtomicUsize = AtomicUsize::new(0);
+        let dir = if Path::new("/dev/shm").is_dir() { PathBuf::from("/dev/shm") } else { std::env::temp_dir() };
+        let path = dir.join(format!("triage-{}-{}.f32", std::process::id(), NEXT.fetch_add(1, Ordering::Relaxed)));
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .open(&path)
+            .map_err(|source| TriageError::Io { path: path.display().to_string(), source })?;
+        Ok(SharedFile { path, file, map: None })
+    }
+
+    /// Grows the file to at least `bytes` and maps it.
+    fn ensure(&mut self, bytes: usize) -> Result<()> {
+        if self.map.as_ref().is_some_and(|m| m.len() >= bytes) {
+            return Ok(());
+        }
+        let io = |source| TriageError::Io { path: self.path.display().to_string(), source };
+        self.map = None;
+        self.file.set_len(bytes as u64).map_err(io)?;
+        // SAFETY: the file is this process's own (created above, removed on drop); the worker
+        // writes it only between a STEP_SHM frame and its reply, while the host does not read it.
+        let map = unsafe { memmap2::MmapMut::map_mut(&self.file) }.map_err(io)?;
+        self.map = Some(map);
+        Ok(())
+    }
+
+    fn bytes(&self) -> &[u8] {
+        self.map.as_deref().unwrap_or(&[])
+    }
+
+    fn write_f32s(&mut self, offset: usize, v: &[f32]) -> Result<()> {
+        let len = self.bytes().len();
+        let dst = self.map.as_deref_mut().and_then(|m| m.get_mut(offset..offset + 4 * v.len()));
+        match dst {
+            Some(d) => {
+                d.copy_from_slice(bytemuck::cast_slice(v));
+                Ok(())
+            }
+            None => Err(TriageError::Worker(format!("shared file of {len} bytes too small for {} values at {offset}", v.len()))),
+        }
+    }
+}
+
+impl Drop for SharedFile {
+    fn drop(&mut self) {
+        self.map = None;
+        let _ = std::fs::remove_file(&self.path);
     }
 }
 
@@ -69,6 +157,13 @@ pub struct Handshake {
     pub success_height: f64,
     pub action_scale: f64,
     pub q_default: Vec<f64>,
+    /// The transport the worker serves.
+    #[serde(default = "pipe")]
+    pub transport: Transport,
+}
+
+fn pipe() -> Transport {
+    Transport::Pipe
 }
 
 /// How to start the worker.
@@ -83,11 +178,20 @@ pub struct WorkerOptions {
     pub timeout: Duration,
     /// Extra environment of the child (e.g. `CUDA_VISIBLE_DEVICES` to pin it to one GPU).
     pub env: Vec<(String, String)>,
+    /// How the arrays cross.
+    pub transport: Transport,
 }
 
 impl Default for WorkerOptions {
     fn default() -> Self {
-        WorkerOptions { python: None, physics: PhysicsKind::Mujoco, threads: 0, timeout: Duration::from_secs(120), env: Vec::new() }
+        WorkerOptions {
+            python: None,
+            physics: PhysicsKind::Mujoco,
+            threads: 0,
+            timeout: Duration::from_secs(120),
+            env: Vec::new(),
+            transport: Transport::Shm,
+        }
     }
 }
 
@@ -206,20 +310,38 @@ fn f32s(bytes: &[u8]) -> Vec<f32> {
 
 /// Decodes an OBS payload for `expected_n` environments of `obs_dim`.
 pub fn parse_obs(payload: &[u8], obs_dim: usize, expected_n: usize) -> Result<Observation> {
+    parse_obs_from(payload, None, obs_dim, expected_n)
+}
+
+/// Decodes an OBS payload, or with `shared` (the arrays after the header, from the shared
+/// file) an OBS_SHM header and those arrays.
+fn parse_obs_from(payload: &[u8], shared: Option<&[u8]>, obs_dim: usize, expected_n: usize) -> Result<Observation> {
     if payload.len() < 12 {
         return Err(TriageError::Worker(format!("malformed OBS frame: {} bytes, shorter than its header", payload.len())));
     }
     let n = u32::from_le_bytes(payload[0..4].try_into().unwrap()) as usize;
     let step = u32::from_le_bytes(payload[4..8].try_into().unwrap());
     let secs = f32::from_le_bytes(payload[8..12].try_into().unwrap());
-    let want = 12 + 4 * n * (obs_dim + 2);
-    if payload.len() != want {
-        return Err(TriageError::Worker(format!("malformed OBS frame: {n} environments need {want} bytes, got {}", payload.len())));
-    }
+    let body_len = 4 * n * (obs_dim + 2);
+    let body: &[u8] = match shared {
+        None if payload.len() == 12 + body_len => &payload[12..],
+        None => {
+            return Err(TriageError::Worker(format!(
+                "malformed OBS frame: {n} environments need {} bytes, got {}",
+                12 + body_len,
+                payload.len()
+            )))
+        }
+        Some(_) if payload.len() != 12 => {
+            return Err(TriageError::Worker(format!("malformed OBS_SHM frame: {} bytes, its header is 12", payload.len())))
+        }
+        Some(s) => s.get(..body_len).ok_or_else(|| {
+            TriageError::Worker(format!("the shared file holds {} bytes, fewer than the {body_len} of {n} environments' observations", s.len()))
+        })?,
+    };
     if n != expected_n {
         return Err(TriageError::Worker(format!("OBS frame for {n} environments, expected {expected_n}")));
     }
-    let body = &payload[12..];
     let obs = f32s(&body[..4 * n * obs_dim]);
     let height = f32s(&body[4 * n * obs_dim..4 * n * (obs_dim + 1)]);
     let success = f32s(&body[4 * n * (obs_dim + 1)..]).into_iter().map(|v| v > 0.5).collect();
@@ -238,6 +360,8 @@ pub struct Worker {
     timeout: Duration,
     n: usize,
     valid: Vec<bool>,
+    /// The `shm` transport's file (None: the arrays go through the pipes).
+    shared: Option<SharedFile>,
 }
 
 impl Worker {
@@ -245,13 +369,27 @@ impl Worker {
     pub fn spawn(opts: &WorkerOptions) -> Result<Self> {
         let python = resolve_python(opts.python.as_deref())?;
         let dir = python_env_dir();
+        let shared = match opts.transport {
+            Transport::Pipe => None,
+            Transport::Shm => match SharedFile::create() {
+                Ok(f) => Some(f),
+                Err(e) => {
+                    eprintln!("worker: no shared-memory file ({e}); the arrays go through the pipes");
+                    None
+                }
+            },
+        };
         let mut cmd = Command::new(&python);
         cmd.arg("-m")
             .arg("triage_worker")
             .arg("--backend")
             .arg(opts.physics.as_str())
             .arg("--threads")
-            .arg(opts.threads.to_string())
+            .arg(opts.threads.to_string());
+        if let Some(f) = &shared {
+            cmd.arg("--shm").arg(&f.path);
+        }
+        cmd
             .env("PYTHONPATH", match std::env::var("PYTHONPATH") {
                 Ok(p) if !p.is_empty() => format!("{}:{p}", dir.display()),
                 _ => dir.display().to_string(),
@@ -311,10 +449,12 @@ impl Worker {
                 success_height: 0.0,
                 action_scale: 0.0,
                 q_default: vec![],
+                transport: Transport::Pipe,
             },
             timeout: opts.timeout,
             n: 0,
             valid: vec![],
+            shared,
         };
         let (kind, payload) = w.recv()?;
         if kind != HELLO {
@@ -331,8 +471,21 @@ impl Worker {
         if hello.backend != opts.physics.as_str() {
             return Err(TriageError::Worker(format!("asked for backend {} but the worker runs {}", opts.physics.as_str(), hello.backend)));
         }
+        let asked = if w.shared.is_some() { Transport::Shm } else { Transport::Pipe };
+        if hello.transport != asked {
+            return Err(TriageError::Worker(format!("asked for the {} transport but the worker serves {}", asked.as_str(), hello.transport.as_str())));
+        }
         w.hello = hello;
         Ok(w)
+    }
+
+    /// The transport in use.
+    pub fn transport(&self) -> Transport {
+        if self.shared.is_some() {
+            Transport::Shm
+        } else {
+            Transport::Pipe
+        }
     }
 
     /// The child's process id (tests kill it to check the error path).
@@ -420,10 +573,15 @@ impl Worker {
 
     fn read_obs(&mut self) -> Result<Observation> {
         let (kind, payload) = self.recv()?;
-        if kind != OBS {
+        if kind != OBS && kind != OBS_SHM {
             return Err(self.unexpected(kind, &payload, "OBS"));
         }
-        let mut o = parse_obs(&payload, self.hello.obs_dim, self.n)?;
+        let (od, ad) = (self.hello.obs_dim, self.hello.act_dim);
+        let mut o = match (kind, &self.shared) {
+            (OBS_SHM, Some(f)) => parse_obs_from(&payload, Some(f.bytes().get(4 * self.n * ad..).unwrap_or(&[])), od, self.n)?,
+            (OBS_SHM, None) => return Err(TriageError::Worker("OBS_SHM frame, but this worker has no shared file".into())),
+            _ => parse_obs(&payload, od, self.n)?,
+        };
         self.mark_invalid(&mut o);
         Ok(o)
     }
@@ -475,6 +633,10 @@ impl Physics for Worker {
         p.extend_from_slice(&seed.to_le_bytes());
         p.extend_from_slice(bytemuck::cast_slice(mass_scale));
         p.extend_from_slice(bytemuck::cast_slice(friction_scale));
+        let bytes = 4 * n * (self.hello.act_dim + self.hello.obs_dim + 2);
+        if let Some(f) = self.shared.as_mut() {
+            f.ensure(bytes)?;
+        }
         self.n = n;
         self.valid = vec![true; n];
         self.request_obs(encode_frame(RESET, &p))
@@ -501,8 +663,16 @@ impl Physics for Worker {
                 clean[i * ad..(i + 1) * ad].fill(0.0);
             }
         }
-        p.extend_from_slice(bytemuck::cast_slice(&clean));
-        self.send_raw(&encode_frame(STEP, &p))
+        match self.shared.as_mut() {
+            Some(f) => {
+                f.write_f32s(0, &clean)?;
+                self.send_raw(&encode_frame(STEP_SHM, &p))
+            }
+            None => {
+                p.extend_from_slice(bytemuck::cast_slice(&clean));
+                self.send_raw(&encode_frame(STEP, &p))
+            }
+        }
     }
 
     fn recv_step(&mut self) -> Result<Observation> {

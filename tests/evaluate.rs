@@ -180,7 +180,7 @@ fn shards_run_at_once_and_merged_equal_the_unsharded_run() {
 }
 
 #[test]
-fn grouped_loop_with_two_workers_equals_the_plain_loop() {
+fn grouped_loop_with_two_workers_and_draws_ahead_equals_the_plain_loop() {
     use triage::rollout::{run_episodes, run_episodes_grouped, Condition, Recovery, TriageController};
     let (_, b) = bundle();
     let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
@@ -189,10 +189,12 @@ fn grouped_loop_with_two_workers_equals_the_plain_loop() {
     let cond = Condition::parse("compound").unwrap();
     let mk = || triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), 12, &Default::default()).unwrap();
     let opts = triage::worker::WorkerOptions { threads: 1, ..Default::default() };
-    // plain: 3 batches of 12 one after the other
+    // plain: 3 batches of 12 one after the other, the sensor noise drawn on use (the groups
+    // below draw it ahead, while their physics runs: the same bits)
     let mut be = mk();
     let mut w = triage::worker::Worker::spawn(&opts).unwrap();
     let mut plain = TriageController::new(be.as_mut(), gates, Recovery::Oracle { samples: 5 });
+    plain.draw_ahead = false;
     let p = run_episodes(&mut w, &mut plain, &cond, 36, 12, 25, 21, |_, _| {}).unwrap();
     // grouped: the same batches on two workers at once (batches 0 and 2 in group 0, 1 in group 1)
     let (mut b0, mut b1) = (mk(), mk());

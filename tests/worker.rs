@@ -107,3 +107,25 @@ fn non_finite_action_marks_only_that_environment_invalid() {
     let o = w.reset(9, &ones, &ones).unwrap();
     assert!(o.valid.iter().all(|v| *v));
 }
+
+#[test]
+fn shm_and_pipe_transports_give_the_same_episodes() {
+    use triage::worker::Transport;
+    let mk = |transport| Worker::spawn(&WorkerOptions { physics: PhysicsKind::Mujoco, threads: 2, transport, ..Default::default() }).unwrap();
+    let (mut p, mut s) = (mk(Transport::Pipe), mk(Transport::Shm));
+    assert_eq!((p.transport(), s.transport()), (Transport::Pipe, Transport::Shm));
+    assert_eq!(s.info().transport, Transport::Shm, "the worker says it serves shm");
+    // a small batch, then a larger one (the shared file grows and both sides map it again),
+    // then a smaller one
+    for (seed, n) in [(3u64, 8usize), (4, 40), (5, 5)] {
+        let (a, b) = (episode(&mut p, seed, n, 12), episode(&mut s, seed, n, 12));
+        assert!(a[12] != a[1], "the episode moved");
+        assert_eq!(a, b, "seed {seed}, n {n}");
+    }
+    // success flags and heights cross too
+    let ones = vec![1.0f32; 6];
+    let (op, os) = (p.reset(9, &ones, &ones).unwrap(), s.reset(9, &ones, &ones).unwrap());
+    assert_eq!((op.height, op.success), (os.height, os.success));
+    p.close().unwrap();
+    s.close().unwrap();
+}

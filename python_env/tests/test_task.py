@@ -120,3 +120,31 @@ def test_protocol_frames():
         protocol.read_frame(io.BytesIO(struct.pack("<I", 10) + b"abc"))
     with pytest.raises(protocol.ProtocolError):
         protocol.parse_reset(struct.pack("<IQ", 3, 1) + np.ones(5, "<f4").tobytes())
+
+
+def test_shared_file_frames(tmp_path):
+    # the host's layout: actions, observations, heights, success flags (float32)
+    n, od, ad = 3, 36, 8
+    path = tmp_path / "shm.f32"
+    rng = np.random.default_rng(5)
+    actions = rng.standard_normal((n, ad)).astype("<f4")
+    path.write_bytes(actions.tobytes() + bytes(4 * n * (od + 2)))
+    shared = protocol.SharedArrays(str(path), od, ad)
+    shared.remap()
+    assert np.array_equal(protocol.parse_step_shm(struct.pack("<I", n), shared), actions)
+    obs, height, success = rng.standard_normal((n, od)), rng.standard_normal(n), np.array([True, False, True])
+    buf = io.BytesIO()
+    protocol.obs_frame(buf, 7, 0.25, obs, height, success, shared)
+    buf.seek(0)
+    kind, payload = protocol.read_frame(buf)
+    assert kind == protocol.OBS_SHM and struct.unpack("<IIf", payload) == (n, 7, 0.25)
+    shared.buf.flush()
+    raw = np.frombuffer(path.read_bytes(), "<f4")
+    assert np.array_equal(raw[: n * ad], actions.ravel())
+    assert np.array_equal(raw[n * ad : n * (ad + od)], obs.astype("<f4").ravel())
+    assert np.array_equal(raw[n * (ad + od) :], np.concatenate([height.astype("<f4"), [1, 0, 1]]))
+    # too small a file for the batch, and STEP_SHM without a shared file, are errors
+    with pytest.raises(protocol.ProtocolError):
+        protocol.parse_step_shm(struct.pack("<I", n + 1), shared)
+    with pytest.raises(protocol.ProtocolError):
+        protocol.parse_step_shm(struct.pack("<I", n), None)

@@ -31,6 +31,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(prog="triage_worker", description=__doc__)
     ap.add_argument("--backend", default="mujoco", choices=sorted(backends.BACKENDS))
     ap.add_argument("--threads", type=int, default=0, help="mujoco thread pool size (0: all cores)")
+    ap.add_argument("--shm", default=None, help="the host's shared file for the arrays (the shm transport)")
     args = ap.parse_args(argv)
     out = sys.stdout.buffer
     inp = sys.stdin.buffer
@@ -41,7 +42,8 @@ def main(argv=None):
     except Exception as e:  # noqa: BLE001 - reported to the host
         protocol.error(out, f"could not start the {args.backend} backend: {e!r}")
         return 2
-    info = task.handshake(args.backend, args.threads or os.cpu_count())
+    shared = None if args.shm is None else protocol.SharedArrays(args.shm, task.OBS_DIM, task.ACT_DIM)
+    info = task.handshake(args.backend, args.threads or os.cpu_count(), "pipe" if shared is None else "shm")
     protocol.hello(out, info)
     print(f"triage_worker: ready, backend {args.backend}, pid {os.getpid()}", file=sys.stderr, flush=True)
     while True:
@@ -56,17 +58,22 @@ def main(argv=None):
         try:
             if kind == protocol.RESET:
                 n, seed, mass, fric = protocol.parse_reset(payload)
+                if shared is not None:
+                    shared.remap()
                 (obs, height, success), dt = backends.timed(phys.reset, n, seed, mass, fric)
-                protocol.obs_frame(out, 0, dt, obs, height, success)
-            elif kind == protocol.STEP:
-                actions = protocol.parse_step(payload, task.ACT_DIM)
+                protocol.obs_frame(out, 0, dt, obs, height, success, shared)
+            elif kind in (protocol.STEP, protocol.STEP_SHM):
+                if kind == protocol.STEP:
+                    actions = protocol.parse_step(payload, task.ACT_DIM)
+                else:
+                    actions = protocol.parse_step_shm(payload, shared)
                 if phys.episode is None or actions.shape[0] != phys.episode.n:
                     raise protocol.ProtocolError(
                         f"STEP for {actions.shape[0]} environments, but the episode has "
                         f"{None if phys.episode is None else phys.episode.n} (send RESET first)"
                     )
                 (obs, height, success), dt = backends.timed(phys.step, actions)
-                protocol.obs_frame(out, phys.episode.step, dt, obs, height, success)
+                protocol.obs_frame(out, phys.episode.step, dt, obs, height, success, shared)
             elif kind == protocol.CLOSE:
                 protocol.write_frame(out, protocol.BYE)
                 return 0

@@ -4,10 +4,16 @@ A frame is `u32 length (little-endian) | u8 kind | payload`, the length counting
 and the payload. Arrays travel as raw little-endian float32. Kinds:
 
 host -> worker: RESET (u32 n, u64 seed, f32[n] mass scale, f32[n] friction scale),
-                STEP (u32 n, f32[n*act] actions), CLOSE.
+                STEP (u32 n, f32[n*act] actions), CLOSE,
+                STEP_SHM (u32 n; the actions are in the shared file).
 worker -> host: HELLO (UTF-8 JSON handshake), OBS (u32 n, u32 step, f32 physics seconds,
                 f32[n*obs] observations, f32[n] cube height, f32[n] success), BYE,
-                ERROR (UTF-8 message).
+                ERROR (UTF-8 message),
+                OBS_SHM (the OBS header only; the arrays are in the shared file).
+
+With `--shm PATH` (the `shm` transport) the host's file at PATH holds, as float32, the
+`n x act` actions, then the `n x obs` observations, `n` heights and `n` success flags; the host
+sizes it before each RESET, and each side touches it only between the frames that hand it over.
 """
 
 import json
@@ -15,8 +21,8 @@ import struct
 
 import numpy as np
 
-RESET, STEP, CLOSE = 0x01, 0x02, 0x03
-HELLO, OBS, BYE, ERROR = 0x10, 0x11, 0x12, 0x1F
+RESET, STEP, CLOSE, STEP_SHM = 0x01, 0x02, 0x03, 0x04
+HELLO, OBS, BYE, ERROR, OBS_SHM = 0x10, 0x11, 0x12, 0x1F, 0x13
 MAX_FRAME = 1 << 30
 
 
@@ -89,8 +95,49 @@ def parse_step(payload, act_dim):
     return np.frombuffer(payload, dtype="<f4", offset=4).reshape(n, act_dim)
 
 
-def obs_frame(stream, step, seconds, obs, height, success):
+def obs_frame(stream, step, seconds, obs, height, success, shared=None):
+    """An OBS frame, or with `shared` (a SharedArrays) the arrays written there and an OBS_SHM
+    frame with the header."""
     n = obs.shape[0]
     head = struct.pack("<IIf", n, step, seconds)
+    if shared is not None:
+        _, o, h, s = shared.views(n)
+        np.copyto(o, obs, casting="same_kind")
+        np.copyto(h, height, casting="same_kind")
+        np.copyto(s, success, casting="unsafe")
+        write_frame(stream, OBS_SHM, head)
+        return
     f4 = lambda a: np.ascontiguousarray(a, dtype="<f4")
     write_frame(stream, OBS, head, f4(obs), f4(height), f4(success))
+
+
+class SharedArrays:
+    """The `shm` transport's file, mapped again at each RESET (the host may have grown it)."""
+
+    def __init__(self, path, obs_dim, act_dim):
+        self.path, self.obs_dim, self.act_dim = path, obs_dim, act_dim
+        self.buf = None
+
+    def remap(self):
+        self.buf = None
+        self.buf = np.memmap(self.path, dtype="<f4", mode="r+")
+
+    def views(self, n):
+        """(actions, observations, heights, success) for `n` environments."""
+        a, o = n * self.act_dim, n * (self.act_dim + self.obs_dim)
+        if self.buf is None or self.buf.size < o + 2 * n:
+            raise ProtocolError(
+                f"shared file {self.path} holds {0 if self.buf is None else self.buf.size} floats, "
+                f"fewer than the {o + 2 * n} of {n} environments (the host sizes it before RESET)"
+            )
+        b = self.buf
+        return (b[:a].reshape(n, self.act_dim), b[a:o].reshape(n, self.obs_dim), b[o:o + n], b[o + n:o + 2 * n])
+
+
+def parse_step_shm(payload, shared):
+    if len(payload) != 4:
+        raise ProtocolError(f"STEP_SHM payload is {len(payload)} bytes, not 4")
+    if shared is None:
+        raise ProtocolError("STEP_SHM, but this worker was started without --shm")
+    (n,) = struct.unpack_from("<I", payload)
+    return np.array(shared.views(n)[0])

@@ -86,7 +86,7 @@ def initial_qpos(model_qpos0, cube):
     return qpos
 
 
-def handshake(backend, nthread):
+def handshake(backend, nthread, transport="pipe"):
     """The worker's self-description, sent as the first frame."""
     from . import PROTOCOL_VERSION
 
@@ -104,4 +104,5 @@ def handshake(backend, nthread):
         "success_height": SUCCESS_HEIGHT,
         "action_scale": ACTION_SCALE,
         "q_default": Q_DEFAULT.tolist(),
+        "transport": transport,
     }
