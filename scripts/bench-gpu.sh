@@ -3,7 +3,7 @@
 # the device's 10-minute limit). On the GPU machine, from the repository root:
 #
 #   source .device/env.sh && bash scripts/bench-gpu.sh engine    "$OUT"
-#       adapters, the GPU parity tests, `bench kernels` in seven variants (five with every
+#       adapters, the GPU parity tests, `bench kernels` in eight variants (six with every
 #       dispatch timed), bare MJX through the worker (shared file, and pipes), the engine's loop
 #       (default; with --spin-wait; with --spin-wait, the arrays through the pipes and the sensor
 #       draws on use, as stop 11 ran it; with 2 groups where GROUPS2=1)
@@ -75,7 +75,7 @@ case "$part" in
     kb=${KERNEL_BUDGET:-0.3}
     run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$ks" --budget-s "$kb" --json "$out/kernels.json" --markdown "$out/kernels.md"
     run kernels-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes "$ks" --budget-s "$kb" --json "$out/kernels-profile.json" --dispatches-json "$out/dispatches-auto.json" --markdown "$out/kernels-profile.md"
-    for t in small small4 vec4 narrow; do
+    for t in small small4 vec4 narrow splitk; do
       run "kernels-$t" "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles "$t" --profile --sizes "$ks" --budget-s "$kb" --json "$out/kernels-$t.json" --dispatches-json "$out/dispatches-$t.json" --markdown "$out/kernels-$t.md"
     done
     if [ "${CHECKED:-0}" = 1 ]; then

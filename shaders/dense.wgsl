@@ -354,10 +354,11 @@ fn store_quad(r: u32, c: u32, v: vec4<f32>, ob: OutBases) {
 // An invocation's 4 x 4 block of the small4 kernels: rows r..r+3, columns c..c+3.
 struct Block4x4 { c0: vec4<f32>, c1: vec4<f32>, c2: vec4<f32>, c3: vec4<f32> }
 
-// The block's products over one k-step (`ksteps` k) of the tiles in workgroup memory: the
-// transposed A tile's k rows `a_stride` vec4s apart in `wa`, the B tile's `b_stride` in `wb`.
-fn multiply_tile4(acc: ptr<function, Block4x4>, lx: u32, ly: u32, ksteps: u32, a_stride: u32, b_stride: u32) {
-  for (var kk = 0u; kk < ksteps; kk++) {
+// The block's products over one k-step (`ksteps` k, from tile k row `k0`) of the tiles in
+// workgroup memory: the transposed A tile's k rows `a_stride` vec4s apart in `wa`, the B tile's
+// `b_stride` in `wb`.
+fn multiply_tile4(acc: ptr<function, Block4x4>, lx: u32, ly: u32, k0: u32, ksteps: u32, a_stride: u32, b_stride: u32) {
+  for (var kk = k0; kk < k0 + ksteps; kk++) {
     let a = wa[kk * a_stride + ly];
     let b = wb[kk * b_stride + lx];
     (*acc).c0 = fma(vec4<f32>(a.x), b, (*acc).c0);
@@ -390,7 +391,7 @@ fn dense_small4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup
       wb[b.k * 16u + b.rc / 4u][b.rc % 4u] = b.v;
     }
     workgroupBarrier();
-    multiply_tile4(&acc, lid.x, lid.y, BK, S4_ROW, 16u);
+    multiply_tile4(&acc, lid.x, lid.y, 0u, BK, S4_ROW, 16u);
     workgroupBarrier();
   }
   store_block4(o, lid.x, lid.y, &acc);
@@ -418,7 +419,7 @@ fn dense_small4v(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgrou
     if (kn < p.k) {
       q = load_quads(o, kn, ar, aq, bk, bq);
     }
-    multiply_tile4(&acc, lid.x, lid.y, BK, S4_ROW, 16u);
+    multiply_tile4(&acc, lid.x, lid.y, 0u, BK, S4_ROW, 16u);
     workgroupBarrier();
   }
   store_block4(o, lid.x, lid.y, &acc);
@@ -447,8 +448,77 @@ fn dense_narrow(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup
       wb[kk * 4u + c / 4u][c % 4u] = load_w(kt + kk, o.col0 + c, o.wbase);
     }
     workgroupBarrier();
-    multiply_tile4(&acc, lid.x, lid.y, NK, NA_ROW, NN / 4u);
+    multiply_tile4(&acc, lid.x, lid.y, 0u, NK, NA_ROW, NN / 4u);
     workgroupBarrier();
   }
   store_block4(o, lid.x, lid.y, &acc);
+}
+
+// The split-k kernel for layers bound by latency (few rows, or few outputs), whose input rows
+// and weight rows are whole vec4s: a 16 x 64 tile whose k range is split over 4 groups of 64
+// invocations (z). Each invocation accumulates 4 rows x 4 consecutive columns over its group's
+// quarter of k, in steps of 8, with vec4 global reads and the next step's read into registers
+// while the current one is multiplied; the four partial blocks are then summed in workgroup
+// memory. Four times the workgroups of a 64 x 64 tile kernel and a quarter of the k-steps each.
+const KM: u32 = 16u;
+const KN: u32 = 64u;
+const KK: u32 = 8u;
+const KA_ROW: u32 = 5u; // A tile k rows: 4 row quads, padded by one
+// Group g's tiles live in the wide kernels' arrays: A as [KK][KA_ROW] from wa[g * KK * KA_ROW],
+// B as [KK][KN / 4] from wb[g * KK * 16].
+
+@compute @workgroup_size(16, 4, 4)
+fn dense_splitk(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+  let o = tile_origin(wid, lid, KM, KN, 16u); // tid: the invocation within its k group
+  let g = lid.z;
+  // k per group, whole steps; every group runs the same number of steps (the barriers stay in
+  // uniform control flow), reads past k being zeros
+  let steps = (p.k + 4u * KK - 1u) / (4u * KK);
+  let k0 = g * steps * KK;
+  // this invocation's vec4s: A row ar at k quad aq (the first 32), B rows bk and bk + 4 at
+  // column quad bq
+  let ar = o.tid / 2u;
+  let aq = o.tid % 2u;
+  let bk = o.tid / 16u;
+  let bq = o.tid % 16u;
+  let reads_a = o.tid < 32u;
+  var qa = vec4<f32>(0.0);
+  if (reads_a) { qa = load_x4(o.row0 + ar, k0 + aq * 4u, o.xbase, o.nbase); }
+  var qb0 = load_w4(k0 + bk, o.col0 + bq * 4u, o.wbase);
+  var qb1 = load_w4(k0 + bk + 4u, o.col0 + bq * 4u, o.wbase);
+  var acc: Block4x4; // zero-initialised (WGSL)
+  for (var s = 0u; s < steps; s++) {
+    if (reads_a) { store_a_quad(g * KK + aq * 4u, KA_ROW, ar, qa); }
+    wb[(g * KK + bk) * 16u + bq] = qb0;
+    wb[(g * KK + bk + 4u) * 16u + bq] = qb1;
+    workgroupBarrier();
+    let kn = k0 + (s + 1u) * KK;
+    if (s + 1u < steps) {
+      if (reads_a) { qa = load_x4(o.row0 + ar, kn + aq * 4u, o.xbase, o.nbase); }
+      qb0 = load_w4(kn + bk, o.col0 + bq * 4u, o.wbase);
+      qb1 = load_w4(kn + bk + 4u, o.col0 + bq * 4u, o.wbase);
+    }
+    multiply_tile4(&acc, lid.x, lid.y, g * KK, KK, KA_ROW, 16u);
+    workgroupBarrier();
+  }
+  // groups 1..3 leave their blocks in the tile arrays (rows 0-1 in wa, 2-3 in wb); group 0
+  // adds them and writes the tile
+  if (g > 0u) {
+    let e = ((g - 1u) * 64u + o.tid) * 2u;
+    wa[e] = acc.c0;
+    wa[e + 1u] = acc.c1;
+    wb[e] = acc.c2;
+    wb[e + 1u] = acc.c3;
+  }
+  workgroupBarrier();
+  if (g == 0u) {
+    for (var h = 0u; h < 3u; h++) {
+      let e = (h * 64u + o.tid) * 2u;
+      acc.c0 += wa[e];
+      acc.c1 += wa[e + 1u];
+      acc.c2 += wb[e];
+      acc.c3 += wb[e + 1u];
+    }
+    store_block4(o, lid.x, lid.y, &acc);
+  }
 }

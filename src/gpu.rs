@@ -23,6 +23,9 @@ const WIDE_TILE: u32 = 128;
 /// The narrow kernel's tile (`dense_narrow`).
 const NARROW_ROWS: u32 = 256;
 const NARROW_COLS: u32 = 16;
+/// The split-k kernel's tile (`dense_splitk`).
+const SPLITK_ROWS: u32 = 16;
+const SPLITK_COLS: u32 = 64;
 /// `Tiles::Narrow` runs layers of at most this many outputs on the narrow kernel.
 const NARROW_MAX_OUTPUTS: usize = 48;
 /// Layers with at least this many outputs use the 128 x 128 tile kernel.
@@ -94,6 +97,10 @@ pub enum Tiles {
     /// 8-column output layers), the others on scalar 64 x 64 tiles. Not yet measured on a
     /// hardware GPU.
     Narrow,
+    /// Layers whose inputs are whole vec4s on 16 x 64 tiles with the k range split over four
+    /// groups of invocations, summed in workgroup memory (for layers bound by latency: small
+    /// batches, few outputs); the others on scalar 64 x 64 tiles.
+    Splitk,
 }
 
 /// With `Tiles::Auto`, batches of at least this many rows run deep wide layers on the 128 x 128
@@ -398,10 +405,12 @@ enum Kernel {
     Small4V,
     /// 256 rows x 16 columns, for layers of few outputs.
     Narrow,
+    /// 16 x 64 tiles, k split over four groups, vec4 reads, register prefetch.
+    SplitK,
 }
 
 impl Kernel {
-    const ALL: [Kernel; 6] = [Kernel::Tile64, Kernel::Wide, Kernel::Vec4, Kernel::Small4, Kernel::Small4V, Kernel::Narrow];
+    const ALL: [Kernel; 7] = [Kernel::Tile64, Kernel::Wide, Kernel::Vec4, Kernel::Small4, Kernel::Small4V, Kernel::Narrow, Kernel::SplitK];
 
     /// The kernel's entry point in `dense.wgsl`.
     fn entry(self) -> &'static str {
@@ -412,6 +421,7 @@ impl Kernel {
             Kernel::Small4 => "dense_small4",
             Kernel::Small4V => "dense_small4v",
             Kernel::Narrow => "dense_narrow",
+            Kernel::SplitK => "dense_splitk",
         }
     }
 
@@ -421,6 +431,7 @@ impl Kernel {
             Kernel::Tile64 | Kernel::Small4 | Kernel::Small4V => (TILE, TILE),
             Kernel::Wide | Kernel::Vec4 => (WIDE_TILE, WIDE_TILE),
             Kernel::Narrow => (NARROW_ROWS, NARROW_COLS),
+            Kernel::SplitK => (SPLITK_ROWS, SPLITK_COLS),
         }
     }
 }
@@ -533,7 +544,7 @@ pub struct GpuBackend {
     device: wgpu::Device,
     queue: wgpu::Queue,
     /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order.
-    dense: [wgpu::ComputePipeline; 6],
+    dense: [wgpu::ComputePipeline; 7],
     mahalanobis: wgpu::ComputePipeline,
     epistemic: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
@@ -832,13 +843,14 @@ impl GpuBackend {
                         (true, _, Tiles::Wide) => Kernel::Wide,
                         (_, _, Tiles::Small4) => small4,
                         (_, _, Tiles::Narrow) if l.n <= NARROW_MAX_OUTPUTS => Kernel::Narrow,
+                        (_, true, Tiles::Splitk) => Kernel::SplitK,
                         (_, _, Tiles::Auto) => auto_kernels(l.k, l.n, whole_vec4s).0,
                         _ => Kernel::Tile64,
                     };
                     // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
                     let bind_for = |k: Kernel| {
                         let pipe = &dense_pipes[k as usize];
-                        if matches!(k, Kernel::Vec4 | Kernel::Small4V) {
+                        if matches!(k, Kernel::Vec4 | Kernel::Small4V | Kernel::SplitK) {
                             bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y)])
                         } else {
                             bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)])
@@ -1161,6 +1173,7 @@ impl ScoringBackend for GpuBackend {
             Tiles::Vec4 => ", 128x128 vec4 tiles for wide layers",
             Tiles::Small4 => ", 64x64 tiles with vec4 workgroup reads",
             Tiles::Narrow => ", 256x16 tiles for narrow layers",
+            Tiles::Splitk => ", split-k 16x64 tiles",
         };
         let checks = if self.checked { ", checked shaders" } else { "" };
         let spin = if self.spin_wait { ", spin wait" } else { "" };
