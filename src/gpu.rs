@@ -112,15 +112,57 @@ pub const AUTO_VEC4_ROWS: usize = 16384;
 /// 64 x 64 kernel, which the H100 measured fastest for them at every batch size.
 const AUTO_MIN_K: usize = 64;
 
-/// `Tiles::Auto`'s kernel for a layer of `k` inputs and `n` outputs below and from
-/// [`AUTO_VEC4_ROWS`] rows (per-dispatch times on the H100, `experiments/results/kernels-h100.md`):
-/// below, 64 x 64 tiles with vec4 reads for deep layers, scalar reads for shallow ones; from
-/// there, the 128 x 128 vec4 kernel for deep wide layers and scalar 64 x 64 tiles for the rest.
-fn auto_kernels(k: usize, n: usize, whole_vec4s: bool) -> (Kernel, Kernel) {
-    let deep = whole_vec4s && k >= AUTO_MIN_K;
-    let below = if deep { Kernel::Small4V } else { Kernel::Tile64 };
-    let from = if deep && n >= WIDE_MIN_OUTPUTS { Kernel::Vec4 } else { Kernel::Tile64 };
-    (below, from)
+/// With `Tiles::Auto`, a layer whose split-k grid (16-row x 64-column tiles times members) has
+/// at most this many workgroups runs on the split-k kernel: such a grid leaves the H100's 132
+/// SMs mostly idle with one k range per workgroup (per-dispatch times on the H100, stop 12: it
+/// won in every measured case with at most 256 workgroups and lost in every one above).
+const SPLITK_MAX_GROUPS: usize = 256;
+
+/// The facts about a layer that `Tiles::Auto` decides on.
+#[derive(Debug, Clone, Copy)]
+struct AutoShape {
+    k: usize,
+    n: usize,
+    members: usize,
+    whole_vec4s: bool,
+}
+
+/// `Tiles::Auto`'s kernel for a layer at a batch of `rows` (per-dispatch times on the H100,
+/// `experiments/results/kernels-h100.md`): split-k where its grid is small (at most
+/// [`SPLITK_MAX_GROUPS`] workgroups); else below `vec4_rows` rows 64 x 64 tiles with vec4 reads
+/// for deep layers and scalar reads for shallow ones; from there the 128 x 128 vec4 kernel for
+/// deep wide layers and scalar 64 x 64 tiles for the rest.
+fn auto_kernel(l: AutoShape, rows: usize, vec4_rows: usize) -> Kernel {
+    let splitk_groups = rows.div_ceil(SPLITK_ROWS as usize) * l.n.div_ceil(SPLITK_COLS as usize) * l.members;
+    let deep = l.whole_vec4s && l.k >= AUTO_MIN_K;
+    if l.whole_vec4s && splitk_groups <= SPLITK_MAX_GROUPS {
+        Kernel::SplitK
+    } else if rows >= vec4_rows {
+        if deep && l.n >= WIDE_MIN_OUTPUTS {
+            Kernel::Vec4
+        } else {
+            Kernel::Tile64
+        }
+    } else if deep {
+        Kernel::Small4V
+    } else {
+        Kernel::Tile64
+    }
+}
+
+/// Every kernel [`auto_kernel`] may pick for a layer, at any batch size.
+fn auto_choices(l: AutoShape) -> Vec<Kernel> {
+    let mut v = vec![Kernel::Tile64];
+    if l.whole_vec4s {
+        v.push(Kernel::SplitK);
+        if l.k >= AUTO_MIN_K {
+            v.push(Kernel::Small4V);
+            if l.n >= WIDE_MIN_OUTPUTS {
+                v.push(Kernel::Vec4);
+            }
+        }
+    }
+    v
 }
 
 /// What was found: one line per adapter.
@@ -386,8 +428,9 @@ struct LayerPass {
     out_cols: u32,
     members: u32,
     kernel: Kernel,
-    /// With `Tiles::Auto`: the kernel for batches from [`AUTO_VEC4_ROWS`] rows, and its bind group.
-    big: Option<(Kernel, wgpu::BindGroup)>,
+    /// With `Tiles::Auto`: the layer's shape, and every kernel auto may pick with its bind group
+    /// (the choice is made per call, from the batch size).
+    auto: Option<(AutoShape, Vec<(Kernel, wgpu::BindGroup)>)>,
 }
 
 /// Which dense kernel a layer runs on.
@@ -844,7 +887,7 @@ impl GpuBackend {
                         (_, _, Tiles::Small4) => small4,
                         (_, _, Tiles::Narrow) if l.n <= NARROW_MAX_OUTPUTS => Kernel::Narrow,
                         (_, true, Tiles::Splitk) => Kernel::SplitK,
-                        (_, _, Tiles::Auto) => auto_kernels(l.k, l.n, whole_vec4s).0,
+                        (_, _, Tiles::Auto) => Kernel::Tile64, // chosen per call (below)
                         _ => Kernel::Tile64,
                     };
                     // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
@@ -857,12 +900,9 @@ impl GpuBackend {
                         }
                     };
                     let bg = bind_for(kernel);
-                    // Auto: the kernel from AUTO_VEC4_ROWS rows, where it differs
-                    let big = match auto_kernels(l.k, l.n, whole_vec4s) {
-                        (below, from) if opts.tiles == Tiles::Auto && from != below => Some((from, bind_for(from))),
-                        _ => None,
-                    };
-                    LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32, kernel, big }
+                    let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s };
+                    let auto = (opts.tiles == Tiles::Auto).then(|| (shape, auto_choices(shape).into_iter().map(|k| (k, bind_for(k))).collect()));
+                    LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32, kernel, auto }
                 })
                 .collect()
         };
@@ -1040,9 +1080,13 @@ impl GpuBackend {
 
     fn encode_dense(&self, pass: &mut wgpu::ComputePass<'_>, layers: &[LayerPass], n: usize, what: &str) {
         for (i, l) in layers.iter().enumerate() {
-            let (kernel, bind) = match &l.big {
-                Some((k, b)) if n >= self.auto_vec4_rows => (*k, b),
-                _ => (l.kernel, &l.bind),
+            let (kernel, bind) = match &l.auto {
+                Some((shape, choices)) => {
+                    let k = auto_kernel(*shape, n, self.auto_vec4_rows);
+                    let (_, b) = choices.iter().find(|(c, _)| *c == k).expect("auto_choices holds every kernel auto_kernel picks");
+                    (k, b)
+                }
+                None => (l.kernel, &l.bind),
             };
             let (rows, cols) = kernel.tile();
             pass.set_pipeline(&self.dense[kernel as usize]);
@@ -1295,5 +1339,39 @@ impl ScoringBackend for GpuBackend {
         }
         self.host_in = packed;
         res
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every kernel auto picks, at any batch size, is one whose bind group it prepared; and the
+    /// picks follow the measured rules on the default shapes.
+    #[test]
+    fn auto_picks_only_prepared_kernels() {
+        for k in [8, 36, 44, 63, 64, 100, 256] {
+            for n in [1, 8, 35, 64, 65, 128, 256, 300] {
+                for members in [1, 2, 5] {
+                    for whole_vec4s in [false, true] {
+                        let l = AutoShape { k, n, members, whole_vec4s };
+                        let choices = auto_choices(l);
+                        for rows in [1, 16, 255, 256, 1024, 4095, 4096, 16383, 16384, 65536] {
+                            let pick = auto_kernel(l, rows, AUTO_VEC4_ROWS);
+                            assert!(choices.contains(&pick), "{l:?} at {rows} rows: {pick:?} not in {choices:?}");
+                        }
+                    }
+                }
+            }
+        }
+        let ens = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true };
+        let pol = |k, n| AutoShape { k, n, members: 1, whole_vec4s: true };
+        assert_eq!(auto_kernel(ens(256, 35), 256, AUTO_VEC4_ROWS), Kernel::SplitK);
+        assert_eq!(auto_kernel(ens(256, 35), 1024, AUTO_VEC4_ROWS), Kernel::Small4V);
+        assert_eq!(auto_kernel(ens(44, 256), 256, AUTO_VEC4_ROWS), Kernel::Tile64);
+        assert_eq!(auto_kernel(ens(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4);
+        assert_eq!(auto_kernel(pol(64, 8), 4096, AUTO_VEC4_ROWS), Kernel::SplitK);
+        assert_eq!(auto_kernel(pol(64, 8), 16384, AUTO_VEC4_ROWS), Kernel::Tile64);
+        assert_eq!(auto_kernel(pol(256, 128), 4096, AUTO_VEC4_ROWS), Kernel::Small4V);
     }
 }
