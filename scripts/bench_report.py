@@ -54,14 +54,22 @@ def main(dirs):
                    "Made by `scripts/bench-gpu.sh` and `scripts/bench_report.py` from the JSON beside this file.\n")
     peak = FP32_PEAK.get(name)
 
-    kern = load(dirs, "kernels*.json")
+    # each run's file names its variant (kernels.json the defaults, kernels-<tiles>.json a
+    # forced kernel with --profile, kernels-spin.json spin-waiting, ...)
+    kern = []
+    for d in dirs:
+        for p in sorted(glob.glob(os.path.join(d, "kernels*.json"))):
+            with open(p) as f:
+                kern += [(os.path.basename(p)[: -len(".json")], r) for r in json.load(f)]
     if kern:
         out.append("## Scoring kernels (us per call; device = GPU timestamps of the compute pass)\n")
-        variants = sorted({r["backend"] for r in kern})
+        out.append("Variant = the run's file: `kernels` the defaults, `kernels-profile` the same with every dispatch "
+                   "timed, `kernels-<tiles>` one kernel forced (with `--profile`), `kernels-spin` spin-waiting.\n")
+        variants = sorted({v for v, _ in kern}, key=lambda v: (v != "kernels", v))
         out.append("| variant | N | pass | wall us | device us | device GFLOP/s |" + (" % of FP32 peak |" if peak else ""))
         out.append("|---|---:|---|---:|---:|---:|" + ("---:|" if peak else ""))
         for v in variants:
-            for r in (r for r in kern if r["backend"] == v):
+            for r in (r for w, r in kern if w == v):
                 g = r.get("device_gflops")
                 line = f"| {v} | {r['n']} | {r['pass']} | {fmt(r['median_us'], 1)} | {fmt(r.get('device_median_us'), 1)} | {fmt(g)} |"
                 if peak:

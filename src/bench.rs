@@ -320,10 +320,13 @@ pub struct PipelineRow {
     pub env_steps_per_s: f64,
     /// Milliseconds per control step in each stage.
     pub physics_ms: f64,
+    /// Both transfers and the worker's work around the physics: from sending the actions to the
+    /// observation's arrival, less the physics.
     pub transfer_ms: f64,
     /// The sensor model in the step (adding the draws, and the draws not taken ahead).
     pub sensor_ms: f64,
-    /// Sensor draws taken ahead, while the worker stepped the physics (hidden where shorter).
+    /// Sensor draws taken ahead, while the worker stepped the physics: inside physics +
+    /// transfer, hidden where shorter than them.
     pub sensor_ahead_ms: f64,
     pub scoring_policy_ms: f64,
     /// Of scoring+policy, the GPU's own time in the compute pass (timestamps; None on the CPU).
@@ -396,7 +399,10 @@ pub fn bench_pipeline_at(
         wall_s: o.wall_s,
         env_steps_per_s: o.env_steps_per_s,
         physics_ms: per(o.physics_s),
-        transfer_ms: per((o.worker_call_s - o.physics_s).max(0.0)),
+        // the worker stepped while the host drew ahead: from the send to the observation's
+        // arrival is the worker call plus the draws ahead (an upper bound where the draws outlast
+        // the physics)
+        transfer_ms: per((o.worker_call_s + o.ahead_s - o.physics_s).max(0.0)),
         sensor_ms: per(sensor_s),
         sensor_ahead_ms: per(o.ahead_s),
         scoring_policy_ms: per(score_s),

@@ -25,10 +25,13 @@ class Episode:
 
     def observe(self, qpos, qvel):
         obs = task.assemble_obs(np, qpos, qvel, self.target, self.prev_action)
-        height = qpos[:, task.CUBE_QPOS + 2].copy()
+        return self.observed(obs.astype(np.float32), qpos[:, task.CUBE_QPOS + 2].astype(np.float32))
+
+    def observed(self, obs, height):
+        """(obs, height, success) from an observation assembled elsewhere (MJX: on the device)."""
         self.max_height = np.maximum(self.max_height, height)
         success = (self.max_height > task.SUCCESS_HEIGHT).astype(np.float32)
-        return obs.astype(np.float32), height.astype(np.float32), success
+        return obs, height, success
 
 
 def _check_scales(n, mass_scale, friction_scale):
@@ -128,7 +131,18 @@ class MjxBackend:
             # on this 2-core CPU at N = 2: 27 s against 100 s unrolled)
             return jax.lax.fori_loop(0, task.SUBSTEPS, lambda _, dd: mjx.step(m, dd), d)
 
-        self._step = jax.jit(jax.vmap(control_step, in_axes=(self._axes(), 0, 0)))
+        stepped = jax.vmap(control_step, in_axes=(self._axes(), 0, 0))
+        self.control = stepped  # (model, data, actions) -> data, for callers that jit it in their own step
+
+        def step_and_observe(m, d, actions, target):
+            # the observation and the cube height assembled on the device, in one array, so
+            # that one transfer brings them to the host (not qpos and qvel, then numpy)
+            d = stepped(m, d, actions)
+            obs = task.assemble_obs(jnp, d.qpos, d.qvel, target, actions)
+            height = d.qpos[:, task.CUBE_QPOS + 2:task.CUBE_QPOS + 3]
+            return d, jnp.concatenate([obs, height], axis=1).astype(jnp.float32)
+
+        self._step = jax.jit(step_and_observe)
 
         def init(m, qpos):
             d = mjx.make_data(m).replace(qpos=qpos)
@@ -157,16 +171,19 @@ class MjxBackend:
         self.d = self._init(self.mb, jnp.asarray(task.initial_qpos(self.model.qpos0, cube)))
         self.n = n
         self.episode = Episode(n, target)
+        self.target = jnp.asarray(target, dtype=self.d.qpos.dtype)
         return self.episode.observe(np.asarray(self.d.qpos, dtype=np.float64), np.asarray(self.d.qvel, dtype=np.float64))
 
     def step(self, actions):
         ep = self.episode
         if ep is None:
             raise RuntimeError("step before reset")
-        self.d = self._step(self.mb, self.d, self.jnp.asarray(actions, dtype=self.d.qpos.dtype))
+        dtype = self.d.qpos.dtype
+        self.d, packed = self._step(self.mb, self.d, self.jnp.asarray(actions, dtype=dtype), self.target)
         ep.prev_action = actions.astype(np.float64)
         ep.step += 1
-        return ep.observe(np.asarray(self.d.qpos, dtype=np.float64), np.asarray(self.d.qvel, dtype=np.float64))
+        packed = np.asarray(packed)
+        return ep.observed(packed[:, :task.OBS_DIM], packed[:, task.OBS_DIM])
 
 
 BACKENDS = {"mujoco": MujocoBackend, "mjx": MjxBackend}

@@ -287,7 +287,7 @@ def make_loop(bundle, policy, method, alpha, sensor_scale, samples):
     decide = make_decide(bundle, policy, alpha)
     rules = jnp.asarray(METHODS[method], jnp.int32)
     sigma = jnp.asarray(bundle["sensor_sigma"] * sensor_scale)
-    control = mjx_backend._step  # jit(vmap(4 substeps)) with per-environment masses and frictions
+    control = mjx_backend.control  # vmap(4 substeps) with per-environment masses and frictions
 
     def step(mb, state):
         d, target, applied, max_h, key, prev_used, prev_act, has_prev = state
