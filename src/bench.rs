@@ -360,7 +360,8 @@ pub fn host_memory_mib() -> (f64, f64) {
 
 /// The Decomposed loop under the compound condition for `steps` steps on `n` environments,
 /// split into one group per (worker, backend) pair, the groups' physics and scoring overlapped
-/// (one group: the plain loop); `draw_ahead` takes the sensor draws while the physics runs.
+/// (one group: the plain loop); `draw_ahead` takes the sensor draws while the physics runs
+/// (None: only where the physics is off the host's cores).
 #[allow(clippy::too_many_arguments)]
 pub fn bench_pipeline_at(
     physics: &mut [&mut dyn crate::worker::Physics],
@@ -370,7 +371,7 @@ pub fn bench_pipeline_at(
     n: usize,
     steps: usize,
     seed: u64,
-    draw_ahead: bool,
+    draw_ahead: Option<bool>,
 ) -> Result<PipelineRow> {
     use crate::evaluate::Method;
     use crate::rollout::{run_episodes_grouped, Condition, Controller, Recovery, TriageController};
@@ -414,7 +415,7 @@ pub fn bench_pipeline_at(
         device_buffers_mib: device as f64 / (1 << 20) as f64,
         placements: Vec::new(),
         transport: String::new(),
-        draw_ahead,
+        draw_ahead: draw_ahead.unwrap_or(!physics[0].on_host_cores()),
     })
 }
 

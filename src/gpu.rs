@@ -77,9 +77,9 @@ pub struct GpuOptions {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum Tiles {
     /// Per layer and call, the kernel the H100 measured fastest for that layer's shape and the
-    /// batch size: layers of 64+ inputs on vec4-read 64 x 64 tiles below 16384 rows and, where
-    /// they have 128+ outputs, on the 128 x 128 vec4 kernel from there; the others on scalar
-    /// 64 x 64 tiles.
+    /// batch size: split-k where its grid is small (at most 256 workgroups), else layers of 64+
+    /// inputs on vec4-read 64 x 64 tiles below 16384 rows and, where they have 128+ outputs, on
+    /// the 128 x 128 vec4 kernel from there; the others on scalar 64 x 64 tiles.
     #[default]
     Auto,
     /// 64 x 64 tiles, scalar reads.
@@ -94,8 +94,8 @@ pub enum Tiles {
     /// memory as vec4s, the next k-step during the current one.
     Small4,
     /// Layers of at most 48 outputs on 256 x 16 tiles (less of each tile wasted on the 35- and
-    /// 8-column output layers), the others on scalar 64 x 64 tiles. Not yet measured on a
-    /// hardware GPU.
+    /// 8-column output layers), the others on scalar 64 x 64 tiles. Slower than 64 x 64 tiles
+    /// on the H100 (faster on lavapipe).
     Narrow,
     /// Layers whose inputs are whole vec4s on 16 x 64 tiles with the k range split over four
     /// groups of invocations, summed in workgroup memory (for layers bound by latency: small

@@ -320,9 +320,10 @@ enum BenchCmd {
         #[arg(long, default_value_t = 11)]
         seed: u64,
         /// Take each step's sensor draws while the worker steps the physics (same bits as
-        /// drawing them on use; `false` measures the loop without this overlap).
-        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-        draw_ahead: bool,
+        /// drawing them on use). Default: yes for mjx (the host is idle while the GPU steps),
+        /// no for mujoco (the draws would take cores from its thread pool).
+        #[arg(long, action = clap::ArgAction::Set)]
+        draw_ahead: Option<bool>,
         #[command(flatten)]
         place: PlaceArgs,
         #[command(flatten)]

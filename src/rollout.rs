@@ -66,20 +66,28 @@ pub trait Controller {
     fn end(&mut self, _obs_phys: &[f32], _valid: &[bool]) {}
     /// Called while the physics of the next step runs: take that step's sensor draws now
     /// ([`SensorNoise::draw_ahead`]), so that `act` only adds them. Same bits either way.
-    fn draw_ahead(&mut self, _noise: &mut SensorNoise) {}
+    /// `physics_on_host_cores`: the physics runs on this host's cores (the draws would slow it).
+    fn draw_ahead(&mut self, _noise: &mut SensorNoise, _physics_on_host_cores: bool) {}
+}
+
+/// Whether to draw ahead: as set, else only where the physics does not run on the host's cores
+/// (MJX on a GPU: the host is idle while it steps; MuJoCo's thread pool would lose the cores).
+fn draws_ahead(setting: Option<bool>, physics_on_host_cores: bool) -> bool {
+    setting.unwrap_or(!physics_on_host_cores)
 }
 
 /// The frozen policy on raw (sensor) observations, with no intervention.
 pub struct PolicyOnly<'a> {
     pub backend: &'a mut dyn ScoringBackend,
-    /// Take each step's sensor draws while the physics runs (same bits; see [`Controller::draw_ahead`]).
-    pub draw_ahead: bool,
+    /// Take each step's sensor draws while the physics runs (same bits; see
+    /// [`Controller::draw_ahead`]); None: only where the physics is off the host's cores.
+    pub draw_ahead: Option<bool>,
     raw: Vec<f32>,
 }
 
 impl<'a> PolicyOnly<'a> {
     pub fn new(backend: &'a mut dyn ScoringBackend) -> Self {
-        PolicyOnly { backend, draw_ahead: true, raw: Vec::new() }
+        PolicyOnly { backend, draw_ahead: None, raw: Vec::new() }
     }
 }
 
@@ -90,8 +98,8 @@ impl Controller for PolicyOnly<'_> {
         noise.corrupt(obs_phys, &mut self.raw)?;
         self.backend.policy(&self.raw, actions)
     }
-    fn draw_ahead(&mut self, noise: &mut SensorNoise) {
-        if self.draw_ahead {
+    fn draw_ahead(&mut self, noise: &mut SensorNoise, physics_on_host_cores: bool) {
+        if draws_ahead(self.draw_ahead, physics_on_host_cores) {
             noise.draw_ahead(&[Draw::Corrupt]);
         }
     }
@@ -190,7 +198,7 @@ pub fn run_episodes_grouped(
                 let ta = std::time::Instant::now();
                 worker_call_s += (ta - tw).as_secs_f64();
                 if t + 1 < steps {
-                    controllers[*g].draw_ahead(noise);
+                    controllers[*g].draw_ahead(noise, physics[*g].on_host_cores());
                     ahead_s += ta.elapsed().as_secs_f64();
                 }
             }
@@ -280,8 +288,9 @@ pub struct TriageController<'a> {
     pub gates: crate::controller::Gates,
     pub recovery: Recovery,
     pub record: StepRecord,
-    /// Take each step's sensor draws while the physics runs (same bits; see [`Controller::draw_ahead`]).
-    pub draw_ahead: bool,
+    /// Take each step's sensor draws while the physics runs (same bits; see
+    /// [`Controller::draw_ahead`]); None: only where the physics is off the host's cores.
+    pub draw_ahead: Option<bool>,
     /// Cube heights (obs dim 20) per step of the first `keep_heights` environments of the first batch.
     pub heights: Vec<Vec<f32>>,
     pub keep_heights: usize,
@@ -306,7 +315,7 @@ impl<'a> TriageController<'a> {
             backend,
             gates,
             recovery,
-            draw_ahead: true,
+            draw_ahead: None,
             record: StepRecord::default(),
             heights: vec![],
             keep_heights: 0,
@@ -398,8 +407,8 @@ impl Controller for TriageController<'_> {
         Ok(())
     }
 
-    fn draw_ahead(&mut self, noise: &mut SensorNoise) {
-        if !self.draw_ahead {
+    fn draw_ahead(&mut self, noise: &mut SensorNoise, physics_on_host_cores: bool) {
+        if !draws_ahead(self.draw_ahead, physics_on_host_cores) {
             return;
         }
         match self.recovery {

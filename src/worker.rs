@@ -230,6 +230,11 @@ pub trait Physics {
     fn recv_step(&mut self) -> Result<Observation>;
     /// Environments marked invalid (non-finite state) since the last reset.
     fn invalid_count(&self) -> usize;
+    /// Whether the physics runs on this host's cores (MuJoCo's thread pool), so that host work
+    /// during a step competes with it; MJX runs on the GPU.
+    fn on_host_cores(&self) -> bool {
+        self.info().backend == PhysicsKind::Mujoco.as_str()
+    }
 }
 
 /// The `python_env/` folder: `TRIAGE_PYTHON_ENV`, else the crate's, else `./python_env`.

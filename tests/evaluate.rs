@@ -194,13 +194,14 @@ fn grouped_loop_with_two_workers_and_draws_ahead_equals_the_plain_loop() {
     let mut be = mk();
     let mut w = triage::worker::Worker::spawn(&opts).unwrap();
     let mut plain = TriageController::new(be.as_mut(), gates, Recovery::Oracle { samples: 5 });
-    plain.draw_ahead = false;
+    plain.draw_ahead = Some(false);
     let p = run_episodes(&mut w, &mut plain, &cond, 36, 12, 25, 21, |_, _| {}).unwrap();
     // grouped: the same batches on two workers at once (batches 0 and 2 in group 0, 1 in group 1)
     let (mut b0, mut b1) = (mk(), mk());
     let (mut w0, mut w1) = (triage::worker::Worker::spawn(&opts).unwrap(), triage::worker::Worker::spawn(&opts).unwrap());
     let mut c0 = TriageController::new(b0.as_mut(), gates, Recovery::Oracle { samples: 5 });
     let mut c1 = TriageController::new(b1.as_mut(), gates, Recovery::Oracle { samples: 5 });
+    (c0.draw_ahead, c1.draw_ahead) = (Some(true), Some(true));
     let g = run_episodes_grouped(&mut [&mut w0, &mut w1], &mut [&mut c0, &mut c1], &cond, 36, 12, 25, 21, |_, _| {}).unwrap();
     assert_eq!((p.successes, p.invalid, p.episodes), (g.successes, g.invalid, g.episodes));
     // the per-step records: plain holds batches 0, 1, 2 in order; group 0 holds 0 and 2, group 1 holds 1
