@@ -148,3 +148,7 @@ def test_shared_file_frames(tmp_path):
         protocol.parse_step_shm(struct.pack("<I", n + 1), shared)
     with pytest.raises(protocol.ProtocolError):
         protocol.parse_step_shm(struct.pack("<I", n), None)
+    # a file that is gone names the fallback
+    gone = protocol.SharedArrays(str(tmp_path / "gone.f32"), od, ad)
+    with pytest.raises(protocol.ProtocolError, match="--transport pipe"):
+        gone.remap()

@@ -120,7 +120,13 @@ class SharedArrays:
 
     def remap(self):
         self.buf = None
-        self.buf = np.memmap(self.path, dtype="<f4", mode="r+")
+        try:
+            self.buf = np.memmap(self.path, dtype="<f4", mode="r+")
+        except (OSError, ValueError) as e:
+            raise ProtocolError(
+                f"could not map the host's shared file {self.path} ({e}); "
+                "run the host with --transport pipe to send the arrays through the pipes"
+            ) from e
 
     def views(self, n):
         """(actions, observations, heights, success) for `n` environments."""
