@@ -49,7 +49,7 @@ pub struct GpuOptions {
     pub members_per_dispatch: Option<usize>,
     /// The dense layers' kernels.
     pub tiles: Tiles,
-    /// With `Tiles::Auto`, the batch size from which layers switch to their large-batch kernel
+    /// With `Tiles::H100`, the batch size from which layers switch to their large-batch kernel
     /// (default [`AUTO_VEC4_ROWS`]; the tests lower it to exercise the switch).
     pub auto_vec4_rows: Option<usize>,
     /// The adapter on this PCI bus id (any spelling [`normalise_pci_bus_id`] reads): how one
@@ -76,12 +76,15 @@ pub struct GpuOptions {
 /// The dense layers' kernels.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum Tiles {
+    /// `h100` on a hardware adapter; `small4` on a software one (lavapipe: fastest there at
+    /// every measured size, `experiments/results/kernels-cpu-lavapipe.md`).
+    #[default]
+    Auto,
     /// Per layer and call, the kernel the H100 measured fastest for that layer's shape and the
     /// batch size: split-k where its grid is small (at most 256 workgroups), else layers of 64+
     /// inputs on vec4-read 64 x 64 tiles below 16384 rows and, where they have 128+ outputs, on
     /// the 128 x 128 vec4 kernel from there; the others on scalar 64 x 64 tiles.
-    #[default]
-    Auto,
+    H100,
     /// 64 x 64 tiles, scalar reads.
     Small,
     /// 128 x 128 tiles, scalar reads.
@@ -103,22 +106,22 @@ pub enum Tiles {
     Splitk,
 }
 
-/// With `Tiles::Auto`, batches of at least this many rows run deep wide layers on the 128 x 128
+/// With `Tiles::H100`, batches of at least this many rows run deep wide layers on the 128 x 128
 /// vec4 kernel.
 pub const AUTO_VEC4_ROWS: usize = 16384;
 
-/// With `Tiles::Auto`, layers reading at least this many inputs per row (and whole vec4s) run on
+/// With `Tiles::H100`, layers reading at least this many inputs per row (and whole vec4s) run on
 /// the vec4-read kernels; shallower ones (the first layers: 36 and 44 inputs) on the scalar
 /// 64 x 64 kernel, which the H100 measured fastest for them at every batch size.
 const AUTO_MIN_K: usize = 64;
 
-/// With `Tiles::Auto`, a layer whose split-k grid (16-row x 64-column tiles times members) has
+/// With `Tiles::H100`, a layer whose split-k grid (16-row x 64-column tiles times members) has
 /// at most this many workgroups runs on the split-k kernel: such a grid leaves the H100's 132
 /// SMs mostly idle with one k range per workgroup (per-dispatch times on the H100, stop 12: it
 /// won in every measured case with at most 256 workgroups and lost in every one above).
 const SPLITK_MAX_GROUPS: usize = 256;
 
-/// The facts about a layer that `Tiles::Auto` decides on.
+/// The facts about a layer that `Tiles::H100` decides on.
 #[derive(Debug, Clone, Copy)]
 struct AutoShape {
     k: usize,
@@ -127,7 +130,7 @@ struct AutoShape {
     whole_vec4s: bool,
 }
 
-/// `Tiles::Auto`'s kernel for a layer at a batch of `rows` (per-dispatch times on the H100,
+/// `Tiles::H100`'s kernel for a layer at a batch of `rows` (per-dispatch times on the H100,
 /// `experiments/results/kernels-h100.md`): split-k where its grid is small (at most
 /// [`SPLITK_MAX_GROUPS`] workgroups); else below `vec4_rows` rows 64 x 64 tiles with vec4 reads
 /// for deep layers and scalar reads for shallow ones; from there the 128 x 128 vec4 kernel for
@@ -428,7 +431,7 @@ struct LayerPass {
     out_cols: u32,
     members: u32,
     kernel: Kernel,
-    /// With `Tiles::Auto`: the layer's shape, and every kernel auto may pick with its bind group
+    /// With `Tiles::H100`: the layer's shape, and every kernel auto may pick with its bind group
     /// (the choice is made per call, from the batch size).
     auto: Option<(AutoShape, Vec<(Kernel, wgpu::BindGroup)>)>,
 }
@@ -709,6 +712,13 @@ impl GpuBackend {
         }
         let adapter = select_adapter(opts)?;
         let info = summary(&adapter.get_info());
+        // auto: the H100's per-layer rules on hardware; on a software adapter (a CPU running
+        // the shaders) the vec4-read 64 x 64 tiles, which were fastest there at every size
+        let tiles = match opts.tiles {
+            Tiles::Auto if info.software => Tiles::Small4,
+            Tiles::Auto => Tiles::H100,
+            t => t,
+        };
         let limits = adapter.limits();
         // GPU timestamps around each submission's compute pass, where the adapter has them
         let timestamps = adapter.features().contains(wgpu::Features::TIMESTAMP_QUERY);
@@ -881,13 +891,13 @@ impl GpuBackend {
                     let wide = l.n >= WIDE_MIN_OUTPUTS;
                     let whole_vec4s = l.k % 4 == 0 && xs % 4 == 0 && xm % 4 == 0;
                     let small4 = if whole_vec4s { Kernel::Small4V } else { Kernel::Small4 };
-                    let kernel = match (wide, whole_vec4s, opts.tiles) {
+                    let kernel = match (wide, whole_vec4s, tiles) {
                         (true, true, Tiles::Vec4) => Kernel::Vec4,
                         (true, _, Tiles::Wide) => Kernel::Wide,
                         (_, _, Tiles::Small4) => small4,
                         (_, _, Tiles::Narrow) if l.n <= NARROW_MAX_OUTPUTS => Kernel::Narrow,
                         (_, true, Tiles::Splitk) => Kernel::SplitK,
-                        (_, _, Tiles::Auto) => Kernel::Tile64, // chosen per call (below)
+                        (_, _, Tiles::H100) => Kernel::Tile64, // chosen per call (below)
                         _ => Kernel::Tile64,
                     };
                     // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
@@ -901,7 +911,7 @@ impl GpuBackend {
                     };
                     let bg = bind_for(kernel);
                     let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s };
-                    let auto = (opts.tiles == Tiles::Auto).then(|| (shape, auto_choices(shape).into_iter().map(|k| (k, bind_for(k))).collect()));
+                    let auto = (tiles == Tiles::H100).then(|| (shape, auto_choices(shape).into_iter().map(|k| (k, bind_for(k))).collect()));
                     LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32, kernel, auto }
                 })
                 .collect()
@@ -1002,7 +1012,7 @@ impl GpuBackend {
             pol_passes_raw,
             last_n: usize::MAX,
             carried: None,
-            tiles: opts.tiles,
+            tiles,
             auto_vec4_rows: opts.auto_vec4_rows.unwrap_or(AUTO_VEC4_ROWS),
             checked: opts.checked_shaders,
             spin_wait: opts.spin_wait,
@@ -1211,7 +1221,7 @@ impl crate::model::ObservationModel {
 impl ScoringBackend for GpuBackend {
     fn name(&self) -> String {
         let tiles = match self.tiles {
-            Tiles::Auto => "",
+            Tiles::Auto | Tiles::H100 => "",
             Tiles::Small => ", 64x64 tiles only",
             Tiles::Wide => ", 128x128 tiles for wide layers",
             Tiles::Vec4 => ", 128x128 vec4 tiles for wide layers",

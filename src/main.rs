@@ -219,13 +219,8 @@ struct GpuArgs {
     /// Accept a software adapter (Mesa lavapipe/llvmpipe) when no hardware GPU exists.
     #[arg(long, default_value_t = false)]
     allow_software: bool,
-    /// The dense layers' kernels: auto (per layer and batch size, the kernel the H100 measured
-    /// fastest: vec4-read 64 x 64 tiles for layers of 64+ inputs below 16384 rows, the 128 x 128
-    /// vec4 kernel for those with 128+ outputs from there, scalar 64 x 64 tiles otherwise),
-    /// small (scalar 64 x 64 only), wide (128 x 128, scalar reads, layers of 128+ outputs),
-    /// vec4 (128 x 128, vec4 reads, layers of 128+ outputs), small4 (64 x 64 with vec4 reads,
-    /// every layer) or narrow (256 x 16 tiles for layers of at most 48 outputs; not yet measured
-    /// on a GPU).
+    /// The dense layers' kernels (each value is described below); auto picks per adapter: the
+    /// H100's per-layer, per-batch rules (`h100`) on hardware, `small4` on a software adapter.
     #[arg(long, value_enum, default_value_t = Tiles::Auto)]
     tiles: Tiles,
     /// Build the WGSL with wgpu's runtime checks (index clamping of workgroup and private

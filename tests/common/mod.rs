@@ -34,7 +34,7 @@ pub fn gpu(spec: EngineSpec, capacity: usize) -> Option<GpuBackend> {
 }
 
 /// The GPU options of the tests: the adapter from `TRIAGE_TEST_ADAPTER`, software allowed, the
-/// vec4 switch from 64 rows (so that the parity sizes run both kernels of `Auto`), and few
+/// vec4 switch from 64 rows (so that the parity sizes run every kernel of `H100`), and few
 /// workgroups per score and gate dispatch (so that the larger batches stride).
 pub fn gpu_options() -> GpuOptions {
     GpuOptions {
