@@ -419,3 +419,15 @@ impl Controller for TriageController<'_> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn draws_ahead_by_default_only_off_the_host_cores() {
+        assert!(draws_ahead(None, false), "mjx: the host is idle while the GPU steps");
+        assert!(!draws_ahead(None, true), "mujoco: the draws would take its cores");
+        assert!(draws_ahead(Some(true), true) && !draws_ahead(Some(false), false), "a setting wins");
+    }
+}
