@@ -83,7 +83,8 @@ impl SharedFile {
     fn create() -> Result<Self> {
         use std::sync::atomic::{AtomicUsize, Ordering};
         static NEXT: AtomicUsize = AtomicUsize::new(0);
-        let dir = if Path::new("/dev/shm").is_dir() { PathBuf::from("/dev/shm") } else { std::env::temp_dir() };
+        let dir = shared_dir();
+        remove_stale_shared_files(&dir);
         let path = dir.join(format!("triage-{}-{}.f32", std::process::id(), NEXT.fetch_add(1, Ordering::Relaxed)));
         let file = std::fs::OpenOptions::new()
             .read(true)
@@ -122,6 +123,33 @@ impl SharedFile {
                 Ok(())
             }
             None => Err(TriageError::Worker(format!("shared file of {len} bytes too small for {} values at {offset}", v.len()))),
+        }
+    }
+}
+
+/// Where the shared files go: /dev/shm (memory) where it exists, else the temporary folder.
+pub fn shared_dir() -> PathBuf {
+    if Path::new("/dev/shm").is_dir() {
+        PathBuf::from("/dev/shm")
+    } else {
+        std::env::temp_dir()
+    }
+}
+
+/// Removes the shared files of hosts that are gone (killed before they could remove their
+/// own): `triage-<pid>-<k>.f32` whose process no longer exists (Linux, where /proc says so).
+fn remove_stale_shared_files(dir: &Path) {
+    if !Path::new("/proc/self").exists() {
+        return;
+    }
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let Some(pid) = name.to_str().and_then(|n| n.strip_prefix("triage-")).and_then(|n| n.strip_suffix(".f32")).and_then(|n| n.split('-').next()) else {
+            continue;
+        };
+        if pid.parse::<u32>().is_ok() && !Path::new("/proc").join(pid).exists() {
+            let _ = std::fs::remove_file(e.path());
         }
     }
 }
@@ -491,6 +519,11 @@ impl Worker {
         } else {
             Transport::Pipe
         }
+    }
+
+    /// The shared file of the `shm` transport (removed when the worker is dropped).
+    pub fn shared_path(&self) -> Option<&Path> {
+        self.shared.as_ref().map(|f| f.path.as_path())
     }
 
     /// The child's process id (tests kill it to check the error path).

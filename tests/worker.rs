@@ -126,6 +126,18 @@ fn shm_and_pipe_transports_give_the_same_episodes() {
     let ones = vec![1.0f32; 6];
     let (op, os) = (p.reset(9, &ones, &ones).unwrap(), s.reset(9, &ones, &ones).unwrap());
     assert_eq!((op.height, op.success), (os.height, os.success));
+    let path = s.shared_path().expect("shm worker has a file").to_path_buf();
+    assert!(path.exists());
     p.close().unwrap();
     s.close().unwrap();
+    assert!(!path.exists(), "the shared file {} outlived its worker", path.display());
+    // a file left by a host that was killed (its pid gone) is removed by the next host
+    let stale = triage::worker::shared_dir().join("triage-999999999-0.f32");
+    std::fs::write(&stale, [0u8; 16]).unwrap();
+    // a worker dropped without close (an error path) removes its own file too
+    let w = mk(Transport::Shm);
+    let path = w.shared_path().unwrap().to_path_buf();
+    drop(w);
+    assert!(!path.exists());
+    assert!(!stale.exists(), "a dead host's shared file was left in place");
 }
