@@ -44,6 +44,14 @@ def fmt(v, nd=0):
     return "-" if v is None else f"{v:,.{nd}f}"
 
 
+def host(r):
+    """The GPU step's host stages, where the row has them (rows before stop 12 do not)."""
+    keys = ("scoring_upload_ms", "scoring_submit_ms", "scoring_wait_ms", "scoring_read_ms")
+    if any(r.get(k) is None for k in keys):
+        return "-"
+    return " / ".join(f"{r[k]:.2f}" for k in keys)
+
+
 def main(dirs):
     out = []
     info, ngpu = card(dirs)
@@ -151,12 +159,12 @@ def main(dirs):
             out.append(f"| {n} | {fmt(bare)} | {fmt(phys.get(n, {}).get('env_steps_per_s'))} / {fmt(physp.get(n, {}).get('env_steps_per_s'))} | {cells} | {fmt(jr)} | {fmt(r1, 2)} | {fmt(r2, 2)} |")
         out.append("\nTargets at N = 4096: best engine / bare at least 0.90, best engine / reference at least 1.00.\n")
         out.append("### Where the engine's time goes (ms per control step)\n")
-        out.append("| backend | transport | draw ahead | N | physics | transfer | sensor | sensor drawn ahead | scoring+policy | of which GPU | bookkeeping | reset/other |")
-        out.append("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        out.append("| backend | transport | draw ahead | N | physics | transfer | sensor | sensor drawn ahead | scoring+policy | of which GPU | host: upload / submit / wait / read | bookkeeping | reset/other |")
+        out.append("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for r in pipe:
             out.append(f"| {r['backend']} | {r.get('transport', 'pipe')} | {'yes' if r.get('draw_ahead') else 'no'} | {r['n']} | {r['physics_ms']:.2f} | "
                        f"{r['transfer_ms']:.2f} | {r['sensor_ms']:.2f} | {fmt(r.get('sensor_ahead_ms'), 2)} | {r['scoring_policy_ms']:.2f} | "
-                       f"{fmt(r.get('scoring_device_ms'), 2)} | {r['bookkeeping_ms']:.2f} | {r['reset_other_ms']:.2f} |")
+                       f"{fmt(r.get('scoring_device_ms'), 2)} | {host(r)} | {r['bookkeeping_ms']:.2f} | {r['reset_other_ms']:.2f} |")
         out.append("")
 
     scal = []

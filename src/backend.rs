@@ -92,6 +92,30 @@ pub trait ScoringBackend {
     fn last_profile(&self) -> Vec<(String, f64)> {
         Vec::new()
     }
+    /// Where the host's time of the last `step` went (GPU); None on the CPU.
+    fn last_host_split(&self) -> Option<HostSplit> {
+        None
+    }
+}
+
+/// Host seconds of one GPU step, by stage.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct HostSplit {
+    /// Writing the inputs and uniforms into the queue (wgpu copies them to staging).
+    pub upload_s: f64,
+    /// Encoding the pass and submitting it.
+    pub submit_s: f64,
+    /// From the submission until the readback is mapped (the GPU's work and the waits).
+    pub wait_s: f64,
+    /// Copying the readback out and unpacking it.
+    pub read_s: f64,
+}
+
+impl std::ops::Add for HostSplit {
+    type Output = HostSplit;
+    fn add(self, o: HostSplit) -> HostSplit {
+        HostSplit { upload_s: self.upload_s + o.upload_s, submit_s: self.submit_s + o.submit_s, wait_s: self.wait_s + o.wait_s, read_s: self.read_s + o.read_s }
+    }
 }
 
 /// Checks that `data` holds whole rows of `width` and returns the number of rows.

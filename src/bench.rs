@@ -331,6 +331,12 @@ pub struct PipelineRow {
     pub scoring_policy_ms: f64,
     /// Of scoring+policy, the GPU's own time in the compute pass (timestamps; None on the CPU).
     pub scoring_device_ms: Option<f64>,
+    /// Of scoring+policy, the host's stages in ms (GPU): uploads, submission, the wait for the
+    /// readback, copying it out.
+    pub scoring_upload_ms: Option<f64>,
+    pub scoring_submit_ms: Option<f64>,
+    pub scoring_wait_ms: Option<f64>,
+    pub scoring_read_ms: Option<f64>,
     pub bookkeeping_ms: f64,
     pub reset_other_ms: f64,
     pub host_rss_mib: f64,
@@ -390,6 +396,7 @@ pub fn bench_pipeline_at(
     let sensor_s: f64 = ctls.iter().map(|c| c.sensor_s).sum();
     let score_s: f64 = ctls.iter().map(|c| c.score_s).sum();
     let device_s: Option<f64> = ctls.iter().map(|c| c.device_s).sum();
+    let split: Option<crate::backend::HostSplit> = ctls.iter().map(|c| c.host_split).try_fold(Default::default(), |a: crate::backend::HostSplit, b| b.map(|b| a + b));
     let per = |s: f64| 1e3 * s / steps as f64;
     let (rss, peak) = host_memory_mib();
     Ok(PipelineRow {
@@ -408,6 +415,10 @@ pub fn bench_pipeline_at(
         sensor_ahead_ms: per(o.ahead_s),
         scoring_policy_ms: per(score_s),
         scoring_device_ms: device_s.map(per),
+        scoring_upload_ms: split.map(|h| per(h.upload_s)),
+        scoring_submit_ms: split.map(|h| per(h.submit_s)),
+        scoring_wait_ms: split.map(|h| per(h.wait_s)),
+        scoring_read_ms: split.map(|h| per(h.read_s)),
         bookkeeping_ms: per(o.controller_s - sensor_s - score_s),
         reset_other_ms: per(o.wall_s - o.controller_s - o.worker_call_s - o.ahead_s),
         host_rss_mib: rss,
@@ -422,12 +433,16 @@ pub fn bench_pipeline_at(
 /// A Markdown table of pipeline rows.
 pub fn pipeline_table(rows: &[PipelineRow]) -> String {
     let mut s = String::from(
-        "| backend | physics | transport | draw ahead | N | env-steps/s | physics ms | transfer ms | sensor ms | sensor drawn ahead ms | scoring+policy ms | of which GPU ms | bookkeeping ms | reset/other ms | host RSS MiB (peak) | device buffers MiB |\n|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| backend | physics | transport | draw ahead | N | env-steps/s | physics ms | transfer ms | sensor ms | sensor drawn ahead ms | scoring+policy ms | of which GPU ms | host: upload / submit / wait / read ms | bookkeeping ms | reset/other ms | host RSS MiB (peak) | device buffers MiB |\n|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let dev = r.scoring_device_ms.map(|d| format!("{d:.2}")).unwrap_or_else(|| "-".into());
+        let host = match (r.scoring_upload_ms, r.scoring_submit_ms, r.scoring_wait_ms, r.scoring_read_ms) {
+            (Some(u), Some(s), Some(w), Some(rd)) => format!("{u:.2} / {s:.2} / {w:.2} / {rd:.2}"),
+            _ => "-".into(),
+        };
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {dev} | {:.2} | {:.2} | {:.0} ({:.0}) | {:.1} |\n",
+            "| {} | {} | {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {dev} | {host} | {:.2} | {:.2} | {:.0} ({:.0}) | {:.1} |\n",
             r.backend, r.physics, r.transport, if r.draw_ahead { "yes" } else { "no" }, r.n, r.env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.sensor_ahead_ms, r.scoring_policy_ms, r.bookkeeping_ms, r.reset_other_ms, r.host_rss_mib, r.host_peak_mib, r.device_buffers_mib
         ));
     }

@@ -609,6 +609,8 @@ pub struct GpuBackend {
     staging: wgpu::Buffer,
     timer: Option<Timer>,
     last_device_s: std::cell::Cell<Option<f64>>,
+    /// Host seconds of the last step, by stage.
+    last_split: std::cell::Cell<crate::backend::HostSplit>,
     scratch: Vec<wgpu::Buffer>,
     mahal_bind: wgpu::BindGroup,
     epis_bind: wgpu::BindGroup,
@@ -1002,6 +1004,7 @@ impl GpuBackend {
             staging,
             timer,
             last_device_s: std::cell::Cell::new(None),
+            last_split: Default::default(),
             scratch,
             mahal_bind,
             epis_bind,
@@ -1136,6 +1139,7 @@ impl GpuBackend {
         src: &wgpu::Buffer,
         dst: &mut [f32],
     ) -> Result<()> {
+        let t_submit = std::time::Instant::now();
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
         let bytes = (dst.len() * 4) as u64;
         // the timestamps travel in the same readback, after the data
@@ -1165,6 +1169,7 @@ impl GpuBackend {
             enc.copy_buffer_to_buffer(&t.resolve, 0, &self.staging, ts_off, stamp_bytes);
         }
         self.queue.submit([enc.finish()]);
+        let t_wait = std::time::Instant::now();
         if bytes == 0 {
             return Ok(());
         }
@@ -1192,6 +1197,7 @@ impl GpuBackend {
             rx.recv().map_err(|_| TriageError::Gpu("the readback callback never ran".into()))?
         };
         mapped.map_err(|e| TriageError::Gpu(format!("mapping the readback buffer failed: {e}")))?;
+        let t_read = std::time::Instant::now();
         {
             let view = slice.get_mapped_range().map_err(|e| TriageError::Gpu(format!("readback: {e}")))?;
             dst.copy_from_slice(bytemuck::cast_slice(&view[..bytes as usize]));
@@ -1207,6 +1213,13 @@ impl GpuBackend {
             }
         }
         self.staging.unmap();
+        let now = std::time::Instant::now();
+        self.last_split.set(crate::backend::HostSplit {
+            upload_s: 0.0,
+            submit_s: (t_wait - t_submit).as_secs_f64(),
+            wait_s: (t_read - t_wait).as_secs_f64(),
+            read_s: (now - t_read).as_secs_f64(),
+        });
         Ok(())
     }
 }
@@ -1248,6 +1261,10 @@ impl ScoringBackend for GpuBackend {
 
     fn last_device_seconds(&self) -> Option<f64> {
         self.last_device_s.get()
+    }
+
+    fn last_host_split(&self) -> Option<crate::backend::HostSplit> {
+        Some(self.last_split.get())
     }
 
     fn last_profile(&self) -> Vec<(String, f64)> {
@@ -1306,6 +1323,7 @@ impl ScoringBackend for GpuBackend {
     fn step(&mut self, input: &StepInput<'_>, out: &mut StepOutput) -> Result<()> {
         let n = check_step(&self.spec, input, self.capacity)?;
         let ad = self.spec.act_dim;
+        let t_upload = std::time::Instant::now();
         self.set_batch(n);
         self.write_misc(n, input.has_prev, Some(&input.gates));
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(input.obs_raw));
@@ -1317,6 +1335,7 @@ impl ScoringBackend for GpuBackend {
             self.pack_ens_in(input.prev_obs, input.prev_act, n);
         }
         self.carried = None;
+        let upload_s = t_upload.elapsed().as_secs_f64();
         let stride = 3 + ad;
         let mut packed = std::mem::take(&mut self.host_in);
         packed.resize(n * stride, 0.0);
@@ -1335,6 +1354,7 @@ impl ScoringBackend for GpuBackend {
             &self.out,
             &mut packed,
         );
+        let t_unpack = std::time::Instant::now();
         if res.is_ok() {
             out.resize(n, ad);
             for (i, rec) in packed.chunks_exact(stride).enumerate() {
@@ -1348,6 +1368,10 @@ impl ScoringBackend for GpuBackend {
             self.carried = Some(n);
         }
         self.host_in = packed;
+        let mut split = self.last_split.get();
+        split.upload_s = upload_s;
+        split.read_s += t_unpack.elapsed().as_secs_f64();
+        self.last_split.set(split);
         res
     }
 }

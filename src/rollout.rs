@@ -300,6 +300,8 @@ pub struct TriageController<'a> {
 
     /// Of `score_s`, the device's own time (GPU timestamps); None where the backend has none.
     pub device_s: Option<f64>,
+    /// Of `score_s`, the host's stages (GPU backend: uploads, submission, wait, readback).
+    pub host_split: Option<crate::backend::HostSplit>,
     batches: usize,
     filter: Vec<f32>,
     raw: Vec<f32>,
@@ -322,6 +324,7 @@ impl<'a> TriageController<'a> {
             sensor_s: 0.0,
             score_s: 0.0,
             device_s: Some(0.0),
+            host_split: Some(Default::default()),
             batches: 0,
             filter: vec![],
             raw: vec![],
@@ -386,6 +389,7 @@ impl Controller for TriageController<'_> {
         self.backend.step(&input, &mut self.out)?;
         self.score_s += t_score.elapsed().as_secs_f64();
         self.device_s = self.device_s.zip(self.backend.last_device_seconds()).map(|(a, b)| a + b);
+        self.host_split = self.host_split.zip(self.backend.last_host_split()).map(|(a, b)| a + b);
         for i in 0..n {
             let src = if self.out.recovered[i] { &self.rec } else { &self.raw };
             self.prev_used[i * od..(i + 1) * od].copy_from_slice(&src[i * od..(i + 1) * od]);

@@ -417,7 +417,14 @@ fn gpu_loop_with_the_previous_step_kept_on_the_device() {
             let mut e = vec![0.0; n];
             carry.epistemic(&raws[0], &act, &raws[1], &mut e, None).unwrap();
         }
+        let t0 = std::time::Instant::now();
         carry.step(&input(t > 0), &mut a).unwrap();
+        let wall = t0.elapsed().as_secs_f64();
+        // the host's stages of the step are timed, and fit inside its wall time
+        let h = carry.last_host_split().expect("the GPU times its host stages");
+        let stages = [h.upload_s, h.submit_s, h.wait_s, h.read_s];
+        assert!(stages.iter().all(|s| *s >= 0.0) && h.wait_s > 0.0 && stages.iter().sum::<f64>() <= wall, "{h:?} in {wall} s");
+        assert!(cpu.last_host_split().is_none());
         upload.step(&input(false), &mut b).unwrap();
         cpu.step(&input(t > 0), &mut c).unwrap();
         assert_eq!(output_bits(&a), output_bits(&b), "step {t}: kept on the device vs uploaded");
