@@ -118,6 +118,12 @@ impl std::ops::Add for HostSplit {
     }
 }
 
+impl std::iter::Sum for HostSplit {
+    fn sum<I: Iterator<Item = HostSplit>>(it: I) -> HostSplit {
+        it.fold(HostSplit::default(), |a, b| a + b)
+    }
+}
+
 /// Checks that `data` holds whole rows of `width` and returns the number of rows.
 pub fn rows_of(what: &str, data: &[f32], width: usize) -> Result<usize> {
     if width == 0 || !data.len().is_multiple_of(width) {

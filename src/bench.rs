@@ -396,7 +396,7 @@ pub fn bench_pipeline_at(
     let sensor_s: f64 = ctls.iter().map(|c| c.sensor_s).sum();
     let score_s: f64 = ctls.iter().map(|c| c.score_s).sum();
     let device_s: Option<f64> = ctls.iter().map(|c| c.device_s).sum();
-    let split: Option<crate::backend::HostSplit> = ctls.iter().map(|c| c.host_split).try_fold(Default::default(), |a: crate::backend::HostSplit, b| b.map(|b| a + b));
+    let split: Option<crate::backend::HostSplit> = ctls.iter().map(|c| c.host_split).sum();
     let per = |s: f64| 1e3 * s / steps as f64;
     let (rss, peak) = host_memory_mib();
     Ok(PipelineRow {

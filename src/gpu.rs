@@ -427,13 +427,13 @@ struct MiscParams {
 struct LayerPass {
     params: DenseParams,
     uniform: wgpu::Buffer,
-    bind: wgpu::BindGroup,
     out_cols: u32,
     members: u32,
-    kernel: Kernel,
-    /// With `Tiles::H100`: the layer's shape, and every kernel auto may pick with its bind group
-    /// (the choice is made per call, from the batch size).
-    auto: Option<(AutoShape, Vec<(Kernel, wgpu::BindGroup)>)>,
+    /// The kernels the layer may run on, each with its bind group: one, or with `Tiles::H100`
+    /// every kernel [`auto_kernel`] may pick for it.
+    kernels: Vec<(Kernel, wgpu::BindGroup)>,
+    /// With `Tiles::H100`: the layer's shape, from which the kernel is chosen per call.
+    auto: Option<AutoShape>,
 }
 
 /// Which dense kernel a layer runs on.
@@ -899,7 +899,6 @@ impl GpuBackend {
                         (_, _, Tiles::Small4) => small4,
                         (_, _, Tiles::Narrow) if l.n <= NARROW_MAX_OUTPUTS => Kernel::Narrow,
                         (_, true, Tiles::Splitk) => Kernel::SplitK,
-                        (_, _, Tiles::H100) => Kernel::Tile64, // chosen per call (below)
                         _ => Kernel::Tile64,
                     };
                     // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
@@ -911,10 +910,10 @@ impl GpuBackend {
                             bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)])
                         }
                     };
-                    let bg = bind_for(kernel);
                     let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s };
-                    let auto = (tiles == Tiles::H100).then(|| (shape, auto_choices(shape).into_iter().map(|k| (k, bind_for(k))).collect()));
-                    LayerPass { params, uniform: ubuf, bind: bg, out_cols: l.n as u32, members: members as u32, kernel, auto }
+                    let auto = (tiles == Tiles::H100).then_some(shape);
+                    let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
+                    LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto }
                 })
                 .collect()
         };
@@ -1093,13 +1092,13 @@ impl GpuBackend {
 
     fn encode_dense(&self, pass: &mut wgpu::ComputePass<'_>, layers: &[LayerPass], n: usize, what: &str) {
         for (i, l) in layers.iter().enumerate() {
-            let (kernel, bind) = match &l.auto {
-                Some((shape, choices)) => {
-                    let k = auto_kernel(*shape, n, self.auto_vec4_rows);
-                    let (_, b) = choices.iter().find(|(c, _)| *c == k).expect("auto_choices holds every kernel auto_kernel picks");
+            let (kernel, bind) = match l.auto {
+                Some(shape) => {
+                    let k = auto_kernel(shape, n, self.auto_vec4_rows);
+                    let (_, b) = l.kernels.iter().find(|(c, _)| *c == k).expect("auto_choices holds every kernel auto_kernel picks");
                     (k, b)
                 }
-                None => (l.kernel, &l.bind),
+                None => (l.kernels[0].0, &l.kernels[0].1),
             };
             let (rows, cols) = kernel.tile();
             pass.set_pipeline(&self.dense[kernel as usize]);

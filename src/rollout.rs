@@ -297,7 +297,6 @@ pub struct TriageController<'a> {
     /// Seconds spent in the sensor model (corruption and recovery) and in the backend's step.
     pub sensor_s: f64,
     pub score_s: f64,
-
     /// Of `score_s`, the device's own time (GPU timestamps); None where the backend has none.
     pub device_s: Option<f64>,
     /// Of `score_s`, the host's stages (GPU backend: uploads, submission, wait, readback).

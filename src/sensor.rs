@@ -43,6 +43,16 @@ pub enum Draw {
     Recover(usize),
 }
 
+impl Draw {
+    /// Standard normals summed per noisy dim.
+    fn samples(self) -> usize {
+        match self {
+            Draw::Corrupt => 1,
+            Draw::Recover(k) => k,
+        }
+    }
+}
+
 /// One RNG stream per environment. Its draws depend only on the stream, never on the
 /// observation, so they can be taken ahead of time ([`SensorNoise::draw_ahead`]), while the
 /// physics of the step that will use them runs, with the same bits as drawing them on use.
@@ -70,15 +80,6 @@ impl SensorNoise {
         &self.model
     }
 
-    /// Environments (streams).
-    pub fn len(&self) -> usize {
-        self.rngs.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.rngs.is_empty()
-    }
-
     /// Takes the draws of the next uses, in order, from every stream now, on every core; the
     /// next calls of [`corrupt`](Self::corrupt) and [`recover`](Self::recover) use them. A
     /// call that does not match the plan is an error (the streams have moved on).
@@ -101,10 +102,7 @@ impl SensorNoise {
         let m = self.noisy.len();
         let mut vals = self.spare.pop().unwrap_or_default();
         vals.resize(self.rngs.len() * m, 0.0);
-        let k = match d {
-            Draw::Corrupt => 1,
-            Draw::Recover(k) => k,
-        };
+        let k = d.samples();
         rows_in_parallel(&mut vals, m, &mut self.rngs, |row, rng| {
             for v in row.iter_mut() {
                 let mut acc: f32 = StandardNormal.sample(rng);
@@ -132,10 +130,7 @@ impl SensorNoise {
     /// `out = clean + scale * draws` on the noisy dims, where the draws are sums of `k` normals.
     fn apply(&mut self, d: Draw, clean: &[f32], out: &mut [f32]) -> Result<()> {
         out.copy_from_slice(clean);
-        let k = match d {
-            Draw::Corrupt => 1,
-            Draw::Recover(k) => k,
-        };
+        let k = d.samples();
         if self.noisy.is_empty() || k == 0 {
             return Ok(());
         }
@@ -148,12 +143,12 @@ impl SensorNoise {
             )));
         }
         let vals = self.take(d)?;
+        // with k = 1 the factor is exactly 1.0, so corrupt's `s * z` keeps its bits
         let inv = 1.0 / k as f32;
         let m = self.noisy.len();
         for (row, z) in out.chunks_exact_mut(dim).zip(vals.chunks_exact(m)) {
             for (&j, &acc) in self.noisy.iter().zip(z) {
-                let s = self.model.sigma[j];
-                row[j] += if k == 1 { s * acc } else { s * acc * inv };
+                row[j] += self.model.sigma[j] * acc * inv;
             }
         }
         self.spare.push(vals);

@@ -504,7 +504,7 @@ impl Worker {
         if hello.backend != opts.physics.as_str() {
             return Err(TriageError::Worker(format!("asked for backend {} but the worker runs {}", opts.physics.as_str(), hello.backend)));
         }
-        let asked = if w.shared.is_some() { Transport::Shm } else { Transport::Pipe };
+        let asked = w.transport();
         if hello.transport != asked {
             return Err(TriageError::Worker(format!("asked for the {} transport but the worker serves {}", asked.as_str(), hello.transport.as_str())));
         }
