@@ -19,13 +19,18 @@ import sys
 FP32_PEAK = {"NVIDIA H100 80GB HBM3": 66.9, "NVIDIA H100 PCIe": 51.2, "NVIDIA H200": 66.9}
 
 
-def load(dirs, pattern):
+def load(dirs, pattern, named=False):
+    """The rows of every file matching `pattern`; with `named`, (file name without .json, row)."""
     rows = []
     for d in dirs:
         for p in sorted(glob.glob(os.path.join(d, pattern))):
             with open(p) as f:
                 v = json.load(f)
-            rows.extend(v["rows"] if isinstance(v, dict) else v)
+            v = v["rows"] if isinstance(v, dict) else v
+            if named:
+                stem = os.path.basename(p)[: -len(".json")]
+                v = [(stem, r) for r in v]
+            rows.extend(v)
     return rows
 
 
@@ -64,11 +69,7 @@ def main(dirs):
 
     # each run's file names its variant (kernels.json the defaults, kernels-<tiles>.json a
     # forced kernel with --profile, kernels-spin.json spin-waiting, ...)
-    kern = []
-    for d in dirs:
-        for p in sorted(glob.glob(os.path.join(d, "kernels*.json"))):
-            with open(p) as f:
-                kern += [(os.path.basename(p)[: -len(".json")], r) for r in json.load(f)]
+    kern = load(dirs, "kernels*.json", named=True)
     if kern:
         out.append("## Scoring kernels (us per call; device = GPU timestamps of the compute pass)\n")
         out.append("Variant = the run's file: `kernels` the defaults, `kernels-profile` the same with every dispatch "
