@@ -23,9 +23,11 @@
 #
 # Environment: TRIAGE_BIN (default target/release/triage), BUNDLE (default .device-bundle: a copy
 # of experiments/bundles/default without data.safetensors, small enough to carry), SIZES
-# (default 256,1024,4096,16384), STEPS (default 100), TRIAGE_PYTHON (default python3), WIDE=1 (also
+# (default 256,1024,4096,16384), STEPS (default 100), KERNEL_TILES (the kernels timed per dispatch,
+# default: small small4 vec4 narrow splitk fused), LOOP_FLAGS (more flags for every loop run), TRIAGE_PYTHON (default python3), WIDE=1 (also
 # the scalar-read 128 x 128 kernel), CHECKED=1 (also wgpu's checks on), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part),
 # LOOP_SIZES and SIZES2 (the plain loop's sizes, and the tuned ones'; empty skips), GROUPS2=1 (also 2 groups),
+# FUSED_LOOP=1 (also the tuned loop with --tiles fused),
 # REF_SIZES (the full reference loop's sizes; default SIZES); for a dry
 # run on a machine without a GPU: PHYSICS=mujoco GPU_FLAGS=--allow-software SIZES=64 STEPS=3.
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
@@ -39,6 +41,7 @@ sizes=${SIZES:-256,1024,4096,16384}
 steps=${STEPS:-100}
 physics=${PHYSICS:-mjx}
 read -r -a gflags <<<"${GPU_FLAGS:-}"
+read -r -a lflags <<<"${LOOP_FLAGS:-}"
 export TRIAGE_PYTHON=${TRIAGE_PYTHON:-python3}
 export WGPU_BACKEND=${WGPU_BACKEND:-vulkan}
 # XLA's compilations kept on disk: runs at a batch size already compiled in this call skip MJX's
@@ -75,7 +78,7 @@ case "$part" in
     kb=${KERNEL_BUDGET:-0.3}
     run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$ks" --budget-s "$kb" --json "$out/kernels.json" --markdown "$out/kernels.md"
     run kernels-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes "$ks" --budget-s "$kb" --json "$out/kernels-profile.json" --dispatches-json "$out/dispatches-auto.json" --markdown "$out/kernels-profile.md"
-    for t in small small4 vec4 narrow splitk; do
+    for t in ${KERNEL_TILES:-small small4 vec4 narrow splitk fused}; do
       run "kernels-$t" "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles "$t" --profile --sizes "$ks" --budget-s "$kb" --json "$out/kernels-$t.json" --dispatches-json "$out/dispatches-$t.json" --markdown "$out/kernels-$t.md"
     done
     if [ "${CHECKED:-0}" = 1 ]; then
@@ -84,6 +87,9 @@ case "$part" in
     if [ "${WIDE:-0}" = 1 ]; then
       run kernels-wide "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles wide --sizes "$ks" --budget-s "$kb" --json "$out/kernels-wide.json"
     fi
+    # the fused MLPs without the per-dispatch timestamps (their device time is then comparable
+    # with the default run's)
+    run kernels-fused-plain "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles fused --sizes "$ks" --budget-s "$kb" --json "$out/kernels-fused-plain.json" --markdown "$out/kernels-fused-plain.md"
     run kernels-spin "$triage" bench kernels --backends gpu "${gflags[@]}" --spin-wait --sizes "$ks" --budget-s "$kb" --json "$out/kernels-spin.json"
     ;;
 esac
@@ -92,12 +98,16 @@ case "$part" in
     # LOOP_SIZES= (empty) skips the plain loop, SIZES2= (empty) the tuned and grouped ones
     loop_sizes=${LOOP_SIZES-$sizes}
     sizes2=${SIZES2-4096,16384}
-    [ -n "$loop_sizes" ] && run pipeline "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --bundle "$bundle" --sizes "$loop_sizes" --steps "$steps" --json "$out/pipeline.json"
-    [ -n "$sizes2" ] && run pipeline-tuned "$triage" bench pipeline --backend gpu "${gflags[@]}" --spin-wait --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-tuned.json"
+    [ -n "$loop_sizes" ] && run pipeline "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --physics "$physics" --bundle "$bundle" --sizes "$loop_sizes" --steps "$steps" --json "$out/pipeline.json"
+    [ -n "$sizes2" ] && run pipeline-tuned "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --spin-wait --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-tuned.json"
     # stop 11's tuned loop in the same run: arrays through the pipes, sensor draws on use
-    [ -n "$sizes2" ] && run pipeline-pipes "$triage" bench pipeline --backend gpu "${gflags[@]}" --spin-wait --transport pipe --draw-ahead false --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-pipes.json"
+    [ -n "$sizes2" ] && run pipeline-pipes "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --spin-wait --transport pipe --draw-ahead false --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-pipes.json"
+    # the tuned loop with the fused MLP kernel
+    if [ "${FUSED_LOOP:-0}" = 1 ] && [ -n "$sizes2" ]; then
+      run pipeline-fused "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --spin-wait --tiles fused --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-fused.json"
+    fi
     if [ "${GROUPS2:-0}" = 1 ] && [ -n "$sizes2" ]; then
-      run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-2groups.json"
+      run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-2groups.json"
     fi
     # bare MJX through the worker (the reference part also times bare MJX, in its own process)
     if [ "${PHYSICS_BENCH:-1}" = 1 ]; then
@@ -115,7 +125,7 @@ case "$part" in
     for g in 1 2 4 8; do
       [ "$g" -le "$ngpu" ] || break
       list=$(seq -s, 0 $((g - 1)))
-      run "scaling-${g}gpu" "$triage" bench pipeline --backend gpu "${gflags[@]}" --physics "$physics" --gpus "$list" --bundle "$bundle" --sizes $((4096 * g)) --steps "$steps" --json "$out/scaling-${g}gpu.json"
+      run "scaling-${g}gpu" "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --physics "$physics" --gpus "$list" --bundle "$bundle" --sizes $((4096 * g)) --steps "$steps" --json "$out/scaling-${g}gpu.json"
     done
     ;;
   *)

@@ -14,9 +14,7 @@ struct Dense {
   y_off: u32, w_stride: u32, _pad1: u32, _pad2: u32,
 }
 
-const FLAG_IN_NORM: u32 = 1u;
-const FLAG_OUT_AFFINE: u32 = 2u;
-const FLAG_CLIP: u32 = 4u;
+// FLAG_*: mlp.wgsl (prepended by the host)
 
 @group(0) @binding(0) var<uniform> p: Dense;
 @group(0) @binding(1) var<storage, read> wts: array<f32>;
@@ -30,22 +28,7 @@ const BK: u32 = 16u;
 var<workgroup> a_tile: array<f32, 1024>; // [BK][BM]
 var<workgroup> b_tile: array<f32, 1024>; // [BK][BN]
 
-fn expm1_(v: f32) -> f32 {
-  if (abs(v) < 0.01) {
-    return v * (1.0 + v * (0.5 + v * (1.0 / 6.0)));
-  }
-  return exp(v) - 1.0;
-}
-
-fn activate(v: f32, a: u32) -> f32 {
-  switch a {
-    case 1u: { return max(v, 0.0); }
-    case 2u: { if (v > 0.0) { return v; } return expm1_(v); }
-    case 3u: { return v / (1.0 + exp(-v)); }
-    case 4u: { return tanh(clamp(v, -15.0, 15.0)); }
-    default: { return v; }
-  }
-}
+// expm1_ and activate: mlp.wgsl (prepended by the host)
 
 // One input element of the tile: row gr, column gk of member z's input, standardised
 // (and clipped) where the layer asks for it; zero outside the matrix.

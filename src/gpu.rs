@@ -11,7 +11,9 @@ use crate::model::{EngineSpec, Mlp};
 use bytemuck::{Pod, Zeroable};
 use std::sync::mpsc;
 
+const MLP_WGSL: &str = include_str!("../shaders/mlp.wgsl");
 const DENSE_WGSL: &str = include_str!("../shaders/dense.wgsl");
+const FUSED_WGSL: &str = include_str!("../shaders/fused.wgsl");
 const COMMON_WGSL: &str = include_str!("../shaders/common.wgsl");
 const SCORES_WGSL: &str = include_str!("../shaders/scores.wgsl");
 const GATES_WGSL: &str = include_str!("../shaders/gates.wgsl");
@@ -30,6 +32,15 @@ const SPLITK_COLS: u32 = 64;
 const NARROW_MAX_OUTPUTS: usize = 48;
 /// Layers with at least this many outputs use the 128 x 128 tile kernel.
 const WIDE_MIN_OUTPUTS: usize = 128;
+/// The fused kernel (`mlp_fused`): rows per workgroup, the widest layer it holds (inputs and
+/// outputs), the most layers, and its workgroup memory.
+const FUSED_ROWS: u32 = 32;
+const FUSED_MAX_WIDTH: usize = 256;
+const FUSED_MAX_LAYERS: usize = 8;
+const FUSED_SHARED_BYTES: u32 = 2048 * 16;
+/// Floats of zeros after the packed weights: the fused kernel's narrow layers read up to 3
+/// vec4s past a weight row (on padding quads whose sums are dropped).
+const WEIGHT_TAIL: usize = 16;
 /// Invocations of a workgroup of the element-wise gate kernels.
 const LINEAR_GROUP: u32 = 64;
 /// Environments per workgroup of the score kernels (one lane per active dim each).
@@ -104,6 +115,11 @@ pub enum Tiles {
     /// groups of invocations, summed in workgroup memory (for layers bound by latency: small
     /// batches, few outputs); the others on scalar 64 x 64 tiles.
     Splitk,
+    /// Each MLP (the ensemble, all members at once, and the policy) in one dispatch: 32 rows of
+    /// one member a workgroup through every layer, the activations kept in workgroup memory.
+    /// For MLPs of at most 8 layers of at most 256 inputs and outputs, on adapters with 32 KiB
+    /// of workgroup memory; other MLPs run per layer as with `h100`.
+    Fused,
 }
 
 /// With `Tiles::H100`, batches of at least this many rows run deep wide layers on the 128 x 128
@@ -423,6 +439,109 @@ struct MiscParams {
     _pad1: u32,
 }
 
+/// One layer of the fused kernel's parameter block (`FusedLayer` in fused.wgsl).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable, Default, Debug)]
+struct FusedLayerParams {
+    k: u32,
+    n: u32,
+    act: u32,
+    w_stride: u32,
+    w_off: u32,
+    w_member: u32,
+    b_off: u32,
+    b_member: u32,
+}
+
+/// The fused kernel's parameter block (`Fused` in fused.wgsl).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable, Default, Debug)]
+struct FusedParams {
+    m: u32,
+    layers: u32,
+    x_stride: u32,
+    flags: u32,
+    in_shift_off: u32,
+    in_scale_off: u32,
+    in_member: u32,
+    clip: f32,
+    out_scale_off: u32,
+    out_shift_off: u32,
+    out_member: u32,
+    y_off: u32,
+    y_stride: u32,
+    y_member: u32,
+    _pad0: u32,
+    _pad1: u32,
+    layer: [FusedLayerParams; FUSED_MAX_LAYERS],
+}
+
+/// A whole MLP in one dispatch of `mlp_fused`, all members at once.
+struct FusedPass {
+    params: FusedParams,
+    uniform: wgpu::Buffer,
+    bind: wgpu::BindGroup,
+    members: u32,
+}
+
+/// One MLP's dispatches: one per layer (per chunk of members), or the whole MLP fused.
+enum MlpPasses {
+    Layers(Vec<LayerPass>),
+    Fused(FusedPass),
+}
+
+impl MlpPasses {
+    fn dispatches(&self) -> usize {
+        match self {
+            MlpPasses::Layers(l) => l.len(),
+            MlpPasses::Fused(_) => 1,
+        }
+    }
+}
+
+/// Whether the fused kernel holds an MLP of these stacked layers.
+fn fused_fits(layers: &[StackedLayer]) -> bool {
+    layers.len() <= FUSED_MAX_LAYERS && layers.iter().all(|l| l.k <= FUSED_MAX_WIDTH && l.n <= FUSED_MAX_WIDTH)
+}
+
+/// The fused kernel's parameters for `layers` reading rows `x_stride` floats apart (the same
+/// input for every member) and writing member z's row r at `y_off + z * y_member + r * n`.
+fn fused_params(layers: &[StackedLayer], x_stride: usize, y_off: usize, y_member: usize) -> FusedParams {
+    let mut p = FusedParams { layers: layers.len() as u32, x_stride: x_stride as u32, y_off: y_off as u32, y_member: y_member as u32, ..Default::default() };
+    for (d, l) in p.layer.iter_mut().zip(layers) {
+        *d = FusedLayerParams {
+            k: l.k as u32,
+            n: l.n as u32,
+            act: l.act,
+            w_stride: l.w_stride as u32,
+            w_off: l.w_off,
+            w_member: (l.k * l.w_stride) as u32,
+            b_off: l.b_off,
+            b_member: l.n as u32,
+        };
+    }
+    let first = &layers[0];
+    if let Some((sh, sc, clip)) = first.norm {
+        p.flags |= 1;
+        p.in_shift_off = sh;
+        p.in_scale_off = sc;
+        p.in_member = first.k as u32;
+        if let Some(c) = clip {
+            p.flags |= 4;
+            p.clip = c;
+        }
+    }
+    let last = &layers[layers.len() - 1];
+    p.y_stride = last.n as u32;
+    if let Some((sc, sh)) = last.denorm {
+        p.flags |= 2;
+        p.out_scale_off = sc;
+        p.out_shift_off = sh;
+        p.out_member = last.n as u32;
+    }
+    p
+}
+
 /// One dense-layer dispatch (possibly batched over members).
 struct LayerPass {
     params: DenseParams,
@@ -591,6 +710,8 @@ pub struct GpuBackend {
     queue: wgpu::Queue,
     /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order.
     dense: [wgpu::ComputePipeline; 7],
+    /// `mlp_fused`, with `Tiles::Fused`.
+    fused: Option<wgpu::ComputePipeline>,
     mahalanobis: wgpu::ComputePipeline,
     epistemic: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
@@ -616,11 +737,11 @@ pub struct GpuBackend {
     epis_bind: wgpu::BindGroup,
     select_bind: wgpu::BindGroup,
     finalize_bind: wgpu::BindGroup,
-    ens_passes: Vec<LayerPass>,
+    ens_passes: MlpPasses,
     /// Policy layers reading the selected observation (fused step).
-    pol_passes_used: Vec<LayerPass>,
+    pol_passes_used: MlpPasses,
     /// Policy layers reading `obs_raw` (the stand-alone policy call); shares outputs.
-    pol_passes_raw: Vec<LayerPass>,
+    pol_passes_raw: MlpPasses,
     last_n: usize,
     /// The batch size of the last successful `step`, whose [o_used, a'] the ensemble input
     /// buffer now holds (None after any other call writes that buffer).
@@ -779,6 +900,7 @@ impl GpuBackend {
         let members: Vec<&Mlp> = spec.ensemble.iter().collect();
         let ens_layers = stack_layers(&mut pack, &members, Some((&spec.obs_model.active_then_actions(od, ad), od + ad)));
         let pol_layers = stack_layers(&mut pack, &[&spec.policy], None);
+        pack.push_aligned(&[0.0; WEIGHT_TAIL]);
         let weights = storage(&device, "weights", pack.data.len(), &limits)?;
         queue.write_buffer(&weights, 0, bytemuck::cast_slice(&pack.data));
         let weight_bytes = (pack.data.len() * 4) as u64;
@@ -800,7 +922,21 @@ impl GpuBackend {
         };
 
         let unchecked = !opts.checked_shaders;
-        let dense_pipes = Kernel::ALL.map(|k| pipeline(&device, DENSE_WGSL, k.entry(), unchecked));
+        let dense_src = format!("{MLP_WGSL}\n{DENSE_WGSL}");
+        let dense_pipes = Kernel::ALL.map(|k| pipeline(&device, &dense_src, k.entry(), unchecked));
+        let fused_pipe = if tiles == Tiles::Fused {
+            if limits.max_compute_workgroup_storage_size < FUSED_SHARED_BYTES {
+                return Err(TriageError::Config(format!(
+                    "--tiles fused needs {FUSED_SHARED_BYTES} bytes of workgroup memory; {info} offers {}; use another --tiles",
+                    limits.max_compute_workgroup_storage_size
+                )));
+            }
+            Some(pipeline(&device, &format!("{MLP_WGSL}\n{FUSED_WGSL}"), "mlp_fused", unchecked))
+        } else {
+            None
+        };
+        // MLPs the fused kernel cannot hold run per layer under the H100 rules
+        let layer_tiles = if tiles == Tiles::Fused { Tiles::H100 } else { tiles };
         let scores_src = format!("{COMMON_WGSL}\n{SCORES_WGSL}");
         let gates_src = format!("{COMMON_WGSL}\n{GATES_WGSL}");
         let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis", unchecked);
@@ -893,7 +1029,7 @@ impl GpuBackend {
                     let wide = l.n >= WIDE_MIN_OUTPUTS;
                     let whole_vec4s = l.k % 4 == 0 && xs % 4 == 0 && xm % 4 == 0;
                     let small4 = if whole_vec4s { Kernel::Small4V } else { Kernel::Small4 };
-                    let kernel = match (wide, whole_vec4s, tiles) {
+                    let kernel = match (wide, whole_vec4s, layer_tiles) {
                         (true, true, Tiles::Vec4) => Kernel::Vec4,
                         (true, _, Tiles::Wide) => Kernel::Wide,
                         (_, _, Tiles::Small4) => small4,
@@ -911,7 +1047,7 @@ impl GpuBackend {
                         }
                     };
                     let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s };
-                    let auto = (tiles == Tiles::H100).then_some(shape);
+                    let auto = (layer_tiles == Tiles::H100).then_some(shape);
                     let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
                     LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto }
                 })
@@ -929,35 +1065,56 @@ impl GpuBackend {
             )));
         }
         let chunk_members = ((limit / per_member) as usize).min(opts.members_per_dispatch.unwrap_or(k)).clamp(1, k);
-        let mut ens_passes = Vec::new();
+        let make_fused = |layers: &[StackedLayer], x: &wgpu::Buffer, x_stride: usize, y: &wgpu::Buffer, y_member: usize, members: usize| {
+            let pipe = fused_pipe.as_ref().expect("built with Tiles::Fused");
+            let ubuf = uniform(&device, "fused params", std::mem::size_of::<FusedParams>() as u64);
+            let bind = bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (2, x), (3, y)]);
+            MlpPasses::Fused(FusedPass { params: fused_params(layers, x_stride, 0, y_member), uniform: ubuf, bind, members: members as u32 })
+        };
         let mut scratch = Vec::new();
-        let mut start = 0;
-        while start < k {
-            let members = chunk_members.min(k - start);
-            let mut outs = Vec::new();
-            for (i, l) in ens_layers.iter().enumerate() {
-                let floats = if i + 1 == ens_layers.len() { 1 } else { members * cap * l.n };
-                outs.push(mk(&format!("ens_h{i}_m{start}"), floats)?);
+        let ens_passes = if fused_pipe.is_some() && fused_fits(&ens_layers) {
+            make_fused(&ens_layers, &ens_in, od + ad, &ens_out, cap * a, k)
+        } else {
+            let mut passes = Vec::new();
+            let mut start = 0;
+            while start < k {
+                let members = chunk_members.min(k - start);
+                let mut outs = Vec::new();
+                for (i, l) in ens_layers.iter().enumerate() {
+                    let floats = if i + 1 == ens_layers.len() { 1 } else { members * cap * l.n };
+                    outs.push(mk(&format!("ens_h{i}_m{start}"), floats)?);
+                }
+                passes.extend(make_passes(&ens_layers, &ens_in, od + ad, &outs, Some((&ens_out, cap * a)), (start, members)));
+                scratch.extend(outs);
+                start += members;
             }
-            ens_passes.extend(make_passes(&ens_layers, &ens_in, od + ad, &outs, Some((&ens_out, cap * a)), (start, members)));
-            scratch.extend(outs);
-            start += members;
-        }
+            MlpPasses::Layers(passes)
+        };
+        let pol_fused = fused_pipe.is_some() && fused_fits(&pol_layers);
         let mut pol_bufs = Vec::new();
         for (i, l) in pol_layers.iter().enumerate() {
-            pol_bufs.push(mk(&format!("pol_h{i}"), cap * l.n)?);
+            // fused, only the output has a buffer
+            if !pol_fused || i + 1 == pol_layers.len() {
+                pol_bufs.push(mk(&format!("pol_h{i}"), cap * l.n)?);
+            }
         }
-        let pol_passes_used = make_passes(&pol_layers, &used, od, &pol_bufs, None, (0, 1));
-        let pol_passes_raw = make_passes(&pol_layers, &obs_raw, od, &pol_bufs, None, (0, 1));
+        let pol_out = pol_bufs[pol_bufs.len() - 1].clone();
+        let (pol_passes_used, pol_passes_raw) = if pol_fused {
+            (make_fused(&pol_layers, &used, od, &pol_out, 0, 1), make_fused(&pol_layers, &obs_raw, od, &pol_out, 0, 1))
+        } else {
+            (
+                MlpPasses::Layers(make_passes(&pol_layers, &used, od, &pol_bufs, None, (0, 1))),
+                MlpPasses::Layers(make_passes(&pol_layers, &obs_raw, od, &pol_bufs, None, (0, 1))),
+            )
+        };
         // the step's dispatches: 4 score and gate kernels, the ensemble's and the policy's layers
-        let dispatches = 4 + ens_passes.len() + pol_passes_used.len();
+        let dispatches = 4 + ens_passes.dispatches() + pol_passes_used.dispatches();
         if opts.profile && dispatches > MAX_MARKS as usize {
             return Err(TriageError::Config(format!(
                 "--profile times at most {MAX_MARKS} dispatches a call; this configuration's step has {dispatches} (members split over many dispatches); run without --profile"
             )));
         }
         let ens_last = &ens_out;
-        let pol_out = pol_bufs[pol_bufs.len() - 1].clone();
         scratch.extend(pol_bufs);
         scratch.push(ens_out.clone());
 
@@ -985,6 +1142,7 @@ impl GpuBackend {
             device,
             queue,
             dense: dense_pipes,
+            fused: fused_pipe,
             mahalanobis: mahal_pipe,
             epistemic: epis_pipe,
             select: select_pipe,
@@ -1059,9 +1217,19 @@ impl GpuBackend {
         if n == self.last_n {
             return;
         }
-        for p in self.ens_passes.iter_mut().chain(self.pol_passes_used.iter_mut()).chain(self.pol_passes_raw.iter_mut()) {
-            p.params.m = n as u32;
-            self.queue.write_buffer(&p.uniform, 0, bytemuck::bytes_of(&p.params));
+        for passes in [&mut self.ens_passes, &mut self.pol_passes_used, &mut self.pol_passes_raw] {
+            match passes {
+                MlpPasses::Layers(layers) => {
+                    for p in layers {
+                        p.params.m = n as u32;
+                        self.queue.write_buffer(&p.uniform, 0, bytemuck::bytes_of(&p.params));
+                    }
+                }
+                MlpPasses::Fused(f) => {
+                    f.params.m = n as u32;
+                    self.queue.write_buffer(&f.uniform, 0, bytemuck::bytes_of(&f.params));
+                }
+            }
         }
         self.last_n = n;
     }
@@ -1090,7 +1258,20 @@ impl GpuBackend {
         self.queue.write_buffer(&self.ens_in, 0, bytemuck::cast_slice(&self.host_in));
     }
 
-    fn encode_dense(&self, pass: &mut wgpu::ComputePass<'_>, layers: &[LayerPass], n: usize, what: &str) {
+    fn encode_dense(&self, pass: &mut wgpu::ComputePass<'_>, passes: &MlpPasses, n: usize, what: &str) {
+        let layers = match passes {
+            MlpPasses::Layers(layers) => layers,
+            MlpPasses::Fused(f) => {
+                pass.set_pipeline(self.fused.as_ref().expect("fused passes come with the pipeline"));
+                pass.set_bind_group(0, &f.bind, &[]);
+                pass.dispatch_workgroups(groups(n, FUSED_ROWS), f.members, 1);
+                self.mark(pass, || {
+                    let m = if f.members > 1 { format!(", {} members", f.members) } else { String::new() };
+                    format!("{what} fused ({} layers{m}, mlp_fused)", f.params.layers)
+                });
+                return;
+            }
+        };
         for (i, l) in layers.iter().enumerate() {
             let (kernel, bind) = match l.auto {
                 Some(shape) => {
@@ -1240,6 +1421,7 @@ impl ScoringBackend for GpuBackend {
             Tiles::Small4 => ", 64x64 tiles with vec4 workgroup reads",
             Tiles::Narrow => ", 256x16 tiles for narrow layers",
             Tiles::Splitk => ", split-k 16x64 tiles",
+            Tiles::Fused => ", fused MLPs",
         };
         let checks = if self.checked { ", checked shaders" } else { "" };
         let spin = if self.spin_wait { ", spin wait" } else { "" };

@@ -219,10 +219,10 @@ fn parity(shape: SpecShape, sizes: &[usize], tag: &str) {
 
 /// Every tile kernel choice (64 x 64, 128 x 128, 128 x 128 with vec4 reads, auto (the adapter's
 /// choice), h100 (the H100's per-layer rules, which here switch kernels from 64 rows), 64 x 64
-/// with vec4 reads, 256 x 16 for narrow layers, and split-k 16 x 64 tiles),
+/// with vec4 reads, 256 x 16 for narrow layers, split-k 16 x 64 tiles, and whole MLPs fused),
 /// with and without wgpu's shader runtime checks, against the CPU.
 fn parity_chunked(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>) {
-    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Auto, common::Tiles::H100, common::Tiles::Small4, common::Tiles::Narrow, common::Tiles::Splitk] {
+    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Auto, common::Tiles::H100, common::Tiles::Small4, common::Tiles::Narrow, common::Tiles::Splitk, common::Tiles::Fused] {
         for checked in [false, true] {
             let name = format!("{tag}_{tiles:?}{}", if checked { "_checked" } else { "" });
             parity_variant(shape.clone(), sizes, &name, members, tiles, checked);
@@ -521,5 +521,16 @@ fn cpu_results_do_not_depend_on_the_thread_count() {
         one.step(&input, &mut a).unwrap();
         three.step(&input, &mut b).unwrap();
         assert_eq!(output_bits(&a), output_bits(&b), "step N={n}");
+    }
+}
+
+/// Fused tiles on MLPs the fused kernel cannot hold (a layer wider than 256) fall back to the
+/// per-layer kernels; and on ones it holds with a single layer (input straight to output).
+#[test]
+fn gpu_cpu_parity_fused_limits() {
+    let wide = SpecShape { ensemble_hidden: vec![300], policy_hidden: vec![260, 20], members: 2, ..SpecShape::default() };
+    let shallow = SpecShape { ensemble_hidden: vec![], policy_hidden: vec![], members: 2, ..SpecShape::default() };
+    for (shape, tag) in [(wide, "parity_fused_wide"), (shallow, "parity_fused_shallow")] {
+        parity_variant(shape, &[33, 130], tag, None, common::Tiles::Fused, false);
     }
 }
