@@ -27,7 +27,7 @@
 # default: small small4 vec4 narrow splitk fused), LOOP_FLAGS (more flags for every loop run), TRIAGE_PYTHON (default python3), WIDE=1 (also
 # the scalar-read 128 x 128 kernel), CHECKED=1 (also wgpu's checks on), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part),
 # LOOP_SIZES and SIZES2 (the plain loop's sizes, and the tuned ones'; empty skips), GROUPS2=1 (also 2 groups),
-# FUSED_LOOP=1 (also the tuned loop with --tiles fused),
+# FUSED_LOOP=1 (also the tuned loop with --tiles fused), PIPES_LOOP=0 (not stop 11's loop),
 # REF_SIZES (the full reference loop's sizes; default SIZES); for a dry
 # run on a machine without a GPU: PHYSICS=mujoco GPU_FLAGS=--allow-software SIZES=64 STEPS=3.
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
@@ -101,7 +101,7 @@ case "$part" in
     [ -n "$loop_sizes" ] && run pipeline "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --physics "$physics" --bundle "$bundle" --sizes "$loop_sizes" --steps "$steps" --json "$out/pipeline.json"
     [ -n "$sizes2" ] && run pipeline-tuned "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --spin-wait --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-tuned.json"
     # stop 11's tuned loop in the same run: arrays through the pipes, sensor draws on use
-    [ -n "$sizes2" ] && run pipeline-pipes "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --spin-wait --transport pipe --draw-ahead false --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-pipes.json"
+    [ -n "$sizes2" ] && [ "${PIPES_LOOP:-1}" = 1 ] && run pipeline-pipes "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --spin-wait --transport pipe --draw-ahead false --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-pipes.json"
     # the tuned loop with the fused MLP kernel
     if [ "${FUSED_LOOP:-0}" = 1 ] && [ -n "$sizes2" ]; then
       run pipeline-fused "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --spin-wait --tiles fused --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-fused.json"
