@@ -28,6 +28,7 @@
 # the scalar-read 128 x 128 kernel), CHECKED=1 (also wgpu's checks on), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part),
 # LOOP_SIZES and SIZES2 (the plain loop's sizes, and the tuned ones'; empty skips), GROUPS2=1 (also 2 groups),
 # FUSED_LOOP=1 (also the tuned loop with --tiles fused), PIPES_LOOP=0 (not stop 11's loop),
+# PHYSICS_PIPES=0 (bare MJX through the shared file only),
 # REF_SIZES (the full reference loop's sizes; default SIZES); for a dry
 # run on a machine without a GPU: PHYSICS=mujoco GPU_FLAGS=--allow-software SIZES=64 STEPS=3.
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
@@ -112,7 +113,7 @@ case "$part" in
     # bare MJX through the worker (the reference part also times bare MJX, in its own process)
     if [ "${PHYSICS_BENCH:-1}" = 1 ]; then
       run physics "$triage" bench physics --physics "$physics" --sizes "$sizes" --steps "$steps" --json "$out/physics.json"
-      run physics-pipes "$triage" bench physics --physics "$physics" --transport pipe --sizes "$sizes" --steps "$steps" --json "$out/physics-pipes.json"
+      [ "${PHYSICS_PIPES:-1}" = 1 ] && run physics-pipes "$triage" bench physics --physics "$physics" --transport pipe --sizes "$sizes" --steps "$steps" --json "$out/physics-pipes.json"
     fi
     ;;
   kernels) ;;
