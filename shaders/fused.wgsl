@@ -130,18 +130,66 @@ fn wide_layer(t: u32, z: u32, row0: u32, l: FusedLayer, last: bool) {
   let wb = l.w_off + z * l.w_member;
   var q0: Rows8;
   var q1: Rows8;
+  // k in blocks of 4, every load of a block issued before its products: one wait for the
+  // weights (from L2) per 4 k instead of one per k
+  let k4 = l.k - l.k % 4u;
+  var kk = 0u;
   if (l.n > 128u) {
-    for (var kk = 0u; kk < l.k; kk++) {
+    for (; kk < k4; kk += 4u) {
       let wr = wb + kk * ws;
-      let b0 = w_cols(wr, lane, ws);
-      let b1 = w_cols(wr, lane + 128u, ws);
+      let b00 = w_cols(wr, lane, ws);
+      let b01 = w_cols(wr, lane + 128u, ws);
+      let b10 = w_cols(wr + ws, lane, ws);
+      let b11 = w_cols(wr + ws, lane + 128u, ws);
+      let b20 = w_cols(wr + 2u * ws, lane, ws);
+      let b21 = w_cols(wr + 2u * ws, lane + 128u, ws);
+      let b30 = w_cols(wr + 3u * ws, lane, ws);
+      let b31 = w_cols(wr + 3u * ws, lane + 128u, ws);
+      let a0 = h[hq(kk, g * 2u)];
+      let c0 = h[hq(kk, g * 2u + 1u)];
+      let a1 = h[hq(kk + 1u, g * 2u)];
+      let c1 = h[hq(kk + 1u, g * 2u + 1u)];
+      let a2 = h[hq(kk + 2u, g * 2u)];
+      let c2 = h[hq(kk + 2u, g * 2u + 1u)];
+      let a3 = h[hq(kk + 3u, g * 2u)];
+      let c3 = h[hq(kk + 3u, g * 2u + 1u)];
+      rows8_fma(&q0, a0, c0, b00);
+      rows8_fma(&q1, a0, c0, b01);
+      rows8_fma(&q0, a1, c1, b10);
+      rows8_fma(&q1, a1, c1, b11);
+      rows8_fma(&q0, a2, c2, b20);
+      rows8_fma(&q1, a2, c2, b21);
+      rows8_fma(&q0, a3, c3, b30);
+      rows8_fma(&q1, a3, c3, b31);
+    }
+    for (; kk < l.k; kk++) {
+      let wr = wb + kk * ws;
       let lo = h[hq(kk, g * 2u)];
       let hi = h[hq(kk, g * 2u + 1u)];
-      rows8_fma(&q0, lo, hi, b0);
-      rows8_fma(&q1, lo, hi, b1);
+      rows8_fma(&q0, lo, hi, w_cols(wr, lane, ws));
+      rows8_fma(&q1, lo, hi, w_cols(wr, lane + 128u, ws));
     }
   } else {
-    for (var kk = 0u; kk < l.k; kk++) {
+    for (; kk < k4; kk += 4u) {
+      let wr = wb + kk * ws;
+      let b0 = w_cols(wr, lane, ws);
+      let b1 = w_cols(wr + ws, lane, ws);
+      let b2 = w_cols(wr + 2u * ws, lane, ws);
+      let b3 = w_cols(wr + 3u * ws, lane, ws);
+      let a0 = h[hq(kk, g * 2u)];
+      let c0 = h[hq(kk, g * 2u + 1u)];
+      let a1 = h[hq(kk + 1u, g * 2u)];
+      let c1 = h[hq(kk + 1u, g * 2u + 1u)];
+      let a2 = h[hq(kk + 2u, g * 2u)];
+      let c2 = h[hq(kk + 2u, g * 2u + 1u)];
+      let a3 = h[hq(kk + 3u, g * 2u)];
+      let c3 = h[hq(kk + 3u, g * 2u + 1u)];
+      rows8_fma(&q0, a0, c0, b0);
+      rows8_fma(&q0, a1, c1, b1);
+      rows8_fma(&q0, a2, c2, b2);
+      rows8_fma(&q0, a3, c3, b3);
+    }
+    for (; kk < l.k; kk++) {
       rows8_fma(&q0, h[hq(kk, g * 2u)], h[hq(kk, g * 2u + 1u)], w_cols(wb + kk * ws, lane, ws));
     }
   }
@@ -161,6 +209,61 @@ struct Cols64 {
   c4: vec4<f32>, c5: vec4<f32>, c6: vec4<f32>, c7: vec4<f32>,
   c8: vec4<f32>, c9: vec4<f32>, c10: vec4<f32>, c11: vec4<f32>,
   c12: vec4<f32>, c13: vec4<f32>, c14: vec4<f32>, c15: vec4<f32>,
+}
+
+// Quads 0..n4-1 of weight row wr (vec4 index), in groups of 4 (the last group's padding quads
+// read past the row: the next row, or the zeros the host puts after the weights).
+fn w_quads(wr: u32, n4: u32) -> Cols64 {
+  var w: Cols64;
+  w.c0 = wts4[wr];
+  w.c1 = wts4[wr + 1u];
+  w.c2 = wts4[wr + 2u];
+  w.c3 = wts4[wr + 3u];
+  if (n4 > 4u) {
+    w.c4 = wts4[wr + 4u];
+    w.c5 = wts4[wr + 5u];
+    w.c6 = wts4[wr + 6u];
+    w.c7 = wts4[wr + 7u];
+  }
+  if (n4 > 8u) {
+    w.c8 = wts4[wr + 8u];
+    w.c9 = wts4[wr + 9u];
+    w.c10 = wts4[wr + 10u];
+    w.c11 = wts4[wr + 11u];
+  }
+  if (n4 > 12u) {
+    w.c12 = wts4[wr + 12u];
+    w.c13 = wts4[wr + 13u];
+    w.c14 = wts4[wr + 14u];
+    w.c15 = wts4[wr + 15u];
+  }
+  return w;
+}
+
+// a += v * w over the quads in use.
+fn cols_fma(a: ptr<function, Cols64>, v: vec4<f32>, w: Cols64, n4: u32) {
+  (*a).c0 = fma(v, w.c0, (*a).c0);
+  (*a).c1 = fma(v, w.c1, (*a).c1);
+  (*a).c2 = fma(v, w.c2, (*a).c2);
+  (*a).c3 = fma(v, w.c3, (*a).c3);
+  if (n4 > 4u) {
+    (*a).c4 = fma(v, w.c4, (*a).c4);
+    (*a).c5 = fma(v, w.c5, (*a).c5);
+    (*a).c6 = fma(v, w.c6, (*a).c6);
+    (*a).c7 = fma(v, w.c7, (*a).c7);
+  }
+  if (n4 > 8u) {
+    (*a).c8 = fma(v, w.c8, (*a).c8);
+    (*a).c9 = fma(v, w.c9, (*a).c9);
+    (*a).c10 = fma(v, w.c10, (*a).c10);
+    (*a).c11 = fma(v, w.c11, (*a).c11);
+  }
+  if (n4 > 12u) {
+    (*a).c12 = fma(v, w.c12, (*a).c12);
+    (*a).c13 = fma(v, w.c13, (*a).c13);
+    (*a).c14 = fma(v, w.c14, (*a).c14);
+    (*a).c15 = fma(v, w.c15, (*a).c15);
+  }
 }
 
 // Partial product of column quad `cq` (of n4) at (partial w, row r): partial w of column c
@@ -188,31 +291,21 @@ fn narrow_layer(t: u32, z: u32, row0: u32, l: FusedLayer, last: bool) {
   let k_lo = min(g * kq, l.k);
   let k_hi = min(k_lo + kq, l.k);
   var a: Cols64;
+  // the next k's weights and input are read while the current k's are multiplied
+  var wn: Cols64;
+  var vn = 0.0;
+  if (k_lo < k_hi) {
+    wn = w_quads(wb + k_lo * ws4, n4);
+    vn = h_get(k_lo, r);
+  }
   for (var kk = k_lo; kk < k_hi; kk++) {
-    let v = vec4<f32>(h_get(kk, r));
-    let wr = wb + kk * ws4;
-    a.c0 = fma(v, wts4[wr], a.c0);
-    a.c1 = fma(v, wts4[wr + 1u], a.c1);
-    a.c2 = fma(v, wts4[wr + 2u], a.c2);
-    a.c3 = fma(v, wts4[wr + 3u], a.c3);
-    if (n4 > 4u) {
-      a.c4 = fma(v, wts4[wr + 4u], a.c4);
-      a.c5 = fma(v, wts4[wr + 5u], a.c5);
-      a.c6 = fma(v, wts4[wr + 6u], a.c6);
-      a.c7 = fma(v, wts4[wr + 7u], a.c7);
+    let w = wn;
+    let v = vec4<f32>(vn);
+    if (kk + 1u < k_hi) {
+      wn = w_quads(wb + (kk + 1u) * ws4, n4);
+      vn = h_get(kk + 1u, r);
     }
-    if (n4 > 8u) {
-      a.c8 = fma(v, wts4[wr + 8u], a.c8);
-      a.c9 = fma(v, wts4[wr + 9u], a.c9);
-      a.c10 = fma(v, wts4[wr + 10u], a.c10);
-      a.c11 = fma(v, wts4[wr + 11u], a.c11);
-    }
-    if (n4 > 12u) {
-      a.c12 = fma(v, wts4[wr + 12u], a.c12);
-      a.c13 = fma(v, wts4[wr + 13u], a.c13);
-      a.c14 = fma(v, wts4[wr + 14u], a.c14);
-      a.c15 = fma(v, wts4[wr + 15u], a.c15);
-    }
+    cols_fma(&a, v, w, n4);
   }
   workgroupBarrier();
   store_partial(g, r, 0u, n4, a.c0);
