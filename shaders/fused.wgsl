@@ -121,6 +121,17 @@ fn w_cols(wr: u32, c: u32, ws: u32) -> vec4<f32> {
   return b;
 }
 
+// Rows 8g..8g+7 of inputs kk..kk+3 (a: rows 8g..8g+3, c: 8g+4..8g+7).
+struct Inputs4 {
+  a0: vec4<f32>, c0: vec4<f32>, a1: vec4<f32>, c1: vec4<f32>,
+  a2: vec4<f32>, c2: vec4<f32>, a3: vec4<f32>, c3: vec4<f32>,
+}
+
+fn inputs4(kk: u32, g: u32) -> Inputs4 {
+  return Inputs4(h[hq(kk, g * 2u)], h[hq(kk, g * 2u + 1u)], h[hq(kk + 1u, g * 2u)], h[hq(kk + 1u, g * 2u + 1u)],
+                 h[hq(kk + 2u, g * 2u)], h[hq(kk + 2u, g * 2u + 1u)], h[hq(kk + 3u, g * 2u)], h[hq(kk + 3u, g * 2u + 1u)]);
+}
+
 // A layer of more than NARROW_MAX outputs: subgroup-sized group g of 32 invocations takes rows
 // 8g..8g+7, lane j columns j + 32i (i < 4, and 4 more from 128 for more than 128 outputs).
 fn wide_layer(t: u32, z: u32, row0: u32, l: FusedLayer, last: bool) {
@@ -145,22 +156,15 @@ fn wide_layer(t: u32, z: u32, row0: u32, l: FusedLayer, last: bool) {
       let b21 = w_cols(wr + 2u * ws, lane + 128u, ws);
       let b30 = w_cols(wr + 3u * ws, lane, ws);
       let b31 = w_cols(wr + 3u * ws, lane + 128u, ws);
-      let a0 = h[hq(kk, g * 2u)];
-      let c0 = h[hq(kk, g * 2u + 1u)];
-      let a1 = h[hq(kk + 1u, g * 2u)];
-      let c1 = h[hq(kk + 1u, g * 2u + 1u)];
-      let a2 = h[hq(kk + 2u, g * 2u)];
-      let c2 = h[hq(kk + 2u, g * 2u + 1u)];
-      let a3 = h[hq(kk + 3u, g * 2u)];
-      let c3 = h[hq(kk + 3u, g * 2u + 1u)];
-      rows8_fma(&q0, a0, c0, b00);
-      rows8_fma(&q1, a0, c0, b01);
-      rows8_fma(&q0, a1, c1, b10);
-      rows8_fma(&q1, a1, c1, b11);
-      rows8_fma(&q0, a2, c2, b20);
-      rows8_fma(&q1, a2, c2, b21);
-      rows8_fma(&q0, a3, c3, b30);
-      rows8_fma(&q1, a3, c3, b31);
+      let x = inputs4(kk, g);
+      rows8_fma(&q0, x.a0, x.c0, b00);
+      rows8_fma(&q1, x.a0, x.c0, b01);
+      rows8_fma(&q0, x.a1, x.c1, b10);
+      rows8_fma(&q1, x.a1, x.c1, b11);
+      rows8_fma(&q0, x.a2, x.c2, b20);
+      rows8_fma(&q1, x.a2, x.c2, b21);
+      rows8_fma(&q0, x.a3, x.c3, b30);
+      rows8_fma(&q1, x.a3, x.c3, b31);
     }
     for (; kk < l.k; kk++) {
       let wr = wb + kk * ws;
@@ -176,18 +180,11 @@ fn wide_layer(t: u32, z: u32, row0: u32, l: FusedLayer, last: bool) {
       let b1 = w_cols(wr + ws, lane, ws);
       let b2 = w_cols(wr + 2u * ws, lane, ws);
       let b3 = w_cols(wr + 3u * ws, lane, ws);
-      let a0 = h[hq(kk, g * 2u)];
-      let c0 = h[hq(kk, g * 2u + 1u)];
-      let a1 = h[hq(kk + 1u, g * 2u)];
-      let c1 = h[hq(kk + 1u, g * 2u + 1u)];
-      let a2 = h[hq(kk + 2u, g * 2u)];
-      let c2 = h[hq(kk + 2u, g * 2u + 1u)];
-      let a3 = h[hq(kk + 3u, g * 2u)];
-      let c3 = h[hq(kk + 3u, g * 2u + 1u)];
-      rows8_fma(&q0, a0, c0, b0);
-      rows8_fma(&q0, a1, c1, b1);
-      rows8_fma(&q0, a2, c2, b2);
-      rows8_fma(&q0, a3, c3, b3);
+      let x = inputs4(kk, g);
+      rows8_fma(&q0, x.a0, x.c0, b0);
+      rows8_fma(&q0, x.a1, x.c1, b1);
+      rows8_fma(&q0, x.a2, x.c2, b2);
+      rows8_fma(&q0, x.a3, x.c3, b3);
     }
     for (; kk < l.k; kk++) {
       rows8_fma(&q0, h[hq(kk, g * 2u)], h[hq(kk, g * 2u + 1u)], w_cols(wb + kk * ws, lane, ws));
