@@ -85,7 +85,7 @@ impl SharedFile {
         static NEXT: AtomicUsize = AtomicUsize::new(0);
         let dir = shared_dir();
         remove_stale_shared_files(&dir);
-        let path = dir.join(format!("triage-{}-{}.f32", std::process::id(), NEXT.fetch_add(1, Ordering::Relaxed)));
+        let path = dir.join(format!("triage-ns{}-{}-{}.f32", pid_namespace(), std::process::id(), NEXT.fetch_add(1, Ordering::Relaxed)));
         let file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
@@ -136,19 +136,41 @@ pub fn shared_dir() -> PathBuf {
     }
 }
 
+/// This process's pid namespace (the inode `/proc/self/ns/pid` names; 0 where there is none):
+/// a pid is only meaningful within it.
+fn pid_namespace() -> u64 {
+    std::fs::read_link("/proc/self/ns/pid")
+        .ok()
+        .and_then(|l| l.to_str().and_then(|s| s.strip_prefix("pid:[")).and_then(|s| s.strip_suffix(']')).and_then(|s| s.parse().ok()))
+        .unwrap_or(0)
+}
+
+/// The namespace and pid of the host that made a shared file, from its name:
+/// `triage-ns<namespace>-<pid>-<k>.f32`, or `triage-<pid>-<k>.f32` as earlier versions named it
+/// (namespace unknown: None).
+fn shared_file_owner(name: &str) -> Option<(Option<u64>, u32)> {
+    let rest = name.strip_prefix("triage-")?.strip_suffix(".f32")?;
+    let mut parts = rest.split('-');
+    let first = parts.next()?;
+    match first.strip_prefix("ns") {
+        Some(ns) => Some((Some(ns.parse().ok()?), parts.next()?.parse().ok()?)),
+        None => Some((None, first.parse().ok()?)),
+    }
+}
+
 /// Removes the shared files of hosts that are gone (killed before they could remove their
-/// own): `triage-<pid>-<k>.f32` whose process no longer exists (Linux, where /proc says so).
+/// own): those whose pid no longer exists in this process's pid namespace (Linux, where /proc
+/// says so). Files of hosts in another pid namespace sharing the folder (containers) are left
+/// alone, as their pids cannot be checked from here.
 fn remove_stale_shared_files(dir: &Path) {
     if !Path::new("/proc/self").exists() {
         return;
     }
+    let ours = pid_namespace();
     let Ok(entries) = std::fs::read_dir(dir) else { return };
     for e in entries.flatten() {
-        let name = e.file_name();
-        let Some(pid) = name.to_str().and_then(|n| n.strip_prefix("triage-")).and_then(|n| n.strip_suffix(".f32")).and_then(|n| n.split('-').next()) else {
-            continue;
-        };
-        if pid.parse::<u32>().is_ok() && !Path::new("/proc").join(pid).exists() {
+        let Some((ns, pid)) = e.file_name().to_str().and_then(shared_file_owner) else { continue };
+        if ns.is_none_or(|ns| ns == ours) && !Path::new("/proc").join(pid.to_string()).exists() {
             let _ = std::fs::remove_file(e.path());
         }
     }
@@ -735,6 +757,15 @@ impl Drop for Worker {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn shared_file_names_give_their_owner() {
+        assert_eq!(shared_file_owner("triage-ns4026531836-1234-0.f32"), Some((Some(4026531836), 1234)));
+        assert_eq!(shared_file_owner("triage-99-3.f32"), Some((None, 99)));
+        assert_eq!(shared_file_owner("triage-nsx-99-3.f32"), None);
+        assert_eq!(shared_file_owner("other-99-3.f32"), None);
+        assert_eq!(shared_file_owner("triage-99-3.bin"), None);
+    }
 
     #[test]
     fn frames_round_trip_and_malformed_frames_are_errors() {

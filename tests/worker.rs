@@ -132,12 +132,22 @@ fn shm_and_pipe_transports_give_the_same_episodes() {
     s.close().unwrap();
     assert!(!path.exists(), "the shared file {} outlived its worker", path.display());
     // a file left by a host that was killed (its pid gone) is removed by the next host
-    let stale = triage::worker::shared_dir().join("triage-999999999-0.f32");
-    std::fs::write(&stale, [0u8; 16]).unwrap();
+    // (in the earlier naming, and in this one with this process's pid namespace); one from
+    // another pid namespace is left alone, its pid meaning nothing here
+    let ns = std::fs::read_link("/proc/self/ns/pid").ok().and_then(|l| l.to_str().map(|s| s.trim_start_matches("pid:[").trim_end_matches(']').to_string()));
+    let dir = triage::worker::shared_dir();
+    let stale = dir.join("triage-999999999-0.f32");
+    let stale_ns = dir.join(format!("triage-ns{}-999999999-0.f32", ns.as_deref().unwrap_or("0")));
+    let foreign = dir.join("triage-ns1-999999999-0.f32");
+    for f in [&stale, &stale_ns, &foreign] {
+        std::fs::write(f, [0u8; 16]).unwrap();
+    }
     // a worker dropped without close (an error path) removes its own file too
     let w = mk(Transport::Shm);
     let path = w.shared_path().unwrap().to_path_buf();
     drop(w);
     assert!(!path.exists());
-    assert!(!stale.exists(), "a dead host's shared file was left in place");
+    assert!(!stale.exists() && !stale_ns.exists(), "a dead host's shared file was left in place");
+    assert!(foreign.exists(), "a file of another pid namespace was removed");
+    std::fs::remove_file(&foreign).unwrap();
 }
