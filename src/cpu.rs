@@ -69,8 +69,8 @@ impl CpuBackend {
             let mut acc = 0.0f64;
             for i in 0..d {
                 let mut s = row[m.active[i]] as f64 - m.mean[i];
-                for j in 0..i {
-                    s -= m.chol[i * d + j] * z[j];
+                for (l, zj) in m.chol[i * d..i * d + i].iter().zip(&z) {
+                    s -= l * zj;
                 }
                 z[i] = s / m.chol[i * d + i];
                 acc += z[i] * z[i];

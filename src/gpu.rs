@@ -487,7 +487,7 @@ struct FusedPass {
 /// One MLP's dispatches: one per layer (per chunk of members), or the whole MLP fused.
 enum MlpPasses {
     Layers(Vec<LayerPass>),
-    Fused(FusedPass),
+    Fused(Box<FusedPass>),
 }
 
 impl MlpPasses {
@@ -1069,7 +1069,7 @@ impl GpuBackend {
             let pipe = fused_pipe.as_ref().expect("built with Tiles::Fused");
             let ubuf = uniform(&device, "fused params", std::mem::size_of::<FusedParams>() as u64);
             let bind = bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (2, x), (3, y)]);
-            MlpPasses::Fused(FusedPass { params: fused_params(layers, x_stride, 0, y_member), uniform: ubuf, bind, members: members as u32 })
+            MlpPasses::Fused(Box::new(FusedPass { params: fused_params(layers, x_stride, 0, y_member), uniform: ubuf, bind, members: members as u32 }))
         };
         let mut scratch = Vec::new();
         let ens_passes = if fused_pipe.is_some() && fused_fits(&ens_layers) {

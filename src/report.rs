@@ -17,8 +17,8 @@ fn find<'a>(cells: &'a [Cell], m: Method, c: &str, alpha: f32) -> Option<&'a Cel
 pub fn pooled_r(cells: &[Cell], pred: impl Fn(&Cell) -> bool) -> f64 {
     let mut m = [0.0; 6];
     for c in cells.iter().filter(|c| pred(c)) {
-        for i in 0..6 {
-            m[i] += c.moments[i];
+        for (acc, v) in m.iter_mut().zip(&c.moments) {
+            *acc += v;
         }
     }
     pearson(&m)

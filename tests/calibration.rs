@@ -139,11 +139,12 @@ fn ensemble_on_a_linear_system_finds_the_predictable_dims_and_augmentation_helps
     let (_, y) = triage::calibration::ensemble_xy(&d, &(0..6).collect::<Vec<_>>(), 6, 2);
     let r2 = epistemic::r2_per_dim(&pred, &y, 6);
     eprintln!("R^2 per dim: {r2:?}");
-    for j in 0..4 {
-        assert!(r2[j] > 0.95, "predictable dim {j}: R^2 {}", r2[j]);
-    }
-    for j in 4..6 {
-        assert!(r2[j] < 0.1, "pure-noise dim {j}: R^2 {}", r2[j]);
+    for (j, r) in r2.iter().enumerate() {
+        if j < 4 {
+            assert!(*r > 0.95, "predictable dim {j}: R^2 {r}");
+        } else {
+            assert!(*r < 0.1, "pure-noise dim {j}: R^2 {r}");
+        }
     }
     assert_eq!(epistemic::reliable_dims(&r2, epistemic::R2_MIN), vec![0, 1, 2, 3]);
 
