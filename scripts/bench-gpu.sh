@@ -11,6 +11,10 @@
 #   source .device/env.sh && bash scripts/bench-gpu.sh reference "$OUT"
 #       the pure-JAX reference's scoring step alone, then its whole loop and bare MJX stepping in
 #       one process, at the same sizes
+#   source .device/env.sh && bash scripts/bench-gpu.sh ratio     "$OUT"
+#       ROUNDS (default 3) interleaved rounds at RATIO_N (default 4096) environments: the engine's
+#       tuned loop, bare MJX through the worker, the JAX reference (RATIO_REF=0 skips it); the
+#       report gives each round's ratios and their median
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
@@ -34,8 +38,8 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|scaling OUT}
-out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|scaling OUT}
+part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|scaling OUT}
+out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|scaling OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
 bundle=${BUNDLE:-.device-bundle}
 sizes=${SIZES:-256,1024,4096,16384}
@@ -121,6 +125,19 @@ case "$part" in
     PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "$sizes,65536" --steps "$steps" --json "$out/jax-decide.json"
     PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-reference "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "${REF_SIZES:-$sizes}" --steps "$steps" --json "$out/jax-reference.json"
     ;;
+  ratio)
+    # interleaved rounds at one size, so that the machine's drift in MJX's speed (15-20% between
+    # runs) falls on every variant alike: each round runs the engine's tuned loop, bare MJX
+    # through the worker and (RATIO_REF=0 skips it) the JAX reference, one after another
+    n=${RATIO_N:-4096}
+    for i in $(seq 1 "${ROUNDS:-3}"); do
+      run "pipeline-tuned-r$i" "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --spin-wait --physics "$physics" --bundle "$bundle" --sizes "$n" --steps "$steps" --json "$out/pipeline-tuned-r$i.json"
+      run "physics-r$i" "$triage" bench physics --physics "$physics" --sizes "$n" --steps "$steps" --json "$out/physics-r$i.json"
+      if [ "${RATIO_REF:-1}" = 1 ]; then
+        PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "jax-reference-r$i" "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "$n" --steps "$steps" --json "$out/jax-reference-r$i.json"
+      fi
+    done
+    ;;
   scaling)
     ngpu=$(nvidia-smi -L 2>/dev/null | wc -l)
     for g in 1 2 4 8; do
@@ -130,7 +147,7 @@ case "$part" in
     done
     ;;
   *)
-    echo "bench-gpu.sh: unknown part '$part' (engine, kernels, loop, reference or scaling)" >&2
+    echo "bench-gpu.sh: unknown part '$part' (engine, kernels, loop, reference, ratio or scaling)" >&2
     exit 2
     ;;
 esac

@@ -13,6 +13,7 @@ import glob
 import json
 import os
 import re
+import statistics
 import sys
 
 # Float32 (non-tensor) peaks, TFLOP/s, from NVIDIA's data sheets, by the name nvidia-smi prints.
@@ -32,6 +33,42 @@ def load(dirs, pattern, named=False):
                 v = [(stem, r) for r in v]
             rows.extend(v)
     return rows
+
+
+ROUND = re.compile(r"-r(\d+)$")
+
+
+def rounds_table(dirs):
+    """Part "ratio": per interleaved round, the engine's tuned loop against bare MJX through the
+    worker and against the JAX reference, each pair measured minutes apart on one machine; then
+    the medians of the rounds' ratios."""
+    by = {}
+    for kind, pattern in (("engine", "pipeline-tuned-r*.json"), ("bare", "physics-r*.json"), ("ref", "jax-reference-r*.json")):
+        for stem, row in load(dirs, pattern, named=True):
+            m = ROUND.search(stem)
+            if m:
+                by.setdefault((row["n"], int(m.group(1))), {})[kind] = row
+    if not by:
+        return []
+    out = ["## Interleaved rounds (engine, bare MJX, reference; environment steps/s)\n",
+           "| N | round | engine, spin wait | physics ms | bare MJX through the worker | JAX reference | bare MJX in its process | engine / bare | engine / reference |",
+           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    ratios = {}
+    for (n, i), v in sorted(by.items()):
+        e = v.get("engine", {}).get("env_steps_per_s")
+        b = v.get("bare", {}).get("env_steps_per_s")
+        j = v.get("ref", {}).get("reference_env_steps_per_s")
+        rb = None if e is None or not b else e / b
+        rj = None if e is None or not j else e / j
+        ratios.setdefault(n, []).append((rb, rj))
+        out.append(f"| {n} | {i} | {fmt(e)} | {fmt(v.get('engine', {}).get('physics_ms'), 2)} | {fmt(b)} | {fmt(j)} | "
+                   f"{fmt(v.get('ref', {}).get('bare_mjx_env_steps_per_s'))} | {fmt(rb, 2)} | {fmt(rj, 2)} |")
+    out.append("")
+    for n, rs in sorted(ratios.items()):
+        med = [statistics.median(x) if x else None for x in ([a for a, _ in rs if a is not None], [b for _, b in rs if b is not None])]
+        out.append(f"N = {n}, median over {len(rs)} rounds: engine / bare {fmt(med[0], 2)}, engine / reference {fmt(med[1], 2)}.")
+    out.append("")
+    return out
 
 
 def card(dirs):
@@ -131,7 +168,8 @@ def main(dirs):
                            f"{fmt(st)} | {jd:.0f} | {fmt(None if st is None else st / jd, 2)} |")
             out.append("\nA ratio below 1 means the engine is faster.\n")
 
-    pipe = load(dirs, "pipeline*.json")
+    # the interleaved rounds (part "ratio", files ending in -r<i>) have their own table below
+    pipe = [r for stem, r in load(dirs, "pipeline*.json", named=True) if not ROUND.search(stem)]
     phys = {r["n"]: r for r in load(dirs, "physics.json")}
     physp = {r["n"]: r for r in load(dirs, "physics-pipes.json")}
     ref = {r["n"]: r for r in load(dirs, "jax-reference.json")}
@@ -167,6 +205,8 @@ def main(dirs):
                        f"{r['transfer_ms']:.2f} | {r['sensor_ms']:.2f} | {fmt(r.get('sensor_ahead_ms'), 2)} | {r['scoring_policy_ms']:.2f} | "
                        f"{fmt(r.get('scoring_device_ms'), 2)} | {host(r)} | {r['bookkeeping_ms']:.2f} | {r['reset_other_ms']:.2f} |")
         out.append("")
+
+    out.extend(rounds_table(dirs))
 
     scal = []
     for p in (q for d in dirs for q in glob.glob(os.path.join(d, "scaling-*gpu.json"))):
