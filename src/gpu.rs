@@ -491,6 +491,22 @@ enum MlpPasses {
 }
 
 impl MlpPasses {
+    /// Sets the batch size in every parameter block and uploads them.
+    fn set_rows(&mut self, queue: &wgpu::Queue, n: usize) {
+        match self {
+            MlpPasses::Layers(layers) => {
+                for p in layers {
+                    p.params.m = n as u32;
+                    queue.write_buffer(&p.uniform, 0, bytemuck::bytes_of(&p.params));
+                }
+            }
+            MlpPasses::Fused(f) => {
+                f.params.m = n as u32;
+                queue.write_buffer(&f.uniform, 0, bytemuck::bytes_of(&f.params));
+            }
+        }
+    }
+
     fn dispatches(&self) -> usize {
         match self {
             MlpPasses::Layers(l) => l.len(),
@@ -505,9 +521,9 @@ fn fused_fits(layers: &[StackedLayer]) -> bool {
 }
 
 /// The fused kernel's parameters for `layers` reading rows `x_stride` floats apart (the same
-/// input for every member) and writing member z's row r at `y_off + z * y_member + r * n`.
-fn fused_params(layers: &[StackedLayer], x_stride: usize, y_off: usize, y_member: usize) -> FusedParams {
-    let mut p = FusedParams { layers: layers.len() as u32, x_stride: x_stride as u32, y_off: y_off as u32, y_member: y_member as u32, ..Default::default() };
+/// input for every member) and writing member z's row r at `z * y_member + r * n`.
+fn fused_params(layers: &[StackedLayer], x_stride: usize, y_member: usize) -> FusedParams {
+    let mut p = FusedParams { layers: layers.len() as u32, x_stride: x_stride as u32, y_member: y_member as u32, ..Default::default() };
     for (d, l) in p.layer.iter_mut().zip(layers) {
         *d = FusedLayerParams {
             k: l.k as u32,
@@ -520,25 +536,13 @@ fn fused_params(layers: &[StackedLayer], x_stride: usize, y_off: usize, y_member
             b_member: l.n as u32,
         };
     }
-    let first = &layers[0];
-    if let Some((sh, sc, clip)) = first.norm {
-        p.flags |= 1;
-        p.in_shift_off = sh;
-        p.in_scale_off = sc;
-        p.in_member = first.k as u32;
-        if let Some(c) = clip {
-            p.flags |= 4;
-            p.clip = c;
-        }
-    }
-    let last = &layers[layers.len() - 1];
+    // the input map is the first layer's, the output map the last's
+    let (first, last) = (&layers[0], &layers[layers.len() - 1]);
+    let (i, o) = (first.maps(0), last.maps(0));
+    p.flags = (i.flags & (FLAG_IN_NORM | FLAG_CLIP)) | (o.flags & FLAG_OUT_AFFINE);
+    (p.in_shift_off, p.in_scale_off, p.in_member, p.clip) = (i.in_shift, i.in_scale, first.k as u32, i.clip);
+    (p.out_scale_off, p.out_shift_off, p.out_member) = (o.out_scale, o.out_shift, last.n as u32);
     p.y_stride = last.n as u32;
-    if let Some((sc, sh)) = last.denorm {
-        p.flags |= 2;
-        p.out_scale_off = sc;
-        p.out_shift_off = sh;
-        p.out_member = last.n as u32;
-    }
     p
 }
 
@@ -634,6 +638,43 @@ struct StackedLayer {
     b_off: u32,
     norm: Option<(u32, u32, Option<f32>)>,
     denorm: Option<(u32, u32)>,
+}
+
+/// The layer flags of mlp.wgsl: input standardisation, output affine map, input clipping.
+const FLAG_IN_NORM: u32 = 1;
+const FLAG_OUT_AFFINE: u32 = 2;
+const FLAG_CLIP: u32 = 4;
+
+/// A stacked layer's input standardisation and output map, as a dispatch starting at member
+/// `start` reads them: the flags, and the offsets of member `start`'s shift and scale vectors.
+struct LayerMaps {
+    flags: u32,
+    in_shift: u32,
+    in_scale: u32,
+    clip: f32,
+    out_scale: u32,
+    out_shift: u32,
+}
+
+impl StackedLayer {
+    fn maps(&self, start: u32) -> LayerMaps {
+        let mut m = LayerMaps { flags: 0, in_shift: 0, in_scale: 0, clip: 0.0, out_scale: 0, out_shift: 0 };
+        if let Some((sh, sc, clip)) = self.norm {
+            m.flags |= FLAG_IN_NORM;
+            m.in_shift = sh + start * self.k as u32;
+            m.in_scale = sc + start * self.k as u32;
+            if let Some(c) = clip {
+                m.flags |= FLAG_CLIP;
+                m.clip = c;
+            }
+        }
+        if let Some((sc, sh)) = self.denorm {
+            m.flags |= FLAG_OUT_AFFINE;
+            m.out_scale = sc + start * self.n as u32;
+            m.out_shift = sh + start * self.n as u32;
+        }
+        m
+    }
 }
 
 /// Stacks the same layer of several same-shaped MLPs. `expand` maps member input columns
@@ -989,9 +1030,9 @@ impl GpuBackend {
                         (true, Some((buf, stride))) => (buf, start * stride),
                         _ => (&outs[i], 0),
                     };
-                    let mut flags = 0u32;
                     let s = start as u32;
-                    let mut params = DenseParams {
+                    let maps = l.maps(s);
+                    let params = DenseParams {
                         m: 0,
                         k: l.k as u32,
                         n: l.n as u32,
@@ -1005,26 +1046,17 @@ impl GpuBackend {
                         w_stride: l.w_stride as u32,
                         b_off: l.b_off + s * l.n as u32,
                         b_member: l.n as u32,
+                        in_shift_off: maps.in_shift,
+                        in_scale_off: maps.in_scale,
                         in_member: l.k as u32,
+                        flags: maps.flags,
+                        clip: maps.clip,
+                        out_scale_off: maps.out_scale,
+                        out_shift_off: maps.out_shift,
                         out_member: l.n as u32,
                         y_off: y_off as u32,
                         ..Default::default()
                     };
-                    if let Some((sh, sc, clip)) = l.norm {
-                        flags |= 1;
-                        params.in_shift_off = sh + s * l.k as u32;
-                        params.in_scale_off = sc + s * l.k as u32;
-                        if let Some(c) = clip {
-                            flags |= 4;
-                            params.clip = c;
-                        }
-                    }
-                    if let Some((sc, sh)) = l.denorm {
-                        flags |= 2;
-                        params.out_scale_off = sc + s * l.n as u32;
-                        params.out_shift_off = sh + s * l.n as u32;
-                    }
-                    params.flags = flags;
                     let ubuf = uniform(&device, "dense params", std::mem::size_of::<DenseParams>() as u64);
                     let wide = l.n >= WIDE_MIN_OUTPUTS;
                     let whole_vec4s = l.k % 4 == 0 && xs % 4 == 0 && xm % 4 == 0;
@@ -1069,7 +1101,7 @@ impl GpuBackend {
             let pipe = fused_pipe.as_ref().expect("built with Tiles::Fused");
             let ubuf = uniform(&device, "fused params", std::mem::size_of::<FusedParams>() as u64);
             let bind = bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (2, x), (3, y)]);
-            MlpPasses::Fused(Box::new(FusedPass { params: fused_params(layers, x_stride, 0, y_member), uniform: ubuf, bind, members: members as u32 }))
+            MlpPasses::Fused(Box::new(FusedPass { params: fused_params(layers, x_stride, y_member), uniform: ubuf, bind, members: members as u32 }))
         };
         let mut scratch = Vec::new();
         let ens_passes = if fused_pipe.is_some() && fused_fits(&ens_layers) {
@@ -1218,18 +1250,7 @@ impl GpuBackend {
             return;
         }
         for passes in [&mut self.ens_passes, &mut self.pol_passes_used, &mut self.pol_passes_raw] {
-            match passes {
-                MlpPasses::Layers(layers) => {
-                    for p in layers {
-                        p.params.m = n as u32;
-                        self.queue.write_buffer(&p.uniform, 0, bytemuck::bytes_of(&p.params));
-                    }
-                }
-                MlpPasses::Fused(f) => {
-                    f.params.m = n as u32;
-                    self.queue.write_buffer(&f.uniform, 0, bytemuck::bytes_of(&f.params));
-                }
-            }
+            passes.set_rows(&self.queue, n);
         }
         self.last_n = n;
     }
