@@ -84,8 +84,9 @@ impl SharedFile {
         use std::sync::atomic::{AtomicUsize, Ordering};
         static NEXT: AtomicUsize = AtomicUsize::new(0);
         let dir = shared_dir();
-        remove_stale_shared_files(&dir);
-        let path = dir.join(format!("triage-ns{}-{}-{}.f32", pid_namespace(), std::process::id(), NEXT.fetch_add(1, Ordering::Relaxed)));
+        let ns = pid_namespace();
+        remove_stale_shared_files(&dir, ns);
+        let path = dir.join(format!("triage-ns{ns}-{}-{}.f32", std::process::id(), NEXT.fetch_add(1, Ordering::Relaxed)));
         let file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
@@ -159,14 +160,13 @@ fn shared_file_owner(name: &str) -> Option<(Option<u64>, u32)> {
 }
 
 /// Removes the shared files of hosts that are gone (killed before they could remove their
-/// own): those whose pid no longer exists in this process's pid namespace (Linux, where /proc
-/// says so). Files of hosts in another pid namespace sharing the folder (containers) are left
-/// alone, as their pids cannot be checked from here.
-fn remove_stale_shared_files(dir: &Path) {
+/// own): those whose pid no longer exists in this process's pid namespace `ours` (Linux, where
+/// /proc says so). Files of hosts in another pid namespace sharing the folder (containers) are
+/// left alone, as their pids cannot be checked from here.
+fn remove_stale_shared_files(dir: &Path, ours: u64) {
     if !Path::new("/proc/self").exists() {
         return;
     }
-    let ours = pid_namespace();
     let Ok(entries) = std::fs::read_dir(dir) else { return };
     for e in entries.flatten() {
         let Some((ns, pid)) = e.file_name().to_str().and_then(shared_file_owner) else { continue };
