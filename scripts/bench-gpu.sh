@@ -65,6 +65,13 @@ run() {
   tail -n 4 "$out/$name.log"
 }
 
+# the engine's loop: run NAME at SIZES with this run's own flags, into OUT/NAME.json
+engine_loop() {
+  local name=$1 sizes=$2
+  shift 2
+  run "$name" "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" "$@" --physics "$physics" --bundle "$bundle" --sizes "$sizes" --steps "$steps" --json "$out/$name.json"
+}
+
 nvidia-smi --query-gpu=index,name,pci.bus_id,memory.total,driver_version --format=csv >"$out/gpus.csv" 2>&1
 cat "$out/gpus.csv"
 pol=experiments/policy/lift_policy.safetensors
@@ -103,16 +110,16 @@ case "$part" in
     # LOOP_SIZES= (empty) skips the plain loop, SIZES2= (empty) the tuned and grouped ones
     loop_sizes=${LOOP_SIZES-$sizes}
     sizes2=${SIZES2-4096,16384}
-    [ -n "$loop_sizes" ] && run pipeline "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --physics "$physics" --bundle "$bundle" --sizes "$loop_sizes" --steps "$steps" --json "$out/pipeline.json"
-    [ -n "$sizes2" ] && run pipeline-tuned "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --spin-wait --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-tuned.json"
+    [ -n "$loop_sizes" ] && engine_loop pipeline "$loop_sizes"
+    [ -n "$sizes2" ] && engine_loop pipeline-tuned "$sizes2" --spin-wait
     # stop 11's tuned loop in the same run: arrays through the pipes, sensor draws on use
-    [ -n "$sizes2" ] && [ "${PIPES_LOOP:-1}" = 1 ] && run pipeline-pipes "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --spin-wait --transport pipe --draw-ahead false --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-pipes.json"
+    [ -n "$sizes2" ] && [ "${PIPES_LOOP:-1}" = 1 ] && engine_loop pipeline-pipes "$sizes2" --spin-wait --transport pipe --draw-ahead false
     # the tuned loop with the fused MLP kernel
     if [ "${FUSED_LOOP:-0}" = 1 ] && [ -n "$sizes2" ]; then
-      run pipeline-fused "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --spin-wait --tiles fused --physics "$physics" --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-fused.json"
+      engine_loop pipeline-fused "$sizes2" --spin-wait --tiles fused
     fi
     if [ "${GROUPS2:-0}" = 1 ] && [ -n "$sizes2" ]; then
-      run pipeline-2groups "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --physics "$physics" --groups 2 --bundle "$bundle" --sizes "$sizes2" --steps "$steps" --json "$out/pipeline-2groups.json"
+      engine_loop pipeline-2groups "$sizes2" --groups 2
     fi
     # bare MJX through the worker (the reference part also times bare MJX, in its own process)
     if [ "${PHYSICS_BENCH:-1}" = 1 ]; then
@@ -131,7 +138,7 @@ case "$part" in
     # through the worker and (RATIO_REF=0 skips it) the JAX reference, one after another
     n=${RATIO_N:-4096}
     for i in $(seq 1 "${ROUNDS:-3}"); do
-      run "pipeline-tuned-r$i" "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --spin-wait --physics "$physics" --bundle "$bundle" --sizes "$n" --steps "$steps" --json "$out/pipeline-tuned-r$i.json"
+      engine_loop "pipeline-tuned-r$i" "$n" --spin-wait
       run "physics-r$i" "$triage" bench physics --physics "$physics" --sizes "$n" --steps "$steps" --json "$out/physics-r$i.json"
       if [ "${RATIO_REF:-1}" = 1 ]; then
         PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "jax-reference-r$i" "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "$n" --steps "$steps" --json "$out/jax-reference-r$i.json"
@@ -143,7 +150,7 @@ case "$part" in
     for g in 1 2 4 8; do
       [ "$g" -le "$ngpu" ] || break
       list=$(seq -s, 0 $((g - 1)))
-      run "scaling-${g}gpu" "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" --physics "$physics" --gpus "$list" --bundle "$bundle" --sizes $((4096 * g)) --steps "$steps" --json "$out/scaling-${g}gpu.json"
+      engine_loop "scaling-${g}gpu" $((4096 * g)) --gpus "$list"
     done
     ;;
   *)
