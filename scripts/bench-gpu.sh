@@ -28,7 +28,8 @@
 # Environment: TRIAGE_BIN (default target/release/triage), BUNDLE (default .device-bundle: a copy
 # of experiments/bundles/default without data.safetensors, small enough to carry), SIZES
 # (default 256,1024,4096,16384), STEPS (default 100), KERNEL_TILES (the kernels timed per dispatch,
-# default: small small4 vec4 narrow splitk fused), LOOP_FLAGS (more flags for every loop run), TRIAGE_PYTHON (default python3), WIDE=1 (also
+# default: small small4 vec4 narrow splitk fused), JAX_DECIDE=0 (no JAX scoring step in the kernels
+# part; JAX_SIZES its sizes, default 256,4096,65536), LOOP_FLAGS (more flags for every loop run), TRIAGE_PYTHON (default python3), WIDE=1 (also
 # the scalar-read 128 x 128 kernel), CHECKED=1 (also wgpu's checks on), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part),
 # LOOP_SIZES and SIZES2 (the plain loop's sizes, and the tuned ones'; empty skips), GROUPS2=1 (also 2 groups),
 # FUSED_LOOP=1 (also the tuned loop with --tiles fused), PIPES_LOOP=0 (not stop 11's loop),
@@ -103,6 +104,14 @@ case "$part" in
     # with the default run's)
     run kernels-fused-plain "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles fused --sizes "$ks" --budget-s "$kb" --json "$out/kernels-fused-plain.json" --markdown "$out/kernels-fused-plain.md"
     run kernels-spin "$triage" bench kernels --backends gpu "${gflags[@]}" --spin-wait --sizes "$ks" --budget-s "$kb" --json "$out/kernels-spin.json"
+    # the ensemble's last layer per member and the epistemic kernel after it (the path before
+    # the one-dispatch head), plain and with every dispatch timed
+    run kernels-split-head "$triage" bench kernels --backends gpu "${gflags[@]}" --split-head --sizes "$ks" --budget-s "$kb" --json "$out/kernels-split-head.json" --markdown "$out/kernels-split-head.md"
+    run kernels-split-head-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --split-head --profile --sizes "$ks" --budget-s "$kb" --json "$out/kernels-split-head-profile.json" --dispatches-json "$out/dispatches-split-head.json"
+    # the same scoring in JAX/XLA on this card (JAX_DECIDE=0 skips it)
+    if [ "${JAX_DECIDE:-1}" = 1 ]; then
+      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "${JAX_SIZES:-256,4096,65536}" --steps "$steps" --json "$out/jax-decide.json"
+    fi
     ;;
 esac
 case "$part" in

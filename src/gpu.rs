@@ -17,6 +17,7 @@ const FUSED_WGSL: &str = include_str!("../shaders/fused.wgsl");
 const COMMON_WGSL: &str = include_str!("../shaders/common.wgsl");
 const SCORES_WGSL: &str = include_str!("../shaders/scores.wgsl");
 const GATES_WGSL: &str = include_str!("../shaders/gates.wgsl");
+const HEAD_WGSL: &str = include_str!("../shaders/head.wgsl");
 
 /// Largest number of active dims the Mahalanobis kernel holds per invocation.
 pub const MAX_ACTIVE_DIMS: usize = 64;
@@ -45,6 +46,9 @@ const WEIGHT_TAIL: usize = 16;
 const LINEAR_GROUP: u32 = 64;
 /// Environments per workgroup of the score kernels (one lane per active dim each).
 const SCORE_ROWS: u32 = 4;
+/// Environments per workgroup of the ensemble head (`ensemble_head`), and its invocations.
+const HEAD_ROWS: u32 = 16;
+const HEAD_INVOCATIONS: usize = 256;
 /// Workgroups of one dispatch of the striding kernels (Vulkan guarantees 65535 per dimension).
 const MAX_GROUPS: u32 = 65535;
 
@@ -82,6 +86,9 @@ pub struct GpuOptions {
     /// time goes. Needs an adapter with timestamps inside passes; each timestamp costs about
     /// 7 us of device time on an H100, so the dispatches' times come out that much high.
     pub profile: bool,
+    /// Run the ensemble's last layer per member and the epistemic kernel after it, instead of
+    /// the one-dispatch head (`ensemble_head`); for comparison in benchmarks and tests.
+    pub split_head: bool,
 }
 
 /// The dense layers' kernels.
@@ -439,6 +446,77 @@ struct MiscParams {
     _pad1: u32,
 }
 
+/// The ensemble head's parameter block (`Head` in head.wgsl), fixed for the run.
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable, Default, Debug)]
+struct HeadParams {
+    kin: u32,
+    members: u32,
+    quads: u32,
+    slices: u32,
+    x_stride4: u32,
+    x_member4: u32,
+    w_off4: u32,
+    b_off: u32,
+}
+
+/// Where the ensemble head's folded weights lie in the weight buffer.
+struct HeadWeights {
+    kin: usize,
+    quads: usize,
+    w_off: u32,
+    b_off: u32,
+}
+
+/// Whether the ensemble head (`ensemble_head`) can stand for the last layer of these members
+/// and the epistemic kernel: a hidden layer before it whose width is whole vec4s, an identity
+/// last activation, and at most [`MAX_ACTIVE_DIMS`] outputs.
+fn head_fits(members: &[&Mlp]) -> bool {
+    let first = members[0];
+    let Some(last) = first.layers.last() else { return false };
+    first.layers.len() >= 2 && last.activation == crate::model::Activation::Identity && last.inputs.is_multiple_of(4) && last.outputs <= MAX_ACTIVE_DIMS
+}
+
+/// Packs the ensemble head's folded weights (f64 on the host, then f32): the members' last
+/// layers stacked by input, each scaled by its output scale and 1/K, columns padded to whole
+/// vec4s; and the bias, the mean over members of `b_z * s_z + t_z`.
+fn pack_head(p: &mut Packer, members: &[&Mlp]) -> HeadWeights {
+    let kf = members.len() as f64;
+    let l0 = members[0].layers.last().expect("head_fits: at least two layers");
+    let (kin, n) = (l0.inputs, l0.outputs);
+    let quads = n.div_ceil(4);
+    let mut w = vec![0.0f32; members.len() * kin * quads * 4];
+    let mut c = vec![0.0f64; n];
+    for (z, m) in members.iter().enumerate() {
+        let l = m.layers.last().expect("head_fits: at least two layers");
+        let scale = |j: usize| m.output_denorm.as_ref().map_or(1.0, |d| d.scale[j] as f64);
+        let shift = |j: usize| m.output_denorm.as_ref().map_or(0.0, |d| d.shift[j] as f64);
+        for kk in 0..kin {
+            for j in 0..n {
+                w[(z * kin + kk) * quads * 4 + j] = (l.weight[kk * n + j] as f64 * scale(j) / kf) as f32;
+            }
+        }
+        for (j, cj) in c.iter_mut().enumerate() {
+            *cj += (l.bias[j] as f64 * scale(j) + shift(j)) / kf;
+        }
+    }
+    let w_off = p.push_aligned(&w);
+    let b_off = p.push(&c.iter().map(|&v| v as f32).collect::<Vec<_>>());
+    HeadWeights { kin, quads, w_off, b_off }
+}
+
+/// The kernel that ends the ensemble's pass: `epistemic` after the last layer's dispatches, or
+/// `ensemble_head` in their place.
+struct EnsembleEnd {
+    pipe: wgpu::ComputePipeline,
+    bind: wgpu::BindGroup,
+    /// Environments per workgroup.
+    rows: u32,
+    label: String,
+    /// `ensemble_head`'s parameters (kept alive with the bind group).
+    _params: Option<wgpu::Buffer>,
+}
+
 /// One layer of the fused kernel's parameter block (`FusedLayer` in fused.wgsl).
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable, Default, Debug)]
@@ -754,7 +832,6 @@ pub struct GpuBackend {
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
     mahalanobis: wgpu::ComputePipeline,
-    epistemic: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
     finalize: wgpu::ComputePipeline,
     misc_template: MiscParams,
@@ -775,7 +852,9 @@ pub struct GpuBackend {
     last_split: std::cell::Cell<crate::backend::HostSplit>,
     scratch: Vec<wgpu::Buffer>,
     mahal_bind: wgpu::BindGroup,
-    epis_bind: wgpu::BindGroup,
+    /// The kernel after the ensemble's layers: `epistemic`, or `ensemble_head` in place of the
+    /// last layer.
+    ens_end: EnsembleEnd,
     select_bind: wgpu::BindGroup,
     finalize_bind: wgpu::BindGroup,
     ens_passes: MlpPasses,
@@ -941,6 +1020,8 @@ impl GpuBackend {
         let members: Vec<&Mlp> = spec.ensemble.iter().collect();
         let ens_layers = stack_layers(&mut pack, &members, Some((&spec.obs_model.active_then_actions(od, ad), od + ad)));
         let pol_layers = stack_layers(&mut pack, &[&spec.policy], None);
+        // the ensemble head's folded weights, where it can stand for the last layer
+        let head_weights = (!opts.split_head && head_fits(&members)).then(|| pack_head(&mut pack, &members));
         pack.push_aligned(&[0.0; WEIGHT_TAIL]);
         let weights = storage(&device, "weights", pack.data.len(), &limits)?;
         queue.write_buffer(&weights, 0, bytemuck::cast_slice(&pack.data));
@@ -981,7 +1062,6 @@ impl GpuBackend {
         let scores_src = format!("{COMMON_WGSL}\n{SCORES_WGSL}");
         let gates_src = format!("{COMMON_WGSL}\n{GATES_WGSL}");
         let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis", unchecked);
-        let epis_pipe = pipeline(&device, &scores_src, "epistemic", unchecked);
         let select_pipe = pipeline(&device, &gates_src, "select_obs", unchecked);
         let finalize_pipe = pipeline(&device, &gates_src, "finalize", unchecked);
 
@@ -1085,7 +1165,6 @@ impl GpuBackend {
                 })
                 .collect()
         };
-        let ens_out = mk("ens_out", k * cap * a)?;
         let widest = ens_layers.iter().map(|l| l.n).max().unwrap_or(1);
         let limit = (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
         let per_member = (cap * widest * 4) as u64;
@@ -1104,8 +1183,22 @@ impl GpuBackend {
             MlpPasses::Fused(Box::new(FusedPass { params: fused_params(layers, x_stride, y_member), uniform: ubuf, bind, members: members as u32 }))
         };
         let mut scratch = Vec::new();
-        let ens_passes = if fused_pipe.is_some() && fused_fits(&ens_layers) {
+        let ens_fused = fused_pipe.is_some() && fused_fits(&ens_layers);
+        // the head needs every member's last hidden layer in one binding
+        let head_weights = head_weights.filter(|_| !ens_fused && chunk_members == k);
+        // each member's output, read by the epistemic kernel (not used with the head)
+        let ens_out = mk("ens_out", if head_weights.is_some() { 1 } else { k * cap * a })?;
+        let mut head_input = None;
+        let ens_passes = if ens_fused {
             make_fused(&ens_layers, &ens_in, od + ad, &ens_out, cap * a, k)
+        } else if head_weights.is_some() {
+            // every layer but the last, all members in one dispatch each
+            let body = &ens_layers[..ens_layers.len() - 1];
+            let outs = body.iter().enumerate().map(|(i, l)| mk(&format!("ens_h{i}"), k * cap * l.n)).collect::<Result<Vec<_>>>()?;
+            let passes = make_passes(body, &ens_in, od + ad, &outs, None, (0, k));
+            head_input = outs.last().cloned();
+            scratch.extend(outs);
+            MlpPasses::Layers(passes)
         } else {
             let mut passes = Vec::new();
             let mut start = 0;
@@ -1146,16 +1239,43 @@ impl GpuBackend {
                 "--profile times at most {MAX_MARKS} dispatches a call; this configuration's step has {dispatches} (members split over many dispatches); run without --profile"
             )));
         }
-        let ens_last = &ens_out;
         scratch.extend(pol_bufs);
         scratch.push(ens_out.clone());
 
         let mahal_bind = bind(&device, &mahal_pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (3, &alea)]);
-        let epis_bind = bind(
-            &device,
-            &epis_pipe,
-            &[(0, &misc), (1, &weights), (2, &obs_raw), (4, ens_last), (5, &ens_in), (6, &epis), (7, &pred)],
-        );
+        let ens_end = match (&head_weights, &head_input) {
+            (Some(h), Some(hidden)) => {
+                let pipe = pipeline(&device, &format!("{COMMON_WGSL}\n{HEAD_WGSL}"), "ensemble_head", unchecked);
+                let params = HeadParams {
+                    kin: h.kin as u32,
+                    members: k as u32,
+                    quads: h.quads as u32,
+                    slices: (HEAD_INVOCATIONS / (4 * h.quads)) as u32,
+                    x_stride4: (h.kin / 4) as u32,
+                    x_member4: (cap * h.kin / 4) as u32,
+                    w_off4: h.w_off / 4,
+                    b_off: h.b_off,
+                };
+                let ubuf = uniform(&device, "head params", std::mem::size_of::<HeadParams>() as u64);
+                queue.write_buffer(&ubuf, 0, bytemuck::bytes_of(&params));
+                let bind = bind(
+                    &device,
+                    &pipe,
+                    &[(0, &misc), (1, &weights), (2, &weights), (3, hidden), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, &ubuf)],
+                );
+                let label = format!("ensemble head ({}x{a}, {k} members, ensemble_head)", h.kin);
+                EnsembleEnd { pipe, bind, rows: HEAD_ROWS, label, _params: Some(ubuf) }
+            }
+            _ => {
+                let pipe = pipeline(&device, &scores_src, "epistemic", unchecked);
+                let bind = bind(
+                    &device,
+                    &pipe,
+                    &[(0, &misc), (1, &weights), (2, &obs_raw), (4, &ens_out), (5, &ens_in), (6, &epis), (7, &pred)],
+                );
+                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None }
+            }
+        };
         let select_bind = bind(
             &device,
             &select_pipe,
@@ -1176,7 +1296,6 @@ impl GpuBackend {
             dense: dense_pipes,
             fused: fused_pipe,
             mahalanobis: mahal_pipe,
-            epistemic: epis_pipe,
             select: select_pipe,
             finalize: finalize_pipe,
             misc_template,
@@ -1196,7 +1315,7 @@ impl GpuBackend {
             last_split: Default::default(),
             scratch,
             mahal_bind,
-            epis_bind,
+            ens_end,
             select_bind,
             finalize_bind,
             ens_passes,
@@ -1311,6 +1430,13 @@ impl GpuBackend {
                 format!("{what} layer {} ({}x{}{m}, {})", i + 1, l.params.k, l.params.n, kernel.entry())
             });
         }
+    }
+
+    /// The ensemble's dispatches and the epistemic score (or the head, which does both ends).
+    fn encode_ensemble(&self, pass: &mut wgpu::ComputePass<'_>, n: usize) {
+        self.encode_dense(pass, &self.ens_passes, n, "ensemble");
+        let e = &self.ens_end;
+        self.encode_linear(pass, (&e.pipe, &e.bind, &e.label), n, e.rows);
     }
 
     /// With `profile`: a timestamp after the dispatch just encoded, labelled.
@@ -1500,8 +1626,7 @@ impl ScoringBackend for GpuBackend {
         self.carried = None;
         self.pack_ens_in(prev_obs, prev_act, n);
         let encode = |p: &mut wgpu::ComputePass<'_>| {
-            self.encode_dense(p, &self.ens_passes, n, "ensemble");
-            self.encode_linear(p, (&self.epistemic, &self.epis_bind, "epistemic"), n, SCORE_ROWS);
+            self.encode_ensemble(p, n);
         };
         match pred {
             None => self.run_and_read(encode, &self.epis, epis),
@@ -1546,8 +1671,7 @@ impl ScoringBackend for GpuBackend {
             |p| {
                 self.encode_linear(p, (&self.mahalanobis, &self.mahal_bind, "mahalanobis"), n, SCORE_ROWS);
                 if has_prev {
-                    self.encode_dense(p, &self.ens_passes, n, "ensemble");
-                    self.encode_linear(p, (&self.epistemic, &self.epis_bind, "epistemic"), n, SCORE_ROWS);
+                    self.encode_ensemble(p, n);
                 }
                 self.encode_linear(p, (&self.select, &self.select_bind, "select"), n * self.spec.obs_dim, LINEAR_GROUP);
                 self.encode_dense(p, &self.pol_passes_used, n, "policy");

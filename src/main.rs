@@ -238,6 +238,10 @@ struct GpuArgs {
     /// Each timestamp adds about 7 us of device time on an H100.
     #[arg(long, default_value_t = false)]
     profile: bool,
+    /// Run the ensemble's last layer per member, then the epistemic kernel, instead of the
+    /// one-dispatch head that folds both (the path before stop 14; for comparison).
+    #[arg(long, default_value_t = false)]
+    split_head: bool,
 }
 
 impl GpuArgs {
@@ -253,6 +257,7 @@ impl GpuArgs {
             spin_wait: self.spin_wait,
             max_groups: None,
             profile: self.profile,
+            split_head: self.split_head,
         }
     }
 }

@@ -225,16 +225,17 @@ fn parity_chunked(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<
     for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Auto, common::Tiles::H100, common::Tiles::Small4, common::Tiles::Narrow, common::Tiles::Splitk, common::Tiles::Fused] {
         for checked in [false, true] {
             let name = format!("{tag}_{tiles:?}{}", if checked { "_checked" } else { "" });
-            parity_variant(shape.clone(), sizes, &name, members, tiles, checked);
+            let opts = GpuOptions { members_per_dispatch: members, tiles, checked_shaders: checked, ..common::gpu_options() };
+            parity_variant(shape.clone(), sizes, &name, &opts);
         }
     }
 }
 
-fn parity_variant(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>, tiles: common::Tiles, checked: bool) {
+fn parity_variant(shape: SpecShape, sizes: &[usize], tag: &str, opts: &GpuOptions) {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed(tag));
     let spec = EngineSpec::random(&shape, &mut rng);
     let cap = *sizes.iter().max().unwrap();
-    let Some(mut gpu) = common::gpu_with(spec.clone(), cap, members, tiles, checked) else { return };
+    let Some(mut gpu) = common::gpu_from(spec.clone(), cap, opts) else { return };
     let mut cpu = triage::cpu::CpuBackend::new(spec.clone(), cap).unwrap();
     let (od, ad, a) = (spec.obs_dim, spec.act_dim, spec.obs_model.dim());
     for &n in sizes {
@@ -531,6 +532,20 @@ fn gpu_cpu_parity_fused_limits() {
     let wide = SpecShape { ensemble_hidden: vec![300], policy_hidden: vec![260, 20], members: 2, ..SpecShape::default() };
     let shallow = SpecShape { ensemble_hidden: vec![], policy_hidden: vec![], members: 2, ..SpecShape::default() };
     for (shape, tag) in [(wide, "parity_fused_wide"), (shallow, "parity_fused_shallow")] {
-        parity_variant(shape, &[33, 130], tag, None, common::Tiles::Fused, false);
+        parity_variant(shape, &[33, 130], tag, &GpuOptions { tiles: common::Tiles::Fused, ..common::gpu_options() });
     }
+}
+
+/// The ensemble head (last layer, mean and epistemic score in one dispatch) against the CPU at
+/// its edges: one output quad with one member and a single vec4 of hidden inputs (most slices
+/// empty), and 64 outputs (16 quads, 4 slices); and the split path it replaces, on the default
+/// shapes.
+#[test]
+fn gpu_cpu_parity_ensemble_head() {
+    let one_quad = SpecShape { obs_dim: 6, act_dim: 2, inactive: vec![1, 2, 4], members: 1, ensemble_hidden: vec![4], ..SpecShape::default() };
+    let wide = SpecShape { obs_dim: 64, act_dim: 3, inactive: vec![], members: 3, ensemble_hidden: vec![12, 20], ..SpecShape::default() };
+    for (shape, tag) in [(one_quad, "parity_head_one_quad"), (wide, "parity_head_64")] {
+        parity_variant(shape, &[1, 17, 300], tag, &common::gpu_options());
+    }
+    parity_variant(SpecShape::default(), &[1, 65, 1000], "parity_split_head", &GpuOptions { split_head: true, ..common::gpu_options() });
 }

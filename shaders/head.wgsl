@@ -1,0 +1,137 @@
+// The ensemble's head in one dispatch: the last layer of every member, the mean over members
+// and the epistemic score. With an identity last activation the mean prediction is one linear
+// map of the members' last hidden layers side by side (the host folds each member's output
+// scale and the 1/K into the stacked weights H, in f64):
+//   pred = [h_1 .. h_K] H + c,   c = mean over members of (b_z * s_z + t_z)
+//   epis = sqrt( sum_j mult_j (pred_j - (o_t - o_{t-1})_{A_j})^2 / |G| )
+// A workgroup takes HEAD_ROWS rows. Its invocations form `slots` = 4 row groups x `quads`
+// column quads, repeated `slices` times: each slice takes its share of the K * kin inputs, and
+// each invocation accumulates 4 rows x 4 columns over it, reading vec4s of the hidden layer and
+// of H straight from memory. The slices' partial sums meet in workgroup memory.
+
+// struct Misc: see common.wgsl
+
+struct Head {
+  kin: u32, members: u32, quads: u32, slices: u32,
+  x_stride4: u32, x_member4: u32, w_off4: u32, b_off: u32,
+}
+
+@group(0) @binding(0) var<uniform> m: Misc;
+@group(0) @binding(1) var<storage, read> wts: array<f32>;
+@group(0) @binding(2) var<storage, read> wts4: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> h4: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> obs: array<f32>;
+@group(0) @binding(5) var<storage, read> ens_in: array<f32>;
+@group(0) @binding(6) var<storage, read_write> epis: array<f32>;
+@group(0) @binding(7) var<storage, read_write> pred: array<f32>;
+@group(0) @binding(8) var<uniform> hp: Head;
+
+const HEAD_ROWS: u32 = 16u;
+// row stride of `sq` (at most 64 outputs)
+const HEAD_COLS: u32 = 64u;
+
+// [slice][row][quad]: slices * HEAD_ROWS * quads <= (256 / (4 quads)) * 16 * quads = 1024
+var<workgroup> part: array<vec4<f32>, 1024>;
+// [row][column]: each output's weighted squared residual
+var<workgroup> sq: array<f32, 1024>;
+
+// Row r's vec4 at `off` (vec4s into a member's hidden layer), the row clamped into the batch
+// (rows past it are read but never written).
+fn hidden(r: u32, off: u32) -> vec4<f32> {
+  return h4[min(r, m.n - 1u) * hp.x_stride4 + off];
+}
+
+// One output: the partial sums' total plus c; pred written, the weighted squared residual
+// returned (zero outside the batch or the outputs).
+fn finish(i: u32, j: u32, v: f32) -> f32 {
+  if (i >= m.n || j >= m.a_dim) { return 0.0; }
+  let p = v + wts[hp.b_off + j];
+  pred[i * m.a_dim + j] = p;
+  let a = u32(wts[m.active_off + j]);
+  let res = p - (obs[i * m.obs_dim + a] - ens_in[i * (m.obs_dim + m.act_dim) + a]);
+  return wts[m.g_mult_off + j] * res * res;
+}
+
+@compute @workgroup_size(256, 1, 1)
+fn ensemble_head(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+                 @builtin(num_workgroups) nwg: vec3<u32>) {
+  let q = hp.quads;
+  let slots = 4u * q;
+  let s = t / slots;
+  let cq = t % slots % q;
+  let rg = t % slots / q;
+  // this slice's inputs, in vec4s of the K * kin
+  let kq_all = hp.members * hp.kin / 4u;
+  let kq0 = s * kq_all / hp.slices;
+  let kq1 = (s + 1u) * kq_all / hp.slices;
+  let kin4 = hp.kin / 4u;
+  for (var g = wid.x; g * HEAD_ROWS < m.n; g += nwg.x) {
+    let r0 = g * HEAD_ROWS + rg * 4u;
+    var a0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0);
+    if (s < hp.slices) {
+      // member z, its vec4 c of the hidden layer
+      var z = kq0 / kin4;
+      var c = kq0 - z * kin4;
+      var off = z * hp.x_member4 + c;
+      var w = hp.w_off4 + kq0 * 4u * q + cq;
+      for (var kq = kq0; kq < kq1; kq++) {
+        let h0 = hidden(r0, off);
+        let h1 = hidden(r0 + 1u, off);
+        let h2 = hidden(r0 + 2u, off);
+        let h3 = hidden(r0 + 3u, off);
+        let w0 = wts4[w];
+        let w1 = wts4[w + q];
+        let w2 = wts4[w + 2u * q];
+        let w3 = wts4[w + 3u * q];
+        a0 = fma(vec4<f32>(h0.x), w0, a0); a0 = fma(vec4<f32>(h0.y), w1, a0); a0 = fma(vec4<f32>(h0.z), w2, a0); a0 = fma(vec4<f32>(h0.w), w3, a0);
+        a1 = fma(vec4<f32>(h1.x), w0, a1); a1 = fma(vec4<f32>(h1.y), w1, a1); a1 = fma(vec4<f32>(h1.z), w2, a1); a1 = fma(vec4<f32>(h1.w), w3, a1);
+        a2 = fma(vec4<f32>(h2.x), w0, a2); a2 = fma(vec4<f32>(h2.y), w1, a2); a2 = fma(vec4<f32>(h2.z), w2, a2); a2 = fma(vec4<f32>(h2.w), w3, a2);
+        a3 = fma(vec4<f32>(h3.x), w0, a3); a3 = fma(vec4<f32>(h3.y), w1, a3); a3 = fma(vec4<f32>(h3.z), w2, a3); a3 = fma(vec4<f32>(h3.w), w3, a3);
+        w += 4u * q;
+        c++;
+        off++;
+        if (c == kin4) {
+          c = 0u;
+          off += hp.x_member4 - kin4;
+        }
+      }
+      let pb = (s * HEAD_ROWS + rg * 4u) * q + cq;
+      part[pb] = a0;
+      part[pb + q] = a1;
+      part[pb + 2u * q] = a2;
+      part[pb + 3u * q] = a3;
+    }
+    workgroupBarrier();
+    // one invocation per row and column quad: the slices' total, then the outputs
+    if (t < HEAD_ROWS * q) {
+      let row = t / q;
+      let oq = t % q;
+      var v = vec4<f32>(0.0);
+      for (var s2 = 0u; s2 < hp.slices; s2++) {
+        v += part[(s2 * HEAD_ROWS + row) * q + oq];
+      }
+      let i = g * HEAD_ROWS + row;
+      let j = oq * 4u;
+      let sb = row * HEAD_COLS + j;
+      sq[sb] = finish(i, j, v.x);
+      sq[sb + 1u] = finish(i, j + 1u, v.y);
+      sq[sb + 2u] = finish(i, j + 2u, v.z);
+      sq[sb + 3u] = finish(i, j + 3u, v.w);
+    }
+    workgroupBarrier();
+    if (t < HEAD_ROWS) {
+      let i = g * HEAD_ROWS + t;
+      if (i < m.n) {
+        var total = 0.0;
+        for (var j = 0u; j < m.a_dim; j++) {
+          total += sq[t * HEAD_COLS + j];
+        }
+        epis[i] = sqrt(total / f32(m.g_count));
+      }
+    }
+    workgroupBarrier();
+  }
+}
