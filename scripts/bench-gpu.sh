@@ -73,6 +73,14 @@ engine_loop() {
   run "$name" "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" "$@" --physics "$physics" --bundle "$bundle" --sizes "$sizes" --steps "$steps" --json "$out/$name.json"
 }
 
+# OUT packed into OUT/all.tgz (the device returns at most 8 files; a part that may run out of
+# time packs after each round, so that a killed run still returns what it finished)
+pack() {
+  local tmp
+  tmp=$(mktemp)
+  tar czf "$tmp" -C "$out" --exclude all.tgz . && mv "$tmp" "$out/all.tgz"
+}
+
 nvidia-smi --query-gpu=index,name,pci.bus_id,memory.total,driver_version --format=csv >"$out/gpus.csv" 2>&1
 cat "$out/gpus.csv"
 pol=experiments/policy/lift_policy.safetensors
@@ -108,6 +116,7 @@ case "$part" in
     # the one-dispatch head), plain and with every dispatch timed
     run kernels-split-head "$triage" bench kernels --backends gpu "${gflags[@]}" --split-head --sizes "$ks" --budget-s "$kb" --json "$out/kernels-split-head.json" --markdown "$out/kernels-split-head.md"
     run kernels-split-head-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --split-head --profile --sizes "$ks" --budget-s "$kb" --json "$out/kernels-split-head-profile.json" --dispatches-json "$out/dispatches-split-head.json"
+    pack
     # the same scoring in JAX/XLA on this card (JAX_DECIDE=0 skips it)
     if [ "${JAX_DECIDE:-1}" = 1 ]; then
       PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "${JAX_SIZES:-256,4096,65536}" --steps "$steps" --json "$out/jax-decide.json"
@@ -152,6 +161,7 @@ case "$part" in
       if [ "${RATIO_REF:-1}" = 1 ]; then
         PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "jax-reference-r$i" "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "$n" --steps "$steps" --json "$out/jax-reference-r$i.json"
       fi
+      pack
     done
     ;;
   scaling)
@@ -167,5 +177,4 @@ case "$part" in
     exit 2
     ;;
 esac
-pack=$(mktemp)
-tar czf "$pack" -C "$out" --exclude all.tgz . && mv "$pack" "$out/all.tgz"
+pack
