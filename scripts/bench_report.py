@@ -38,6 +38,12 @@ def load(dirs, pattern, named=False):
 ROUND = re.compile(r"-r(\d+)$")
 
 
+def stepping(r):
+    """An engine loop row's environment steps/s without its resets (the bare MJX and reference
+    benchmarks leave theirs out); rows from before that field, the whole wall time."""
+    return r.get("stepping_env_steps_per_s", r.get("env_steps_per_s"))
+
+
 def rounds_table(dirs):
     """Part "ratio": per interleaved round, the engine's tuned loop against bare MJX through the
     worker and against the JAX reference, each pair measured minutes apart on one machine; then
@@ -55,7 +61,7 @@ def rounds_table(dirs):
            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     ratios = {}
     for (n, i), v in sorted(by.items()):
-        e = v.get("engine", {}).get("env_steps_per_s")
+        e = stepping(v["engine"]) if "engine" in v else None
         b = v.get("bare", {}).get("env_steps_per_s")
         j = v.get("ref", {}).get("reference_env_steps_per_s")
         rb = None if e is None or not b else e / b
@@ -190,13 +196,14 @@ def main(dirs):
         for n in sizes:
             bare = ref.get(n, {}).get("bare_mjx_env_steps_per_s")
             jr = ref.get(n, {}).get("reference_env_steps_per_s")
-            es = [by[v].get(n, {}).get("env_steps_per_s") for v in ("plain", "tuned", "pipes", "groups")]
+            es = [stepping(by[v][n]) if n in by[v] else None for v in ("plain", "tuned", "pipes", "groups")]
             best = max([x for x in es if x is not None], default=None)
             r1 = None if best is None or not bare else best / bare
             r2 = None if best is None or not jr else best / jr
             cells = " | ".join(fmt(x) for x in es)
             out.append(f"| {n} | {fmt(bare)} | {fmt(phys.get(n, {}).get('env_steps_per_s'))} / {fmt(physp.get(n, {}).get('env_steps_per_s'))} | {cells} | {fmt(jr)} | {fmt(r1, 2)} | {fmt(r2, 2)} |")
-        out.append("\nTargets at N = 4096: best engine / bare at least 0.90, best engine / reference at least 1.00.\n")
+        out.append("\nThe engine's figures leave out its resets, as the bare MJX and reference figures do (rows from before "
+                   "stop 14 include them). Targets at N = 4096: best engine / bare at least 0.90, best engine / reference at least 1.00.\n")
         out.append("### Where the engine's time goes (ms per control step)\n")
         out.append("| backend | transport | draw ahead | N | physics | transfer | sensor | sensor drawn ahead | scoring+policy | of which GPU | host: upload / submit / wait / read | bookkeeping | reset/other |")
         out.append("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")

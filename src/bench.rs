@@ -318,6 +318,9 @@ pub struct PipelineRow {
     pub steps: usize,
     pub wall_s: f64,
     pub env_steps_per_s: f64,
+    /// Environment steps per second of the stepping alone: the wall time less the resets, as
+    /// `bench physics` and the JAX reference time theirs (the figure to compare with them).
+    pub stepping_env_steps_per_s: f64,
     /// Milliseconds per control step in each stage.
     pub physics_ms: f64,
     /// Both transfers and the worker's work around the physics: from sending the actions to the
@@ -338,6 +341,8 @@ pub struct PipelineRow {
     pub scoring_wait_ms: Option<f64>,
     pub scoring_read_ms: Option<f64>,
     pub bookkeeping_ms: f64,
+    /// Of reset/other: the resets, spread over the steps.
+    pub reset_ms: f64,
     pub reset_other_ms: f64,
     pub host_rss_mib: f64,
     pub host_peak_mib: f64,
@@ -406,6 +411,7 @@ pub fn bench_pipeline_at(
         steps,
         wall_s: o.wall_s,
         env_steps_per_s: o.env_steps_per_s,
+        stepping_env_steps_per_s: (n * steps) as f64 / (o.wall_s - o.reset_s).max(f64::MIN_POSITIVE),
         physics_ms: per(o.physics_s),
         // the worker stepped while the host drew ahead: from the send to the observation's
         // arrival is the worker call plus the draws ahead (an upper bound where the draws outlast
@@ -420,6 +426,7 @@ pub fn bench_pipeline_at(
         scoring_wait_ms: split.map(|h| per(h.wait_s)),
         scoring_read_ms: split.map(|h| per(h.read_s)),
         bookkeeping_ms: per(o.controller_s - sensor_s - score_s),
+        reset_ms: per(o.reset_s),
         reset_other_ms: per(o.wall_s - o.controller_s - o.worker_call_s - o.ahead_s),
         host_rss_mib: rss,
         host_peak_mib: peak,
@@ -433,7 +440,7 @@ pub fn bench_pipeline_at(
 /// A Markdown table of pipeline rows.
 pub fn pipeline_table(rows: &[PipelineRow]) -> String {
     let mut s = String::from(
-        "| backend | physics | transport | draw ahead | N | env-steps/s | physics ms | transfer ms | sensor ms | sensor drawn ahead ms | scoring+policy ms | of which GPU ms | host: upload / submit / wait / read ms | bookkeeping ms | reset/other ms | host RSS MiB (peak) | device buffers MiB |\n|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| backend | physics | transport | draw ahead | N | env-steps/s | env-steps/s stepping (no resets) | physics ms | transfer ms | sensor ms | sensor drawn ahead ms | scoring+policy ms | of which GPU ms | host: upload / submit / wait / read ms | bookkeeping ms | reset/other ms (of which resets) | host RSS MiB (peak) | device buffers MiB |\n|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let dev = r.scoring_device_ms.map(|d| format!("{d:.2}")).unwrap_or_else(|| "-".into());
@@ -442,8 +449,8 @@ pub fn pipeline_table(rows: &[PipelineRow]) -> String {
             _ => "-".into(),
         };
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {dev} | {host} | {:.2} | {:.2} | {:.0} ({:.0}) | {:.1} |\n",
-            r.backend, r.physics, r.transport, if r.draw_ahead { "yes" } else { "no" }, r.n, r.env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.sensor_ahead_ms, r.scoring_policy_ms, r.bookkeeping_ms, r.reset_other_ms, r.host_rss_mib, r.host_peak_mib, r.device_buffers_mib
+            "| {} | {} | {} | {} | {} | {:.0} | {:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {dev} | {host} | {:.2} | {:.2} ({:.2}) | {:.0} ({:.0}) | {:.1} |\n",
+            r.backend, r.physics, r.transport, if r.draw_ahead { "yes" } else { "no" }, r.n, r.env_steps_per_s, r.stepping_env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.sensor_ahead_ms, r.scoring_policy_ms, r.bookkeeping_ms, r.reset_other_ms, r.reset_ms, r.host_rss_mib, r.host_peak_mib, r.device_buffers_mib
         ));
     }
     s

@@ -713,7 +713,7 @@ fn run() -> Result<()> {
                 let mut r = bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, steps, seed, draw_ahead).with_context(|| format!("N = {n}"))?;
                 r.placements = places.iter().map(|p| p.label.clone()).collect();
                 r.transport = ws[0].transport().as_str().to_string();
-                eprintln!("  N={:>6} {:>9.0} env-steps/s (physics {:.2} ms, transfer {:.2} ms, sensor {:.2} ms (+{:.2} ahead), scoring+policy {:.2} ms per step)", n, r.env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.sensor_ahead_ms, r.scoring_policy_ms);
+                eprintln!("  N={:>6} {:>9.0} env-steps/s, {:.0} without resets (physics {:.2} ms, transfer {:.2} ms, sensor {:.2} ms (+{:.2} ahead), scoring+policy {:.2} ms per step)", n, r.env_steps_per_s, r.stepping_env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.sensor_ahead_ms, r.scoring_policy_ms);
                 rows.push(r);
             }
             for w in ws {

@@ -124,6 +124,9 @@ pub struct Outcome {
     pub controller_s: f64,
     /// Seconds taking sensor draws ahead, while the worker stepped the physics.
     pub ahead_s: f64,
+    /// Seconds of the batches' resets (the worker's reset and the controllers' set-up), which
+    /// bare stepping benchmarks leave out of their time.
+    pub reset_s: f64,
 }
 
 /// Runs `episodes` episodes of `steps` control steps in batches of up to `envs`.
@@ -165,8 +168,10 @@ pub fn run_episodes_grouped(
     let t0 = std::time::Instant::now();
     let (mut done, mut successes, mut invalid, mut batch) = (0usize, 0usize, 0usize, 0u64);
     let (mut physics_s, mut worker_call_s, mut controller_s, mut ahead_s) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let mut reset_s = 0.0f64;
     while done < episodes {
         // one round: up to one batch per group
+        let tr = std::time::Instant::now();
         let mut live = Vec::new();
         for g in 0..groups {
             let n = envs.min(episodes - done);
@@ -182,6 +187,7 @@ pub fn run_episodes_grouped(
             done += n;
             batch += 1;
         }
+        reset_s += tr.elapsed().as_secs_f64();
         for t in 0..steps {
             for (g, o, noise, actions) in live.iter_mut() {
                 if t > 0 {
@@ -229,6 +235,7 @@ pub fn run_episodes_grouped(
         worker_call_s,
         controller_s,
         ahead_s,
+        reset_s,
     })
 }
 
