@@ -29,7 +29,7 @@
 # Environment: TRIAGE_BIN (default target/release/triage), BUNDLE (default .device-bundle: a copy
 # of experiments/bundles/default without data.safetensors, small enough to carry), SIZES
 # (default 256,1024,4096,16384), STEPS (default 100), KERNEL_TILES (the kernels timed per dispatch,
-# default: small small4 vec4 vec4db narrow splitk fused), JAX_DECIDE=0 (no JAX scoring step in the kernels
+# default: small small4 vec4 narrow splitk fused), JAX_DECIDE=0 (no JAX scoring step in the kernels
 # part; JAX_SIZES its sizes, default 256,4096,65536), LOOP_FLAGS (more flags for every loop run), TRIAGE_PYTHON (default python3), WIDE=1 (also
 # the scalar-read 128 x 128 kernel), CHECKED=1 (also wgpu's checks on), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part),
 # LOOP_SIZES and SIZES2 (the plain loop's sizes, and the tuned ones'; empty skips), GROUPS2=1 (also 2 groups),
@@ -100,7 +100,7 @@ case "$part" in
     kb=${KERNEL_BUDGET:-0.3}
     run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$ks" --budget-s "$kb" --json "$out/kernels.json" --markdown "$out/kernels.md"
     run kernels-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes "$ks" --budget-s "$kb" --json "$out/kernels-profile.json" --dispatches-json "$out/dispatches-auto.json" --markdown "$out/kernels-profile.md"
-    for t in ${KERNEL_TILES:-small small4 vec4 vec4db narrow splitk fused}; do
+    for t in ${KERNEL_TILES:-small small4 vec4 narrow splitk fused}; do
       run "kernels-$t" "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles "$t" --profile --sizes "$ks" --budget-s "$kb" --json "$out/kernels-$t.json" --dispatches-json "$out/dispatches-$t.json" --markdown "$out/kernels-$t.md"
     done
     if [ "${CHECKED:-0}" = 1 ]; then

@@ -208,16 +208,11 @@ struct Block8x8 {
 // The block's products over one k-step of the tiles in workgroup memory (wa transposed,
 // padded rows; wb as it is).
 fn multiply_tile(acc: ptr<function, Block8x8>, lx: u32, ly: u32) {
-  multiply_tile_at(acc, lx, ly, 0u, 0u, WK);
-}
-
-// As multiply_tile, over `ksteps` k from the A tile's k row `ka` and the B tile's `kb`.
-fn multiply_tile_at(acc: ptr<function, Block8x8>, lx: u32, ly: u32, ka: u32, kb: u32, ksteps: u32) {
-  for (var kk = 0u; kk < ksteps; kk++) {
-    let alo = wa[(ka + kk) * WA_ROW + ly * 2u];
-    let ahi = wa[(ka + kk) * WA_ROW + ly * 2u + 1u];
-    let b0 = wb[(kb + kk) * 32u + lx];
-    let b1 = wb[(kb + kk) * 32u + 16u + lx];
+  for (var kk = 0u; kk < WK; kk++) {
+    let alo = wa[kk * WA_ROW + ly * 2u];
+    let ahi = wa[kk * WA_ROW + ly * 2u + 1u];
+    let b0 = wb[kk * 32u + lx];
+    let b1 = wb[kk * 32u + 16u + lx];
     (*acc).c00 = fma(vec4<f32>(alo.x), b0, (*acc).c00); (*acc).c01 = fma(vec4<f32>(alo.x), b1, (*acc).c01);
     (*acc).c10 = fma(vec4<f32>(alo.y), b0, (*acc).c10); (*acc).c11 = fma(vec4<f32>(alo.y), b1, (*acc).c11);
     (*acc).c20 = fma(vec4<f32>(alo.z), b0, (*acc).c20); (*acc).c21 = fma(vec4<f32>(alo.z), b1, (*acc).c21);
@@ -321,43 +316,6 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     }
     multiply_tile(&acc, lid.x, lid.y);
     workgroupBarrier();
-  }
-  store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
-}
-
-// The vec4 kernel with its tiles double-buffered in workgroup memory: k in steps of 8, each
-// step's tiles (one vec4 of each per invocation) read into registers during the step before
-// and stored into the buffer not being multiplied, so that one barrier a step suffices
-// (against two). The buffers: k rows 0-7 and 8-15 of `wa` and `wb`.
-const DB_K: u32 = 8u;
-
-@compute @workgroup_size(16, 16, 1)
-fn dense_vec4db(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let o = tile_origin(wid, lid, WM, WN, 16u);
-  // this invocation's vec4s: A row ar at k quad aq, B k row bk at column quad bq
-  let ar = o.tid / 2u;
-  let aq = o.tid % 2u;
-  let bk = o.tid / 32u;
-  let bq = o.tid % 32u;
-  var q = load_quads(o, 0u, ar, aq, bk, bq);
-  store_a_quad(aq * 4u, WA_ROW, ar, q.a);
-  wb[bk * 32u + bq] = q.b;
-  workgroupBarrier();
-  var acc: Block8x8; // zero-initialised (WGSL)
-  var cur = 0u;
-  for (var kt = 0u; kt < p.k; kt += DB_K) {
-    let kn = kt + DB_K;
-    if (kn < p.k) {
-      q = load_quads(o, kn, ar, aq, bk, bq);
-    }
-    multiply_tile_at(&acc, lid.x, lid.y, cur * DB_K, cur * DB_K, DB_K);
-    if (kn < p.k) {
-      let nxt = (1u - cur) * DB_K;
-      store_a_quad(nxt + aq * 4u, WA_ROW, ar, q.a);
-      wb[(nxt + bk) * 32u + bq] = q.b;
-    }
-    workgroupBarrier();
-    cur = 1u - cur;
   }
   store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
 }

@@ -110,9 +110,6 @@ pub enum Tiles {
     /// 128 x 128 tiles, vec4 reads and the next k-step read during the current one (layers
     /// whose inputs are whole vec4s; others keep 64 x 64 tiles).
     Vec4,
-    /// As `vec4`, with the tiles double-buffered in workgroup memory (k in steps of 8, one
-    /// barrier a step instead of two).
-    Vec4db,
     /// 64 x 64 tiles read from workgroup memory as vec4s (4 rows x 4 consecutive columns per
     /// invocation), for every layer; layers whose inputs are whole vec4s also read global
     /// memory as vec4s, the next k-step during the current one.
@@ -649,8 +646,6 @@ enum Kernel {
     Wide,
     /// 128 x 128 tiles, vec4 reads, register prefetch.
     Vec4,
-    /// As `Vec4`, double-buffered in workgroup memory.
-    Vec4Db,
     /// 64 x 64 tiles, vec4 reads of workgroup memory.
     Small4,
     /// 64 x 64 tiles, vec4 reads of global and workgroup memory, register prefetch.
@@ -662,7 +657,7 @@ enum Kernel {
 }
 
 impl Kernel {
-    const ALL: [Kernel; 8] = [Kernel::Tile64, Kernel::Wide, Kernel::Vec4, Kernel::Vec4Db, Kernel::Small4, Kernel::Small4V, Kernel::Narrow, Kernel::SplitK];
+    const ALL: [Kernel; 7] = [Kernel::Tile64, Kernel::Wide, Kernel::Vec4, Kernel::Small4, Kernel::Small4V, Kernel::Narrow, Kernel::SplitK];
 
     /// The kernel's entry point in `dense.wgsl`.
     fn entry(self) -> &'static str {
@@ -670,7 +665,6 @@ impl Kernel {
             Kernel::Tile64 => "dense",
             Kernel::Wide => "dense_wide",
             Kernel::Vec4 => "dense_vec4",
-            Kernel::Vec4Db => "dense_vec4db",
             Kernel::Small4 => "dense_small4",
             Kernel::Small4V => "dense_small4v",
             Kernel::Narrow => "dense_narrow",
@@ -682,7 +676,7 @@ impl Kernel {
     fn tile(self) -> (u32, u32) {
         match self {
             Kernel::Tile64 | Kernel::Small4 | Kernel::Small4V => (TILE, TILE),
-            Kernel::Wide | Kernel::Vec4 | Kernel::Vec4Db => (WIDE_TILE, WIDE_TILE),
+            Kernel::Wide | Kernel::Vec4 => (WIDE_TILE, WIDE_TILE),
             Kernel::Narrow => (NARROW_ROWS, NARROW_COLS),
             Kernel::SplitK => (SPLITK_ROWS, SPLITK_COLS),
         }
@@ -834,7 +828,7 @@ pub struct GpuBackend {
     device: wgpu::Device,
     queue: wgpu::Queue,
     /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order.
-    dense: [wgpu::ComputePipeline; 8],
+    dense: [wgpu::ComputePipeline; 7],
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
     mahalanobis: wgpu::ComputePipeline,
@@ -1149,7 +1143,6 @@ impl GpuBackend {
                     let small4 = if whole_vec4s { Kernel::Small4V } else { Kernel::Small4 };
                     let kernel = match (wide, whole_vec4s, layer_tiles) {
                         (true, true, Tiles::Vec4) => Kernel::Vec4,
-                        (true, true, Tiles::Vec4db) => Kernel::Vec4Db,
                         (true, _, Tiles::Wide) => Kernel::Wide,
                         (_, _, Tiles::Small4) => small4,
                         (_, _, Tiles::Narrow) if l.n <= NARROW_MAX_OUTPUTS => Kernel::Narrow,
@@ -1159,7 +1152,7 @@ impl GpuBackend {
                     // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
                     let bind_for = |k: Kernel| {
                         let pipe = &dense_pipes[k as usize];
-                        if matches!(k, Kernel::Vec4 | Kernel::Vec4Db | Kernel::Small4V | Kernel::SplitK) {
+                        if matches!(k, Kernel::Vec4 | Kernel::Small4V | Kernel::SplitK) {
                             bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y)])
                         } else {
                             bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)])
@@ -1572,7 +1565,6 @@ impl ScoringBackend for GpuBackend {
             Tiles::Small => ", 64x64 tiles only",
             Tiles::Wide => ", 128x128 tiles for wide layers",
             Tiles::Vec4 => ", 128x128 vec4 tiles for wide layers",
-            Tiles::Vec4db => ", 128x128 double-buffered vec4 tiles for wide layers",
             Tiles::Small4 => ", 64x64 tiles with vec4 workgroup reads",
             Tiles::Narrow => ", 256x16 tiles for narrow layers",
             Tiles::Splitk => ", split-k 16x64 tiles",
