@@ -870,6 +870,7 @@ pub struct GpuBackend {
     auto_vec4_rows: usize,
     checked: bool,
     spin_wait: bool,
+    split_head: bool,
     max_groups: u32,
     profile: bool,
     /// With `profile`: the labels of the current call's dispatches, then their device times.
@@ -1327,6 +1328,7 @@ impl GpuBackend {
             auto_vec4_rows: opts.auto_vec4_rows.unwrap_or(AUTO_VEC4_ROWS),
             checked: opts.checked_shaders,
             spin_wait: opts.spin_wait,
+            split_head: opts.split_head,
             max_groups: opts.max_groups.unwrap_or(MAX_GROUPS).clamp(1, MAX_GROUPS),
             // (new() refused `profile` above unless the adapter has timestamps)
             profile: opts.profile,
@@ -1572,7 +1574,8 @@ impl ScoringBackend for GpuBackend {
         };
         let checks = if self.checked { ", checked shaders" } else { "" };
         let spin = if self.spin_wait { ", spin wait" } else { "" };
-        format!("gpu ({}{tiles}{checks}{spin})", self.adapter)
+        let head = if self.split_head { ", split head" } else { "" };
+        format!("gpu ({}{tiles}{checks}{spin}{head})", self.adapter)
     }
 
     fn spec(&self) -> &EngineSpec {

@@ -239,7 +239,8 @@ struct GpuArgs {
     #[arg(long, default_value_t = false)]
     profile: bool,
     /// Run the ensemble's last layer per member, then the epistemic kernel, instead of the
-    /// one-dispatch head that folds both (the path before stop 14; for comparison).
+    /// one-dispatch head that folds both (the older path, kept for comparison and for MLPs the
+    /// head cannot take).
     #[arg(long, default_value_t = false)]
     split_head: bool,
 }
