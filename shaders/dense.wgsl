@@ -20,6 +20,8 @@ struct Dense {
 @group(0) @binding(1) var<storage, read> wts: array<f32>;
 @group(0) @binding(2) var<storage, read> x: array<f32>;
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;
+// the same buffer as `y`, for the vec4 stores of the kernels that write 4 consecutive columns
+@group(0) @binding(6) var<storage, read_write> y4: array<vec4<f32>>;
 
 const BM: u32 = 64u;
 const BN: u32 = 64u;
@@ -139,14 +141,19 @@ fn out_bases(z: u32) -> OutBases {
   return OutBases(p.y_off + z * p.y_member, p.b_off + z * p.b_member, z * p.out_member);
 }
 
-// One output element: bias, activation and the optional affine map; nothing outside the matrix.
-fn store_out(gr: u32, gc: u32, v: f32, ob: OutBases) {
-  if (gr >= p.m || gc >= p.n) { return; }
+// Column gc's output from its sum v: bias, activation and the optional affine map.
+fn out_value(gc: u32, v: f32, ob: OutBases) -> f32 {
   var o = activate(v + wts[ob.bias + gc], p.act);
   if ((p.flags & FLAG_OUT_AFFINE) != 0u) {
     o = o * wts[p.out_scale_off + ob.affine + gc] + wts[p.out_shift_off + ob.affine + gc];
   }
-  y[ob.y + gr * p.y_stride + gc] = o;
+  return o;
+}
+
+// One output element; nothing outside the matrix.
+fn store_out(gr: u32, gc: u32, v: f32, ob: OutBases) {
+  if (gr >= p.m || gc >= p.n) { return; }
+  y[ob.y + gr * p.y_stride + gc] = out_value(gc, v, ob);
 }
 
 // The wide variant for layers of 128 or more outputs: a 128 x 128 workgroup tile, each
@@ -327,7 +334,16 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
 // [BK][BN / 4] in `wb`.
 const S4_ROW: u32 = 17u; // A tile rows padded by one vec4 against bank conflicts
 
+// Four consecutive outputs from column c (a multiple of 4): one vec4 store where the output's
+// rows and offsets are whole vec4s (then so are the columns: n is a multiple of 4), else four.
 fn store_quad(r: u32, c: u32, v: vec4<f32>, ob: OutBases) {
+  if ((p.flags & FLAG_OUT_VEC4) != 0u) {
+    if (r < p.m && c < p.n) {
+      let o = vec4<f32>(out_value(c, v.x, ob), out_value(c + 1u, v.y, ob), out_value(c + 2u, v.z, ob), out_value(c + 3u, v.w, ob));
+      y4[(ob.y + r * p.y_stride + c) / 4u] = o;
+    }
+    return;
+  }
   store_out(r, c + 0u, v.x, ob);
   store_out(r, c + 1u, v.y, ob);
   store_out(r, c + 2u, v.z, ob);

@@ -1,10 +1,12 @@
 // What the MLP kernels (dense.wgsl, fused.wgsl) share, prepended by the host: the layer
 // flags and the activations (0 identity, 1 ReLU, 2 ELU, 3 SiLU, 4 tanh).
 
-// input standardisation; output affine map; input clipping
+// input standardisation; output affine map; input clipping; outputs written as vec4s (dense.wgsl:
+// the output's rows and offsets are whole vec4s)
 const FLAG_IN_NORM: u32 = 1u;
 const FLAG_OUT_AFFINE: u32 = 2u;
 const FLAG_CLIP: u32 = 4u;
+const FLAG_OUT_VEC4: u32 = 8u;
 
 fn expm1_(v: f32) -> f32 {
   if (abs(v) < 0.01) {

@@ -718,10 +718,12 @@ struct StackedLayer {
     denorm: Option<(u32, u32)>,
 }
 
-/// The layer flags of mlp.wgsl: input standardisation, output affine map, input clipping.
+/// The layer flags of mlp.wgsl: input standardisation, output affine map, input clipping, vec4
+/// output stores (dense.wgsl).
 const FLAG_IN_NORM: u32 = 1;
 const FLAG_OUT_AFFINE: u32 = 2;
 const FLAG_CLIP: u32 = 4;
+const FLAG_OUT_VEC4: u32 = 8;
 
 /// A stacked layer's input standardisation and output map, as a dispatch starting at member
 /// `start` reads them: the flags, and the offsets of member `start`'s shift and scale vectors.
@@ -1113,6 +1115,9 @@ impl GpuBackend {
                     };
                     let s = start as u32;
                     let maps = l.maps(s);
+                    // the kernels that write 4 consecutive columns store them as one vec4 where
+                    // the output's rows and offset are whole vec4s
+                    let out_vec4 = if l.n % 4 == 0 && y_off % 4 == 0 { FLAG_OUT_VEC4 } else { 0 };
                     let params = DenseParams {
                         m: 0,
                         k: l.k as u32,
@@ -1130,7 +1135,7 @@ impl GpuBackend {
                         in_shift_off: maps.in_shift,
                         in_scale_off: maps.in_scale,
                         in_member: l.k as u32,
-                        flags: maps.flags,
+                        flags: maps.flags | out_vec4,
                         clip: maps.clip,
                         out_scale_off: maps.out_scale,
                         out_shift_off: maps.out_shift,
@@ -1153,10 +1158,13 @@ impl GpuBackend {
                     // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
                     let bind_for = |k: Kernel| {
                         let pipe = &dense_pipes[k as usize];
-                        if matches!(k, Kernel::Vec4 | Kernel::Small4V | Kernel::SplitK) {
-                            bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y)])
-                        } else {
-                            bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)])
+                        // and all but the scalar 64 x 64 kernel may store vec4s (binding 6, y again)
+                        match k {
+                            Kernel::Vec4 | Kernel::Small4V | Kernel::SplitK => {
+                                bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y), (6, y)])
+                            }
+                            Kernel::Tile64 => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
+                            Kernel::Wide | Kernel::Small4 | Kernel::Narrow => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y), (6, y)]),
                         }
                     };
                     let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s };
