@@ -232,8 +232,14 @@ fn parity_chunked(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<
 }
 
 fn parity_variant(shape: SpecShape, sizes: &[usize], tag: &str, opts: &GpuOptions) {
+    parity_tweaked(shape, sizes, tag, opts, |_| {})
+}
+
+/// As [`parity_variant`], the random spec changed by `tweak` first.
+fn parity_tweaked(shape: SpecShape, sizes: &[usize], tag: &str, opts: &GpuOptions, tweak: impl FnOnce(&mut EngineSpec)) {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed(tag));
-    let spec = EngineSpec::random(&shape, &mut rng);
+    let mut spec = EngineSpec::random(&shape, &mut rng);
+    tweak(&mut spec);
     let cap = *sizes.iter().max().unwrap();
     let Some(mut gpu) = common::gpu_from(spec.clone(), cap, opts) else { return };
     let mut cpu = triage::cpu::CpuBackend::new(spec.clone(), cap).unwrap();
@@ -540,8 +546,8 @@ fn gpu_cpu_parity_fused_limits() {
 
 /// The ensemble head (last layer, mean and epistemic score in one dispatch) against the CPU at
 /// its edges: one output quad with one member and a single vec4 of hidden inputs (most slices
-/// empty), and 64 outputs (16 quads, 4 slices); and the split path it replaces, on the default
-/// shapes.
+/// empty), 64 outputs (16 quads, 4 slices), members without an output de-standardisation; and
+/// the split path it replaces, on the default shapes.
 #[test]
 fn gpu_cpu_parity_ensemble_head() {
     let one_quad = SpecShape { obs_dim: 6, act_dim: 2, inactive: vec![1, 2, 4], members: 1, ensemble_hidden: vec![4], ..SpecShape::default() };
@@ -550,4 +556,7 @@ fn gpu_cpu_parity_ensemble_head() {
         parity_variant(shape, &[1, 17, 300], tag, &common::gpu_options());
     }
     parity_variant(SpecShape::default(), &[1, 65, 1000], "parity_split_head", &GpuOptions { split_head: true, ..common::gpu_options() });
+    // members without an output de-standardisation (the head folds in a scale of 1)
+    let plain = SpecShape { members: 3, ensemble_hidden: vec![24, 16], ..SpecShape::default() };
+    parity_tweaked(plain, &[1, 70], "parity_head_no_denorm", &common::gpu_options(), |s| s.ensemble.iter_mut().for_each(|m| m.output_denorm = None));
 }
