@@ -1023,8 +1023,23 @@ impl GpuBackend {
         let members: Vec<&Mlp> = spec.ensemble.iter().collect();
         let ens_layers = stack_layers(&mut pack, &members, Some((&spec.obs_model.active_then_actions(od, ad), od + ad)));
         let pol_layers = stack_layers(&mut pack, &[&spec.policy], None);
-        // the ensemble head's folded weights, where it can stand for the last layer
-        let head_weights = (!opts.split_head && head_fits(&members)).then(|| pack_head(&mut pack, &members));
+        // how many members each of the ensemble's dispatches takes (see make_passes below)
+        let widest = ens_layers.iter().map(|l| l.n).max().unwrap_or(1);
+        let limit = (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
+        let per_member = (cap * widest * 4) as u64;
+        if per_member > limit {
+            return Err(TriageError::Gpu(format!(
+                "one member's hidden layer at capacity {cap} needs {} MiB, over this adapter's {} MiB storage-binding limit; use a smaller capacity",
+                per_member >> 20,
+                limit >> 20
+            )));
+        }
+        let chunk_members = ((limit / per_member) as usize).min(opts.members_per_dispatch.unwrap_or(k)).clamp(1, k);
+        let ens_fused = tiles == Tiles::Fused && fused_fits(&ens_layers);
+        // the ensemble head's folded weights, where it stands for the last layer (it needs every
+        // member's last hidden layer in one binding)
+        let head_weights =
+            (!opts.split_head && !ens_fused && chunk_members == k && head_fits(&members)).then(|| pack_head(&mut pack, &members));
         pack.push_aligned(&[0.0; WEIGHT_TAIL]);
         let weights = storage(&device, "weights", pack.data.len(), &limits)?;
         queue.write_buffer(&weights, 0, bytemuck::cast_slice(&pack.data));
@@ -1174,17 +1189,6 @@ impl GpuBackend {
                 })
                 .collect()
         };
-        let widest = ens_layers.iter().map(|l| l.n).max().unwrap_or(1);
-        let limit = (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
-        let per_member = (cap * widest * 4) as u64;
-        if per_member > limit {
-            return Err(TriageError::Gpu(format!(
-                "one member's hidden layer at capacity {cap} needs {} MiB, over this adapter's {} MiB storage-binding limit; use a smaller capacity",
-                per_member >> 20,
-                limit >> 20
-            )));
-        }
-        let chunk_members = ((limit / per_member) as usize).min(opts.members_per_dispatch.unwrap_or(k)).clamp(1, k);
         let make_fused = |layers: &[StackedLayer], x: &wgpu::Buffer, x_stride: usize, y: &wgpu::Buffer, y_member: usize, members: usize| {
             let pipe = fused_pipe.as_ref().expect("built with Tiles::Fused");
             let ubuf = uniform(&device, "fused params", std::mem::size_of::<FusedParams>() as u64);
@@ -1192,9 +1196,6 @@ impl GpuBackend {
             MlpPasses::Fused(Box::new(FusedPass { params: fused_params(layers, x_stride, y_member), uniform: ubuf, bind, members: members as u32 }))
         };
         let mut scratch = Vec::new();
-        let ens_fused = fused_pipe.is_some() && fused_fits(&ens_layers);
-        // the head needs every member's last hidden layer in one binding
-        let head_weights = head_weights.filter(|_| !ens_fused && chunk_members == k);
         // each member's output, read by the epistemic kernel (not used with the head)
         let ens_out = mk("ens_out", if head_weights.is_some() { 1 } else { k * cap * a })?;
         let mut head_input = None;
