@@ -216,19 +216,20 @@ struct Block8x8 {
 // padded rows; wb as it is).
 fn multiply_tile(acc: ptr<function, Block8x8>, lx: u32, ly: u32) {
   for (var kk = 0u; kk < WK; kk++) {
-    let alo = wa[kk * WA_ROW + ly * 2u];
-    let ahi = wa[kk * WA_ROW + ly * 2u + 1u];
-    let b0 = wb[kk * 32u + lx];
-    let b1 = wb[kk * 32u + 16u + lx];
-    (*acc).c00 = fma(vec4<f32>(alo.x), b0, (*acc).c00); (*acc).c01 = fma(vec4<f32>(alo.x), b1, (*acc).c01);
-    (*acc).c10 = fma(vec4<f32>(alo.y), b0, (*acc).c10); (*acc).c11 = fma(vec4<f32>(alo.y), b1, (*acc).c11);
-    (*acc).c20 = fma(vec4<f32>(alo.z), b0, (*acc).c20); (*acc).c21 = fma(vec4<f32>(alo.z), b1, (*acc).c21);
-    (*acc).c30 = fma(vec4<f32>(alo.w), b0, (*acc).c30); (*acc).c31 = fma(vec4<f32>(alo.w), b1, (*acc).c31);
-    (*acc).c40 = fma(vec4<f32>(ahi.x), b0, (*acc).c40); (*acc).c41 = fma(vec4<f32>(ahi.x), b1, (*acc).c41);
-    (*acc).c50 = fma(vec4<f32>(ahi.y), b0, (*acc).c50); (*acc).c51 = fma(vec4<f32>(ahi.y), b1, (*acc).c51);
-    (*acc).c60 = fma(vec4<f32>(ahi.z), b0, (*acc).c60); (*acc).c61 = fma(vec4<f32>(ahi.z), b1, (*acc).c61);
-    (*acc).c70 = fma(vec4<f32>(ahi.w), b0, (*acc).c70); (*acc).c71 = fma(vec4<f32>(ahi.w), b1, (*acc).c71);
+    fma8x8(acc, wa[kk * WA_ROW + ly * 2u], wa[kk * WA_ROW + ly * 2u + 1u], wb[kk * 32u + lx], wb[kk * 32u + 16u + lx]);
   }
+}
+
+// One k of an 8 x 8 block: rows' values alo (rows 0-3) and ahi (4-7), columns' b0 and b1.
+fn fma8x8(acc: ptr<function, Block8x8>, alo: vec4<f32>, ahi: vec4<f32>, b0: vec4<f32>, b1: vec4<f32>) {
+  (*acc).c00 = fma(vec4<f32>(alo.x), b0, (*acc).c00); (*acc).c01 = fma(vec4<f32>(alo.x), b1, (*acc).c01);
+  (*acc).c10 = fma(vec4<f32>(alo.y), b0, (*acc).c10); (*acc).c11 = fma(vec4<f32>(alo.y), b1, (*acc).c11);
+  (*acc).c20 = fma(vec4<f32>(alo.z), b0, (*acc).c20); (*acc).c21 = fma(vec4<f32>(alo.z), b1, (*acc).c21);
+  (*acc).c30 = fma(vec4<f32>(alo.w), b0, (*acc).c30); (*acc).c31 = fma(vec4<f32>(alo.w), b1, (*acc).c31);
+  (*acc).c40 = fma(vec4<f32>(ahi.x), b0, (*acc).c40); (*acc).c41 = fma(vec4<f32>(ahi.x), b1, (*acc).c41);
+  (*acc).c50 = fma(vec4<f32>(ahi.y), b0, (*acc).c50); (*acc).c51 = fma(vec4<f32>(ahi.y), b1, (*acc).c51);
+  (*acc).c60 = fma(vec4<f32>(ahi.z), b0, (*acc).c60); (*acc).c61 = fma(vec4<f32>(ahi.z), b1, (*acc).c61);
+  (*acc).c70 = fma(vec4<f32>(ahi.w), b0, (*acc).c70); (*acc).c71 = fma(vec4<f32>(ahi.w), b1, (*acc).c71);
 }
 
 fn store_row(r: u32, ca: u32, cb: u32, lo: vec4<f32>, hi: vec4<f32>, ob: OutBases) {
@@ -520,4 +521,110 @@ fn dense_splitk(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup
     }
     store_block4(o, lid.x, lid.y, &acc);
   }
+}
+
+// The pair kernel: two consecutive layers of an MLP in one dispatch, for a shallow first layer
+// (at most PK1 inputs, whole vec4s) feeding a second of at most 256 outputs:
+//   Y = act2( act1( norm(X) W1 + b1 ) W2 + b2 ) (then the second layer's output map),
+// so that the first layer's outputs never leave the workgroup. A workgroup takes 64 rows x all
+// (up to 256) columns of one member: its input rows are standardised into workgroup memory
+// once; then for each k-step of 16 of the second layer's inputs, the invocations first compute
+// those 16 hidden values of the 64 rows (4 rows each, from the staged input and the first
+// layer's weights) straight into the A tile, and the second layer's 16 x 256 weight tile (read
+// as vec4s, the next step's into registers during the multiply) is multiplied into 8 x 8
+// blocks as in the 128 x 128 kernels. `p` holds the second layer's parameters (rows, the
+// output), `p1` the first's (its input, weights and standardisation).
+@group(0) @binding(7) var<uniform> p1: Dense;
+
+const PM: u32 = 64u;
+const PN: u32 = 256u;
+const PK1: u32 = 44u;
+const PX_ROW: u32 = 17u; // staged input: [PK1][PM / 4 + 1] vec4s, padded against bank conflicts
+const PA_ROW: u32 = 17u; // A tile: [WK][PM / 4 + 1]
+var<workgroup> px: array<vec4<f32>, 748>; // PK1 * PX_ROW
+var<workgroup> pa: array<vec4<f32>, 272>; // WK * PA_ROW
+var<workgroup> pb: array<vec4<f32>, 1024>; // [WK][PN / 4]
+
+// Invocation t's place in the 8 x 32 grid of 8 x 8 blocks: within a warp of 32, 16 column
+// blocks x 2 row blocks (as in the 128 x 128 kernels: the A reads broadcast, the B reads
+// cover 256 consecutive bytes).
+fn pair_block(t: u32) -> vec2<u32> {
+  let lane = t % 32u;
+  let w = t / 32u;
+  return vec2<u32>((w % 2u) * 16u + lane % 16u, (w / 2u) * 2u + lane / 16u);
+}
+
+// The four B-tile vec4s of invocation t at k-step kt (16 k x 64 column quads).
+struct PairB { b0: vec4<f32>, b1: vec4<f32>, b2: vec4<f32>, b3: vec4<f32> }
+
+fn pair_load_b(t: u32, kt: u32, wbase: u32) -> PairB {
+  let kk = t / 64u;
+  let cq = t % 64u;
+  return PairB(load_w4(kt + kk, cq * 4u, wbase), load_w4(kt + kk + 4u, cq * 4u, wbase),
+    load_w4(kt + kk + 8u, cq * 4u, wbase), load_w4(kt + kk + 12u, cq * 4u, wbase));
+}
+
+@compute @workgroup_size(256, 1, 1)
+fn dense_pair(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+  let t = lid.x;
+  let z = wid.z;
+  let row0 = wid.y * PM;
+  // the first layer's input rows, standardised (and clipped) where it asks, zero past the batch
+  let xbase = z * p1.x_member;
+  let nbase = z * p1.in_member;
+  for (var e = t; e < PM * p1.k; e += 256u) {
+    let r = e / p1.k;
+    let j = e % p1.k;
+    var v = 0.0;
+    if (row0 + r < p.m) {
+      v = x[xbase + (row0 + r) * p1.x_stride + j];
+      if ((p1.flags & FLAG_IN_NORM) != 0u) {
+        v = (v - wts[p1.in_shift_off + nbase + j]) * wts[p1.in_scale_off + nbase + j];
+        if ((p1.flags & FLAG_CLIP) != 0u) { v = clamp(v, -p1.clip, p1.clip); }
+      }
+    }
+    px[j * PX_ROW + r / 4u][r % 4u] = v;
+  }
+  // this invocation's hidden values: rows hq * 4 .. + 3 of column hc of each k-step
+  let hq = t / 16u;
+  let hc = t % 16u;
+  let w1base = p1.w_off + z * p1.w_member;
+  let b1base = p1.b_off + z * p1.b_member;
+  let wbase = p.w_off + z * p.w_member;
+  let blk = pair_block(t);
+  var nb = pair_load_b(t, 0u, wbase);
+  var acc: Block8x8; // zero-initialised (WGSL)
+  workgroupBarrier();
+  for (var kt = 0u; kt < p.k; kt += WK) {
+    let gc = kt + hc;
+    var h = vec4<f32>(0.0);
+    if (gc < p1.n) {
+      var s = vec4<f32>(0.0);
+      for (var j = 0u; j < p1.k; j += 4u) {
+        let w = w1base + j * p1.w_stride + gc;
+        s = fma(px[j * PX_ROW + hq], vec4<f32>(wts[w]), s);
+        s = fma(px[(j + 1u) * PX_ROW + hq], vec4<f32>(wts[w + p1.w_stride]), s);
+        s = fma(px[(j + 2u) * PX_ROW + hq], vec4<f32>(wts[w + 2u * p1.w_stride]), s);
+        s = fma(px[(j + 3u) * PX_ROW + hq], vec4<f32>(wts[w + 3u * p1.w_stride]), s);
+      }
+      let b = wts[b1base + gc];
+      h = vec4<f32>(activate(s.x + b, p1.act), activate(s.y + b, p1.act), activate(s.z + b, p1.act), activate(s.w + b, p1.act));
+    }
+    pa[hc * PA_ROW + hq] = h;
+    let kk = t / 64u;
+    let cq = t % 64u;
+    pb[kk * 64u + cq] = nb.b0;
+    pb[(kk + 4u) * 64u + cq] = nb.b1;
+    pb[(kk + 8u) * 64u + cq] = nb.b2;
+    pb[(kk + 12u) * 64u + cq] = nb.b3;
+    workgroupBarrier();
+    if (kt + WK < p.k) {
+      nb = pair_load_b(t, kt + WK, wbase);
+    }
+    for (var k2 = 0u; k2 < WK; k2++) {
+      fma8x8(&acc, pa[k2 * PA_ROW + blk.y * 2u], pa[k2 * PA_ROW + blk.y * 2u + 1u], pb[k2 * 64u + blk.x], pb[k2 * 64u + 32u + blk.x]);
+    }
+    workgroupBarrier();
+  }
+  store_block(row0 + blk.y * 8u, blk.x * 4u, 128u + blk.x * 4u, z, &acc);
 }

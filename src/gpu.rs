@@ -39,6 +39,18 @@ const FUSED_ROWS: u32 = 32;
 const FUSED_MAX_WIDTH: usize = 256;
 const FUSED_MAX_LAYERS: usize = 8;
 const FUSED_SHARED_BYTES: u32 = 2048 * 16;
+/// The pair kernel (`dense_pair`, two layers in one dispatch): rows per workgroup, the most
+/// inputs of its first layer and outputs of its second, and its workgroup memory.
+const PAIR_ROWS: u32 = 64;
+const PAIR_MAX_K1: usize = 44;
+const PAIR_MAX_OUTPUTS: usize = 256;
+const PAIR_SHARED_BYTES: u32 = (748 + 272 + 1024) * 16;
+/// By default, batches of at least this many rows run each fitting pair of layers whose second
+/// layer has more than [`PAIR_MIN_OUTPUTS`] outputs (the ensemble's first two) on the pair
+/// kernel, on a hardware adapter; on a software one every batch does (lavapipe, 2 cores: the
+/// ensemble pass 19-28% faster at 256-4096 rows).
+pub const AUTO_PAIR_ROWS: usize = 2048;
+const PAIR_MIN_OUTPUTS: usize = 128;
 /// Floats of zeros after the packed weights: the fused kernel's narrow layers read up to 3
 /// vec4s past a weight row (on padding quads whose sums are dropped).
 const WEIGHT_TAIL: usize = 16;
@@ -89,6 +101,14 @@ pub struct GpuOptions {
     /// Run the ensemble's last layer per member and the epistemic kernel after it, instead of
     /// the one-dispatch head (`ensemble_head`); for comparison in benchmarks and tests.
     pub split_head: bool,
+    /// The batch size from which pairs of layers that fit the pair kernel (`dense_pair`: a
+    /// first layer of at most 44 inputs, whole vec4s, then one of at most 256 outputs) run as
+    /// one dispatch, the hidden layer between them kept in workgroup memory. Default: pairs
+    /// whose second layer has more than 128 outputs (the ensemble's first two layers), from
+    /// [`AUTO_PAIR_ROWS`] rows on a hardware adapter and at every batch size on a software one.
+    /// `Some(r)`: every fitting pair from `r` rows (`Some(0)`: always; `Some(usize::MAX)`:
+    /// never).
+    pub pair_rows: Option<usize>,
 }
 
 /// The dense layers' kernels.
@@ -593,6 +613,13 @@ impl MlpPasses {
     }
 }
 
+/// Whether the pair kernel takes layer `a` and the layer `b` after it: `a` of at most
+/// [`PAIR_MAX_K1`] inputs, whole vec4s (its input rows are read as scalars, any stride), `b` of
+/// at most [`PAIR_MAX_OUTPUTS`] outputs.
+fn pair_fits(a: &StackedLayer, b: &StackedLayer) -> bool {
+    a.k <= PAIR_MAX_K1 && a.k.is_multiple_of(4) && b.k == a.n && b.n <= PAIR_MAX_OUTPUTS
+}
+
 /// Whether the fused kernel holds an MLP of these stacked layers.
 fn fused_fits(layers: &[StackedLayer]) -> bool {
     layers.len() <= FUSED_MAX_LAYERS && layers.iter().all(|l| l.k <= FUSED_MAX_WIDTH && l.n <= FUSED_MAX_WIDTH)
@@ -635,6 +662,10 @@ struct LayerPass {
     kernels: Vec<(Kernel, wgpu::BindGroup)>,
     /// With `Tiles::H100`: the layer's shape, from which the kernel is chosen per call.
     auto: Option<AutoShape>,
+    /// Where this layer and the one before it fit the pair kernel: its bind group (both
+    /// layers' parameters, the first's input, this one's output), and whether the default rule
+    /// takes the pair (more than [`PAIR_MIN_OUTPUTS`] outputs).
+    pair: Option<(wgpu::BindGroup, bool)>,
 }
 
 /// Which dense kernel a layer runs on.
@@ -833,6 +864,12 @@ pub struct GpuBackend {
     dense: [wgpu::ComputePipeline; 7],
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
+    /// `dense_pair`, unless pairs are never used or the adapter lacks its workgroup memory.
+    pair: Option<wgpu::ComputePipeline>,
+    /// Pairs of layers run as one dispatch from this many rows ([`GpuOptions::pair_rows`]) ...
+    pair_rows: usize,
+    /// ... every fitting pair (set by the option), else only those the default rule takes.
+    pair_rows_forced: bool,
     mahalanobis: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
     finalize: wgpu::ComputePipeline,
@@ -1064,6 +1101,14 @@ impl GpuBackend {
         let unchecked = !opts.checked_shaders;
         let dense_src = format!("{MLP_WGSL}\n{DENSE_WGSL}");
         let dense_pipes = Kernel::ALL.map(|k| pipeline(&device, &dense_src, k.entry(), unchecked));
+        // the pair kernel, where the adapter has its workgroup memory and it may be used
+        let pair_rows = match opts.pair_rows {
+            Some(r) => r,
+            None if info.software => 0,
+            None => AUTO_PAIR_ROWS,
+        };
+        let pair_pipe = (pair_rows != usize::MAX && tiles != Tiles::Fused && limits.max_compute_workgroup_storage_size >= PAIR_SHARED_BYTES)
+            .then(|| pipeline(&device, &dense_src, "dense_pair", unchecked));
         let fused_pipe = if tiles == Tiles::Fused {
             if limits.max_compute_workgroup_storage_size < FUSED_SHARED_BYTES {
                 return Err(TriageError::Config(format!(
@@ -1118,10 +1163,9 @@ impl GpuBackend {
                            chunk: (usize, usize)|
          -> Vec<LayerPass> {
             let (start, members) = chunk;
-            layers
-                .iter()
-                .enumerate()
-                .map(|(i, l)| {
+            let mut passes: Vec<LayerPass> = Vec::with_capacity(layers.len());
+            for (i, l) in layers.iter().enumerate() {
+                {
                     let last = i + 1 == layers.len();
                     let (x, xs, xm) = if i == 0 { (first_in, first_stride, 0) } else { (&outs[i - 1], layers[i - 1].n, cap * layers[i - 1].n) };
                     let (y, y_off) = match (last, final_out) {
@@ -1185,9 +1229,20 @@ impl GpuBackend {
                     let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s };
                     let auto = (layer_tiles == Tiles::H100).then_some(shape);
                     let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
-                    LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto }
-                })
-                .collect()
+                    // this layer and the one before in one dispatch, where they fit the pair
+                    // kernel: both parameter blocks, the first layer's input, this one's output
+                    let pair = match (&pair_pipe, i.checked_sub(1)) {
+                        (Some(pipe), Some(j)) if pair_fits(&layers[j], l) && !passes.is_empty() => {
+                            let x1 = if j == 0 { first_in } else { &outs[j - 1] };
+                            let b = bind(&device, pipe, &[(0, &ubuf), (7, &passes[j].uniform), (1, &weights), (4, &weights), (2, x1), (3, y), (6, y)]);
+                            Some((b, l.n > PAIR_MIN_OUTPUTS))
+                        }
+                        _ => None,
+                    };
+                    passes.push(LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto, pair });
+                }
+            }
+            passes
         };
         let make_fused = |layers: &[StackedLayer], x: &wgpu::Buffer, x_stride: usize, y: &wgpu::Buffer, y_member: usize, members: usize| {
             let pipe = fused_pipe.as_ref().expect("built with Tiles::Fused");
@@ -1305,6 +1360,9 @@ impl GpuBackend {
             queue,
             dense: dense_pipes,
             fused: fused_pipe,
+            pair: pair_pipe,
+            pair_rows,
+            pair_rows_forced: opts.pair_rows.is_some(),
             mahalanobis: mahal_pipe,
             select: select_pipe,
             finalize: finalize_pipe,
@@ -1423,7 +1481,26 @@ impl GpuBackend {
                 return;
             }
         };
-        for (i, l) in layers.iter().enumerate() {
+        let mut i = 0;
+        while i < layers.len() {
+            let l = &layers[i];
+            // the next layer and this one as a pair, where it fits and the batch asks for it
+            if let Some((bind, wide)) = layers.get(i + 1).and_then(|next| next.pair.as_ref()) {
+                let forced = self.pair_rows_forced;
+                if n >= self.pair_rows && (forced || *wide) {
+                    let next = &layers[i + 1];
+                    pass.set_pipeline(self.pair.as_ref().expect("pair bind groups come with the pipeline"));
+                    pass.set_bind_group(0, bind, &[]);
+                    pass.dispatch_workgroups(1, groups(n, PAIR_ROWS), next.members);
+                    self.mark(pass, || {
+                        let m = if next.members > 1 { format!(", {} members", next.members) } else { String::new() };
+                        format!("{what} layers {}-{} ({}x{}x{}{m}, dense_pair)", i + 1, i + 2, l.params.k, l.params.n, next.params.n)
+                    });
+                    i += 2;
+                    continue;
+                }
+            }
+            i += 1;
             let (kernel, bind) = match l.auto {
                 Some(shape) => {
                     let k = auto_kernel(shape, n, self.auto_vec4_rows);
@@ -1438,7 +1515,7 @@ impl GpuBackend {
             pass.dispatch_workgroups(l.out_cols.div_ceil(cols), groups(n, rows), l.members);
             self.mark(pass, || {
                 let m = if l.members > 1 { format!(", {} members", l.members) } else { String::new() };
-                format!("{what} layer {} ({}x{}{m}, {})", i + 1, l.params.k, l.params.n, kernel.entry())
+                format!("{what} layer {} ({}x{}{m}, {})", i, l.params.k, l.params.n, kernel.entry())
             });
         }
     }
