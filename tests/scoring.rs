@@ -606,7 +606,7 @@ fn gpu_cpu_parity_pair() {
     // from 100 rows only: the smaller batches take the layers one by one
     parity_variant(SpecShape::default(), &[99, 100, 101], "parity_pair_from", &GpuOptions { pair_rows: Some(100), ..common::gpu_options() });
     // and the profile says so: below 100 rows every layer on its own, from 100 the ensemble's
-    // and the policy's first two layers as pairs
+    // and the policy's first two layers as pairs (on 32-row tiles, at this batch size)
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("pair_profile"));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
     let opts = GpuOptions { pair_rows: Some(100), profile: true, ..common::gpu_options() };
@@ -630,7 +630,7 @@ fn gpu_cpu_parity_pair() {
         if labels.is_empty() {
             return; // no timestamps on this adapter
         }
-        let found: Vec<&String> = labels.iter().filter(|l| l.ends_with("dense_pair)") || l.ends_with("dense_pair32)")).collect();
+        let found: Vec<&String> = labels.iter().filter(|l| l.ends_with("dense_pair32)")).collect();
         assert_eq!(found.len(), pairs, "N={n}: {labels:?}");
         if pairs > 0 {
             assert!(found[0].starts_with("ensemble layers 1-2 (44x256x256, 5 members") && found[1].starts_with("policy layers 1-2 (36x256x128"), "{found:?}");
