@@ -1334,7 +1334,6 @@ impl GpuBackend {
         scratch.push(ens_out.clone());
 
         let wide_head_rows = opts.wide_head_rows.unwrap_or(AUTO_WIDE_HEAD_ROWS);
-        let pair_tile = opts.pair_tile.or(info.software.then_some(PAIR_ROWS));
         let mahal_bind = bind(&device, &mahal_pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (3, &alea)]);
         let ens_end = match (&head_weights, &head_input) {
             (Some(h), Some(hidden)) => {
@@ -1397,7 +1396,7 @@ impl GpuBackend {
             pair_rows,
             pair_rows_forced: opts.pair_rows.is_some(),
             // on a software adapter always 64 (lavapipe: 32-row tiles 1.6x slower at 1024 rows)
-            pair_tile,
+            pair_tile: opts.pair_tile.or(info.software.then_some(PAIR_ROWS)),
             wide_head_rows,
             mahalanobis: mahal_pipe,
             select: select_pipe,
