@@ -359,25 +359,19 @@ struct Block4x4 { c0: vec4<f32>, c1: vec4<f32>, c2: vec4<f32>, c3: vec4<f32> }
 // `b_stride` in `wb`.
 fn multiply_tile4(acc: ptr<function, Block4x4>, lx: u32, ly: u32, k0: u32, ksteps: u32, a_stride: u32, b_stride: u32) {
   for (var kk = k0; kk < k0 + ksteps; kk++) {
-    fma4x4(acc, wa[kk * a_stride + ly], wb[kk * b_stride + lx]);
+    let a = wa[kk * a_stride + ly];
+    let b = wb[kk * b_stride + lx];
+    (*acc).c0 = fma(vec4<f32>(a.x), b, (*acc).c0);
+    (*acc).c1 = fma(vec4<f32>(a.y), b, (*acc).c1);
+    (*acc).c2 = fma(vec4<f32>(a.z), b, (*acc).c2);
+    (*acc).c3 = fma(vec4<f32>(a.w), b, (*acc).c3);
   }
 }
 
-// One k of a 4 x 4 block: the rows' values a, the columns' b.
-fn fma4x4(acc: ptr<function, Block4x4>, a: vec4<f32>, b: vec4<f32>) {
-  (*acc).c0 = fma(vec4<f32>(a.x), b, (*acc).c0);
-  (*acc).c1 = fma(vec4<f32>(a.y), b, (*acc).c1);
-  (*acc).c2 = fma(vec4<f32>(a.z), b, (*acc).c2);
-  (*acc).c3 = fma(vec4<f32>(a.w), b, (*acc).c3);
-}
-
 fn store_block4(o: Origin, lx: u32, ly: u32, acc: ptr<function, Block4x4>) {
-  store_4x4(o.row0 + ly * 4u, o.col0 + lx * 4u, o.z, acc);
-}
-
-// A 4 x 4 block of member z's output from row r, column c (a multiple of 4).
-fn store_4x4(r: u32, c: u32, z: u32, acc: ptr<function, Block4x4>) {
-  let ob = out_bases(z);
+  let ob = out_bases(o.z);
+  let r = o.row0 + ly * 4u;
+  let c = o.col0 + lx * 4u;
   let v = *acc;
   store_quad(r, c, v.c0, ob);
   store_quad(r + 1u, c, v.c1, ob);
@@ -551,26 +545,6 @@ var<workgroup> px: array<vec4<f32>, 748>; // PK1 * PX_ROW
 var<workgroup> pa: array<vec4<f32>, 272>; // WK * PA_ROW
 var<workgroup> pb: array<vec4<f32>, 1024>; // [WK][PN / 4]
 
-// The first layer's input rows `row0`.. (`rows` of them) of member z into `px` ([k][row quad],
-// k rows `stride` vec4s apart), standardised (and clipped) where it asks; zero past the batch.
-fn stage_pair_input(t: u32, z: u32, row0: u32, rows: u32, stride: u32) {
-  let xbase = z * p1.x_member;
-  let nbase = z * p1.in_member;
-  for (var e = t; e < rows * p1.k; e += 256u) {
-    let r = e / p1.k;
-    let j = e % p1.k;
-    var v = 0.0;
-    if (row0 + r < p.m) {
-      v = x[xbase + (row0 + r) * p1.x_stride + j];
-      if ((p1.flags & FLAG_IN_NORM) != 0u) {
-        v = (v - wts[p1.in_shift_off + nbase + j]) * wts[p1.in_scale_off + nbase + j];
-        if ((p1.flags & FLAG_CLIP) != 0u) { v = clamp(v, -p1.clip, p1.clip); }
-      }
-    }
-    px[j * stride + r / 4u][r % 4u] = v;
-  }
-}
-
 // Invocation t's place in the 8 x 32 grid of 8 x 8 blocks: within a warp of 32, 16 column
 // blocks x 2 row blocks (as in the 128 x 128 kernels: the A reads broadcast, the B reads
 // cover 256 consecutive bytes).
@@ -582,15 +556,6 @@ fn pair_block(t: u32) -> vec2<u32> {
 
 // The four B-tile vec4s of invocation t at k-step kt (16 k x 64 column quads).
 struct PairB { b0: vec4<f32>, b1: vec4<f32>, b2: vec4<f32>, b3: vec4<f32> }
-
-fn store_pair_b(t: u32, nb: PairB) {
-  let kk = t / 64u;
-  let cq = t % 64u;
-  pb[kk * 64u + cq] = nb.b0;
-  pb[(kk + 4u) * 64u + cq] = nb.b1;
-  pb[(kk + 8u) * 64u + cq] = nb.b2;
-  pb[(kk + 12u) * 64u + cq] = nb.b3;
-}
 
 fn pair_load_b(t: u32, kt: u32, wbase: u32) -> PairB {
   let kk = t / 64u;
@@ -604,7 +569,22 @@ fn dense_pair(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
   let t = lid.x;
   let z = wid.z;
   let row0 = wid.y * PM;
-  stage_pair_input(t, z, row0, PM, PX_ROW);
+  // the first layer's input rows, standardised (and clipped) where it asks, zero past the batch
+  let xbase = z * p1.x_member;
+  let nbase = z * p1.in_member;
+  for (var e = t; e < PM * p1.k; e += 256u) {
+    let r = e / p1.k;
+    let j = e % p1.k;
+    var v = 0.0;
+    if (row0 + r < p.m) {
+      v = x[xbase + (row0 + r) * p1.x_stride + j];
+      if ((p1.flags & FLAG_IN_NORM) != 0u) {
+        v = (v - wts[p1.in_shift_off + nbase + j]) * wts[p1.in_scale_off + nbase + j];
+        if ((p1.flags & FLAG_CLIP) != 0u) { v = clamp(v, -p1.clip, p1.clip); }
+      }
+    }
+    px[j * PX_ROW + r / 4u][r % 4u] = v;
+  }
   // this invocation's hidden values: rows hq * 4 .. + 3 of column hc of each k-step
   let hq = t / 16u;
   let hc = t % 16u;
@@ -631,7 +611,12 @@ fn dense_pair(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
       h = vec4<f32>(activate(s.x + b, p1.act), activate(s.y + b, p1.act), activate(s.z + b, p1.act), activate(s.w + b, p1.act));
     }
     pa[hc * PA_ROW + hq] = h;
-    store_pair_b(t, nb);
+    let kk = t / 64u;
+    let cq = t % 64u;
+    pb[kk * 64u + cq] = nb.b0;
+    pb[(kk + 4u) * 64u + cq] = nb.b1;
+    pb[(kk + 8u) * 64u + cq] = nb.b2;
+    pb[(kk + 12u) * 64u + cq] = nb.b3;
     workgroupBarrier();
     if (kt + WK < p.k) {
       nb = pair_load_b(t, kt + WK, wbase);
@@ -642,67 +627,4 @@ fn dense_pair(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     workgroupBarrier();
   }
   store_block(row0 + blk.y * 8u, blk.x * 4u, 128u + blk.x * 4u, z, &acc);
-}
-
-// The pair kernel on 32 rows a workgroup (twice the workgroups of `dense_pair`, for batches that
-// give it few): each invocation accumulates 4 rows x 8 columns (two 4 x 4 blocks, 128 columns
-// apart) and computes 2 rows of each k-step's hidden values. Its tiles live in the 64-row
-// kernel's arrays: the input as [PK1][PM32 / 4 + 1], the A tile as [WK][PM32 / 4 + 1].
-const PM32: u32 = 32u;
-const P32_ROW: u32 = 9u;
-
-@compute @workgroup_size(256, 1, 1)
-fn dense_pair32(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let t = lid.x;
-  let z = wid.z;
-  let row0 = wid.y * PM32;
-  stage_pair_input(t, z, row0, PM32, P32_ROW);
-  // this invocation's hidden values: rows hp * 2 and hp * 2 + 1 of column hc of each k-step
-  let hp = t / 16u;
-  let hc = t % 16u;
-  let hi = (hp % 2u) * 2u;
-  let w1base = p1.w_off + z * p1.w_member;
-  let b1base = p1.b_off + z * p1.b_member;
-  let wbase = p.w_off + z * p.w_member;
-  let blk = pair_block(t); // (column block 0..31, row block 0..7 of 4 rows)
-  var nb = pair_load_b(t, 0u, wbase);
-  var lo: Block4x4; // zero-initialised (WGSL)
-  var hi4: Block4x4;
-  workgroupBarrier();
-  for (var kt = 0u; kt < p.k; kt += WK) {
-    let gc = kt + hc;
-    var h = vec2<f32>(0.0);
-    if (gc < p1.n) {
-      var s = vec2<f32>(0.0);
-      for (var j = 0u; j < p1.k; j += 4u) {
-        let w = w1base + j * p1.w_stride + gc;
-        let q = hp / 2u;
-        let x0 = px[j * P32_ROW + q];
-        let x1 = px[(j + 1u) * P32_ROW + q];
-        let x2 = px[(j + 2u) * P32_ROW + q];
-        let x3 = px[(j + 3u) * P32_ROW + q];
-        s = fma(vec2<f32>(x0[hi], x0[hi + 1u]), vec2<f32>(wts[w]), s);
-        s = fma(vec2<f32>(x1[hi], x1[hi + 1u]), vec2<f32>(wts[w + p1.w_stride]), s);
-        s = fma(vec2<f32>(x2[hi], x2[hi + 1u]), vec2<f32>(wts[w + 2u * p1.w_stride]), s);
-        s = fma(vec2<f32>(x3[hi], x3[hi + 1u]), vec2<f32>(wts[w + 3u * p1.w_stride]), s);
-      }
-      let b = wts[b1base + gc];
-      h = vec2<f32>(activate(s.x + b, p1.act), activate(s.y + b, p1.act));
-    }
-    pa[hc * P32_ROW + hp / 2u][hi] = h.x;
-    pa[hc * P32_ROW + hp / 2u][hi + 1u] = h.y;
-    store_pair_b(t, nb);
-    workgroupBarrier();
-    if (kt + WK < p.k) {
-      nb = pair_load_b(t, kt + WK, wbase);
-    }
-    for (var k2 = 0u; k2 < WK; k2++) {
-      let a = pa[k2 * P32_ROW + blk.y];
-      fma4x4(&lo, a, pb[k2 * 64u + blk.x]);
-      fma4x4(&hi4, a, pb[k2 * 64u + 32u + blk.x]);
-    }
-    workgroupBarrier();
-  }
-  store_4x4(row0 + blk.y * 4u, blk.x * 4u, z, &lo);
-  store_4x4(row0 + blk.y * 4u, 128u + blk.x * 4u, z, &hi4);
 }

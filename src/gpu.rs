@@ -42,9 +42,6 @@ const FUSED_SHARED_BYTES: u32 = 2048 * 16;
 /// The pair kernel (`dense_pair`, two layers in one dispatch): rows per workgroup, the most
 /// inputs of its first layer and outputs of its second, and its workgroup memory.
 const PAIR_ROWS: u32 = 64;
-const PAIR32_ROWS: u32 = 32;
-/// By default the pair kernel takes 64 rows a workgroup from this many rows, 32 below.
-pub const AUTO_PAIR64_ROWS: usize = 16384;
 const PAIR_MAX_K1: usize = 44;
 const PAIR_MAX_OUTPUTS: usize = 256;
 const PAIR_SHARED_BYTES: u32 = (748 + 272 + 1024) * 16;
@@ -115,9 +112,6 @@ pub struct GpuOptions {
     /// `Some(r)`: every fitting pair from `r` rows (`Some(0)`: always; `Some(usize::MAX)`:
     /// never).
     pub pair_rows: Option<usize>,
-    /// The pair kernel's rows a workgroup, 32 or 64 (default: on hardware 32 below
-    /// [`AUTO_PAIR64_ROWS`] rows and 64 from there, on a software adapter 64).
-    pub pair_tile: Option<u32>,
     /// The batch size from which the ensemble head takes 32 rows a workgroup instead of 16
     /// (reading its folded weights half as often; fewer workgroups). Default
     /// [`AUTO_WIDE_HEAD_ROWS`]; `Some(usize::MAX)`: never.
@@ -677,11 +671,10 @@ struct LayerPass {
     kernels: Vec<(Kernel, wgpu::BindGroup)>,
     /// With `Tiles::H100`: the layer's shape, from which the kernel is chosen per call.
     auto: Option<AutoShape>,
-    /// Where this layer and the one before it fit the pair kernel: its bind groups (64 and 32
-    /// rows a workgroup; both
+    /// Where this layer and the one before it fit the pair kernel: its bind group (both
     /// layers' parameters, the first's input, this one's output), and whether the default rule
     /// takes the pair (more than [`PAIR_MIN_OUTPUTS`] outputs).
-    pair: Option<([wgpu::BindGroup; 2], bool)>,
+    pair: Option<(wgpu::BindGroup, bool)>,
 }
 
 /// Which dense kernel a layer runs on.
@@ -880,11 +873,8 @@ pub struct GpuBackend {
     dense: [wgpu::ComputePipeline; 7],
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
-    /// `dense_pair` and `dense_pair32`, unless pairs are never used or the adapter lacks
-    /// their workgroup memory.
-    pair: Option<[wgpu::ComputePipeline; 2]>,
-    /// The pair kernel's rows a workgroup, where the options fix them.
-    pair_tile: Option<u32>,
+    /// `dense_pair`, unless pairs are never used or the adapter lacks its workgroup memory.
+    pair: Option<wgpu::ComputePipeline>,
     /// Pairs of layers run as one dispatch from this many rows ([`GpuOptions::pair_rows`]) ...
     pair_rows: usize,
     /// ... every fitting pair (set by the option), else only those the default rule takes.
@@ -1128,11 +1118,8 @@ impl GpuBackend {
             None if info.software => 0,
             None => AUTO_PAIR_ROWS,
         };
-        if let Some(r) = opts.pair_tile.filter(|r| *r != PAIR_ROWS && *r != PAIR32_ROWS) {
-            return Err(TriageError::Config(format!("the pair kernel takes {PAIR32_ROWS} or {PAIR_ROWS} rows a workgroup, not {r}")));
-        }
         let pair_pipe = (pair_rows != usize::MAX && tiles != Tiles::Fused && limits.max_compute_workgroup_storage_size >= PAIR_SHARED_BYTES)
-            .then(|| [pipeline(&device, &dense_src, "dense_pair", unchecked), pipeline(&device, &dense_src, "dense_pair32", unchecked)]);
+            .then(|| pipeline(&device, &dense_src, "dense_pair", unchecked));
         let fused_pipe = if tiles == Tiles::Fused {
             if limits.max_compute_workgroup_storage_size < FUSED_SHARED_BYTES {
                 return Err(TriageError::Config(format!(
@@ -1256,11 +1243,9 @@ impl GpuBackend {
                     // this layer and the one before in one dispatch, where they fit the pair
                     // kernel: both parameter blocks, the first layer's input, this one's output
                     let pair = match (&pair_pipe, i.checked_sub(1)) {
-                        (Some(pipes), Some(j)) if pair_fits(&layers[j], l) && !passes.is_empty() => {
+                        (Some(pipe), Some(j)) if pair_fits(&layers[j], l) && !passes.is_empty() => {
                             let x1 = if j == 0 { first_in } else { &outs[j - 1] };
-                            let b = pipes.each_ref().map(|pipe| {
-                                bind(&device, pipe, &[(0, &ubuf), (7, &passes[j].uniform), (1, &weights), (4, &weights), (2, x1), (3, y), (6, y)])
-                            });
+                            let b = bind(&device, pipe, &[(0, &ubuf), (7, &passes[j].uniform), (1, &weights), (4, &weights), (2, x1), (3, y), (6, y)]);
                             Some((b, l.n > PAIR_MIN_OUTPUTS))
                         }
                         _ => None,
@@ -1395,8 +1380,6 @@ impl GpuBackend {
             pair: pair_pipe,
             pair_rows,
             pair_rows_forced: opts.pair_rows.is_some(),
-            // on a software adapter always 64 (lavapipe: 32-row tiles 1.6x slower at 1024 rows)
-            pair_tile: opts.pair_tile.or(info.software.then_some(PAIR_ROWS)),
             wide_head_rows,
             mahalanobis: mahal_pipe,
             select: select_pipe,
@@ -1520,20 +1503,16 @@ impl GpuBackend {
         while i < layers.len() {
             let l = &layers[i];
             // the next layer and this one as a pair, where it fits and the batch asks for it
-            if let Some((binds, wide)) = layers.get(i + 1).and_then(|next| next.pair.as_ref()) {
+            if let Some((bind, wide)) = layers.get(i + 1).and_then(|next| next.pair.as_ref()) {
                 let forced = self.pair_rows_forced;
                 if n >= self.pair_rows && (forced || *wide) {
                     let next = &layers[i + 1];
-                    let rows = self.pair_tile.unwrap_or(if n >= AUTO_PAIR64_ROWS { PAIR_ROWS } else { PAIR32_ROWS });
-                    let v = (rows == PAIR32_ROWS) as usize;
-                    let pipes = self.pair.as_ref().expect("pair bind groups come with the pipelines");
-                    pass.set_pipeline(&pipes[v]);
-                    pass.set_bind_group(0, &binds[v], &[]);
-                    pass.dispatch_workgroups(1, groups(n, rows), next.members);
-                    let entry = ["dense_pair", "dense_pair32"][v];
+                    pass.set_pipeline(self.pair.as_ref().expect("pair bind groups come with the pipeline"));
+                    pass.set_bind_group(0, bind, &[]);
+                    pass.dispatch_workgroups(1, groups(n, PAIR_ROWS), next.members);
                     self.mark(pass, || {
                         let m = if next.members > 1 { format!(", {} members", next.members) } else { String::new() };
-                        format!("{what} layers {}-{} ({}x{}x{}{m}, {entry})", i + 1, i + 2, l.params.k, l.params.n, next.params.n)
+                        format!("{what} layers {}-{} ({}x{}x{}{m}, dense_pair)", i + 1, i + 2, l.params.k, l.params.n, next.params.n)
                     });
                     i += 2;
                     continue;

@@ -252,10 +252,6 @@ struct GpuArgs {
     /// Never run two layers as one dispatch (each layer on its own kernel).
     #[arg(long, default_value_t = false)]
     no_pair: bool,
-    /// The pair kernel's rows a workgroup: 32 or 64. Default on hardware: 32 below 16384 rows
-    /// (twice the workgroups), 64 from there; on a software adapter 64.
-    #[arg(long, value_parser = ["32", "64"])]
-    pair_tile: Option<String>,
     /// The batch size from which the ensemble head takes 32 rows a workgroup instead of 16
     /// (reading its folded weights half as often, with half the workgroups).
     #[arg(long, default_value_t = triage::gpu::AUTO_WIDE_HEAD_ROWS)]
@@ -278,7 +274,6 @@ impl GpuArgs {
             split_head: self.split_head,
             pair_rows: if self.no_pair { Some(usize::MAX) } else { self.pair_rows },
             wide_head_rows: Some(self.wide_head_rows),
-            pair_tile: self.pair_tile.as_ref().and_then(|t| t.parse().ok()),
         }
     }
 }

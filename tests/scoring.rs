@@ -582,13 +582,11 @@ fn gpu_cpu_parity_ensemble_head() {
 /// three hidden layers, so that a plain layer follows the pair; other activations).
 #[test]
 fn gpu_cpu_parity_pair() {
-    for tile in [64, 32] {
-        for checked in [false, true] {
-            let opts = GpuOptions { pair_rows: Some(0), pair_tile: Some(tile), checked_shaders: checked, ..common::gpu_options() };
-            parity_variant(SpecShape::default(), &[1, 31, 33, 63, 64, 65, 1000, 4097], &format!("parity_pair{tile}_{checked}"), &opts);
-        }
+    for checked in [false, true] {
+        let opts = GpuOptions { pair_rows: Some(0), checked_shaders: checked, ..common::gpu_options() };
+        parity_variant(SpecShape::default(), &[1, 63, 64, 65, 1000, 4097], &format!("parity_pair_{checked}"), &opts);
     }
-    let chunked = GpuOptions { pair_rows: Some(0), pair_tile: Some(32), members_per_dispatch: Some(2), ..common::gpu_options() };
+    let chunked = GpuOptions { pair_rows: Some(0), members_per_dispatch: Some(2), ..common::gpu_options() };
     parity_variant(SpecShape::default(), &[65, 130], "parity_pair_chunked", &chunked);
     let odd = SpecShape {
         obs_dim: 12,
@@ -600,13 +598,11 @@ fn gpu_cpu_parity_pair() {
         policy_hidden: vec![256, 200],
         policy_act: Activation::Elu,
     };
-    for tile in [64, 32] {
-        parity_variant(odd.clone(), &[1, 33, 63, 64, 65, 300], &format!("parity_pair{tile}_odd"), &GpuOptions { pair_rows: Some(0), pair_tile: Some(tile), ..common::gpu_options() });
-    }
+    parity_variant(odd, &[1, 63, 64, 65, 300], "parity_pair_odd", &GpuOptions { pair_rows: Some(0), ..common::gpu_options() });
     // from 100 rows only: the smaller batches take the layers one by one
     parity_variant(SpecShape::default(), &[99, 100, 101], "parity_pair_from", &GpuOptions { pair_rows: Some(100), ..common::gpu_options() });
     // and the profile says so: below 100 rows every layer on its own, from 100 the ensemble's
-    // and the policy's first two layers as pairs (on 32-row tiles, at this batch size)
+    // and the policy's first two layers as pairs
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("pair_profile"));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
     let opts = GpuOptions { pair_rows: Some(100), profile: true, ..common::gpu_options() };
@@ -630,7 +626,7 @@ fn gpu_cpu_parity_pair() {
         if labels.is_empty() {
             return; // no timestamps on this adapter
         }
-        let found: Vec<&String> = labels.iter().filter(|l| l.ends_with("dense_pair32)")).collect();
+        let found: Vec<&String> = labels.iter().filter(|l| l.ends_with("dense_pair)")).collect();
         assert_eq!(found.len(), pairs, "N={n}: {labels:?}");
         if pairs > 0 {
             assert!(found[0].starts_with("ensemble layers 1-2 (44x256x256, 5 members") && found[1].starts_with("policy layers 1-2 (36x256x128"), "{found:?}");
