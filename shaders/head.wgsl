@@ -4,16 +4,15 @@
 // scale and the 1/K into the stacked weights H, in f64):
 //   pred = [h_1 .. h_K] H + c,   c = mean over members of (b_z * s_z + t_z)
 //   epis = sqrt( sum_j mult_j (pred_j - (o_t - o_{t-1})_{A_j})^2 / |G| )
-// A workgroup takes HEAD_ROWS rows (16 or 32, prepended by the host: more rows a workgroup read
-// the weights fewer times, fewer give more workgroups). Its invocations form `slots` =
-// HEAD_ROWS / 4 row groups x `quads` column quads, repeated `slices` = 256 / slots times: each slice takes its share of the K * kin inputs, and
+// A workgroup takes HEAD_ROWS rows. Its invocations form `slots` = 4 row groups x `quads`
+// column quads, repeated `slices` times: each slice takes its share of the K * kin inputs, and
 // each invocation accumulates 4 rows x 4 columns over it, reading vec4s of the hidden layer and
 // of H straight from memory. The slices' partial sums meet in workgroup memory.
 
 // struct Misc: see common.wgsl
 
 struct Head {
-  kin: u32, members: u32, quads: u32, _pad: u32,
+  kin: u32, members: u32, quads: u32, slices: u32,
   x_stride4: u32, x_member4: u32, w_off4: u32, b_off: u32,
 }
 
@@ -27,14 +26,14 @@ struct Head {
 @group(0) @binding(7) var<storage, read_write> pred: array<f32>;
 @group(0) @binding(8) var<uniform> hp: Head;
 
+const HEAD_ROWS: u32 = 16u;
 // row stride of `sq` (at most 64 outputs)
 const HEAD_COLS: u32 = 64u;
 
-// [slice][row][quad]: slices * HEAD_ROWS * quads <= (256 / (HEAD_ROWS / 4 * quads)) * HEAD_ROWS
-// * quads = 1024
+// [slice][row][quad]: slices * HEAD_ROWS * quads <= (256 / (4 quads)) * 16 * quads = 1024
 var<workgroup> part: array<vec4<f32>, 1024>;
 // [row][column]: each output's weighted squared residual
-var<workgroup> sq: array<f32, HEAD_ROWS * HEAD_COLS>;
+var<workgroup> sq: array<f32, 1024>;
 
 // Row r's vec4 at `off` (vec4s into a member's hidden layer), the row clamped into the batch
 // (rows past it are read but never written).
@@ -57,15 +56,14 @@ fn finish(i: u32, j: u32, v: f32) -> f32 {
 fn ensemble_head(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                  @builtin(num_workgroups) nwg: vec3<u32>) {
   let q = hp.quads;
-  let slots = HEAD_ROWS / 4u * q;
-  let slices = 256u / slots;
+  let slots = 4u * q;
   let s = t / slots;
   let cq = t % slots % q;
   let rg = t % slots / q;
   // this slice's inputs, in vec4s of the K * kin
   let kq_all = hp.members * hp.kin / 4u;
-  let kq0 = s * kq_all / slices;
-  let kq1 = (s + 1u) * kq_all / slices;
+  let kq0 = s * kq_all / hp.slices;
+  let kq1 = (s + 1u) * kq_all / hp.slices;
   let kin4 = hp.kin / 4u;
   for (var g = wid.x; g * HEAD_ROWS < m.n; g += nwg.x) {
     let r0 = g * HEAD_ROWS + rg * 4u;
@@ -73,7 +71,7 @@ fn ensemble_head(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id)
     var a1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0);
     var a3 = vec4<f32>(0.0);
-    if (s < slices) {
+    if (s < hp.slices) {
       // member z, its vec4 c of the hidden layer
       var z = kq0 / kin4;
       var c = kq0 - z * kin4;
@@ -107,13 +105,12 @@ fn ensemble_head(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id)
       part[pb + 3u * q] = a3;
     }
     workgroupBarrier();
-    // one invocation per row and column quad (32 rows of 16 quads: two each): the slices'
-    // total, then the outputs
-    for (var e = t; e < HEAD_ROWS * q; e += 256u) {
-      let row = e / q;
-      let oq = e % q;
+    // one invocation per row and column quad: the slices' total, then the outputs
+    if (t < HEAD_ROWS * q) {
+      let row = t / q;
+      let oq = t % q;
       var v = vec4<f32>(0.0);
-      for (var s2 = 0u; s2 < slices; s2++) {
+      for (var s2 = 0u; s2 < hp.slices; s2++) {
         v += part[(s2 * HEAD_ROWS + row) * q + oq];
       }
       let i = g * HEAD_ROWS + row;

@@ -59,11 +59,8 @@ const LINEAR_GROUP: u32 = 64;
 /// Environments per workgroup of the score kernels (one lane per active dim each).
 const SCORE_ROWS: u32 = 4;
 /// Environments per workgroup of the ensemble head (`ensemble_head`), and its invocations.
-/// (from [`GpuOptions::wide_head_rows`] rows: 32).
 const HEAD_ROWS: u32 = 16;
-const WIDE_HEAD_ROWS: u32 = 32;
-/// Batches of at least this many rows run the ensemble head on 32 rows a workgroup (by default).
-pub const AUTO_WIDE_HEAD_ROWS: usize = 32768;
+const HEAD_INVOCATIONS: usize = 256;
 /// Workgroups of one dispatch of the striding kernels (Vulkan guarantees 65535 per dimension).
 const MAX_GROUPS: u32 = 65535;
 
@@ -112,10 +109,6 @@ pub struct GpuOptions {
     /// `Some(r)`: every fitting pair from `r` rows (`Some(0)`: always; `Some(usize::MAX)`:
     /// never).
     pub pair_rows: Option<usize>,
-    /// The batch size from which the ensemble head takes 32 rows a workgroup instead of 16
-    /// (reading its folded weights half as often; fewer workgroups). Default
-    /// [`AUTO_WIDE_HEAD_ROWS`]; `Some(usize::MAX)`: never.
-    pub wide_head_rows: Option<usize>,
 }
 
 /// The dense layers' kernels.
@@ -480,7 +473,7 @@ struct HeadParams {
     kin: u32,
     members: u32,
     quads: u32,
-    _pad: u32,
+    slices: u32,
     x_stride4: u32,
     x_member4: u32,
     w_off4: u32,
@@ -540,8 +533,6 @@ struct EnsembleEnd {
     /// Environments per workgroup.
     rows: u32,
     label: String,
-    /// The head on [`WIDE_HEAD_ROWS`] rows a workgroup, for large batches, and its label.
-    wide: Option<(wgpu::ComputePipeline, wgpu::BindGroup, String)>,
     /// `ensemble_head`'s parameters (kept alive with the bind group).
     _params: Option<wgpu::Buffer>,
 }
@@ -879,8 +870,6 @@ pub struct GpuBackend {
     pair_rows: usize,
     /// ... every fitting pair (set by the option), else only those the default rule takes.
     pair_rows_forced: bool,
-    /// The ensemble head takes [`WIDE_HEAD_ROWS`] rows a workgroup from this many rows.
-    wide_head_rows: usize,
     mahalanobis: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
     finalize: wgpu::ComputePipeline,
@@ -1318,16 +1307,15 @@ impl GpuBackend {
         scratch.extend(pol_bufs);
         scratch.push(ens_out.clone());
 
-        let wide_head_rows = opts.wide_head_rows.unwrap_or(AUTO_WIDE_HEAD_ROWS);
         let mahal_bind = bind(&device, &mahal_pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (3, &alea)]);
         let ens_end = match (&head_weights, &head_input) {
             (Some(h), Some(hidden)) => {
-                let head_pipe = |rows: u32| pipeline(&device, &format!("const HEAD_ROWS: u32 = {rows}u;\n{COMMON_WGSL}\n{HEAD_WGSL}"), "ensemble_head", unchecked);
+                let pipe = pipeline(&device, &format!("{COMMON_WGSL}\n{HEAD_WGSL}"), "ensemble_head", unchecked);
                 let params = HeadParams {
                     kin: h.kin as u32,
                     members: k as u32,
                     quads: h.quads as u32,
-                    _pad: 0,
+                    slices: (HEAD_INVOCATIONS / (4 * h.quads)) as u32,
                     x_stride4: (h.kin / 4) as u32,
                     x_member4: (cap * h.kin / 4) as u32,
                     w_off4: h.w_off / 4,
@@ -1335,18 +1323,13 @@ impl GpuBackend {
                 };
                 let ubuf = uniform(&device, "head params", std::mem::size_of::<HeadParams>() as u64);
                 queue.write_buffer(&ubuf, 0, bytemuck::bytes_of(&params));
-                let head_bind = |pipe: &wgpu::ComputePipeline| {
-                    bind(&device, pipe, &[(0, &misc), (1, &weights), (2, &weights), (3, hidden), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, &ubuf)])
-                };
-                let label = |rows: u32| format!("ensemble head ({}x{a}, {k} members, {rows} rows, ensemble_head)", h.kin);
-                let pipe = head_pipe(HEAD_ROWS);
-                let bind = head_bind(&pipe);
-                let wide = (wide_head_rows != usize::MAX).then(|| {
-                    let p = head_pipe(WIDE_HEAD_ROWS);
-                    let b = head_bind(&p);
-                    (p, b, label(WIDE_HEAD_ROWS))
-                });
-                EnsembleEnd { pipe, bind, rows: HEAD_ROWS, label: label(HEAD_ROWS), wide, _params: Some(ubuf) }
+                let bind = bind(
+                    &device,
+                    &pipe,
+                    &[(0, &misc), (1, &weights), (2, &weights), (3, hidden), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, &ubuf)],
+                );
+                let label = format!("ensemble head ({}x{a}, {k} members, ensemble_head)", h.kin);
+                EnsembleEnd { pipe, bind, rows: HEAD_ROWS, label, _params: Some(ubuf) }
             }
             _ => {
                 let pipe = pipeline(&device, &scores_src, "epistemic", unchecked);
@@ -1355,7 +1338,7 @@ impl GpuBackend {
                     &pipe,
                     &[(0, &misc), (1, &weights), (2, &obs_raw), (4, &ens_out), (5, &ens_in), (6, &epis), (7, &pred)],
                 );
-                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), wide: None, _params: None }
+                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None }
             }
         };
         let select_bind = bind(
@@ -1380,7 +1363,6 @@ impl GpuBackend {
             pair: pair_pipe,
             pair_rows,
             pair_rows_forced: opts.pair_rows.is_some(),
-            wide_head_rows,
             mahalanobis: mahal_pipe,
             select: select_pipe,
             finalize: finalize_pipe,
@@ -1542,10 +1524,7 @@ impl GpuBackend {
     fn encode_ensemble(&self, pass: &mut wgpu::ComputePass<'_>, n: usize) {
         self.encode_dense(pass, &self.ens_passes, n, "ensemble");
         let e = &self.ens_end;
-        match &e.wide {
-            Some((pipe, bind, label)) if n >= self.wide_head_rows => self.encode_linear(pass, (pipe, bind, label), n, WIDE_HEAD_ROWS),
-            _ => self.encode_linear(pass, (&e.pipe, &e.bind, &e.label), n, e.rows),
-        }
+        self.encode_linear(pass, (&e.pipe, &e.bind, &e.label), n, e.rows);
     }
 
     /// With `profile`: a timestamp after the dispatch just encoded, labelled.

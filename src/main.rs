@@ -252,10 +252,6 @@ struct GpuArgs {
     /// Never run two layers as one dispatch (each layer on its own kernel).
     #[arg(long, default_value_t = false)]
     no_pair: bool,
-    /// The batch size from which the ensemble head takes 32 rows a workgroup instead of 16
-    /// (reading its folded weights half as often, with half the workgroups).
-    #[arg(long, default_value_t = triage::gpu::AUTO_WIDE_HEAD_ROWS)]
-    wide_head_rows: usize,
 }
 
 impl GpuArgs {
@@ -273,7 +269,6 @@ impl GpuArgs {
             profile: self.profile,
             split_head: self.split_head,
             pair_rows: if self.no_pair { Some(usize::MAX) } else { self.pair_rows },
-            wide_head_rows: Some(self.wide_head_rows),
         }
     }
 }

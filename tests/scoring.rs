@@ -562,12 +562,8 @@ fn gpu_cpu_parity_ensemble_head() {
     let one_quad = SpecShape { obs_dim: 6, act_dim: 2, inactive: vec![1, 2, 4], members: 1, ensemble_hidden: vec![4], ..SpecShape::default() };
     let wide = SpecShape { obs_dim: 64, act_dim: 3, inactive: vec![], members: 3, ensemble_hidden: vec![12, 20], ..SpecShape::default() };
     for (shape, tag) in [(one_quad, "parity_head_one_quad"), (wide, "parity_head_64")] {
-        parity_variant(shape.clone(), &[1, 17, 300], tag, &common::gpu_options());
-        // the head on 32 rows a workgroup (fewer, longer slices)
-        let wide_head = GpuOptions { wide_head_rows: Some(0), ..common::gpu_options() };
-        parity_variant(shape, &[1, 17, 33, 300], &format!("{tag}_32rows"), &wide_head);
+        parity_variant(shape, &[1, 17, 300], tag, &common::gpu_options());
     }
-    parity_variant(SpecShape::default(), &[1, 65, 1000], "parity_head_32rows", &GpuOptions { wide_head_rows: Some(0), ..common::gpu_options() });
     parity_variant(SpecShape::default(), &[1, 65, 1000], "parity_split_head", &GpuOptions { split_head: true, ..common::gpu_options() });
     // members without an output de-standardisation (the head folds in a scale of 1)
     let plain = SpecShape { members: 3, ensemble_hidden: vec![24, 16], ..SpecShape::default() };
