@@ -45,11 +45,10 @@ const PAIR_ROWS: u32 = 64;
 const PAIR_MAX_K1: usize = 44;
 const PAIR_MAX_OUTPUTS: usize = 256;
 const PAIR_SHARED_BYTES: u32 = (748 + 272 + 1024) * 16;
-/// By default, batches of at least this many rows run each fitting pair of layers whose second
-/// layer has more than [`PAIR_MIN_OUTPUTS`] outputs (the ensemble's first two) on the pair
-/// kernel, on a hardware adapter; on a software one every batch does (lavapipe, 2 cores: the
-/// ensemble pass 19-28% faster at 256-4096 rows).
-pub const AUTO_PAIR_ROWS: usize = 2048;
+/// By default, on a software adapter, each fitting pair of layers whose second layer has more
+/// than this many outputs (the ensemble's first two) runs on the pair kernel at every batch
+/// size (lavapipe, 2 cores: the ensemble pass 19-28% faster at 256-4096 rows). Not on hardware:
+/// on the H100 the pair took 1.6x the time of the two layers' own kernels at 1024-65536 rows.
 const PAIR_MIN_OUTPUTS: usize = 128;
 /// Floats of zeros after the packed weights: the fused kernel's narrow layers read up to 3
 /// vec4s past a weight row (on padding quads whose sums are dropped).
@@ -103,9 +102,9 @@ pub struct GpuOptions {
     pub split_head: bool,
     /// The batch size from which pairs of layers that fit the pair kernel (`dense_pair`: a
     /// first layer of at most 44 inputs, whole vec4s, then one of at most 256 outputs) run as
-    /// one dispatch, the hidden layer between them kept in workgroup memory. Default: pairs
-    /// whose second layer has more than 128 outputs (the ensemble's first two layers), from
-    /// [`AUTO_PAIR_ROWS`] rows on a hardware adapter and at every batch size on a software one.
+    /// one dispatch, the hidden layer between them kept in workgroup memory. Default: on a
+    /// software adapter, pairs whose second layer has more than 128 outputs (the ensemble's
+    /// first two layers) at every batch size; none on hardware (slower on the H100).
     /// `Some(r)`: every fitting pair from `r` rows (`Some(0)`: always; `Some(usize::MAX)`:
     /// never).
     pub pair_rows: Option<usize>,
@@ -1105,7 +1104,7 @@ impl GpuBackend {
         let pair_rows = match opts.pair_rows {
             Some(r) => r,
             None if info.software => 0,
-            None => AUTO_PAIR_ROWS,
+            None => usize::MAX,
         };
         let pair_pipe = (pair_rows != usize::MAX && tiles != Tiles::Fused && limits.max_compute_workgroup_storage_size >= PAIR_SHARED_BYTES)
             .then(|| pipeline(&device, &dense_src, "dense_pair", unchecked));

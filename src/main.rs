@@ -245,8 +245,8 @@ struct GpuArgs {
     split_head: bool,
     /// Run every pair of layers that fits the pair kernel (a first layer of at most 44 inputs,
     /// then one of at most 256 outputs) as one dispatch from this many rows, on any adapter
-    /// (0: always). Default: the ensemble's first two layers, from 2048 rows on a hardware
-    /// adapter and at every batch size on a software one.
+    /// (0: always). Default: the ensemble's first two layers on a software adapter (faster on
+    /// lavapipe), none on hardware (1.6x slower on the H100).
     #[arg(long, conflicts_with = "no_pair")]
     pair_rows: Option<usize>,
     /// Never run two layers as one dispatch (each layer on its own kernel).
