@@ -47,7 +47,8 @@ const PAIR_MAX_OUTPUTS: usize = 256;
 const PAIR_SHARED_BYTES: u32 = (748 + 272 + 1024) * 16;
 /// By default, on a software adapter, each fitting pair of layers whose second layer has more
 /// than this many outputs (the ensemble's first two) runs on the pair kernel at every batch
-/// size (lavapipe, 2 cores: the ensemble pass 19-28% faster at 256-4096 rows). Not on hardware:
+/// size (lavapipe, 2 cores: the ensemble pass 17-18% faster at 256-4096 rows,
+/// `experiments/results/kernels-lavapipe-stop15-*.json`). Not on hardware:
 /// on the H100 the pair took 1.6x the time of the two layers' own kernels at 1024-65536 rows.
 const PAIR_MIN_OUTPUTS: usize = 128;
 /// Floats of zeros after the packed weights: the fused kernel's narrow layers read up to 3
