@@ -123,6 +123,25 @@ pub fn default_spec(seed: u64) -> EngineSpec {
 
 /// Times the four passes of one backend at one batch size (and the step's dispatches, where the
 /// backend profiles them).
+/// Runs whole steps of `n` rows for at least `time` (and at least one), so that a GPU that was
+/// idle has reached its clocks before anything is timed; returns how many ran.
+pub fn settle(backend: &mut dyn ScoringBackend, n: usize, seed: u64, time: Duration) -> Result<usize> {
+    let spec = backend.spec().clone();
+    let (od, ad) = (spec.obs_dim, spec.act_dim);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0x5e771e);
+    let (obs, rec, prev, act) = (random_rows(&mut rng, n, od), random_rows(&mut rng, n, od), random_rows(&mut rng, n, od), random_rows(&mut rng, n, ad));
+    let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: 6.0, tau_epis: 0.5, alpha: 0.3 };
+    let input = StepInput { obs_raw: &obs, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
+    let mut out = StepOutput::default();
+    let start = Instant::now();
+    let mut steps = 0;
+    while steps == 0 || start.elapsed() < time {
+        backend.step(&input, &mut out)?;
+        steps += 1;
+    }
+    Ok(steps)
+}
+
 pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats, seed: u64) -> Result<BackendBench> {
     let spec = backend.spec().clone();
     let (od, ad, a) = (spec.obs_dim, spec.act_dim, spec.obs_model.dim());

@@ -288,6 +288,11 @@ enum BenchCmd {
         /// Warm-up runs before timing.
         #[arg(long, default_value_t = 2)]
         warmup: usize,
+        /// Seconds of whole steps at the largest size before the first timed cell of each
+        /// backend, so that a GPU that was idle reaches its clocks first (an H100 idles at 345
+        /// MHz; without this the first sizes measured after a cold start came out up to 4x slow).
+        #[arg(long, default_value_t = 1.0)]
+        settle_s: f64,
         /// Minimum timed repetitions per cell.
         #[arg(long, default_value_t = 5)]
         min_reps: usize,
@@ -498,7 +503,7 @@ fn run() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Bench(BenchCmd::Kernels { sizes, backends, warmup, min_reps, budget_s, seed, dispatches_json, out, gpu }) => {
+        Cmd::Bench(BenchCmd::Kernels { sizes, backends, warmup, settle_s, min_reps, budget_s, seed, dispatches_json, out, gpu }) => {
             if sizes.is_empty() || sizes.contains(&0) {
                 bail!("--sizes needs positive batch sizes");
             }
@@ -534,6 +539,10 @@ fn run() -> Result<()> {
                 };
                 let mut backend = triage::make_backend(kind, spec, cap, &o).with_context(|| format!("creating the {kind:?} backend"))?;
                 eprintln!("bench: {}", backend.name());
+                if settle_s > 0.0 {
+                    let steps = bench::settle(backend.as_mut(), cap, seed, std::time::Duration::from_secs_f64(settle_s)).context("settling before the first cell")?;
+                    eprintln!("bench: settled with {steps} steps of {cap} rows ({settle_s} s)");
+                }
                 for &n in &sizes {
                     let r = bench::bench_backend_at(backend.as_mut(), n, rep, seed).with_context(|| format!("N = {n}"))?;
                     for x in &r.rows {
