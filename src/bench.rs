@@ -121,17 +121,38 @@ pub fn default_spec(seed: u64) -> EngineSpec {
     EngineSpec::random(&SpecShape::default(), &mut rng)
 }
 
-/// Times the four passes of one backend at one batch size (and the step's dispatches, where the
-/// backend profiles them).
+/// The random inputs of a benchmark step at one batch size: raw and recovered observations,
+/// the previous observation and action (seeded by `seed` and the batch size).
+struct BenchInputs {
+    obs: Vec<f32>,
+    rec: Vec<f32>,
+    prev: Vec<f32>,
+    act: Vec<f32>,
+}
+
+impl BenchInputs {
+    fn new(spec: &EngineSpec, n: usize, seed: u64) -> Self {
+        let (od, ad) = (spec.obs_dim, spec.act_dim);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ n as u64);
+        let obs = random_rows(&mut rng, n, od);
+        let rec = random_rows(&mut rng, n, od);
+        let prev = random_rows(&mut rng, n, od);
+        let act = random_rows(&mut rng, n, ad);
+        BenchInputs { obs, rec, prev, act }
+    }
+
+    /// A whole step on these inputs, with fixed gates (both scores against a threshold).
+    fn step(&self) -> StepInput<'_> {
+        let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: 6.0, tau_epis: 0.5, alpha: 0.3 };
+        StepInput { obs_raw: &self.obs, obs_recovered: &self.rec, prev_obs: &self.prev, prev_act: &self.act, has_prev: true, prev_is_last_step: false, gates }
+    }
+}
+
 /// Runs whole steps of `n` rows for at least `time` (and at least one), so that a GPU that was
 /// idle has reached its clocks before anything is timed; returns how many ran.
 pub fn settle(backend: &mut dyn ScoringBackend, n: usize, seed: u64, time: Duration) -> Result<usize> {
-    let spec = backend.spec().clone();
-    let (od, ad) = (spec.obs_dim, spec.act_dim);
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0x5e771e);
-    let (obs, rec, prev, act) = (random_rows(&mut rng, n, od), random_rows(&mut rng, n, od), random_rows(&mut rng, n, od), random_rows(&mut rng, n, ad));
-    let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: 6.0, tau_epis: 0.5, alpha: 0.3 };
-    let input = StepInput { obs_raw: &obs, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
+    let inputs = BenchInputs::new(backend.spec(), n, seed);
+    let input = inputs.step();
     let mut out = StepOutput::default();
     let start = Instant::now();
     let mut steps = 0;
@@ -142,14 +163,13 @@ pub fn settle(backend: &mut dyn ScoringBackend, n: usize, seed: u64, time: Durat
     Ok(steps)
 }
 
+/// Times the four passes of one backend at one batch size (and the step's dispatches, where the
+/// backend profiles them).
 pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats, seed: u64) -> Result<BackendBench> {
     let spec = backend.spec().clone();
-    let (od, ad, a) = (spec.obs_dim, spec.act_dim, spec.obs_model.dim());
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ n as u64);
-    let obs = random_rows(&mut rng, n, od);
-    let rec = random_rows(&mut rng, n, od);
-    let prev = random_rows(&mut rng, n, od);
-    let act = random_rows(&mut rng, n, ad);
+    let (ad, a) = (spec.act_dim, spec.obs_model.dim());
+    let inputs = BenchInputs::new(&spec, n, seed);
+    let (obs, prev, act) = (&inputs.obs, &inputs.prev, &inputs.act);
     let (m_alea, m_ens, m_pol) = spec.macs_per_env();
     let name = backend.name();
     let mut rows = Vec::new();
@@ -181,14 +201,13 @@ pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats
     };
     push("round trip (empty pass, 4-byte readback)", 0, time_backend(rep, backend, |b| b.round_trip())?);
     let mut alea = vec![0.0; n];
-    push("aleatoric", m_alea, time_backend(rep, backend, |b| b.aleatoric(&obs, &mut alea))?);
+    push("aleatoric", m_alea, time_backend(rep, backend, |b| b.aleatoric(obs, &mut alea))?);
     let mut epis = vec![0.0; n];
     let _ = a;
-    push("ensemble+epistemic", m_ens, time_backend(rep, backend, |b| b.epistemic(&prev, &act, &obs, &mut epis, None))?);
+    push("ensemble+epistemic", m_ens, time_backend(rep, backend, |b| b.epistemic(prev, act, obs, &mut epis, None))?);
     let mut actions = vec![0.0; n * ad];
-    push("policy", m_pol, time_backend(rep, backend, |b| b.policy(&obs, &mut actions))?);
-    let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: 6.0, tau_epis: 0.5, alpha: 0.3 };
-    let input = StepInput { obs_raw: &obs, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
+    push("policy", m_pol, time_backend(rep, backend, |b| b.policy(obs, &mut actions))?);
+    let input = inputs.step();
     let mut out = StepOutput::default();
     push("step", m_alea + m_ens + m_pol, time_backend(rep, backend, |b| b.step(&input, &mut out))?);
     // the closed loop's step: the previous o_used and a' already on the device (the values

@@ -662,10 +662,10 @@ struct LayerPass {
     kernels: Vec<(Kernel, wgpu::BindGroup)>,
     /// With `Tiles::H100`: the layer's shape, from which the kernel is chosen per call.
     auto: Option<AutoShape>,
-    /// Where this layer and the one before it fit the pair kernel: its bind group (both
-    /// layers' parameters, the first's input, this one's output), and whether the default rule
-    /// takes the pair (more than [`PAIR_MIN_OUTPUTS`] outputs).
-    pair: Option<(wgpu::BindGroup, bool)>,
+    /// Where this layer and the one before it run as a pair (they fit the pair kernel, and the
+    /// option or the default rule takes them): its bind group (both layers' parameters, the
+    /// first's input, this one's output).
+    pair: Option<wgpu::BindGroup>,
 }
 
 /// Which dense kernel a layer runs on.
@@ -866,10 +866,8 @@ pub struct GpuBackend {
     fused: Option<wgpu::ComputePipeline>,
     /// `dense_pair`, unless pairs are never used or the adapter lacks its workgroup memory.
     pair: Option<wgpu::ComputePipeline>,
-    /// Pairs of layers run as one dispatch from this many rows ([`GpuOptions::pair_rows`]) ...
+    /// Pairs of layers run as one dispatch from this many rows ([`GpuOptions::pair_rows`]).
     pair_rows: usize,
-    /// ... every fitting pair (set by the option), else only those the default rule takes.
-    pair_rows_forced: bool,
     mahalanobis: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
     finalize: wgpu::ComputePipeline,
@@ -1165,82 +1163,81 @@ impl GpuBackend {
             let (start, members) = chunk;
             let mut passes: Vec<LayerPass> = Vec::with_capacity(layers.len());
             for (i, l) in layers.iter().enumerate() {
-                {
-                    let last = i + 1 == layers.len();
-                    let (x, xs, xm) = if i == 0 { (first_in, first_stride, 0) } else { (&outs[i - 1], layers[i - 1].n, cap * layers[i - 1].n) };
-                    let (y, y_off) = match (last, final_out) {
-                        (true, Some((buf, stride))) => (buf, start * stride),
-                        _ => (&outs[i], 0),
-                    };
-                    let s = start as u32;
-                    let maps = l.maps(s);
-                    // the kernels that write 4 consecutive columns store them as one vec4 where
-                    // the output's rows and offset are whole vec4s
-                    let out_vec4 = if l.n % 4 == 0 && y_off % 4 == 0 { FLAG_OUT_VEC4 } else { 0 };
-                    let params = DenseParams {
-                        m: 0,
-                        k: l.k as u32,
-                        n: l.n as u32,
-                        act: l.act,
-                        x_stride: xs as u32,
-                        x_member: xm as u32,
-                        y_stride: l.n as u32,
-                        y_member: (cap * l.n) as u32,
-                        w_off: l.w_off + s * (l.k * l.w_stride) as u32,
-                        w_member: (l.k * l.w_stride) as u32,
-                        w_stride: l.w_stride as u32,
-                        b_off: l.b_off + s * l.n as u32,
-                        b_member: l.n as u32,
-                        in_shift_off: maps.in_shift,
-                        in_scale_off: maps.in_scale,
-                        in_member: l.k as u32,
-                        flags: maps.flags | out_vec4,
-                        clip: maps.clip,
-                        out_scale_off: maps.out_scale,
-                        out_shift_off: maps.out_shift,
-                        out_member: l.n as u32,
-                        y_off: y_off as u32,
-                        ..Default::default()
-                    };
-                    let ubuf = uniform(&device, "dense params", std::mem::size_of::<DenseParams>() as u64);
-                    let wide = l.n >= WIDE_MIN_OUTPUTS;
-                    let whole_vec4s = l.k % 4 == 0 && xs % 4 == 0 && xm % 4 == 0;
-                    let small4 = if whole_vec4s { Kernel::Small4V } else { Kernel::Small4 };
-                    let kernel = match (wide, whole_vec4s, layer_tiles) {
-                        (true, true, Tiles::Vec4) => Kernel::Vec4,
-                        (true, _, Tiles::Wide) => Kernel::Wide,
-                        (_, _, Tiles::Small4) => small4,
-                        (_, _, Tiles::Narrow) if l.n <= NARROW_MAX_OUTPUTS => Kernel::Narrow,
-                        (_, true, Tiles::Splitk) => Kernel::SplitK,
-                        _ => Kernel::Tile64,
-                    };
-                    // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
-                    let bind_for = |k: Kernel| {
-                        let pipe = &dense_pipes[k as usize];
-                        // and all but the scalar 64 x 64 kernel may store vec4s (binding 6, y again)
-                        match k {
-                            Kernel::Vec4 | Kernel::Small4V | Kernel::SplitK => {
-                                bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y), (6, y)])
-                            }
-                            Kernel::Tile64 => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
-                            Kernel::Wide | Kernel::Small4 | Kernel::Narrow => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y), (6, y)]),
+                let last = i + 1 == layers.len();
+                let (x, xs, xm) = if i == 0 { (first_in, first_stride, 0) } else { (&outs[i - 1], layers[i - 1].n, cap * layers[i - 1].n) };
+                let (y, y_off) = match (last, final_out) {
+                    (true, Some((buf, stride))) => (buf, start * stride),
+                    _ => (&outs[i], 0),
+                };
+                let s = start as u32;
+                let maps = l.maps(s);
+                // the kernels that write 4 consecutive columns store them as one vec4 where
+                // the output's rows and offset are whole vec4s
+                let out_vec4 = if l.n % 4 == 0 && y_off % 4 == 0 { FLAG_OUT_VEC4 } else { 0 };
+                let params = DenseParams {
+                    m: 0,
+                    k: l.k as u32,
+                    n: l.n as u32,
+                    act: l.act,
+                    x_stride: xs as u32,
+                    x_member: xm as u32,
+                    y_stride: l.n as u32,
+                    y_member: (cap * l.n) as u32,
+                    w_off: l.w_off + s * (l.k * l.w_stride) as u32,
+                    w_member: (l.k * l.w_stride) as u32,
+                    w_stride: l.w_stride as u32,
+                    b_off: l.b_off + s * l.n as u32,
+                    b_member: l.n as u32,
+                    in_shift_off: maps.in_shift,
+                    in_scale_off: maps.in_scale,
+                    in_member: l.k as u32,
+                    flags: maps.flags | out_vec4,
+                    clip: maps.clip,
+                    out_scale_off: maps.out_scale,
+                    out_shift_off: maps.out_shift,
+                    out_member: l.n as u32,
+                    y_off: y_off as u32,
+                    ..Default::default()
+                };
+                let ubuf = uniform(&device, "dense params", std::mem::size_of::<DenseParams>() as u64);
+                let wide = l.n >= WIDE_MIN_OUTPUTS;
+                let whole_vec4s = l.k % 4 == 0 && xs % 4 == 0 && xm % 4 == 0;
+                let small4 = if whole_vec4s { Kernel::Small4V } else { Kernel::Small4 };
+                let kernel = match (wide, whole_vec4s, layer_tiles) {
+                    (true, true, Tiles::Vec4) => Kernel::Vec4,
+                    (true, _, Tiles::Wide) => Kernel::Wide,
+                    (_, _, Tiles::Small4) => small4,
+                    (_, _, Tiles::Narrow) if l.n <= NARROW_MAX_OUTPUTS => Kernel::Narrow,
+                    (_, true, Tiles::Splitk) => Kernel::SplitK,
+                    _ => Kernel::Tile64,
+                };
+                // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
+                let bind_for = |k: Kernel| {
+                    let pipe = &dense_pipes[k as usize];
+                    // and all but the scalar 64 x 64 kernel may store vec4s (binding 6, y again)
+                    match k {
+                        Kernel::Vec4 | Kernel::Small4V | Kernel::SplitK => {
+                            bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y), (6, y)])
                         }
-                    };
-                    let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s };
-                    let auto = (layer_tiles == Tiles::H100).then_some(shape);
-                    let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
-                    // this layer and the one before in one dispatch, where they fit the pair
-                    // kernel: both parameter blocks, the first layer's input, this one's output
-                    let pair = match (&pair_pipe, i.checked_sub(1)) {
-                        (Some(pipe), Some(j)) if pair_fits(&layers[j], l) && !passes.is_empty() => {
-                            let x1 = if j == 0 { first_in } else { &outs[j - 1] };
-                            let b = bind(&device, pipe, &[(0, &ubuf), (7, &passes[j].uniform), (1, &weights), (4, &weights), (2, x1), (3, y), (6, y)]);
-                            Some((b, l.n > PAIR_MIN_OUTPUTS))
-                        }
-                        _ => None,
-                    };
-                    passes.push(LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto, pair });
-                }
+                        Kernel::Tile64 => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
+                        Kernel::Wide | Kernel::Small4 | Kernel::Narrow => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y), (6, y)]),
+                    }
+                };
+                let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s };
+                let auto = (layer_tiles == Tiles::H100).then_some(shape);
+                let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
+                // this layer and the one before in one dispatch, where they fit the pair
+                // kernel: both parameter blocks, the first layer's input, this one's output
+                // (every fitting pair where the option set the rows, else only wide ones)
+                let taken = |a: &StackedLayer| pair_fits(a, l) && (opts.pair_rows.is_some() || l.n > PAIR_MIN_OUTPUTS);
+                let pair = match (&pair_pipe, i.checked_sub(1)) {
+                    (Some(pipe), Some(j)) if taken(&layers[j]) => {
+                        let x1 = if j == 0 { first_in } else { &outs[j - 1] };
+                        Some(bind(&device, pipe, &[(0, &ubuf), (7, &passes[j].uniform), (1, &weights), (4, &weights), (2, x1), (3, y), (6, y)]))
+                    }
+                    _ => None,
+                };
+                passes.push(LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto, pair });
             }
             passes
         };
@@ -1362,7 +1359,6 @@ impl GpuBackend {
             fused: fused_pipe,
             pair: pair_pipe,
             pair_rows,
-            pair_rows_forced: opts.pair_rows.is_some(),
             mahalanobis: mahal_pipe,
             select: select_pipe,
             finalize: finalize_pipe,
@@ -1485,20 +1481,17 @@ impl GpuBackend {
         while i < layers.len() {
             let l = &layers[i];
             // the next layer and this one as a pair, where it fits and the batch asks for it
-            if let Some((bind, wide)) = layers.get(i + 1).and_then(|next| next.pair.as_ref()) {
-                let forced = self.pair_rows_forced;
-                if n >= self.pair_rows && (forced || *wide) {
-                    let next = &layers[i + 1];
-                    pass.set_pipeline(self.pair.as_ref().expect("pair bind groups come with the pipeline"));
-                    pass.set_bind_group(0, bind, &[]);
-                    pass.dispatch_workgroups(1, groups(n, PAIR_ROWS), next.members);
-                    self.mark(pass, || {
-                        let m = if next.members > 1 { format!(", {} members", next.members) } else { String::new() };
-                        format!("{what} layers {}-{} ({}x{}x{}{m}, dense_pair)", i + 1, i + 2, l.params.k, l.params.n, next.params.n)
-                    });
-                    i += 2;
-                    continue;
-                }
+            if let Some(bind) = layers.get(i + 1).and_then(|next| next.pair.as_ref()).filter(|_| n >= self.pair_rows) {
+                let next = &layers[i + 1];
+                pass.set_pipeline(self.pair.as_ref().expect("pair bind groups come with the pipeline"));
+                pass.set_bind_group(0, bind, &[]);
+                pass.dispatch_workgroups(1, groups(n, PAIR_ROWS), next.members);
+                self.mark(pass, || {
+                    let m = if next.members > 1 { format!(", {} members", next.members) } else { String::new() };
+                    format!("{what} layers {}-{} ({}x{}x{}{m}, dense_pair)", i + 1, i + 2, l.params.k, l.params.n, next.params.n)
+                });
+                i += 2;
+                continue;
             }
             i += 1;
             let (kernel, bind) = match l.auto {
