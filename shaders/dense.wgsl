@@ -628,3 +628,110 @@ fn dense_pair(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
   }
   store_block(row0 + blk.y * 8u, blk.x * 4u, 128u + blk.x * 4u, z, &acc);
 }
+
+// The 128 x 128 vec4 kernel with two sets of tiles in workgroup memory: each k-step multiplies
+// one tile set while the next k-step's tiles (read into registers during the multiply) are stored
+// into the other, so that one barrier a k-step suffices (the vec4 kernel needs two). The A tile
+// is unpadded ([WK][WM / 4] vec4s per tile set); instead its row quads are permuted per k (an XOR
+// with an even mask, which keeps each invocation's two quads adjacent), so that the transposing
+// stores of a warp fall into 32 distinct banks.
+const DB_SET: u32 = 512u; // vec4s per tile set: 16 k x 32 quads
+var<workgroup> da: array<vec4<f32>, 1024>;
+var<workgroup> db: array<vec4<f32>, 1024>;
+
+// Row quad q of the A tile at k (kk within the step) in tile set `ts`.
+fn da_at(ts: u32, kk: u32, q: u32) -> u32 {
+  return ts * DB_SET + kk * 32u + (q ^ ((kk >> 1u) & 6u));
+}
+
+// Four consecutive k (from ka) of tile row r into tile set `ts` of the A tile.
+fn db_store_a(ts: u32, ka: u32, r: u32, v: vec4<f32>) {
+  let q = r / 4u;
+  let c = r % 4u;
+  da[da_at(ts, ka, q)][c] = v.x;
+  da[da_at(ts, ka + 1u, q)][c] = v.y;
+  da[da_at(ts, ka + 2u, q)][c] = v.z;
+  da[da_at(ts, ka + 3u, q)][c] = v.w;
+}
+
+// An invocation's tile reads of one k-step (A rows ar0 and ar0 + 64 at k quad aq, B rows bk0
+// and bk0 + 8 at column quad bq) into tile set `ts`.
+fn db_store(ts: u32, ar0: u32, aq: u32, bk0: u32, bq: u32, q0: Quads, q1: Quads) {
+  db_store_a(ts, aq * 4u, ar0, q0.a);
+  db_store_a(ts, aq * 4u, ar0 + 64u, q1.a);
+  db[ts * DB_SET + bk0 * 32u + bq] = q0.b;
+  db[ts * DB_SET + (bk0 + 8u) * 32u + bq] = q1.b;
+}
+
+@compute @workgroup_size(16, 16, 1)
+fn dense_vec4db(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+  let o = tile_origin(wid, lid, WM, WN, 16u);
+  let ar0 = o.tid / 4u;
+  let aq = o.tid % 4u;
+  let bk0 = o.tid / 32u;
+  let bq = o.tid % 32u;
+  var q0 = load_quads(o, 0u, ar0, aq, bk0, bq);
+  var q1 = load_quads(o, 0u, ar0 + 64u, aq, bk0 + 8u, bq);
+  db_store(0u, ar0, aq, bk0, bq, q0, q1);
+  workgroupBarrier();
+  var acc: Block8x8; // zero-initialised (WGSL)
+  var ts = 0u;
+  for (var kt = 0u; kt < p.k; kt += WK) {
+    let kn = kt + WK;
+    if (kn < p.k) {
+      q0 = load_quads(o, kn, ar0, aq, bk0, bq);
+      q1 = load_quads(o, kn, ar0 + 64u, aq, bk0 + 8u, bq);
+    }
+    for (var kk = 0u; kk < WK; kk++) {
+      let a = da_at(ts, kk, lid.y * 2u);
+      let b = ts * DB_SET + kk * 32u + lid.x;
+      fma8x8(&acc, da[a], da[a + 1u], db[b], db[b + 16u]);
+    }
+    // the other tile set was last read before the previous barrier
+    if (kn < p.k) {
+      db_store(1u - ts, ar0, aq, bk0, bq, q0, q1);
+    }
+    workgroupBarrier();
+    ts = 1u - ts;
+  }
+  store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
+}
+
+// The 64 x 64 kernel for shallow layers (at most SHALLOW_MAX_K inputs, whole vec4s: the first
+// layers' 36 and 44): the whole k range of both tiles read at once (vec4 global reads, the A
+// tile stored transposed with padded rows), one barrier, then each invocation's 4 rows x 4
+// consecutive columns over every k from workgroup memory (the 64 x 64 kernels take one barrier
+// pair per 16 k).
+const SHALLOW_MAX_K: u32 = 48u;
+const SH_ROW: u32 = 17u; // A tile: [k][BM / 4 + 1] vec4s in `da`; B tile: [k][BN / 4] in `db`
+
+@compute @workgroup_size(16, 16, 1)
+fn dense_shallow(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+  let o = tile_origin(wid, lid, BM, BN, 16u);
+  let kq = p.k / 4u;
+  for (var e = o.tid; e < BM * kq; e += 256u) {
+    let r = e / kq;
+    let ka = (e % kq) * 4u;
+    let v = load_x4(o.row0 + r, ka, o.xbase, o.nbase);
+    let q = r / 4u;
+    let c = r % 4u;
+    da[ka * SH_ROW + q][c] = v.x;
+    da[(ka + 1u) * SH_ROW + q][c] = v.y;
+    da[(ka + 2u) * SH_ROW + q][c] = v.z;
+    da[(ka + 3u) * SH_ROW + q][c] = v.w;
+  }
+  for (var e = o.tid; e < p.k * 16u; e += 256u) {
+    db[e] = load_w4(e / 16u, o.col0 + (e % 16u) * 4u, o.wbase);
+  }
+  workgroupBarrier();
+  var acc: Block4x4; // zero-initialised (WGSL)
+  for (var kk = 0u; kk < p.k; kk++) {
+    let a = da[kk * SH_ROW + lid.y];
+    let b = db[kk * 16u + lid.x];
+    acc.c0 = fma(vec4<f32>(a.x), b, acc.c0);
+    acc.c1 = fma(vec4<f32>(a.y), b, acc.c1);
+    acc.c2 = fma(vec4<f32>(a.z), b, acc.c2);
+    acc.c3 = fma(vec4<f32>(a.w), b, acc.c3);
+  }
+  store_block4(o, lid.x, lid.y, &acc);
+}

@@ -45,6 +45,10 @@ const PAIR_ROWS: u32 = 64;
 const PAIR_MAX_K1: usize = 44;
 const PAIR_MAX_OUTPUTS: usize = 256;
 const PAIR_SHARED_BYTES: u32 = (748 + 272 + 1024) * 16;
+/// Workgroup memory of the double-buffered 128 x 128 kernel and the shallow-layer kernel
+/// (`da` and `db` in `dense.wgsl`), and the most inputs the shallow one takes.
+const DB_SHARED_BYTES: u32 = 2048 * 16;
+const SHALLOW_MAX_K: usize = 48;
 /// By default, on a software adapter, each fitting pair of layers whose second layer has more
 /// than this many outputs (the ensemble's first two) runs on the pair kernel at every batch
 /// size (lavapipe, 2 cores: the ensemble pass 17-18% faster at 256-4096 rows,
@@ -142,6 +146,13 @@ pub enum Tiles {
     /// groups of invocations, summed in workgroup memory (for layers bound by latency: small
     /// batches, few outputs); the others on scalar 64 x 64 tiles.
     Splitk,
+    /// As `vec4`, with two sets of tiles in workgroup memory (one barrier a k-step instead of
+    /// two); needs 32 KiB of workgroup memory.
+    Vec4db,
+    /// Layers of at most 48 inputs that are whole vec4s (the first layers) on 64 x 64 tiles
+    /// that take the whole k range at once (one barrier); the others on scalar 64 x 64 tiles.
+    /// Needs 32 KiB of workgroup memory.
+    Shallow,
     /// Each MLP (the ensemble, all members at once, and the policy) in one dispatch: 32 rows of
     /// one member a workgroup through every layer, the activations kept in workgroup memory.
     /// For MLPs of at most 8 layers of at most 256 inputs and outputs, on adapters with 32 KiB
@@ -685,10 +696,24 @@ enum Kernel {
     Narrow,
     /// 16 x 64 tiles, k split over four groups, vec4 reads, register prefetch.
     SplitK,
+    /// 128 x 128 tiles, vec4 reads, register prefetch, two sets of tiles (one barrier a k-step).
+    Vec4Db,
+    /// 64 x 64 tiles over the whole k range at once, for shallow layers.
+    Shallow,
 }
 
 impl Kernel {
-    const ALL: [Kernel; 7] = [Kernel::Tile64, Kernel::Wide, Kernel::Vec4, Kernel::Small4, Kernel::Small4V, Kernel::Narrow, Kernel::SplitK];
+    const ALL: [Kernel; 9] = [
+        Kernel::Tile64,
+        Kernel::Wide,
+        Kernel::Vec4,
+        Kernel::Small4,
+        Kernel::Small4V,
+        Kernel::Narrow,
+        Kernel::SplitK,
+        Kernel::Vec4Db,
+        Kernel::Shallow,
+    ];
 
     /// The kernel's entry point in `dense.wgsl`.
     fn entry(self) -> &'static str {
@@ -700,14 +725,22 @@ impl Kernel {
             Kernel::Small4V => "dense_small4v",
             Kernel::Narrow => "dense_narrow",
             Kernel::SplitK => "dense_splitk",
+            Kernel::Vec4Db => "dense_vec4db",
+            Kernel::Shallow => "dense_shallow",
         }
+    }
+
+    /// Bytes of workgroup memory beyond WebGPU's guaranteed 16 KiB, where the kernel needs more.
+    fn large_shared(self) -> Option<u32> {
+        matches!(self, Kernel::Vec4Db | Kernel::Shallow).then_some(DB_SHARED_BYTES)
     }
 
     /// Rows and columns of one workgroup's tile.
     fn tile(self) -> (u32, u32) {
         match self {
             Kernel::Tile64 | Kernel::Small4 | Kernel::Small4V => (TILE, TILE),
-            Kernel::Wide | Kernel::Vec4 => (WIDE_TILE, WIDE_TILE),
+            Kernel::Wide | Kernel::Vec4 | Kernel::Vec4Db => (WIDE_TILE, WIDE_TILE),
+            Kernel::Shallow => (TILE, TILE),
             Kernel::Narrow => (NARROW_ROWS, NARROW_COLS),
             Kernel::SplitK => (SPLITK_ROWS, SPLITK_COLS),
         }
@@ -861,7 +894,8 @@ pub struct GpuBackend {
     device: wgpu::Device,
     queue: wgpu::Queue,
     /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order.
-    dense: [wgpu::ComputePipeline; 7],
+    /// Per [`Kernel`]; `None` where the adapter lacks the kernel's workgroup memory.
+    dense: [Option<wgpu::ComputePipeline>; 9],
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
     /// `dense_pair`, unless pairs are never used or the adapter lacks its workgroup memory.
@@ -1098,7 +1132,14 @@ impl GpuBackend {
 
         let unchecked = !opts.checked_shaders;
         let dense_src = format!("{MLP_WGSL}\n{DENSE_WGSL}");
-        let dense_pipes = Kernel::ALL.map(|k| pipeline(&device, &dense_src, k.entry(), unchecked));
+        let shared = limits.max_compute_workgroup_storage_size;
+        let dense_pipes = Kernel::ALL.map(|k| (k.large_shared().is_none_or(|b| b <= shared)).then(|| pipeline(&device, &dense_src, k.entry(), unchecked)));
+        if let (Tiles::Vec4db | Tiles::Shallow, false) = (tiles, DB_SHARED_BYTES <= shared) {
+            return Err(TriageError::Config(format!(
+                "--tiles {} needs {DB_SHARED_BYTES} bytes of workgroup memory; {info} offers {shared}; use another --tiles",
+                clap::ValueEnum::to_possible_value(&tiles).map(|v| v.get_name().to_string()).unwrap_or_default()
+            )));
+        }
         // the pair kernel, where the adapter has its workgroup memory and it may be used
         let pair_rows = match opts.pair_rows {
             Some(r) => r,
@@ -1205,6 +1246,8 @@ impl GpuBackend {
                 let small4 = if whole_vec4s { Kernel::Small4V } else { Kernel::Small4 };
                 let kernel = match (wide, whole_vec4s, layer_tiles) {
                     (true, true, Tiles::Vec4) => Kernel::Vec4,
+                    (true, true, Tiles::Vec4db) => Kernel::Vec4Db,
+                    (_, true, Tiles::Shallow) if l.k <= SHALLOW_MAX_K => Kernel::Shallow,
                     (true, _, Tiles::Wide) => Kernel::Wide,
                     (_, _, Tiles::Small4) => small4,
                     (_, _, Tiles::Narrow) if l.n <= NARROW_MAX_OUTPUTS => Kernel::Narrow,
@@ -1213,10 +1256,10 @@ impl GpuBackend {
                 };
                 // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
                 let bind_for = |k: Kernel| {
-                    let pipe = &dense_pipes[k as usize];
+                    let pipe = dense_pipes[k as usize].as_ref().expect("a kernel chosen only where its pipeline was built");
                     // and all but the scalar 64 x 64 kernel may store vec4s (binding 6, y again)
                     match k {
-                        Kernel::Vec4 | Kernel::Small4V | Kernel::SplitK => {
+                        Kernel::Vec4 | Kernel::Small4V | Kernel::SplitK | Kernel::Vec4Db | Kernel::Shallow => {
                             bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y), (6, y)])
                         }
                         Kernel::Tile64 => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
@@ -1503,7 +1546,7 @@ impl GpuBackend {
                 None => (l.kernels[0].0, &l.kernels[0].1),
             };
             let (rows, cols) = kernel.tile();
-            pass.set_pipeline(&self.dense[kernel as usize]);
+            pass.set_pipeline(self.dense[kernel as usize].as_ref().expect("a kernel chosen only where its pipeline was built"));
             pass.set_bind_group(0, bind, &[]);
             pass.dispatch_workgroups(l.out_cols.div_ceil(cols), groups(n, rows), l.members);
             self.mark(pass, || {
@@ -1649,6 +1692,8 @@ impl ScoringBackend for GpuBackend {
             Tiles::Small4 => ", 64x64 tiles with vec4 workgroup reads",
             Tiles::Narrow => ", 256x16 tiles for narrow layers",
             Tiles::Splitk => ", split-k 16x64 tiles",
+            Tiles::Vec4db => ", double-buffered 128x128 vec4 tiles for wide layers",
+            Tiles::Shallow => ", whole-k 64x64 tiles for shallow layers",
             Tiles::Fused => ", fused MLPs",
         };
         let checks = if self.checked { ", checked shaders" } else { "" };

@@ -219,11 +219,12 @@ fn parity(shape: SpecShape, sizes: &[usize], tag: &str) {
 
 /// Every tile kernel choice (64 x 64, 128 x 128, 128 x 128 with vec4 reads, auto (the adapter's
 /// choice), h100 (the H100's per-layer rules, which here switch kernels from 64 rows), 64 x 64
-/// with vec4 reads, 256 x 16 for narrow layers, split-k 16 x 64 tiles, and whole MLPs fused),
+/// with vec4 reads, 256 x 16 for narrow layers, split-k 16 x 64 tiles, double-buffered 128 x 128,
+/// whole-k 64 x 64 for shallow layers, and whole MLPs fused),
 /// with and without wgpu's shader runtime checks, against the CPU; every layer on its own (the
 /// pair kernel has its own test).
 fn parity_chunked(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>) {
-    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Auto, common::Tiles::H100, common::Tiles::Small4, common::Tiles::Narrow, common::Tiles::Splitk, common::Tiles::Fused] {
+    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Auto, common::Tiles::H100, common::Tiles::Small4, common::Tiles::Narrow, common::Tiles::Splitk, common::Tiles::Vec4db, common::Tiles::Shallow, common::Tiles::Fused] {
         for checked in [false, true] {
             let name = format!("{tag}_{tiles:?}{}", if checked { "_checked" } else { "" });
             let opts = GpuOptions { members_per_dispatch: members, tiles, checked_shaders: checked, pair_rows: Some(usize::MAX), ..common::gpu_options() };

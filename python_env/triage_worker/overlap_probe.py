@@ -1,0 +1,139 @@
+"""Whether two groups of environments' MJX steps overlap on one GPU inside one process.
+
+A benchmark for issue 7's round trip (not used by the engine): the engine's loop could only hide
+its host work behind the physics if the GPU stepped one group while the host scored another,
+and MJX's step is bound by latency, not by the number of environments. This times, per control
+step of all N environments:
+
+- `full`: one step of N environments, the observation brought to the host
+- `halves_serial`: two groups of N/2, one after the other, each brought to the host
+- `halves_async`: both groups' steps dispatched before either is brought back
+- `halves_threads`: each group stepped in a loop by its own Python thread
+- `full_host` and `halves_pipelined`: as the engine would run them, with `--host-ms` of host
+  work (a sleep, standing for sensor, scoring and the round trip) between a group's observation
+  and its next step; the pipelined version dispatches one group's step before the host works on
+  the other's observation
+
+Run on the GPU machine: python -m triage_worker.overlap_probe --n 4096 --json OUT.json
+"""
+
+import argparse
+import json
+import sys
+import threading
+import time
+
+import numpy as np
+
+from . import backends, task
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=4096, help="environments in all (default 4096)")
+    ap.add_argument("--steps", type=int, default=30, help="timed control steps per variant (default 30)")
+    ap.add_argument("--host-ms", type=float, default=1.6, help="host work per step of all N, in ms (default 1.6: the engine's at 4096 on the H100)")
+    ap.add_argument("--json", help="write the results here")
+    args = ap.parse_args(argv)
+    if args.n < 2 or args.n % 2 or args.steps < 1 or args.host_ms < 0:
+        ap.error("--n must be even and at least 2, --steps at least 1, --host-ms at least 0")
+
+    import jax
+
+    b = backends.MjxBackend()
+    rng = np.random.default_rng(0)
+
+    def group(n, seed):
+        b.reset(n, seed, np.ones(n), np.ones(n))
+        return {"mb": b.mb, "d": b.d, "target": b.target, "n": n}
+
+    def actions(g):
+        return rng.uniform(-1, 1, (g["n"], task.ACT_DIM)).astype(np.float32)
+
+    def dispatch(g):
+        dtype = g["d"].qpos.dtype
+        g["d"], packed = b._step(g["mb"], g["d"], b.jnp.asarray(actions(g), dtype=dtype), g["target"])
+        return packed
+
+    def fetch(packed):
+        out = np.asarray(packed)
+        if not np.all(np.isfinite(out)):
+            raise RuntimeError("MJX returned non-finite observations")
+        return out
+
+    full = group(args.n, 1)
+    halves = [group(args.n // 2, 2), group(args.n // 2, 3)]
+    t0 = time.perf_counter()
+    for g in [full, *halves]:
+        for _ in range(2):
+            fetch(dispatch(g))
+    print(f"compiled and warmed up in {time.perf_counter() - t0:.1f} s on {jax.devices()[0]}", file=sys.stderr)
+    host = args.host_ms / 1000.0
+    results = {"n": args.n, "steps": args.steps, "host_ms": args.host_ms, "device": str(jax.devices()[0])}
+
+    def timed(name, body):
+        t = time.perf_counter()
+        extra = body()
+        ms = (time.perf_counter() - t) * 1000.0 / args.steps
+        results[name] = {"ms_per_step": ms, "env_steps_per_s": args.n / ms * 1000.0, **(extra or {})}
+        print(f"{name:>18}: {ms:8.2f} ms a step of {args.n}  {args.n / ms * 1000.0:10.0f} env-steps/s", file=sys.stderr)
+
+    def run_full():
+        for _ in range(args.steps):
+            fetch(dispatch(full))
+
+    def run_serial():
+        for _ in range(args.steps):
+            for g in halves:
+                fetch(dispatch(g))
+
+    def run_async():
+        call = 0.0
+        for _ in range(args.steps):
+            t = time.perf_counter()
+            p = [dispatch(g) for g in halves]
+            call += time.perf_counter() - t
+            for q in p:
+                fetch(q)
+        return {"dispatch_ms_per_step": call * 1000.0 / args.steps}
+
+    def run_threads():
+        def loop(g):
+            for _ in range(args.steps):
+                fetch(dispatch(g))
+
+        ts = [threading.Thread(target=loop, args=(g,)) for g in halves]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+
+    def run_full_host():
+        for _ in range(args.steps):
+            fetch(dispatch(full))
+            time.sleep(host)
+
+    def run_pipelined():
+        pending = [dispatch(g) for g in halves]
+        for _ in range(args.steps):
+            for i, g in enumerate(halves):
+                fetch(pending[i])
+                time.sleep(host / 2)
+                pending[i] = dispatch(g)
+        for q in pending:
+            fetch(q)
+
+    timed("full", run_full)
+    timed("halves_serial", run_serial)
+    timed("halves_async", run_async)
+    timed("halves_threads", run_threads)
+    timed("full_host", run_full_host)
+    timed("halves_pipelined", run_pipelined)
+    timed("full_again", run_full)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
