@@ -39,22 +39,10 @@ const FUSED_ROWS: u32 = 32;
 const FUSED_MAX_WIDTH: usize = 256;
 const FUSED_MAX_LAYERS: usize = 8;
 const FUSED_SHARED_BYTES: u32 = 2048 * 16;
-/// The pair kernel (`dense_pair`, two layers in one dispatch): rows per workgroup, the most
-/// inputs of its first layer and outputs of its second, and its workgroup memory.
-const PAIR_ROWS: u32 = 64;
-const PAIR_MAX_K1: usize = 44;
-const PAIR_MAX_OUTPUTS: usize = 256;
-const PAIR_SHARED_BYTES: u32 = (748 + 272 + 1024) * 16;
 /// Workgroup memory of the double-buffered 128 x 128 kernel and the shallow-layer kernel
 /// (`da` and `db` in `dense.wgsl`), and the most inputs the shallow one takes.
 const DB_SHARED_BYTES: u32 = 2048 * 16;
 const SHALLOW_MAX_K: usize = 48;
-/// By default, on a software adapter, each fitting pair of layers whose second layer has more
-/// than this many outputs (the ensemble's first two) runs on the pair kernel at every batch
-/// size (lavapipe, 2 cores: the ensemble pass 17-18% faster at 256-4096 rows,
-/// `experiments/results/kernels-lavapipe-stop15-*.json`). Not on hardware:
-/// on the H100 the pair took 1.6x the time of the two layers' own kernels at 1024-65536 rows.
-const PAIR_MIN_OUTPUTS: usize = 128;
 /// Floats of zeros after the packed weights: the fused kernel's narrow layers read up to 3
 /// vec4s past a weight row (on padding quads whose sums are dropped).
 const WEIGHT_TAIL: usize = 16;
@@ -105,21 +93,14 @@ pub struct GpuOptions {
     /// Run the ensemble's last layer per member and the epistemic kernel after it, instead of
     /// the one-dispatch head (`ensemble_head`); for comparison in benchmarks and tests.
     pub split_head: bool,
-    /// The batch size from which pairs of layers that fit the pair kernel (`dense_pair`: a
-    /// first layer of at most 44 inputs, whole vec4s, then one of at most 256 outputs) run as
-    /// one dispatch, the hidden layer between them kept in workgroup memory. Default: on a
-    /// software adapter, pairs whose second layer has more than 128 outputs (the ensemble's
-    /// first two layers) at every batch size; none on hardware (slower on the H100).
-    /// `Some(r)`: every fitting pair from `r` rows (`Some(0)`: always; `Some(usize::MAX)`:
-    /// never).
-    pub pair_rows: Option<usize>,
 }
 
 /// The dense layers' kernels.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum Tiles {
-    /// `h100` on a hardware adapter; `small4` on a software one (lavapipe: fastest there at
-    /// every measured size, `experiments/results/kernels-cpu-lavapipe.md`).
+    /// `h100` on a hardware adapter; `software` on a software one (lavapipe: fastest there at
+    /// every measured size, `experiments/results/kernels-cpu-lavapipe.md`), or `small4` where
+    /// it lacks 32 KiB of workgroup memory.
     #[default]
     Auto,
     /// Per layer and call, the kernel the H100 measured fastest for that layer's shape and the
@@ -149,6 +130,9 @@ pub enum Tiles {
     /// As `vec4`, with two sets of tiles in workgroup memory (one barrier a k-step instead of
     /// two); needs 32 KiB of workgroup memory.
     Vec4db,
+    /// Wide layers whose inputs are whole vec4s on the double-buffered 128 x 128 kernel (as
+    /// `vec4db`), the others as `small4`; needs 32 KiB of workgroup memory.
+    Software,
     /// Layers of at most 48 inputs that are whole vec4s (the first layers) on 64 x 64 tiles
     /// that take the whole k range at once (one barrier); the others on scalar 64 x 64 tiles.
     /// Needs 32 KiB of workgroup memory.
@@ -624,13 +608,6 @@ impl MlpPasses {
     }
 }
 
-/// Whether the pair kernel takes layer `a` and the layer `b` after it: `a` of at most
-/// [`PAIR_MAX_K1`] inputs, whole vec4s (its input rows are read as scalars, any stride), `b` of
-/// at most [`PAIR_MAX_OUTPUTS`] outputs.
-fn pair_fits(a: &StackedLayer, b: &StackedLayer) -> bool {
-    a.k <= PAIR_MAX_K1 && a.k.is_multiple_of(4) && b.k == a.n && b.n <= PAIR_MAX_OUTPUTS
-}
-
 /// Whether the fused kernel holds an MLP of these stacked layers.
 fn fused_fits(layers: &[StackedLayer]) -> bool {
     layers.len() <= FUSED_MAX_LAYERS && layers.iter().all(|l| l.k <= FUSED_MAX_WIDTH && l.n <= FUSED_MAX_WIDTH)
@@ -673,10 +650,6 @@ struct LayerPass {
     kernels: Vec<(Kernel, wgpu::BindGroup)>,
     /// With `Tiles::H100`: the layer's shape, from which the kernel is chosen per call.
     auto: Option<AutoShape>,
-    /// Where this layer and the one before it run as a pair (they fit the pair kernel, and the
-    /// option or the default rule takes them): its bind group (both layers' parameters, the
-    /// first's input, this one's output).
-    pair: Option<wgpu::BindGroup>,
 }
 
 /// Which dense kernel a layer runs on.
@@ -898,10 +871,6 @@ pub struct GpuBackend {
     dense: [Option<wgpu::ComputePipeline>; 9],
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
-    /// `dense_pair`, unless pairs are never used or the adapter lacks its workgroup memory.
-    pair: Option<wgpu::ComputePipeline>,
-    /// Pairs of layers run as one dispatch from this many rows ([`GpuOptions::pair_rows`]).
-    pair_rows: usize,
     mahalanobis: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
     finalize: wgpu::ComputePipeline,
@@ -1027,14 +996,17 @@ impl GpuBackend {
         }
         let adapter = select_adapter(opts)?;
         let info = summary(&adapter.get_info());
+        let limits = adapter.limits();
         // auto: the H100's per-layer rules on hardware; on a software adapter (a CPU running
-        // the shaders) the vec4-read 64 x 64 tiles, which were fastest there at every size
+        // the shaders) the double-buffered 128 x 128 kernel for wide layers and vec4-read
+        // 64 x 64 tiles for the others, fastest there at every measured size (vec4-read 64 x 64
+        // tiles throughout where the adapter lacks the first one's workgroup memory)
         let tiles = match opts.tiles {
+            Tiles::Auto if info.software && limits.max_compute_workgroup_storage_size >= DB_SHARED_BYTES => Tiles::Software,
             Tiles::Auto if info.software => Tiles::Small4,
             Tiles::Auto => Tiles::H100,
             t => t,
         };
-        let limits = adapter.limits();
         // GPU timestamps around each submission's compute pass, where the adapter has them
         let timestamps = adapter.features().contains(wgpu::Features::TIMESTAMP_QUERY);
         let mut features = if timestamps { wgpu::Features::TIMESTAMP_QUERY } else { wgpu::Features::empty() };
@@ -1134,20 +1106,12 @@ impl GpuBackend {
         let dense_src = format!("{MLP_WGSL}\n{DENSE_WGSL}");
         let shared = limits.max_compute_workgroup_storage_size;
         let dense_pipes = Kernel::ALL.map(|k| (k.large_shared().is_none_or(|b| b <= shared)).then(|| pipeline(&device, &dense_src, k.entry(), unchecked)));
-        if let (Tiles::Vec4db | Tiles::Shallow, false) = (tiles, DB_SHARED_BYTES <= shared) {
+        if let (Tiles::Vec4db | Tiles::Shallow | Tiles::Software, false) = (tiles, DB_SHARED_BYTES <= shared) {
             return Err(TriageError::Config(format!(
                 "--tiles {} needs {DB_SHARED_BYTES} bytes of workgroup memory; {info} offers {shared}; use another --tiles",
                 clap::ValueEnum::to_possible_value(&tiles).map(|v| v.get_name().to_string()).unwrap_or_default()
             )));
         }
-        // the pair kernel, where the adapter has its workgroup memory and it may be used
-        let pair_rows = match opts.pair_rows {
-            Some(r) => r,
-            None if info.software => 0,
-            None => usize::MAX,
-        };
-        let pair_pipe = (pair_rows != usize::MAX && tiles != Tiles::Fused && limits.max_compute_workgroup_storage_size >= PAIR_SHARED_BYTES)
-            .then(|| pipeline(&device, &dense_src, "dense_pair", unchecked));
         let fused_pipe = if tiles == Tiles::Fused {
             if limits.max_compute_workgroup_storage_size < FUSED_SHARED_BYTES {
                 return Err(TriageError::Config(format!(
@@ -1246,7 +1210,8 @@ impl GpuBackend {
                 let small4 = if whole_vec4s { Kernel::Small4V } else { Kernel::Small4 };
                 let kernel = match (wide, whole_vec4s, layer_tiles) {
                     (true, true, Tiles::Vec4) => Kernel::Vec4,
-                    (true, true, Tiles::Vec4db) => Kernel::Vec4Db,
+                    (true, true, Tiles::Vec4db | Tiles::Software) => Kernel::Vec4Db,
+                    (_, _, Tiles::Software) => small4,
                     (_, true, Tiles::Shallow) if l.k <= SHALLOW_MAX_K => Kernel::Shallow,
                     (true, _, Tiles::Wide) => Kernel::Wide,
                     (_, _, Tiles::Small4) => small4,
@@ -1269,18 +1234,7 @@ impl GpuBackend {
                 let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s };
                 let auto = (layer_tiles == Tiles::H100).then_some(shape);
                 let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
-                // this layer and the one before in one dispatch, where they fit the pair
-                // kernel: both parameter blocks, the first layer's input, this one's output
-                // (every fitting pair where the option set the rows, else only wide ones)
-                let taken = |a: &StackedLayer| pair_fits(a, l) && (opts.pair_rows.is_some() || l.n > PAIR_MIN_OUTPUTS);
-                let pair = match (&pair_pipe, i.checked_sub(1)) {
-                    (Some(pipe), Some(j)) if taken(&layers[j]) => {
-                        let x1 = if j == 0 { first_in } else { &outs[j - 1] };
-                        Some(bind(&device, pipe, &[(0, &ubuf), (7, &passes[j].uniform), (1, &weights), (4, &weights), (2, x1), (3, y), (6, y)]))
-                    }
-                    _ => None,
-                };
-                passes.push(LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto, pair });
+                passes.push(LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto });
             }
             passes
         };
@@ -1400,8 +1354,6 @@ impl GpuBackend {
             queue,
             dense: dense_pipes,
             fused: fused_pipe,
-            pair: pair_pipe,
-            pair_rows,
             mahalanobis: mahal_pipe,
             select: select_pipe,
             finalize: finalize_pipe,
@@ -1520,23 +1472,7 @@ impl GpuBackend {
                 return;
             }
         };
-        let mut i = 0;
-        while i < layers.len() {
-            let l = &layers[i];
-            // the next layer and this one as a pair, where it fits and the batch asks for it
-            if let Some(bind) = layers.get(i + 1).and_then(|next| next.pair.as_ref()).filter(|_| n >= self.pair_rows) {
-                let next = &layers[i + 1];
-                pass.set_pipeline(self.pair.as_ref().expect("pair bind groups come with the pipeline"));
-                pass.set_bind_group(0, bind, &[]);
-                pass.dispatch_workgroups(1, groups(n, PAIR_ROWS), next.members);
-                self.mark(pass, || {
-                    let m = if next.members > 1 { format!(", {} members", next.members) } else { String::new() };
-                    format!("{what} layers {}-{} ({}x{}x{}{m}, dense_pair)", i + 1, i + 2, l.params.k, l.params.n, next.params.n)
-                });
-                i += 2;
-                continue;
-            }
-            i += 1;
+        for (i, l) in layers.iter().enumerate() {
             let (kernel, bind) = match l.auto {
                 Some(shape) => {
                     let k = auto_kernel(shape, n, self.auto_vec4_rows);
@@ -1551,7 +1487,7 @@ impl GpuBackend {
             pass.dispatch_workgroups(l.out_cols.div_ceil(cols), groups(n, rows), l.members);
             self.mark(pass, || {
                 let m = if l.members > 1 { format!(", {} members", l.members) } else { String::new() };
-                format!("{what} layer {} ({}x{}{m}, {})", i, l.params.k, l.params.n, kernel.entry())
+                format!("{what} layer {} ({}x{}{m}, {})", i + 1, l.params.k, l.params.n, kernel.entry())
             });
         }
     }
@@ -1694,6 +1630,7 @@ impl ScoringBackend for GpuBackend {
             Tiles::Splitk => ", split-k 16x64 tiles",
             Tiles::Vec4db => ", double-buffered 128x128 vec4 tiles for wide layers",
             Tiles::Shallow => ", whole-k 64x64 tiles for shallow layers",
+            Tiles::Software => ", double-buffered 128x128 vec4 tiles for wide layers, 64x64 vec4 reads for the others",
             Tiles::Fused => ", fused MLPs",
         };
         let checks = if self.checked { ", checked shaders" } else { "" };

@@ -243,15 +243,6 @@ struct GpuArgs {
     /// head cannot take).
     #[arg(long, default_value_t = false)]
     split_head: bool,
-    /// Run every pair of layers that fits the pair kernel (a first layer of at most 44 inputs,
-    /// then one of at most 256 outputs) as one dispatch from this many rows, on any adapter
-    /// (0: always). Default: the ensemble's first two layers on a software adapter (faster on
-    /// lavapipe), none on hardware (1.6x slower on the H100).
-    #[arg(long, conflicts_with = "no_pair")]
-    pair_rows: Option<usize>,
-    /// Never run two layers as one dispatch (each layer on its own kernel).
-    #[arg(long, default_value_t = false)]
-    no_pair: bool,
 }
 
 impl GpuArgs {
@@ -268,7 +259,6 @@ impl GpuArgs {
             max_groups: None,
             profile: self.profile,
             split_head: self.split_head,
-            pair_rows: if self.no_pair { Some(usize::MAX) } else { self.pair_rows },
         }
     }
 }

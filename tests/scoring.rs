@@ -220,14 +220,13 @@ fn parity(shape: SpecShape, sizes: &[usize], tag: &str) {
 /// Every tile kernel choice (64 x 64, 128 x 128, 128 x 128 with vec4 reads, auto (the adapter's
 /// choice), h100 (the H100's per-layer rules, which here switch kernels from 64 rows), 64 x 64
 /// with vec4 reads, 256 x 16 for narrow layers, split-k 16 x 64 tiles, double-buffered 128 x 128,
-/// whole-k 64 x 64 for shallow layers, and whole MLPs fused),
-/// with and without wgpu's shader runtime checks, against the CPU; every layer on its own (the
-/// pair kernel has its own test).
+/// whole-k 64 x 64 for shallow layers, the software rule, and whole MLPs fused),
+/// with and without wgpu's shader runtime checks, against the CPU.
 fn parity_chunked(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>) {
-    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Auto, common::Tiles::H100, common::Tiles::Small4, common::Tiles::Narrow, common::Tiles::Splitk, common::Tiles::Vec4db, common::Tiles::Shallow, common::Tiles::Fused] {
+    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Auto, common::Tiles::H100, common::Tiles::Small4, common::Tiles::Narrow, common::Tiles::Splitk, common::Tiles::Vec4db, common::Tiles::Shallow, common::Tiles::Software, common::Tiles::Fused] {
         for checked in [false, true] {
             let name = format!("{tag}_{tiles:?}{}", if checked { "_checked" } else { "" });
-            let opts = GpuOptions { members_per_dispatch: members, tiles, checked_shaders: checked, pair_rows: Some(usize::MAX), ..common::gpu_options() };
+            let opts = GpuOptions { members_per_dispatch: members, tiles, checked_shaders: checked, ..common::gpu_options() };
             parity_variant(shape.clone(), sizes, &name, &opts);
         }
     }
@@ -496,12 +495,7 @@ fn gpu_spin_wait_and_profile_give_the_same_bits() {
     let Some(total) = profiled.last_device_seconds() else { return };
     let prof = profiled.last_profile();
     let labels: Vec<&str> = prof.iter().map(|(l, _)| l.as_str()).collect();
-    // a dispatch per layer, or one for a pair of layers ("layers 1-2", the pair kernel)
-    let layers = |what: &str| {
-        let one = labels.iter().filter(|l| l.starts_with(&format!("{what} layer "))).count();
-        one + 2 * labels.iter().filter(|l| l.starts_with(&format!("{what} layers "))).count()
-    };
-    let dispatches = |what: &str| labels.iter().filter(|l| l.starts_with(&format!("{what} layer"))).count();
+    let layers = |what: &str| labels.iter().filter(|l| l.starts_with(&format!("{what} layer "))).count();
     assert_eq!(labels.first(), Some(&"mahalanobis"));
     assert_eq!(labels.last(), Some(&"finalize"));
     // the ensemble's last layer and the epistemic score: one head dispatch, or two kernels
@@ -509,7 +503,7 @@ fn gpu_spin_wait_and_profile_give_the_same_bits() {
     assert!((head || labels.contains(&"epistemic")) && labels.contains(&"select"), "{labels:?}");
     assert_eq!(layers("ensemble") + head as usize, spec.ensemble[0].layers.len(), "{labels:?}");
     assert_eq!(layers("policy"), spec.policy.layers.len(), "{labels:?}");
-    assert_eq!(labels.len(), 4 + dispatches("ensemble") + dispatches("policy"));
+    assert_eq!(labels.len(), 4 + layers("ensemble") + layers("policy"));
     let sum: f64 = prof.iter().map(|(_, s)| s).sum();
     assert!(prof.iter().all(|(_, s)| *s >= 0.0) && sum <= total * (1.0 + 1e-9) + 1e-12, "{sum} > {total}");
 }
@@ -571,38 +565,15 @@ fn gpu_cpu_parity_ensemble_head() {
     parity_tweaked(plain, &[1, 70], "parity_head_no_denorm", &common::gpu_options(), |s| s.ensemble.iter_mut().for_each(|m| m.output_denorm = None));
 }
 
-/// The pair kernel (two layers in one dispatch, the hidden layer kept in workgroup memory)
-/// forced on every pair that fits, against the CPU: the default shapes (the ensemble's 44-256-256
-/// and the policy's 36-256-128, whose input is standardised and clipped), with and without the
-/// runtime checks and with members split over dispatches; and odd widths (a hidden layer of 20,
-/// not a whole k-step; a second layer of 132 and 200 outputs, not whole 128-column halves;
-/// three hidden layers, so that a plain layer follows the pair; other activations).
+/// `--tiles software` (a software adapter's default) runs the wide layers whose inputs are whole
+/// vec4s (the ensemble's 44-256-256, the policy's 36-256-128) on the double-buffered 128 x 128
+/// kernel and the others (the policy's 128-64-8) on vec4-read 64 x 64 tiles, as its profile
+/// says; the numbers themselves are checked in `parity_chunked`.
 #[test]
-fn gpu_cpu_parity_pair() {
-    for checked in [false, true] {
-        let opts = GpuOptions { pair_rows: Some(0), checked_shaders: checked, ..common::gpu_options() };
-        parity_variant(SpecShape::default(), &[1, 63, 64, 65, 1000, 4097], &format!("parity_pair_{checked}"), &opts);
-    }
-    let chunked = GpuOptions { pair_rows: Some(0), members_per_dispatch: Some(2), ..common::gpu_options() };
-    parity_variant(SpecShape::default(), &[65, 130], "parity_pair_chunked", &chunked);
-    let odd = SpecShape {
-        obs_dim: 12,
-        act_dim: 4,
-        inactive: vec![5],
-        members: 3,
-        ensemble_hidden: vec![20, 132, 24],
-        ensemble_act: Activation::Tanh,
-        policy_hidden: vec![256, 200],
-        policy_act: Activation::Elu,
-    };
-    parity_variant(odd, &[1, 63, 64, 65, 300], "parity_pair_odd", &GpuOptions { pair_rows: Some(0), ..common::gpu_options() });
-    // from 100 rows only: the smaller batches take the layers one by one
-    parity_variant(SpecShape::default(), &[99, 100, 101], "parity_pair_from", &GpuOptions { pair_rows: Some(100), ..common::gpu_options() });
-    // and the profile says so: below 100 rows every layer on its own, from 100 the ensemble's
-    // and the policy's first two layers as pairs
-    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("pair_profile"));
+fn software_tiles_choose_their_kernels() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("software_profile"));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
-    let opts = GpuOptions { pair_rows: Some(100), profile: true, ..common::gpu_options() };
+    let opts = GpuOptions { tiles: common::Tiles::Software, profile: true, ..common::gpu_options() };
     let mut gpu = match triage::gpu::GpuBackend::new(spec.clone(), 100, &opts) {
         Ok(g) => g,
         Err(e) => {
@@ -611,22 +582,26 @@ fn gpu_cpu_parity_pair() {
             return;
         }
     };
-    for (n, pairs) in [(99, 0), (100, 2)] {
-        let raw = rows(&mut rng, n, spec.obs_dim, 0.5);
-        let mut actions = vec![0.0; n * spec.act_dim];
-        let (mut alea, mut epis) = (vec![0.0; n], vec![0.0; n]);
-        gpu.aleatoric(&raw, &mut alea).unwrap();
-        gpu.epistemic(&raw, &actions.clone(), &raw, &mut epis, None).unwrap();
-        let mut labels: Vec<String> = gpu.last_profile().into_iter().map(|(l, _)| l).collect();
-        gpu.policy(&raw, &mut actions).unwrap();
-        labels.extend(gpu.last_profile().into_iter().map(|(l, _)| l));
-        if labels.is_empty() {
-            return; // no timestamps on this adapter
-        }
-        let found: Vec<&String> = labels.iter().filter(|l| l.ends_with("dense_pair)")).collect();
-        assert_eq!(found.len(), pairs, "N={n}: {labels:?}");
-        if pairs > 0 {
-            assert!(found[0].starts_with("ensemble layers 1-2 (44x256x256, 5 members") && found[1].starts_with("policy layers 1-2 (36x256x128"), "{found:?}");
-        }
+    let n = 100;
+    let raw = rows(&mut rng, n, spec.obs_dim, 0.5);
+    let mut actions = vec![0.0; n * spec.act_dim];
+    let mut epis = vec![0.0; n];
+    gpu.epistemic(&raw, &actions.clone(), &raw, &mut epis, None).unwrap();
+    let mut labels: Vec<String> = gpu.last_profile().into_iter().map(|(l, _)| l).collect();
+    gpu.policy(&raw, &mut actions).unwrap();
+    labels.extend(gpu.last_profile().into_iter().map(|(l, _)| l));
+    if labels.is_empty() {
+        return; // no timestamps on this adapter
+    }
+    let kernel = |prefix: &str| labels.iter().find(|l| l.starts_with(prefix)).map(|l| l.rsplit(", ").next().unwrap_or("").trim_end_matches(')').to_string());
+    for (layer, want) in [
+        ("ensemble layer 1 (44x256", "dense_vec4db"),
+        ("ensemble layer 2 (256x256", "dense_vec4db"),
+        ("policy layer 1 (36x256", "dense_vec4db"),
+        ("policy layer 2 (256x128", "dense_vec4db"),
+        ("policy layer 3 (128x64", "dense_small4v"),
+        ("policy layer 4 (64x8", "dense_small4v"),
+    ] {
+        assert_eq!(kernel(layer).as_deref(), Some(want), "{layer}: {labels:?}");
     }
 }
