@@ -297,30 +297,38 @@ fn load_quads(o: Origin, kt: u32, ar: u32, aq: u32, bk: u32, bq: u32) -> Quads {
   return Quads(load_x4(o.row0 + ar, kt + aq * 4u, o.xbase, o.nbase), load_w4(kt + bk, o.col0 + bq * 4u, o.wbase));
 }
 
+// Which vec4s of the tiles an invocation of the 128 x 128 vec4 kernels reads: A rows ar0 and
+// ar0 + 64 at k quad aq, B rows bk0 and bk0 + 8 at column quad bq.
+struct Reads128 { ar0: u32, aq: u32, bk0: u32, bq: u32 }
+
+fn reads128(tid: u32) -> Reads128 {
+  return Reads128(tid / 4u, tid % 4u, tid / 32u, tid % 32u);
+}
+
+// Both of those vec4 pairs at k-step kt.
+struct Quads2 { q0: Quads, q1: Quads }
+
+fn load_quads128(o: Origin, kt: u32, r: Reads128) -> Quads2 {
+  return Quads2(load_quads(o, kt, r.ar0, r.aq, r.bk0, r.bq), load_quads(o, kt, r.ar0 + 64u, r.aq, r.bk0 + 8u, r.bq));
+}
+
 @compute @workgroup_size(16, 16, 1)
 fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
   let o = tile_origin(wid, lid, WM, WN, 16u);
-  // which vec4s of the tiles this invocation reads: A rows ar0 and ar0 + 64 at k quad aq,
-  // B rows bk0 and bk0 + 8 at column quad bq
-  let ar0 = o.tid / 4u;
-  let aq = o.tid % 4u;
-  let bk0 = o.tid / 32u;
-  let bq = o.tid % 32u;
-  var q0 = load_quads(o, 0u, ar0, aq, bk0, bq);
-  var q1 = load_quads(o, 0u, ar0 + 64u, aq, bk0 + 8u, bq);
+  let r = reads128(o.tid);
+  var q = load_quads128(o, 0u, r);
   var acc: Block8x8; // zero-initialised (WGSL)
 
   for (var kt = 0u; kt < p.k; kt += WK) {
     // A is stored transposed ([k][row]), B as it is ([k][column quad])
-    store_a_quad(aq * 4u, WA_ROW, ar0, q0.a);
-    store_a_quad(aq * 4u, WA_ROW, ar0 + 64u, q1.a);
-    wb[bk0 * 32u + bq] = q0.b;
-    wb[(bk0 + 8u) * 32u + bq] = q1.b;
+    store_a_quad(r.aq * 4u, WA_ROW, r.ar0, q.q0.a);
+    store_a_quad(r.aq * 4u, WA_ROW, r.ar0 + 64u, q.q1.a);
+    wb[r.bk0 * 32u + r.bq] = q.q0.b;
+    wb[(r.bk0 + 8u) * 32u + r.bq] = q.q1.b;
     workgroupBarrier();
     let kn = kt + WK;
     if (kn < p.k) {
-      q0 = load_quads(o, kn, ar0, aq, bk0, bq);
-      q1 = load_quads(o, kn, ar0 + 64u, aq, bk0 + 8u, bq);
+      q = load_quads128(o, kn, r);
     }
     multiply_tile(&acc, lid.x, lid.y);
     workgroupBarrier();
@@ -548,33 +556,27 @@ fn db_store_a(ts: u32, ka: u32, r: u32, v: vec4<f32>) {
   da[da_at(ts, ka + 3u, q)][c] = v.w;
 }
 
-// An invocation's tile reads of one k-step (A rows ar0 and ar0 + 64 at k quad aq, B rows bk0
-// and bk0 + 8 at column quad bq) into tile set `ts`.
-fn db_store(ts: u32, ar0: u32, aq: u32, bk0: u32, bq: u32, q0: Quads, q1: Quads) {
-  db_store_a(ts, aq * 4u, ar0, q0.a);
-  db_store_a(ts, aq * 4u, ar0 + 64u, q1.a);
-  db[ts * DB_SET + bk0 * 32u + bq] = q0.b;
-  db[ts * DB_SET + (bk0 + 8u) * 32u + bq] = q1.b;
+// An invocation's tile reads of one k-step into tile set `ts`.
+fn db_store(ts: u32, r: Reads128, q: Quads2) {
+  db_store_a(ts, r.aq * 4u, r.ar0, q.q0.a);
+  db_store_a(ts, r.aq * 4u, r.ar0 + 64u, q.q1.a);
+  db[ts * DB_SET + r.bk0 * 32u + r.bq] = q.q0.b;
+  db[ts * DB_SET + (r.bk0 + 8u) * 32u + r.bq] = q.q1.b;
 }
 
 @compute @workgroup_size(16, 16, 1)
 fn dense_vec4db(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
   let o = tile_origin(wid, lid, WM, WN, 16u);
-  let ar0 = o.tid / 4u;
-  let aq = o.tid % 4u;
-  let bk0 = o.tid / 32u;
-  let bq = o.tid % 32u;
-  var q0 = load_quads(o, 0u, ar0, aq, bk0, bq);
-  var q1 = load_quads(o, 0u, ar0 + 64u, aq, bk0 + 8u, bq);
-  db_store(0u, ar0, aq, bk0, bq, q0, q1);
+  let r = reads128(o.tid);
+  var q = load_quads128(o, 0u, r);
+  db_store(0u, r, q);
   workgroupBarrier();
   var acc: Block8x8; // zero-initialised (WGSL)
   var ts = 0u;
   for (var kt = 0u; kt < p.k; kt += WK) {
     let kn = kt + WK;
     if (kn < p.k) {
-      q0 = load_quads(o, kn, ar0, aq, bk0, bq);
-      q1 = load_quads(o, kn, ar0 + 64u, aq, bk0 + 8u, bq);
+      q = load_quads128(o, kn, r);
     }
     for (var kk = 0u; kk < WK; kk++) {
       let a = da_at(ts, kk, lid.y * 2u);
@@ -583,7 +585,7 @@ fn dense_vec4db(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup
     }
     // the other tile set was last read before the previous barrier
     if (kn < p.k) {
-      db_store(1u - ts, ar0, aq, bk0, bq, q0, q1);
+      db_store(1u - ts, r, q);
     }
     workgroupBarrier();
     ts = 1u - ts;
