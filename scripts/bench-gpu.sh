@@ -16,6 +16,9 @@
 #       ROUNDS (default 3) interleaved rounds at RATIO_N (default 4096) environments: the engine's
 #       tuned loop, bare MJX through the worker, the JAX reference (RATIO_REF=0 skips it); the
 #       report gives each round's ratios and their median
+#   source .device/env.sh && bash scripts/bench-gpu.sh probe     "$OUT"
+#       whether two groups' MJX steps overlap on the GPU in one process (overlap_probe.py; three
+#       MJX compilations, about a minute without a warm JAX_COMPILATION_CACHE_DIR)
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
@@ -35,13 +38,13 @@
 # LOOP_SIZES and SIZES2 (the plain loop's sizes, and the tuned ones'; empty skips), GROUPS2=1 (also 2 groups),
 # FUSED_LOOP=1 (also the tuned loop with --tiles fused), PIPES_LOOP=0 (not stop 11's loop),
 # PHYSICS_PIPES=0 (bare MJX through the shared file only),
-# REF_SIZES (the full reference loop's sizes; default SIZES); for a dry
+# REF_SIZES (the full reference loop's sizes; default SIZES), PROBE_STEPS (the probe's timed steps, default 30); for a dry
 # run on a machine without a GPU: PHYSICS=mujoco GPU_FLAGS=--allow-software SIZES=64 STEPS=3.
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|scaling OUT}
-out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|scaling OUT}
+part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|probe|scaling OUT}
+out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|probe|scaling OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
 bundle=${BUNDLE:-.device-bundle}
 sizes=${SIZES:-256,1024,4096,16384}
@@ -165,6 +168,11 @@ case "$part" in
       pack
     done
     ;;
+  probe)
+    # whether two groups' MJX steps overlap on the GPU inside one process (issue 7's round
+    # trip): python_env/triage_worker/overlap_probe.py at RATIO_N environments
+    PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run probe "$TRIAGE_PYTHON" -m triage_worker.overlap_probe --n "${RATIO_N:-4096}" --steps "${PROBE_STEPS:-30}" --json "$out/probe.json"
+    ;;
   scaling)
     ngpu=$(nvidia-smi -L 2>/dev/null | wc -l)
     for g in 1 2 4 8; do
@@ -174,7 +182,7 @@ case "$part" in
     done
     ;;
   *)
-    echo "bench-gpu.sh: unknown part '$part' (engine, kernels, loop, reference, ratio or scaling)" >&2
+    echo "bench-gpu.sh: unknown part '$part' (engine, kernels, loop, reference, ratio, probe or scaling)" >&2
     exit 2
     ;;
 esac

@@ -128,14 +128,14 @@ pub enum Tiles {
     /// batches, few outputs); the others on scalar 64 x 64 tiles.
     Splitk,
     /// As `vec4`, with two sets of tiles in workgroup memory (one barrier a k-step instead of
-    /// two); needs 32 KiB of workgroup memory.
+    /// two); needs 32 KiB of workgroup memory. Faster on lavapipe, 1.5x slower on the H100.
     Vec4db,
     /// Wide layers whose inputs are whole vec4s on the double-buffered 128 x 128 kernel (as
     /// `vec4db`), the others as `small4`; needs 32 KiB of workgroup memory.
     Software,
     /// Layers of at most 48 inputs that are whole vec4s (the first layers) on 64 x 64 tiles
     /// that take the whole k range at once (one barrier); the others on scalar 64 x 64 tiles.
-    /// Needs 32 KiB of workgroup memory.
+    /// Needs 32 KiB of workgroup memory. Slower than scalar 64 x 64 tiles on the H100.
     Shallow,
     /// Each MLP (the ensemble, all members at once, and the policy) in one dispatch: 32 rows of
     /// one member a workgroup through every layer, the activations kept in workgroup memory.

@@ -220,7 +220,7 @@ struct GpuArgs {
     #[arg(long, default_value_t = false)]
     allow_software: bool,
     /// The dense layers' kernels (each value is described below); auto picks per adapter: the
-    /// H100's per-layer, per-batch rules (`h100`) on hardware, `small4` on a software adapter.
+    /// H100's per-layer, per-batch rules (`h100`) on hardware, `software` on a software adapter.
     #[arg(long, value_enum, default_value_t = Tiles::Auto)]
     tiles: Tiles,
     /// Build the WGSL with wgpu's runtime checks (index clamping of workgroup and private

@@ -14,6 +14,9 @@ step of all N environments:
   and its next step; the pipelined version dispatches one group's step before the host works on
   the other's observation
 
+It compiles three MJX programs (about a minute on an H100 without a warm compilation cache;
+set JAX_COMPILATION_CACHE_DIR to keep them) and writes the JSON after every variant.
+
 Run on the GPU machine: python -m triage_worker.overlap_probe --n 4096 --json OUT.json
 """
 
@@ -41,7 +44,15 @@ def main(argv=None):
     import jax
 
     b = backends.MjxBackend()
+    jnp = b.jnp
     rng = np.random.default_rng(0)
+    results = {"n": args.n, "steps": args.steps, "host_ms": args.host_ms, "device": str(jax.devices()[0]), "compile_s": {}}
+
+    def save():
+        # after every variant, so that a run killed part way still leaves what it measured
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(results, f, indent=1)
 
     def group(n, seed):
         b.reset(n, seed, np.ones(n), np.ones(n))
@@ -52,7 +63,7 @@ def main(argv=None):
 
     def dispatch(g):
         dtype = g["d"].qpos.dtype
-        g["d"], packed = b._step(g["mb"], g["d"], b.jnp.asarray(actions(g), dtype=dtype), g["target"])
+        g["d"], packed = b._step(g["mb"], g["d"], jnp.asarray(actions(g), dtype=dtype), g["target"])
         return packed
 
     def fetch(packed):
@@ -61,22 +72,30 @@ def main(argv=None):
             raise RuntimeError("MJX returned non-finite observations")
         return out
 
-    full = group(args.n, 1)
+    def warm(name, gs):
+        t = time.perf_counter()
+        for g in gs:
+            for _ in range(2):
+                fetch(dispatch(g))
+        results["compile_s"][name] = time.perf_counter() - t
+        print(f"{name}: compiled and warmed up in {results['compile_s'][name]:.1f} s on {jax.devices()[0]}", file=sys.stderr, flush=True)
+        save()
+
+    # three compilations in all: the reset and the step at N/2, the step at N (the N-row
+    # state is the two halves' side by side, so that no reset compiles at N)
+    t = time.perf_counter()
     halves = [group(args.n // 2, 2), group(args.n // 2, 3)]
-    t0 = time.perf_counter()
-    for g in [full, *halves]:
-        for _ in range(2):
-            fetch(dispatch(g))
-    print(f"compiled and warmed up in {time.perf_counter() - t0:.1f} s on {jax.devices()[0]}", file=sys.stderr)
+    results["compile_s"]["reset"] = time.perf_counter() - t
+    warm("halves", halves)
     host = args.host_ms / 1000.0
-    results = {"n": args.n, "steps": args.steps, "host_ms": args.host_ms, "device": str(jax.devices()[0])}
 
     def timed(name, body):
         t = time.perf_counter()
         extra = body()
         ms = (time.perf_counter() - t) * 1000.0 / args.steps
         results[name] = {"ms_per_step": ms, "env_steps_per_s": args.n / ms * 1000.0, **(extra or {})}
-        print(f"{name:>18}: {ms:8.2f} ms a step of {args.n}  {args.n / ms * 1000.0:10.0f} env-steps/s", file=sys.stderr)
+        print(f"{name:>18}: {ms:8.2f} ms a step of {args.n}  {args.n / ms * 1000.0:10.0f} env-steps/s", file=sys.stderr, flush=True)
+        save()
 
     def run_full():
         for _ in range(args.steps):
@@ -123,16 +142,23 @@ def main(argv=None):
         for q in pending:
             fetch(q)
 
-    timed("full", run_full)
     timed("halves_serial", run_serial)
     timed("halves_async", run_async)
     timed("halves_threads", run_threads)
-    timed("full_host", run_full_host)
     timed("halves_pipelined", run_pipelined)
+    both = lambda *xs: jnp.concatenate(xs, axis=0)
+    batched = {k: both(*(getattr(g["mb"], k) for g in halves)) for k in ("body_mass", "body_inertia", "geom_friction")}
+    full = {
+        "mb": b.mx.tree_replace(batched),
+        "d": jax.tree_util.tree_map(both, halves[0]["d"], halves[1]["d"]),
+        "target": both(halves[0]["target"], halves[1]["target"]),
+        "n": args.n,
+    }
+    warm("full", [full])
+    timed("full", run_full)
+    timed("full_host", run_full_host)
+    timed("halves_serial_again", run_serial)
     timed("full_again", run_full)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=1)
 
 
 if __name__ == "__main__":
