@@ -703,7 +703,8 @@ impl Kernel {
         }
     }
 
-    /// Bytes of workgroup memory beyond WebGPU's guaranteed 16 KiB, where the kernel needs more.
+    /// The kernel's workgroup memory in bytes, where it needs more than WebGPU's guaranteed
+    /// 16 KiB (the adapter's limit decides whether it is built).
     fn large_shared(self) -> Option<u32> {
         matches!(self, Kernel::Vec4Db | Kernel::Shallow).then_some(DB_SHARED_BYTES)
     }
@@ -866,8 +867,8 @@ pub struct GpuBackend {
     adapter: AdapterSummary,
     device: wgpu::Device,
     queue: wgpu::Queue,
-    /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order.
-    /// Per [`Kernel`]; `None` where the adapter lacks the kernel's workgroup memory.
+    /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order; `None` where the adapter
+    /// lacks the kernel's workgroup memory.
     dense: [Option<wgpu::ComputePipeline>; 9],
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
