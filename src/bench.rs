@@ -148,19 +148,47 @@ impl BenchInputs {
     }
 }
 
-/// Runs whole steps of `n` rows for at least `time` (and at least one), so that a GPU that was
-/// idle has reached its clocks before anything is timed; returns how many ran.
-pub fn settle(backend: &mut dyn ScoringBackend, n: usize, seed: u64, time: Duration) -> Result<usize> {
+/// What [`settle`] did: steps run, seconds taken, and the median step time (device time where
+/// the backend has it, else wall time) of its first and last windows.
+#[derive(Debug, Clone, Copy)]
+pub struct Settled {
+    pub steps: usize,
+    pub seconds: f64,
+    pub first_us: f64,
+    pub last_us: f64,
+}
+
+/// Length of one of [`settle`]'s windows.
+const SETTLE_WINDOW: Duration = Duration::from_millis(250);
+
+/// Runs whole steps of `n` rows, so that a GPU that was idle has reached its clocks before
+/// anything is timed: for at least `min` (and at least one window of 250 ms and 3 steps), then
+/// for as long as a window's median step time is still more than 2% below the one before, up
+/// to `max` in all.
+pub fn settle(backend: &mut dyn ScoringBackend, n: usize, seed: u64, min: Duration, max: Duration) -> Result<Settled> {
     let inputs = BenchInputs::new(backend.spec(), n, seed);
     let input = inputs.step();
     let mut out = StepOutput::default();
     let start = Instant::now();
-    let mut steps = 0;
-    while steps == 0 || start.elapsed() < time {
-        backend.step(&input, &mut out)?;
-        steps += 1;
+    let (mut steps, mut first, mut last) = (0, None, f64::INFINITY);
+    loop {
+        let w = Instant::now();
+        let mut times = Vec::new();
+        while times.len() < 3 || w.elapsed() < SETTLE_WINDOW {
+            let t = Instant::now();
+            backend.step(&input, &mut out)?;
+            times.push(backend.last_device_seconds().unwrap_or_else(|| t.elapsed().as_secs_f64()) * 1e6);
+        }
+        steps += times.len();
+        let m = median(times);
+        let improving = m < 0.98 * last;
+        first.get_or_insert(m);
+        last = m;
+        let elapsed = start.elapsed();
+        if elapsed >= max || (elapsed >= min && !improving) {
+            return Ok(Settled { steps, seconds: elapsed.as_secs_f64(), first_us: first.unwrap_or(m), last_us: m });
+        }
     }
-    Ok(steps)
 }
 
 /// Times the four passes of one backend at one batch size (and the step's dispatches, where the

@@ -280,9 +280,14 @@ enum BenchCmd {
         warmup: usize,
         /// Seconds of whole steps at the largest size before the first timed cell of each
         /// backend, so that a GPU that was idle reaches its clocks first (an H100 idles at 345
-        /// MHz; without this the first sizes measured after a cold start came out up to 4x slow).
+        /// MHz; without this the first sizes measured after a cold start came out up to 4x slow,
+        /// and after 1 s of it still 20-40% slow); the steps then go on, in windows of 250 ms,
+        /// while a window's median step time is more than 2% below the one before (0: none).
         #[arg(long, default_value_t = 1.0)]
         settle_s: f64,
+        /// The most seconds the settling steps may take in all.
+        #[arg(long, default_value_t = 10.0)]
+        settle_max_s: f64,
         /// Minimum timed repetitions per cell.
         #[arg(long, default_value_t = 5)]
         min_reps: usize,
@@ -493,9 +498,14 @@ fn run() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Bench(BenchCmd::Kernels { sizes, backends, warmup, settle_s, min_reps, budget_s, seed, dispatches_json, out, gpu }) => {
+        Cmd::Bench(BenchCmd::Kernels { sizes, backends, warmup, settle_s, settle_max_s, min_reps, budget_s, seed, dispatches_json, out, gpu }) => {
             if sizes.is_empty() || sizes.contains(&0) {
                 bail!("--sizes needs positive batch sizes");
+            }
+            for (flag, v) in [("--budget-s", budget_s), ("--settle-s", settle_s), ("--settle-max-s", settle_max_s)] {
+                if !(v.is_finite() && (0.0..=86400.0).contains(&v)) {
+                    bail!("{flag} must be a number of seconds from 0 to 86400, not {v}");
+                }
             }
             let rep = Repeats { warmup, min_reps: min_reps.max(1), max_reps: 200, budget: std::time::Duration::from_secs_f64(budget_s) };
             let cap = *sizes.iter().max().unwrap();
@@ -530,8 +540,12 @@ fn run() -> Result<()> {
                 let mut backend = triage::make_backend(kind, spec, cap, &o).with_context(|| format!("creating the {kind:?} backend"))?;
                 eprintln!("bench: {}", backend.name());
                 if settle_s > 0.0 {
-                    let steps = bench::settle(backend.as_mut(), cap, seed, std::time::Duration::from_secs_f64(settle_s)).context("settling before the first cell")?;
-                    eprintln!("bench: settled with {steps} steps of {cap} rows ({settle_s} s)");
+                    let secs = |s: f64| std::time::Duration::from_secs_f64(s);
+                    let s = bench::settle(backend.as_mut(), cap, seed, secs(settle_s), secs(settle_max_s.max(settle_s))).context("settling before the first cell")?;
+                    eprintln!(
+                        "bench: settled with {} steps of {cap} rows in {:.1} s: median step {:.1} us in the first 250 ms, {:.1} us in the last",
+                        s.steps, s.seconds, s.first_us, s.last_us
+                    );
                 }
                 for &n in &sizes {
                     let r = bench::bench_backend_at(backend.as_mut(), n, rep, seed).with_context(|| format!("N = {n}"))?;

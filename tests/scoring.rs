@@ -605,3 +605,36 @@ fn software_tiles_choose_their_kernels() {
         assert_eq!(kernel(layer).as_deref(), Some(want), "{layer}: {labels:?}");
     }
 }
+
+/// `triage bench kernels` on the CPU backend at two tiny sizes: it settles first (and says so),
+/// writes a row per pass and size to its JSON, and refuses seconds that are not seconds.
+#[test]
+fn bench_kernels_settles_writes_json_and_refuses_bad_seconds() {
+    let dir = std::env::temp_dir().join(format!("triage-bench-kernels-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let json = dir.join("k.json");
+    let bench = |extra: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_triage"))
+            .args(["bench", "kernels", "--backends", "cpu", "--sizes", "8,16", "--warmup", "1", "--min-reps", "2"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = bench(&["--budget-s", "0.05", "--settle-s", "0.3", "--settle-max-s", "0.6", "--json", json.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("settled with") && err.contains("steps of 16 rows"), "{err}");
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for n in [8, 16] {
+        for pass in ["aleatoric", "ensemble+epistemic", "policy", "step"] {
+            let r = rows.iter().find(|r| r["n"] == n && r["pass"] == pass).unwrap_or_else(|| panic!("no {pass} row at N={n}: {rows:?}"));
+            assert!(r["median_us"].as_f64().unwrap() > 0.0, "{r}");
+        }
+    }
+    for (flag, v) in [("--budget-s", "-1"), ("--settle-s", "inf"), ("--settle-max-s", "NaN")] {
+        let out = bench(&[&format!("{flag}={v}")]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(flag) && err.contains("seconds"), "{flag}={v}: {err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
