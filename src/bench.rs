@@ -162,9 +162,9 @@ pub struct Settled {
 const SETTLE_WINDOW: Duration = Duration::from_millis(250);
 
 /// Runs whole steps of `n` rows, so that a GPU that was idle has reached its clocks before
-/// anything is timed: for at least `min` (and at least one window of 250 ms and 3 steps), then
-/// for as long as a window's median step time is still more than 2% below the one before, up
-/// to `max` in all.
+/// anything is timed: for at least `min` (in windows of at least 250 ms and 3 steps), then for
+/// as long as a window's median step time is still more than 2% below the one before, up to
+/// `max` in all (and at least one step).
 pub fn settle(backend: &mut dyn ScoringBackend, n: usize, seed: u64, min: Duration, max: Duration) -> Result<Settled> {
     let inputs = BenchInputs::new(backend.spec(), n, seed);
     let input = inputs.step();
@@ -174,7 +174,8 @@ pub fn settle(backend: &mut dyn ScoringBackend, n: usize, seed: u64, min: Durati
     loop {
         let w = Instant::now();
         let mut times = Vec::new();
-        while times.len() < 3 || w.elapsed() < SETTLE_WINDOW {
+        // at least one step; three and 250 ms unless the steps are so slow that `max` is up
+        while times.is_empty() || ((times.len() < 3 || w.elapsed() < SETTLE_WINDOW) && start.elapsed() < max) {
             let t = Instant::now();
             backend.step(&input, &mut out)?;
             times.push(backend.last_device_seconds().unwrap_or_else(|| t.elapsed().as_secs_f64()) * 1e6);

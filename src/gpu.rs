@@ -650,6 +650,11 @@ struct LayerPass {
     kernels: Vec<(Kernel, wgpu::BindGroup)>,
     /// With `Tiles::H100`: the layer's shape, from which the kernel is chosen per call.
     auto: Option<AutoShape>,
+    /// The layer's place in its MLP (1 for the first), for the profile's labels.
+    layer: usize,
+    /// Where the ensemble's members are split over dispatches: the first and last member (from
+    /// 1) this one runs, for the profile's labels.
+    member_range: Option<(usize, usize)>,
 }
 
 /// Which dense kernel a layer runs on.
@@ -1235,7 +1240,7 @@ impl GpuBackend {
                 let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s };
                 let auto = (layer_tiles == Tiles::H100).then_some(shape);
                 let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
-                passes.push(LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto });
+                passes.push(LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto, layer: i + 1, member_range: None });
             }
             passes
         };
@@ -1269,7 +1274,11 @@ impl GpuBackend {
                     let floats = if i + 1 == ens_layers.len() { 1 } else { members * cap * l.n };
                     outs.push(mk(&format!("ens_h{i}_m{start}"), floats)?);
                 }
-                passes.extend(make_passes(&ens_layers, &ens_in, od + ad, &outs, Some((&ens_out, cap * a)), (start, members)));
+                let mut chunk = make_passes(&ens_layers, &ens_in, od + ad, &outs, Some((&ens_out, cap * a)), (start, members));
+                if chunk_members < k {
+                    chunk.iter_mut().for_each(|p| p.member_range = Some((start + 1, start + members)));
+                }
+                passes.extend(chunk);
                 scratch.extend(outs);
                 start += members;
             }
@@ -1473,7 +1482,7 @@ impl GpuBackend {
                 return;
             }
         };
-        for (i, l) in layers.iter().enumerate() {
+        for l in layers {
             let (kernel, bind) = match l.auto {
                 Some(shape) => {
                     let k = auto_kernel(shape, n, self.auto_vec4_rows);
@@ -1487,8 +1496,13 @@ impl GpuBackend {
             pass.set_bind_group(0, bind, &[]);
             pass.dispatch_workgroups(l.out_cols.div_ceil(cols), groups(n, rows), l.members);
             self.mark(pass, || {
-                let m = if l.members > 1 { format!(", {} members", l.members) } else { String::new() };
-                format!("{what} layer {} ({}x{}{m}, {})", i + 1, l.params.k, l.params.n, kernel.entry())
+                let m = match l.member_range {
+                    Some((a, b)) if a < b => format!(", members {a}-{b}"),
+                    Some((a, _)) => format!(", member {a}"),
+                    None if l.members > 1 => format!(", {} members", l.members),
+                    None => String::new(),
+                };
+                format!("{what} layer {} ({}x{}{m}, {})", l.layer, l.params.k, l.params.n, kernel.entry())
             });
         }
     }

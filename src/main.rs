@@ -543,7 +543,7 @@ fn run() -> Result<()> {
                     let secs = |s: f64| std::time::Duration::from_secs_f64(s);
                     let s = bench::settle(backend.as_mut(), cap, seed, secs(settle_s), secs(settle_max_s.max(settle_s))).context("settling before the first cell")?;
                     eprintln!(
-                        "bench: settled with {} steps of {cap} rows in {:.1} s: median step {:.1} us in the first 250 ms, {:.1} us in the last",
+                        "bench: settled with {} steps of {cap} rows in {:.1} s: median step {:.1} us in the first window, {:.1} us in the last",
                         s.steps, s.seconds, s.first_us, s.last_us
                     );
                 }

@@ -604,6 +604,17 @@ fn software_tiles_choose_their_kernels() {
     ] {
         assert_eq!(kernel(layer).as_deref(), Some(want), "{layer}: {labels:?}");
     }
+    // members split over dispatches: each chunk's layers numbered from 1, with its members
+    let split = GpuOptions { members_per_dispatch: Some(2), ..opts };
+    let mut gpu = triage::gpu::GpuBackend::new(spec.clone(), 100, &split).unwrap();
+    gpu.epistemic(&raw, &actions.clone(), &raw, &mut epis, None).unwrap();
+    let labels: Vec<String> = gpu.last_profile().into_iter().map(|(l, _)| l).collect();
+    let ens: Vec<String> = labels.iter().filter(|l| l.starts_with("ensemble layer")).map(|l| l.split(", dense").next().unwrap().to_string()).collect();
+    let want: Vec<String> = ["members 1-2", "members 3-4", "member 5"]
+        .iter()
+        .flat_map(|m| ["1 (44x256", "2 (256x256", "3 (256x35"].map(|l| format!("ensemble layer {l}, {m}")))
+        .collect();
+    assert_eq!(ens, want, "{labels:?}");
 }
 
 /// `triage bench kernels` on the CPU backend at two tiny sizes: it settles first (and says so),
