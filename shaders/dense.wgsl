@@ -593,12 +593,11 @@ fn dense_vec4db(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup
   store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
 }
 
-// The 64 x 64 kernel for shallow layers (at most SHALLOW_MAX_K inputs, whole vec4s: the first
-// layers' 36 and 44): the whole k range of both tiles read at once (vec4 global reads, the A
-// tile stored transposed with padded rows), one barrier, then each invocation's 4 rows x 4
-// consecutive columns over every k from workgroup memory (the 64 x 64 kernels take one barrier
-// pair per 16 k).
-const SHALLOW_MAX_K: u32 = 48u;
+// The 64 x 64 kernel for shallow layers (at most 48 inputs, the host's SHALLOW_MAX_K, which the
+// tiles below are sized for; whole vec4s: the first layers' 36 and 44): the whole k range of
+// both tiles read at once (vec4 global reads, the A tile stored transposed with padded rows),
+// one barrier, then each invocation's 4 rows x 4 consecutive columns over every k from workgroup
+// memory (the 64 x 64 kernels take one barrier pair per 16 k).
 const SH_ROW: u32 = 17u; // A tile: [k][BM / 4 + 1] vec4s in `da`; B tile: [k][BN / 4] in `db`
 
 @compute @workgroup_size(16, 16, 1)

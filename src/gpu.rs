@@ -40,7 +40,8 @@ const FUSED_MAX_WIDTH: usize = 256;
 const FUSED_MAX_LAYERS: usize = 8;
 const FUSED_SHARED_BYTES: u32 = 2048 * 16;
 /// Workgroup memory of the double-buffered 128 x 128 kernel and the shallow-layer kernel
-/// (`da` and `db` in `dense.wgsl`), and the most inputs the shallow one takes.
+/// (`da` and `db` in `dense.wgsl`), and the most inputs the shallow one takes (its tiles there
+/// are sized for it).
 const DB_SHARED_BYTES: u32 = 2048 * 16;
 const SHALLOW_MAX_K: usize = 48;
 /// Floats of zeros after the packed weights: the fused kernel's narrow layers read up to 3
