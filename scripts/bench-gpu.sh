@@ -18,7 +18,8 @@
 #       report gives each round's ratios and their median
 #   source .device/env.sh && bash scripts/bench-gpu.sh probe     "$OUT"
 #       whether two groups' MJX steps overlap on the GPU in one process (overlap_probe.py; three
-#       MJX compilations, about a minute without a warm JAX_COMPILATION_CACHE_DIR)
+#       MJX compilations, about a minute without a warm JAX_COMPILATION_CACHE_DIR); with
+#       PROBE_PAIR=1 then two processes of RATIO_N/2 each stepping at the same time, and one alone
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
@@ -171,7 +172,22 @@ case "$part" in
   probe)
     # whether two groups' MJX steps overlap on the GPU inside one process (issue 7's round
     # trip): python_env/triage_worker/overlap_probe.py at RATIO_N environments
-    PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run probe "$TRIAGE_PYTHON" -m triage_worker.overlap_probe --n "${RATIO_N:-4096}" --steps "${PROBE_STEPS:-30}" --json "$out/probe.json"
+    pn=${RATIO_N:-4096}
+    ps=${PROBE_STEPS:-30}
+    PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run probe "$TRIAGE_PYTHON" -m triage_worker.overlap_probe --n "$pn" --steps "$ps" --json "$out/probe.json"
+    # where PROBE_PAIR=1: then two processes of N/2 each, timing the same seconds (their
+    # programs were compiled above: the cache makes their start quick), each with 40% of the
+    # card's memory, and one such process alone after them (stop 11 found two workers' steps
+    # taking turns)
+    if [ "${PROBE_PAIR:-0}" = 1 ]; then
+    pack
+    start=$(($(date +%s) + ${PROBE_PAIR_WAIT:-45}))
+    for i in 1 2; do
+      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 run "probe-pair$i" "$TRIAGE_PYTHON" -m triage_worker.overlap_probe --n $((pn / 2)) --steps $((ps * 2)) --variants full --start-at "$start" --json "$out/probe-pair$i.json" &
+    done
+    wait
+    PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 run probe-alone "$TRIAGE_PYTHON" -m triage_worker.overlap_probe --n $((pn / 2)) --steps $((ps * 2)) --variants full --json "$out/probe-alone.json"
+    fi
     ;;
   scaling)
     ngpu=$(nvidia-smi -L 2>/dev/null | wc -l)

@@ -5,7 +5,7 @@ import pytest
 from triage_worker import overlap_probe
 
 
-@pytest.mark.parametrize("args", [["--n", "3"], ["--n", "0"], ["--steps", "0"], ["--host-ms", "-1"]])
+@pytest.mark.parametrize("args", [["--n", "3"], ["--n", "0"], ["--steps", "0"], ["--host-ms", "-1"], ["--variants", "full,sideways"], ["--variants", ","]])
 def test_bad_arguments_are_refused_before_anything_compiles(args, capsys):
     with pytest.raises(SystemExit) as e:
         overlap_probe.main(args)
