@@ -1,6 +1,6 @@
-// Uncertainty scores. A workgroup holds ROWS environments, one lane per active dim (up to
-// 64), so that no invocation walks a row alone: a row's work is spread over its lanes and summed
-// in workgroup memory.
+// Uncertainty scores. Epistemic: a workgroup holds ROWS environments, one lane per active dim
+// (up to 64), so that no invocation walks a row alone: a row's work is spread over its lanes
+// and summed in workgroup memory. Mahalanobis: one invocation per environment (below).
 //   mahalanobis: alea = || W (o_A - mu) || with the whitening matrix W = L^-1 (f64 on the host,
 //                stored transposed: lane r reads column r, so that a warp's reads are adjacent).
 //   epistemic:   fbar = mean over members of the predicted Delta o_A;
@@ -24,7 +24,6 @@ const ROWS: u32 = 4u;
 @group(0) @binding(6) var<storage, read_write> epis: array<f32>;
 @group(0) @binding(7) var<storage, read_write> pred: array<f32>;
 
-var<workgroup> dz: array<f32, 256>; // [ROWS][LANES]: the centred observation
 var<workgroup> red: array<f32, 256>; // [ROWS][LANES]: the values being summed
 
 // The sum of every lane's `v` in row `y` of the workgroup (a tree in workgroup memory; every
@@ -43,30 +42,49 @@ fn row_sum(y: u32, j: u32, v: f32) -> f32 {
   return total;
 }
 
-@compute @workgroup_size(64, 4, 1)
+// Mahalanobis: one invocation per environment, MROWS to a workgroup. Its centred observation
+// goes into its own column of `dcol` (workgroup memory used as an array each invocation indexes
+// at run time; no other invocation reads it, so there is no barrier); W's columns are read from
+// the weight buffer at the same address by every invocation (a broadcast). Four rows of W d at
+// a time, W's upper triangle skipped.
+const MROWS: u32 = 64u;
+var<workgroup> dcol: array<f32, 4096>; // [MAX_ACTIVE_DIMS][MROWS]
+
+// W[r + j][c] for j = 0..3 (zero above the diagonal and past the last row).
+fn whiten4(c: u32, r: u32) -> vec4<f32> {
+  let a = m.a_dim;
+  let col = m.whiten_off + c * a;
+  var w = vec4<f32>(0.0);
+  for (var j = 0u; j < 4u; j++) {
+    let rj = r + j;
+    w[j] = select(0.0, wts[col + min(rj, a - 1u)], rj < a && c <= rj);
+  }
+  return w;
+}
+
+@compute @workgroup_size(64, 1, 1)
 fn mahalanobis(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>,
                @builtin(num_workgroups) nwg: vec3<u32>) {
-  let r = lid.x;
-  let y = lid.y;
-  for (var g = wid.x; g * ROWS < m.n; g += nwg.x) {
-    let i = g * ROWS + y;
-    let live = i < m.n && r < m.a_dim;
-    var d = 0.0;
-    if (live) {
-      d = obs[i * m.obs_dim + u32(wts[m.active_off + r])] - wts[m.mean_off + r];
+  let t = lid.x;
+  let a = m.a_dim;
+  for (var g = wid.x; g * MROWS < m.n; g += nwg.x) {
+    let i = g * MROWS + t;
+    if (i >= m.n) {
+      break;
     }
-    dz[y * LANES + r] = d;
-    workgroupBarrier();
-    var z = 0.0;
-    if (live) {
-      for (var c = 0u; c <= r; c++) {
-        z = fma(wts[m.whiten_off + c * m.a_dim + r], dz[y * LANES + c], z);
+    for (var c = 0u; c < a; c++) {
+      dcol[c * MROWS + t] = obs[i * m.obs_dim + u32(wts[m.active_off + c])] - wts[m.mean_off + c];
+    }
+    var total = 0.0;
+    for (var r = 0u; r < a; r += 4u) {
+      var z = vec4<f32>(0.0);
+      let last = min(r + 3u, a - 1u);
+      for (var c = 0u; c <= last; c++) {
+        z = fma(whiten4(c, r), vec4<f32>(dcol[c * MROWS + t]), z);
       }
+      total += dot(z, z);
     }
-    let total = row_sum(y, r, z * z);
-    if (r == 0u && i < m.n) {
-      alea[i] = sqrt(total);
-    }
+    alea[i] = sqrt(total);
   }
 }
 

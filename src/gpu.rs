@@ -49,8 +49,10 @@ const SHALLOW_MAX_K: usize = 48;
 const WEIGHT_TAIL: usize = 16;
 /// Invocations of a workgroup of the element-wise gate kernels.
 const LINEAR_GROUP: u32 = 64;
-/// Environments per workgroup of the score kernels (one lane per active dim each).
+/// Environments per workgroup of the epistemic kernel (one lane per active dim each).
 const SCORE_ROWS: u32 = 4;
+/// Environments per workgroup of the Mahalanobis kernel (MROWS in scores.wgsl).
+const MAHAL_ROWS: u32 = 64;
 /// Environments per workgroup of the ensemble head (`ensemble_head`), and its invocations.
 const HEAD_ROWS: u32 = 16;
 const HEAD_INVOCATIONS: usize = 256;
@@ -1688,7 +1690,7 @@ impl ScoringBackend for GpuBackend {
         let n = check_aleatoric(&self.spec, obs, alea, self.capacity)?;
         self.write_misc(n, false, None);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
-        self.run_and_read(|p| self.encode_linear(p, (&self.mahalanobis, &self.mahal_bind, "mahalanobis"), n, SCORE_ROWS), &self.alea, alea)
+        self.run_and_read(|p| self.encode_linear(p, (&self.mahalanobis, &self.mahal_bind, "mahalanobis"), n, MAHAL_ROWS), &self.alea, alea)
     }
 
     fn epistemic(
@@ -1749,7 +1751,7 @@ impl ScoringBackend for GpuBackend {
         let has_prev = input.has_prev;
         let res = self.run_and_read(
             |p| {
-                self.encode_linear(p, (&self.mahalanobis, &self.mahal_bind, "mahalanobis"), n, SCORE_ROWS);
+                self.encode_linear(p, (&self.mahalanobis, &self.mahal_bind, "mahalanobis"), n, MAHAL_ROWS);
                 if has_prev {
                     self.encode_ensemble(p, n);
                 }
