@@ -27,13 +27,13 @@ struct Head {
 @group(0) @binding(8) var<uniform> hp: Head;
 
 const HEAD_ROWS: u32 = 16u;
-// row stride of `sq` (at most 64 outputs)
-const HEAD_COLS: u32 = 64u;
+// row stride of `sq`: at most 16 column quads (64 outputs)
+const HEAD_QUADS: u32 = 16u;
 
 // [slice][row][quad]: slices * HEAD_ROWS * quads <= (256 / (4 quads)) * 16 * quads = 1024
 var<workgroup> part: array<vec4<f32>, 1024>;
-// [row][column]: each output's weighted squared residual
-var<workgroup> sq: array<f32, 1024>;
+// [row][column quad]: the weighted squared residuals of a quad's four outputs, summed
+var<workgroup> sq: array<f32, 256>;
 
 // Row r's vec4 at `off` (vec4s into a member's hidden layer), the row clamped into the batch
 // (rows past it are read but never written).
@@ -115,19 +115,15 @@ fn ensemble_head(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id)
       }
       let i = g * HEAD_ROWS + row;
       let j = oq * 4u;
-      let sb = row * HEAD_COLS + j;
-      sq[sb] = finish(i, j, v.x);
-      sq[sb + 1u] = finish(i, j + 1u, v.y);
-      sq[sb + 2u] = finish(i, j + 2u, v.z);
-      sq[sb + 3u] = finish(i, j + 3u, v.w);
+      sq[row * HEAD_QUADS + oq] = finish(i, j, v.x) + finish(i, j + 1u, v.y) + finish(i, j + 2u, v.z) + finish(i, j + 3u, v.w);
     }
     workgroupBarrier();
     if (t < HEAD_ROWS) {
       let i = g * HEAD_ROWS + t;
       if (i < m.n) {
         var total = 0.0;
-        for (var j = 0u; j < m.a_dim; j++) {
-          total += sq[t * HEAD_COLS + j];
+        for (var c = 0u; c < q; c++) {
+          total += sq[t * HEAD_QUADS + c];
         }
         epis[i] = sqrt(total / f32(m.g_count));
       }
