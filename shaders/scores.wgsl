@@ -1,6 +1,7 @@
-// Uncertainty scores. Epistemic: a workgroup holds ROWS environments, one lane per active dim
-// (up to 64), so that no invocation walks a row alone: a row's work is spread over its lanes
-// and summed in workgroup memory. Mahalanobis: one invocation per environment (below).
+// Uncertainty scores. Epistemic (and Mahalanobis for small batches on hardware): a workgroup
+// holds ROWS environments, one lane per active dim (up to 64), so that no invocation walks a row
+// alone: a row's work is spread over its lanes and summed in workgroup memory. Mahalanobis for
+// large batches: one invocation per environment (below).
 //   mahalanobis: alea = || W (o_A - mu) || with the whitening matrix W = L^-1 (f64 on the host,
 //                stored transposed: lane r reads column r, so that a warp's reads are adjacent).
 //   epistemic:   fbar = mean over members of the predicted Delta o_A;
@@ -72,8 +73,12 @@ fn mahalanobis(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_
     if (i >= m.n) {
       break;
     }
-    for (var c = 0u; c < a; c++) {
-      dcol[c * MROWS + t] = obs[i * m.obs_dim + u32(wts[m.active_off + c])] - wts[m.mean_off + c];
+    // a constant trip count, so that the loop can be unrolled and its loads issued together
+    // (with a run-time bound each load's latency was paid in turn)
+    for (var c = 0u; c < 64u; c++) {
+      if (c < a) {
+        dcol[c * MROWS + t] = obs[i * m.obs_dim + u32(wts[m.active_off + c])] - wts[m.mean_off + c];
+      }
     }
     var total = 0.0;
     for (var r = 0u; r < a; r += 4u) {
@@ -85,6 +90,38 @@ fn mahalanobis(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_
       total += dot(z, z);
     }
     alea[i] = sqrt(total);
+  }
+}
+
+// The lane kernel for small batches: a workgroup holds ROWS environments, one lane per active
+// dim, and sums each row's squares in workgroup memory (a hardware GPU runs it faster than the
+// per-environment kernel below while the batch is small: it gives the card 16x the invocations).
+var<workgroup> dz: array<f32, 256>; // [ROWS][LANES]: the centred observation
+
+@compute @workgroup_size(64, 4, 1)
+fn mahalanobis_lanes(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>,
+                     @builtin(num_workgroups) nwg: vec3<u32>) {
+  let r = lid.x;
+  let y = lid.y;
+  for (var g = wid.x; g * ROWS < m.n; g += nwg.x) {
+    let i = g * ROWS + y;
+    let live = i < m.n && r < m.a_dim;
+    var d = 0.0;
+    if (live) {
+      d = obs[i * m.obs_dim + u32(wts[m.active_off + r])] - wts[m.mean_off + r];
+    }
+    dz[y * LANES + r] = d;
+    workgroupBarrier();
+    var z = 0.0;
+    if (live) {
+      for (var c = 0u; c <= r; c++) {
+        z = fma(wts[m.whiten_off + c * m.a_dim + r], dz[y * LANES + c], z);
+      }
+    }
+    let total = row_sum(y, r, z * z);
+    if (r == 0u && i < m.n) {
+      alea[i] = sqrt(total);
+    }
   }
 }
 

@@ -49,10 +49,17 @@ const SHALLOW_MAX_K: usize = 48;
 const WEIGHT_TAIL: usize = 16;
 /// Invocations of a workgroup of the element-wise gate kernels.
 const LINEAR_GROUP: u32 = 64;
-/// Environments per workgroup of the epistemic kernel (one lane per active dim each).
+/// Environments per workgroup of the epistemic and lane Mahalanobis kernels (one lane per active dim each).
 const SCORE_ROWS: u32 = 4;
-/// Environments per workgroup of the Mahalanobis kernel (MROWS in scores.wgsl).
+/// Environments per workgroup of the per-environment Mahalanobis kernel (MROWS in scores.wgsl).
 const MAHAL_ROWS: u32 = 64;
+/// On a hardware adapter, the batch size from which the Mahalanobis score takes the
+/// per-environment kernel (`mahalanobis`) instead of the lane kernel (`mahalanobis_lanes`, one
+/// lane per active dim). Measured on an H200 (stop 17, one run each in turn): at 4096 rows the
+/// lane kernel 11.8 us against 26.8-35.1, at 65536 the per-environment one 53.8-62.9 against
+/// 80.8; the switch lies between (not measured there). Software adapters take the
+/// per-environment kernel at every size (lavapipe: 3-6x faster at 4096 and 16384).
+pub const MAHAL_ROWS_FROM: usize = 32768;
 /// Environments per workgroup of the ensemble head (`ensemble_head`), and its invocations.
 const HEAD_ROWS: u32 = 16;
 const HEAD_INVOCATIONS: usize = 256;
@@ -96,6 +103,10 @@ pub struct GpuOptions {
     /// Run the ensemble's last layer per member and the epistemic kernel after it, instead of
     /// the one-dispatch head (`ensemble_head`); for comparison in benchmarks and tests.
     pub split_head: bool,
+    /// The batch size from which the Mahalanobis score runs one invocation per environment
+    /// (below it: one lane per active dim). Default [`MAHAL_ROWS_FROM`] on a hardware adapter,
+    /// 0 (always) on a software one.
+    pub mahal_rows_from: Option<usize>,
 }
 
 /// The dense layers' kernels.
@@ -881,6 +892,9 @@ pub struct GpuBackend {
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
     mahalanobis: wgpu::ComputePipeline,
+    mahal_lanes: wgpu::ComputePipeline,
+    /// Batches of at least this many rows take `mahalanobis`, smaller ones `mahal_lanes`.
+    mahal_rows_from: usize,
     select: wgpu::ComputePipeline,
     finalize: wgpu::ComputePipeline,
     misc_template: MiscParams,
@@ -901,6 +915,7 @@ pub struct GpuBackend {
     last_split: std::cell::Cell<crate::backend::HostSplit>,
     scratch: Vec<wgpu::Buffer>,
     mahal_bind: wgpu::BindGroup,
+    mahal_lanes_bind: wgpu::BindGroup,
     /// The kernel after the ensemble's layers: `epistemic`, or `ensemble_head` in place of the
     /// last layer.
     ens_end: EnsembleEnd,
@@ -1137,6 +1152,8 @@ impl GpuBackend {
         let scores_src = format!("{COMMON_WGSL}\n{SCORES_WGSL}");
         let gates_src = format!("{COMMON_WGSL}\n{GATES_WGSL}");
         let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis", unchecked);
+        let mahal_lanes_pipe = pipeline(&device, &scores_src, "mahalanobis_lanes", unchecked);
+        let mahal_rows_from = opts.mahal_rows_from.unwrap_or(if info.software { 0 } else { MAHAL_ROWS_FROM });
         let select_pipe = pipeline(&device, &gates_src, "select_obs", unchecked);
         let finalize_pipe = pipeline(&device, &gates_src, "finalize", unchecked);
 
@@ -1315,6 +1332,7 @@ impl GpuBackend {
         scratch.push(ens_out.clone());
 
         let mahal_bind = bind(&device, &mahal_pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (3, &alea)]);
+        let mahal_lanes_bind = bind(&device, &mahal_lanes_pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (3, &alea)]);
         let ens_end = match (&head_weights, &head_input) {
             (Some(h), Some(hidden)) => {
                 let pipe = pipeline(&device, &format!("{COMMON_WGSL}\n{HEAD_WGSL}"), "ensemble_head", unchecked);
@@ -1368,6 +1386,8 @@ impl GpuBackend {
             dense: dense_pipes,
             fused: fused_pipe,
             mahalanobis: mahal_pipe,
+            mahal_lanes: mahal_lanes_pipe,
+            mahal_rows_from,
             select: select_pipe,
             finalize: finalize_pipe,
             misc_template,
@@ -1387,6 +1407,7 @@ impl GpuBackend {
             last_split: Default::default(),
             scratch,
             mahal_bind,
+            mahal_lanes_bind,
             ens_end,
             select_bind,
             finalize_bind,
@@ -1524,6 +1545,15 @@ impl GpuBackend {
         if (marks.len() as u32) < MAX_MARKS {
             marks.push(label());
             pass.write_timestamp(&t.set, marks.len() as u32);
+        }
+    }
+
+    /// The Mahalanobis score of `n` rows, on the kernel for that batch size.
+    fn encode_mahalanobis(&self, pass: &mut wgpu::ComputePass<'_>, n: usize) {
+        if n >= self.mahal_rows_from {
+            self.encode_linear(pass, (&self.mahalanobis, &self.mahal_bind, "mahalanobis"), n, MAHAL_ROWS);
+        } else {
+            self.encode_linear(pass, (&self.mahal_lanes, &self.mahal_lanes_bind, "mahalanobis (lanes)"), n, SCORE_ROWS);
         }
     }
 
@@ -1690,7 +1720,7 @@ impl ScoringBackend for GpuBackend {
         let n = check_aleatoric(&self.spec, obs, alea, self.capacity)?;
         self.write_misc(n, false, None);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
-        self.run_and_read(|p| self.encode_linear(p, (&self.mahalanobis, &self.mahal_bind, "mahalanobis"), n, MAHAL_ROWS), &self.alea, alea)
+        self.run_and_read(|p| self.encode_mahalanobis(p, n), &self.alea, alea)
     }
 
     fn epistemic(
@@ -1751,7 +1781,7 @@ impl ScoringBackend for GpuBackend {
         let has_prev = input.has_prev;
         let res = self.run_and_read(
             |p| {
-                self.encode_linear(p, (&self.mahalanobis, &self.mahal_bind, "mahalanobis"), n, MAHAL_ROWS);
+                self.encode_mahalanobis(p, n);
                 if has_prev {
                     self.encode_ensemble(p, n);
                 }

@@ -243,6 +243,11 @@ struct GpuArgs {
     /// head cannot take).
     #[arg(long, default_value_t = false)]
     split_head: bool,
+    /// The batch size from which the Mahalanobis score runs one invocation per environment
+    /// instead of one lane per active dim [default: 32768 on a hardware adapter (an H200 measured
+    /// the lane kernel faster at 4096, the other at 65536), 0 on a software one]
+    #[arg(long)]
+    mahal_rows_from: Option<usize>,
 }
 
 impl GpuArgs {
@@ -259,6 +264,7 @@ impl GpuArgs {
             max_groups: None,
             profile: self.profile,
             split_head: self.split_head,
+            mahal_rows_from: self.mahal_rows_from,
         }
     }
 }

@@ -496,7 +496,8 @@ fn gpu_spin_wait_and_profile_give_the_same_bits() {
     let prof = profiled.last_profile();
     let labels: Vec<&str> = prof.iter().map(|(l, _)| l.as_str()).collect();
     let layers = |what: &str| labels.iter().filter(|l| l.starts_with(&format!("{what} layer "))).count();
-    assert_eq!(labels.first(), Some(&"mahalanobis"));
+    // the per-environment kernel from gpu_options()'s 64 rows, the lane kernel below
+    assert_eq!(labels.first(), Some(&if n >= 64 { "mahalanobis" } else { "mahalanobis (lanes)" }));
     assert_eq!(labels.last(), Some(&"finalize"));
     // the ensemble's last layer and the epistemic score: one head dispatch, or two kernels
     let head = labels.iter().any(|l| l.starts_with("ensemble head"));

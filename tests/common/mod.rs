@@ -41,6 +41,8 @@ pub fn gpu_options() -> GpuOptions {
         adapter: std::env::var("TRIAGE_TEST_ADAPTER").ok(),
         allow_software: true,
         auto_vec4_rows: Some(64),
+        // batches of 1 and 63 on the lane Mahalanobis kernel, 64 and more on the per-environment one
+        mahal_rows_from: Some(64),
         max_groups: Some(7),
         ..Default::default()
     }
