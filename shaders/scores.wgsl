@@ -73,12 +73,8 @@ fn mahalanobis(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_
     if (i >= m.n) {
       break;
     }
-    // a constant trip count, so that the loop can be unrolled and its loads issued together
-    // (with a run-time bound each load's latency was paid in turn)
-    for (var c = 0u; c < 64u; c++) {
-      if (c < a) {
-        dcol[c * MROWS + t] = obs[i * m.obs_dim + u32(wts[m.active_off + c])] - wts[m.mean_off + c];
-      }
+    for (var c = 0u; c < a; c++) {
+      dcol[c * MROWS + t] = obs[i * m.obs_dim + u32(wts[m.active_off + c])] - wts[m.mean_off + c];
     }
     var total = 0.0;
     for (var r = 0u; r < a; r += 4u) {
