@@ -180,13 +180,13 @@ case "$part" in
     # card's memory, and one such process alone after them (stop 11 found two workers' steps
     # taking turns)
     if [ "${PROBE_PAIR:-0}" = 1 ]; then
-    pack
-    start=$(($(date +%s) + ${PROBE_PAIR_WAIT:-45}))
-    for i in 1 2; do
-      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 run "probe-pair$i" "$TRIAGE_PYTHON" -m triage_worker.overlap_probe --n $((pn / 2)) --steps $((ps * 2)) --variants full --start-at "$start" --json "$out/probe-pair$i.json" &
-    done
-    wait
-    PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 run probe-alone "$TRIAGE_PYTHON" -m triage_worker.overlap_probe --n $((pn / 2)) --steps $((ps * 2)) --variants full --json "$out/probe-alone.json"
+      pack
+      start=$(($(date +%s) + ${PROBE_PAIR_WAIT:-45}))
+      for i in 1 2; do
+        PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 run "probe-pair$i" "$TRIAGE_PYTHON" -m triage_worker.overlap_probe --n $((pn / 2)) --steps $((ps * 2)) --variants full --start-at "$start" --json "$out/probe-pair$i.json" &
+      done
+      wait
+      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 run probe-alone "$TRIAGE_PYTHON" -m triage_worker.overlap_probe --n $((pn / 2)) --steps $((ps * 2)) --variants full --json "$out/probe-alone.json"
     fi
     ;;
   scaling)

@@ -91,7 +91,7 @@ fn mahalanobis(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_
 
 // The lane kernel for small batches: a workgroup holds ROWS environments, one lane per active
 // dim, and sums each row's squares in workgroup memory (a hardware GPU runs it faster than the
-// per-environment kernel below while the batch is small: it gives the card 16x the invocations).
+// per-environment kernel above while the batch is small: it gives the card 64x the invocations).
 var<workgroup> dz: array<f32, 256>; // [ROWS][LANES]: the centred observation
 
 @compute @workgroup_size(64, 4, 1)
