@@ -20,6 +20,11 @@
 #       whether two groups' MJX steps overlap on the GPU in one process (overlap_probe.py; three
 #       MJX compilations, about a minute without a warm JAX_COMPILATION_CACHE_DIR); with
 #       PROBE_PAIR=1 then two processes of RATIO_N/2 each stepping at the same time, and one alone
+#   source .device/env.sh && bash scripts/bench-gpu.sh variants  "$OUT"
+#       the GPU parity tests, the 128 x 128 vec4 kernel's variants (--vec4-k-step, --wide-unroll)
+#       per dispatch, workgroup zeroing on and off, the Mahalanobis kernels either side of
+#       their switch (VARIANT_SIZES: the profiled sizes, default 4096,16384,65536; PLAIN_SIZES and
+#       MAHAL_SIZES the others')
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
@@ -44,8 +49,8 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|probe|scaling OUT}
-out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|probe|scaling OUT}
+part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|probe|variants|scaling OUT}
+out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|probe|variants|scaling OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
 bundle=${BUNDLE:-.device-bundle}
 sizes=${SIZES:-256,1024,4096,16384}
@@ -189,6 +194,31 @@ case "$part" in
       PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 run probe-alone "$TRIAGE_PYTHON" -m triage_worker.overlap_probe --n $((pn / 2)) --steps $((ps * 2)) --variants full --json "$out/probe-alone.json"
     fi
     ;;
+  variants)
+    # the 128 x 128 vec4 kernel's variants (k-step 16 or 8, the k loop looped or written out),
+    # forced onto every layer it takes (--tiles vec4) with every dispatch timed; the defaults
+    # with and without workgroup zeroing; then whole passes (no timestamps) of the defaults,
+    # the defaults without zeroing, and the Mahalanobis kernels either side of their switch
+    vs=${VARIANT_SIZES:-4096,16384,65536}
+    kb=${KERNEL_BUDGET:-0.3}
+    if [ -x target/release/scoring-test ]; then
+      TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1
+    fi
+    run kernels-default-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes "$vs" --budget-s "$kb" --json "$out/kernels-default-profile.json" --dispatches-json "$out/dispatches-default.json"
+    for v in "16" "16 --wide-unroll" "8" "8 --wide-unroll"; do
+      read -r -a vf <<<"$v"
+      tag=k${vf[0]}${vf[1]:+-unroll}
+      run "kernels-vec4-$tag" "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles vec4 --profile --vec4-k-step "${vf[0]}" "${vf[@]:1}" --sizes "$vs" --budget-s "$kb" --json "$out/kernels-vec4-$tag.json" --dispatches-json "$out/dispatches-vec4-$tag.json"
+    done
+    pack
+    for r in 1 2; do
+      run "kernels-plain-r$r" "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "${PLAIN_SIZES:-4096,65536}" --budget-s "$kb" --json "$out/kernels-plain-r$r.json"
+      run "kernels-nozero-r$r" "$triage" bench kernels --backends gpu "${gflags[@]}" --no-workgroup-zeroing --sizes "${PLAIN_SIZES:-4096,65536}" --budget-s "$kb" --json "$out/kernels-nozero-r$r.json"
+    done
+    run mahal-lanes "$triage" bench kernels --backends gpu "${gflags[@]}" --mahal-rows-from 1000000000 --sizes "${MAHAL_SIZES:-8192,16384,32768}" --budget-s "$kb" --json "$out/mahal-lanes.json"
+    run mahal-per-env "$triage" bench kernels --backends gpu "${gflags[@]}" --mahal-rows-from 0 --sizes "${MAHAL_SIZES:-8192,16384,32768}" --budget-s "$kb" --json "$out/mahal-per-env.json"
+    pack
+    ;;
   scaling)
     ngpu=$(nvidia-smi -L 2>/dev/null | wc -l)
     for g in 1 2 4 8; do
@@ -198,7 +228,7 @@ case "$part" in
     done
     ;;
   *)
-    echo "bench-gpu.sh: unknown part '$part' (engine, kernels, loop, reference, ratio, probe or scaling)" >&2
+    echo "bench-gpu.sh: unknown part '$part' (engine, kernels, loop, reference, ratio, probe, variants or scaling)" >&2
     exit 2
     ;;
 esac

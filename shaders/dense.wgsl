@@ -167,8 +167,18 @@ const WK: u32 = 16u;
 // consecutive kk of one row from 16 neighbouring invocations, which without the padding all
 // fall into one memory bank (a 16-way conflict); with it at most 2 share a bank.
 const WA_ROW: u32 = 33u;
-var<workgroup> wa: array<vec4<f32>, 528>; // [WK][WM / 4 + 1]
-var<workgroup> wb: array<vec4<f32>, 512>; // [WK][WN / 4]
+
+// The 128 x 128 vec4 kernel's k-step (16, or 8: half the workgroup memory, one vec4 of each
+// tile per invocation and k-step) and whether the 128 x 128 kernels' k loop over a tile is
+// written out rather than looped. Pipeline-overridable (the host's `--vec4-k-step` and
+// `--wide-unroll`); a pipeline built with VEC4_K = 8 holds only that kernel's tiles, the
+// others keep the defaults, which every other kernel's tiles fit.
+override VEC4_K: u32 = 16u;
+override WIDE_UNROLL: bool = false;
+override WA_LEN: u32 = VEC4_K * WA_ROW;
+override WB_LEN: u32 = VEC4_K * 32u;
+var<workgroup> wa: array<vec4<f32>, WA_LEN>; // [VEC4_K][WM / 4 + 1]
+var<workgroup> wb: array<vec4<f32>, WB_LEN>; // [VEC4_K][WN / 4]
 
 // The transposed A tile of k-step kt into `wa` (k rows `stride` vec4s apart): 2048 inputs,
 // `ksteps` consecutive k of 2048 / ksteps rows, 8 per invocation.
@@ -196,7 +206,7 @@ fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
       wb[kk * 32u + c / 4u][c % 4u] = v;
     }
     workgroupBarrier();
-    multiply_tile(&acc, lid.x, lid.y);
+    multiply_tile(&acc, lid.x, lid.y, WK);
     workgroupBarrier();
   }
 
@@ -212,12 +222,26 @@ struct Block8x8 {
   c60: vec4<f32>, c61: vec4<f32>, c70: vec4<f32>, c71: vec4<f32>,
 }
 
-// The block's products over one k-step of the tiles in workgroup memory (wa transposed,
-// padded rows; wb as it is).
-fn multiply_tile(acc: ptr<function, Block8x8>, lx: u32, ly: u32) {
-  for (var kk = 0u; kk < WK; kk++) {
-    fma8x8(acc, wa[kk * WA_ROW + ly * 2u], wa[kk * WA_ROW + ly * 2u + 1u], wb[kk * 32u + lx], wb[kk * 32u + 16u + lx]);
+// The block's products over one k-step (`ksteps` k: 8 or 16) of the tiles in workgroup memory
+// (wa transposed, padded rows; wb as it is).
+fn multiply_tile(acc: ptr<function, Block8x8>, lx: u32, ly: u32, ksteps: u32) {
+  if (WIDE_UNROLL) {
+    multiply_k(acc, lx, ly, 0u); multiply_k(acc, lx, ly, 1u); multiply_k(acc, lx, ly, 2u); multiply_k(acc, lx, ly, 3u);
+    multiply_k(acc, lx, ly, 4u); multiply_k(acc, lx, ly, 5u); multiply_k(acc, lx, ly, 6u); multiply_k(acc, lx, ly, 7u);
+    if (ksteps > 8u) {
+      multiply_k(acc, lx, ly, 8u); multiply_k(acc, lx, ly, 9u); multiply_k(acc, lx, ly, 10u); multiply_k(acc, lx, ly, 11u);
+      multiply_k(acc, lx, ly, 12u); multiply_k(acc, lx, ly, 13u); multiply_k(acc, lx, ly, 14u); multiply_k(acc, lx, ly, 15u);
+    }
+    return;
   }
+  for (var kk = 0u; kk < ksteps; kk++) {
+    multiply_k(acc, lx, ly, kk);
+  }
+}
+
+// One k (tile row kk) of that.
+fn multiply_k(acc: ptr<function, Block8x8>, lx: u32, ly: u32, kk: u32) {
+  fma8x8(acc, wa[kk * WA_ROW + ly * 2u], wa[kk * WA_ROW + ly * 2u + 1u], wb[kk * 32u + lx], wb[kk * 32u + 16u + lx]);
 }
 
 // One k of an 8 x 8 block: rows' values alo (rows 0-3) and ahi (4-7), columns' b0 and b1.
@@ -297,40 +321,46 @@ fn load_quads(o: Origin, kt: u32, ar: u32, aq: u32, bk: u32, bq: u32) -> Quads {
   return Quads(load_x4(o.row0 + ar, kt + aq * 4u, o.xbase, o.nbase), load_w4(kt + bk, o.col0 + bq * 4u, o.wbase));
 }
 
-// Which vec4s of the tiles an invocation of the 128 x 128 vec4 kernels reads: A rows ar0 and
-// ar0 + 64 at k quad aq, B rows bk0 and bk0 + 8 at column quad bq.
+// Which vec4s of the tiles an invocation of the 128 x 128 vec4 kernels reads at a k-step of
+// `ksteps` k: with 16, A rows ar0 and ar0 + 64 at k quad aq, B rows bk0 and bk0 + 8 at column
+// quad bq; with 8, A row ar0 and B row bk0 only.
 struct Reads128 { ar0: u32, aq: u32, bk0: u32, bq: u32 }
 
-fn reads128(tid: u32) -> Reads128 {
-  return Reads128(tid / 4u, tid % 4u, tid / 32u, tid % 32u);
+fn reads128(tid: u32, ksteps: u32) -> Reads128 {
+  let quads = ksteps / 4u;
+  return Reads128(tid / quads, tid % quads, tid / 32u, tid % 32u);
 }
 
-// Both of those vec4 pairs at k-step kt.
+// Those vec4s at k-step kt (the second pair zero with 8 k).
 struct Quads2 { q0: Quads, q1: Quads }
 
-fn load_quads128(o: Origin, kt: u32, r: Reads128) -> Quads2 {
-  return Quads2(load_quads(o, kt, r.ar0, r.aq, r.bk0, r.bq), load_quads(o, kt, r.ar0 + 64u, r.aq, r.bk0 + 8u, r.bq));
+fn load_quads128(o: Origin, kt: u32, r: Reads128, ksteps: u32) -> Quads2 {
+  let q0 = load_quads(o, kt, r.ar0, r.aq, r.bk0, r.bq);
+  if (ksteps <= 8u) { return Quads2(q0, Quads(vec4<f32>(0.0), vec4<f32>(0.0))); }
+  return Quads2(q0, load_quads(o, kt, r.ar0 + 64u, r.aq, r.bk0 + 8u, r.bq));
 }
 
 @compute @workgroup_size(16, 16, 1)
 fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
   let o = tile_origin(wid, lid, WM, WN, 16u);
-  let r = reads128(o.tid);
-  var q = load_quads128(o, 0u, r);
+  let r = reads128(o.tid, VEC4_K);
+  var q = load_quads128(o, 0u, r, VEC4_K);
   var acc: Block8x8; // zero-initialised (WGSL)
 
-  for (var kt = 0u; kt < p.k; kt += WK) {
+  for (var kt = 0u; kt < p.k; kt += VEC4_K) {
     // A is stored transposed ([k][row]), B as it is ([k][column quad])
     store_a_quad(r.aq * 4u, WA_ROW, r.ar0, q.q0.a);
-    store_a_quad(r.aq * 4u, WA_ROW, r.ar0 + 64u, q.q1.a);
     wb[r.bk0 * 32u + r.bq] = q.q0.b;
-    wb[(r.bk0 + 8u) * 32u + r.bq] = q.q1.b;
-    workgroupBarrier();
-    let kn = kt + WK;
-    if (kn < p.k) {
-      q = load_quads128(o, kn, r);
+    if (VEC4_K > 8u) {
+      store_a_quad(r.aq * 4u, WA_ROW, r.ar0 + 64u, q.q1.a);
+      wb[(r.bk0 + 8u) * 32u + r.bq] = q.q1.b;
     }
-    multiply_tile(&acc, lid.x, lid.y);
+    workgroupBarrier();
+    let kn = kt + VEC4_K;
+    if (kn < p.k) {
+      q = load_quads128(o, kn, r, VEC4_K);
+    }
+    multiply_tile(&acc, lid.x, lid.y, VEC4_K);
     workgroupBarrier();
   }
   store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
@@ -567,8 +597,8 @@ fn db_store(ts: u32, r: Reads128, q: Quads2) {
 @compute @workgroup_size(16, 16, 1)
 fn dense_vec4db(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
   let o = tile_origin(wid, lid, WM, WN, 16u);
-  let r = reads128(o.tid);
-  var q = load_quads128(o, 0u, r);
+  let r = reads128(o.tid, WK);
+  var q = load_quads128(o, 0u, r, WK);
   db_store(0u, r, q);
   workgroupBarrier();
   var acc: Block8x8; // zero-initialised (WGSL)
@@ -576,7 +606,7 @@ fn dense_vec4db(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup
   for (var kt = 0u; kt < p.k; kt += WK) {
     let kn = kt + WK;
     if (kn < p.k) {
-      q = load_quads128(o, kn, r);
+      q = load_quads128(o, kn, r, WK);
     }
     for (var kk = 0u; kk < WK; kk++) {
       let a = da_at(ts, kk, lid.y * 2u);

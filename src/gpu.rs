@@ -107,6 +107,14 @@ pub struct GpuOptions {
     /// (below it: one lane per active dim). Default [`MAHAL_ROWS_FROM`] on a hardware adapter,
     /// 0 (always) on a software one.
     pub mahal_rows_from: Option<usize>,
+    /// The 128 x 128 vec4 kernel's k-step: 16 (default) or 8 (half its workgroup memory, one
+    /// vec4 of each tile per invocation and k-step).
+    pub vec4_k_step: Option<u32>,
+    /// Write out the 128 x 128 kernels' k loop over a tile instead of looping it.
+    pub wide_unroll: bool,
+    /// Build the pipelines without zeroing workgroup memory at each workgroup's start (every
+    /// kernel writes its workgroup arrays before it reads them).
+    pub no_workgroup_zeroing: bool,
 }
 
 /// The dense layers' kernels.
@@ -935,6 +943,8 @@ pub struct GpuBackend {
     checked: bool,
     spin_wait: bool,
     split_head: bool,
+    /// The shader-build choices that differ from the defaults, for the name.
+    build_note: String,
     max_groups: u32,
     profile: bool,
     /// With `profile`: the labels of the current call's dispatches, then their device times.
@@ -972,9 +982,22 @@ fn uniform(device: &wgpu::Device, label: &str, bytes: u64) -> wgpu::Buffer {
     })
 }
 
-fn pipeline(device: &wgpu::Device, source: &str, entry: &str, unchecked: bool) -> wgpu::ComputePipeline {
+/// How the shaders are built: without wgpu's runtime checks, with workgroup memory zeroed at
+/// each workgroup's start (WebGPU's rule).
+#[derive(Debug, Clone, Copy)]
+struct ShaderBuild {
+    unchecked: bool,
+    zero_workgroup: bool,
+}
+
+fn pipeline(device: &wgpu::Device, source: &str, entry: &str, build: ShaderBuild) -> wgpu::ComputePipeline {
+    pipeline_with(device, source, entry, build, &[])
+}
+
+/// [`pipeline`] with values for the shader's pipeline-overridable constants.
+fn pipeline_with(device: &wgpu::Device, source: &str, entry: &str, build: ShaderBuild, constants: &[(&str, f64)]) -> wgpu::ComputePipeline {
     let desc = wgpu::ShaderModuleDescriptor { label: Some(entry), source: wgpu::ShaderSource::Wgsl(source.into()) };
-    let module = if unchecked {
+    let module = if build.unchecked {
         // SAFETY: every index into workgroup and private arrays in shaders/ is in range by
         // construction (tile offsets below the tile sizes), every global read and write is
         // guarded by an explicit row/column test against the uniform sizes the host checked
@@ -988,7 +1011,7 @@ fn pipeline(device: &wgpu::Device, source: &str, entry: &str, unchecked: bool) -
         layout: None,
         module: &module,
         entry_point: Some(entry),
-        compilation_options: Default::default(),
+        compilation_options: wgpu::PipelineCompilationOptions { constants, zero_initialize_workgroup_memory: build.zero_workgroup },
         cache: None,
     })
 }
@@ -1126,10 +1149,22 @@ impl GpuBackend {
             ..Default::default()
         };
 
-        let unchecked = !opts.checked_shaders;
+        let unchecked = ShaderBuild { unchecked: !opts.checked_shaders, zero_workgroup: !opts.no_workgroup_zeroing };
         let dense_src = format!("{MLP_WGSL}\n{DENSE_WGSL}");
         let shared = limits.max_compute_workgroup_storage_size;
-        let dense_pipes = Kernel::ALL.map(|k| (k.large_shared().is_none_or(|b| b <= shared)).then(|| pipeline(&device, &dense_src, k.entry(), unchecked)));
+        let vec4_k = opts.vec4_k_step.unwrap_or(16);
+        if vec4_k != 8 && vec4_k != 16 {
+            return Err(TriageError::Config(format!("--vec4-k-step {vec4_k}: the 128 x 128 vec4 kernel takes k-steps of 8 or 16")));
+        }
+        let wide = [("VEC4_K", vec4_k as f64), ("WIDE_UNROLL", if opts.wide_unroll { 1.0 } else { 0.0 })];
+        let dense_pipes = Kernel::ALL.map(|k| {
+            let constants: &[(&str, f64)] = match k {
+                Kernel::Vec4 => &wide,
+                Kernel::Wide => &wide[1..],
+                _ => &[],
+            };
+            (k.large_shared().is_none_or(|b| b <= shared)).then(|| pipeline_with(&device, &dense_src, k.entry(), unchecked, constants))
+        });
         if let (Tiles::Vec4db | Tiles::Shallow | Tiles::Software, false) = (tiles, DB_SHARED_BYTES <= shared) {
             return Err(TriageError::Config(format!(
                 "--tiles {} needs {DB_SHARED_BYTES} bytes of workgroup memory; {info} offers {shared}; use another --tiles",
@@ -1421,6 +1456,14 @@ impl GpuBackend {
             checked: opts.checked_shaders,
             spin_wait: opts.spin_wait,
             split_head: opts.split_head,
+            build_note: [
+                (vec4_k != 16).then(|| format!(", vec4 k-step {vec4_k}")),
+                opts.wide_unroll.then(|| ", wide k loop written out".to_string()),
+                opts.no_workgroup_zeroing.then(|| ", no workgroup zeroing".to_string()),
+            ]
+            .into_iter()
+            .flatten()
+            .collect(),
             max_groups: opts.max_groups.unwrap_or(MAX_GROUPS).clamp(1, MAX_GROUPS),
             // (new() refused `profile` above unless the adapter has timestamps)
             profile: opts.profile,
@@ -1684,7 +1727,7 @@ impl ScoringBackend for GpuBackend {
         let checks = if self.checked { ", checked shaders" } else { "" };
         let spin = if self.spin_wait { ", spin wait" } else { "" };
         let head = if self.split_head { ", split head" } else { "" };
-        format!("gpu ({}{tiles}{checks}{spin}{head})", self.adapter)
+        format!("gpu ({}{tiles}{checks}{spin}{head}{})", self.adapter, self.build_note)
     }
 
     fn spec(&self) -> &EngineSpec {

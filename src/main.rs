@@ -248,6 +248,18 @@ struct GpuArgs {
     /// the lane kernel faster at 4096, the other at 65536), 0 on a software one]
     #[arg(long)]
     mahal_rows_from: Option<usize>,
+    /// The 128 x 128 vec4 kernel's k-step: 16, or 8 (half the workgroup memory, so more
+    /// workgroups fit an SM; one vec4 of each tile per invocation and k-step)
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(8..=16))]
+    vec4_k_step: u32,
+    /// Write out the 128 x 128 kernels' k loop over a tile (16 calls with constant offsets)
+    /// instead of leaving its unrolling to the driver's compiler
+    #[arg(long, default_value_t = false)]
+    wide_unroll: bool,
+    /// Build the kernels without zeroing their workgroup memory when each workgroup starts
+    /// (WebGPU's rule, kept by default; every kernel writes its workgroup memory before it reads it)
+    #[arg(long, default_value_t = false)]
+    no_workgroup_zeroing: bool,
 }
 
 impl GpuArgs {
@@ -265,6 +277,9 @@ impl GpuArgs {
             profile: self.profile,
             split_head: self.split_head,
             mahal_rows_from: self.mahal_rows_from,
+            vec4_k_step: Some(self.vec4_k_step),
+            wide_unroll: self.wide_unroll,
+            no_workgroup_zeroing: self.no_workgroup_zeroing,
         }
     }
 }

@@ -538,6 +538,34 @@ fn cpu_results_do_not_depend_on_the_thread_count() {
     }
 }
 
+/// The 128 x 128 kernels' variants (the vec4 kernel's k-step of 8, the k loop written out,
+/// both) against the CPU, on the default shapes and on layers whose k is not a multiple of the
+/// k-step (44 and 36 inputs: the last k-step partly outside the matrix).
+#[test]
+fn gpu_cpu_parity_wide_variants() {
+    for (k_step, unroll) in [(8, false), (8, true), (16, true)] {
+        for tiles in [common::Tiles::Vec4, common::Tiles::Wide] {
+            let tag = format!("parity_wide_k{k_step}_unroll{unroll}_{tiles:?}");
+            let opts = GpuOptions { tiles, vec4_k_step: Some(k_step), wide_unroll: unroll, ..common::gpu_options() };
+            parity_variant(SpecShape::default(), &[1, 65, 130, 1000], &tag, &opts);
+        }
+    }
+}
+
+/// Every kernel family built without zeroing workgroup memory at each workgroup's start
+/// (`--no-workgroup-zeroing`): each must write its workgroup arrays before it reads them.
+#[test]
+fn gpu_cpu_parity_no_workgroup_zeroing() {
+    let tiles = [common::Tiles::H100, common::Tiles::Small4, common::Tiles::Narrow, common::Tiles::Splitk, common::Tiles::Shallow, common::Tiles::Software, common::Tiles::Fused, common::Tiles::Wide];
+    for tiles in tiles {
+        for split_head in [false, true] {
+            let tag = format!("parity_no_zeroing_{tiles:?}_split{split_head}");
+            let opts = GpuOptions { tiles, split_head, no_workgroup_zeroing: true, ..common::gpu_options() };
+            parity_variant(SpecShape::default(), &[1, 63, 130, 1000], &tag, &opts);
+        }
+    }
+}
+
 /// Fused tiles on MLPs the fused kernel cannot hold (a layer wider than 256) fall back to the
 /// per-layer kernels; and on ones it holds with a single layer (input straight to output).
 #[test]
