@@ -21,9 +21,9 @@
 #       MJX compilations, about a minute without a warm JAX_COMPILATION_CACHE_DIR); with
 #       PROBE_PAIR=1 then two processes of RATIO_N/2 each stepping at the same time, and one alone
 #   source .device/env.sh && bash scripts/bench-gpu.sh variants  "$OUT"
-#       the GPU parity tests, the 128 x 128 vec4 kernel's variants (--vec4-k-step, --wide-unroll)
+#       the GPU parity tests, the 128 x 128 vec4 kernel's variants (--vec4-k-step, --wide-unroll, --vec4-no-prefetch)
 #       per dispatch, workgroup zeroing on and off, the Mahalanobis kernels either side of
-#       their switch (VARIANT_SIZES: the profiled sizes, default 4096,16384,65536; PLAIN_SIZES and
+#       their switch (VARIANT_SIZES: the profiled sizes, default 4096,65536; PLAIN_SIZES and
 #       MAHAL_SIZES the others')
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
@@ -199,15 +199,15 @@ case "$part" in
     # forced onto every layer it takes (--tiles vec4) with every dispatch timed; the defaults
     # with and without workgroup zeroing; then whole passes (no timestamps) of the defaults,
     # the defaults without zeroing, and the Mahalanobis kernels either side of their switch
-    vs=${VARIANT_SIZES:-4096,16384,65536}
+    vs=${VARIANT_SIZES:-4096,65536}
     kb=${KERNEL_BUDGET:-0.3}
     if [ -x target/release/scoring-test ]; then
       TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1
     fi
     run kernels-default-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes "$vs" --budget-s "$kb" --json "$out/kernels-default-profile.json" --dispatches-json "$out/dispatches-default.json"
-    for v in "16" "16 --wide-unroll" "8" "8 --wide-unroll"; do
+    for v in "16" "16 --wide-unroll" "8" "8 --wide-unroll" "16 --vec4-no-prefetch" "8 --wide-unroll --vec4-no-prefetch"; do
       read -r -a vf <<<"$v"
-      tag=k${vf[0]}${vf[1]:+-unroll}
+      tag=k$(echo "$v" | tr -d ' ' | sed 's/--wide-unroll/-unroll/; s/--vec4-no-prefetch/-noprefetch/')
       run "kernels-vec4-$tag" "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles vec4 --profile --vec4-k-step "${vf[0]}" "${vf[@]:1}" --sizes "$vs" --budget-s "$kb" --json "$out/kernels-vec4-$tag.json" --dispatches-json "$out/dispatches-vec4-$tag.json"
     done
     pack

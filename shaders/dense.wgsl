@@ -175,6 +175,10 @@ const WA_ROW: u32 = 33u;
 // others keep the defaults, which every other kernel's tiles fit.
 override VEC4_K: u32 = 16u;
 override WIDE_UNROLL: bool = false;
+// Whether the vec4 kernel reads the next k-step's tiles into registers during the current
+// one's products (the default), or reads each k-step's tiles at its start (fewer registers live
+// across the products: more workgroups may fit an SM). The host's `--vec4-no-prefetch`.
+override VEC4_PREFETCH: bool = true;
 override WA_LEN: u32 = VEC4_K * WA_ROW;
 override WB_LEN: u32 = VEC4_K * 32u;
 var<workgroup> wa: array<vec4<f32>, WA_LEN>; // [VEC4_K][WM / 4 + 1]
@@ -348,6 +352,9 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
   var acc: Block8x8; // zero-initialised (WGSL)
 
   for (var kt = 0u; kt < p.k; kt += VEC4_K) {
+    if (!VEC4_PREFETCH && kt > 0u) {
+      q = load_quads128(o, kt, r, VEC4_K);
+    }
     // A is stored transposed ([k][row]), B as it is ([k][column quad])
     store_a_quad(r.aq * 4u, WA_ROW, r.ar0, q.q0.a);
     wb[r.bk0 * 32u + r.bq] = q.q0.b;
@@ -357,7 +364,7 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     }
     workgroupBarrier();
     let kn = kt + VEC4_K;
-    if (kn < p.k) {
+    if (VEC4_PREFETCH && kn < p.k) {
       q = load_quads128(o, kn, r, VEC4_K);
     }
     multiply_tile(&acc, lid.x, lid.y, VEC4_K);

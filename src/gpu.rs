@@ -112,6 +112,9 @@ pub struct GpuOptions {
     pub vec4_k_step: Option<u32>,
     /// Write out the 128 x 128 kernels' k loop over a tile instead of looping it.
     pub wide_unroll: bool,
+    /// The vec4 kernel reads each k-step's tiles at its start instead of during the previous
+    /// k-step's products (fewer registers live across them).
+    pub vec4_no_prefetch: bool,
     /// Build the pipelines without zeroing workgroup memory at each workgroup's start (every
     /// kernel writes its workgroup arrays before it reads them).
     pub no_workgroup_zeroing: bool,
@@ -1156,11 +1159,12 @@ impl GpuBackend {
         if vec4_k != 8 && vec4_k != 16 {
             return Err(TriageError::Config(format!("--vec4-k-step {vec4_k}: the 128 x 128 vec4 kernel takes k-steps of 8 or 16")));
         }
-        let wide = [("VEC4_K", vec4_k as f64), ("WIDE_UNROLL", if opts.wide_unroll { 1.0 } else { 0.0 })];
+        let flag = |b: bool| if b { 1.0 } else { 0.0 };
+        let wide = [("WIDE_UNROLL", flag(opts.wide_unroll)), ("VEC4_K", vec4_k as f64), ("VEC4_PREFETCH", flag(!opts.vec4_no_prefetch))];
         let dense_pipes = Kernel::ALL.map(|k| {
             let constants: &[(&str, f64)] = match k {
                 Kernel::Vec4 => &wide,
-                Kernel::Wide => &wide[1..],
+                Kernel::Wide => &wide[..1],
                 _ => &[],
             };
             (k.large_shared().is_none_or(|b| b <= shared)).then(|| pipeline_with(&device, &dense_src, k.entry(), unchecked, constants))
@@ -1459,6 +1463,7 @@ impl GpuBackend {
             build_note: [
                 (vec4_k != 16).then(|| format!(", vec4 k-step {vec4_k}")),
                 opts.wide_unroll.then(|| ", wide k loop written out".to_string()),
+                opts.vec4_no_prefetch.then(|| ", vec4 without prefetch".to_string()),
                 opts.no_workgroup_zeroing.then(|| ", no workgroup zeroing".to_string()),
             ]
             .into_iter()

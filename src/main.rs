@@ -256,6 +256,10 @@ struct GpuArgs {
     /// instead of leaving its unrolling to the driver's compiler
     #[arg(long, default_value_t = false)]
     wide_unroll: bool,
+    /// The 128 x 128 vec4 kernel reads each k-step's tiles at the step's start instead of
+    /// during the previous step's products (fewer registers held across them)
+    #[arg(long, default_value_t = false)]
+    vec4_no_prefetch: bool,
     /// Build the kernels without zeroing their workgroup memory when each workgroup starts
     /// (WebGPU's rule, kept by default; every kernel writes its workgroup memory before it reads it)
     #[arg(long, default_value_t = false)]
@@ -279,6 +283,7 @@ impl GpuArgs {
             mahal_rows_from: self.mahal_rows_from,
             vec4_k_step: Some(self.vec4_k_step),
             wide_unroll: self.wide_unroll,
+            vec4_no_prefetch: self.vec4_no_prefetch,
             no_workgroup_zeroing: self.no_workgroup_zeroing,
         }
     }
