@@ -21,10 +21,11 @@
 #       MJX compilations, about a minute without a warm JAX_COMPILATION_CACHE_DIR); with
 #       PROBE_PAIR=1 then two processes of RATIO_N/2 each stepping at the same time, and one alone
 #   source .device/env.sh && bash scripts/bench-gpu.sh variants  "$OUT"
-#       the GPU parity tests, the 128 x 128 vec4 kernel's variants (--vec4-k-step, --wide-unroll, --vec4-no-prefetch)
-#       per dispatch, workgroup zeroing on and off, the Mahalanobis kernels either side of
-#       their switch (VARIANT_SIZES: the profiled sizes, default 4096,65536; PLAIN_SIZES and
-#       MAHAL_SIZES the others')
+#       the kernels' build variants per dispatch and in whole passes, then the GPU parity tests
+#       (VARIANT_SET=1: the vec4 kernel's --vec4-k-step, --wide-unroll, --vec4-no-prefetch,
+#       --no-workgroup-zeroing, the Mahalanobis switch; default 2: --vec4-double-buffer, the
+#       tiled head's switch, --small4-unroll; VARIANT_SIZES, PLAIN_SIZES, HEAD_SIZES,
+#       SMALL4_SIZES, MAHAL_SIZES: their sizes)
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
@@ -195,29 +196,57 @@ case "$part" in
     fi
     ;;
   variants)
-    # the 128 x 128 vec4 kernel's variants (k-step 16 or 8, the k loop looped or written out),
-    # forced onto every layer it takes (--tiles vec4) with every dispatch timed; the defaults
-    # with and without workgroup zeroing; then whole passes (no timestamps) of the defaults,
-    # the defaults without zeroing, and the Mahalanobis kernels either side of their switch
-    vs=${VARIANT_SIZES:-4096,65536}
+    # the dense and head kernels' variants, each dispatch timed (--profile), then whole passes
+    # without timestamps, then the GPU parity tests: VARIANT_SET 1 (stop 18's first call: the
+    # 128 x 128 vec4 kernel's k-step, unrolling and prefetch; workgroup zeroing; the Mahalanobis
+    # switch), else 2 (its second: the k-step 8 kernel unrolled, double-buffered, the tiled head
+    # either side of its switch, the 64 x 64 vec4-read kernels unrolled)
     kb=${KERNEL_BUDGET:-0.3}
+    prof() {
+      local name=$1 sz=$2
+      shift 2
+      run "kernels-$name" "$triage" bench kernels --backends gpu "${gflags[@]}" --profile "$@" --sizes "$sz" --budget-s "$kb" --json "$out/kernels-$name.json" --dispatches-json "$out/dispatches-$name.json"
+    }
+    plain() {
+      local name=$1
+      shift
+      run "kernels-$name" "$triage" bench kernels --backends gpu "${gflags[@]}" "$@" --sizes "${PLAIN_SIZES:-4096,65536}" --budget-s "$kb" --json "$out/kernels-$name.json"
+    }
+    best=(--tiles vec4 --vec4-k-step 8 --wide-unroll)
+    if [ "${VARIANT_SET:-2}" = 1 ]; then
+      vs=${VARIANT_SIZES:-4096,65536}
+      prof default-profile "$vs"
+      for v in "16" "16 --wide-unroll" "8" "8 --wide-unroll" "16 --vec4-no-prefetch" "8 --wide-unroll --vec4-no-prefetch"; do
+        read -r -a vf <<<"$v"
+        prof "vec4-k$(echo "$v" | tr -d ' ' | sed 's/--wide-unroll/-unroll/; s/--vec4-no-prefetch/-noprefetch/')" "$vs" --tiles vec4 --vec4-k-step "${vf[@]}"
+      done
+      pack
+      for r in 1 2; do
+        plain "plain-r$r"
+        plain "nozero-r$r" --no-workgroup-zeroing
+      done
+      PLAIN_SIZES=${MAHAL_SIZES:-8192,16384,32768} plain mahal-lanes --mahal-rows-from 1000000000
+      PLAIN_SIZES=${MAHAL_SIZES:-8192,16384,32768} plain mahal-per-env --mahal-rows-from 0
+    else
+      vs=${VARIANT_SIZES:-4096,16384,32768,65536}
+      prof best "$vs" "${best[@]}"
+      prof best-db "$vs" "${best[@]}" --vec4-double-buffer
+      prof best-head16 "$vs" "${best[@]}" --head-tiled-rows-from 1000000000
+      prof best-head128 "${HEAD_SIZES:-4096,16384}" "${best[@]}" --head-tiled-rows-from 0
+      prof small4-unroll "${SMALL4_SIZES:-4096,16384}" --small4-unroll
+      prof default "${SMALL4_SIZES:-4096,16384}"
+      pack
+      for r in 1 2; do
+        plain "plain-r$r"
+        plain "best-r$r" "${best[@]}"
+        plain "best-db-r$r" "${best[@]}" --vec4-double-buffer
+        plain "small4-unroll-r$r" --small4-unroll
+      done
+    fi
+    pack
     if [ -x target/release/scoring-test ]; then
       TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1
     fi
-    run kernels-default-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes "$vs" --budget-s "$kb" --json "$out/kernels-default-profile.json" --dispatches-json "$out/dispatches-default.json"
-    for v in "16" "16 --wide-unroll" "8" "8 --wide-unroll" "16 --vec4-no-prefetch" "8 --wide-unroll --vec4-no-prefetch"; do
-      read -r -a vf <<<"$v"
-      tag=k$(echo "$v" | tr -d ' ' | sed 's/--wide-unroll/-unroll/; s/--vec4-no-prefetch/-noprefetch/')
-      run "kernels-vec4-$tag" "$triage" bench kernels --backends gpu "${gflags[@]}" --tiles vec4 --profile --vec4-k-step "${vf[0]}" "${vf[@]:1}" --sizes "$vs" --budget-s "$kb" --json "$out/kernels-vec4-$tag.json" --dispatches-json "$out/dispatches-vec4-$tag.json"
-    done
-    pack
-    for r in 1 2; do
-      run "kernels-plain-r$r" "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "${PLAIN_SIZES:-4096,65536}" --budget-s "$kb" --json "$out/kernels-plain-r$r.json"
-      run "kernels-nozero-r$r" "$triage" bench kernels --backends gpu "${gflags[@]}" --no-workgroup-zeroing --sizes "${PLAIN_SIZES:-4096,65536}" --budget-s "$kb" --json "$out/kernels-nozero-r$r.json"
-    done
-    run mahal-lanes "$triage" bench kernels --backends gpu "${gflags[@]}" --mahal-rows-from 1000000000 --sizes "${MAHAL_SIZES:-8192,16384,32768}" --budget-s "$kb" --json "$out/mahal-lanes.json"
-    run mahal-per-env "$triage" bench kernels --backends gpu "${gflags[@]}" --mahal-rows-from 0 --sizes "${MAHAL_SIZES:-8192,16384,32768}" --budget-s "$kb" --json "$out/mahal-per-env.json"
-    pack
     ;;
   scaling)
     ngpu=$(nvidia-smi -L 2>/dev/null | wc -l)

@@ -179,8 +179,13 @@ override WIDE_UNROLL: bool = false;
 // one's products (the default), or reads each k-step's tiles at its start (fewer registers live
 // across the products: more workgroups may fit an SM). The host's `--vec4-no-prefetch`.
 override VEC4_PREFETCH: bool = true;
-override WA_LEN: u32 = VEC4_K * WA_ROW;
-override WB_LEN: u32 = VEC4_K * 32u;
+// Tile sets of the vec4 kernel: 1, or 2 (double buffering: each k-step stores the next one's
+// tiles into the other set, one barrier a k-step instead of two; `--vec4-double-buffer`).
+override VEC4_SETS: u32 = 1u;
+// Whether the 64 x 64 vec4-read kernels write out (four at a time) their k loop over a tile.
+override SMALL4_UNROLL: bool = false;
+override WA_LEN: u32 = VEC4_SETS * VEC4_K * WA_ROW;
+override WB_LEN: u32 = VEC4_SETS * VEC4_K * 32u;
 var<workgroup> wa: array<vec4<f32>, WA_LEN>; // [VEC4_K][WM / 4 + 1]
 var<workgroup> wb: array<vec4<f32>, WB_LEN>; // [VEC4_K][WN / 4]
 
@@ -210,7 +215,7 @@ fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
       wb[kk * 32u + c / 4u][c % 4u] = v;
     }
     workgroupBarrier();
-    multiply_tile(&acc, lid.x, lid.y, WK);
+    multiply_tile(&acc, lid.x, lid.y, WK, 0u);
     workgroupBarrier();
   }
 
@@ -226,19 +231,19 @@ struct Block8x8 {
   c60: vec4<f32>, c61: vec4<f32>, c70: vec4<f32>, c71: vec4<f32>,
 }
 
-// The block's products over one k-step (`ksteps` k: 8 or 16) of the tiles in workgroup memory
-// (wa transposed, padded rows; wb as it is).
-fn multiply_tile(acc: ptr<function, Block8x8>, lx: u32, ly: u32, ksteps: u32) {
+// The block's products over one k-step (`ksteps` k: 8 or 16, from tile k row k0) of the tiles
+// in workgroup memory (wa transposed, padded rows; wb as it is).
+fn multiply_tile(acc: ptr<function, Block8x8>, lx: u32, ly: u32, ksteps: u32, k0: u32) {
   if (WIDE_UNROLL) {
-    multiply_k(acc, lx, ly, 0u); multiply_k(acc, lx, ly, 1u); multiply_k(acc, lx, ly, 2u); multiply_k(acc, lx, ly, 3u);
-    multiply_k(acc, lx, ly, 4u); multiply_k(acc, lx, ly, 5u); multiply_k(acc, lx, ly, 6u); multiply_k(acc, lx, ly, 7u);
+    multiply_k(acc, lx, ly, k0 + 0u); multiply_k(acc, lx, ly, k0 + 1u); multiply_k(acc, lx, ly, k0 + 2u); multiply_k(acc, lx, ly, k0 + 3u);
+    multiply_k(acc, lx, ly, k0 + 4u); multiply_k(acc, lx, ly, k0 + 5u); multiply_k(acc, lx, ly, k0 + 6u); multiply_k(acc, lx, ly, k0 + 7u);
     if (ksteps > 8u) {
-      multiply_k(acc, lx, ly, 8u); multiply_k(acc, lx, ly, 9u); multiply_k(acc, lx, ly, 10u); multiply_k(acc, lx, ly, 11u);
-      multiply_k(acc, lx, ly, 12u); multiply_k(acc, lx, ly, 13u); multiply_k(acc, lx, ly, 14u); multiply_k(acc, lx, ly, 15u);
+      multiply_k(acc, lx, ly, k0 + 8u); multiply_k(acc, lx, ly, k0 + 9u); multiply_k(acc, lx, ly, k0 + 10u); multiply_k(acc, lx, ly, k0 + 11u);
+      multiply_k(acc, lx, ly, k0 + 12u); multiply_k(acc, lx, ly, k0 + 13u); multiply_k(acc, lx, ly, k0 + 14u); multiply_k(acc, lx, ly, k0 + 15u);
     }
     return;
   }
-  for (var kk = 0u; kk < ksteps; kk++) {
+  for (var kk = k0; kk < k0 + ksteps; kk++) {
     multiply_k(acc, lx, ly, kk);
   }
 }
@@ -344,6 +349,17 @@ fn load_quads128(o: Origin, kt: u32, r: Reads128, ksteps: u32) -> Quads2 {
   return Quads2(q0, load_quads(o, kt, r.ar0 + 64u, r.aq, r.bk0 + 8u, r.bq));
 }
 
+// One k-step's tiles (read into `q`) into workgroup memory from tile k row k0: A transposed
+// ([k][row]), B as it is ([k][column quad]).
+fn store_tiles128(q: Quads2, r: Reads128, k0: u32) {
+  store_a_quad(k0 + r.aq * 4u, WA_ROW, r.ar0, q.q0.a);
+  wb[(k0 + r.bk0) * 32u + r.bq] = q.q0.b;
+  if (VEC4_K > 8u) {
+    store_a_quad(k0 + r.aq * 4u, WA_ROW, r.ar0 + 64u, q.q1.a);
+    wb[(k0 + r.bk0 + 8u) * 32u + r.bq] = q.q1.b;
+  }
+}
+
 @compute @workgroup_size(16, 16, 1)
 fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
   let o = tile_origin(wid, lid, WM, WN, 16u);
@@ -351,23 +367,35 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
   var q = load_quads128(o, 0u, r, VEC4_K);
   var acc: Block8x8; // zero-initialised (WGSL)
 
+  if (VEC4_SETS == 2u) {
+    store_tiles128(q, r, 0u);
+    workgroupBarrier();
+  }
+  var ts = 0u; // with two sets: the one this k-step reads
   for (var kt = 0u; kt < p.k; kt += VEC4_K) {
+    let kn = kt + VEC4_K;
+    if (VEC4_SETS == 2u) {
+      if (kn < p.k) {
+        q = load_quads128(o, kn, r, VEC4_K);
+      }
+      multiply_tile(&acc, lid.x, lid.y, VEC4_K, ts * VEC4_K);
+      // the other set was last read before the previous barrier
+      if (kn < p.k) {
+        store_tiles128(q, r, (1u - ts) * VEC4_K);
+      }
+      workgroupBarrier();
+      ts = 1u - ts;
+      continue;
+    }
     if (!VEC4_PREFETCH && kt > 0u) {
       q = load_quads128(o, kt, r, VEC4_K);
     }
-    // A is stored transposed ([k][row]), B as it is ([k][column quad])
-    store_a_quad(r.aq * 4u, WA_ROW, r.ar0, q.q0.a);
-    wb[r.bk0 * 32u + r.bq] = q.q0.b;
-    if (VEC4_K > 8u) {
-      store_a_quad(r.aq * 4u, WA_ROW, r.ar0 + 64u, q.q1.a);
-      wb[(r.bk0 + 8u) * 32u + r.bq] = q.q1.b;
-    }
+    store_tiles128(q, r, 0u);
     workgroupBarrier();
-    let kn = kt + VEC4_K;
     if (VEC4_PREFETCH && kn < p.k) {
       q = load_quads128(o, kn, r, VEC4_K);
     }
-    multiply_tile(&acc, lid.x, lid.y, VEC4_K);
+    multiply_tile(&acc, lid.x, lid.y, VEC4_K, 0u);
     workgroupBarrier();
   }
   store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
@@ -402,15 +430,29 @@ struct Block4x4 { c0: vec4<f32>, c1: vec4<f32>, c2: vec4<f32>, c3: vec4<f32> }
 // The block's products over one k-step (`ksteps` k, from tile k row `k0`) of the tiles in
 // workgroup memory: the transposed A tile's k rows `a_stride` vec4s apart in `wa`, the B tile's
 // `b_stride` in `wb`.
+// With SMALL4_UNROLL (the host's `--small4-unroll`), a k-step of 16 is written out.
 fn multiply_tile4(acc: ptr<function, Block4x4>, lx: u32, ly: u32, k0: u32, ksteps: u32, a_stride: u32, b_stride: u32) {
-  for (var kk = k0; kk < k0 + ksteps; kk++) {
-    let a = wa[kk * a_stride + ly];
-    let b = wb[kk * b_stride + lx];
-    (*acc).c0 = fma(vec4<f32>(a.x), b, (*acc).c0);
-    (*acc).c1 = fma(vec4<f32>(a.y), b, (*acc).c1);
-    (*acc).c2 = fma(vec4<f32>(a.z), b, (*acc).c2);
-    (*acc).c3 = fma(vec4<f32>(a.w), b, (*acc).c3);
+  if (SMALL4_UNROLL && ksteps == 16u) {
+    for (var h = 0u; h < 16u; h += 4u) {
+      let kk = k0 + h;
+      multiply_k4(acc, wa[kk * a_stride + ly], wb[kk * b_stride + lx]);
+      multiply_k4(acc, wa[(kk + 1u) * a_stride + ly], wb[(kk + 1u) * b_stride + lx]);
+      multiply_k4(acc, wa[(kk + 2u) * a_stride + ly], wb[(kk + 2u) * b_stride + lx]);
+      multiply_k4(acc, wa[(kk + 3u) * a_stride + ly], wb[(kk + 3u) * b_stride + lx]);
+    }
+    return;
   }
+  for (var kk = k0; kk < k0 + ksteps; kk++) {
+    multiply_k4(acc, wa[kk * a_stride + ly], wb[kk * b_stride + lx]);
+  }
+}
+
+// One k of a 4 x 4 block: the rows' values a, the columns' b.
+fn multiply_k4(acc: ptr<function, Block4x4>, a: vec4<f32>, b: vec4<f32>) {
+  (*acc).c0 = fma(vec4<f32>(a.x), b, (*acc).c0);
+  (*acc).c1 = fma(vec4<f32>(a.y), b, (*acc).c1);
+  (*acc).c2 = fma(vec4<f32>(a.z), b, (*acc).c2);
+  (*acc).c3 = fma(vec4<f32>(a.w), b, (*acc).c3);
 }
 
 fn store_block4(o: Origin, lx: u32, ly: u32, acc: ptr<function, Block4x4>) {

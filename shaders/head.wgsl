@@ -131,3 +131,130 @@ fn ensemble_head(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id)
     workgroupBarrier();
   }
 }
+
+// The head on 128-row tiles, for large batches (`ensemble_head_tiled`): the same map as
+// `ensemble_head`, computed as a tiled matrix product. A workgroup takes HT_ROWS rows; its
+// invocations are 16 row groups (8 rows each) x 16 column quads (those past `quads` only help to
+// load). Each k-step stages 8 of the K * kin inputs of its rows (transposed) and the matching 8
+// rows of H in workgroup memory, the next k-step's read into registers during the products; each
+// invocation accumulates 8 rows x 4 columns. Every weight is read once per 128 rows (16 in
+// `ensemble_head`). All of it lives in `part`: the tiles during the products, then the squared
+// residuals per row and quad.
+const HT_ROWS: u32 = 128u;
+const HT_K: u32 = 8u;
+// vec4s per k row of the transposed hidden tile (HT_ROWS / 4, padded by one against bank conflicts)
+const HT_A_ROW: u32 = 33u;
+// where the H tile starts in `part` (after the hidden tile's HT_K * HT_A_ROW vec4s)
+const HT_B: u32 = 264u;
+
+// An invocation's share of one k-step's tiles: one vec4 of the hidden tile (row ar, input quad
+// aq of the step), one of H (input row bk, column quad bq) where it has one.
+struct HeadReads { a: vec4<f32>, b: vec4<f32> }
+
+fn head_reads(g: u32, kt: u32, t: u32) -> HeadReads {
+  let kq_all = hp.members * hp.kin / 4u;
+  let kin4 = hp.kin / 4u;
+  // the hidden tile: row t / 2, quad t % 2 of the step's two
+  let kq = kt / 4u + t % 2u;
+  var a = vec4<f32>(0.0);
+  if (kq < kq_all) {
+    let z = kq / kin4;
+    a = hidden(g * HT_ROWS + t / 2u, z * hp.x_member4 + kq - z * kin4);
+  }
+  // H: input row kt + t / quads, column quad t % quads
+  let q = hp.quads;
+  var b = vec4<f32>(0.0);
+  let kb = kt + t / q;
+  if (t < HT_K * q && kb < kq_all * 4u) {
+    b = wts4[hp.w_off4 + kb * q + t % q];
+  }
+  return HeadReads(a, b);
+}
+
+fn head_store(t: u32, v: HeadReads) {
+  let r = t / 2u;
+  let ka = (t % 2u) * 4u;
+  part[(ka + 0u) * HT_A_ROW + r / 4u][r % 4u] = v.a.x;
+  part[(ka + 1u) * HT_A_ROW + r / 4u][r % 4u] = v.a.y;
+  part[(ka + 2u) * HT_A_ROW + r / 4u][r % 4u] = v.a.z;
+  part[(ka + 3u) * HT_A_ROW + r / 4u][r % 4u] = v.a.w;
+  let q = hp.quads;
+  if (t < HT_K * q) {
+    part[HT_B + (t / q) * HEAD_QUADS + t % q] = v.b;
+  }
+}
+
+// 8 rows x 4 columns of an invocation, as named fields (no private array indexed at run time).
+struct Acc8 { r0: vec4<f32>, r1: vec4<f32>, r2: vec4<f32>, r3: vec4<f32>, r4: vec4<f32>, r5: vec4<f32>, r6: vec4<f32>, r7: vec4<f32> }
+
+fn head_k(acc: ptr<function, Acc8>, rg: u32, cq: u32, kk: u32) {
+  let lo = part[kk * HT_A_ROW + rg * 2u];
+  let hi = part[kk * HT_A_ROW + rg * 2u + 1u];
+  let b = part[HT_B + kk * HEAD_QUADS + cq];
+  (*acc).r0 = fma(vec4<f32>(lo.x), b, (*acc).r0);
+  (*acc).r1 = fma(vec4<f32>(lo.y), b, (*acc).r1);
+  (*acc).r2 = fma(vec4<f32>(lo.z), b, (*acc).r2);
+  (*acc).r3 = fma(vec4<f32>(lo.w), b, (*acc).r3);
+  (*acc).r4 = fma(vec4<f32>(hi.x), b, (*acc).r4);
+  (*acc).r5 = fma(vec4<f32>(hi.y), b, (*acc).r5);
+  (*acc).r6 = fma(vec4<f32>(hi.z), b, (*acc).r6);
+  (*acc).r7 = fma(vec4<f32>(hi.w), b, (*acc).r7);
+}
+
+// Row i's four outputs from column quad cq: pred written, the quad's weighted squared residuals
+// summed into `part` (as [HT_ROWS][HEAD_QUADS] floats) at the tile's row.
+fn head_finish(i: u32, row: u32, cq: u32, v: vec4<f32>) {
+  let j = cq * 4u;
+  let e = row * HEAD_QUADS + cq;
+  part[e / 4u][e % 4u] = finish(i, j, v.x) + finish(i, j + 1u, v.y) + finish(i, j + 2u, v.z) + finish(i, j + 3u, v.w);
+}
+
+@compute @workgroup_size(256, 1, 1)
+fn ensemble_head_tiled(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+                       @builtin(num_workgroups) nwg: vec3<u32>) {
+  let q = hp.quads;
+  let cq = t % 16u;
+  let rg = t / 16u;
+  let k_all = hp.members * hp.kin;
+  for (var g = wid.x; g * HT_ROWS < m.n; g += nwg.x) {
+    var acc: Acc8;
+    var v = head_reads(g, 0u, t);
+    for (var kt = 0u; kt < k_all; kt += HT_K) {
+      head_store(t, v);
+      workgroupBarrier();
+      if (kt + HT_K < k_all) {
+        v = head_reads(g, kt + HT_K, t);
+      }
+      if (cq < q) {
+        head_k(&acc, rg, cq, 0u); head_k(&acc, rg, cq, 1u); head_k(&acc, rg, cq, 2u); head_k(&acc, rg, cq, 3u);
+        head_k(&acc, rg, cq, 4u); head_k(&acc, rg, cq, 5u); head_k(&acc, rg, cq, 6u); head_k(&acc, rg, cq, 7u);
+      }
+      workgroupBarrier();
+    }
+    if (cq < q) {
+      let r0 = rg * 8u;
+      let i0 = g * HT_ROWS + r0;
+      head_finish(i0, r0, cq, acc.r0);
+      head_finish(i0 + 1u, r0 + 1u, cq, acc.r1);
+      head_finish(i0 + 2u, r0 + 2u, cq, acc.r2);
+      head_finish(i0 + 3u, r0 + 3u, cq, acc.r3);
+      head_finish(i0 + 4u, r0 + 4u, cq, acc.r4);
+      head_finish(i0 + 5u, r0 + 5u, cq, acc.r5);
+      head_finish(i0 + 6u, r0 + 6u, cq, acc.r6);
+      head_finish(i0 + 7u, r0 + 7u, cq, acc.r7);
+    }
+    workgroupBarrier();
+    if (t < HT_ROWS) {
+      let i = g * HT_ROWS + t;
+      if (i < m.n) {
+        var total = 0.0;
+        for (var c = 0u; c < q; c++) {
+          let e = t * HEAD_QUADS + c;
+          total += part[e / 4u][e % 4u];
+        }
+        epis[i] = sqrt(total / f32(m.g_count));
+      }
+    }
+    workgroupBarrier();
+  }
+}

@@ -63,6 +63,10 @@ pub const MAHAL_ROWS_FROM: usize = 32768;
 /// Environments per workgroup of the ensemble head (`ensemble_head`), and its invocations.
 const HEAD_ROWS: u32 = 16;
 const HEAD_INVOCATIONS: usize = 256;
+/// Environments per workgroup of the tiled head (`ensemble_head_tiled`).
+const HEAD_TILED_ROWS: u32 = 128;
+/// The batch size from which the head runs on 128-row tiles (`ensemble_head_tiled`).
+pub const HEAD_TILED_ROWS_FROM: usize = 32768;
 /// Workgroups of one dispatch of the striding kernels (Vulkan guarantees 65535 per dimension).
 const MAX_GROUPS: u32 = 65535;
 
@@ -115,6 +119,14 @@ pub struct GpuOptions {
     /// The vec4 kernel reads each k-step's tiles at its start instead of during the previous
     /// k-step's products (fewer registers live across them).
     pub vec4_no_prefetch: bool,
+    /// The vec4 kernel with two sets of tiles in workgroup memory (one barrier a k-step); with
+    /// a k-step of 8 only, in the workgroup memory of one set of 16.
+    pub vec4_double_buffer: bool,
+    /// The batch size from which the ensemble head runs on 128-row tiles (default
+    /// [`HEAD_TILED_ROWS_FROM`]; the tests lower it to run both head kernels).
+    pub head_tiled_rows_from: Option<usize>,
+    /// Write out (four at a time) the 64 x 64 vec4-read kernels' k loop over a tile.
+    pub small4_unroll: bool,
     /// Build the pipelines without zeroing workgroup memory at each workgroup's start (every
     /// kernel writes its workgroup arrays before it reads them).
     pub no_workgroup_zeroing: bool,
@@ -555,6 +567,10 @@ struct EnsembleEnd {
     label: String,
     /// `ensemble_head`'s parameters (kept alive with the bind group).
     _params: Option<wgpu::Buffer>,
+    /// With the head: `ensemble_head_tiled` (128 rows a workgroup), its bind group and label,
+    /// for batches of at least `tiled_from` rows.
+    tiled: Option<(wgpu::ComputePipeline, wgpu::BindGroup, String)>,
+    tiled_from: usize,
 }
 
 /// One layer of the fused kernel's parameter block (`FusedLayer` in fused.wgsl).
@@ -1160,11 +1176,17 @@ impl GpuBackend {
             return Err(TriageError::Config(format!("--vec4-k-step {vec4_k}: the 128 x 128 vec4 kernel takes k-steps of 8 or 16")));
         }
         let flag = |b: bool| if b { 1.0 } else { 0.0 };
-        let wide = [("WIDE_UNROLL", flag(opts.wide_unroll)), ("VEC4_K", vec4_k as f64), ("VEC4_PREFETCH", flag(!opts.vec4_no_prefetch))];
+        if opts.vec4_double_buffer && vec4_k != 8 {
+            return Err(TriageError::Config("--vec4-double-buffer needs --vec4-k-step 8 (two sets of 16 would need 33 KiB of workgroup memory)".into()));
+        }
+        let sets = if opts.vec4_double_buffer { 2.0 } else { 1.0 };
+        let small4 = [("SMALL4_UNROLL", flag(opts.small4_unroll))];
+        let wide = [("WIDE_UNROLL", flag(opts.wide_unroll)), ("VEC4_K", vec4_k as f64), ("VEC4_PREFETCH", flag(!opts.vec4_no_prefetch)), ("VEC4_SETS", sets)];
         let dense_pipes = Kernel::ALL.map(|k| {
             let constants: &[(&str, f64)] = match k {
                 Kernel::Vec4 => &wide,
                 Kernel::Wide => &wide[..1],
+                Kernel::Small4 | Kernel::Small4V => &small4,
                 _ => &[],
             };
             (k.large_shared().is_none_or(|b| b <= shared)).then(|| pipeline_with(&device, &dense_src, k.entry(), unchecked, constants))
@@ -1374,7 +1396,9 @@ impl GpuBackend {
         let mahal_lanes_bind = bind(&device, &mahal_lanes_pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (3, &alea)]);
         let ens_end = match (&head_weights, &head_input) {
             (Some(h), Some(hidden)) => {
-                let pipe = pipeline(&device, &format!("{COMMON_WGSL}\n{HEAD_WGSL}"), "ensemble_head", unchecked);
+                let head_src = format!("{COMMON_WGSL}\n{HEAD_WGSL}");
+                let pipe = pipeline(&device, &head_src, "ensemble_head", unchecked);
+                let tiled_pipe = pipeline(&device, &head_src, "ensemble_head_tiled", unchecked);
                 let params = HeadParams {
                     kin: h.kin as u32,
                     members: k as u32,
@@ -1387,13 +1411,20 @@ impl GpuBackend {
                 };
                 let ubuf = uniform(&device, "head params", std::mem::size_of::<HeadParams>() as u64);
                 queue.write_buffer(&ubuf, 0, bytemuck::bytes_of(&params));
-                let bind = bind(
-                    &device,
-                    &pipe,
-                    &[(0, &misc), (1, &weights), (2, &weights), (3, hidden), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, &ubuf)],
-                );
+                let entries = [(0, &misc), (1, &weights), (2, &weights), (3, hidden), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, &ubuf)];
+                let bind_small = bind(&device, &pipe, &entries);
+                let tiled_bind = bind(&device, &tiled_pipe, &entries);
                 let label = format!("ensemble head ({}x{a}, {k} members, ensemble_head)", h.kin);
-                EnsembleEnd { pipe, bind, rows: HEAD_ROWS, label, _params: Some(ubuf) }
+                let tiled_label = format!("ensemble head ({}x{a}, {k} members, ensemble_head_tiled)", h.kin);
+                EnsembleEnd {
+                    pipe,
+                    bind: bind_small,
+                    rows: HEAD_ROWS,
+                    label,
+                    _params: Some(ubuf),
+                    tiled: Some((tiled_pipe, tiled_bind, tiled_label)),
+                    tiled_from: opts.head_tiled_rows_from.unwrap_or(HEAD_TILED_ROWS_FROM),
+                }
             }
             _ => {
                 let pipe = pipeline(&device, &scores_src, "epistemic", unchecked);
@@ -1402,7 +1433,7 @@ impl GpuBackend {
                     &pipe,
                     &[(0, &misc), (1, &weights), (2, &obs_raw), (4, &ens_out), (5, &ens_in), (6, &epis), (7, &pred)],
                 );
-                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None }
+                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None, tiled: None, tiled_from: usize::MAX }
             }
         };
         let select_bind = bind(
@@ -1464,6 +1495,8 @@ impl GpuBackend {
                 (vec4_k != 16).then(|| format!(", vec4 k-step {vec4_k}")),
                 opts.wide_unroll.then(|| ", wide k loop written out".to_string()),
                 opts.vec4_no_prefetch.then(|| ", vec4 without prefetch".to_string()),
+                opts.vec4_double_buffer.then(|| ", vec4 double-buffered".to_string()),
+                opts.small4_unroll.then(|| ", small4 k loop written out".to_string()),
                 opts.no_workgroup_zeroing.then(|| ", no workgroup zeroing".to_string()),
             ]
             .into_iter()
@@ -1583,7 +1616,10 @@ impl GpuBackend {
     fn encode_ensemble(&self, pass: &mut wgpu::ComputePass<'_>, n: usize) {
         self.encode_dense(pass, &self.ens_passes, n, "ensemble");
         let e = &self.ens_end;
-        self.encode_linear(pass, (&e.pipe, &e.bind, &e.label), n, e.rows);
+        match &e.tiled {
+            Some((pipe, bind, label)) if n >= e.tiled_from => self.encode_linear(pass, (pipe, bind, label), n, HEAD_TILED_ROWS),
+            _ => self.encode_linear(pass, (&e.pipe, &e.bind, &e.label), n, e.rows),
+        }
     }
 
     /// With `profile`: a timestamp after the dispatch just encoded, labelled.

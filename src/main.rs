@@ -260,6 +260,17 @@ struct GpuArgs {
     /// during the previous step's products (fewer registers held across them)
     #[arg(long, default_value_t = false)]
     vec4_no_prefetch: bool,
+    /// The 128 x 128 vec4 kernel with two sets of tiles in workgroup memory, one barrier a
+    /// k-step instead of two (needs --vec4-k-step 8)
+    #[arg(long, default_value_t = false)]
+    vec4_double_buffer: bool,
+    /// The batch size from which the ensemble head runs on 128-row tiles (each weight read
+    /// once per 128 rows) instead of 16-row workgroups
+    #[arg(long, default_value_t = triage::gpu::HEAD_TILED_ROWS_FROM)]
+    head_tiled_rows_from: usize,
+    /// Write out (four k at a time) the 64 x 64 vec4-read kernels' k loop over a tile
+    #[arg(long, default_value_t = false)]
+    small4_unroll: bool,
     /// Build the kernels without zeroing their workgroup memory when each workgroup starts
     /// (WebGPU's rule, kept by default; every kernel writes its workgroup memory before it reads it)
     #[arg(long, default_value_t = false)]
@@ -284,6 +295,9 @@ impl GpuArgs {
             vec4_k_step: Some(self.vec4_k_step),
             wide_unroll: self.wide_unroll,
             vec4_no_prefetch: self.vec4_no_prefetch,
+            vec4_double_buffer: self.vec4_double_buffer,
+            head_tiled_rows_from: Some(self.head_tiled_rows_from),
+            small4_unroll: self.small4_unroll,
             no_workgroup_zeroing: self.no_workgroup_zeroing,
         }
     }
