@@ -212,13 +212,17 @@ case "$part" in
       shift
       run "kernels-$name" "$triage" bench kernels --backends gpu "${gflags[@]}" "$@" --sizes "${PLAIN_SIZES:-4096,65536}" --budget-s "$kb" --json "$out/kernels-$name.json"
     }
-    best=(--tiles vec4 --vec4-k-step 8 --wide-unroll)
+    best=(--tiles vec4 --vec4-k-step 8 --wide-unroll true)
     if [ "${VARIANT_SET:-2}" = 1 ]; then
       vs=${VARIANT_SIZES:-4096,65536}
       prof default-profile "$vs"
       for v in "16" "16 --wide-unroll" "8" "8 --wide-unroll" "16 --vec4-no-prefetch" "8 --wide-unroll --vec4-no-prefetch"; do
         read -r -a vf <<<"$v"
-        prof "vec4-k$(echo "$v" | tr -d ' ' | sed 's/--wide-unroll/-unroll/; s/--vec4-no-prefetch/-noprefetch/')" "$vs" --tiles vec4 --vec4-k-step "${vf[@]}"
+        # (the defaults were k-step 16, looped, when this set ran)
+        un=false np=()
+        [[ "$v" == *--wide-unroll* ]] && un=true
+        [[ "$v" == *--vec4-no-prefetch* ]] && np=(--vec4-no-prefetch)
+        prof "vec4-k$(echo "$v" | tr -d ' ' | sed 's/--wide-unroll/-unroll/; s/--vec4-no-prefetch/-noprefetch/')" "$vs" --tiles vec4 --vec4-k-step "${vf[0]}" --wide-unroll "$un" "${np[@]}"
       done
       pack
       for r in 1 2; do

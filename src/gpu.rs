@@ -57,8 +57,9 @@ const MAHAL_ROWS: u32 = 64;
 /// per-environment kernel (`mahalanobis`) instead of the lane kernel (`mahalanobis_lanes`, one
 /// lane per active dim). Measured on an H200 (stop 17, one run each in turn): at 4096 rows the
 /// lane kernel 11.8 us against 26.8-35.1, at 65536 the per-environment one 53.8-62.9 against
-/// 80.8; the switch lies between (not measured there). Software adapters take the
-/// per-environment kernel at every size (lavapipe: 3-6x faster at 4096 and 16384).
+/// 80.8. On an H100 (stop 18, aleatoric pass, device us): lanes 14.2 / 22.6 / 39.2 at 8192 /
+/// 16384 / 32768 rows, per-environment 27.0 / 26.8 / 39.9; so the two tie here. Software adapters
+/// take the per-environment kernel at every size (lavapipe: 3-6x faster at 4096 and 16384).
 pub const MAHAL_ROWS_FROM: usize = 32768;
 /// Environments per workgroup of the ensemble head (`ensemble_head`), and its invocations.
 const HEAD_ROWS: u32 = 16;
@@ -111,11 +112,12 @@ pub struct GpuOptions {
     /// (below it: one lane per active dim). Default [`MAHAL_ROWS_FROM`] on a hardware adapter,
     /// 0 (always) on a software one.
     pub mahal_rows_from: Option<usize>,
-    /// The 128 x 128 vec4 kernel's k-step: 16 (default) or 8 (half its workgroup memory, one
-    /// vec4 of each tile per invocation and k-step).
+    /// The 128 x 128 vec4 kernel's k-step: 8 (default: half the workgroup memory of 16, one
+    /// vec4 of each tile per invocation and k-step; with `wide_unroll`, 12.5% faster on the
+    /// 256x256 layer at 65536 rows on the H100) or 16.
     pub vec4_k_step: Option<u32>,
-    /// Write out the 128 x 128 kernels' k loop over a tile instead of looping it.
-    pub wide_unroll: bool,
+    /// Write out the 128 x 128 kernels' k loop over a tile instead of looping it (default on).
+    pub wide_unroll: Option<bool>,
     /// The vec4 kernel reads each k-step's tiles at its start instead of during the previous
     /// k-step's products (fewer registers live across them).
     pub vec4_no_prefetch: bool,
@@ -185,6 +187,12 @@ pub enum Tiles {
 /// vec4 kernel.
 pub const AUTO_VEC4_ROWS: usize = 16384;
 
+/// With `Tiles::H100`, batches of at least this many rows run shallow wide layers (the
+/// ensemble's first: 44 inputs, 256 outputs) on the 128 x 128 vec4 kernel too: 450 us against
+/// 493 on the scalar 64 x 64 kernel at 65536 rows on the H100 (stop 18; k-step 8, unrolled).
+/// A multiple of [`AUTO_VEC4_ROWS`], and it scales with that switch where the tests lower it.
+pub const AUTO_SHALLOW_VEC4_ROWS: usize = 65536;
+
 /// With `Tiles::H100`, layers reading at least this many inputs per row (and whole vec4s) run on
 /// the vec4-read kernels; shallower ones (the first layers: 36 and 44 inputs) on the scalar
 /// 64 x 64 kernel, which the H100 measured fastest for them at every batch size.
@@ -209,14 +217,16 @@ struct AutoShape {
 /// `experiments/results/kernels-h100.md`): split-k where its grid is small (at most
 /// [`SPLITK_MAX_GROUPS`] workgroups); else below `vec4_rows` rows 64 x 64 tiles with vec4 reads
 /// for deep layers and scalar reads for shallow ones; from there the 128 x 128 vec4 kernel for
-/// deep wide layers and scalar 64 x 64 tiles for the rest.
+/// deep wide layers (and from [`AUTO_SHALLOW_VEC4_ROWS`] for shallow wide ones too) and scalar
+/// 64 x 64 tiles for the rest.
 fn auto_kernel(l: AutoShape, rows: usize, vec4_rows: usize) -> Kernel {
     let splitk_groups = rows.div_ceil(SPLITK_ROWS as usize) * l.n.div_ceil(SPLITK_COLS as usize) * l.members;
     let deep = l.whole_vec4s && l.k >= AUTO_MIN_K;
+    let shallow_vec4_rows = vec4_rows.saturating_mul(AUTO_SHALLOW_VEC4_ROWS / AUTO_VEC4_ROWS);
     if l.whole_vec4s && splitk_groups <= SPLITK_MAX_GROUPS {
         Kernel::SplitK
     } else if rows >= vec4_rows {
-        if deep && l.n >= WIDE_MIN_OUTPUTS {
+        if (deep || (l.whole_vec4s && rows >= shallow_vec4_rows)) && l.n >= WIDE_MIN_OUTPUTS {
             Kernel::Vec4
         } else {
             Kernel::Tile64
@@ -235,9 +245,9 @@ fn auto_choices(l: AutoShape) -> Vec<Kernel> {
         v.push(Kernel::SplitK);
         if l.k >= AUTO_MIN_K {
             v.push(Kernel::Small4V);
-            if l.n >= WIDE_MIN_OUTPUTS {
-                v.push(Kernel::Vec4);
-            }
+        }
+        if l.n >= WIDE_MIN_OUTPUTS {
+            v.push(Kernel::Vec4);
         }
     }
     v
@@ -1171,7 +1181,8 @@ impl GpuBackend {
         let unchecked = ShaderBuild { unchecked: !opts.checked_shaders, zero_workgroup: !opts.no_workgroup_zeroing };
         let dense_src = format!("{MLP_WGSL}\n{DENSE_WGSL}");
         let shared = limits.max_compute_workgroup_storage_size;
-        let vec4_k = opts.vec4_k_step.unwrap_or(16);
+        let vec4_k = opts.vec4_k_step.unwrap_or(8);
+        let wide_unroll = opts.wide_unroll.unwrap_or(true);
         if vec4_k != 8 && vec4_k != 16 {
             return Err(TriageError::Config(format!("--vec4-k-step {vec4_k}: the 128 x 128 vec4 kernel takes k-steps of 8 or 16")));
         }
@@ -1181,7 +1192,7 @@ impl GpuBackend {
         }
         let sets = if opts.vec4_double_buffer { 2.0 } else { 1.0 };
         let small4 = [("SMALL4_UNROLL", flag(opts.small4_unroll))];
-        let wide = [("WIDE_UNROLL", flag(opts.wide_unroll)), ("VEC4_K", vec4_k as f64), ("VEC4_PREFETCH", flag(!opts.vec4_no_prefetch)), ("VEC4_SETS", sets)];
+        let wide = [("WIDE_UNROLL", flag(wide_unroll)), ("VEC4_K", vec4_k as f64), ("VEC4_PREFETCH", flag(!opts.vec4_no_prefetch)), ("VEC4_SETS", sets)];
         let dense_pipes = Kernel::ALL.map(|k| {
             let constants: &[(&str, f64)] = match k {
                 Kernel::Vec4 => &wide,
@@ -1492,8 +1503,8 @@ impl GpuBackend {
             spin_wait: opts.spin_wait,
             split_head: opts.split_head,
             build_note: [
-                (vec4_k != 16).then(|| format!(", vec4 k-step {vec4_k}")),
-                opts.wide_unroll.then(|| ", wide k loop written out".to_string()),
+                (vec4_k != 8).then(|| format!(", vec4 k-step {vec4_k}")),
+                (!wide_unroll).then(|| ", wide k loop looped".to_string()),
                 opts.vec4_no_prefetch.then(|| ", vec4 without prefetch".to_string()),
                 opts.vec4_double_buffer.then(|| ", vec4 double-buffered".to_string()),
                 opts.small4_unroll.then(|| ", small4 k loop written out".to_string()),

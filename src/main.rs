@@ -244,17 +244,18 @@ struct GpuArgs {
     #[arg(long, default_value_t = false)]
     split_head: bool,
     /// The batch size from which the Mahalanobis score runs one invocation per environment
-    /// instead of one lane per active dim [default: 32768 on a hardware adapter (an H200 measured
-    /// the lane kernel faster at 4096, the other at 65536), 0 on a software one]
+    /// instead of one lane per active dim [default: 32768 on a hardware adapter (where an H100
+    /// measured the two equal; the lane kernel is faster below, the other above), 0 on a software one]
     #[arg(long)]
     mahal_rows_from: Option<usize>,
-    /// The 128 x 128 vec4 kernel's k-step: 16, or 8 (half the workgroup memory, so more
-    /// workgroups fit an SM; one vec4 of each tile per invocation and k-step)
-    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(8..=16))]
+    /// The 128 x 128 vec4 kernel's k-step: 8 (half the workgroup memory of 16, so more
+    /// workgroups fit an SM; one vec4 of each tile per invocation and k-step; with the loop
+    /// written out 12.5% faster on the 256x256 layer at 65536 rows on an H100), or 16
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(8..=16))]
     vec4_k_step: u32,
-    /// Write out the 128 x 128 kernels' k loop over a tile (16 calls with constant offsets)
-    /// instead of leaving its unrolling to the driver's compiler
-    #[arg(long, default_value_t = false)]
+    /// Write out the 128 x 128 kernels' k loop over a tile (calls with constant offsets)
+    /// instead of leaving its unrolling to the driver's compiler; `false` keeps the loop
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     wide_unroll: bool,
     /// The 128 x 128 vec4 kernel reads each k-step's tiles at the step's start instead of
     /// during the previous step's products (fewer registers held across them)
@@ -293,7 +294,7 @@ impl GpuArgs {
             split_head: self.split_head,
             mahal_rows_from: self.mahal_rows_from,
             vec4_k_step: Some(self.vec4_k_step),
-            wide_unroll: self.wide_unroll,
+            wide_unroll: Some(self.wide_unroll),
             vec4_no_prefetch: self.vec4_no_prefetch,
             vec4_double_buffer: self.vec4_double_buffer,
             head_tiled_rows_from: Some(self.head_tiled_rows_from),

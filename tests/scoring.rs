@@ -538,17 +538,17 @@ fn cpu_results_do_not_depend_on_the_thread_count() {
     }
 }
 
-/// The 128 x 128 kernels' variants (the vec4 kernel's k-step of 8, the k loop written out, the
+/// The 128 x 128 kernels' variants (the vec4 kernel's k-step of 16, the k loop looped, the
 /// vec4 kernel without its prefetch or double-buffered, and combinations; the 64 x 64 vec4-read
 /// kernels' k loop written out) against the CPU, on the default shapes and on layers whose k is not a multiple of the
 /// k-step (44 and 36 inputs: the last k-step partly outside the matrix).
 #[test]
 fn gpu_cpu_parity_wide_variants() {
-    let variants = [(8, false, false, false), (8, true, false, false), (16, true, false, false), (16, false, true, false), (8, true, true, false), (8, true, false, true), (8, false, false, true)];
+    let variants = [(16, false, false, false), (8, false, false, false), (16, true, false, false), (16, false, true, false), (8, true, true, false), (8, true, false, true), (8, false, false, true)];
     for (k_step, unroll, no_prefetch, double) in variants {
         for tiles in [common::Tiles::Vec4, common::Tiles::Wide] {
             let tag = format!("parity_wide_k{k_step}_unroll{unroll}_noprefetch{no_prefetch}_db{double}_{tiles:?}");
-            let opts = GpuOptions { tiles, vec4_k_step: Some(k_step), wide_unroll: unroll, vec4_no_prefetch: no_prefetch, vec4_double_buffer: double, ..common::gpu_options() };
+            let opts = GpuOptions { tiles, vec4_k_step: Some(k_step), wide_unroll: Some(unroll), vec4_no_prefetch: no_prefetch, vec4_double_buffer: double, ..common::gpu_options() };
             parity_variant(SpecShape::default(), &[1, 65, 130, 1000], &tag, &opts);
         }
     }
