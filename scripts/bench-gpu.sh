@@ -24,7 +24,8 @@
 #       the kernels' build variants per dispatch and in whole passes, then the GPU parity tests
 #       (VARIANT_SET=1: the vec4 kernel's --vec4-k-step, --wide-unroll, --vec4-no-prefetch,
 #       --no-workgroup-zeroing, the Mahalanobis switch; default 2: --vec4-double-buffer, the
-#       tiled head's switch, --small4-unroll; VARIANT_SIZES, PLAIN_SIZES, HEAD_SIZES,
+#       tiled head's switch, --small4-unroll; 3: a short version of 2, with the parity tests of
+#       the variants only; VARIANT_SIZES, PLAIN_SIZES, HEAD_SIZES,
 #       SMALL4_SIZES, MAHAL_SIZES: their sizes)
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
@@ -231,6 +232,21 @@ case "$part" in
       done
       PLAIN_SIZES=${MAHAL_SIZES:-8192,16384,32768} plain mahal-lanes --mahal-rows-from 1000000000
       PLAIN_SIZES=${MAHAL_SIZES:-8192,16384,32768} plain mahal-per-env --mahal-rows-from 0
+    elif [ "${VARIANT_SET:-2}" = 3 ]; then
+      # the short version of set 2 (stop 18's last call, for the device time left): the new
+      # defaults' whole passes first, then the variants that decide them
+      plain "plain-r1"
+      prof default "${VARIANT_SIZES:-4096,16384,32768,65536}"
+      prof default-head16 "${HEAD_SIZES:-16384,32768,65536}" --head-tiled-rows-from 1000000000
+      plain "best-db-r1" --vec4-double-buffer
+      PLAIN_SIZES=4096 plain "small4-unroll-r1" --small4-unroll
+      PLAIN_SIZES=4096 plain "plain-4096-r2"
+      PLAIN_SIZES=4096 plain "small4-unroll-r2" --small4-unroll
+      plain "plain-r2"
+      pack
+      if [ -x target/release/scoring-test ]; then
+        TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 gpu_cpu_parity_wide_variants gpu_cpu_parity_ensemble_head gpu_cpu_parity_default_shapes
+      fi
     else
       vs=${VARIANT_SIZES:-4096,16384,32768,65536}
       prof best "$vs" "${best[@]}"
@@ -248,7 +264,7 @@ case "$part" in
       done
     fi
     pack
-    if [ -x target/release/scoring-test ]; then
+    if [ "${VARIANT_SET:-2}" != 3 ] && [ -x target/release/scoring-test ]; then
       TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1
     fi
     ;;
