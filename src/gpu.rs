@@ -66,8 +66,11 @@ const HEAD_ROWS: u32 = 16;
 const HEAD_INVOCATIONS: usize = 256;
 /// Environments per workgroup of the tiled head (`ensemble_head_tiled`).
 const HEAD_TILED_ROWS: u32 = 128;
-/// The batch size from which the head runs on 128-row tiles (`ensemble_head_tiled`).
-pub const HEAD_TILED_ROWS_FROM: usize = 32768;
+/// On a software adapter, the batch size from which the head runs on 128-row tiles
+/// (`ensemble_head_tiled`): lavapipe measured it 7-22% faster at 4096 rows and 10-18% at 16384
+/// (stop 18, two rounds; `kernels-cpu-lavapipe.md`). Hardware adapters keep the 16-row head at
+/// every size unless asked: the tiled one has not been measured on one.
+pub const HEAD_TILED_ROWS_FROM_SOFTWARE: usize = 4096;
 /// Workgroups of one dispatch of the striding kernels (Vulkan guarantees 65535 per dimension).
 const MAX_GROUPS: u32 = 65535;
 
@@ -124,8 +127,9 @@ pub struct GpuOptions {
     /// The vec4 kernel with two sets of tiles in workgroup memory (one barrier a k-step); with
     /// a k-step of 8 only, in the workgroup memory of one set of 16.
     pub vec4_double_buffer: bool,
-    /// The batch size from which the ensemble head runs on 128-row tiles (default
-    /// [`HEAD_TILED_ROWS_FROM`]; the tests lower it to run both head kernels).
+    /// The batch size from which the ensemble head runs on 128-row tiles (default: never on a
+    /// hardware adapter, [`HEAD_TILED_ROWS_FROM_SOFTWARE`] on a software one; the tests lower it
+    /// to run both head kernels).
     pub head_tiled_rows_from: Option<usize>,
     /// Write out (four at a time) the 64 x 64 vec4-read kernels' k loop over a tile.
     pub small4_unroll: bool,
@@ -1434,7 +1438,7 @@ impl GpuBackend {
                     label,
                     _params: Some(ubuf),
                     tiled: Some((tiled_pipe, tiled_bind, tiled_label)),
-                    tiled_from: opts.head_tiled_rows_from.unwrap_or(HEAD_TILED_ROWS_FROM),
+                    tiled_from: opts.head_tiled_rows_from.unwrap_or(if info.software { HEAD_TILED_ROWS_FROM_SOFTWARE } else { usize::MAX }),
                 }
             }
             _ => {

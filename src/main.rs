@@ -266,9 +266,11 @@ struct GpuArgs {
     #[arg(long, default_value_t = false)]
     vec4_double_buffer: bool,
     /// The batch size from which the ensemble head runs on 128-row tiles (each weight read
-    /// once per 128 rows) instead of 16-row workgroups
-    #[arg(long, default_value_t = triage::gpu::HEAD_TILED_ROWS_FROM)]
-    head_tiled_rows_from: usize,
+    /// once per 128 rows) instead of 16-row workgroups [default: 4096 on a software adapter
+    /// (lavapipe measured it faster at 4096 and 16384), never on a hardware one (not measured
+    /// there)]
+    #[arg(long)]
+    head_tiled_rows_from: Option<usize>,
     /// Write out (four k at a time) the 64 x 64 vec4-read kernels' k loop over a tile
     #[arg(long, default_value_t = false)]
     small4_unroll: bool,
@@ -297,7 +299,7 @@ impl GpuArgs {
             wide_unroll: Some(self.wide_unroll),
             vec4_no_prefetch: self.vec4_no_prefetch,
             vec4_double_buffer: self.vec4_double_buffer,
-            head_tiled_rows_from: Some(self.head_tiled_rows_from),
+            head_tiled_rows_from: self.head_tiled_rows_from,
             small4_unroll: self.small4_unroll,
             no_workgroup_zeroing: self.no_workgroup_zeroing,
         }

@@ -604,6 +604,29 @@ fn gpu_cpu_parity_ensemble_head() {
 /// vec4s (the ensemble's 44-256-256, the policy's 36-256-128) on the double-buffered 128 x 128
 /// kernel and the others (the policy's 128-64-8) on vec4-read 64 x 64 tiles, as its profile
 /// says; the numbers themselves are checked in `parity_chunked`.
+/// The ensemble head's default switch: on a software adapter the 128-row tiled head from 4096
+/// rows and the 16-row one below; on a hardware adapter the 16-row one at every size.
+#[test]
+fn head_kernel_follows_the_adapter_default() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("head_switch"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let opts = GpuOptions { profile: true, head_tiled_rows_from: None, ..common::gpu_options() };
+    let Some(mut gpu) = common::gpu_from(spec.clone(), 4096, &opts) else { return };
+    let software = gpu.adapter().software;
+    for (n, tiled) in [(100, false), (4096, software)] {
+        let raw = rows(&mut rng, n, spec.obs_dim, 0.5);
+        let act = rows(&mut rng, n, spec.act_dim, 1.0);
+        let mut epis = vec![0.0; n];
+        gpu.epistemic(&raw, &act, &raw, &mut epis, None).unwrap();
+        let labels: Vec<String> = gpu.last_profile().into_iter().map(|(l, _)| l).collect();
+        if labels.is_empty() {
+            return; // no timestamps on this adapter
+        }
+        let head = labels.iter().find(|l| l.starts_with("ensemble head")).unwrap_or_else(|| panic!("no head dispatch: {labels:?}"));
+        assert_eq!(head.ends_with("ensemble_head_tiled)"), tiled, "N={n} on {}: {head}", gpu.adapter());
+    }
+}
+
 #[test]
 fn software_tiles_choose_their_kernels() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("software_profile"));
