@@ -73,23 +73,6 @@ fn emit(l: FusedLayer, z: u32, row0: u32, last: bool, r: u32, c: u32, v: f32) ->
   return o;
 }
 
-// 8 rows (r0..r0+7) of one quad of columns (c..c+3): q[i] is row r0 + i.
-struct Rows8 {
-  r0: vec4<f32>, r1: vec4<f32>, r2: vec4<f32>, r3: vec4<f32>,
-  r4: vec4<f32>, r5: vec4<f32>, r6: vec4<f32>, r7: vec4<f32>,
-}
-
-fn rows8_fma(q: ptr<function, Rows8>, lo: vec4<f32>, hi: vec4<f32>, b: vec4<f32>) {
-  (*q).r0 = fma(vec4<f32>(lo.x), b, (*q).r0);
-  (*q).r1 = fma(vec4<f32>(lo.y), b, (*q).r1);
-  (*q).r2 = fma(vec4<f32>(lo.z), b, (*q).r2);
-  (*q).r3 = fma(vec4<f32>(lo.w), b, (*q).r3);
-  (*q).r4 = fma(vec4<f32>(hi.x), b, (*q).r4);
-  (*q).r5 = fma(vec4<f32>(hi.y), b, (*q).r5);
-  (*q).r6 = fma(vec4<f32>(hi.z), b, (*q).r6);
-  (*q).r7 = fma(vec4<f32>(hi.w), b, (*q).r7);
-}
-
 // Column c's outputs for rows r0..r0+7 (component jj of each row's accumulator): emitted, and
 // unless this is the last layer stored into `h` as 2 quads.
 fn emit_column(l: FusedLayer, z: u32, row0: u32, last: bool, r0: u32, c: u32, jj: u32, q: Rows8) {

@@ -184,21 +184,9 @@ fn head_store(t: u32, v: HeadReads) {
   }
 }
 
-// 8 rows x 4 columns of an invocation, as named fields (no private array indexed at run time).
-struct Acc8 { r0: vec4<f32>, r1: vec4<f32>, r2: vec4<f32>, r3: vec4<f32>, r4: vec4<f32>, r5: vec4<f32>, r6: vec4<f32>, r7: vec4<f32> }
-
-fn head_k(acc: ptr<function, Acc8>, rg: u32, cq: u32, kk: u32) {
-  let lo = part[kk * HT_A_ROW + rg * 2u];
-  let hi = part[kk * HT_A_ROW + rg * 2u + 1u];
-  let b = part[HT_B + kk * HEAD_QUADS + cq];
-  (*acc).r0 = fma(vec4<f32>(lo.x), b, (*acc).r0);
-  (*acc).r1 = fma(vec4<f32>(lo.y), b, (*acc).r1);
-  (*acc).r2 = fma(vec4<f32>(lo.z), b, (*acc).r2);
-  (*acc).r3 = fma(vec4<f32>(lo.w), b, (*acc).r3);
-  (*acc).r4 = fma(vec4<f32>(hi.x), b, (*acc).r4);
-  (*acc).r5 = fma(vec4<f32>(hi.y), b, (*acc).r5);
-  (*acc).r6 = fma(vec4<f32>(hi.z), b, (*acc).r6);
-  (*acc).r7 = fma(vec4<f32>(hi.w), b, (*acc).r7);
+// An invocation's 8 rows x 4 columns: Rows8 (mlp.wgsl, prepended by the host).
+fn head_k(acc: ptr<function, Rows8>, rg: u32, cq: u32, kk: u32) {
+  rows8_fma(acc, part[kk * HT_A_ROW + rg * 2u], part[kk * HT_A_ROW + rg * 2u + 1u], part[HT_B + kk * HEAD_QUADS + cq]);
 }
 
 // Row i's four outputs from column quad cq: pred written, the quad's weighted squared residuals
@@ -217,7 +205,7 @@ fn ensemble_head_tiled(@builtin(local_invocation_index) t: u32, @builtin(workgro
   let rg = t / 16u;
   let k_all = hp.members * hp.kin;
   for (var g = wid.x; g * HT_ROWS < m.n; g += nwg.x) {
-    var acc: Acc8;
+    var acc: Rows8;
     var v = head_reads(g, 0u, t);
     for (var kt = 0u; kt < k_all; kt += HT_K) {
       head_store(t, v);

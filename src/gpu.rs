@@ -1411,7 +1411,7 @@ impl GpuBackend {
         let mahal_lanes_bind = bind(&device, &mahal_lanes_pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (3, &alea)]);
         let ens_end = match (&head_weights, &head_input) {
             (Some(h), Some(hidden)) => {
-                let head_src = format!("{COMMON_WGSL}\n{HEAD_WGSL}");
+                let head_src = format!("{COMMON_WGSL}\n{MLP_WGSL}\n{HEAD_WGSL}");
                 let pipe = pipeline(&device, &head_src, "ensemble_head", unchecked);
                 let tiled_pipe = pipeline(&device, &head_src, "ensemble_head_tiled", unchecked);
                 let params = HeadParams {
