@@ -171,8 +171,8 @@ const WA_ROW: u32 = 33u;
 // The 128 x 128 vec4 kernel's k-step (16, or 8: half the workgroup memory, one vec4 of each
 // tile per invocation and k-step) and whether the 128 x 128 kernels' k loop over a tile is
 // written out rather than looped. Pipeline-overridable (the host's `--vec4-k-step` and
-// `--wide-unroll`); a pipeline built with VEC4_K = 8 holds only that kernel's tiles, the
-// others keep the defaults, which every other kernel's tiles fit.
+// `--wide-unroll`, which default to 8 and written out); a pipeline built with VEC4_K = 8 holds
+// only that kernel's tiles, the others keep these defaults, which every other kernel's tiles fit.
 override VEC4_K: u32 = 16u;
 override WIDE_UNROLL: bool = false;
 // Whether the vec4 kernel reads the next k-step's tiles into registers during the current

@@ -67,7 +67,7 @@ const HEAD_INVOCATIONS: usize = 256;
 /// Environments per workgroup of the tiled head (`ensemble_head_tiled`).
 const HEAD_TILED_ROWS: u32 = 128;
 /// On a software adapter, the batch size from which the head runs on 128-row tiles
-/// (`ensemble_head_tiled`): lavapipe measured it 7-22% faster at 4096 rows and 10-18% at 16384
+/// (`ensemble_head_tiled`): lavapipe measured it 6-23% faster at 4096 rows and 10-18% at 16384
 /// (stop 18, two rounds; `kernels-cpu-lavapipe.md`). Hardware adapters keep the 16-row head at
 /// every size unless asked: the tiled one has not been measured on one.
 pub const HEAD_TILED_ROWS_FROM_SOFTWARE: usize = 4096;
@@ -1182,7 +1182,7 @@ impl GpuBackend {
             ..Default::default()
         };
 
-        let unchecked = ShaderBuild { unchecked: !opts.checked_shaders, zero_workgroup: !opts.no_workgroup_zeroing };
+        let build = ShaderBuild { unchecked: !opts.checked_shaders, zero_workgroup: !opts.no_workgroup_zeroing };
         let dense_src = format!("{MLP_WGSL}\n{DENSE_WGSL}");
         let shared = limits.max_compute_workgroup_storage_size;
         let vec4_k = opts.vec4_k_step.unwrap_or(8);
@@ -1204,7 +1204,7 @@ impl GpuBackend {
                 Kernel::Small4 | Kernel::Small4V => &small4,
                 _ => &[],
             };
-            (k.large_shared().is_none_or(|b| b <= shared)).then(|| pipeline_with(&device, &dense_src, k.entry(), unchecked, constants))
+            (k.large_shared().is_none_or(|b| b <= shared)).then(|| pipeline_with(&device, &dense_src, k.entry(), build, constants))
         });
         if let (Tiles::Vec4db | Tiles::Shallow | Tiles::Software, false) = (tiles, DB_SHARED_BYTES <= shared) {
             return Err(TriageError::Config(format!(
@@ -1219,7 +1219,7 @@ impl GpuBackend {
                     limits.max_compute_workgroup_storage_size
                 )));
             }
-            Some(pipeline(&device, &format!("{MLP_WGSL}\n{FUSED_WGSL}"), "mlp_fused", unchecked))
+            Some(pipeline(&device, &format!("{MLP_WGSL}\n{FUSED_WGSL}"), "mlp_fused", build))
         } else {
             None
         };
@@ -1227,11 +1227,11 @@ impl GpuBackend {
         let layer_tiles = if tiles == Tiles::Fused { Tiles::H100 } else { tiles };
         let scores_src = format!("{COMMON_WGSL}\n{SCORES_WGSL}");
         let gates_src = format!("{COMMON_WGSL}\n{GATES_WGSL}");
-        let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis", unchecked);
-        let mahal_lanes_pipe = pipeline(&device, &scores_src, "mahalanobis_lanes", unchecked);
+        let mahal_pipe = pipeline(&device, &scores_src, "mahalanobis", build);
+        let mahal_lanes_pipe = pipeline(&device, &scores_src, "mahalanobis_lanes", build);
         let mahal_rows_from = opts.mahal_rows_from.unwrap_or(if info.software { 0 } else { MAHAL_ROWS_FROM });
-        let select_pipe = pipeline(&device, &gates_src, "select_obs", unchecked);
-        let finalize_pipe = pipeline(&device, &gates_src, "finalize", unchecked);
+        let select_pipe = pipeline(&device, &gates_src, "select_obs", build);
+        let finalize_pipe = pipeline(&device, &gates_src, "finalize", build);
 
         let buffer_bytes = std::cell::Cell::new(weight_bytes);
         let mk = |label: &str, floats: usize| -> Result<wgpu::Buffer> {
@@ -1412,8 +1412,8 @@ impl GpuBackend {
         let ens_end = match (&head_weights, &head_input) {
             (Some(h), Some(hidden)) => {
                 let head_src = format!("{COMMON_WGSL}\n{MLP_WGSL}\n{HEAD_WGSL}");
-                let pipe = pipeline(&device, &head_src, "ensemble_head", unchecked);
-                let tiled_pipe = pipeline(&device, &head_src, "ensemble_head_tiled", unchecked);
+                let pipe = pipeline(&device, &head_src, "ensemble_head", build);
+                let tiled_pipe = pipeline(&device, &head_src, "ensemble_head_tiled", build);
                 let params = HeadParams {
                     kin: h.kin as u32,
                     members: k as u32,
@@ -1442,7 +1442,7 @@ impl GpuBackend {
                 }
             }
             _ => {
-                let pipe = pipeline(&device, &scores_src, "epistemic", unchecked);
+                let pipe = pipeline(&device, &scores_src, "epistemic", build);
                 let bind = bind(
                     &device,
                     &pipe,
