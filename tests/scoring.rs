@@ -600,10 +600,6 @@ fn gpu_cpu_parity_ensemble_head() {
     parity_tweaked(plain, &[1, 70], "parity_head_no_denorm", &common::gpu_options(), |s| s.ensemble.iter_mut().for_each(|m| m.output_denorm = None));
 }
 
-/// `--tiles software` (a software adapter's default) runs the wide layers whose inputs are whole
-/// vec4s (the ensemble's 44-256-256, the policy's 36-256-128) on the double-buffered 128 x 128
-/// kernel and the others (the policy's 128-64-8) on vec4-read 64 x 64 tiles, as its profile
-/// says; the numbers themselves are checked in `parity_chunked`.
 /// The ensemble head's default switch: on a software adapter the 128-row tiled head from 4096
 /// rows and the 16-row one below; on a hardware adapter the 16-row one at every size.
 #[test]
@@ -627,6 +623,10 @@ fn head_kernel_follows_the_adapter_default() {
     }
 }
 
+/// `--tiles software` (a software adapter's default) runs the wide layers whose inputs are whole
+/// vec4s (the ensemble's 44-256-256, the policy's 36-256-128) on the double-buffered 128 x 128
+/// kernel and the others (the policy's 128-64-8) on vec4-read 64 x 64 tiles, as its profile
+/// says; the numbers themselves are checked in `parity_chunked`.
 #[test]
 fn software_tiles_choose_their_kernels() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("software_profile"));
