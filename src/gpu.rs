@@ -1413,7 +1413,6 @@ impl GpuBackend {
             (Some(h), Some(hidden)) => {
                 let head_src = format!("{COMMON_WGSL}\n{MLP_WGSL}\n{HEAD_WGSL}");
                 let pipe = pipeline(&device, &head_src, "ensemble_head", build);
-                let tiled_pipe = pipeline(&device, &head_src, "ensemble_head_tiled", build);
                 let params = HeadParams {
                     kin: h.kin as u32,
                     members: k as u32,
@@ -1428,17 +1427,22 @@ impl GpuBackend {
                 queue.write_buffer(&ubuf, 0, bytemuck::bytes_of(&params));
                 let entries = [(0, &misc), (1, &weights), (2, &weights), (3, hidden), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, &ubuf)];
                 let bind_small = bind(&device, &pipe, &entries);
-                let tiled_bind = bind(&device, &tiled_pipe, &entries);
                 let label = format!("ensemble head ({}x{a}, {k} members, ensemble_head)", h.kin);
-                let tiled_label = format!("ensemble head ({}x{a}, {k} members, ensemble_head_tiled)", h.kin);
+                // the tiled head is built only where some batch size takes it
+                let tiled_from = opts.head_tiled_rows_from.unwrap_or(if info.software { HEAD_TILED_ROWS_FROM_SOFTWARE } else { usize::MAX });
+                let tiled = (tiled_from != usize::MAX).then(|| {
+                    let tiled_pipe = pipeline(&device, &head_src, "ensemble_head_tiled", build);
+                    let tiled_bind = bind(&device, &tiled_pipe, &entries);
+                    (tiled_pipe, tiled_bind, format!("ensemble head ({}x{a}, {k} members, ensemble_head_tiled)", h.kin))
+                });
                 EnsembleEnd {
                     pipe,
                     bind: bind_small,
                     rows: HEAD_ROWS,
                     label,
                     _params: Some(ubuf),
-                    tiled: Some((tiled_pipe, tiled_bind, tiled_label)),
-                    tiled_from: opts.head_tiled_rows_from.unwrap_or(if info.software { HEAD_TILED_ROWS_FROM_SOFTWARE } else { usize::MAX }),
+                    tiled,
+                    tiled_from,
                 }
             }
             _ => {
