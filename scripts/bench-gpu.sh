@@ -25,8 +25,10 @@
 #       (VARIANT_SET=1: the vec4 kernel's --vec4-k-step, --wide-unroll, --vec4-no-prefetch,
 #       --no-workgroup-zeroing, the Mahalanobis switch; default 2: --vec4-double-buffer, the
 #       tiled head's switch, --small4-unroll; 3: a short version of 2, with the parity tests of
-#       the variants only; VARIANT_SIZES, PLAIN_SIZES, HEAD_SIZES,
-#       SMALL4_SIZES, MAHAL_SIZES: their sizes)
+#       the variants only; 4: stop 19's call, the defaults at every size, the tiled head on
+#       hardware against them, JAX's scoring, then the double buffer and --small4-unroll;
+#       VARIANT_SIZES, PLAIN_SIZES, HEAD_SIZES, SMALL4_SIZES, MAHAL_SIZES, ALL_SIZES, DB_SIZES,
+#       JAX_SIZES: their sizes)
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
@@ -201,7 +203,8 @@ case "$part" in
     # without timestamps, then the GPU parity tests: VARIANT_SET 1 (stop 18's first call: the
     # 128 x 128 vec4 kernel's k-step, unrolling and prefetch; workgroup zeroing; the Mahalanobis
     # switch), else 2 (its second: the k-step 8 kernel unrolled, double-buffered, the tiled head
-    # either side of its switch, the 64 x 64 vec4-read kernels unrolled)
+    # either side of its switch, the 64 x 64 vec4-read kernels unrolled; 3 its short version;
+    # 4 stop 19's call, below)
     kb=${KERNEL_BUDGET:-0.3}
     prof() {
       local name=$1 sz=$2
@@ -232,12 +235,32 @@ case "$part" in
       done
       PLAIN_SIZES=${MAHAL_SIZES:-8192,16384,32768} plain mahal-lanes --mahal-rows-from 1000000000
       PLAIN_SIZES=${MAHAL_SIZES:-8192,16384,32768} plain mahal-per-env --mahal-rows-from 0
+    elif [ "${VARIANT_SET:-2}" = 4 ]; then
+      # stop 19: the defaults' whole passes at every size, per dispatch, the 128-row tiled head
+      # on hardware (off there by default) against them, JAX's scoring on the same card, then
+      # the double-buffered kernel and the unrolled 64 x 64 vec4-read kernel, a second round
+      PLAIN_SIZES=${ALL_SIZES:-256,1024,4096,16384,65536} plain "plain-r1" --settle-s 3
+      hs=${HEAD_SIZES:-4096,16384,65536}
+      prof default "$hs"
+      prof head128 "$hs" --head-tiled-rows-from 0
+      PLAIN_SIZES=$hs plain "head128-r1" --head-tiled-rows-from 0
+      pack
+      if [ "${JAX_DECIDE:-1}" = 1 ]; then
+        PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "${JAX_SIZES:-4096,65536}" --steps "$steps" --json "$out/jax-decide.json"
+        pack
+      fi
+      PLAIN_SIZES=${DB_SIZES:-16384,65536} plain "db-r1" --vec4-double-buffer
+      PLAIN_SIZES=${SMALL4_SIZES:-4096,16384} plain "small4-unroll-r1" --small4-unroll
+      PLAIN_SIZES=$hs plain "plain-r2"
+      PLAIN_SIZES=$hs plain "head128-r2" --head-tiled-rows-from 0
+      PLAIN_SIZES=${SMALL4_SIZES:-4096,16384} plain "small4-unroll-r2" --small4-unroll
+      PLAIN_SIZES=${DB_SIZES:-16384,65536} plain "db-r2" --vec4-double-buffer
     elif [ "${VARIANT_SET:-2}" = 3 ]; then
-      # the short version of set 2 (stop 18's last call, for the device time left): the new
+      # the short version of set 2 (written for stop 18's last call, never run): the new
       # defaults' whole passes first, then the variants that decide them
       plain "plain-r1"
       prof default "${VARIANT_SIZES:-4096,16384,32768,65536}"
-      prof default-head16 "${HEAD_SIZES:-16384,32768,65536}" --head-tiled-rows-from 1000000000
+      prof default-head128 "${HEAD_SIZES:-16384,32768,65536}" --head-tiled-rows-from 0
       plain "best-db-r1" --vec4-double-buffer
       PLAIN_SIZES=4096 plain "small4-unroll-r1" --small4-unroll
       PLAIN_SIZES=4096 plain "plain-4096-r2"
