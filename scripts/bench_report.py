@@ -159,14 +159,19 @@ def main(dirs):
         out.append("")
         plain = [r for r in load(dirs, "kernels.json") if r.get("device_median_us") is not None]
         if plain:
-            out.append("Against the engine (default kernels, device time of the aleatoric plus the ensemble+epistemic "
-                       "pass, and of the fused step in the loop), same card:\n")
+            out.append("Against the engine (default kernels, device time of both scores in one submission, or of the "
+                       "aleatoric plus the ensemble+epistemic pass where a binary did not measure that, and of the fused "
+                       "step in the loop), same card:\n")
             out.append("| N | engine scores us | JAX scores f32 HIGHEST us | ratio | engine step us | JAX decide us | ratio |\n|---:|---:|---:|---:|---:|---:|---:|")
             for r in dec:
                 cell = {x["pass"]: x["device_median_us"] for x in plain if x["n"] == r["n"]}
-                if "aleatoric" not in cell or "ensemble+epistemic" not in cell:
-                    continue
-                e = cell["aleatoric"] + cell["ensemble+epistemic"]
+                # both scores in one submission where the binary measured it (stop 19 on),
+                # else the two passes' sum
+                e = next((v for k, v in cell.items() if k.startswith("scores")), None)
+                if e is None:
+                    if "aleatoric" not in cell or "ensemble+epistemic" not in cell:
+                        continue
+                    e = cell["aleatoric"] + cell["ensemble+epistemic"]
                 j = r.get("scores_highest_median_ms")
                 st = cell.get("step in the loop")
                 jd = r["decide_median_ms"] * 1e3

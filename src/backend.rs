@@ -68,6 +68,13 @@ pub trait ScoringBackend {
         epis: &mut [f32],
         pred: Option<&mut [f32]>,
     ) -> Result<()>;
+    /// Both scores of a batch in one call: `alea` as [`aleatoric`](Self::aleatoric) gives it for
+    /// `obs`, `epis` as [`epistemic`](Self::epistemic) does (the GPU runs them in one submission
+    /// with one readback, the work that JAX's scoring step does in one call).
+    fn scores(&mut self, prev_obs: &[f32], prev_act: &[f32], obs: &[f32], alea: &mut [f32], epis: &mut [f32]) -> Result<()> {
+        self.aleatoric(obs, alea)?;
+        self.epistemic(prev_obs, prev_act, obs, epis, None)
+    }
     /// The policy's actions for a batch of observations, `n x act_dim`.
     fn policy(&mut self, obs: &[f32], actions: &mut [f32]) -> Result<()>;
     /// One fused control step (DESIGN.md steps 2 to 7): scores, gates, observation selection,

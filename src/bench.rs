@@ -234,6 +234,9 @@ pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats
     let mut epis = vec![0.0; n];
     let _ = a;
     push("ensemble+epistemic", m_ens, time_backend(rep, backend, |b| b.epistemic(prev, act, obs, &mut epis, None))?);
+    // both scores in one call (one submission on the GPU): what JAX's scoring step computes
+    let (mut alea2, mut epis2) = (vec![0.0; n], vec![0.0; n]);
+    push("scores (aleatoric + ensemble+epistemic)", m_alea + m_ens, time_backend(rep, backend, |b| b.scores(prev, act, obs, &mut alea2, &mut epis2))?);
     let mut actions = vec![0.0; n * ad];
     push("policy", m_pol, time_backend(rep, backend, |b| b.policy(obs, &mut actions))?);
     let input = inputs.step();

@@ -1670,16 +1670,17 @@ impl GpuBackend {
         self.mark(pass, || label.to_string());
     }
 
-    /// Submits `encode`'s work plus a copy of `floats` values of `src` to staging, then reads them.
-    fn run_and_read(
-        &self,
-        encode: impl FnOnce(&mut wgpu::ComputePass<'_>),
-        src: &wgpu::Buffer,
-        dst: &mut [f32],
-    ) -> Result<()> {
+    /// Submits `encode`'s work plus a copy of `dst.len()` values of `src` to staging, then reads them.
+    fn run_and_read(&self, encode: impl FnOnce(&mut wgpu::ComputePass<'_>), src: &wgpu::Buffer, dst: &mut [f32]) -> Result<()> {
+        self.run_and_read_parts(encode, &mut [(src, dst)])
+    }
+
+    /// As [`run_and_read`](Self::run_and_read), with the leading values of several buffers read
+    /// back side by side in the one staging buffer (their total within its size).
+    fn run_and_read_parts(&self, encode: impl FnOnce(&mut wgpu::ComputePass<'_>), parts: &mut [(&wgpu::Buffer, &mut [f32])]) -> Result<()> {
         let t_submit = std::time::Instant::now();
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
-        let bytes = (dst.len() * 4) as u64;
+        let bytes: u64 = parts.iter().map(|(_, d)| (d.len() * 4) as u64).sum();
         // the timestamps travel in the same readback, after the data
         let timer = self.timer.as_ref().filter(|_| bytes > 0);
         let ts_off = bytes.div_ceil(8) * 8;
@@ -1697,8 +1698,13 @@ impl GpuBackend {
             }
             encode(&mut pass);
         }
-        if bytes > 0 {
-            enc.copy_buffer_to_buffer(src, 0, &self.staging, 0, bytes);
+        let mut at = 0;
+        for (src, dst) in parts.iter() {
+            let len = (dst.len() * 4) as u64;
+            if len > 0 {
+                enc.copy_buffer_to_buffer(src, 0, &self.staging, at, len);
+            }
+            at += len;
         }
         let stamps = if self.profile { self.marks.borrow().len() as u32 + 1 } else { 2 };
         let stamp_bytes = stamps as u64 * 8;
@@ -1738,7 +1744,12 @@ impl GpuBackend {
         let t_read = std::time::Instant::now();
         {
             let view = slice.get_mapped_range().map_err(|e| TriageError::Gpu(format!("readback: {e}")))?;
-            dst.copy_from_slice(bytemuck::cast_slice(&view[..bytes as usize]));
+            let mut at = 0;
+            for (_, dst) in parts.iter_mut() {
+                let len = dst.len() * 4;
+                dst.copy_from_slice(bytemuck::cast_slice(&view[at..at + len]));
+                at += len;
+            }
             if let Some(t) = timer {
                 let ts: &[u64] = bytemuck::cast_slice(&view[ts_off as usize..end as usize]);
                 let secs = |a: u64, b: u64| b.saturating_sub(a) as f64 * t.period_ns * 1e-9;
@@ -1853,6 +1864,25 @@ impl ScoringBackend for GpuBackend {
                 r
             }
         }
+    }
+
+    fn scores(&mut self, prev_obs: &[f32], prev_act: &[f32], obs: &[f32], alea: &mut [f32], epis: &mut [f32]) -> Result<()> {
+        let n = check_epistemic(&self.spec, prev_obs, prev_act, obs, epis, None, self.capacity)?;
+        check_aleatoric(&self.spec, obs, alea, self.capacity)?;
+        self.set_batch(n);
+        self.write_misc(n, true, None);
+        self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
+        self.carried = None;
+        self.pack_ens_in(prev_obs, prev_act, n);
+        // the Mahalanobis dispatch and the ensemble's first layer share no buffer they write,
+        // so nothing orders them: the GPU may run them side by side
+        self.run_and_read_parts(
+            |p| {
+                self.encode_mahalanobis(p, n);
+                self.encode_ensemble(p, n);
+            },
+            &mut [(&self.alea, alea), (&self.epis, epis)],
+        )
     }
 
     fn policy(&mut self, obs: &[f32], actions: &mut [f32]) -> Result<()> {

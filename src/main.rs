@@ -308,8 +308,9 @@ impl GpuArgs {
 
 #[derive(Subcommand)]
 enum BenchCmd {
-    /// Microseconds per step of the aleatoric, ensemble+epistemic, policy passes and the whole
-    /// fused step (upload to readback), with GFLOP/s, for the default shapes (36-dim observation,
+    /// Microseconds per step of the aleatoric, ensemble+epistemic, both scores in one call
+    /// (one submission on the GPU), policy passes and the whole fused step (upload to
+    /// readback), with GFLOP/s, for the default shapes (36-dim observation,
     /// 35 active dims, 8-dim action, K = 5 members 2 x 256 SiLU, policy 36-256-128-64-8 ELU).
     Kernels {
         /// Batch sizes (environments).

@@ -274,6 +274,13 @@ fn parity_tweaked(shape: SpecShape, sizes: &[usize], tag: &str, opts: &GpuOption
         check_close(&what("pred"), &gp, &cp, 1e-4, 1e-5);
         check_close(&what("epis"), &ge, &ce, 1e-4, 1e-5);
 
+        // both scores in one submission
+        let (mut sa, mut se) = (vec![f32::NAN; n], vec![f32::NAN; n]);
+        gpu.poison();
+        gpu.scores(&prev, &act, &raw, &mut sa, &mut se).unwrap();
+        check_close(&what("scores alea"), &sa, &c, 2e-5, 1e-6);
+        check_close(&what("scores epis"), &se, &ce, 1e-4, 1e-5);
+
         let (mut ca, mut ga) = (vec![0.0; n * ad], vec![f32::NAN; n * ad]);
         cpu.policy(&raw, &mut ca).unwrap();
         gpu.poison();
