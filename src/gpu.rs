@@ -354,12 +354,20 @@ pub fn gpu_devices() -> Vec<GpuDevice> {
 fn instance() -> (&'static wgpu::Instance, wgpu::Backends) {
     static INSTANCE: std::sync::OnceLock<(wgpu::Instance, wgpu::Backends)> = std::sync::OnceLock::new();
     let (inst, backends) = INSTANCE.get_or_init(|| {
-        // The GL backend's EGL probe complains on stderr when XDG_RUNTIME_DIR is unset
-        // (headless servers, CI); point it at the temp dir rather than print a spurious error.
+        // The GL backend's EGL probe (WGPU_BACKEND=gl) complains on stderr when XDG_RUNTIME_DIR
+        // is unset (headless servers, CI); point it at the temp dir rather than print a spurious
+        // error.
         if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
             std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
         }
-        let desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        // GL only where WGPU_BACKEND asks for it: its EGL context, shared by the instance's GL
+        // adapters, is made current per thread, and dropping the adapters not chosen on one
+        // test thread while another thread held it made wgpu-hal panic (EGL BadAccess), the
+        // enumeration lock notwithstanding
+        if std::env::var_os("WGPU_BACKEND").is_none() {
+            desc.backends = wgpu::Backends::PRIMARY;
+        }
         let backends = desc.backends;
         (wgpu::Instance::new(desc), backends)
     });
