@@ -444,8 +444,9 @@ pub fn select_adapter(opts: &GpuOptions) -> Result<wgpu::Adapter> {
     adapters.sort_by_key(|a| rank(&a.get_info()));
     adapters.into_iter().next().ok_or_else(|| {
         TriageError::NoAdapter(format!(
-            "wgpu found no adapter at all (WGPU_BACKEND={}). Install a Vulkan driver (for software: \
-             apt-get install mesa-vulkan-drivers) or use `--backend cpu`",
+            "wgpu found no adapter at all (WGPU_BACKEND={}: unset tries Vulkan, Metal and DX12). Install a \
+             Vulkan driver (for software: apt-get install mesa-vulkan-drivers), try OpenGL with \
+             WGPU_BACKEND=gl, or use `--backend cpu`",
             std::env::var("WGPU_BACKEND").unwrap_or_else(|_| "unset".into())
         ))
     })
