@@ -236,25 +236,30 @@ case "$part" in
       PLAIN_SIZES=${MAHAL_SIZES:-8192,16384,32768} plain mahal-lanes --mahal-rows-from 1000000000
       PLAIN_SIZES=${MAHAL_SIZES:-8192,16384,32768} plain mahal-per-env --mahal-rows-from 0
     elif [ "${VARIANT_SET:-2}" = 4 ]; then
-      # stop 19: the defaults' whole passes at every size, per dispatch, the 128-row tiled head
-      # on hardware (off there by default) against them, JAX's scoring on the same card, then
-      # the double-buffered kernel and the unrolled 64 x 64 vec4-read kernel, a second round
+      # stop 19: the defaults' whole passes at every size (both scores in one submission
+      # among them), per dispatch, and the 128-row tiled head on hardware (off there by
+      # default) against them; the parity tests of those paths; JAX's scoring on the same card;
+      # then the double-buffered kernel, the unrolled 64 x 64 vec4-read kernel and a second
+      # round. Packed after each block, for a run cut short.
       PLAIN_SIZES=${ALL_SIZES:-256,1024,4096,16384,65536} plain "plain-r1" --settle-s 3
       hs=${HEAD_SIZES:-4096,16384,65536}
       prof default "$hs"
       prof head128 "$hs" --head-tiled-rows-from 0
-      PLAIN_SIZES=$hs plain "head128-r1" --head-tiled-rows-from 0
       pack
-      if [ "${JAX_DECIDE:-1}" = 1 ]; then
-        PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "${JAX_SIZES:-4096,65536}" --steps "$steps" --json "$out/jax-decide.json"
+      if [ -x target/release/scoring-test ]; then
+        TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 gpu_cpu_parity_default_shapes gpu_cpu_parity_ensemble_head gpu_cpu_parity_wide_variants
         pack
       fi
-      PLAIN_SIZES=${DB_SIZES:-16384,65536} plain "db-r1" --vec4-double-buffer
-      PLAIN_SIZES=${SMALL4_SIZES:-4096,16384} plain "small4-unroll-r1" --small4-unroll
+      PLAIN_SIZES=$hs plain "head128-r1" --head-tiled-rows-from 0
+      if [ "${JAX_DECIDE:-1}" = 1 ]; then
+        PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "${JAX_SIZES:-4096,65536}" --steps "$steps" --json "$out/jax-decide.json"
+      fi
+      pack
       PLAIN_SIZES=$hs plain "plain-r2"
       PLAIN_SIZES=$hs plain "head128-r2" --head-tiled-rows-from 0
-      PLAIN_SIZES=${SMALL4_SIZES:-4096,16384} plain "small4-unroll-r2" --small4-unroll
-      PLAIN_SIZES=${DB_SIZES:-16384,65536} plain "db-r2" --vec4-double-buffer
+      pack
+      PLAIN_SIZES=${DB_SIZES:-16384,65536} plain "db-r1" --vec4-double-buffer
+      PLAIN_SIZES=${SMALL4_SIZES:-4096,16384} plain "small4-unroll-r1" --small4-unroll
     elif [ "${VARIANT_SET:-2}" = 3 ]; then
       # the short version of set 2 (written for stop 18's last call, never run): the new
       # defaults' whole passes first, then the variants that decide them
@@ -287,7 +292,7 @@ case "$part" in
       done
     fi
     pack
-    if [ "${VARIANT_SET:-2}" != 3 ] && [ -x target/release/scoring-test ]; then
+    if [ "${VARIANT_SET:-2}" != 3 ] && [ "${VARIANT_SET:-2}" != 4 ] && [ -x target/release/scoring-test ]; then
       TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1
     fi
     ;;
