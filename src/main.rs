@@ -810,3 +810,21 @@ fn run() -> Result<()> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// The defaults that `--help` states in words are the library's constants.
+    #[test]
+    fn help_states_the_library_defaults() {
+        let mut cli = super::Cli::command();
+        let kernels = cli.find_subcommand_mut("bench").and_then(|b| b.find_subcommand_mut("kernels")).expect("bench kernels exists");
+        let help = kernels.render_long_help().to_string();
+        for (what, v) in [("--mahal-rows-from", triage::gpu::MAHAL_ROWS_FROM), ("--head-tiled-rows-from", triage::gpu::HEAD_TILED_ROWS_FROM_SOFTWARE)] {
+            let at = help.find(what).unwrap_or_else(|| panic!("{what} missing from the help"));
+            let text = &help[at..help[at..].find("\n\n").map_or(help.len(), |e| at + e)];
+            assert!(text.contains(&format!("[default: {v} ")), "{what}'s help does not state {v}: {text}");
+        }
+    }
+}
