@@ -255,8 +255,7 @@ pub fn score(backend: &mut dyn ScoringBackend, data: &CalData) -> Result<(Vec<f3
     while start < n {
         let end = (start + cap).min(n);
         let (o, a, o2) = (&data.obs[start * od..end * od], &data.act[start * ad..end * ad], &data.next_obs[start * od..end * od]);
-        backend.aleatoric(o2, &mut alea[start..end])?;
-        backend.epistemic(o, a, o2, &mut epis[start..end], None)?;
+        backend.scores(o, a, o2, &mut alea[start..end], &mut epis[start..end])?;
         start = end;
     }
     Ok((alea, epis))
