@@ -191,6 +191,14 @@ pub enum Tiles {
 /// vec4 kernel.
 pub const AUTO_VEC4_ROWS: usize = 16384;
 
+/// The 128 x 128 vec4 kernel's default k-step ([`GpuOptions::vec4_k_step`]): with the k loop
+/// written out ([`WIDE_UNROLL`]), 12.5% faster than 16 on the 256x256 layer at 65536 rows on the
+/// H100 (stop 18).
+pub const VEC4_K_STEP: u32 = 8;
+/// Whether the 128 x 128 kernels' k loop over a tile is written out by default
+/// ([`GpuOptions::wide_unroll`]).
+pub const WIDE_UNROLL: bool = true;
+
 /// With `Tiles::H100`, batches of at least this many rows run shallow wide layers (the
 /// ensemble's first: 44 inputs, 256 outputs) on the 128 x 128 vec4 kernel too: 450 us against
 /// 493 on the scalar 64 x 64 kernel at 65536 rows on the H100 (stop 18; k-step 8, unrolled).
@@ -1194,8 +1202,8 @@ impl GpuBackend {
         let build = ShaderBuild { unchecked: !opts.checked_shaders, zero_workgroup: !opts.no_workgroup_zeroing };
         let dense_src = format!("{MLP_WGSL}\n{DENSE_WGSL}");
         let shared = limits.max_compute_workgroup_storage_size;
-        let vec4_k = opts.vec4_k_step.unwrap_or(8);
-        let wide_unroll = opts.wide_unroll.unwrap_or(true);
+        let vec4_k = opts.vec4_k_step.unwrap_or(VEC4_K_STEP);
+        let wide_unroll = opts.wide_unroll.unwrap_or(WIDE_UNROLL);
         if vec4_k != 8 && vec4_k != 16 {
             return Err(TriageError::Config(format!("--vec4-k-step {vec4_k}: the 128 x 128 vec4 kernel takes k-steps of 8 or 16")));
         }
@@ -1520,8 +1528,8 @@ impl GpuBackend {
             spin_wait: opts.spin_wait,
             split_head: opts.split_head,
             build_note: [
-                (vec4_k != 8).then(|| format!(", vec4 k-step {vec4_k}")),
-                (!wide_unroll).then(|| ", wide k loop looped".to_string()),
+                (vec4_k != VEC4_K_STEP).then(|| format!(", vec4 k-step {vec4_k}")),
+                (wide_unroll != WIDE_UNROLL).then(|| format!(", wide k loop {}", if wide_unroll { "written out" } else { "looped" })),
                 opts.vec4_no_prefetch.then(|| ", vec4 without prefetch".to_string()),
                 opts.vec4_double_buffer.then(|| ", vec4 double-buffered".to_string()),
                 opts.small4_unroll.then(|| ", small4 k loop written out".to_string()),
@@ -1599,6 +1607,17 @@ impl GpuBackend {
             self.host_in.extend_from_slice(&prev_act[i * ad..(i + 1) * ad]);
         }
         self.queue.write_buffer(&self.ens_in, 0, bytemuck::cast_slice(&self.host_in));
+    }
+
+    /// The uploads of a stand-alone epistemic score of `n` rows (`epistemic`, `scores`): the
+    /// batch size, the per-step parameters, the observation and the ensemble's input (which no
+    /// longer holds the last step's).
+    fn stage_epistemic(&mut self, prev_obs: &[f32], prev_act: &[f32], obs: &[f32], n: usize) {
+        self.set_batch(n);
+        self.write_misc(n, true, None);
+        self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
+        self.carried = None;
+        self.pack_ens_in(prev_obs, prev_act, n);
     }
 
     fn encode_dense(&self, pass: &mut wgpu::ComputePass<'_>, passes: &MlpPasses, n: usize, what: &str) {
@@ -1855,11 +1874,7 @@ impl ScoringBackend for GpuBackend {
         pred: Option<&mut [f32]>,
     ) -> Result<()> {
         let n = check_epistemic(&self.spec, prev_obs, prev_act, obs, epis, pred.as_deref(), self.capacity)?;
-        self.set_batch(n);
-        self.write_misc(n, true, None);
-        self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
-        self.carried = None;
-        self.pack_ens_in(prev_obs, prev_act, n);
+        self.stage_epistemic(prev_obs, prev_act, obs, n);
         let encode = |p: &mut wgpu::ComputePass<'_>| {
             self.encode_ensemble(p, n);
         };
@@ -1878,11 +1893,7 @@ impl ScoringBackend for GpuBackend {
     fn scores(&mut self, prev_obs: &[f32], prev_act: &[f32], obs: &[f32], alea: &mut [f32], epis: &mut [f32]) -> Result<()> {
         let n = check_epistemic(&self.spec, prev_obs, prev_act, obs, epis, None, self.capacity)?;
         check_aleatoric(&self.spec, obs, alea, self.capacity)?;
-        self.set_batch(n);
-        self.write_misc(n, true, None);
-        self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
-        self.carried = None;
-        self.pack_ens_in(prev_obs, prev_act, n);
+        self.stage_epistemic(prev_obs, prev_act, obs, n);
         // the Mahalanobis dispatch and the ensemble's first layer share no buffer they write,
         // so nothing orders them: the GPU may run them side by side
         self.run_and_read_parts(

@@ -251,11 +251,11 @@ struct GpuArgs {
     /// The 128 x 128 vec4 kernel's k-step: 8 (half the workgroup memory of 16, so more
     /// workgroups fit an SM; one vec4 of each tile per invocation and k-step; with the loop
     /// written out 12.5% faster on the 256x256 layer at 65536 rows on an H100), or 16
-    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(8..=16))]
+    #[arg(long, default_value_t = triage::gpu::VEC4_K_STEP, value_parser = clap::value_parser!(u32).range(8..=16))]
     vec4_k_step: u32,
     /// Write out the 128 x 128 kernels' k loop over a tile (calls with constant offsets)
     /// instead of leaving its unrolling to the driver's compiler; `false` keeps the loop
-    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    #[arg(long, default_value_t = triage::gpu::WIDE_UNROLL, action = clap::ArgAction::Set)]
     wide_unroll: bool,
     /// The 128 x 128 vec4 kernel reads each k-step's tiles at the step's start instead of
     /// during the previous step's products (fewer registers held across them)
