@@ -196,7 +196,7 @@ pub fn settle(backend: &mut dyn ScoringBackend, n: usize, seed: u64, min: Durati
 /// backend profiles them).
 pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats, seed: u64) -> Result<BackendBench> {
     let spec = backend.spec().clone();
-    let (ad, a) = (spec.act_dim, spec.obs_model.dim());
+    let ad = spec.act_dim;
     let inputs = BenchInputs::new(&spec, n, seed);
     let (obs, prev, act) = (&inputs.obs, &inputs.prev, &inputs.act);
     let (m_alea, m_ens, m_pol) = spec.macs_per_env();
@@ -232,7 +232,6 @@ pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats
     let mut alea = vec![0.0; n];
     push("aleatoric", m_alea, time_backend(rep, backend, |b| b.aleatoric(obs, &mut alea))?);
     let mut epis = vec![0.0; n];
-    let _ = a;
     push("ensemble+epistemic", m_ens, time_backend(rep, backend, |b| b.epistemic(prev, act, obs, &mut epis, None))?);
     // both scores in one call (one submission on the GPU): what JAX's scoring step computes
     let (mut alea2, mut epis2) = (vec![0.0; n], vec![0.0; n]);
