@@ -69,7 +69,8 @@ const HEAD_TILED_ROWS: u32 = 128;
 /// On a software adapter, the batch size from which the head runs on 128-row tiles
 /// (`ensemble_head_tiled`): lavapipe measured it 6-23% faster at 4096 rows and 10-18% at 16384
 /// (stop 18, two rounds; `kernels-cpu-lavapipe.md`). Hardware adapters keep the 16-row head at
-/// every size unless asked: the tiled one has not been measured on one.
+/// every size unless asked: on an H100 the tiled one took 175 / 186 / 600 us at 4096 / 16384 /
+/// 65536 rows against 39 / 124 / 435 (stop 20; `kernels-h100.md`).
 pub const HEAD_TILED_ROWS_FROM_SOFTWARE: usize = 4096;
 /// Workgroups of one dispatch of the striding kernels (Vulkan guarantees 65535 per dimension).
 const MAX_GROUPS: u32 = 65535;

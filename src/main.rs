@@ -267,8 +267,8 @@ struct GpuArgs {
     vec4_double_buffer: bool,
     /// The batch size from which the ensemble head runs on 128-row tiles (each weight read
     /// once per 128 rows) instead of 16-row workgroups [default: 4096 on a software adapter
-    /// (lavapipe measured it faster at 4096 and 16384), never on a hardware one (not measured
-    /// there)]
+    /// (lavapipe measured it faster at 4096 and 16384), never on a hardware one (1.4-4.5x
+    /// slower on an H100)]
     #[arg(long)]
     head_tiled_rows_from: Option<usize>,
     /// Write out (four k at a time) the 64 x 64 vec4-read kernels' k loop over a tile
