@@ -709,3 +709,66 @@ fn dense_shallow(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgrou
   }
   store_block4(o, lid.x, lid.y, &acc);
 }
+
+// The 128 x 256 vec4 kernel (`dense_vec4w`): the 128 x 128 vec4 kernel at a k-step of 8 with
+// twice the columns per invocation, 8 rows x 16 columns (column quads lx, lx + 16, lx + 32 and
+// lx + 48 of the tile). A k of an 8 x 8 block costs four vec4 reads of workgroup memory for 64
+// products; here six for 128. On a card with as many float32 lanes per SM as bytes of workgroup
+// memory it reads a clock (the H100: 128 of each), the 8 x 8 block is bound by those reads.
+// The A tile lives in `wa` ([VW_K][WA_ROW], transposed, as the vec4 kernel's), the B tile in
+// `wbw` ([VW_K][VW_N / 4]).
+const VW_N: u32 = 256u;
+const VW_K: u32 = 8u;
+var<workgroup> wbw: array<vec4<f32>, 512>;
+
+// An invocation's reads of one k-step: A row tid / 2 at k quad tid % 2, B rows tid / 64 and
+// tid / 64 + 4 at column quad tid % 64.
+struct ReadsW { a: vec4<f32>, b0: vec4<f32>, b1: vec4<f32> }
+
+fn vw_reads(o: Origin, kt: u32) -> ReadsW {
+  let bc = o.col0 + (o.tid % 64u) * 4u;
+  let bk = kt + o.tid / 64u;
+  return ReadsW(
+    load_x4(o.row0 + o.tid / 2u, kt + (o.tid % 2u) * 4u, o.xbase, o.nbase),
+    load_w4(bk, bc, o.wbase),
+    load_w4(bk + 4u, bc, o.wbase),
+  );
+}
+
+fn vw_store(o: Origin, v: ReadsW) {
+  store_a_quad((o.tid % 2u) * 4u, WA_ROW, o.tid / 2u, v.a);
+  wbw[o.tid] = v.b0;
+  wbw[o.tid + 256u] = v.b1;
+}
+
+// One k (tile row kk) of an invocation's 8 x 16 block: column quads lx and lx + 16 in `lo`,
+// lx + 32 and lx + 48 in `hi`.
+fn vw_k(lo: ptr<function, Block8x8>, hi: ptr<function, Block8x8>, lx: u32, ly: u32, kk: u32) {
+  let alo = wa[kk * WA_ROW + ly * 2u];
+  let ahi = wa[kk * WA_ROW + ly * 2u + 1u];
+  let b = kk * 64u + lx;
+  fma8x8(lo, alo, ahi, wbw[b], wbw[b + 16u]);
+  fma8x8(hi, alo, ahi, wbw[b + 32u], wbw[b + 48u]);
+}
+
+@compute @workgroup_size(16, 16, 1)
+fn dense_vec4w(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+  let o = tile_origin(wid, lid, WM, VW_N, 16u);
+  var v = vw_reads(o, 0u);
+  var lo: Block8x8; // zero-initialised (WGSL)
+  var hi: Block8x8;
+  for (var kt = 0u; kt < p.k; kt += VW_K) {
+    vw_store(o, v);
+    workgroupBarrier();
+    if (kt + VW_K < p.k) {
+      v = vw_reads(o, kt + VW_K);
+    }
+    vw_k(&lo, &hi, lid.x, lid.y, 0u); vw_k(&lo, &hi, lid.x, lid.y, 1u); vw_k(&lo, &hi, lid.x, lid.y, 2u); vw_k(&lo, &hi, lid.x, lid.y, 3u);
+    vw_k(&lo, &hi, lid.x, lid.y, 4u); vw_k(&lo, &hi, lid.x, lid.y, 5u); vw_k(&lo, &hi, lid.x, lid.y, 6u); vw_k(&lo, &hi, lid.x, lid.y, 7u);
+    workgroupBarrier();
+  }
+  let r0 = o.row0 + lid.y * 8u;
+  let c0 = o.col0 + lid.x * 4u;
+  store_block(r0, c0, c0 + 64u, o.z, &lo);
+  store_block(r0, c0 + 128u, c0 + 192u, o.z, &hi);
+}

@@ -23,6 +23,8 @@ const HEAD_WGSL: &str = include_str!("../shaders/head.wgsl");
 pub const MAX_ACTIVE_DIMS: usize = 64;
 const TILE: u32 = 64;
 const WIDE_TILE: u32 = 128;
+/// Columns of the 128 x 256 vec4 kernel's tile (`dense_vec4w`).
+const VEC4W_COLS: u32 = 256;
 /// The narrow kernel's tile (`dense_narrow`).
 const NARROW_ROWS: u32 = 256;
 const NARROW_COLS: u32 = 16;
@@ -134,6 +136,9 @@ pub struct GpuOptions {
     pub head_tiled_rows_from: Option<usize>,
     /// Write out (four at a time) the 64 x 64 vec4-read kernels' k loop over a tile.
     pub small4_unroll: bool,
+    /// With `Tiles::H100`, the layers that take the 128 x 128 vec4 kernel take the 128 x 256 one
+    /// (`dense_vec4w`, 8 x 16 outputs an invocation) instead, where it pads no more columns.
+    pub vec4_wide_cols: bool,
     /// Build the pipelines without zeroing workgroup memory at each workgroup's start (every
     /// kernel writes its workgroup arrays before it reads them).
     pub no_workgroup_zeroing: bool,
@@ -181,6 +186,10 @@ pub enum Tiles {
     /// that take the whole k range at once (one barrier); the others on scalar 64 x 64 tiles.
     /// Needs 32 KiB of workgroup memory. Slower than scalar 64 x 64 tiles on the H100.
     Shallow,
+    /// Wide layers (128+ outputs) whose inputs are whole vec4s on 128 x 256 tiles, each
+    /// invocation 8 rows x 16 columns (six vec4 reads of workgroup memory per 128 products,
+    /// against four per 64 on the 128 x 128 kernel); the others on scalar 64 x 64 tiles.
+    Vec4w,
     /// Each MLP (the ensemble, all members at once, and the policy) in one dispatch: 32 rows of
     /// one member a workgroup through every layer, the activations kept in workgroup memory.
     /// For MLPs of at most 8 layers of at most 256 inputs and outputs, on adapters with 32 KiB
@@ -224,6 +233,16 @@ struct AutoShape {
     n: usize,
     members: usize,
     whole_vec4s: bool,
+    /// Whether layers that take the 128 x 128 vec4 kernel take the 128 x 256 one instead where
+    /// it pads no more columns ([`GpuOptions::vec4_wide_cols`]).
+    vec4w: bool,
+}
+
+impl AutoShape {
+    /// Whether this layer would take the 128 x 256 vec4 kernel in place of the 128 x 128 one.
+    fn takes_vec4w(&self) -> bool {
+        self.vec4w && self.n.div_ceil(VEC4W_COLS as usize) * VEC4W_COLS as usize <= self.n.div_ceil(WIDE_TILE as usize) * WIDE_TILE as usize
+    }
 }
 
 /// `Tiles::H100`'s kernel for a layer at a batch of `rows` (per-dispatch times on the H100,
@@ -240,7 +259,11 @@ fn auto_kernel(l: AutoShape, rows: usize, vec4_rows: usize) -> Kernel {
         Kernel::SplitK
     } else if rows >= vec4_rows {
         if (deep || (l.whole_vec4s && rows >= shallow_vec4_rows)) && l.n >= WIDE_MIN_OUTPUTS {
-            Kernel::Vec4
+            if l.takes_vec4w() {
+                Kernel::Vec4W
+            } else {
+                Kernel::Vec4
+            }
         } else {
             Kernel::Tile64
         }
@@ -260,7 +283,7 @@ fn auto_choices(l: AutoShape) -> Vec<Kernel> {
             v.push(Kernel::Small4V);
         }
         if l.n >= WIDE_MIN_OUTPUTS {
-            v.push(Kernel::Vec4);
+            v.push(if l.takes_vec4w() { Kernel::Vec4W } else { Kernel::Vec4 });
         }
     }
     v
@@ -751,10 +774,12 @@ enum Kernel {
     Vec4Db,
     /// 64 x 64 tiles over the whole k range at once, for shallow layers.
     Shallow,
+    /// 128 x 256 tiles, vec4 reads, register prefetch, 8 x 16 outputs an invocation.
+    Vec4W,
 }
 
 impl Kernel {
-    const ALL: [Kernel; 9] = [
+    const ALL: [Kernel; 10] = [
         Kernel::Tile64,
         Kernel::Wide,
         Kernel::Vec4,
@@ -764,6 +789,7 @@ impl Kernel {
         Kernel::SplitK,
         Kernel::Vec4Db,
         Kernel::Shallow,
+        Kernel::Vec4W,
     ];
 
     /// The kernel's entry point in `dense.wgsl`.
@@ -778,6 +804,7 @@ impl Kernel {
             Kernel::SplitK => "dense_splitk",
             Kernel::Vec4Db => "dense_vec4db",
             Kernel::Shallow => "dense_shallow",
+            Kernel::Vec4W => "dense_vec4w",
         }
     }
 
@@ -793,6 +820,7 @@ impl Kernel {
             Kernel::Tile64 | Kernel::Small4 | Kernel::Small4V => (TILE, TILE),
             Kernel::Wide | Kernel::Vec4 | Kernel::Vec4Db => (WIDE_TILE, WIDE_TILE),
             Kernel::Shallow => (TILE, TILE),
+            Kernel::Vec4W => (WIDE_TILE, VEC4W_COLS),
             Kernel::Narrow => (NARROW_ROWS, NARROW_COLS),
             Kernel::SplitK => (SPLITK_ROWS, SPLITK_COLS),
         }
@@ -947,7 +975,7 @@ pub struct GpuBackend {
     queue: wgpu::Queue,
     /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order; `None` where the adapter
     /// lacks the kernel's workgroup memory.
-    dense: [Option<wgpu::ComputePipeline>; 9],
+    dense: [Option<wgpu::ComputePipeline>; 10],
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
     mahalanobis: wgpu::ComputePipeline,
@@ -1215,9 +1243,12 @@ impl GpuBackend {
         let sets = if opts.vec4_double_buffer { 2.0 } else { 1.0 };
         let small4 = [("SMALL4_UNROLL", flag(opts.small4_unroll))];
         let wide = [("WIDE_UNROLL", flag(wide_unroll)), ("VEC4_K", vec4_k as f64), ("VEC4_PREFETCH", flag(!opts.vec4_no_prefetch)), ("VEC4_SETS", sets)];
+        // its own k-step of 8; only its part of the vec4 kernel's A tile
+        let vec4w = [("VEC4_K", 8.0), ("VEC4_SETS", 1.0)];
         let dense_pipes = Kernel::ALL.map(|k| {
             let constants: &[(&str, f64)] = match k {
                 Kernel::Vec4 => &wide,
+                Kernel::Vec4W => &vec4w,
                 Kernel::Wide => &wide[..1],
                 Kernel::Small4 | Kernel::Small4V => &small4,
                 _ => &[],
@@ -1330,6 +1361,7 @@ impl GpuBackend {
                 let small4 = if whole_vec4s { Kernel::Small4V } else { Kernel::Small4 };
                 let kernel = match (wide, whole_vec4s, layer_tiles) {
                     (true, true, Tiles::Vec4) => Kernel::Vec4,
+                    (true, true, Tiles::Vec4w) => Kernel::Vec4W,
                     (true, true, Tiles::Vec4db | Tiles::Software) => Kernel::Vec4Db,
                     (_, _, Tiles::Software) => small4,
                     (_, true, Tiles::Shallow) if l.k <= SHALLOW_MAX_K => Kernel::Shallow,
@@ -1344,14 +1376,14 @@ impl GpuBackend {
                     let pipe = dense_pipes[k as usize].as_ref().expect("a kernel chosen only where its pipeline was built");
                     // and all but the scalar 64 x 64 kernel may store vec4s (binding 6, y again)
                     match k {
-                        Kernel::Vec4 | Kernel::Small4V | Kernel::SplitK | Kernel::Vec4Db | Kernel::Shallow => {
+                        Kernel::Vec4 | Kernel::Vec4W | Kernel::Small4V | Kernel::SplitK | Kernel::Vec4Db | Kernel::Shallow => {
                             bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y), (6, y)])
                         }
                         Kernel::Tile64 => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
                         Kernel::Wide | Kernel::Small4 | Kernel::Narrow => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y), (6, y)]),
                     }
                 };
-                let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s };
+                let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s, vec4w: opts.vec4_wide_cols };
                 let auto = (layer_tiles == Tiles::H100).then_some(shape);
                 let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
                 passes.push(LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto, layer: i + 1, member_range: None });
@@ -1534,6 +1566,7 @@ impl GpuBackend {
                 opts.vec4_no_prefetch.then(|| ", vec4 without prefetch".to_string()),
                 opts.vec4_double_buffer.then(|| ", vec4 double-buffered".to_string()),
                 opts.small4_unroll.then(|| ", small4 k loop written out".to_string()),
+                opts.vec4_wide_cols.then(|| ", 128x256 vec4 tiles where auto takes 128x128".to_string()),
                 opts.no_workgroup_zeroing.then(|| ", no workgroup zeroing".to_string()),
             ]
             .into_iter()
@@ -1816,6 +1849,7 @@ impl ScoringBackend for GpuBackend {
             Tiles::Small => ", 64x64 tiles only",
             Tiles::Wide => ", 128x128 tiles for wide layers",
             Tiles::Vec4 => ", 128x128 vec4 tiles for wide layers",
+            Tiles::Vec4w => ", 128x256 vec4 tiles for wide layers",
             Tiles::Small4 => ", 64x64 tiles with vec4 workgroup reads",
             Tiles::Narrow => ", 256x16 tiles for narrow layers",
             Tiles::Splitk => ", split-k 16x64 tiles",
@@ -1979,8 +2013,8 @@ mod tests {
         for k in [8, 36, 44, 63, 64, 100, 256] {
             for n in [1, 8, 35, 64, 65, 128, 256, 300] {
                 for members in [1, 2, 5] {
-                    for whole_vec4s in [false, true] {
-                        let l = AutoShape { k, n, members, whole_vec4s };
+                    for (whole_vec4s, vec4w) in [(false, false), (true, false), (false, true), (true, true)] {
+                        let l = AutoShape { k, n, members, whole_vec4s, vec4w };
                         let choices = auto_choices(l);
                         for rows in [1, 16, 255, 256, 1024, 4095, 4096, 16383, 16384, 65536] {
                             let pick = auto_kernel(l, rows, AUTO_VEC4_ROWS);
@@ -1990,12 +2024,18 @@ mod tests {
                 }
             }
         }
-        let ens = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true };
-        let pol = |k, n| AutoShape { k, n, members: 1, whole_vec4s: true };
+        let ens = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false };
+        let pol = |k, n| AutoShape { k, n, members: 1, whole_vec4s: true, vec4w: false };
         assert_eq!(auto_kernel(ens(256, 35), 256, AUTO_VEC4_ROWS), Kernel::SplitK);
         assert_eq!(auto_kernel(ens(256, 35), 1024, AUTO_VEC4_ROWS), Kernel::Small4V);
         assert_eq!(auto_kernel(ens(44, 256), 256, AUTO_VEC4_ROWS), Kernel::Tile64);
         assert_eq!(auto_kernel(ens(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4);
+        let w = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: true };
+        assert_eq!(auto_kernel(w(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4W);
+        assert_eq!(auto_kernel(w(256, 128), 65536, AUTO_VEC4_ROWS), Kernel::Vec4);
+        assert_eq!(auto_kernel(w(256, 300), 65536, AUTO_VEC4_ROWS), Kernel::Vec4);
+        assert_eq!(auto_kernel(w(256, 512), 65536, AUTO_VEC4_ROWS), Kernel::Vec4W);
+        assert_eq!(auto_kernel(w(256, 256), 4096, AUTO_VEC4_ROWS), Kernel::Small4V);
         assert_eq!(auto_kernel(pol(64, 8), 4096, AUTO_VEC4_ROWS), Kernel::SplitK);
         assert_eq!(auto_kernel(pol(64, 8), 16384, AUTO_VEC4_ROWS), Kernel::Tile64);
         assert_eq!(auto_kernel(pol(256, 128), 4096, AUTO_VEC4_ROWS), Kernel::Small4V);

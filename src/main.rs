@@ -274,6 +274,11 @@ struct GpuArgs {
     /// Write out (four k at a time) the 64 x 64 vec4-read kernels' k loop over a tile
     #[arg(long, default_value_t = false)]
     small4_unroll: bool,
+    /// With the h100 rules (--tiles auto on a hardware adapter, or h100): the layers they send
+    /// to the 128 x 128 vec4 kernel go to the 128 x 256 one instead (8 x 16 outputs an
+    /// invocation), where it pads no more columns (the ensemble's 256-wide layers)
+    #[arg(long, default_value_t = false)]
+    vec4_wide_cols: bool,
     /// Build the kernels without zeroing their workgroup memory when each workgroup starts
     /// (WebGPU's rule, kept by default; every kernel writes its workgroup memory before it reads it)
     #[arg(long, default_value_t = false)]
@@ -301,6 +306,7 @@ impl GpuArgs {
             vec4_double_buffer: self.vec4_double_buffer,
             head_tiled_rows_from: self.head_tiled_rows_from,
             small4_unroll: self.small4_unroll,
+            vec4_wide_cols: self.vec4_wide_cols,
             no_workgroup_zeroing: self.no_workgroup_zeroing,
         }
     }

@@ -219,11 +219,11 @@ fn parity(shape: SpecShape, sizes: &[usize], tag: &str) {
 
 /// Every tile kernel choice (64 x 64, 128 x 128, 128 x 128 with vec4 reads, auto (the adapter's
 /// choice), h100 (the H100's per-layer rules, which here switch kernels from 64 rows), 64 x 64
-/// with vec4 reads, 256 x 16 for narrow layers, split-k 16 x 64 tiles, double-buffered 128 x 128,
+/// with vec4 reads, 128 x 256 with vec4 reads, 256 x 16 for narrow layers, split-k 16 x 64 tiles, double-buffered 128 x 128,
 /// whole-k 64 x 64 for shallow layers, the software rule, and whole MLPs fused),
 /// with and without wgpu's shader runtime checks, against the CPU.
 fn parity_chunked(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>) {
-    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Auto, common::Tiles::H100, common::Tiles::Small4, common::Tiles::Narrow, common::Tiles::Splitk, common::Tiles::Vec4db, common::Tiles::Shallow, common::Tiles::Software, common::Tiles::Fused] {
+    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Vec4w, common::Tiles::Auto, common::Tiles::H100, common::Tiles::Small4, common::Tiles::Narrow, common::Tiles::Splitk, common::Tiles::Vec4db, common::Tiles::Shallow, common::Tiles::Software, common::Tiles::Fused] {
         for checked in [false, true] {
             let name = format!("{tag}_{tiles:?}{}", if checked { "_checked" } else { "" });
             let opts = GpuOptions { members_per_dispatch: members, tiles, checked_shaders: checked, ..common::gpu_options() };
@@ -563,6 +563,9 @@ fn gpu_cpu_parity_wide_variants() {
         let opts = GpuOptions { tiles, small4_unroll: true, ..common::gpu_options() };
         parity_variant(SpecShape::default(), &[1, 65, 130, 1000], &format!("parity_small4_unroll_{tiles:?}"), &opts);
     }
+    // the h100 rules with the 128 x 256 kernel in place of the 128 x 128 one (from 64 rows here)
+    let opts = GpuOptions { tiles: common::Tiles::H100, vec4_wide_cols: true, ..common::gpu_options() };
+    parity_variant(SpecShape::default(), &[1, 65, 130, 1000], "parity_h100_vec4_wide_cols", &opts);
 }
 
 /// Every kernel family built without zeroing workgroup memory at each workgroup's start
