@@ -26,7 +26,9 @@
 #       --no-workgroup-zeroing, the Mahalanobis switch; default 2: --vec4-double-buffer, the
 #       tiled head's switch, --small4-unroll; 3: a short version of 2, with the parity tests of
 #       the variants only; 4: stop 19's call, the defaults at every size, the tiled head on
-#       hardware against them, JAX's scoring, then the double buffer and --small4-unroll;
+#       hardware against them, JAX's scoring, then the double buffer and --small4-unroll; 5: the
+#       128 x 256 vec4 kernel (--vec4-wide-cols, --tiles vec4w) against the defaults; 6: the
+#       two-set vec4 default from 65536 rows against --vec4-single-buffer, and --head-unroll;
 #       VARIANT_SIZES, PLAIN_SIZES, HEAD_SIZES, SMALL4_SIZES, MAHAL_SIZES, ALL_SIZES, DB_SIZES,
 #       JAX_SIZES: their sizes)
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
@@ -204,7 +206,7 @@ case "$part" in
     # 128 x 128 vec4 kernel's k-step, unrolling and prefetch; workgroup zeroing; the Mahalanobis
     # switch), else 2 (its second: the k-step 8 kernel unrolled, double-buffered, the tiled head
     # either side of its switch, the 64 x 64 vec4-read kernels unrolled; 3 its short version;
-    # 4 stop 19's call, below)
+    # 4 stop 19's call, 5 and 6 stop 21's, below)
     kb=${KERNEL_BUDGET:-0.3}
     prof() {
       local name=$1 sz=$2
@@ -260,6 +262,43 @@ case "$part" in
       pack
       PLAIN_SIZES=${DB_SIZES:-16384,65536} plain "db-r1" --vec4-double-buffer
       PLAIN_SIZES=${SMALL4_SIZES:-4096,16384} plain "small4-unroll-r1" --small4-unroll
+    elif [ "${VARIANT_SET:-2}" = 5 ]; then
+      # stop 21: the 128 x 256 vec4 kernel (--vec4-wide-cols: where the h100 rules take the
+      # 128 x 128 one) against the defaults, per dispatch, then whole passes in alternating
+      # rounds, then the parity tests of the paths measured
+      PLAIN_SIZES=${ALL_SIZES:-4096,16384,32768,65536} plain "plain-r1" --settle-s 3
+      ws=${WIDE_SIZES:-16384,32768,65536}
+      prof default "$ws"
+      prof w256 "$ws" --vec4-wide-cols
+      prof w256-all "${W256ALL_SIZES:-4096,65536}" --tiles vec4w
+      pack
+      for r in 1 2 3; do
+        PLAIN_SIZES=$ws plain "w256-r$r" --vec4-wide-cols
+        PLAIN_SIZES=$ws plain "plain2-r$r"
+        PLAIN_SIZES=${DB_SIZES:-65536} plain "db-r$r" --vec4-double-buffer
+        pack
+      done
+      if [ -x target/release/scoring-test ]; then
+        TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 gpu_cpu_parity_default_shapes gpu_cpu_parity_wide_variants
+      fi
+    elif [ "${VARIANT_SET:-2}" = 6 ]; then
+      # stop 21's second call: the new defaults (the two-set vec4 kernel from 65536 rows)
+      # against the single-set one and the unrolled head, per dispatch and in alternating whole
+      # passes, then the parity tests of those paths
+      ss=${SIX_SIZES:-4096,16384,65536}
+      PLAIN_SIZES=$ss plain "plain-r1" --settle-s 3
+      prof default "$ss"
+      prof head-unroll "$ss" --head-unroll
+      pack
+      for r in 1 2; do
+        PLAIN_SIZES=$ss plain "single-r$r" --vec4-single-buffer
+        PLAIN_SIZES=$ss plain "head-unroll-r$r" --head-unroll
+        PLAIN_SIZES=$ss plain "plain-r$((r + 1))"
+        pack
+      done
+      if [ -x target/release/scoring-test ]; then
+        TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 gpu_cpu_parity_default_shapes gpu_cpu_parity_ensemble_head gpu_cpu_parity_wide_variants
+      fi
     elif [ "${VARIANT_SET:-2}" = 3 ]; then
       # the short version of set 2 (written for stop 18's last call, never run): the new
       # defaults' whole passes first, then the variants that decide them
@@ -292,7 +331,7 @@ case "$part" in
       done
     fi
     pack
-    if [ "${VARIANT_SET:-2}" != 3 ] && [ "${VARIANT_SET:-2}" != 4 ] && [ -x target/release/scoring-test ]; then
+    if [ "${VARIANT_SET:-2}" -lt 3 ] && [ -x target/release/scoring-test ]; then
       TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1
     fi
     ;;

@@ -139,6 +139,12 @@ pub struct GpuOptions {
     /// With `Tiles::H100`, the layers that take the 128 x 128 vec4 kernel take the 128 x 256 one
     /// (`dense_vec4w`, 8 x 16 outputs an invocation) instead, where it pads no more columns.
     pub vec4_wide_cols: bool,
+    /// With `Tiles::H100`, keep the single-set vec4 kernel at every size (by default layers
+    /// that take it switch to its two-set build from [`AUTO_VEC4_DB_ROWS`] rows).
+    pub vec4_single_buffer: bool,
+    /// The 16-row ensemble head walks its inputs member by member, two vec4s a step with
+    /// every read of a step issued before its products (`HEAD_UNROLL` in head.wgsl).
+    pub head_unroll: bool,
     /// Build the pipelines without zeroing workgroup memory at each workgroup's start (every
     /// kernel writes its workgroup arrays before it reads them).
     pub no_workgroup_zeroing: bool,
@@ -215,6 +221,13 @@ pub const WIDE_UNROLL: bool = true;
 /// A multiple of [`AUTO_VEC4_ROWS`], and it scales with that switch where the tests lower it.
 pub const AUTO_SHALLOW_VEC4_ROWS: usize = 65536;
 
+/// With `Tiles::H100`, batches of at least this many rows run the layers that take the 128 x 128
+/// vec4 kernel on its two-set build (`VEC4_SETS = 2`: one barrier a k-step): on the H100 the
+/// ensemble pass at 65536 rows took 2199.7-2200.9 us against 2228.9-2229.7 in three alternating
+/// rounds (stop 21), at 16384 743 against 628 (stop 20). A multiple of [`AUTO_VEC4_ROWS`], and it
+/// scales with that switch where the tests lower it.
+pub const AUTO_VEC4_DB_ROWS: usize = 65536;
+
 /// With `Tiles::H100`, layers reading at least this many inputs per row (and whole vec4s) run on
 /// the vec4-read kernels; shallower ones (the first layers: 36 and 44 inputs) on the scalar
 /// 64 x 64 kernel, which the H100 measured fastest for them at every batch size.
@@ -236,6 +249,9 @@ struct AutoShape {
     /// Whether layers that take the 128 x 128 vec4 kernel take the 128 x 256 one instead where
     /// it pads no more columns ([`GpuOptions::vec4_wide_cols`]).
     vec4w: bool,
+    /// Whether layers that take the 128 x 128 vec4 kernel take its two-set build
+    /// ([`Kernel::Vec4Sets2`]) from [`AUTO_VEC4_DB_ROWS`] rows.
+    vec4_db: bool,
 }
 
 impl AutoShape {
@@ -249,18 +265,21 @@ impl AutoShape {
 /// `experiments/results/kernels-h100.md`): split-k where its grid is small (at most
 /// [`SPLITK_MAX_GROUPS`] workgroups); else below `vec4_rows` rows 64 x 64 tiles with vec4 reads
 /// for deep layers and scalar reads for shallow ones; from there the 128 x 128 vec4 kernel for
-/// deep wide layers (and from [`AUTO_SHALLOW_VEC4_ROWS`] for shallow wide ones too) and scalar
-/// 64 x 64 tiles for the rest.
+/// deep wide layers (and from [`AUTO_SHALLOW_VEC4_ROWS`] for shallow wide ones too; its two-set
+/// build from [`AUTO_VEC4_DB_ROWS`]) and scalar 64 x 64 tiles for the rest.
 fn auto_kernel(l: AutoShape, rows: usize, vec4_rows: usize) -> Kernel {
     let splitk_groups = rows.div_ceil(SPLITK_ROWS as usize) * l.n.div_ceil(SPLITK_COLS as usize) * l.members;
     let deep = l.whole_vec4s && l.k >= AUTO_MIN_K;
     let shallow_vec4_rows = vec4_rows.saturating_mul(AUTO_SHALLOW_VEC4_ROWS / AUTO_VEC4_ROWS);
+    let db_rows = vec4_rows.saturating_mul(AUTO_VEC4_DB_ROWS / AUTO_VEC4_ROWS);
     if l.whole_vec4s && splitk_groups <= SPLITK_MAX_GROUPS {
         Kernel::SplitK
     } else if rows >= vec4_rows {
         if (deep || (l.whole_vec4s && rows >= shallow_vec4_rows)) && l.n >= WIDE_MIN_OUTPUTS {
             if l.takes_vec4w() {
                 Kernel::Vec4W
+            } else if l.vec4_db && rows >= db_rows {
+                Kernel::Vec4Sets2
             } else {
                 Kernel::Vec4
             }
@@ -283,7 +302,14 @@ fn auto_choices(l: AutoShape) -> Vec<Kernel> {
             v.push(Kernel::Small4V);
         }
         if l.n >= WIDE_MIN_OUTPUTS {
-            v.push(if l.takes_vec4w() { Kernel::Vec4W } else { Kernel::Vec4 });
+            if l.takes_vec4w() {
+                v.push(Kernel::Vec4W);
+            } else {
+                v.push(Kernel::Vec4);
+                if l.vec4_db {
+                    v.push(Kernel::Vec4Sets2);
+                }
+            }
         }
     }
     v
@@ -776,10 +802,12 @@ enum Kernel {
     Shallow,
     /// 128 x 256 tiles, vec4 reads, register prefetch, 8 x 16 outputs an invocation.
     Vec4W,
+    /// `Vec4` built with two sets of tiles at a k-step of 8 (one barrier a k-step).
+    Vec4Sets2,
 }
 
 impl Kernel {
-    const ALL: [Kernel; 10] = [
+    const ALL: [Kernel; 11] = [
         Kernel::Tile64,
         Kernel::Wide,
         Kernel::Vec4,
@@ -790,6 +818,7 @@ impl Kernel {
         Kernel::Vec4Db,
         Kernel::Shallow,
         Kernel::Vec4W,
+        Kernel::Vec4Sets2,
     ];
 
     /// The kernel's entry point in `dense.wgsl`.
@@ -805,6 +834,7 @@ impl Kernel {
             Kernel::Vec4Db => "dense_vec4db",
             Kernel::Shallow => "dense_shallow",
             Kernel::Vec4W => "dense_vec4w",
+            Kernel::Vec4Sets2 => "dense_vec4",
         }
     }
 
@@ -818,7 +848,7 @@ impl Kernel {
     fn tile(self) -> (u32, u32) {
         match self {
             Kernel::Tile64 | Kernel::Small4 | Kernel::Small4V => (TILE, TILE),
-            Kernel::Wide | Kernel::Vec4 | Kernel::Vec4Db => (WIDE_TILE, WIDE_TILE),
+            Kernel::Wide | Kernel::Vec4 | Kernel::Vec4Db | Kernel::Vec4Sets2 => (WIDE_TILE, WIDE_TILE),
             Kernel::Shallow => (TILE, TILE),
             Kernel::Vec4W => (WIDE_TILE, VEC4W_COLS),
             Kernel::Narrow => (NARROW_ROWS, NARROW_COLS),
@@ -975,7 +1005,7 @@ pub struct GpuBackend {
     queue: wgpu::Queue,
     /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order; `None` where the adapter
     /// lacks the kernel's workgroup memory.
-    dense: [Option<wgpu::ComputePipeline>; 10],
+    dense: [Option<wgpu::ComputePipeline>; 11],
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
     mahalanobis: wgpu::ComputePipeline,
@@ -1241,14 +1271,19 @@ impl GpuBackend {
             return Err(TriageError::Config("--vec4-double-buffer needs --vec4-k-step 8 (two sets of 16 would need 33 KiB of workgroup memory)".into()));
         }
         let sets = if opts.vec4_double_buffer { 2.0 } else { 1.0 };
+        // the h100 rules' two-set vec4 kernel for large batches: at a k-step of 8 with the
+        // prefetch, unless every size has it already or it was turned off
+        let vec4_db = vec4_k == 8 && !opts.vec4_no_prefetch && !opts.vec4_double_buffer && !opts.vec4_single_buffer;
         let small4 = [("SMALL4_UNROLL", flag(opts.small4_unroll))];
         let wide = [("WIDE_UNROLL", flag(wide_unroll)), ("VEC4_K", vec4_k as f64), ("VEC4_PREFETCH", flag(!opts.vec4_no_prefetch)), ("VEC4_SETS", sets)];
         // its own k-step of 8; only its part of the vec4 kernel's A tile
         let vec4w = [("VEC4_K", 8.0), ("VEC4_SETS", 1.0)];
+        let sets2 = [("WIDE_UNROLL", flag(wide_unroll)), ("VEC4_K", 8.0), ("VEC4_PREFETCH", 1.0), ("VEC4_SETS", 2.0)];
         let dense_pipes = Kernel::ALL.map(|k| {
             let constants: &[(&str, f64)] = match k {
                 Kernel::Vec4 => &wide,
                 Kernel::Vec4W => &vec4w,
+                Kernel::Vec4Sets2 => &sets2,
                 Kernel::Wide => &wide[..1],
                 Kernel::Small4 | Kernel::Small4V => &small4,
                 _ => &[],
@@ -1376,14 +1411,14 @@ impl GpuBackend {
                     let pipe = dense_pipes[k as usize].as_ref().expect("a kernel chosen only where its pipeline was built");
                     // and all but the scalar 64 x 64 kernel may store vec4s (binding 6, y again)
                     match k {
-                        Kernel::Vec4 | Kernel::Vec4W | Kernel::Small4V | Kernel::SplitK | Kernel::Vec4Db | Kernel::Shallow => {
+                        Kernel::Vec4 | Kernel::Vec4W | Kernel::Vec4Sets2 | Kernel::Small4V | Kernel::SplitK | Kernel::Vec4Db | Kernel::Shallow => {
                             bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y), (6, y)])
                         }
                         Kernel::Tile64 => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
                         Kernel::Wide | Kernel::Small4 | Kernel::Narrow => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y), (6, y)]),
                     }
                 };
-                let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s, vec4w: opts.vec4_wide_cols };
+                let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s, vec4w: opts.vec4_wide_cols, vec4_db };
                 let auto = (layer_tiles == Tiles::H100).then_some(shape);
                 let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
                 passes.push(LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto, layer: i + 1, member_range: None });
@@ -1462,7 +1497,7 @@ impl GpuBackend {
         let ens_end = match (&head_weights, &head_input) {
             (Some(h), Some(hidden)) => {
                 let head_src = format!("{COMMON_WGSL}\n{MLP_WGSL}\n{HEAD_WGSL}");
-                let pipe = pipeline(&device, &head_src, "ensemble_head", build);
+                let pipe = pipeline_with(&device, &head_src, "ensemble_head", build, &[("HEAD_UNROLL", flag(opts.head_unroll))]);
                 let params = HeadParams {
                     kin: h.kin as u32,
                     members: k as u32,
@@ -1567,6 +1602,8 @@ impl GpuBackend {
                 opts.vec4_double_buffer.then(|| ", vec4 double-buffered".to_string()),
                 opts.small4_unroll.then(|| ", small4 k loop written out".to_string()),
                 opts.vec4_wide_cols.then(|| ", 128x256 vec4 tiles where auto takes 128x128".to_string()),
+                opts.vec4_single_buffer.then(|| ", vec4 single-buffered at every size".to_string()),
+                opts.head_unroll.then(|| ", head unrolled".to_string()),
                 opts.no_workgroup_zeroing.then(|| ", no workgroup zeroing".to_string()),
             ]
             .into_iter()
@@ -2013,8 +2050,8 @@ mod tests {
         for k in [8, 36, 44, 63, 64, 100, 256] {
             for n in [1, 8, 35, 64, 65, 128, 256, 300] {
                 for members in [1, 2, 5] {
-                    for (whole_vec4s, vec4w) in [(false, false), (true, false), (false, true), (true, true)] {
-                        let l = AutoShape { k, n, members, whole_vec4s, vec4w };
+                    for (whole_vec4s, vec4w, vec4_db) in [(false, false, false), (true, false, false), (false, true, false), (true, true, false), (true, false, true), (true, true, true)] {
+                        let l = AutoShape { k, n, members, whole_vec4s, vec4w, vec4_db };
                         let choices = auto_choices(l);
                         for rows in [1, 16, 255, 256, 1024, 4095, 4096, 16383, 16384, 65536] {
                             let pick = auto_kernel(l, rows, AUTO_VEC4_ROWS);
@@ -2024,13 +2061,18 @@ mod tests {
                 }
             }
         }
-        let ens = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false };
-        let pol = |k, n| AutoShape { k, n, members: 1, whole_vec4s: true, vec4w: false };
+        let ens = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: false };
+        let pol = |k, n| AutoShape { k, n, members: 1, whole_vec4s: true, vec4w: false, vec4_db: false };
         assert_eq!(auto_kernel(ens(256, 35), 256, AUTO_VEC4_ROWS), Kernel::SplitK);
         assert_eq!(auto_kernel(ens(256, 35), 1024, AUTO_VEC4_ROWS), Kernel::Small4V);
         assert_eq!(auto_kernel(ens(44, 256), 256, AUTO_VEC4_ROWS), Kernel::Tile64);
         assert_eq!(auto_kernel(ens(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4);
-        let w = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: true };
+        let w = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: true, vec4_db: false };
+        let db = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: true };
+        assert_eq!(auto_kernel(db(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4Sets2);
+        assert_eq!(auto_kernel(db(44, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4Sets2);
+        assert_eq!(auto_kernel(db(256, 256), 32768, AUTO_VEC4_ROWS), Kernel::Vec4);
+        assert_eq!(auto_kernel(db(256, 35), 65536, AUTO_VEC4_ROWS), Kernel::Tile64);
         assert_eq!(auto_kernel(w(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4W);
         assert_eq!(auto_kernel(w(256, 128), 65536, AUTO_VEC4_ROWS), Kernel::Vec4);
         assert_eq!(auto_kernel(w(256, 300), 65536, AUTO_VEC4_ROWS), Kernel::Vec4);

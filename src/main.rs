@@ -279,6 +279,16 @@ struct GpuArgs {
     /// invocation), where it pads no more columns (the ensemble's 256-wide layers)
     #[arg(long, default_value_t = false)]
     vec4_wide_cols: bool,
+    /// With the h100 rules: keep the single-set 128 x 128 vec4 kernel at every size (by default
+    /// its layers take the two-set build, one barrier a k-step, from 65536 rows: 1.3% faster
+    /// there on an H100, 18% slower at 16384)
+    #[arg(long, default_value_t = false)]
+    vec4_single_buffer: bool,
+    /// The 16-row ensemble head walks its inputs member by member, two vec4s a step, every
+    /// read of a step issued before its products (instead of one vec4 a step with a test for
+    /// the member's end in each)
+    #[arg(long, default_value_t = false)]
+    head_unroll: bool,
     /// Build the kernels without zeroing their workgroup memory when each workgroup starts
     /// (WebGPU's rule, kept by default; every kernel writes its workgroup memory before it reads it)
     #[arg(long, default_value_t = false)]
@@ -307,6 +317,8 @@ impl GpuArgs {
             head_tiled_rows_from: self.head_tiled_rows_from,
             small4_unroll: self.small4_unroll,
             vec4_wide_cols: self.vec4_wide_cols,
+            vec4_single_buffer: self.vec4_single_buffer,
+            head_unroll: self.head_unroll,
             no_workgroup_zeroing: self.no_workgroup_zeroing,
         }
     }

@@ -601,8 +601,11 @@ fn gpu_cpu_parity_fused_limits() {
 fn gpu_cpu_parity_ensemble_head() {
     let one_quad = SpecShape { obs_dim: 6, act_dim: 2, inactive: vec![1, 2, 4], members: 1, ensemble_hidden: vec![4], ..SpecShape::default() };
     let wide = SpecShape { obs_dim: 64, act_dim: 3, inactive: vec![], members: 3, ensemble_hidden: vec![12, 20], ..SpecShape::default() };
-    for (shape, tag) in [(one_quad, "parity_head_one_quad"), (wide, "parity_head_64")] {
-        parity_variant(shape, &[1, 17, 300], tag, &common::gpu_options());
+    // and the 16-row head at every size with its loop unrolled (`--head-unroll`)
+    let unrolled = GpuOptions { head_unroll: true, head_tiled_rows_from: Some(usize::MAX), ..common::gpu_options() };
+    for (shape, tag) in [(one_quad, "parity_head_one_quad"), (wide, "parity_head_64"), (SpecShape::default(), "parity_head_default")] {
+        parity_variant(shape.clone(), &[1, 17, 300], tag, &common::gpu_options());
+        parity_variant(shape, &[1, 17, 300], &format!("{tag}_unrolled"), &unrolled);
     }
     parity_variant(SpecShape::default(), &[1, 65, 1000], "parity_split_head", &GpuOptions { split_head: true, ..common::gpu_options() });
     // members without an output de-standardisation (the head folds in a scale of 1)
