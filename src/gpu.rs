@@ -161,7 +161,8 @@ pub enum Tiles {
     /// Per layer and call, the kernel the H100 measured fastest for that layer's shape and the
     /// batch size: split-k where its grid is small (at most 256 workgroups), else layers of 64+
     /// inputs on vec4-read 64 x 64 tiles below 16384 rows and, where they have 128+ outputs, on
-    /// the 128 x 128 vec4 kernel from there; the others on scalar 64 x 64 tiles.
+    /// the 128 x 128 vec4 kernel from there (its two-set build from 65536 rows); the others on
+    /// scalar 64 x 64 tiles.
     H100,
     /// 64 x 64 tiles, scalar reads.
     Small,
@@ -194,7 +195,8 @@ pub enum Tiles {
     Shallow,
     /// Wide layers (128+ outputs) whose inputs are whole vec4s on 128 x 256 tiles, each
     /// invocation 8 rows x 16 columns (six vec4 reads of workgroup memory per 128 products,
-    /// against four per 64 on the 128 x 128 kernel); the others on scalar 64 x 64 tiles.
+    /// against four per 64 on the 128 x 128 kernel); the others on scalar 64 x 64 tiles. 1.9x
+    /// slower than the 128 x 128 vec4 kernel on the H100's 256x256 layer.
     Vec4w,
     /// Each MLP (the ensemble, all members at once, and the policy) in one dispatch: 32 rows of
     /// one member a workgroup through every layer, the activations kept in workgroup memory.

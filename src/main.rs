@@ -276,7 +276,8 @@ struct GpuArgs {
     small4_unroll: bool,
     /// With the h100 rules (--tiles auto on a hardware adapter, or h100): the layers they send
     /// to the 128 x 128 vec4 kernel go to the 128 x 256 one instead (8 x 16 outputs an
-    /// invocation), where it pads no more columns (the ensemble's 256-wide layers)
+    /// invocation), where it pads no more columns (the ensemble's 256-wide layers); 1.9x slower
+    /// on an H100, so off
     #[arg(long, default_value_t = false)]
     vec4_wide_cols: bool,
     /// With the h100 rules: keep the single-set 128 x 128 vec4 kernel at every size (by default
