@@ -29,6 +29,7 @@
 #       hardware against them, JAX's scoring, then the double buffer and --small4-unroll; 5: the
 #       128 x 256 vec4 kernel (--vec4-wide-cols, --tiles vec4w) against the defaults; 6: the
 #       two-set vec4 default from 65536 rows against --vec4-single-buffer, and --head-unroll;
+#       7: the short form of 6 (the defaults and --head-unroll only);
 #       VARIANT_SIZES, PLAIN_SIZES, HEAD_SIZES, SMALL4_SIZES, MAHAL_SIZES, ALL_SIZES, DB_SIZES,
 #       JAX_SIZES: their sizes)
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
@@ -298,6 +299,17 @@ case "$part" in
       done
       if [ -x target/release/scoring-test ]; then
         TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 gpu_cpu_parity_default_shapes gpu_cpu_parity_ensemble_head gpu_cpu_parity_wide_variants
+      fi
+    elif [ "${VARIANT_SET:-2}" = 7 ]; then
+      # the short form of set 6: the defaults and --head-unroll alternating, then the parity
+      # tests of the head
+      for r in 1 2; do
+        PLAIN_SIZES=${SIX_SIZES:-4096,65536} plain "plain-r$r" --settle-s 2
+        PLAIN_SIZES=${SIX_SIZES:-4096,65536} plain "head-unroll-r$r" --head-unroll
+        pack
+      done
+      if [ -x target/release/scoring-test ]; then
+        TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 gpu_cpu_parity_ensemble_head gpu_cpu_parity_wide_variants
       fi
     elif [ "${VARIANT_SET:-2}" = 3 ]; then
       # the short version of set 2 (written for stop 18's last call, never run): the new
