@@ -46,6 +46,9 @@ const FUSED_SHARED_BYTES: u32 = 2048 * 16;
 /// are sized for it).
 const DB_SHARED_BYTES: u32 = 2048 * 16;
 const SHALLOW_MAX_K: usize = 48;
+/// Workgroup memory of the vec4 kernel built with two sets of tiles at a k-step of 8 (`wa` and
+/// `wb` in `dense.wgsl`: 2 x 8 x (33 + 32) vec4s), a little over WebGPU's guaranteed 16 KiB.
+const SETS2_SHARED_BYTES: u32 = 2 * 8 * (33 + 32) * 16;
 /// Floats of zeros after the packed weights: the fused kernel's narrow layers read up to 3
 /// vec4s past a weight row (on padding quads whose sums are dropped).
 const WEIGHT_TAIL: usize = 16;
@@ -843,7 +846,11 @@ impl Kernel {
     /// The kernel's workgroup memory in bytes, where it needs more than WebGPU's guaranteed
     /// 16 KiB (the adapter's limit decides whether it is built).
     fn large_shared(self) -> Option<u32> {
-        matches!(self, Kernel::Vec4Db | Kernel::Shallow).then_some(DB_SHARED_BYTES)
+        match self {
+            Kernel::Vec4Db | Kernel::Shallow => Some(DB_SHARED_BYTES),
+            Kernel::Vec4Sets2 => Some(SETS2_SHARED_BYTES),
+            _ => None,
+        }
     }
 
     /// Rows and columns of one workgroup's tile.
@@ -1275,7 +1282,8 @@ impl GpuBackend {
         let sets = if opts.vec4_double_buffer { 2.0 } else { 1.0 };
         // the h100 rules' two-set vec4 kernel for large batches: at a k-step of 8 with the
         // prefetch, unless every size has it already or it was turned off
-        let vec4_db = vec4_k == 8 && !opts.vec4_no_prefetch && !opts.vec4_double_buffer && !opts.vec4_single_buffer;
+        // (and where the adapter has its workgroup memory)
+        let vec4_db = vec4_k == 8 && !opts.vec4_no_prefetch && !opts.vec4_double_buffer && !opts.vec4_single_buffer && SETS2_SHARED_BYTES <= shared;
         let small4 = [("SMALL4_UNROLL", flag(opts.small4_unroll))];
         let wide = [("WIDE_UNROLL", flag(wide_unroll)), ("VEC4_K", vec4_k as f64), ("VEC4_PREFETCH", flag(!opts.vec4_no_prefetch)), ("VEC4_SETS", sets)];
         // its own k-step of 8; only its part of the vec4 kernel's A tile
