@@ -46,9 +46,12 @@ const FUSED_SHARED_BYTES: u32 = 2048 * 16;
 /// are sized for it).
 const DB_SHARED_BYTES: u32 = 2048 * 16;
 const SHALLOW_MAX_K: usize = 48;
-/// Workgroup memory of the vec4 kernel built with two sets of tiles at a k-step of 8 (`wa` and
-/// `wb` in `dense.wgsl`: 2 x 8 x (33 + 32) vec4s), a little over WebGPU's guaranteed 16 KiB.
-const SETS2_SHARED_BYTES: u32 = 2 * 8 * (33 + 32) * 16;
+/// Workgroup memory of the 128 x 128 vec4 kernel built at a k-step of `k` with `sets` sets of
+/// tiles (`wa` and `wb` in `dense.wgsl`: 33 and 32 vec4s per k row and set). At k 16 or with two
+/// sets it is a little over WebGPU's guaranteed 16 KiB.
+const fn vec4_shared_bytes(k: u32, sets: u32) -> u32 {
+    sets * k * (33 + 32) * 16
+}
 /// Floats of zeros after the packed weights: the fused kernel's narrow layers read up to 3
 /// vec4s past a weight row (on padding quads whose sums are dropped).
 const WEIGHT_TAIL: usize = 16;
@@ -848,7 +851,7 @@ impl Kernel {
     fn large_shared(self) -> Option<u32> {
         match self {
             Kernel::Vec4Db | Kernel::Shallow => Some(DB_SHARED_BYTES),
-            Kernel::Vec4Sets2 => Some(SETS2_SHARED_BYTES),
+            Kernel::Vec4Sets2 => Some(vec4_shared_bytes(8, 2)),
             _ => None,
         }
     }
@@ -1279,16 +1282,30 @@ impl GpuBackend {
         if opts.vec4_double_buffer && vec4_k != 8 {
             return Err(TriageError::Config("--vec4-double-buffer needs --vec4-k-step 8 (two sets of 16 would need 33 KiB of workgroup memory)".into()));
         }
-        let sets = if opts.vec4_double_buffer { 2.0 } else { 1.0 };
+        let sets = if opts.vec4_double_buffer { 2 } else { 1 };
+        let vec4_bytes = vec4_shared_bytes(vec4_k, sets);
+        if vec4_bytes > shared {
+            return Err(TriageError::Config(format!(
+                "--vec4-k-step {vec4_k}{}: the 128 x 128 vec4 kernel needs {vec4_bytes} bytes of workgroup memory; {info} offers {shared}; use --vec4-k-step 8 without --vec4-double-buffer",
+                if opts.vec4_double_buffer { " --vec4-double-buffer" } else { "" }
+            )));
+        }
         // the h100 rules' two-set vec4 kernel for large batches: at a k-step of 8 with the
-        // prefetch, unless every size has it already or it was turned off
-        // (and where the adapter has its workgroup memory)
-        let vec4_db = vec4_k == 8 && !opts.vec4_no_prefetch && !opts.vec4_double_buffer && !opts.vec4_single_buffer && SETS2_SHARED_BYTES <= shared;
+        // prefetch, unless every size has it already or it was turned off, and where the
+        // adapter has its workgroup memory
+        let vec4_db = vec4_k == 8
+            && !opts.vec4_no_prefetch
+            && !opts.vec4_double_buffer
+            && !opts.vec4_single_buffer
+            && Kernel::Vec4Sets2.large_shared().is_none_or(|b| b <= shared);
         let small4 = [("SMALL4_UNROLL", flag(opts.small4_unroll))];
-        let wide = [("WIDE_UNROLL", flag(wide_unroll)), ("VEC4_K", vec4_k as f64), ("VEC4_PREFETCH", flag(!opts.vec4_no_prefetch)), ("VEC4_SETS", sets)];
+        let vec4_build = |k: u32, prefetch: bool, sets: u32| {
+            [("WIDE_UNROLL", flag(wide_unroll)), ("VEC4_K", k as f64), ("VEC4_PREFETCH", flag(prefetch)), ("VEC4_SETS", sets as f64)]
+        };
+        let wide = vec4_build(vec4_k, !opts.vec4_no_prefetch, sets);
+        let sets2 = vec4_build(8, true, 2);
         // its own k-step of 8; only its part of the vec4 kernel's A tile
         let vec4w = [("VEC4_K", 8.0), ("VEC4_SETS", 1.0)];
-        let sets2 = [("WIDE_UNROLL", flag(wide_unroll)), ("VEC4_K", 8.0), ("VEC4_PREFETCH", 1.0), ("VEC4_SETS", 2.0)];
         let dense_pipes = Kernel::ALL.map(|k| {
             let constants: &[(&str, f64)] = match k {
                 Kernel::Vec4 => &wide,
