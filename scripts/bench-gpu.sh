@@ -16,6 +16,9 @@
 #       ROUNDS (default 3) interleaved rounds at RATIO_N (default 4096) environments: the engine's
 #       tuned loop, bare MJX through the worker, the JAX reference (RATIO_REF=0 skips it); the
 #       report gives each round's ratios and their median
+#   source .device/env.sh && bash scripts/bench-gpu.sh versus    "$OUT"
+#       ROUNDS (default 3) alternating rounds of the engine's scoring passes and JAX's same
+#       scores on this card at VERSUS_SIZES (default 4096,65536): issue 2's comparison
 #   source .device/env.sh && bash scripts/bench-gpu.sh probe     "$OUT"
 #       whether two groups' MJX steps overlap on the GPU in one process (overlap_probe.py; three
 #       MJX compilations, about a minute without a warm JAX_COMPILATION_CACHE_DIR); with
@@ -56,8 +59,8 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|probe|variants|scaling OUT}
-out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|probe|variants|scaling OUT}
+part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|scaling OUT}
+out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|scaling OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
 bundle=${BUNDLE:-.device-bundle}
 sizes=${SIZES:-256,1024,4096,16384}
@@ -178,6 +181,18 @@ case "$part" in
       if [ "${RATIO_REF:-1}" = 1 ]; then
         PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "jax-reference-r$i" "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "$n" --steps "$steps" --json "$out/jax-reference-r$i.json"
       fi
+      pack
+    done
+    ;;
+  versus)
+    # issue 2's comparison on one card: ROUNDS (default 3) alternating rounds of the engine's
+    # whole scoring passes (`bench kernels`, defaults) and the same scores in JAX/XLA
+    # (float32 HIGHEST and default precision; waited calls, and calls issued back to back) at
+    # VERSUS_SIZES (default 4096,65536)
+    vsz=${VERSUS_SIZES:-4096,65536}
+    for i in $(seq 1 "${ROUNDS:-3}"); do
+      run "kernels-vs-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --settle-s 2 --sizes "$vsz" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vs-r$i.json"
+      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "jax-decide-r$i" "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "$vsz" --steps "$steps" --json "$out/jax-decide-r$i.json"
       pack
     done
     ;;
@@ -356,7 +371,7 @@ case "$part" in
     done
     ;;
   *)
-    echo "bench-gpu.sh: unknown part '$part' (engine, kernels, loop, reference, ratio, probe, variants or scaling)" >&2
+    echo "bench-gpu.sh: unknown part '$part' (engine, kernels, loop, reference, ratio, versus, probe, variants or scaling)" >&2
     exit 2
     ;;
 esac

@@ -333,6 +333,18 @@ def _call_times(jax, call, steps):
     return times
 
 
+def _pipelined_ms(jax, call, steps):
+    """Milliseconds a call of `call` when `steps` calls are issued back to back and waited for
+    once at the end: the host's dispatch overlaps the card's work, so this is close to the
+    card's own time a call (the engine's "device" figure), and never above the waited median."""
+    t0 = time.perf_counter()
+    out = None
+    for _ in range(steps):
+        out = call()
+    jax.block_until_ready(out)
+    return 1e3 * (time.perf_counter() - t0) / steps
+
+
 def bench_decide(bundle, policy, args):
     """Milliseconds per jitted scoring+gates+policy step alone (no physics): the part of the
     reference that the engine's scoring backend does."""
@@ -360,6 +372,7 @@ def bench_decide(bundle, policy, args):
             call = lambda: fn(inputs[0], inputs[2], act)  # noqa: B023 - called within this iteration
             _call_times(jax, call, 2)  # compile and warm up
             row[f"{name}_median_ms"] = 1e3 * float(np.median(_call_times(jax, call, args.steps)))
+            row[f"{name}_pipelined_ms"] = _pipelined_ms(jax, call, args.steps)
         print(json.dumps(row), file=sys.stderr, flush=True)
         rows.append(row)
     return rows
