@@ -18,7 +18,8 @@
 #       report gives each round's ratios and their median
 #   source .device/env.sh && bash scripts/bench-gpu.sh versus    "$OUT"
 #       ROUNDS (default 3) alternating rounds of the engine's scoring passes and JAX's same
-#       scores on this card at VERSUS_SIZES (default 4096,65536): issue 2's comparison
+#       scores on this card at VERSUS_SIZES (default 4096,65536): issue 2's comparison (and
+#       the engine with VERSUS_ALT's flags in each round, where given)
 #   source .device/env.sh && bash scripts/bench-gpu.sh probe     "$OUT"
 #       whether two groups' MJX steps overlap on the GPU in one process (overlap_probe.py; three
 #       MJX compilations, about a minute without a warm JAX_COMPILATION_CACHE_DIR); with
@@ -32,7 +33,8 @@
 #       hardware against them, JAX's scoring, then the double buffer and --small4-unroll; 5: the
 #       128 x 256 vec4 kernel (--vec4-wide-cols, --tiles vec4w) against the defaults; 6: the
 #       two-set vec4 default from 65536 rows against --vec4-single-buffer, and --head-unroll;
-#       7: the short form of 6 (the defaults and --head-unroll only);
+#       7: the short form of 6 (the defaults and --head-unroll only); 8: the last hidden layer
+#       fused with the head (--head-fused-rows-from 0) against the defaults;
 #       VARIANT_SIZES, PLAIN_SIZES, HEAD_SIZES, SMALL4_SIZES, MAHAL_SIZES, ALL_SIZES, DB_SIZES,
 #       JAX_SIZES: their sizes)
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
@@ -190,8 +192,13 @@ case "$part" in
     # (float32 HIGHEST and default precision; waited calls, and calls issued back to back) at
     # VERSUS_SIZES (default 4096,65536)
     vsz=${VERSUS_SIZES:-4096,65536}
+    read -r -a valt <<<"${VERSUS_ALT:-}"
     for i in $(seq 1 "${ROUNDS:-3}"); do
       run "kernels-vs-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --settle-s 2 --sizes "$vsz" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vs-r$i.json"
+      # and the engine with VERSUS_ALT's flags, where given
+      if [ "${#valt[@]}" -gt 0 ]; then
+        run "kernels-vs-alt-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" "${valt[@]}" --sizes "$vsz" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vs-alt-r$i.json"
+      fi
       PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "jax-decide-r$i" "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "$vsz" --steps "$steps" --json "$out/jax-decide-r$i.json"
       pack
     done
@@ -326,6 +333,24 @@ case "$part" in
       if [ -x target/release/scoring-test ]; then
         TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 gpu_cpu_parity_ensemble_head gpu_cpu_parity_wide_variants
       fi
+    elif [ "${VARIANT_SET:-2}" = 8 ]; then
+      # stop 22: the last hidden layer fused with the head (--head-fused-rows-from 0) against
+      # the defaults: the parity tests of both heads first, then per dispatch, then whole
+      # passes in alternating rounds, and one round of --head-unroll
+      if [ -x target/release/scoring-test ]; then
+        TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 gpu_cpu_parity_fused_head gpu_cpu_parity_ensemble_head gpu_cpu_parity_default_shapes
+      fi
+      es=${EIGHT_SIZES:-4096,16384,65536}
+      PLAIN_SIZES=$es plain "plain-r1" --settle-s 2
+      prof default "$es"
+      prof head-fused "$es" --head-fused-rows-from 0
+      pack
+      for r in 1 2 3; do
+        PLAIN_SIZES=$es plain "head-fused-r$r" --head-fused-rows-from 0
+        PLAIN_SIZES=$es plain "plain-r$((r + 1))"
+        pack
+      done
+      PLAIN_SIZES=$es plain "head-unroll-r1" --head-unroll
     elif [ "${VARIANT_SET:-2}" = 3 ]; then
       # the short version of set 2 (written for stop 18's last call, never run): the new
       # defaults' whole passes first, then the variants that decide them

@@ -11,7 +11,7 @@ struct Dense {
   w_off: u32, w_member: u32, b_off: u32, b_member: u32,
   in_shift_off: u32, in_scale_off: u32, in_member: u32, flags: u32,
   out_scale_off: u32, out_shift_off: u32, out_member: u32, clip: f32,
-  y_off: u32, w_stride: u32, _pad1: u32, _pad2: u32,
+  y_off: u32, w_stride: u32, head_quads: u32, head_w4: u32,
 }
 
 // FLAG_*: mlp.wgsl (prepended by the host)
@@ -363,9 +363,16 @@ fn store_tiles128(q: Quads2, r: Reads128, k0: u32) {
 @compute @workgroup_size(16, 16, 1)
 fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
   let o = tile_origin(wid, lid, WM, WN, 16u);
+  var acc: Block8x8; // zero-initialised (WGSL)
+  vec4_products(&acc, o, lid);
+  store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
+}
+
+// The vec4 kernels' products over the whole k range into the invocation's 8 x 8 block; every
+// invocation's last reads of the tiles are behind a barrier when it returns.
+fn vec4_products(acc: ptr<function, Block8x8>, o: Origin, lid: vec3<u32>) {
   let r = reads128(o.tid, VEC4_K);
   var q = load_quads128(o, 0u, r, VEC4_K);
-  var acc: Block8x8; // zero-initialised (WGSL)
 
   if (VEC4_SETS == 2u) {
     store_tiles128(q, r, 0u);
@@ -378,7 +385,7 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
       if (kn < p.k) {
         q = load_quads128(o, kn, r, VEC4_K);
       }
-      multiply_tile(&acc, lid.x, lid.y, VEC4_K, ts * VEC4_K);
+      multiply_tile(acc, lid.x, lid.y, VEC4_K, ts * VEC4_K);
       // the other set was last read before the previous barrier
       if (kn < p.k) {
         store_tiles128(q, r, (1u - ts) * VEC4_K);
@@ -395,10 +402,100 @@ fn dense_vec4(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     if (VEC4_PREFETCH && kn < p.k) {
       q = load_quads128(o, kn, r, VEC4_K);
     }
-    multiply_tile(&acc, lid.x, lid.y, VEC4_K, 0u);
+    multiply_tile(acc, lid.x, lid.y, VEC4_K, 0u);
     workgroupBarrier();
   }
-  store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
+}
+
+// The ensemble's last hidden layer with the head's products on its tile (`--head-fused-rows-from`):
+// the 128 x 128 vec4 kernel's products, activated, then multiplied by the head's folded weights
+// H of the tile's 128 columns (rows z * n + column of H; head.wgsl). What it writes is not the
+// hidden layer but the tile's partial sums of the mean prediction, 128 rows x `head_quads` vec4s,
+// into slice z * (column tiles) + column tile of the output (slices `y_member` floats apart);
+// `ensemble_head_partials` adds the slices up. The activated block goes through workgroup memory
+// a round of columns at a time (8 or 16: `wb` transposed, [column][row]), with those columns'
+// rows of H in `wa`; invocation t < 16 * quads accumulates rows 8 (t / quads) .. +7 of output quad
+// t % quads over every round.
+@compute @workgroup_size(16, 16, 1)
+fn dense_vec4_head(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+  let o = tile_origin(wid, lid, WM, WN, 16u);
+  var acc: Block8x8; // zero-initialised (WGSL)
+  vec4_products(&acc, o, lid);
+  let ob = out_bases(o.z);
+  let ca = o.col0 + lid.x * 4u;
+  let h = Block8x8(
+    hidden_quad(acc.c00, ca, ob), hidden_quad(acc.c01, ca + 64u, ob), hidden_quad(acc.c10, ca, ob), hidden_quad(acc.c11, ca + 64u, ob),
+    hidden_quad(acc.c20, ca, ob), hidden_quad(acc.c21, ca + 64u, ob), hidden_quad(acc.c30, ca, ob), hidden_quad(acc.c31, ca + 64u, ob),
+    hidden_quad(acc.c40, ca, ob), hidden_quad(acc.c41, ca + 64u, ob), hidden_quad(acc.c50, ca, ob), hidden_quad(acc.c51, ca + 64u, ob),
+    hidden_quad(acc.c60, ca, ob), hidden_quad(acc.c61, ca + 64u, ob), hidden_quad(acc.c70, ca, ob), hidden_quad(acc.c71, ca + 64u, ob));
+  let q = p.head_quads;
+  let t = o.tid;
+  let rg = t / q;
+  let oq = t % q;
+  let rc = WB_LEN / 32u; // columns a round
+  var pr: Rows8; // zero-initialised (WGSL)
+  for (var c0 = 0u; c0 < WN; c0 += rc) {
+    // the round's columns of the block, from the invocations that hold them
+    let hi = c0 >= 64u;
+    let first = lid.x * 4u + select(0u, 64u, hi);
+    if (first >= c0 && first < c0 + rc) {
+      for (var j = 0u; j < 4u; j++) {
+        let c = block_col(h, hi, j);
+        let e = (first - c0 + j) * 32u + lid.y * 2u;
+        wb[e] = c.lo;
+        wb[e + 1u] = c.hi;
+      }
+    }
+    // and their rows of H (zero past the layer's columns)
+    if (t < rc * q) {
+      let gc = o.col0 + c0 + t / q;
+      var w = vec4<f32>(0.0);
+      if (gc < p.n) { w = wts4[p.head_w4 + (o.z * p.n + gc) * q + t % q]; }
+      wa[t] = w;
+    }
+    workgroupBarrier();
+    if (t < 16u * q) {
+      for (var i = 0u; i < rc; i++) {
+        rows8_fma(&pr, wb[i * 32u + rg * 2u], wb[i * 32u + rg * 2u + 1u], wa[i * q + oq]);
+      }
+    }
+    workgroupBarrier();
+  }
+  if (t < 16u * q) {
+    let slice = o.z * ((p.n + WN - 1u) / WN) + wid.x;
+    let r0 = o.row0 + rg * 8u;
+    partial_store(slice, r0, oq, pr.r0); partial_store(slice, r0 + 1u, oq, pr.r1);
+    partial_store(slice, r0 + 2u, oq, pr.r2); partial_store(slice, r0 + 3u, oq, pr.r3);
+    partial_store(slice, r0 + 4u, oq, pr.r4); partial_store(slice, r0 + 5u, oq, pr.r5);
+    partial_store(slice, r0 + 6u, oq, pr.r6); partial_store(slice, r0 + 7u, oq, pr.r7);
+  }
+}
+
+// Four hidden outputs from column c: bias and activation; zero past the layer's columns.
+fn hidden_quad(v: vec4<f32>, c: u32, ob: OutBases) -> vec4<f32> {
+  var o = vec4<f32>(0.0);
+  if (c < p.n) { o.x = out_value(c, v.x, ob); }
+  if (c + 1u < p.n) { o.y = out_value(c + 1u, v.y, ob); }
+  if (c + 2u < p.n) { o.z = out_value(c + 2u, v.z, ob); }
+  if (c + 3u < p.n) { o.w = out_value(c + 3u, v.w, ob); }
+  return o;
+}
+
+// Column j (0-3) of a block's first (hi false) or second four columns: rows 0-3 and 4-7.
+struct Col8 { lo: vec4<f32>, hi: vec4<f32> }
+
+fn block_col(b: Block8x8, hi: bool, j: u32) -> Col8 {
+  if (hi) {
+    return Col8(vec4<f32>(b.c01[j], b.c11[j], b.c21[j], b.c31[j]), vec4<f32>(b.c41[j], b.c51[j], b.c61[j], b.c71[j]));
+  }
+  return Col8(vec4<f32>(b.c00[j], b.c10[j], b.c20[j], b.c30[j]), vec4<f32>(b.c40[j], b.c50[j], b.c60[j], b.c70[j]));
+}
+
+// Row r's output quad oq of one slice of partial sums (rows of `head_quads` vec4s); nothing past the batch.
+fn partial_store(slice: u32, r: u32, oq: u32, v: vec4<f32>) {
+  if (r < p.m) {
+    y4[(p.y_off + slice * p.y_member) / 4u + r * p.head_quads + oq] = v;
+  }
 }
 
 // The 64 x 64 tile kernel with vec4 reads of workgroup memory: each invocation accumulates 4

@@ -164,21 +164,58 @@ fn ensemble_head(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id)
       for (var s2 = 0u; s2 < hp.slices; s2++) {
         v += part[(s2 * HEAD_ROWS + row) * q + oq];
       }
-      let i = g * HEAD_ROWS + row;
-      let j = oq * 4u;
-      sq[row * HEAD_QUADS + oq] = finish(i, j, v.x) + finish(i, j + 1u, v.y) + finish(i, j + 2u, v.z) + finish(i, j + 3u, v.w);
+      sq[row * HEAD_QUADS + oq] = finish_quad(g * HEAD_ROWS + row, oq, v);
     }
     workgroupBarrier();
-    if (t < HEAD_ROWS) {
-      let i = g * HEAD_ROWS + t;
-      if (i < m.n) {
-        var total = 0.0;
-        for (var c = 0u; c < q; c++) {
-          total += sq[t * HEAD_QUADS + c];
-        }
-        epis[i] = sqrt(total / f32(m.g_count));
+    write_epis(g, t, q);
+    workgroupBarrier();
+  }
+}
+
+// Row i's output quad oq from its sum v (c not yet added): `finish` of its four outputs, summed.
+fn finish_quad(i: u32, oq: u32, v: vec4<f32>) -> f32 {
+  let j = oq * 4u;
+  return finish(i, j, v.x) + finish(i, j + 1u, v.y) + finish(i, j + 2u, v.z) + finish(i, j + 3u, v.w);
+}
+
+// Invocation t < HEAD_ROWS: the epistemic score of row t of row group g, from the `q` quads'
+// weighted squared residuals in `sq`.
+fn write_epis(g: u32, t: u32, q: u32) {
+  if (t < HEAD_ROWS) {
+    let i = g * HEAD_ROWS + t;
+    if (i < m.n) {
+      var total = 0.0;
+      for (var c = 0u; c < q; c++) {
+        total += sq[t * HEAD_QUADS + c];
       }
+      epis[i] = sqrt(total / f32(m.g_count));
     }
+  }
+}
+
+// The head after `dense_vec4_head` (dense.wgsl), which leaves per tile of the last hidden layer
+// the partial sums of the mean prediction: each row's prediction is the sum of its `slices`
+// partial sums (`x_member4` vec4s apart, rows `quads` vec4s long) plus c; then as
+// `ensemble_head`. A workgroup takes HEAD_ROWS rows, an invocation one row's output quad.
+@compute @workgroup_size(256, 1, 1)
+fn ensemble_head_partials(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+                          @builtin(num_workgroups) nwg: vec3<u32>) {
+  let q = hp.quads;
+  for (var g = wid.x; g * HEAD_ROWS < m.n; g += nwg.x) {
+    if (t < HEAD_ROWS * q) {
+      let row = t / q;
+      let oq = t % q;
+      let i = g * HEAD_ROWS + row;
+      var v = vec4<f32>(0.0);
+      if (i < m.n) {
+        for (var s = 0u; s < hp.slices; s++) {
+          v += h4[s * hp.x_member4 + i * q + oq];
+        }
+      }
+      sq[row * HEAD_QUADS + oq] = finish_quad(i, oq, v);
+    }
+    workgroupBarrier();
+    write_epis(g, t, q);
     workgroupBarrier();
   }
 }
@@ -243,9 +280,8 @@ fn head_k(acc: ptr<function, Rows8>, rg: u32, cq: u32, kk: u32) {
 // Row i's four outputs from column quad cq: pred written, the quad's weighted squared residuals
 // summed into `part` (as [HT_ROWS][HEAD_QUADS] floats) at the tile's row.
 fn head_finish(i: u32, row: u32, cq: u32, v: vec4<f32>) {
-  let j = cq * 4u;
   let e = row * HEAD_QUADS + cq;
-  part[e / 4u][e % 4u] = finish(i, j, v.x) + finish(i, j + 1u, v.y) + finish(i, j + 2u, v.z) + finish(i, j + 3u, v.w);
+  part[e / 4u][e % 4u] = finish_quad(i, cq, v);
 }
 
 @compute @workgroup_size(256, 1, 1)

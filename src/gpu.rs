@@ -154,6 +154,11 @@ pub struct GpuOptions {
     /// Build the pipelines without zeroing workgroup memory at each workgroup's start (every
     /// kernel writes its workgroup arrays before it reads them).
     pub no_workgroup_zeroing: bool,
+    /// The batch size from which the ensemble's last hidden layer runs with the head's
+    /// products on its tiles (`dense_vec4_head`, then `ensemble_head_partials` adds the tiles'
+    /// partial sums), so that the hidden layer never goes to memory (default: never). Only where
+    /// the head runs, the layer's inputs are whole vec4s and the partial sums fit one binding.
+    pub head_fused_rows_from: Option<usize>,
 }
 
 /// The dense layers' kernels.
@@ -558,8 +563,9 @@ struct DenseParams {
     clip: f32,
     y_off: u32,
     w_stride: u32,
-    _pad1: u32,
-    _pad2: u32,
+    /// `dense_vec4_head`: the head's output quads, and its folded weights' offset in vec4s.
+    head_quads: u32,
+    head_w4: u32,
 }
 
 #[repr(C)]
@@ -660,6 +666,25 @@ struct EnsembleEnd {
     /// for batches of at least `tiled_from` rows.
     tiled: Option<(wgpu::ComputePipeline, wgpu::BindGroup, String)>,
     tiled_from: usize,
+    /// With the head: the last hidden layer and the head fused, for batches of at least its
+    /// `from` rows.
+    fused: Option<FusedHead>,
+}
+
+/// The ensemble's last hidden layer with the head's products on its tiles (`dense_vec4_head`),
+/// and the kernel that adds up their partial sums (`ensemble_head_partials`).
+struct FusedHead {
+    pipe: wgpu::ComputePipeline,
+    params: DenseParams,
+    uniform: wgpu::Buffer,
+    bind: wgpu::BindGroup,
+    members: u32,
+    label: String,
+    finish_pipe: wgpu::ComputePipeline,
+    finish_bind: wgpu::BindGroup,
+    finish_label: String,
+    _finish_params: wgpu::Buffer,
+    from: usize,
 }
 
 /// One layer of the fused kernel's parameter block (`FusedLayer` in fused.wgsl).
@@ -1462,6 +1487,7 @@ impl GpuBackend {
         // each member's output, read by the epistemic kernel (not used with the head)
         let ens_out = mk("ens_out", if head_weights.is_some() { 1 } else { k * cap * a })?;
         let mut head_input = None;
+        let mut last_hidden: Option<(wgpu::Buffer, DenseParams)> = None;
         let ens_passes = if ens_fused {
             make_fused(&ens_layers, &ens_in, od + ad, &ens_out, cap * a, k)
         } else if head_weights.is_some() {
@@ -1470,6 +1496,10 @@ impl GpuBackend {
             let outs = body.iter().enumerate().map(|(i, l)| mk(&format!("ens_h{i}"), k * cap * l.n)).collect::<Result<Vec<_>>>()?;
             let passes = make_passes(body, &ens_in, od + ad, &outs, None, (0, k));
             head_input = outs.last().cloned();
+            // what the fused head's first kernel reads: the last hidden layer's input
+            if let (Some(l), true) = (passes.last(), body.len() >= 2) {
+                last_hidden = Some((outs[body.len() - 2].clone(), l.params));
+            }
             scratch.extend(outs);
             MlpPasses::Layers(passes)
         } else {
@@ -1547,6 +1577,63 @@ impl GpuBackend {
                     let tiled_bind = bind(&device, &tiled_pipe, &entries);
                     (tiled_pipe, tiled_bind, format!("ensemble head ({}x{a}, {k} members, ensemble_head_tiled)", h.kin))
                 });
+                let fused_from = opts.head_fused_rows_from.unwrap_or(usize::MAX);
+                let fused = match (&last_hidden, fused_from) {
+                    (_, usize::MAX) | (None, _) => None,
+                    (Some((x, l)), _) => {
+                        let slices = k * (l.n as usize).div_ceil(WIDE_TILE as usize);
+                        let slice_floats = cap * h.quads * 4;
+                        let whole_vec4s = l.k % 4 == 0 && l.x_stride % 4 == 0 && l.x_member % 4 == 0;
+                        let fits = (slices * slice_floats * 4) as u64 <= limit;
+                        (whole_vec4s && fits).then(|| -> Result<FusedHead> {
+                            let partials = mk("head partials", slices * slice_floats)?;
+                            // the two-set build of the vec4 kernel where the adapter has its
+                            // workgroup memory (16-column rounds), else one set (8-column rounds)
+                            let sets = if Kernel::Vec4Sets2.large_shared().is_none_or(|b| b <= shared) { 2 } else { 1 };
+                            let pipe = pipeline_with(&device, &dense_src, "dense_vec4_head", build, &vec4_build(8, true, sets));
+                            let params = DenseParams {
+                                y_off: 0,
+                                y_member: slice_floats as u32,
+                                flags: l.flags & !FLAG_OUT_VEC4,
+                                head_quads: h.quads as u32,
+                                head_w4: h.w_off / 4,
+                                ..*l
+                            };
+                            let ubuf = uniform(&device, "fused head params", std::mem::size_of::<DenseParams>() as u64);
+                            let bind_l = bind(&device, &pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (6, &partials)]);
+                            let finish_pipe = pipeline(&device, &head_src, "ensemble_head_partials", build);
+                            let fp = HeadParams {
+                                quads: h.quads as u32,
+                                slices: slices as u32,
+                                x_member4: (slice_floats / 4) as u32,
+                                b_off: h.b_off,
+                                ..Default::default()
+                            };
+                            let fbuf = uniform(&device, "head partials params", std::mem::size_of::<HeadParams>() as u64);
+                            queue.write_buffer(&fbuf, 0, bytemuck::bytes_of(&fp));
+                            let finish_bind = bind(
+                                &device,
+                                &finish_pipe,
+                                &[(0, &misc), (1, &weights), (3, &partials), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, &fbuf)],
+                            );
+                            scratch.push(partials);
+                            Ok(FusedHead {
+                                pipe,
+                                params,
+                                uniform: ubuf,
+                                bind: bind_l,
+                                members: k as u32,
+                                label: format!("ensemble layer {} ({}x{}, {k} members, dense_vec4_head)", ens_layers.len() - 1, l.k, l.n),
+                                finish_pipe,
+                                finish_bind,
+                                finish_label: format!("ensemble head ({slices} partial sums x {a}, ensemble_head_partials)"),
+                                _finish_params: fbuf,
+                                from: fused_from,
+                            })
+                        })
+                        .transpose()?
+                    }
+                };
                 EnsembleEnd {
                     pipe,
                     bind: bind_small,
@@ -1555,6 +1642,7 @@ impl GpuBackend {
                     _params: Some(ubuf),
                     tiled,
                     tiled_from,
+                    fused,
                 }
             }
             _ => {
@@ -1564,7 +1652,7 @@ impl GpuBackend {
                     &pipe,
                     &[(0, &misc), (1, &weights), (2, &obs_raw), (4, &ens_out), (5, &ens_in), (6, &epis), (7, &pred)],
                 );
-                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None, tiled: None, tiled_from: usize::MAX }
+                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None, tiled: None, tiled_from: usize::MAX, fused: None }
             }
         };
         let select_bind = bind(
@@ -1631,6 +1719,7 @@ impl GpuBackend {
                 opts.vec4_wide_cols.then(|| ", 128x256 vec4 tiles where auto takes 128x128".to_string()),
                 opts.vec4_single_buffer.then(|| ", vec4 single-buffered at every size".to_string()),
                 opts.head_unroll.then(|| ", head unrolled".to_string()),
+                opts.head_fused_rows_from.map(|r| format!(", last hidden layer and head fused from {r} rows")),
                 opts.no_workgroup_zeroing.then(|| ", no workgroup zeroing".to_string()),
             ]
             .into_iter()
@@ -1680,6 +1769,10 @@ impl GpuBackend {
         for passes in [&mut self.ens_passes, &mut self.pol_passes_used, &mut self.pol_passes_raw] {
             passes.set_rows(&self.queue, n);
         }
+        if let Some(f) = self.ens_end.fused.as_mut() {
+            f.params.m = n as u32;
+            self.queue.write_buffer(&f.uniform, 0, bytemuck::bytes_of(&f.params));
+        }
         self.last_n = n;
     }
 
@@ -1719,6 +1812,11 @@ impl GpuBackend {
     }
 
     fn encode_dense(&self, pass: &mut wgpu::ComputePass<'_>, passes: &MlpPasses, n: usize, what: &str) {
+        self.encode_dense_but(pass, passes, n, what, 0);
+    }
+
+    /// [`encode_dense`](Self::encode_dense) without the last `skip` layers.
+    fn encode_dense_but(&self, pass: &mut wgpu::ComputePass<'_>, passes: &MlpPasses, n: usize, what: &str, skip: usize) {
         let layers = match passes {
             MlpPasses::Layers(layers) => layers,
             MlpPasses::Fused(f) => {
@@ -1732,7 +1830,7 @@ impl GpuBackend {
                 return;
             }
         };
-        for l in layers {
+        for l in &layers[..layers.len().saturating_sub(skip)] {
             let (kernel, bind) = match l.auto {
                 Some(shape) => {
                     let k = auto_kernel(shape, n, self.auto_vec4_rows);
@@ -1759,8 +1857,17 @@ impl GpuBackend {
 
     /// The ensemble's dispatches and the epistemic score (or the head, which does both ends).
     fn encode_ensemble(&self, pass: &mut wgpu::ComputePass<'_>, n: usize) {
-        self.encode_dense(pass, &self.ens_passes, n, "ensemble");
         let e = &self.ens_end;
+        if let Some(f) = e.fused.as_ref().filter(|f| n >= f.from) {
+            self.encode_dense_but(pass, &self.ens_passes, n, "ensemble", 1);
+            pass.set_pipeline(&f.pipe);
+            pass.set_bind_group(0, &f.bind, &[]);
+            pass.dispatch_workgroups(f.params.n.div_ceil(WIDE_TILE), groups(n, WIDE_TILE), f.members);
+            self.mark(pass, || f.label.clone());
+            self.encode_linear(pass, (&f.finish_pipe, &f.finish_bind, &f.finish_label), n, HEAD_ROWS);
+            return;
+        }
+        self.encode_dense(pass, &self.ens_passes, n, "ensemble");
         match &e.tiled {
             Some((pipe, bind, label)) if n >= e.tiled_from => self.encode_linear(pass, (pipe, bind, label), n, HEAD_TILED_ROWS),
             _ => self.encode_linear(pass, (&e.pipe, &e.bind, &e.label), n, e.rows),

@@ -294,6 +294,11 @@ struct GpuArgs {
     /// (WebGPU's rule, kept by default; every kernel writes its workgroup memory before it reads it)
     #[arg(long, default_value_t = false)]
     no_workgroup_zeroing: bool,
+    /// The batch size from which the ensemble's last hidden layer runs with the head's products
+    /// on its tiles (`dense_vec4_head`: the hidden layer never goes to memory; a second kernel
+    /// adds the tiles' partial sums) [default: never]
+    #[arg(long)]
+    head_fused_rows_from: Option<usize>,
 }
 
 impl GpuArgs {
@@ -321,6 +326,7 @@ impl GpuArgs {
             vec4_single_buffer: self.vec4_single_buffer,
             head_unroll: self.head_unroll,
             no_workgroup_zeroing: self.no_workgroup_zeroing,
+            head_fused_rows_from: self.head_fused_rows_from,
         }
     }
 }

@@ -613,6 +613,41 @@ fn gpu_cpu_parity_ensemble_head() {
     parity_tweaked(plain, &[1, 70], "parity_head_no_denorm", &common::gpu_options(), |s| s.ensemble.iter_mut().for_each(|m| m.output_denorm = None));
 }
 
+/// The last hidden layer fused with the head (`--head-fused-rows-from`: `dense_vec4_head`,
+/// then `ensemble_head_partials`) against the CPU: a hidden layer narrower than one column tile
+/// with 64 outputs (16 quads: every invocation of the tile accumulates), the default shapes (two
+/// column tiles, 9 quads) at the sizes, and either side of a switch at 64 rows. The
+/// profile shows which kernels ran, so that a path that was silently not taken fails.
+#[test]
+fn gpu_cpu_parity_fused_head() {
+    let wide = SpecShape { obs_dim: 64, act_dim: 3, inactive: vec![], members: 3, ensemble_hidden: vec![12, 20], ..SpecShape::default() };
+    let fused = GpuOptions { head_fused_rows_from: Some(0), ..common::gpu_options() };
+    parity_variant(wide.clone(), &[1, 17, 300], "parity_fused_head_64", &fused);
+    parity_variant(SpecShape::default(), &[1, 63, 64, 65, 1000, 4097], "parity_fused_head_default", &fused);
+    parity_variant(SpecShape::default(), &[63, 64, 200], "parity_fused_head_switch", &GpuOptions { head_fused_rows_from: Some(64), ..common::gpu_options() });
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("fused_head_profile"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let opts = GpuOptions { profile: true, head_fused_rows_from: Some(64), ..common::gpu_options() };
+    let Some(mut gpu) = common::gpu_from(spec.clone(), 100, &opts) else { return };
+    for (n, want) in [(63, false), (100, true)] {
+        let raw = rows(&mut rng, n, spec.obs_dim, 0.5);
+        let act = rows(&mut rng, n, spec.act_dim, 1.0);
+        let mut epis = vec![0.0; n];
+        gpu.epistemic(&raw, &act, &raw, &mut epis, None).unwrap();
+        let labels: Vec<String> = gpu.last_profile().into_iter().map(|(l, _)| l).collect();
+        if labels.is_empty() {
+            return; // no timestamps on this adapter
+        }
+        let has = |s: &str| labels.iter().any(|l| l.ends_with(s));
+        assert_eq!(has("dense_vec4_head)"), want, "N={n}: {labels:?}");
+        assert_eq!(has("ensemble_head_partials)"), want, "N={n}: {labels:?}");
+        assert_eq!(has(", ensemble_head)"), !want, "N={n}: {labels:?}");
+        // the first hidden layer runs either way, the last one only unfused
+        assert!(labels.iter().any(|l| l.starts_with("ensemble layer 1 (44x256")), "{labels:?}");
+        assert_eq!(labels.iter().any(|l| l.starts_with("ensemble layer 2 (256x256") && !l.ends_with("dense_vec4_head)")), !want, "N={n}: {labels:?}");
+    }
+}
+
 /// The ensemble head's default switch: on a software adapter the 128-row tiled head from 4096
 /// rows and the 16-row one below; on a hardware adapter the 16-row one at every size.
 #[test]
