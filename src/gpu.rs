@@ -157,7 +157,8 @@ pub struct GpuOptions {
     /// The batch size from which the ensemble's last hidden layer runs with the head's
     /// products on its tiles (`dense_vec4_head`, then `ensemble_head_partials` adds the tiles'
     /// partial sums), so that the hidden layer never goes to memory (default: never). Only where
-    /// the head runs, the layer's inputs are whole vec4s and the partial sums fit one binding.
+    /// the head runs, the layer's inputs are whole vec4s and the partial sums fit one binding;
+    /// 6% slower at 65536 rows on an H200 (stop 22, `kernels-h100.md`).
     pub head_fused_rows_from: Option<usize>,
 }
 
@@ -1666,6 +1667,7 @@ impl GpuBackend {
             &[(0, &misc), (1, &alea), (2, &epis), (5, &used), (7, &flags), (8, &pol_out), (9, &out), (10, &ens_in)],
         );
 
+        let head_fused = ens_end.fused.is_some();
         Ok(GpuBackend {
             spec,
             capacity,
@@ -1719,7 +1721,10 @@ impl GpuBackend {
                 opts.vec4_wide_cols.then(|| ", 128x256 vec4 tiles where auto takes 128x128".to_string()),
                 opts.vec4_single_buffer.then(|| ", vec4 single-buffered at every size".to_string()),
                 opts.head_unroll.then(|| ", head unrolled".to_string()),
-                opts.head_fused_rows_from.map(|r| format!(", last hidden layer and head fused from {r} rows")),
+                opts.head_fused_rows_from.map(|r| match head_fused {
+                    true => format!(", last hidden layer and head fused from {r} rows"),
+                    false => ", head fusion asked for but not possible here (no ensemble head, inputs not whole vec4s, or its partial sums over one binding)".to_string(),
+                }),
                 opts.no_workgroup_zeroing.then(|| ", no workgroup zeroing".to_string()),
             ]
             .into_iter()

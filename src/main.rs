@@ -287,7 +287,7 @@ struct GpuArgs {
     vec4_single_buffer: bool,
     /// The 16-row ensemble head walks its inputs member by member, two vec4s a step, every
     /// read of a step issued before its products (instead of one vec4 a step with a test for
-    /// the member's end in each)
+    /// the member's end in each); 3% slower on an H200, so off
     #[arg(long, default_value_t = false)]
     head_unroll: bool,
     /// Build the kernels without zeroing their workgroup memory when each workgroup starts
@@ -296,7 +296,8 @@ struct GpuArgs {
     no_workgroup_zeroing: bool,
     /// The batch size from which the ensemble's last hidden layer runs with the head's products
     /// on its tiles (`dense_vec4_head`: the hidden layer never goes to memory; a second kernel
-    /// adds the tiles' partial sums) [default: never]
+    /// adds the tiles' partial sums) [default: never: 6% slower at 65536 rows on an H200, 25%
+    /// at 4096]
     #[arg(long)]
     head_fused_rows_from: Option<usize>,
 }
