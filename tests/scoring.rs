@@ -613,6 +613,16 @@ fn gpu_cpu_parity_ensemble_head() {
     parity_tweaked(plain, &[1, 70], "parity_head_no_denorm", &common::gpu_options(), |s| s.ensemble.iter_mut().for_each(|m| m.output_denorm = None));
 }
 
+/// The dispatch labels of one epistemic call of `n` random rows on a profiling backend (empty
+/// where the adapter has no timestamps).
+fn epistemic_profile(gpu: &mut triage::gpu::GpuBackend, spec: &EngineSpec, n: usize, rng: &mut rand::rngs::StdRng) -> Vec<String> {
+    let raw = rows(rng, n, spec.obs_dim, 0.5);
+    let act = rows(rng, n, spec.act_dim, 1.0);
+    let mut epis = vec![0.0; n];
+    gpu.epistemic(&raw, &act, &raw, &mut epis, None).unwrap();
+    gpu.last_profile().into_iter().map(|(l, _)| l).collect()
+}
+
 /// The last hidden layer fused with the head (`--head-fused-rows-from`: `dense_vec4_head`,
 /// then `ensemble_head_partials`) against the CPU: a hidden layer narrower than one column tile
 /// with 64 outputs (16 quads: every invocation of the tile accumulates), the default shapes (two
@@ -630,11 +640,7 @@ fn gpu_cpu_parity_fused_head() {
     let opts = GpuOptions { profile: true, head_fused_rows_from: Some(64), ..common::gpu_options() };
     let Some(mut gpu) = common::gpu_from(spec.clone(), 100, &opts) else { return };
     for (n, want) in [(63, false), (100, true)] {
-        let raw = rows(&mut rng, n, spec.obs_dim, 0.5);
-        let act = rows(&mut rng, n, spec.act_dim, 1.0);
-        let mut epis = vec![0.0; n];
-        gpu.epistemic(&raw, &act, &raw, &mut epis, None).unwrap();
-        let labels: Vec<String> = gpu.last_profile().into_iter().map(|(l, _)| l).collect();
+        let labels = epistemic_profile(&mut gpu, &spec, n, &mut rng);
         if labels.is_empty() {
             return; // no timestamps on this adapter
         }
@@ -658,11 +664,7 @@ fn head_kernel_follows_the_adapter_default() {
     let Some(mut gpu) = common::gpu_from(spec.clone(), 4096, &opts) else { return };
     let software = gpu.adapter().software;
     for (n, tiled) in [(100, false), (4096, software)] {
-        let raw = rows(&mut rng, n, spec.obs_dim, 0.5);
-        let act = rows(&mut rng, n, spec.act_dim, 1.0);
-        let mut epis = vec![0.0; n];
-        gpu.epistemic(&raw, &act, &raw, &mut epis, None).unwrap();
-        let labels: Vec<String> = gpu.last_profile().into_iter().map(|(l, _)| l).collect();
+        let labels = epistemic_profile(&mut gpu, &spec, n, &mut rng);
         if labels.is_empty() {
             return; // no timestamps on this adapter
         }
