@@ -152,17 +152,22 @@ def main(dirs):
         out.append("## JAX on the same card (jitted, inputs on the device; ms, median)\n")
         out.append("`scores` is Mahalanobis + the ensemble's epistemic score (the issue's JAX computation); "
                    "`decide` adds the gates and the policy (the engine's fused step).\n")
-        out.append("| N | scores, f32 HIGHEST | scores, default precision | decide, f32 HIGHEST (min) |\n|---:|---:|---:|---:|")
+        out.append("Each call waited for (host dispatch and wait included), and, where measured (stop 22 on), "
+                   "calls issued back to back and waited for once (close to the card's own time a call).\n")
+        out.append("| N | scores, f32 HIGHEST | back to back | scores, default precision | back to back | decide, f32 HIGHEST (min) | back to back |\n"
+                   "|---:|---:|---:|---:|---:|---:|---:|")
         for r in dec:
-            out.append(f"| {r['n']} | {fmt(r.get('scores_highest_median_ms'), 3)} | {fmt(r.get('scores_default_median_ms'), 3)} | "
-                       f"{r['decide_median_ms']:.3f} ({r['decide_min_ms']:.3f}) |")
+            out.append(f"| {r['n']} | {fmt(r.get('scores_highest_median_ms'), 3)} | {fmt(r.get('scores_highest_pipelined_ms'), 3)} | "
+                       f"{fmt(r.get('scores_default_median_ms'), 3)} | {fmt(r.get('scores_default_pipelined_ms'), 3)} | "
+                       f"{r['decide_median_ms']:.3f} ({r['decide_min_ms']:.3f}) | {fmt(r.get('decide_pipelined_ms'), 3)} |")
         out.append("")
         plain = [r for r in load(dirs, "kernels.json") if r.get("device_median_us") is not None]
         if plain:
             out.append("Against the engine (default kernels, device time of both scores in one submission, or of the "
                        "aleatoric plus the ensemble+epistemic pass where a binary did not measure that, and of the fused "
                        "step in the loop), same card:\n")
-            out.append("| N | engine scores us | JAX scores f32 HIGHEST us | ratio | engine step us | JAX decide us | ratio |\n|---:|---:|---:|---:|---:|---:|---:|")
+            out.append("| N | engine scores us | JAX scores f32 HIGHEST us | ratio | back to back us | ratio | engine step us | JAX decide us | ratio |\n"
+                       "|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
             for r in dec:
                 cell = {x["pass"]: x["device_median_us"] for x in plain if x["n"] == r["n"]}
                 # both scores in one submission where the binary measured it (stop 19 on),
@@ -175,7 +180,9 @@ def main(dirs):
                 j = r.get("scores_highest_median_ms")
                 st = cell.get("step in the loop")
                 jd = r["decide_median_ms"] * 1e3
+                jp = r.get("scores_highest_pipelined_ms")
                 out.append(f"| {r['n']} | {e:.0f} | {fmt(None if j is None else 1e3 * j)} | {fmt(None if j is None else e / (1e3 * j), 2)} | "
+                           f"{fmt(None if jp is None else 1e3 * jp)} | {fmt(None if jp is None else e / (1e3 * jp), 2)} | "
                            f"{fmt(st)} | {jd:.0f} | {fmt(None if st is None else st / jd, 2)} |")
             out.append("\nA ratio below 1 means the engine is faster.\n")
 

@@ -365,7 +365,8 @@ def bench_decide(bundle, policy, args):
         (compile_s,) = _call_times(jax, call, 1)
         times = _call_times(jax, call, args.steps)
         row = {"n": n, "reps": args.steps, "device": str(jax.devices()[0]), "compile_s": compile_s,
-               "decide_median_ms": 1e3 * float(np.median(times)), "decide_min_ms": 1e3 * float(np.min(times))}
+               "decide_median_ms": 1e3 * float(np.median(times)), "decide_min_ms": 1e3 * float(np.min(times)),
+               "decide_pipelined_ms": _pipelined_ms(jax, call, args.steps)}
         # the scores alone (Mahalanobis + ensemble, as the JAX figures), float32 HIGHEST
         # and the default precision (TF32 on recent NVIDIA cards)
         for name, fn in (("scores_highest", scores_hi), ("scores_default", scores_default)):
