@@ -882,6 +882,11 @@ impl Kernel {
         }
     }
 
+    /// Whether the kernel's workgroup memory fits an adapter that offers `shared` bytes.
+    fn fits(self, shared: u32) -> bool {
+        self.large_shared().is_none_or(|b| b <= shared)
+    }
+
     /// Rows and columns of one workgroup's tile.
     fn tile(self) -> (u32, u32) {
         match self {
@@ -1319,11 +1324,8 @@ impl GpuBackend {
         // the h100 rules' two-set vec4 kernel for large batches: at a k-step of 8 with the
         // prefetch, unless every size has it already or it was turned off, and where the
         // adapter has its workgroup memory
-        let vec4_db = vec4_k == 8
-            && !opts.vec4_no_prefetch
-            && !opts.vec4_double_buffer
-            && !opts.vec4_single_buffer
-            && Kernel::Vec4Sets2.large_shared().is_none_or(|b| b <= shared);
+        let sets2_fits = Kernel::Vec4Sets2.fits(shared);
+        let vec4_db = vec4_k == 8 && !opts.vec4_no_prefetch && !opts.vec4_double_buffer && !opts.vec4_single_buffer && sets2_fits;
         let small4 = [("SMALL4_UNROLL", flag(opts.small4_unroll))];
         let vec4_build = |k: u32, prefetch: bool, sets: u32| {
             [("WIDE_UNROLL", flag(wide_unroll)), ("VEC4_K", k as f64), ("VEC4_PREFETCH", flag(prefetch)), ("VEC4_SETS", sets as f64)]
@@ -1341,7 +1343,7 @@ impl GpuBackend {
                 Kernel::Small4 | Kernel::Small4V => &small4,
                 _ => &[],
             };
-            (k.large_shared().is_none_or(|b| b <= shared)).then(|| pipeline_with(&device, &dense_src, k.entry(), build, constants))
+            k.fits(shared).then(|| pipeline_with(&device, &dense_src, k.entry(), build, constants))
         });
         if let (Tiles::Vec4db | Tiles::Shallow | Tiles::Software, false) = (tiles, DB_SHARED_BYTES <= shared) {
             return Err(TriageError::Config(format!(
@@ -1590,7 +1592,7 @@ impl GpuBackend {
                             let partials = mk("head partials", slices * slice_floats)?;
                             // the two-set build of the vec4 kernel where the adapter has its
                             // workgroup memory (16-column rounds), else one set (8-column rounds)
-                            let sets = if Kernel::Vec4Sets2.large_shared().is_none_or(|b| b <= shared) { 2 } else { 1 };
+                            let sets = if sets2_fits { 2 } else { 1 };
                             let pipe = pipeline_with(&device, &dense_src, "dense_vec4_head", build, &vec4_build(8, true, sets));
                             let params = DenseParams {
                                 y_off: 0,
