@@ -34,7 +34,8 @@
 #       128 x 256 vec4 kernel (--vec4-wide-cols, --tiles vec4w) against the defaults; 6: the
 #       two-set vec4 default from 65536 rows against --vec4-single-buffer, and --head-unroll;
 #       7: the short form of 6 (the defaults and --head-unroll only); 8: the last hidden layer
-#       fused with the head (--head-fused-rows-from 0) against the defaults;
+#       fused with the head (--head-fused-rows-from 0) against the defaults; 9: the broadcast
+#       head (--head-bcast-rows-from 0) against the defaults;
 #       VARIANT_SIZES, PLAIN_SIZES, HEAD_SIZES, SMALL4_SIZES, MAHAL_SIZES, ALL_SIZES, DB_SIZES,
 #       JAX_SIZES: their sizes)
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
@@ -351,6 +352,22 @@ case "$part" in
         pack
       done
       PLAIN_SIZES=$es plain "head-unroll-r1" --head-unroll
+    elif [ "${VARIANT_SET:-2}" = 9 ]; then
+      # stop 23: the broadcast head (--head-bcast-rows-from 0) against the defaults' 16-row
+      # head: the parity tests first, then per dispatch, then whole passes in alternating rounds
+      if [ -x target/release/scoring-test ]; then
+        TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 gpu_cpu_parity_bcast_head gpu_cpu_parity_ensemble_head gpu_cpu_parity_default_shapes
+      fi
+      ns=${NINE_SIZES:-4096,16384,65536}
+      PLAIN_SIZES=$ns plain "plain-r1" --settle-s 2
+      prof default "$ns"
+      prof head-bcast "$ns" --head-bcast-rows-from 0
+      pack
+      for r in 1 2 3; do
+        PLAIN_SIZES=$ns plain "head-bcast-r$r" --head-bcast-rows-from 0
+        PLAIN_SIZES=$ns plain "plain-r$((r + 1))"
+        pack
+      done
     elif [ "${VARIANT_SET:-2}" = 3 ]; then
       # the short version of set 2 (written for stop 18's last call, never run): the new
       # defaults' whole passes first, then the variants that decide them

@@ -333,3 +333,150 @@ fn ensemble_head_tiled(@builtin(local_invocation_index) t: u32, @builtin(workgro
     workgroupBarrier();
   }
 }
+
+// The head with the weights broadcast (`ensemble_head_bcast`), for large batches: the same map
+// as `ensemble_head`. A workgroup takes HB_ROWS rows and 128 invocations, 4 groups of 32 (one
+// subgroup each on 32-wide hardware) for 9 output columns each, so at most 36 outputs. Invocation
+// l of group cg accumulates rows l, l + 32, l + 64, l + 96 for its 9 columns over every input.
+// Each k-step stages HB_K inputs of the rows (row by row, rows padded by one vec4 against bank
+// conflicts) and of H (per input quad and column, a vec4 over the quad's 4 inputs) in workgroup
+// memory, the next k-step's read into registers during the products. All invocations of a group
+// read the same weights at once (one broadcast read), and a row's 4 inputs with one vec4 read:
+// 13 reads of workgroup memory per 144 products.
+const HB_ROWS: u32 = 128u;
+const HB_K: u32 = 32u;
+// vec4s per row of the staged hidden tile (HB_K / 4, padded by one)
+const HB_ROW: u32 = 9u;
+// where H starts in `hb` (after HB_ROWS * HB_ROW vec4s); it holds HB_K / 4 x 36 vec4s
+const HB_W: u32 = 1152u;
+var<workgroup> hb: array<vec4<f32>, 1440>;
+var<workgroup> hb_sq: array<f32, 512>;
+
+// An invocation's share of one k-step's staging: the 8 input quads of row t of the tile, and
+// three of the 288 (HB_K inputs x 9 quads) vec4s of H (the last one only for t < 32).
+struct BcastReads {
+  a0: vec4<f32>, a1: vec4<f32>, a2: vec4<f32>, a3: vec4<f32>,
+  a4: vec4<f32>, a5: vec4<f32>, a6: vec4<f32>, a7: vec4<f32>,
+  w0: vec4<f32>, w1: vec4<f32>, w2: vec4<f32>,
+}
+
+// Input quad kq (of the K * kin) of row r, zero past the inputs.
+fn bcast_hidden(r: u32, kq: u32) -> vec4<f32> {
+  let kin4 = hp.kin / 4u;
+  if (kq >= hp.members * kin4) { return vec4<f32>(0.0); }
+  let z = kq / kin4;
+  return hidden(r, z * hp.x_member4 + kq - z * kin4);
+}
+
+// Slot e (input kt + e / 9, column quad e % 9) of the k-step's H, zero past the inputs or the quads.
+fn bcast_weight(kt: u32, e: u32) -> vec4<f32> {
+  let k = kt + e / 9u;
+  let qd = e % 9u;
+  if (e >= HB_K * 9u || qd >= hp.quads || k >= hp.members * hp.kin) { return vec4<f32>(0.0); }
+  return wts4[hp.w_off4 + k * hp.quads + qd];
+}
+
+fn bcast_reads(g: u32, kt: u32, t: u32) -> BcastReads {
+  let r = g * HB_ROWS + t;
+  let q0 = kt / 4u;
+  return BcastReads(
+    bcast_hidden(r, q0), bcast_hidden(r, q0 + 1u), bcast_hidden(r, q0 + 2u), bcast_hidden(r, q0 + 3u),
+    bcast_hidden(r, q0 + 4u), bcast_hidden(r, q0 + 5u), bcast_hidden(r, q0 + 6u), bcast_hidden(r, q0 + 7u),
+    bcast_weight(kt, t), bcast_weight(kt, t + 128u), bcast_weight(kt, t + 256u));
+}
+
+// Slot e's vec4 of H (four columns of one input) into the per-column layout.
+fn bcast_store_w(e: u32, v: vec4<f32>) {
+  if (e >= HB_K * 9u) { return; }
+  let kl = e / 9u;
+  let c = (e % 9u) * 4u;
+  let b = HB_W + (kl / 4u) * 36u + c;
+  let i = kl % 4u;
+  hb[b][i] = v.x;
+  hb[b + 1u][i] = v.y;
+  hb[b + 2u][i] = v.z;
+  hb[b + 3u][i] = v.w;
+}
+
+fn bcast_store(t: u32, v: BcastReads) {
+  let b = t * HB_ROW;
+  hb[b] = v.a0; hb[b + 1u] = v.a1; hb[b + 2u] = v.a2; hb[b + 3u] = v.a3;
+  hb[b + 4u] = v.a4; hb[b + 5u] = v.a5; hb[b + 6u] = v.a6; hb[b + 7u] = v.a7;
+  bcast_store_w(t, v.w0);
+  bcast_store_w(t + 128u, v.w1);
+  bcast_store_w(t + 256u, v.w2);
+}
+
+// An invocation's 4 rows x 9 columns: per column, a vec4 over the rows.
+struct Cols9 {
+  c0: vec4<f32>, c1: vec4<f32>, c2: vec4<f32>, c3: vec4<f32>, c4: vec4<f32>,
+  c5: vec4<f32>, c6: vec4<f32>, c7: vec4<f32>, c8: vec4<f32>,
+}
+// The 4 rows' values at the 4 inputs of a quad: k0 = each row's first input, and so on.
+struct Quad4 { k0: vec4<f32>, k1: vec4<f32>, k2: vec4<f32>, k3: vec4<f32> }
+
+// One column's 4 products of a quad: `a` plus the rows' inputs times the column's 4 weights.
+fn bcast_col(a: vec4<f32>, h: Quad4, w: vec4<f32>) -> vec4<f32> {
+  return fma(h.k3, vec4<f32>(w.w), fma(h.k2, vec4<f32>(w.z), fma(h.k1, vec4<f32>(w.y), fma(h.k0, vec4<f32>(w.x), a))));
+}
+
+// Input quad kq of the staged k-step, for rows l + 32 i and the 9 columns from staged column c0.
+fn bcast_k(acc: ptr<function, Cols9>, l: u32, kq: u32, c0: u32) {
+  let r0 = hb[l * HB_ROW + kq];
+  let r1 = hb[(l + 32u) * HB_ROW + kq];
+  let r2 = hb[(l + 64u) * HB_ROW + kq];
+  let r3 = hb[(l + 96u) * HB_ROW + kq];
+  let h = Quad4(vec4<f32>(r0.x, r1.x, r2.x, r3.x), vec4<f32>(r0.y, r1.y, r2.y, r3.y),
+                vec4<f32>(r0.z, r1.z, r2.z, r3.z), vec4<f32>(r0.w, r1.w, r2.w, r3.w));
+  let w = HB_W + kq * 36u + c0;
+  (*acc).c0 = bcast_col((*acc).c0, h, hb[w]);
+  (*acc).c1 = bcast_col((*acc).c1, h, hb[w + 1u]);
+  (*acc).c2 = bcast_col((*acc).c2, h, hb[w + 2u]);
+  (*acc).c3 = bcast_col((*acc).c3, h, hb[w + 3u]);
+  (*acc).c4 = bcast_col((*acc).c4, h, hb[w + 4u]);
+  (*acc).c5 = bcast_col((*acc).c5, h, hb[w + 5u]);
+  (*acc).c6 = bcast_col((*acc).c6, h, hb[w + 6u]);
+  (*acc).c7 = bcast_col((*acc).c7, h, hb[w + 7u]);
+  (*acc).c8 = bcast_col((*acc).c8, h, hb[w + 8u]);
+}
+
+// Row i (the invocation's i-th, 0..3) of its 9 columns: `finish` of each, summed.
+fn bcast_finish(row: u32, i: u32, c0: u32, acc: Cols9) -> f32 {
+  return finish(row, c0, acc.c0[i]) + finish(row, c0 + 1u, acc.c1[i]) + finish(row, c0 + 2u, acc.c2[i])
+    + finish(row, c0 + 3u, acc.c3[i]) + finish(row, c0 + 4u, acc.c4[i]) + finish(row, c0 + 5u, acc.c5[i])
+    + finish(row, c0 + 6u, acc.c6[i]) + finish(row, c0 + 7u, acc.c7[i]) + finish(row, c0 + 8u, acc.c8[i]);
+}
+
+@compute @workgroup_size(128, 1, 1)
+fn ensemble_head_bcast(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+                       @builtin(num_workgroups) nwg: vec3<u32>) {
+  let l = t % 32u;
+  let c0 = (t / 32u) * 9u;
+  let k_all = hp.members * hp.kin;
+  for (var g = wid.x; g * HB_ROWS < m.n; g += nwg.x) {
+    var acc: Cols9;
+    var v = bcast_reads(g, 0u, t);
+    for (var kt = 0u; kt < k_all; kt += HB_K) {
+      bcast_store(t, v);
+      workgroupBarrier();
+      if (kt + HB_K < k_all) {
+        v = bcast_reads(g, kt + HB_K, t);
+      }
+      bcast_k(&acc, l, 0u, c0); bcast_k(&acc, l, 1u, c0); bcast_k(&acc, l, 2u, c0); bcast_k(&acc, l, 3u, c0);
+      bcast_k(&acc, l, 4u, c0); bcast_k(&acc, l, 5u, c0); bcast_k(&acc, l, 6u, c0); bcast_k(&acc, l, 7u, c0);
+      workgroupBarrier();
+    }
+    let r0 = g * HB_ROWS + l;
+    let grp = (t / 32u) * HB_ROWS + l;
+    hb_sq[grp] = bcast_finish(r0, 0u, c0, acc);
+    hb_sq[grp + 32u] = bcast_finish(r0 + 32u, 1u, c0, acc);
+    hb_sq[grp + 64u] = bcast_finish(r0 + 64u, 2u, c0, acc);
+    hb_sq[grp + 96u] = bcast_finish(r0 + 96u, 3u, c0, acc);
+    workgroupBarrier();
+    let i = g * HB_ROWS + t;
+    if (i < m.n) {
+      epis[i] = sqrt((hb_sq[t] + hb_sq[t + 128u] + hb_sq[t + 256u] + hb_sq[t + 384u]) / f32(m.g_count));
+    }
+    workgroupBarrier();
+  }
+}

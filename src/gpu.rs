@@ -80,6 +80,10 @@ const HEAD_TILED_ROWS: u32 = 128;
 /// every size unless asked: on an H100 the tiled one took 175 / 186 / 600 us at 4096 / 16384 /
 /// 65536 rows against 39 / 124 / 435 (stop 20; `kernels-h100.md`).
 pub const HEAD_TILED_ROWS_FROM_SOFTWARE: usize = 4096;
+/// Environments per workgroup of the broadcast head (`ensemble_head_bcast`), and the most
+/// output quads it covers (4 groups of 9 columns).
+const HEAD_BCAST_ROWS: u32 = 128;
+const HEAD_BCAST_MAX_QUADS: usize = 9;
 /// Workgroups of one dispatch of the striding kernels (Vulkan guarantees 65535 per dimension).
 const MAX_GROUPS: u32 = 65535;
 
@@ -140,6 +144,11 @@ pub struct GpuOptions {
     /// hardware adapter, [`HEAD_TILED_ROWS_FROM_SOFTWARE`] on a software one; the tests lower it
     /// to run both head kernels).
     pub head_tiled_rows_from: Option<usize>,
+    /// The batch size from which the ensemble head runs with its weights broadcast
+    /// (`ensemble_head_bcast`: 128 rows a workgroup, each group of 32 invocations on 9 output
+    /// columns; at most 36 outputs) instead of the 16-row or tiled head, over the tiled one
+    /// where both apply (default: never).
+    pub head_bcast_rows_from: Option<usize>,
     /// Write out (four at a time) the 64 x 64 vec4-read kernels' k loop over a tile.
     pub small4_unroll: bool,
     /// With `Tiles::H100`, the layers that take the 128 x 128 vec4 kernel take the 128 x 256 one
@@ -663,13 +672,24 @@ struct EnsembleEnd {
     label: String,
     /// `ensemble_head`'s parameters (kept alive with the bind group).
     _params: Option<wgpu::Buffer>,
-    /// With the head: `ensemble_head_tiled` (128 rows a workgroup), its bind group and label,
-    /// for batches of at least `tiled_from` rows.
-    tiled: Option<(wgpu::ComputePipeline, wgpu::BindGroup, String)>,
-    tiled_from: usize,
+    /// With the head: its large-batch kernels (`ensemble_head_tiled`, then
+    /// `ensemble_head_bcast`), each for batches from its `from` rows; a batch takes the last of
+    /// them it reaches, else the 16-row head.
+    large: Vec<LargeHead>,
     /// With the head: the last hidden layer and the head fused, for batches of at least its
     /// `from` rows.
     fused: Option<FusedHead>,
+}
+
+/// A large-batch kernel of the ensemble head: its pipeline, bind group, label, environments
+/// per workgroup and the batch size it runs from.
+struct LargeHead {
+    entry: &'static str,
+    pipe: wgpu::ComputePipeline,
+    bind: wgpu::BindGroup,
+    label: String,
+    rows: u32,
+    from: usize,
 }
 
 /// The ensemble's last hidden layer with the head's products on its tiles (`dense_vec4_head`),
@@ -1573,13 +1593,19 @@ impl GpuBackend {
                 let entries = [(0, &misc), (1, &weights), (2, &weights), (3, hidden), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, &ubuf)];
                 let bind_small = bind(&device, &pipe, &entries);
                 let label = format!("ensemble head ({}x{a}, {k} members, ensemble_head)", h.kin);
-                // the tiled head is built only where some batch size takes it
+                // the large-batch heads are built only where some batch size takes them
                 let tiled_from = opts.head_tiled_rows_from.unwrap_or(if info.software { HEAD_TILED_ROWS_FROM_SOFTWARE } else { usize::MAX });
-                let tiled = (tiled_from != usize::MAX).then(|| {
-                    let tiled_pipe = pipeline(&device, &head_src, "ensemble_head_tiled", build);
-                    let tiled_bind = bind(&device, &tiled_pipe, &entries);
-                    (tiled_pipe, tiled_bind, format!("ensemble head ({}x{a}, {k} members, ensemble_head_tiled)", h.kin))
-                });
+                let bcast_from = opts.head_bcast_rows_from.unwrap_or(usize::MAX);
+                let mut large = Vec::new();
+                for (entry, rows, from) in [("ensemble_head_tiled", HEAD_TILED_ROWS, tiled_from), ("ensemble_head_bcast", HEAD_BCAST_ROWS, bcast_from)] {
+                    // the broadcast head's invocations cover at most 36 outputs
+                    if from == usize::MAX || (entry == "ensemble_head_bcast" && h.quads > HEAD_BCAST_MAX_QUADS) {
+                        continue;
+                    }
+                    let pipe = pipeline(&device, &head_src, entry, build);
+                    let bind = bind(&device, &pipe, &entries);
+                    large.push(LargeHead { entry, pipe, bind, label: format!("ensemble head ({}x{a}, {k} members, {entry})", h.kin), rows, from });
+                }
                 let fused_from = opts.head_fused_rows_from.unwrap_or(usize::MAX);
                 let fused = match (&last_hidden, fused_from) {
                     (_, usize::MAX) | (None, _) => None,
@@ -1643,8 +1669,7 @@ impl GpuBackend {
                     rows: HEAD_ROWS,
                     label,
                     _params: Some(ubuf),
-                    tiled,
-                    tiled_from,
+                    large,
                     fused,
                 }
             }
@@ -1655,7 +1680,7 @@ impl GpuBackend {
                     &pipe,
                     &[(0, &misc), (1, &weights), (2, &obs_raw), (4, &ens_out), (5, &ens_in), (6, &epis), (7, &pred)],
                 );
-                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None, tiled: None, tiled_from: usize::MAX, fused: None }
+                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None, large: Vec::new(), fused: None }
             }
         };
         let select_bind = bind(
@@ -1670,6 +1695,7 @@ impl GpuBackend {
         );
 
         let head_fused = ens_end.fused.is_some();
+        let head_bcast = ens_end.large.iter().any(|l| l.entry == "ensemble_head_bcast");
         Ok(GpuBackend {
             spec,
             capacity,
@@ -1726,6 +1752,10 @@ impl GpuBackend {
                 opts.head_fused_rows_from.map(|r| match head_fused {
                     true => format!(", last hidden layer and head fused from {r} rows"),
                     false => ", head fusion asked for but not possible here (no ensemble head, inputs not whole vec4s, or its partial sums over one binding)".to_string(),
+                }),
+                opts.head_bcast_rows_from.map(|r| match head_bcast {
+                    true => format!(", broadcast head from {r} rows"),
+                    false => format!(", broadcast head asked for but not possible here (no ensemble head, or over {} outputs)", 4 * HEAD_BCAST_MAX_QUADS),
                 }),
                 opts.no_workgroup_zeroing.then(|| ", no workgroup zeroing".to_string()),
             ]
@@ -1875,9 +1905,9 @@ impl GpuBackend {
             return;
         }
         self.encode_dense(pass, &self.ens_passes, n, "ensemble");
-        match &e.tiled {
-            Some((pipe, bind, label)) if n >= e.tiled_from => self.encode_linear(pass, (pipe, bind, label), n, HEAD_TILED_ROWS),
-            _ => self.encode_linear(pass, (&e.pipe, &e.bind, &e.label), n, e.rows),
+        match e.large.iter().rfind(|l| n >= l.from) {
+            Some(l) => self.encode_linear(pass, (&l.pipe, &l.bind, &l.label), n, l.rows),
+            None => self.encode_linear(pass, (&e.pipe, &e.bind, &e.label), n, e.rows),
         }
     }
 

@@ -300,6 +300,12 @@ struct GpuArgs {
     /// at 4096]
     #[arg(long)]
     head_fused_rows_from: Option<usize>,
+    /// The batch size from which the ensemble head runs with its weights broadcast
+    /// (`ensemble_head_bcast`: 128 rows a workgroup, hidden tile and weights staged in workgroup
+    /// memory, each group of 32 invocations on 9 output columns, at most 36 outputs; it takes
+    /// precedence over --head-tiled-rows-from where both apply) [default: never]
+    #[arg(long)]
+    head_bcast_rows_from: Option<usize>,
 }
 
 impl GpuArgs {
@@ -328,6 +334,7 @@ impl GpuArgs {
             head_unroll: self.head_unroll,
             no_workgroup_zeroing: self.no_workgroup_zeroing,
             head_fused_rows_from: self.head_fused_rows_from,
+            head_bcast_rows_from: self.head_bcast_rows_from,
         }
     }
 }

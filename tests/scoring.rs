@@ -654,6 +654,38 @@ fn gpu_cpu_parity_fused_head() {
     }
 }
 
+/// The broadcast head (`--head-bcast-rows-from`: `ensemble_head_bcast`) against the CPU: one
+/// member with one vec4 of hidden inputs (a k-step mostly past the inputs), 29 outputs (8 quads:
+/// a column group partly empty) with 20 inputs a member (members meeting inside a k-step), the
+/// default shapes at the sizes, and either side of a switch at 64 rows, whose profile
+/// shows the kernel ran; with more than 36 outputs it is not built, and the note says so.
+#[test]
+fn gpu_cpu_parity_bcast_head() {
+    let one_quad = SpecShape { obs_dim: 6, act_dim: 2, inactive: vec![1, 2, 4], members: 1, ensemble_hidden: vec![4], ..SpecShape::default() };
+    let odd = SpecShape { obs_dim: 30, act_dim: 3, inactive: vec![2], members: 3, ensemble_hidden: vec![12, 20], ..SpecShape::default() };
+    let bcast = GpuOptions { head_bcast_rows_from: Some(0), ..common::gpu_options() };
+    parity_variant(one_quad, &[1, 17, 300], "parity_bcast_one_quad", &bcast);
+    parity_variant(odd, &[1, 127, 129, 300], "parity_bcast_29", &bcast);
+    parity_variant(SpecShape::default(), &[1, 63, 64, 65, 1000, 4097], "parity_bcast_default", &bcast);
+    let switch = GpuOptions { head_bcast_rows_from: Some(64), ..common::gpu_options() };
+    parity_variant(SpecShape::default(), &[63, 64, 200], "parity_bcast_switch", &switch);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("bcast_head_profile"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let Some(mut gpu) = common::gpu_from(spec.clone(), 100, &GpuOptions { profile: true, ..switch }) else { return };
+    for (n, want) in [(63, false), (100, true)] {
+        let labels = epistemic_profile(&mut gpu, &spec, n, &mut rng);
+        if labels.is_empty() {
+            return; // no timestamps on this adapter
+        }
+        let head = labels.iter().find(|l| l.starts_with("ensemble head")).unwrap_or_else(|| panic!("no head dispatch: {labels:?}"));
+        assert_eq!(head.ends_with("ensemble_head_bcast)"), want, "N={n}: {head}");
+    }
+    let wide = SpecShape { obs_dim: 64, act_dim: 3, inactive: vec![], members: 3, ensemble_hidden: vec![12, 20], ..SpecShape::default() };
+    let spec = EngineSpec::random(&wide, &mut rng);
+    let Some(gpu) = common::gpu_from(spec, 100, &bcast) else { return };
+    assert!(gpu.name().contains("broadcast head asked for but not possible"), "{}", gpu.name());
+}
+
 /// The ensemble head's default switch: on a software adapter the 128-row tiled head from 4096
 /// rows and the 16-row one below; on a hardware adapter the 16-row one at every size.
 #[test]
