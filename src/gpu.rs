@@ -74,12 +74,14 @@ const HEAD_ROWS: u32 = 16;
 const HEAD_INVOCATIONS: usize = 256;
 /// Environments per workgroup of the tiled head (`ensemble_head_tiled`).
 const HEAD_TILED_ROWS: u32 = 128;
-/// On a software adapter, the batch size from which the head runs on 128-row tiles
-/// (`ensemble_head_tiled`): lavapipe measured it 6-23% faster at 4096 rows and 10-18% at 16384
-/// (stop 18, two rounds; `kernels-cpu-lavapipe.md`). Hardware adapters keep the 16-row head at
-/// every size unless asked: on an H100 the tiled one took 175 / 186 / 600 us at 4096 / 16384 /
-/// 65536 rows against 39 / 124 / 435 (stop 20; `kernels-h100.md`).
-pub const HEAD_TILED_ROWS_FROM_SOFTWARE: usize = 4096;
+/// On a software adapter, the batch size from which the ensemble head takes the broadcast
+/// kernel (`ensemble_head_bcast`) instead of the 16-row one: lavapipe measured it 27-30% faster
+/// than the 128-row tiled head (`ensemble_head_tiled`, its default there before) at 4096 and
+/// 16384 rows, and 25-31% faster than the 16-row head at 256 and 1024, 2-2.5x slower at 64
+/// (stop 23, two or three rounds; `kernels-cpu-lavapipe.md`). The tiled head is the default
+/// nowhere: on an H100 it took 175 / 186 / 600 us at 4096 / 16384 / 65536 rows against the 16-row
+/// head's 39 / 124 / 435 (stop 20; `kernels-h100.md`).
+pub const HEAD_BCAST_ROWS_FROM_SOFTWARE: usize = 256;
 /// Environments per workgroup of the broadcast head (`ensemble_head_bcast`), and the most
 /// output quads it covers (4 groups of 9 columns).
 const HEAD_BCAST_ROWS: u32 = 128;
@@ -140,14 +142,14 @@ pub struct GpuOptions {
     /// The vec4 kernel with two sets of tiles in workgroup memory (one barrier a k-step); with
     /// a k-step of 8 only, in the workgroup memory of one set of 16.
     pub vec4_double_buffer: bool,
-    /// The batch size from which the ensemble head runs on 128-row tiles (default: never on a
-    /// hardware adapter, [`HEAD_TILED_ROWS_FROM_SOFTWARE`] on a software one; the tests lower it
-    /// to run both head kernels).
+    /// The batch size from which the ensemble head runs on 128-row tiles (`ensemble_head_tiled`;
+    /// default: never; the tests lower it to run every head kernel).
     pub head_tiled_rows_from: Option<usize>,
     /// The batch size from which the ensemble head runs with its weights broadcast
     /// (`ensemble_head_bcast`: 128 rows a workgroup, each group of 32 invocations on 9 output
     /// columns; at most 36 outputs) instead of the 16-row or tiled head, over the tiled one
-    /// where both apply (default: never).
+    /// where both apply (default: never on a hardware adapter, [`HEAD_BCAST_ROWS_FROM_SOFTWARE`]
+    /// on a software one).
     pub head_bcast_rows_from: Option<usize>,
     /// Write out (four at a time) the 64 x 64 vec4-read kernels' k loop over a tile.
     pub small4_unroll: bool,
@@ -1594,8 +1596,8 @@ impl GpuBackend {
                 let bind_small = bind(&device, &pipe, &entries);
                 let label = format!("ensemble head ({}x{a}, {k} members, ensemble_head)", h.kin);
                 // the large-batch heads are built only where some batch size takes them
-                let tiled_from = opts.head_tiled_rows_from.unwrap_or(if info.software { HEAD_TILED_ROWS_FROM_SOFTWARE } else { usize::MAX });
-                let bcast_from = opts.head_bcast_rows_from.unwrap_or(usize::MAX);
+                let tiled_from = opts.head_tiled_rows_from.unwrap_or(usize::MAX);
+                let bcast_from = opts.head_bcast_rows_from.unwrap_or(if info.software { HEAD_BCAST_ROWS_FROM_SOFTWARE } else { usize::MAX });
                 let mut large = Vec::new();
                 for (entry, rows, from) in [("ensemble_head_tiled", HEAD_TILED_ROWS, tiled_from), ("ensemble_head_bcast", HEAD_BCAST_ROWS, bcast_from)] {
                     // the broadcast head's invocations cover at most 36 outputs

@@ -266,9 +266,8 @@ struct GpuArgs {
     #[arg(long, default_value_t = false)]
     vec4_double_buffer: bool,
     /// The batch size from which the ensemble head runs on 128-row tiles (each weight read
-    /// once per 128 rows) instead of 16-row workgroups [default: 4096 on a software adapter
-    /// (lavapipe measured it faster at 4096 and 16384), never on a hardware one (1.4-4.5x
-    /// slower on an H100)]
+    /// once per 128 rows) instead of 16-row workgroups [default: never: 1.4-4.5x slower than the
+    /// 16-row head on an H100, 27-30% slower than the broadcast head on lavapipe]
     #[arg(long)]
     head_tiled_rows_from: Option<usize>,
     /// Write out (four k at a time) the 64 x 64 vec4-read kernels' k loop over a tile
@@ -303,7 +302,8 @@ struct GpuArgs {
     /// The batch size from which the ensemble head runs with its weights broadcast
     /// (`ensemble_head_bcast`: 128 rows a workgroup, hidden tile and weights staged in workgroup
     /// memory, each group of 32 invocations on 9 output columns, at most 36 outputs; it takes
-    /// precedence over --head-tiled-rows-from where both apply) [default: never]
+    /// precedence over --head-tiled-rows-from where both apply) [default: 256 on a software
+    /// adapter (lavapipe measured it 25-31% faster there from 256 rows), never on a hardware one]
     #[arg(long)]
     head_bcast_rows_from: Option<usize>,
 }
@@ -854,7 +854,7 @@ mod tests {
         let mut cli = super::Cli::command();
         let kernels = cli.find_subcommand_mut("bench").and_then(|b| b.find_subcommand_mut("kernels")).expect("bench kernels exists");
         let help = kernels.render_long_help().to_string();
-        for (what, v) in [("--mahal-rows-from", triage::gpu::MAHAL_ROWS_FROM), ("--head-tiled-rows-from", triage::gpu::HEAD_TILED_ROWS_FROM_SOFTWARE)] {
+        for (what, v) in [("--mahal-rows-from", triage::gpu::MAHAL_ROWS_FROM), ("--head-bcast-rows-from", triage::gpu::HEAD_BCAST_ROWS_FROM_SOFTWARE)] {
             let at = help.find(what).unwrap_or_else(|| panic!("{what} missing from the help"));
             let text = &help[at..help[at..].find("\n\n").map_or(help.len(), |e| at + e)];
             assert!(text.contains(&format!("[default: {v} ")), "{what}'s help does not state {v}: {text}");

@@ -686,22 +686,22 @@ fn gpu_cpu_parity_bcast_head() {
     assert!(gpu.name().contains("broadcast head asked for but not possible"), "{}", gpu.name());
 }
 
-/// The ensemble head's default switch: on a software adapter the 128-row tiled head from 4096
-/// rows and the 16-row one below; on a hardware adapter the 16-row one at every size.
+/// The ensemble head's default switch: on a software adapter the broadcast head from 256 rows
+/// and the 16-row one below; on a hardware adapter the 16-row one at every size.
 #[test]
 fn head_kernel_follows_the_adapter_default() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("head_switch"));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
-    let opts = GpuOptions { profile: true, head_tiled_rows_from: None, ..common::gpu_options() };
+    let opts = GpuOptions { profile: true, head_tiled_rows_from: None, head_bcast_rows_from: None, ..common::gpu_options() };
     let Some(mut gpu) = common::gpu_from(spec.clone(), 4096, &opts) else { return };
     let software = gpu.adapter().software;
-    for (n, tiled) in [(100, false), (4096, software)] {
+    for (n, bcast) in [(255, false), (256, software), (4096, software)] {
         let labels = epistemic_profile(&mut gpu, &spec, n, &mut rng);
         if labels.is_empty() {
             return; // no timestamps on this adapter
         }
         let head = labels.iter().find(|l| l.starts_with("ensemble head")).unwrap_or_else(|| panic!("no head dispatch: {labels:?}"));
-        assert_eq!(head.ends_with("ensemble_head_tiled)"), tiled, "N={n} on {}: {head}", gpu.adapter());
+        assert!(head.ends_with(if bcast { "ensemble_head_bcast)" } else { ", ensemble_head)" }), "N={n} on {}: {head}", gpu.adapter());
     }
 }
 
