@@ -334,40 +334,31 @@ case "$part" in
       if [ -x target/release/scoring-test ]; then
         TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 gpu_cpu_parity_ensemble_head gpu_cpu_parity_wide_variants
       fi
-    elif [ "${VARIANT_SET:-2}" = 8 ]; then
-      # stop 22: the last hidden layer fused with the head (--head-fused-rows-from 0) against
-      # the defaults: the parity tests of both heads first, then per dispatch, then whole
-      # passes in alternating rounds, and one round of --head-unroll
-      if [ -x target/release/scoring-test ]; then
-        TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 gpu_cpu_parity_fused_head gpu_cpu_parity_ensemble_head gpu_cpu_parity_default_shapes
+    elif [ "${VARIANT_SET:-2}" = 8 ] || [ "${VARIANT_SET:-2}" = 9 ]; then
+      # one head variant against the defaults: the parity tests first, then per dispatch, then
+      # whole passes in alternating rounds. Set 8 (stop 22): the last hidden layer fused with
+      # the head (--head-fused-rows-from 0), then one round of --head-unroll; set 9 (stop 23):
+      # the broadcast head (--head-bcast-rows-from 0)
+      if [ "${VARIANT_SET:-2}" = 8 ]; then
+        hv=head-fused hflags=(--head-fused-rows-from 0) htest=gpu_cpu_parity_fused_head hs=${EIGHT_SIZES:-4096,16384,65536}
+      else
+        hv=head-bcast hflags=(--head-bcast-rows-from 0) htest=gpu_cpu_parity_bcast_head hs=${NINE_SIZES:-4096,16384,65536}
       fi
-      es=${EIGHT_SIZES:-4096,16384,65536}
-      PLAIN_SIZES=$es plain "plain-r1" --settle-s 2
-      prof default "$es"
-      prof head-fused "$es" --head-fused-rows-from 0
+      if [ -x target/release/scoring-test ]; then
+        TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 "$htest" gpu_cpu_parity_ensemble_head gpu_cpu_parity_default_shapes
+      fi
+      PLAIN_SIZES=$hs plain "plain-r1" --settle-s 2
+      prof default "$hs"
+      prof "$hv" "$hs" "${hflags[@]}"
       pack
       for r in 1 2 3; do
-        PLAIN_SIZES=$es plain "head-fused-r$r" --head-fused-rows-from 0
-        PLAIN_SIZES=$es plain "plain-r$((r + 1))"
+        PLAIN_SIZES=$hs plain "$hv-r$r" "${hflags[@]}"
+        PLAIN_SIZES=$hs plain "plain-r$((r + 1))"
         pack
       done
-      PLAIN_SIZES=$es plain "head-unroll-r1" --head-unroll
-    elif [ "${VARIANT_SET:-2}" = 9 ]; then
-      # stop 23: the broadcast head (--head-bcast-rows-from 0) against the defaults' 16-row
-      # head: the parity tests first, then per dispatch, then whole passes in alternating rounds
-      if [ -x target/release/scoring-test ]; then
-        TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 gpu_cpu_parity_bcast_head gpu_cpu_parity_ensemble_head gpu_cpu_parity_default_shapes
+      if [ "${VARIANT_SET:-2}" = 8 ]; then
+        PLAIN_SIZES=$hs plain "head-unroll-r1" --head-unroll
       fi
-      ns=${NINE_SIZES:-4096,16384,65536}
-      PLAIN_SIZES=$ns plain "plain-r1" --settle-s 2
-      prof default "$ns"
-      prof head-bcast "$ns" --head-bcast-rows-from 0
-      pack
-      for r in 1 2 3; do
-        PLAIN_SIZES=$ns plain "head-bcast-r$r" --head-bcast-rows-from 0
-        PLAIN_SIZES=$ns plain "plain-r$((r + 1))"
-        pack
-      done
     elif [ "${VARIANT_SET:-2}" = 3 ]; then
       # the short version of set 2 (written for stop 18's last call, never run): the new
       # defaults' whole passes first, then the variants that decide them
