@@ -38,6 +38,7 @@
 #       head (--head-bcast-rows-from 0) against the defaults;
 #       VARIANT_SIZES, PLAIN_SIZES, HEAD_SIZES, SMALL4_SIZES, MAHAL_SIZES, ALL_SIZES, DB_SIZES,
 #       JAX_SIZES: their sizes)
+#       (sets 2-4 ran the 128-row tiled head too; those runs went with the kernel, stop 23)
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
@@ -270,19 +271,16 @@ case "$part" in
       PLAIN_SIZES=${ALL_SIZES:-256,1024,4096,16384,65536} plain "plain-r1" --settle-s 3
       hs=${HEAD_SIZES:-4096,16384,65536}
       prof default "$hs"
-      prof head128 "$hs" --head-tiled-rows-from 0
       pack
       if [ -x target/release/scoring-test ]; then
         TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 1 gpu_cpu_parity_default_shapes gpu_cpu_parity_ensemble_head gpu_cpu_parity_wide_variants
         pack
       fi
-      PLAIN_SIZES=$hs plain "head128-r1" --head-tiled-rows-from 0
       if [ "${JAX_DECIDE:-1}" = 1 ]; then
         PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "${JAX_SIZES:-4096,65536}" --steps "$steps" --json "$out/jax-decide.json"
       fi
       pack
       PLAIN_SIZES=$hs plain "plain-r2"
-      PLAIN_SIZES=$hs plain "head128-r2" --head-tiled-rows-from 0
       pack
       PLAIN_SIZES=${DB_SIZES:-16384,65536} plain "db-r1" --vec4-double-buffer
       PLAIN_SIZES=${SMALL4_SIZES:-4096,16384} plain "small4-unroll-r1" --small4-unroll
@@ -364,7 +362,6 @@ case "$part" in
       # defaults' whole passes first, then the variants that decide them
       plain "plain-r1"
       prof default "${VARIANT_SIZES:-4096,16384,32768,65536}"
-      prof default-head128 "${HEAD_SIZES:-16384,32768,65536}" --head-tiled-rows-from 0
       plain "best-db-r1" --vec4-double-buffer
       PLAIN_SIZES=4096 plain "small4-unroll-r1" --small4-unroll
       PLAIN_SIZES=4096 plain "plain-4096-r2"
@@ -378,8 +375,6 @@ case "$part" in
       vs=${VARIANT_SIZES:-4096,16384,32768,65536}
       prof best "$vs" "${best[@]}"
       prof best-db "$vs" "${best[@]}" --vec4-double-buffer
-      prof best-head16 "$vs" "${best[@]}" --head-tiled-rows-from 1000000000
-      prof best-head128 "${HEAD_SIZES:-4096,16384}" "${best[@]}" --head-tiled-rows-from 0
       prof small4-unroll "${SMALL4_SIZES:-4096,16384}" --small4-unroll
       prof default "${SMALL4_SIZES:-4096,16384}"
       pack

@@ -72,15 +72,13 @@ pub const MAHAL_ROWS_FROM: usize = 32768;
 /// Environments per workgroup of the ensemble head (`ensemble_head`), and its invocations.
 const HEAD_ROWS: u32 = 16;
 const HEAD_INVOCATIONS: usize = 256;
-/// Environments per workgroup of the tiled head (`ensemble_head_tiled`).
-const HEAD_TILED_ROWS: u32 = 128;
 /// On a software adapter, the batch size from which the ensemble head takes the broadcast
 /// kernel (`ensemble_head_bcast`) instead of the 16-row one: lavapipe measured it 27-30% faster
 /// than the 128-row tiled head (`ensemble_head_tiled`, its default there before) at 4096 and
 /// 16384 rows, and 25-31% faster than the 16-row head at 256 and 1024, 2-2.5x slower at 64
-/// (stop 23, two or three rounds; `kernels-cpu-lavapipe.md`). The tiled head is the default
-/// nowhere: on an H100 it took 175 / 186 / 600 us at 4096 / 16384 / 65536 rows against the 16-row
-/// head's 39 / 124 / 435 (stop 20; `kernels-h100.md`).
+/// (stop 23, two or three rounds; `kernels-cpu-lavapipe.md`). The tiled head, slower than the
+/// 16-row one on an H100 at every size (175 / 186 / 600 us at 4096 / 16384 / 65536 rows against
+/// 39 / 124 / 435, stop 20), was removed (commit 8e0e3ad has it).
 pub const HEAD_BCAST_ROWS_FROM_SOFTWARE: usize = 256;
 /// Environments per workgroup of the broadcast head (`ensemble_head_bcast`), and the most
 /// output quads it covers (4 groups of 9 columns).
@@ -142,14 +140,11 @@ pub struct GpuOptions {
     /// The vec4 kernel with two sets of tiles in workgroup memory (one barrier a k-step); with
     /// a k-step of 8 only, in the workgroup memory of one set of 16.
     pub vec4_double_buffer: bool,
-    /// The batch size from which the ensemble head runs on 128-row tiles (`ensemble_head_tiled`;
-    /// default: never; the tests lower it to run every head kernel).
-    pub head_tiled_rows_from: Option<usize>,
     /// The batch size from which the ensemble head runs with its weights broadcast
     /// (`ensemble_head_bcast`: 128 rows a workgroup, each group of 32 invocations on 9 output
-    /// columns; at most 36 outputs) instead of the 16-row or tiled head, over the tiled one
-    /// where both apply (default: never on a hardware adapter, [`HEAD_BCAST_ROWS_FROM_SOFTWARE`]
-    /// on a software one).
+    /// columns; at most 36 outputs) instead of the 16-row head (default: never on a hardware
+    /// adapter, [`HEAD_BCAST_ROWS_FROM_SOFTWARE`] on a software one; the tests lower it to run
+    /// both head kernels).
     pub head_bcast_rows_from: Option<usize>,
     /// Write out (four at a time) the 64 x 64 vec4-read kernels' k loop over a tile.
     pub small4_unroll: bool,
@@ -674,23 +669,19 @@ struct EnsembleEnd {
     label: String,
     /// `ensemble_head`'s parameters (kept alive with the bind group).
     _params: Option<wgpu::Buffer>,
-    /// With the head: its large-batch kernels (`ensemble_head_tiled`, then
-    /// `ensemble_head_bcast`), each for batches from its `from` rows; a batch takes the last of
-    /// them it reaches, else the 16-row head.
-    large: Vec<LargeHead>,
+    /// With the head: the broadcast head (`ensemble_head_bcast`), for batches from its `from` rows.
+    bcast: Option<LargeHead>,
     /// With the head: the last hidden layer and the head fused, for batches of at least its
     /// `from` rows.
     fused: Option<FusedHead>,
 }
 
-/// A large-batch kernel of the ensemble head: its pipeline, bind group, label, environments
-/// per workgroup and the batch size it runs from.
+/// A large-batch kernel of the ensemble head: its pipeline, bind group, label and the batch
+/// size it runs from.
 struct LargeHead {
-    entry: &'static str,
     pipe: wgpu::ComputePipeline,
     bind: wgpu::BindGroup,
     label: String,
-    rows: u32,
     from: usize,
 }
 
@@ -1595,19 +1586,14 @@ impl GpuBackend {
                 let entries = [(0, &misc), (1, &weights), (2, &weights), (3, hidden), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, &ubuf)];
                 let bind_small = bind(&device, &pipe, &entries);
                 let label = format!("ensemble head ({}x{a}, {k} members, ensemble_head)", h.kin);
-                // the large-batch heads are built only where some batch size takes them
-                let tiled_from = opts.head_tiled_rows_from.unwrap_or(usize::MAX);
+                // the broadcast head is built only where some batch size takes it, and covers
+                // at most 36 outputs
                 let bcast_from = opts.head_bcast_rows_from.unwrap_or(if info.software { HEAD_BCAST_ROWS_FROM_SOFTWARE } else { usize::MAX });
-                let mut large = Vec::new();
-                for (entry, rows, from) in [("ensemble_head_tiled", HEAD_TILED_ROWS, tiled_from), ("ensemble_head_bcast", HEAD_BCAST_ROWS, bcast_from)] {
-                    // the broadcast head's invocations cover at most 36 outputs
-                    if from == usize::MAX || (entry == "ensemble_head_bcast" && h.quads > HEAD_BCAST_MAX_QUADS) {
-                        continue;
-                    }
-                    let pipe = pipeline(&device, &head_src, entry, build);
+                let bcast = (bcast_from != usize::MAX && h.quads <= HEAD_BCAST_MAX_QUADS).then(|| {
+                    let pipe = pipeline(&device, &head_src, "ensemble_head_bcast", build);
                     let bind = bind(&device, &pipe, &entries);
-                    large.push(LargeHead { entry, pipe, bind, label: format!("ensemble head ({}x{a}, {k} members, {entry})", h.kin), rows, from });
-                }
+                    LargeHead { pipe, bind, label: format!("ensemble head ({}x{a}, {k} members, ensemble_head_bcast)", h.kin), from: bcast_from }
+                });
                 let fused_from = opts.head_fused_rows_from.unwrap_or(usize::MAX);
                 let fused = match (&last_hidden, fused_from) {
                     (_, usize::MAX) | (None, _) => None,
@@ -1671,7 +1657,7 @@ impl GpuBackend {
                     rows: HEAD_ROWS,
                     label,
                     _params: Some(ubuf),
-                    large,
+                    bcast,
                     fused,
                 }
             }
@@ -1682,7 +1668,7 @@ impl GpuBackend {
                     &pipe,
                     &[(0, &misc), (1, &weights), (2, &obs_raw), (4, &ens_out), (5, &ens_in), (6, &epis), (7, &pred)],
                 );
-                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None, large: Vec::new(), fused: None }
+                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None, bcast: None, fused: None }
             }
         };
         let select_bind = bind(
@@ -1697,7 +1683,7 @@ impl GpuBackend {
         );
 
         let head_fused = ens_end.fused.is_some();
-        let head_bcast = ens_end.large.iter().any(|l| l.entry == "ensemble_head_bcast");
+        let head_bcast = ens_end.bcast.is_some();
         Ok(GpuBackend {
             spec,
             capacity,
@@ -1907,8 +1893,8 @@ impl GpuBackend {
             return;
         }
         self.encode_dense(pass, &self.ens_passes, n, "ensemble");
-        match e.large.iter().rfind(|l| n >= l.from) {
-            Some(l) => self.encode_linear(pass, (&l.pipe, &l.bind, &l.label), n, l.rows),
+        match e.bcast.as_ref().filter(|l| n >= l.from) {
+            Some(l) => self.encode_linear(pass, (&l.pipe, &l.bind, &l.label), n, HEAD_BCAST_ROWS),
             None => self.encode_linear(pass, (&e.pipe, &e.bind, &e.label), n, e.rows),
         }
     }

@@ -265,11 +265,6 @@ struct GpuArgs {
     /// k-step instead of two (needs --vec4-k-step 8)
     #[arg(long, default_value_t = false)]
     vec4_double_buffer: bool,
-    /// The batch size from which the ensemble head runs on 128-row tiles (each weight read
-    /// once per 128 rows) instead of 16-row workgroups [default: never: 1.4-4.5x slower than the
-    /// 16-row head on an H100, 27-30% slower than the broadcast head on lavapipe]
-    #[arg(long)]
-    head_tiled_rows_from: Option<usize>,
     /// Write out (four k at a time) the 64 x 64 vec4-read kernels' k loop over a tile
     #[arg(long, default_value_t = false)]
     small4_unroll: bool,
@@ -301,8 +296,7 @@ struct GpuArgs {
     head_fused_rows_from: Option<usize>,
     /// The batch size from which the ensemble head runs with its weights broadcast
     /// (`ensemble_head_bcast`: 128 rows a workgroup, hidden tile and weights staged in workgroup
-    /// memory, each group of 32 invocations on 9 output columns, at most 36 outputs; it takes
-    /// precedence over --head-tiled-rows-from where both apply) [default: 256 on a software
+    /// memory, each group of 32 invocations on 9 output columns, at most 36 outputs) [default: 256 on a software
     /// adapter (lavapipe measured it 25-31% faster there from 256 rows), never on a hardware one]
     #[arg(long)]
     head_bcast_rows_from: Option<usize>,
@@ -327,7 +321,6 @@ impl GpuArgs {
             wide_unroll: Some(self.wide_unroll),
             vec4_no_prefetch: self.vec4_no_prefetch,
             vec4_double_buffer: self.vec4_double_buffer,
-            head_tiled_rows_from: self.head_tiled_rows_from,
             small4_unroll: self.small4_unroll,
             vec4_wide_cols: self.vec4_wide_cols,
             vec4_single_buffer: self.vec4_single_buffer,

@@ -602,7 +602,7 @@ fn gpu_cpu_parity_ensemble_head() {
     let one_quad = SpecShape { obs_dim: 6, act_dim: 2, inactive: vec![1, 2, 4], members: 1, ensemble_hidden: vec![4], ..SpecShape::default() };
     let wide = SpecShape { obs_dim: 64, act_dim: 3, inactive: vec![], members: 3, ensemble_hidden: vec![12, 20], ..SpecShape::default() };
     // and the 16-row head at every size with its loop unrolled (`--head-unroll`)
-    let unrolled = GpuOptions { head_unroll: true, head_tiled_rows_from: Some(usize::MAX), ..common::gpu_options() };
+    let unrolled = GpuOptions { head_unroll: true, head_bcast_rows_from: Some(usize::MAX), ..common::gpu_options() };
     for (shape, tag) in [(one_quad, "parity_head_one_quad"), (wide, "parity_head_64"), (SpecShape::default(), "parity_head_default")] {
         parity_variant(shape.clone(), &[1, 17, 300], tag, &common::gpu_options());
         parity_variant(shape, &[1, 17, 300], &format!("{tag}_unrolled"), &unrolled);
@@ -692,7 +692,7 @@ fn gpu_cpu_parity_bcast_head() {
 fn head_kernel_follows_the_adapter_default() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("head_switch"));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
-    let opts = GpuOptions { profile: true, head_tiled_rows_from: None, head_bcast_rows_from: None, ..common::gpu_options() };
+    let opts = GpuOptions { profile: true, head_bcast_rows_from: None, ..common::gpu_options() };
     let Some(mut gpu) = common::gpu_from(spec.clone(), 4096, &opts) else { return };
     let software = gpu.adapter().software;
     for (n, bcast) in [(255, false), (256, software), (4096, software)] {

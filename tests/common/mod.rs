@@ -43,10 +43,8 @@ pub fn gpu_options() -> GpuOptions {
         auto_vec4_rows: Some(64),
         // batches of 1 and 63 on the lane Mahalanobis kernel, 64 and more on the per-environment one
         mahal_rows_from: Some(64),
-        // and the head likewise: the 16-row kernel below 64 rows, the 128-row tiled one from
-        // there, the broadcast one from 128
-        head_tiled_rows_from: Some(64),
-        head_bcast_rows_from: Some(128),
+        // and the head likewise: the 16-row kernel below 64 rows, the broadcast one from there
+        head_bcast_rows_from: Some(64),
         max_groups: Some(7),
         ..Default::default()
     }
