@@ -76,7 +76,9 @@ const HEAD_INVOCATIONS: usize = 256;
 /// kernel (`ensemble_head_bcast`) instead of the 16-row one: lavapipe measured it 27-30% faster
 /// than the 128-row tiled head (`ensemble_head_tiled`, its default there before) at 4096 and
 /// 16384 rows, and 25-31% faster than the 16-row head at 256 and 1024, 2-2.5x slower at 64
-/// (stop 23, two or three rounds; `kernels-cpu-lavapipe.md`). The tiled head, slower than the
+/// (stop 23, two or three rounds; `kernels-cpu-lavapipe.md`). Hardware adapters keep the
+/// 16-row head: on an H100 the broadcast one took 118.8 / 136.4 / 453.2 us at 4096 / 16384 /
+/// 65536 rows against 38.5 (stop 20) / 128.6 / 435.2 (stop 23; `kernels-h100.md`). The tiled head, slower than the
 /// 16-row one on an H100 at every size (175 / 186 / 600 us at 4096 / 16384 / 65536 rows against
 /// 39 / 124 / 435, stop 20), was removed (commit 8e0e3ad has it).
 pub const HEAD_BCAST_ROWS_FROM_SOFTWARE: usize = 256;

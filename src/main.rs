@@ -297,7 +297,8 @@ struct GpuArgs {
     /// The batch size from which the ensemble head runs with its weights broadcast
     /// (`ensemble_head_bcast`: 128 rows a workgroup, hidden tile and weights staged in workgroup
     /// memory, each group of 32 invocations on 9 output columns, at most 36 outputs) [default: 256 on a software
-    /// adapter (lavapipe measured it 25-31% faster there from 256 rows), never on a hardware one]
+    /// adapter (lavapipe measured it 25-31% faster there from 256 rows), never on a hardware one
+    /// (on an H100 the scores pass was 1-2.5% slower with it at 16384-65536 rows, 39% at 4096)]
     #[arg(long)]
     head_bcast_rows_from: Option<usize>,
 }
