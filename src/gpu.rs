@@ -78,9 +78,9 @@ const HEAD_INVOCATIONS: usize = 256;
 /// 16384 rows, and 25-31% faster than the 16-row head at 256 and 1024, 2-2.5x slower at 64
 /// (stop 23, two or three rounds; `kernels-cpu-lavapipe.md`). Hardware adapters keep the
 /// 16-row head: on an H100 the broadcast one took 118.8 / 136.4 / 453.2 us at 4096 / 16384 /
-/// 65536 rows against 38.5 (stop 20) / 128.6 / 435.2 (stop 23; `kernels-h100.md`). The tiled head, slower than the
-/// 16-row one on an H100 at every size (175 / 186 / 600 us at 4096 / 16384 / 65536 rows against
-/// 39 / 124 / 435, stop 20), was removed (commit 8e0e3ad has it).
+/// 65536 rows against 38.5 (stop 20) / 128.6 / 435.2 (stop 23; `kernels-h100.md`). The tiled
+/// head, slower than the 16-row one on an H100 at every size (175 / 186 / 600 us at 4096 /
+/// 16384 / 65536 rows against 39 / 124 / 435, stop 20), was removed (commit 8e0e3ad has it).
 pub const HEAD_BCAST_ROWS_FROM_SOFTWARE: usize = 256;
 /// Environments per workgroup of the broadcast head (`ensemble_head_bcast`), and the most
 /// output quads it covers (4 groups of 9 columns).
@@ -1571,7 +1571,7 @@ impl GpuBackend {
         let mahal_lanes_bind = bind(&device, &mahal_lanes_pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (3, &alea)]);
         let ens_end = match (&head_weights, &head_input) {
             (Some(h), Some(hidden)) => {
-                let head_src = format!("{COMMON_WGSL}\n{MLP_WGSL}\n{HEAD_WGSL}");
+                let head_src = format!("{COMMON_WGSL}\n{HEAD_WGSL}");
                 let pipe = pipeline_with(&device, &head_src, "ensemble_head", build, &[("HEAD_UNROLL", flag(opts.head_unroll))]);
                 let params = HeadParams {
                     kin: h.kin as u32,
