@@ -39,6 +39,10 @@
 #       VARIANT_SIZES, PLAIN_SIZES, HEAD_SIZES, SMALL4_SIZES, MAHAL_SIZES, ALL_SIZES, DB_SIZES,
 #       JAX_SIZES: their sizes)
 #       (sets 2-4 ran the 128-row tiled head too; those runs went with the kernel, stop 23)
+#   source .device/env.sh && bash scripts/bench-gpu.sh memory    "$OUT"
+#       `bench memory` (plain write, read and copy kernels, the dense store pattern and the
+#       queue's copy over MEM_SIZES MiB, default 64,320,1024), then the scoring passes at 65536
+#       rows with every dispatch timed, so that the dispatches' rates compare with the card's
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
@@ -63,8 +67,8 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|scaling OUT}
-out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|scaling OUT}
+part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|scaling OUT}
+out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|scaling OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
 bundle=${BUNDLE:-.device-bundle}
 sizes=${SIZES:-256,1024,4096,16384}
@@ -187,6 +191,11 @@ case "$part" in
       fi
       pack
     done
+    ;;
+  memory)
+    run memory "$triage" bench memory "${gflags[@]}" --sizes-mib "${MEM_SIZES:-64,320,1024}" --json "$out/memory.json" --markdown "$out/memory.md"
+    run memory-dispatches "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes 65536 --profile --budget-s 0.3 --json "$out/memory-kernels.json" --dispatches-json "$out/memory-dispatches.json"
+    pack
     ;;
   versus)
     # issue 2's comparison on one card: ROUNDS (default 3) alternating rounds of the engine's

@@ -361,7 +361,7 @@ impl std::fmt::Display for AdapterSummary {
     }
 }
 
-fn summary(info: &wgpu::AdapterInfo) -> AdapterSummary {
+pub(crate) fn summary(info: &wgpu::AdapterInfo) -> AdapterSummary {
     AdapterSummary {
         name: info.name.clone(),
         backend: format!("{:?}", info.backend),
@@ -1152,12 +1152,12 @@ fn uniform(device: &wgpu::Device, label: &str, bytes: u64) -> wgpu::Buffer {
 /// How the shaders are built: without wgpu's runtime checks, with workgroup memory zeroed at
 /// each workgroup's start (WebGPU's rule).
 #[derive(Debug, Clone, Copy)]
-struct ShaderBuild {
-    unchecked: bool,
-    zero_workgroup: bool,
+pub(crate) struct ShaderBuild {
+    pub(crate) unchecked: bool,
+    pub(crate) zero_workgroup: bool,
 }
 
-fn pipeline(device: &wgpu::Device, source: &str, entry: &str, build: ShaderBuild) -> wgpu::ComputePipeline {
+pub(crate) fn pipeline(device: &wgpu::Device, source: &str, entry: &str, build: ShaderBuild) -> wgpu::ComputePipeline {
     pipeline_with(device, source, entry, build, &[])
 }
 
@@ -1183,7 +1183,7 @@ fn pipeline_with(device: &wgpu::Device, source: &str, entry: &str, build: Shader
     })
 }
 
-fn bind(device: &wgpu::Device, pipe: &wgpu::ComputePipeline, entries: &[(u32, &wgpu::Buffer)]) -> wgpu::BindGroup {
+pub(crate) fn bind(device: &wgpu::Device, pipe: &wgpu::ComputePipeline, entries: &[(u32, &wgpu::Buffer)]) -> wgpu::BindGroup {
     let layout = pipe.get_bind_group_layout(0);
     let e: Vec<wgpu::BindGroupEntry> =
         entries.iter().map(|(b, buf)| wgpu::BindGroupEntry { binding: *b, resource: buf.as_entire_binding() }).collect();

@@ -3,6 +3,7 @@
 
 pub mod aleatoric;
 pub mod backend;
+pub mod bandwidth;
 pub mod calibration;
 pub mod bench;
 pub mod controller;

@@ -415,6 +415,43 @@ enum BenchCmd {
         #[command(flatten)]
         out: OutputArgs,
     },
+    /// Memory bandwidth of the GPU through wgpu: plain kernels that write, read and copy one
+    /// large buffer, the dense kernels' store pattern, and the queue's own copy, timed with GPU
+    /// timestamps (GB/s counts the bytes read plus written). Each probe's output is checked
+    /// against its closed form first. Tells what the card and driver give through wgpu from what
+    /// the scoring kernels' access patterns give.
+    Memory {
+        /// Buffer sizes in MiB (320 MiB is the ensemble's hidden layer at 65536 rows: 5 members x
+        /// 256 floats a row).
+        #[arg(long, value_delimiter = ',', default_value = "64,320")]
+        sizes_mib: Vec<u64>,
+        /// Probes to run.
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "write,read,copy,tile-store,queue-copy")]
+        probes: Vec<triage::bandwidth::Probe>,
+        /// Repetitions of a probe in one submission (its time is the submission's over this).
+        #[arg(long, default_value_t = 10)]
+        per_submission: usize,
+        /// Warm-up submissions before timing.
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        /// Minimum timed submissions per cell.
+        #[arg(long, default_value_t = 5)]
+        min_reps: usize,
+        /// Time budget per cell in seconds (submissions continue up to 200 within it).
+        #[arg(long, default_value_t = 1.0)]
+        budget_s: f64,
+        /// Use the adapter whose name contains this text (case-insensitive), e.g. H100 or llvmpipe.
+        #[arg(long)]
+        adapter: Option<String>,
+        /// Accept a software adapter (Mesa lavapipe/llvmpipe) when no hardware GPU exists.
+        #[arg(long, default_value_t = false)]
+        allow_software: bool,
+        /// Build the probes with wgpu's runtime checks (index clamping, loop bounding).
+        #[arg(long, default_value_t = false)]
+        checked_shaders: bool,
+        #[command(flatten)]
+        out: OutputArgs,
+    },
     /// Environment steps per second of the physics worker: full episodes of random actions
     /// (a moving arm), through the binary protocol, for each physics backend and batch size.
     Physics {
@@ -816,6 +853,21 @@ fn run() -> Result<()> {
             }
             let table = bench::pipeline_table(&rows);
             report(&rows, &table, out)
+        }
+        Cmd::Bench(BenchCmd::Memory { sizes_mib, probes, per_submission, warmup, min_reps, budget_s, adapter, allow_software, checked_shaders, out }) => {
+            if sizes_mib.is_empty() || sizes_mib.contains(&0) {
+                bail!("--sizes-mib needs positive sizes");
+            }
+            if probes.is_empty() || per_submission == 0 {
+                bail!("--probes needs at least one probe and --per-submission at least 1");
+            }
+            if !(budget_s.is_finite() && (0.0..=86400.0).contains(&budget_s)) {
+                bail!("--budget-s must be a number of seconds from 0 to 86400, not {budget_s}");
+            }
+            let rep = Repeats { warmup, min_reps: min_reps.max(1), max_reps: 200, budget: std::time::Duration::from_secs_f64(budget_s) };
+            let opts = GpuOptions { adapter, allow_software, checked_shaders, ..Default::default() };
+            let rows = triage::bandwidth::bench_memory(&opts, &sizes_mib, &probes, rep, per_submission).context("bench memory")?;
+            report(&rows, &triage::bandwidth::bandwidth_table(&rows), out)
         }
         Cmd::Bench(BenchCmd::Physics { physics, sizes, steps, warmup_steps, seed, worker, out }) => {
             if sizes.is_empty() || sizes.contains(&0) || steps == 0 {
