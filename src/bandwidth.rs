@@ -197,14 +197,16 @@ pub fn bench_memory(opts: &GpuOptions, sizes_mib: &[u64], probes: &[Probe], rep:
     let adapter = select_adapter(opts)?;
     let info = summary(&adapter.get_info());
     let limits = adapter.limits();
-    let largest = sizes_mib.iter().copied().max().unwrap_or(0) << 20;
     let room = limits.max_storage_buffer_binding_size.min(limits.max_buffer_size);
-    if largest > room {
+    let (fit, over): (Vec<u64>, Vec<u64>) = sizes_mib.iter().partition(|&&m| m << 20 <= room);
+    if fit.is_empty() {
         return Err(TriageError::Config(format!(
-            "--sizes-mib asks for {} MiB buffers; {info} binds at most {} MiB: ask for smaller sizes",
-            largest >> 20,
+            "--sizes-mib {over:?}: {info} binds at most {} MiB a buffer: ask for smaller sizes",
             room >> 20
         )));
+    }
+    if !over.is_empty() {
+        eprintln!("bench memory: skipping {over:?} MiB: {info} binds at most {} MiB a buffer", room >> 20);
     }
     let timestamps = adapter.features().contains(wgpu::Features::TIMESTAMP_QUERY);
     let features = if timestamps { wgpu::Features::TIMESTAMP_QUERY } else { wgpu::Features::empty() };
@@ -231,15 +233,25 @@ pub fn bench_memory(opts: &GpuOptions, sizes_mib: &[u64], probes: &[Probe], rep:
     let storage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST;
 
     let mut rows = Vec::new();
-    for &mib in sizes_mib {
+    for &mib in &fit {
         let size = mib << 20;
         let n4 = size / 16;
-        let src = buffer(&gpu.device, "source", size, storage);
-        let dst = buffer(&gpu.device, "destination", size, storage);
         let threads = n4.div_ceil(ITEMS);
         let (gx, gy) = grid(threads.div_ceil(256));
         let groups = gx as u64 * gy as u64;
+        let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let src = buffer(&gpu.device, "source", size, storage);
+        let dst = buffer(&gpu.device, "destination", size, storage);
         let sums = buffer(&gpu.device, "sums", groups * 4, storage);
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            let why = format!("two buffers of {mib} MiB do not fit the memory of {info} ({e}): ask for smaller sizes");
+            if rows.is_empty() {
+                return Err(TriageError::Gpu(why));
+            }
+            // keep the sizes measured so far
+            eprintln!("bench memory: stopping at {mib} MiB: {why}");
+            break;
+        }
         let rows_t = size / ROW_BYTES;
         let params = wgpu::util::DeviceExt::create_buffer_init(
             &gpu.device,
