@@ -265,22 +265,24 @@ fn fma8x8(acc: ptr<function, Block8x8>, alo: vec4<f32>, ahi: vec4<f32>, b0: vec4
   (*acc).c70 = fma(vec4<f32>(ahi.w), b0, (*acc).c70); (*acc).c71 = fma(vec4<f32>(ahi.w), b1, (*acc).c71);
 }
 
-fn store_row(r: u32, ca: u32, cb: u32, lo: vec4<f32>, hi: vec4<f32>, ob: OutBases) {
-  store_quad(r, ca, lo, ob);
-  store_quad(r, cb, hi, ob);
+fn store_row(r: u32, ca: u32, cb: u32, lo: vec4<f32>, hi: vec4<f32>, ea: Epi4, eb: Epi4, ob: OutBases) {
+  store_quad_e(r, ca, lo, ea, ob);
+  store_quad_e(r, cb, hi, eb, ob);
 }
 
 fn store_block(r0: u32, ca: u32, cb: u32, z: u32, acc: ptr<function, Block8x8>) {
   let ob = out_bases(z);
+  let ea = epi4(ca, ob);
+  let eb = epi4(cb, ob);
   let c = *acc;
-  store_row(r0 + 0u, ca, cb, c.c00, c.c01, ob);
-  store_row(r0 + 1u, ca, cb, c.c10, c.c11, ob);
-  store_row(r0 + 2u, ca, cb, c.c20, c.c21, ob);
-  store_row(r0 + 3u, ca, cb, c.c30, c.c31, ob);
-  store_row(r0 + 4u, ca, cb, c.c40, c.c41, ob);
-  store_row(r0 + 5u, ca, cb, c.c50, c.c51, ob);
-  store_row(r0 + 6u, ca, cb, c.c60, c.c61, ob);
-  store_row(r0 + 7u, ca, cb, c.c70, c.c71, ob);
+  store_row(r0 + 0u, ca, cb, c.c00, c.c01, ea, eb, ob);
+  store_row(r0 + 1u, ca, cb, c.c10, c.c11, ea, eb, ob);
+  store_row(r0 + 2u, ca, cb, c.c20, c.c21, ea, eb, ob);
+  store_row(r0 + 3u, ca, cb, c.c30, c.c31, ea, eb, ob);
+  store_row(r0 + 4u, ca, cb, c.c40, c.c41, ea, eb, ob);
+  store_row(r0 + 5u, ca, cb, c.c50, c.c51, ea, eb, ob);
+  store_row(r0 + 6u, ca, cb, c.c60, c.c61, ea, eb, ob);
+  store_row(r0 + 7u, ca, cb, c.c70, c.c71, ea, eb, ob);
 }
 
 // Four consecutive k (from ka) of tile row r into the transposed A tile in `wa`, whose k rows
@@ -505,16 +507,43 @@ fn partial_store(slice: u32, r: u32, oq: u32, v: vec4<f32>) {
 // [BK][BN / 4] in `wb`.
 const S4_ROW: u32 = 17u; // A tile rows padded by one vec4 against bank conflicts
 
-// Four consecutive outputs from column c (a multiple of 4): one vec4 store where the output's
-// rows and offsets are whole vec4s (then so are the columns: n is a multiple of 4), else four.
-fn store_quad(r: u32, c: u32, v: vec4<f32>, ob: OutBases) {
+// The output map of columns c..c+3 (c a multiple of 4), read once for all of an invocation's
+// rows: the biases, and the affine map's scale and shift (1 and 0 without FLAG_OUT_AFFINE).
+// Only for FLAG_OUT_VEC4 layers (n a multiple of 4: the four columns are in the layer or all
+// past it); other layers' stores read their own (`store_quad`).
+struct Epi4 { bias: vec4<f32>, scale: vec4<f32>, shift: vec4<f32> }
+
+fn epi4(c: u32, ob: OutBases) -> Epi4 {
+  var e = Epi4(vec4<f32>(0.0), vec4<f32>(1.0), vec4<f32>(0.0));
+  if ((p.flags & FLAG_OUT_VEC4) == 0u || c >= p.n) { return e; }
+  let b = ob.bias + c;
+  e.bias = vec4<f32>(wts[b], wts[b + 1u], wts[b + 2u], wts[b + 3u]);
+  if ((p.flags & FLAG_OUT_AFFINE) != 0u) {
+    let s = p.out_scale_off + ob.affine + c;
+    let t = p.out_shift_off + ob.affine + c;
+    e.scale = vec4<f32>(wts[s], wts[s + 1u], wts[s + 2u], wts[s + 3u]);
+    e.shift = vec4<f32>(wts[t], wts[t + 1u], wts[t + 2u], wts[t + 3u]);
+  }
+  return e;
+}
+
+// Four consecutive outputs from column c (a multiple of 4), the columns' output map already
+// read (`epi4`): one vec4 store where the output's rows and offsets are whole vec4s, else four.
+fn store_quad_e(r: u32, c: u32, v: vec4<f32>, e: Epi4, ob: OutBases) {
   if ((p.flags & FLAG_OUT_VEC4) != 0u) {
     if (r < p.m && c < p.n) {
-      let o = vec4<f32>(out_value(c, v.x, ob), out_value(c + 1u, v.y, ob), out_value(c + 2u, v.z, ob), out_value(c + 3u, v.w, ob));
-      y4[(ob.y + r * p.y_stride + c) / 4u] = o;
+      let u = v + e.bias;
+      let a = vec4<f32>(activate(u.x, p.act), activate(u.y, p.act), activate(u.z, p.act), activate(u.w, p.act));
+      y4[(ob.y + r * p.y_stride + c) / 4u] = a * e.scale + e.shift;
     }
     return;
   }
+  store_quad(r, c, v, ob);
+}
+
+// Four consecutive outputs from column c, each stored alone (layers whose output rows or
+// offsets are not whole vec4s).
+fn store_quad(r: u32, c: u32, v: vec4<f32>, ob: OutBases) {
   store_out(r, c + 0u, v.x, ob);
   store_out(r, c + 1u, v.y, ob);
   store_out(r, c + 2u, v.z, ob);
@@ -557,10 +586,11 @@ fn store_block4(o: Origin, lx: u32, ly: u32, acc: ptr<function, Block4x4>) {
   let r = o.row0 + ly * 4u;
   let c = o.col0 + lx * 4u;
   let v = *acc;
-  store_quad(r, c, v.c0, ob);
-  store_quad(r + 1u, c, v.c1, ob);
-  store_quad(r + 2u, c, v.c2, ob);
-  store_quad(r + 3u, c, v.c3, ob);
+  let e = epi4(c, ob);
+  store_quad_e(r, c, v.c0, e, ob);
+  store_quad_e(r + 1u, c, v.c1, e, ob);
+  store_quad_e(r + 2u, c, v.c2, e, ob);
+  store_quad_e(r + 3u, c, v.c3, e, ob);
 }
 
 @compute @workgroup_size(16, 16, 1)
