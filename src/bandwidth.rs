@@ -6,7 +6,7 @@
 
 use crate::bench::Repeats;
 use crate::error::{Result, TriageError};
-use crate::gpu::{bind, pipeline, select_adapter, summary, GpuOptions, ShaderBuild};
+use crate::gpu::{bind, open_device, pipeline, select_adapter, summary, GpuOptions, ShaderBuild};
 use serde::Serialize;
 use std::sync::mpsc;
 use std::time::Instant;
@@ -210,13 +210,7 @@ pub fn bench_memory(opts: &GpuOptions, sizes_mib: &[u64], probes: &[Probe], rep:
     }
     let timestamps = adapter.features().contains(wgpu::Features::TIMESTAMP_QUERY);
     let features = if timestamps { wgpu::Features::TIMESTAMP_QUERY } else { wgpu::Features::empty() };
-    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-        label: Some("bench memory"),
-        required_limits: limits.clone(),
-        required_features: features,
-        ..Default::default()
-    }))
-    .map_err(|e| TriageError::Gpu(format!("could not open a device on {info}: {e}")))?;
+    let (device, queue) = open_device(&adapter, &info, features)?;
     let buffer = |device: &wgpu::Device, label: &str, size: u64, usage: wgpu::BufferUsages| {
         device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: false })
     };

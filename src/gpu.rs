@@ -532,6 +532,17 @@ pub fn select_adapter(opts: &GpuOptions) -> Result<wgpu::Adapter> {
     })
 }
 
+/// Opens a device on `adapter` (described by `info`) with its own limits and `features`.
+pub(crate) fn open_device(adapter: &wgpu::Adapter, info: &AdapterSummary, features: wgpu::Features) -> Result<(wgpu::Device, wgpu::Queue)> {
+    pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        label: Some("triage"),
+        required_limits: adapter.limits(),
+        required_features: features,
+        ..Default::default()
+    }))
+    .map_err(|e| TriageError::Gpu(format!("could not open a device on {info}: {e}")))
+}
+
 /// Two u64 timestamps: the start and end of a submission's compute pass.
 const TIMESTAMP_BYTES: u64 = 16;
 /// With `profile`, at most this many dispatches of one call get their own timestamp.
@@ -1233,13 +1244,7 @@ impl GpuBackend {
             }
             features |= inside;
         }
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("triage"),
-            required_limits: limits.clone(),
-            required_features: features,
-            ..Default::default()
-        }))
-        .map_err(|e| TriageError::Gpu(format!("could not open a device on {info}: {e}")))?;
+        let (device, queue) = open_device(&adapter, &info, features)?;
         let stamps = if opts.profile { MAX_MARKS + 1 } else { 2 };
         let timer = timestamps.then(|| Timer {
             set: device.create_query_set(&wgpu::QuerySetDescriptor { label: Some("pass time"), ty: wgpu::QueryType::Timestamp, count: stamps }),
