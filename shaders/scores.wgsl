@@ -45,23 +45,14 @@ fn row_sum(y: u32, j: u32, v: f32) -> f32 {
 
 // Mahalanobis: one invocation per environment, MROWS to a workgroup. Its centred observation
 // goes into its own column of `dcol` (workgroup memory used as an array each invocation indexes
-// at run time; no other invocation reads it, so there is no barrier); W's columns are read from
-// the weight buffer at the same address by every invocation (a broadcast). Four rows of W d at
-// a time, W's upper triangle skipped.
+// at run time; no other invocation reads it, so there is no barrier); W is read from a uniform
+// buffer at the same address by every invocation (the constant cache's broadcast), four rows
+// of one column a vec4: `wq[c * 16 + q]` holds W[4q + j][c] for j = 0..3, zero above the diagonal
+// and past the last row (the host packs it). Four rows of W d at a time, W's upper triangle
+// skipped.
 const MROWS: u32 = 64u;
 var<workgroup> dcol: array<f32, 4096>; // [MAX_ACTIVE_DIMS][MROWS]
-
-// W[r + j][c] for j = 0..3 (zero above the diagonal and past the last row).
-fn whiten4(c: u32, r: u32) -> vec4<f32> {
-  let a = m.a_dim;
-  let col = m.whiten_off + c * a;
-  var w = vec4<f32>(0.0);
-  for (var j = 0u; j < 4u; j++) {
-    let rj = r + j;
-    w[j] = select(0.0, wts[col + min(rj, a - 1u)], rj < a && c <= rj);
-  }
-  return w;
-}
+@group(0) @binding(8) var<uniform> wq: array<vec4<f32>, 1024>; // [MAX_ACTIVE_DIMS][MAX_ACTIVE_DIMS / 4]
 
 @compute @workgroup_size(64, 1, 1)
 fn mahalanobis(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>,
@@ -81,7 +72,7 @@ fn mahalanobis(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_
       var z = vec4<f32>(0.0);
       let last = min(r + 3u, a - 1u);
       for (var c = 0u; c <= last; c++) {
-        z = fma(whiten4(c, r), vec4<f32>(dcol[c * MROWS + t]), z);
+        z = fma(wq[c * 16u + r / 4u], vec4<f32>(dcol[c * MROWS + t]), z);
       }
       total += dot(z, z);
     }

@@ -1572,7 +1572,16 @@ impl GpuBackend {
         scratch.extend(pol_bufs);
         scratch.push(ens_out.clone());
 
-        let mahal_bind = bind(&device, &mahal_pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (3, &alea)]);
+        // W for `mahalanobis`, in a uniform buffer: column c's rows 4q..4q+3 at vec4 c * 16 + q
+        let w_quads: Vec<f32> = (0..MAX_ACTIVE_DIMS * MAX_ACTIVE_DIMS)
+            .map(|e| {
+                let (c, r) = (e / MAX_ACTIVE_DIMS, e % MAX_ACTIVE_DIMS);
+                if r < a && c <= r { w[r * a + c] as f32 } else { 0.0 }
+            })
+            .collect();
+        let whiten_quads = uniform(&device, "whitening", (w_quads.len() * 4) as u64);
+        queue.write_buffer(&whiten_quads, 0, bytemuck::cast_slice(&w_quads));
+        let mahal_bind = bind(&device, &mahal_pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (3, &alea), (8, &whiten_quads)]);
         let mahal_lanes_bind = bind(&device, &mahal_lanes_pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (3, &alea)]);
         let ens_end = match (&head_weights, &head_input) {
             (Some(h), Some(hidden)) => {
