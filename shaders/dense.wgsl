@@ -899,3 +899,56 @@ fn dense_vec4w(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_
   store_block(r0, c0, c0 + 64u, o.z, &lo);
   store_block(r0, c0 + 128u, c0 + 192u, o.z, &hi);
 }
+
+// The tall vec4 kernel (`dense_vec4_tall`): 256 rows x 128 columns a workgroup of 16 x 32
+// invocations, each the vec4 kernel's 8 x 8 block, at a k-step of 8 with the next one read into
+// registers during the products. A workgroup of 512 invocations leaves the driver at most 128
+// registers an invocation (65536 a multiprocessor), so at least 16 warps of it fit one; a
+// workgroup of 256 may take up to 255 and fit once. The A tile lives in `wa` ([VT_K][VT_ROW],
+// transposed, rows padded by one vec4; the pipeline sets WA_LEN to VT_K * VT_ROW), the B tile
+// in `wb` ([VT_K][WN / 4]).
+const VT_M: u32 = 256u;
+const VT_K: u32 = 8u;
+const VT_ROW: u32 = 65u;
+
+// An invocation's reads of one k-step: A row tid / 2 at k quad tid % 2; the first 256
+// invocations also B row tid / 32 at column quad tid % 32.
+struct ReadsT { a: vec4<f32>, b: vec4<f32> }
+
+fn vt_reads(o: Origin, kt: u32) -> ReadsT {
+  var b = vec4<f32>(0.0);
+  if (o.tid < 256u) {
+    b = load_w4(kt + o.tid / 32u, o.col0 + (o.tid % 32u) * 4u, o.wbase);
+  }
+  return ReadsT(load_x4(o.row0 + o.tid / 2u, kt + (o.tid % 2u) * 4u, o.xbase, o.nbase), b);
+}
+
+fn vt_store(o: Origin, v: ReadsT) {
+  store_a_quad((o.tid % 2u) * 4u, VT_ROW, o.tid / 2u, v.a);
+  if (o.tid < 256u) {
+    wb[o.tid] = v.b;
+  }
+}
+
+// One k (tile row kk) of an invocation's 8 x 8 block.
+fn vt_k(acc: ptr<function, Block8x8>, lx: u32, ly: u32, kk: u32) {
+  fma8x8(acc, wa[kk * VT_ROW + ly * 2u], wa[kk * VT_ROW + ly * 2u + 1u], wb[kk * 32u + lx], wb[kk * 32u + 16u + lx]);
+}
+
+@compute @workgroup_size(16, 32, 1)
+fn dense_vec4_tall(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+  let o = tile_origin(wid, lid, VT_M, WN, 16u);
+  var v = vt_reads(o, 0u);
+  var acc: Block8x8; // zero-initialised (WGSL)
+  for (var kt = 0u; kt < p.k; kt += VT_K) {
+    vt_store(o, v);
+    workgroupBarrier();
+    if (kt + VT_K < p.k) {
+      v = vt_reads(o, kt + VT_K);
+    }
+    vt_k(&acc, lid.x, lid.y, 0u); vt_k(&acc, lid.x, lid.y, 1u); vt_k(&acc, lid.x, lid.y, 2u); vt_k(&acc, lid.x, lid.y, 3u);
+    vt_k(&acc, lid.x, lid.y, 4u); vt_k(&acc, lid.x, lid.y, 5u); vt_k(&acc, lid.x, lid.y, 6u); vt_k(&acc, lid.x, lid.y, 7u);
+    workgroupBarrier();
+  }
+  store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
+}

@@ -25,6 +25,10 @@ const TILE: u32 = 64;
 const WIDE_TILE: u32 = 128;
 /// Columns of the 128 x 256 vec4 kernel's tile (`dense_vec4w`).
 const VEC4W_COLS: u32 = 256;
+/// Rows of the tall vec4 kernel's tile (`dense_vec4_tall`, 256 x 128, 512 invocations).
+const VEC4_TALL_ROWS: u32 = 256;
+/// Invocations a workgroup of the tall vec4 kernel has.
+const VEC4_TALL_INVOCATIONS: u32 = 512;
 /// The narrow kernel's tile (`dense_narrow`).
 const NARROW_ROWS: u32 = 256;
 const NARROW_COLS: u32 = 16;
@@ -153,6 +157,11 @@ pub struct GpuOptions {
     /// With `Tiles::H100`, the layers that take the 128 x 128 vec4 kernel take the 128 x 256 one
     /// (`dense_vec4w`, 8 x 16 outputs an invocation) instead, where it pads no more columns.
     pub vec4_wide_cols: bool,
+    /// With `Tiles::H100`, the layers that take the 128 x 128 vec4 kernel (either build) take
+    /// the tall one instead (`dense_vec4_tall`: 256 x 128 tiles, 512 invocations of the same 8 x 8
+    /// block, so that the driver gives each at most 128 registers); needs 512 invocations a
+    /// workgroup.
+    pub vec4_tall: bool,
     /// With `Tiles::H100`, keep the single-set vec4 kernel at every size (by default layers
     /// that take it switch to its two-set build from [`AUTO_VEC4_DB_ROWS`] rows).
     pub vec4_single_buffer: bool,
@@ -274,6 +283,9 @@ struct AutoShape {
     /// Whether layers that take the 128 x 128 vec4 kernel take its two-set build
     /// ([`Kernel::Vec4Sets2`]) from [`AUTO_VEC4_DB_ROWS`] rows.
     vec4_db: bool,
+    /// Whether layers that take the 128 x 128 vec4 kernel take the tall one instead
+    /// ([`GpuOptions::vec4_tall`]).
+    vec4_tall: bool,
 }
 
 impl AutoShape {
@@ -300,6 +312,8 @@ fn auto_kernel(l: AutoShape, rows: usize, vec4_rows: usize) -> Kernel {
         if (deep || (l.whole_vec4s && rows >= shallow_vec4_rows)) && l.n >= WIDE_MIN_OUTPUTS {
             if l.takes_vec4w() {
                 Kernel::Vec4W
+            } else if l.vec4_tall {
+                Kernel::Vec4Tall
             } else if l.vec4_db && rows >= db_rows {
                 Kernel::Vec4Sets2
             } else {
@@ -326,6 +340,8 @@ fn auto_choices(l: AutoShape) -> Vec<Kernel> {
         if l.n >= WIDE_MIN_OUTPUTS {
             if l.takes_vec4w() {
                 v.push(Kernel::Vec4W);
+            } else if l.vec4_tall {
+                v.push(Kernel::Vec4Tall);
             } else {
                 v.push(Kernel::Vec4);
                 if l.vec4_db {
@@ -864,10 +880,12 @@ enum Kernel {
     Vec4W,
     /// `Vec4` built with two sets of tiles at a k-step of 8 (one barrier a k-step).
     Vec4Sets2,
+    /// 256 x 128 tiles of 512 invocations, vec4 reads, register prefetch, k-step 8.
+    Vec4Tall,
 }
 
 impl Kernel {
-    const ALL: [Kernel; 11] = [
+    const ALL: [Kernel; 12] = [
         Kernel::Tile64,
         Kernel::Wide,
         Kernel::Vec4,
@@ -879,6 +897,7 @@ impl Kernel {
         Kernel::Shallow,
         Kernel::Vec4W,
         Kernel::Vec4Sets2,
+        Kernel::Vec4Tall,
     ];
 
     /// The kernel's entry point in `dense.wgsl`.
@@ -895,6 +914,7 @@ impl Kernel {
             Kernel::Shallow => "dense_shallow",
             Kernel::Vec4W => "dense_vec4w",
             Kernel::Vec4Sets2 => "dense_vec4",
+            Kernel::Vec4Tall => "dense_vec4_tall",
         }
     }
 
@@ -920,6 +940,7 @@ impl Kernel {
             Kernel::Wide | Kernel::Vec4 | Kernel::Vec4Db | Kernel::Vec4Sets2 => (WIDE_TILE, WIDE_TILE),
             Kernel::Shallow => (TILE, TILE),
             Kernel::Vec4W => (WIDE_TILE, VEC4W_COLS),
+            Kernel::Vec4Tall => (VEC4_TALL_ROWS, WIDE_TILE),
             Kernel::Narrow => (NARROW_ROWS, NARROW_COLS),
             Kernel::SplitK => (SPLITK_ROWS, SPLITK_COLS),
         }
@@ -1074,7 +1095,7 @@ pub struct GpuBackend {
     queue: wgpu::Queue,
     /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order; `None` where the adapter
     /// lacks the kernel's workgroup memory.
-    dense: [Option<wgpu::ComputePipeline>; 11],
+    dense: [Option<wgpu::ComputePipeline>; 12],
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
     mahalanobis: wgpu::ComputePipeline,
@@ -1354,16 +1375,27 @@ impl GpuBackend {
         let sets2 = vec4_build(8, true, 2);
         // its own k-step of 8; only its part of the vec4 kernel's A tile
         let vec4w = [("VEC4_K", 8.0), ("VEC4_SETS", 1.0)];
+        // its k-step of 8 and its taller A tile (8 k rows of 65 vec4s)
+        let tall = [("VEC4_K", 8.0), ("VEC4_SETS", 1.0), ("WA_LEN", 8.0 * 65.0)];
+        let tall_fits = limits.max_compute_invocations_per_workgroup >= VEC4_TALL_INVOCATIONS && limits.max_compute_workgroup_size_y >= 32;
+        if opts.vec4_tall && !tall_fits {
+            return Err(TriageError::Config(format!(
+                "--vec4-tall needs workgroups of {VEC4_TALL_INVOCATIONS} invocations (16 x 32); {info} offers {} ({} in y); run without it",
+                limits.max_compute_invocations_per_workgroup, limits.max_compute_workgroup_size_y
+            )));
+        }
         let dense_pipes = Kernel::ALL.map(|k| {
             let constants: &[(&str, f64)] = match k {
                 Kernel::Vec4 => &wide,
                 Kernel::Vec4W => &vec4w,
                 Kernel::Vec4Sets2 => &sets2,
+                Kernel::Vec4Tall => &tall,
                 Kernel::Wide => &wide[..1],
                 Kernel::Small4 | Kernel::Small4V => &small4,
                 _ => &[],
             };
-            k.fits(shared).then(|| pipeline_with(&device, &dense_src, k.entry(), build, constants))
+            let fits = k.fits(shared) && (k != Kernel::Vec4Tall || tall_fits);
+            fits.then(|| pipeline_with(&device, &dense_src, k.entry(), build, constants))
         });
         if let (Tiles::Vec4db | Tiles::Shallow | Tiles::Software, false) = (tiles, DB_SHARED_BYTES <= shared) {
             return Err(TriageError::Config(format!(
@@ -1486,14 +1518,14 @@ impl GpuBackend {
                     let pipe = dense_pipes[k as usize].as_ref().expect("a kernel chosen only where its pipeline was built");
                     // and all but the scalar 64 x 64 kernel may store vec4s (binding 6, y again)
                     match k {
-                        Kernel::Vec4 | Kernel::Vec4W | Kernel::Vec4Sets2 | Kernel::Small4V | Kernel::SplitK | Kernel::Vec4Db | Kernel::Shallow => {
+                        Kernel::Vec4 | Kernel::Vec4W | Kernel::Vec4Sets2 | Kernel::Vec4Tall | Kernel::Small4V | Kernel::SplitK | Kernel::Vec4Db | Kernel::Shallow => {
                             bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y), (6, y)])
                         }
                         Kernel::Tile64 => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
                         Kernel::Wide | Kernel::Small4 | Kernel::Narrow => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y), (6, y)]),
                     }
                 };
-                let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s, vec4w: opts.vec4_wide_cols, vec4_db };
+                let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s, vec4w: opts.vec4_wide_cols, vec4_db, vec4_tall: opts.vec4_tall };
                 let auto = (layer_tiles == Tiles::H100).then_some(shape);
                 let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
                 passes.push(LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto, layer: i + 1, member_range: None });
@@ -1751,6 +1783,7 @@ impl GpuBackend {
                 opts.vec4_double_buffer.then(|| ", vec4 double-buffered".to_string()),
                 opts.small4_unroll.then(|| ", small4 k loop written out".to_string()),
                 opts.vec4_wide_cols.then(|| ", 128x256 vec4 tiles where auto takes 128x128".to_string()),
+                opts.vec4_tall.then(|| ", 256x128 vec4 tiles of 512 invocations where auto takes 128x128".to_string()),
                 opts.vec4_single_buffer.then(|| ", vec4 single-buffered at every size".to_string()),
                 opts.head_unroll.then(|| ", head unrolled".to_string()),
                 opts.head_fused_rows_from.map(|r| match head_fused {
@@ -2236,14 +2269,14 @@ mod tests {
                 }
             }
         }
-        let ens = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: false };
-        let pol = |k, n| AutoShape { k, n, members: 1, whole_vec4s: true, vec4w: false, vec4_db: false };
+        let ens = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: false, vec4_tall: false };
+        let pol = |k, n| AutoShape { k, n, members: 1, whole_vec4s: true, vec4w: false, vec4_db: false, vec4_tall: false };
         assert_eq!(auto_kernel(ens(256, 35), 256, AUTO_VEC4_ROWS), Kernel::SplitK);
         assert_eq!(auto_kernel(ens(256, 35), 1024, AUTO_VEC4_ROWS), Kernel::Small4V);
         assert_eq!(auto_kernel(ens(44, 256), 256, AUTO_VEC4_ROWS), Kernel::Tile64);
         assert_eq!(auto_kernel(ens(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4);
-        let w = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: true, vec4_db: false };
-        let db = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: true };
+        let w = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: true, vec4_db: false, vec4_tall: false };
+        let db = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: true, vec4_tall: false };
         assert_eq!(auto_kernel(db(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4Sets2);
         assert_eq!(auto_kernel(db(44, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4Sets2);
         assert_eq!(auto_kernel(db(256, 256), 32768, AUTO_VEC4_ROWS), Kernel::Vec4);

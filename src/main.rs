@@ -274,6 +274,11 @@ struct GpuArgs {
     /// on an H100, so off
     #[arg(long, default_value_t = false)]
     vec4_wide_cols: bool,
+    /// With the h100 rules: the layers they send to the 128 x 128 vec4 kernel go to the tall one
+    /// instead (256 x 128 tiles, 512 invocations of the same 8 x 8 block, so that the driver can
+    /// give an invocation at most 128 registers); needs workgroups of 512 invocations
+    #[arg(long, default_value_t = false)]
+    vec4_tall: bool,
     /// With the h100 rules: keep the single-set 128 x 128 vec4 kernel at every size (by default
     /// its layers take the two-set build, one barrier a k-step, from 65536 rows: 1.3% faster
     /// there on an H100, 18% slower at 16384)
@@ -324,6 +329,7 @@ impl GpuArgs {
             vec4_double_buffer: self.vec4_double_buffer,
             small4_unroll: self.small4_unroll,
             vec4_wide_cols: self.vec4_wide_cols,
+            vec4_tall: self.vec4_tall,
             vec4_single_buffer: self.vec4_single_buffer,
             head_unroll: self.head_unroll,
             no_workgroup_zeroing: self.no_workgroup_zeroing,

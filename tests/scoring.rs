@@ -686,6 +686,25 @@ fn gpu_cpu_parity_bcast_head() {
     assert!(gpu.name().contains("broadcast head asked for but not possible"), "{}", gpu.name());
 }
 
+/// The tall vec4 kernel (`--vec4-tall`: 256 x 128 tiles of 512 invocations) in place of the
+/// 128 x 128 one under the h100 rules (from 64 rows in the tests): batches either side of a
+/// tall tile and odd layer widths, and the profile shows it ran.
+#[test]
+fn gpu_cpu_parity_vec4_tall() {
+    let tall = GpuOptions { tiles: common::Tiles::H100, vec4_tall: true, ..common::gpu_options() };
+    parity_variant(SpecShape::default(), &[1, 65, 255, 257, 1000], "parity_vec4_tall", &tall);
+    let odd = SpecShape { obs_dim: 30, act_dim: 3, inactive: vec![2], members: 3, ensemble_hidden: vec![132, 200], ..SpecShape::default() };
+    parity_variant(odd, &[70, 300], "parity_vec4_tall_odd", &tall);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("vec4_tall_profile"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let Some(mut gpu) = common::gpu_from(spec.clone(), 300, &GpuOptions { profile: true, ..tall }) else { return };
+    let labels = epistemic_profile(&mut gpu, &spec, 300, &mut rng);
+    if labels.is_empty() {
+        return; // no timestamps on this adapter
+    }
+    assert!(labels.iter().any(|l| l.ends_with("dense_vec4_tall)")), "no tall kernel ran: {labels:?}");
+}
+
 /// The ensemble head's default switch: on a software adapter the broadcast head from 256 rows
 /// and the 16-row one below; on a hardware adapter the 16-row one at every size.
 #[test]
