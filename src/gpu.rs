@@ -2258,8 +2258,17 @@ mod tests {
         for k in [8, 36, 44, 63, 64, 100, 256] {
             for n in [1, 8, 35, 64, 65, 128, 256, 300] {
                 for members in [1, 2, 5] {
-                    for (whole_vec4s, vec4w, vec4_db) in [(false, false, false), (true, false, false), (false, true, false), (true, true, false), (true, false, true), (true, true, true)] {
-                        let l = AutoShape { k, n, members, whole_vec4s, vec4w, vec4_db };
+                    for (whole_vec4s, vec4w, vec4_db, vec4_tall) in [
+                        (false, false, false, false),
+                        (true, false, false, false),
+                        (false, true, false, false),
+                        (true, true, false, false),
+                        (true, false, true, false),
+                        (true, true, true, false),
+                        (true, false, true, true),
+                        (false, false, false, true),
+                    ] {
+                        let l = AutoShape { k, n, members, whole_vec4s, vec4w, vec4_db, vec4_tall };
                         let choices = auto_choices(l);
                         for rows in [1, 16, 255, 256, 1024, 4095, 4096, 16383, 16384, 65536] {
                             let pick = auto_kernel(l, rows, AUTO_VEC4_ROWS);
@@ -2277,6 +2286,10 @@ mod tests {
         assert_eq!(auto_kernel(ens(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4);
         let w = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: true, vec4_db: false, vec4_tall: false };
         let db = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: true, vec4_tall: false };
+        let tall = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: true, vec4_tall: true };
+        assert_eq!(auto_kernel(tall(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4Tall);
+        assert_eq!(auto_kernel(tall(256, 256), 16384, AUTO_VEC4_ROWS), Kernel::Vec4Tall);
+        assert_eq!(auto_kernel(tall(256, 256), 4096, AUTO_VEC4_ROWS), Kernel::Small4V);
         assert_eq!(auto_kernel(db(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4Sets2);
         assert_eq!(auto_kernel(db(44, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4Sets2);
         assert_eq!(auto_kernel(db(256, 256), 32768, AUTO_VEC4_ROWS), Kernel::Vec4);
