@@ -43,6 +43,11 @@
 #       `bench memory` (plain write, read and copy kernels, the dense store pattern and the
 #       queue's copy over MEM_SIZES MiB, default 64,320,1024), then the scoring passes at 65536
 #       rows with every dispatch timed, so that the dispatches' rates compare with the card's
+#   source .device/env.sh && bash scripts/bench-gpu.sh ab        "$OUT"
+#       ROUNDS (default 3) alternating rounds of `bench kernels` at AB_SIZES (default 4096,65536)
+#       for each of AB_VARIANTS: ';'-separated "name binary [flags...]" (default: the defaults,
+#       and --vec4-tall), so that builds and options compare on one card in one call (carry a
+#       second binary, e.g. target/release/triage-base, to compare builds)
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
@@ -67,8 +72,8 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|scaling OUT}
-out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|scaling OUT}
+part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|scaling OUT}
+out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|scaling OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
 bundle=${BUNDLE:-.device-bundle}
 sizes=${SIZES:-256,1024,4096,16384}
@@ -196,6 +201,16 @@ case "$part" in
     run memory "$triage" bench memory "${gflags[@]}" --sizes-mib "${MEM_SIZES:-64,320,1024}" --json "$out/memory.json" --markdown "$out/memory.md"
     run memory-dispatches "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes 65536 --profile --budget-s 0.3 --json "$out/memory-kernels.json" --dispatches-json "$out/memory-dispatches.json"
     pack
+    ;;
+  ab)
+    IFS=';' read -r -a variants <<<"${AB_VARIANTS:-default $triage;tall $triage --vec4-tall}"
+    for i in $(seq 1 "${ROUNDS:-3}"); do
+      for v in "${variants[@]}"; do
+        read -r -a w <<<"$v"
+        run "ab-${w[0]}-r$i" "${w[1]}" bench kernels --backends gpu "${gflags[@]}" "${w[@]:2}" --sizes "${AB_SIZES:-4096,65536}" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/ab-${w[0]}-r$i.json"
+      done
+      pack
+    done
     ;;
   versus)
     # issue 2's comparison on one card: ROUNDS (default 3) alternating rounds of the engine's
