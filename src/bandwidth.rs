@@ -292,7 +292,7 @@ pub fn bench_memory(opts: &GpuOptions, sizes_mib: &[u64], probes: &[Probe], rep:
             // time_it's warm-up calls are in `dev` too: keep the timed ones
             let dev = &dev[dev.len().saturating_sub(reps)..];
             let per = per_submission as f64;
-            let device_median_us = (!dev.is_empty()).then(|| median(dev) / per);
+            let device_median_us = (!dev.is_empty()).then(|| crate::bench::median(dev.to_vec()) / per);
             let wall_us = wall / per;
             let moved = probe.bytes_moved(size);
             let gbs = |us: f64| moved as f64 / (us * 1e3);
@@ -321,12 +321,6 @@ pub fn bench_memory(opts: &GpuOptions, sizes_mib: &[u64], probes: &[Probe], rep:
         }
     }
     Ok(rows)
-}
-
-fn median(v: &[f64]) -> f64 {
-    let mut s = v.to_vec();
-    s.sort_by(|a, b| a.total_cmp(b));
-    s[s.len() / 2]
 }
 
 /// Reads back what `probe` wrote (three windows of the destination, or every workgroup sum)

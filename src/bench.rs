@@ -83,7 +83,8 @@ pub struct BackendBench {
     pub dispatches: Vec<DispatchRow>,
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
+/// The median (upper middle) of `v`.
+pub(crate) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
 }
