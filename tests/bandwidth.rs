@@ -1,6 +1,5 @@
 //! `bench memory`'s probes on the test adapter: each probe's output is checked against its
-//! closed form inside `bench_memory` (a wrong kernel is an error there), at a size whose
-//! workgroup grid is not a whole number of rows of 65535.
+//! closed form inside `bench_memory` (a wrong kernel is an error there), at two sizes.
 
 mod common;
 
