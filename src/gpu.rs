@@ -1094,7 +1094,7 @@ pub struct GpuBackend {
     device: wgpu::Device,
     queue: wgpu::Queue,
     /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order; `None` where the adapter
-    /// lacks the kernel's workgroup memory.
+    /// lacks the kernel's workgroup memory (or, for the tall kernel, its 512 invocations).
     dense: [Option<wgpu::ComputePipeline>; 12],
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
