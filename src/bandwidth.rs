@@ -6,9 +6,8 @@
 
 use crate::bench::Repeats;
 use crate::error::{Result, TriageError};
-use crate::gpu::{bind, open_device, pipeline, select_adapter, summary, GpuOptions, ShaderBuild};
+use crate::gpu::{bind, map_for_reading, open_device, pipeline, select_adapter, summary, GpuOptions, ShaderBuild};
 use serde::Serialize;
-use std::sync::mpsc;
 use std::time::Instant;
 
 const BANDWIDTH_WGSL: &str = include_str!("../shaders/bandwidth.wgsl");
@@ -136,14 +135,7 @@ impl Gpu {
     /// Maps `buf` (MAP_READ) and returns its floats.
     fn read(&self, buf: &wgpu::Buffer, bytes: u64) -> Result<Vec<f32>> {
         let slice = buf.slice(0..bytes);
-        let (tx, rx) = mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| TriageError::Gpu(format!("waiting for the GPU failed: {e}")))?;
-        rx.recv()
-            .map_err(|_| TriageError::Gpu("the readback callback was dropped".into()))?
-            .map_err(|e| TriageError::Gpu(format!("mapping the readback failed: {e}")))?;
+        map_for_reading(&self.device, &slice, false)?;
         let out = {
             let view = slice.get_mapped_range().map_err(|e| TriageError::Gpu(format!("readback: {e}")))?;
             bytemuck::cast_slice::<u8, f32>(&view).to_vec()
@@ -154,7 +146,8 @@ impl Gpu {
 
     /// Runs `count` repetitions in one submission and waits: the device microseconds between
     /// a timestamp before the first and one after the last (empty passes around them, so that
-    /// dispatches and copies are timed alike), and the wall microseconds of the submission.
+    /// dispatches and copies are timed alike; they come back in the same submission), and the
+    /// wall microseconds from encoding to the GPU's end of the submission.
     fn submit(&self, count: usize, encode: &dyn Fn(&mut wgpu::CommandEncoder)) -> Result<(Option<f64>, f64)> {
         let start = Instant::now();
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("bench memory") });
@@ -172,15 +165,13 @@ impl Gpu {
         mark(&mut enc, 1);
         if let Some((set, resolve, _)) = &self.stamps {
             enc.resolve_query_set(set, 0..2, resolve, 0);
+            enc.copy_buffer_to_buffer(resolve, 0, &self.stamp_read, 0, 16);
         }
         self.queue.submit([enc.finish()]);
         self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| TriageError::Gpu(format!("waiting for the GPU failed: {e}")))?;
         let wall = start.elapsed().as_secs_f64() * 1e6;
         let device = match &self.stamps {
-            Some((_, resolve, period)) => {
-                let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("stamps") });
-                enc.copy_buffer_to_buffer(resolve, 0, &self.stamp_read, 0, 16);
-                self.queue.submit([enc.finish()]);
+            Some((_, _, period)) => {
                 let v = self.read(&self.stamp_read, 16)?;
                 let t: &[u64] = bytemuck::cast_slice(&v);
                 Some(t[1].saturating_sub(t[0]) as f64 * period / 1e3)
@@ -283,17 +274,18 @@ pub fn bench_memory(opts: &GpuOptions, sizes_mib: &[u64], probes: &[Probe], rep:
             gpu.queue.submit([enc.finish()]);
             gpu.submit(1, &*encode)?;
             check(&gpu, probe, &dst, &sums, size, groups)?;
-            let mut dev = Vec::new();
-            let (wall, _, reps) = crate::bench::time_it(rep, || {
-                let (d, _) = gpu.submit(per_submission, &*encode)?;
+            let (mut dev, mut walls) = (Vec::new(), Vec::new());
+            let (_, _, reps) = crate::bench::time_it(rep, || {
+                let (d, w) = gpu.submit(per_submission, &*encode)?;
                 dev.extend(d);
+                walls.push(w);
                 Ok(())
             })?;
-            // time_it's warm-up calls are in `dev` too: keep the timed ones
+            // time_it's warm-up calls are in both too: keep the timed ones
             let dev = &dev[dev.len().saturating_sub(reps)..];
             let per = per_submission as f64;
             let device_median_us = (!dev.is_empty()).then(|| crate::bench::median(dev.to_vec()) / per);
-            let wall_us = wall / per;
+            let wall_us = crate::bench::median(walls[walls.len() - reps..].to_vec()) / per;
             let moved = probe.bytes_moved(size);
             let gbs = |us: f64| moved as f64 / (us * 1e3);
             let row = BandwidthRow {

@@ -559,6 +559,30 @@ pub(crate) fn open_device(adapter: &wgpu::Adapter, info: &AdapterSummary, featur
     .map_err(|e| TriageError::Gpu(format!("could not open a device on {info}: {e}")))
 }
 
+/// Maps `slice` of a MAP_READ buffer and waits until it is mapped: blocking, or with `spin`
+/// polling in a busy loop (no sleep and wake-up of this thread between the GPU finishing and
+/// the host reading; costs a busy core).
+pub(crate) fn map_for_reading(device: &wgpu::Device, slice: &wgpu::BufferSlice<'_>, spin: bool) -> Result<()> {
+    let (tx, rx) = mpsc::channel();
+    slice.map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    let mapped = if spin {
+        loop {
+            device.poll(wgpu::PollType::Poll).map_err(|e| TriageError::Gpu(format!("polling the GPU failed: {e}")))?;
+            match rx.try_recv() {
+                Ok(r) => break r,
+                Err(mpsc::TryRecvError::Empty) => std::hint::spin_loop(),
+                Err(mpsc::TryRecvError::Disconnected) => return Err(TriageError::Gpu("the readback callback was dropped".into())),
+            }
+        }
+    } else {
+        device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| TriageError::Gpu(format!("waiting for the GPU failed: {e}")))?;
+        rx.recv().map_err(|_| TriageError::Gpu("the readback callback never ran".into()))?
+    };
+    mapped.map_err(|e| TriageError::Gpu(format!("mapping the readback buffer failed: {e}")))
+}
+
 /// Two u64 timestamps: the start and end of a submission's compute pass.
 const TIMESTAMP_BYTES: u64 = 16;
 /// With `profile`, at most this many dispatches of one call get their own timestamp.
@@ -2026,28 +2050,7 @@ impl GpuBackend {
         }
         let end = if timer.is_some() { ts_off + stamp_bytes } else { bytes };
         let slice = self.staging.slice(0..end);
-        let (tx, rx) = mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        let mapped = if self.spin_wait {
-            // poll without blocking until the callback has run: no sleep and wake-up of this
-            // thread between the GPU finishing and the host reading (costs a busy core)
-            loop {
-                self.device.poll(wgpu::PollType::Poll).map_err(|e| TriageError::Gpu(format!("polling the GPU failed: {e}")))?;
-                match rx.try_recv() {
-                    Ok(r) => break r,
-                    Err(mpsc::TryRecvError::Empty) => std::hint::spin_loop(),
-                    Err(mpsc::TryRecvError::Disconnected) => return Err(TriageError::Gpu("the readback callback was dropped".into())),
-                }
-            }
-        } else {
-            self.device
-                .poll(wgpu::PollType::wait_indefinitely())
-                .map_err(|e| TriageError::Gpu(format!("waiting for the GPU failed: {e}")))?;
-            rx.recv().map_err(|_| TriageError::Gpu("the readback callback never ran".into()))?
-        };
-        mapped.map_err(|e| TriageError::Gpu(format!("mapping the readback buffer failed: {e}")))?;
+        map_for_reading(&self.device, &slice, self.spin_wait)?;
         let t_read = std::time::Instant::now();
         {
             let view = slice.get_mapped_range().map_err(|e| TriageError::Gpu(format!("readback: {e}")))?;
