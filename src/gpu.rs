@@ -27,8 +27,11 @@ const WIDE_TILE: u32 = 128;
 const VEC4W_COLS: u32 = 256;
 /// Rows of the tall vec4 kernel's tile (`dense_vec4_tall`, 256 x 128, 512 invocations).
 const VEC4_TALL_ROWS: u32 = 256;
-/// Invocations a workgroup of the tall vec4 kernel has.
+/// Invocations a workgroup of the tall vec4 kernel has (16 x 32).
 const VEC4_TALL_INVOCATIONS: u32 = 512;
+/// vec4s of the tall kernel's A tile in `wa` (`VT_K * VT_ROW` in dense.wgsl: 8 k rows of 256
+/// rows / 4, padded by one).
+const VEC4_TALL_A_VEC4S: u32 = 8 * 65;
 /// The narrow kernel's tile (`dense_narrow`).
 const NARROW_ROWS: u32 = 256;
 const NARROW_COLS: u32 = 16;
@@ -952,9 +955,20 @@ impl Kernel {
         }
     }
 
-    /// Whether the kernel's workgroup memory fits an adapter that offers `shared` bytes.
-    fn fits(self, shared: u32) -> bool {
-        self.large_shared().is_none_or(|b| b <= shared)
+    /// The kernel's workgroup size (x, y), where it is larger than 16 x 16.
+    fn large_workgroup(self) -> Option<(u32, u32)> {
+        match self {
+            Kernel::Vec4Tall => Some((16, VEC4_TALL_INVOCATIONS / 16)),
+            _ => None,
+        }
+    }
+
+    /// Whether the kernel's workgroup memory and workgroup size fit an adapter with `limits`.
+    fn fits(self, limits: &wgpu::Limits) -> bool {
+        self.large_shared().is_none_or(|b| b <= limits.max_compute_workgroup_storage_size)
+            && self.large_workgroup().is_none_or(|(x, y)| {
+                x * y <= limits.max_compute_invocations_per_workgroup && x <= limits.max_compute_workgroup_size_x && y <= limits.max_compute_workgroup_size_y
+            })
     }
 
     /// Rows and columns of one workgroup's tile.
@@ -1389,7 +1403,7 @@ impl GpuBackend {
         // the h100 rules' two-set vec4 kernel for large batches: at a k-step of 8 with the
         // prefetch, unless every size has it already or it was turned off, and where the
         // adapter has its workgroup memory
-        let sets2_fits = Kernel::Vec4Sets2.fits(shared);
+        let sets2_fits = Kernel::Vec4Sets2.fits(&limits);
         let vec4_db = vec4_k == 8 && !opts.vec4_no_prefetch && !opts.vec4_double_buffer && !opts.vec4_single_buffer && sets2_fits;
         let small4 = [("SMALL4_UNROLL", flag(opts.small4_unroll))];
         let vec4_build = |k: u32, prefetch: bool, sets: u32| {
@@ -1399,10 +1413,9 @@ impl GpuBackend {
         let sets2 = vec4_build(8, true, 2);
         // its own k-step of 8; only its part of the vec4 kernel's A tile
         let vec4w = [("VEC4_K", 8.0), ("VEC4_SETS", 1.0)];
-        // its k-step of 8 and its taller A tile (8 k rows of 65 vec4s)
-        let tall = [("VEC4_K", 8.0), ("VEC4_SETS", 1.0), ("WA_LEN", 8.0 * 65.0)];
-        let tall_fits = limits.max_compute_invocations_per_workgroup >= VEC4_TALL_INVOCATIONS && limits.max_compute_workgroup_size_y >= 32;
-        if opts.vec4_tall && !tall_fits {
+        // its k-step of 8 and its taller A tile
+        let tall = [("VEC4_K", 8.0), ("VEC4_SETS", 1.0), ("WA_LEN", VEC4_TALL_A_VEC4S as f64)];
+        if opts.vec4_tall && !Kernel::Vec4Tall.fits(&limits) {
             return Err(TriageError::Config(format!(
                 "--vec4-tall needs workgroups of {VEC4_TALL_INVOCATIONS} invocations (16 x 32); {info} offers {} ({} in y); run without it",
                 limits.max_compute_invocations_per_workgroup, limits.max_compute_workgroup_size_y
@@ -1418,8 +1431,7 @@ impl GpuBackend {
                 Kernel::Small4 | Kernel::Small4V => &small4,
                 _ => &[],
             };
-            let fits = k.fits(shared) && (k != Kernel::Vec4Tall || tall_fits);
-            fits.then(|| pipeline_with(&device, &dense_src, k.entry(), build, constants))
+            k.fits(&limits).then(|| pipeline_with(&device, &dense_src, k.entry(), build, constants))
         });
         if let (Tiles::Vec4db | Tiles::Shallow | Tiles::Software, false) = (tiles, DB_SHARED_BYTES <= shared) {
             return Err(TriageError::Config(format!(
