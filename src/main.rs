@@ -211,14 +211,21 @@ enum Cmd {
     },
 }
 
+/// Which adapter a GPU command takes.
 #[derive(Args, Clone)]
-struct GpuArgs {
+struct AdapterArgs {
     /// Use the adapter whose name contains this text (case-insensitive), e.g. H100 or llvmpipe.
     #[arg(long)]
     adapter: Option<String>,
     /// Accept a software adapter (Mesa lavapipe/llvmpipe) when no hardware GPU exists.
     #[arg(long, default_value_t = false)]
     allow_software: bool,
+}
+
+#[derive(Args, Clone)]
+struct GpuArgs {
+    #[command(flatten)]
+    pick: AdapterArgs,
     /// The dense layers' kernels (each value is described below); auto picks per adapter: the
     /// H100's per-layer, per-batch rules (`h100`) on hardware, `software` on a software adapter.
     #[arg(long, value_enum, default_value_t = Tiles::Auto)]
@@ -311,8 +318,8 @@ struct GpuArgs {
 impl GpuArgs {
     fn options(&self) -> GpuOptions {
         GpuOptions {
-            adapter: self.adapter.clone(),
-            allow_software: self.allow_software,
+            adapter: self.pick.adapter.clone(),
+            allow_software: self.pick.allow_software,
             members_per_dispatch: None,
             tiles: self.tiles,
             auto_vec4_rows: None,
@@ -446,12 +453,8 @@ enum BenchCmd {
         /// Time budget per cell in seconds (submissions continue up to 200 within it).
         #[arg(long, default_value_t = 1.0)]
         budget_s: f64,
-        /// Use the adapter whose name contains this text (case-insensitive), e.g. H100 or llvmpipe.
-        #[arg(long)]
-        adapter: Option<String>,
-        /// Accept a software adapter (Mesa lavapipe/llvmpipe) when no hardware GPU exists.
-        #[arg(long, default_value_t = false)]
-        allow_software: bool,
+        #[command(flatten)]
+        pick: AdapterArgs,
         /// Build the probes with wgpu's runtime checks (index clamping, loop bounding).
         #[arg(long, default_value_t = false)]
         checked_shaders: bool,
@@ -860,7 +863,7 @@ fn run() -> Result<()> {
             let table = bench::pipeline_table(&rows);
             report(&rows, &table, out)
         }
-        Cmd::Bench(BenchCmd::Memory { sizes_mib, probes, per_submission, warmup, min_reps, budget_s, adapter, allow_software, checked_shaders, out }) => {
+        Cmd::Bench(BenchCmd::Memory { sizes_mib, probes, per_submission, warmup, min_reps, budget_s, pick, checked_shaders, out }) => {
             if sizes_mib.is_empty() || sizes_mib.contains(&0) {
                 bail!("--sizes-mib needs positive sizes");
             }
@@ -871,7 +874,7 @@ fn run() -> Result<()> {
                 bail!("--budget-s must be a number of seconds from 0 to 86400, not {budget_s}");
             }
             let rep = Repeats { warmup, min_reps: min_reps.max(1), max_reps: 200, budget: std::time::Duration::from_secs_f64(budget_s) };
-            let opts = GpuOptions { adapter, allow_software, checked_shaders, ..Default::default() };
+            let opts = GpuOptions { adapter: pick.adapter, allow_software: pick.allow_software, checked_shaders, ..Default::default() };
             let rows = triage::bandwidth::bench_memory(&opts, &sizes_mib, &probes, rep, per_submission).context("bench memory")?;
             report(&rows, &triage::bandwidth::bandwidth_table(&rows), out)
         }
