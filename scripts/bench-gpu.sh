@@ -66,7 +66,7 @@
 # the scalar-read 128 x 128 kernel), CHECKED=1 (also wgpu's checks on), PHYSICS_BENCH=0 (no separate bare-MJX run in the loop part),
 # LOOP_SIZES and SIZES2 (the plain loop's sizes, and the tuned ones'; empty skips), GROUPS2=1 (also 2 groups),
 # FUSED_LOOP=1 (also the tuned loop with --tiles fused), PIPES_LOOP=0 (not stop 11's loop),
-# PHYSICS_PIPES=0 (bare MJX through the shared file only),
+# PHYSICS_PIPES=0 (bare MJX through the shared file only), MEM_FLAGS (the memory part's adapter flags),
 # REF_SIZES (the full reference loop's sizes; default SIZES), PROBE_STEPS (the probe's timed steps, default 30); for a dry
 # run on a machine without a GPU: PHYSICS=mujoco GPU_FLAGS=--allow-software SIZES=64 STEPS=3.
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
@@ -198,7 +198,10 @@ case "$part" in
     done
     ;;
   memory)
-    run memory "$triage" bench memory "${gflags[@]}" --sizes-mib "${MEM_SIZES:-64,320,1024}" --json "$out/memory.json" --markdown "$out/memory.md"
+    # bench memory takes the adapter's flags only (MEM_FLAGS, e.g. --adapter NAME), not GPU_FLAGS
+    # kernel options
+    read -r -a mflags <<<"${MEM_FLAGS:-}"
+    run memory "$triage" bench memory "${mflags[@]}" --sizes-mib "${MEM_SIZES:-64,320,1024}" --json "$out/memory.json" --markdown "$out/memory.md"
     run memory-dispatches "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes 65536 --profile --budget-s 0.3 --json "$out/memory-kernels.json" --dispatches-json "$out/memory-dispatches.json"
     pack
     ;;
