@@ -41,7 +41,8 @@
 #       (sets 2-4 ran the 128-row tiled head too; those runs went with the kernel, stop 23)
 #   source .device/env.sh && bash scripts/bench-gpu.sh memory    "$OUT"
 #       `bench memory` (plain write, read and copy kernels, the dense store pattern and the
-#       queue's copy over MEM_SIZES MiB, default 64,320,1024), then the scoring passes at 65536
+#       queue's copy over MEM_SIZES MiB, default 64,320,1024), the same streams in JAX/XLA
+#       (triage_worker.jax_bandwidth; JAX_BW=0 skips it), then the scoring passes at 65536
 #       rows with every dispatch timed, so that the dispatches' rates compare with the card's
 #   source .device/env.sh && bash scripts/bench-gpu.sh ab        "$OUT"
 #       ROUNDS (default 3) alternating rounds of `bench kernels` at AB_SIZES (default 4096,65536)
@@ -202,6 +203,10 @@ case "$part" in
     # kernel options
     read -r -a mflags <<<"${MEM_FLAGS:-}"
     run memory "$triage" bench memory "${mflags[@]}" --sizes-mib "${MEM_SIZES:-64,320,1024}" --json "$out/memory.json" --markdown "$out/memory.md"
+    # the same streams as XLA compiles them on this card (JAX_BW=0 skips it)
+    if [ "${JAX_BW:-1}" = 1 ]; then
+      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-bandwidth "$TRIAGE_PYTHON" -m triage_worker.jax_bandwidth --sizes-mib "${MEM_SIZES:-64,320,1024}" --json "$out/jax-bandwidth.json"
+    fi
     run memory-dispatches "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes 65536 --profile --budget-s 0.3 --json "$out/memory-kernels.json" --dispatches-json "$out/memory-dispatches.json"
     pack
     ;;
