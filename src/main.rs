@@ -283,7 +283,8 @@ struct GpuArgs {
     vec4_wide_cols: bool,
     /// With the h100 rules: the layers they send to the 128 x 128 vec4 kernel go to the tall one
     /// instead (256 x 128 tiles, 512 invocations of the same 8 x 8 block, so that the driver can
-    /// give an invocation at most 128 registers); needs workgroups of 512 invocations
+    /// give an invocation at most 128 registers); needs workgroups of 512 invocations. 4.5%
+    /// slower on the 256x256 layer on an H200, which already runs two 128 x 128 workgroups an SM
     #[arg(long, default_value_t = false)]
     vec4_tall: bool,
     /// With the h100 rules: keep the single-set 128 x 128 vec4 kernel at every size (by default
