@@ -19,9 +19,10 @@ Run on the GPU machine: python -m triage_worker.jax_bandwidth --sizes-mib 64,320
 import argparse
 import json
 import sys
-import time
 
 import numpy as np
+
+from .jax_reference import call_times, pipelined_ms
 
 PROBES = ("write", "read", "copy")
 
@@ -75,19 +76,9 @@ def run(sizes_mib, reps, probes=PROBES):
             if not ok:
                 raise RuntimeError(f"jax_bandwidth: {probe} at {mib} MiB gave a wrong result: XLA or the card is broken")
             jax.block_until_ready(call())
-            waited = []
-            for _ in range(reps):
-                t0 = time.perf_counter()
-                jax.block_until_ready(call())
-                waited.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            out = None
-            for _ in range(reps):
-                out = call()
-            jax.block_until_ready(out)
-            b2b = (time.perf_counter() - t0) / reps
+            med = float(np.median(call_times(jax, call, reps)))
+            b2b = pipelined_ms(jax, call, reps) / 1e3
             moved = bytes_moved(probe, n * 4)
-            med = float(np.median(waited))
             row = {"probe": probe, "mib": mib, "reps": reps, "device": str(jax.devices()[0]),
                    "waited_median_ms": 1e3 * med, "back_to_back_ms": 1e3 * b2b,
                    "waited_gb_s": moved / med / 1e9, "back_to_back_gb_s": moved / b2b / 1e9}

@@ -323,7 +323,7 @@ def make_loop(bundle, policy, method, alpha, sensor_scale, samples):
     return reset, step_jit, jax.jit(bare)
 
 
-def _call_times(jax, call, steps):
+def call_times(jax, call, steps):
     """Seconds of each of `steps` calls of `call` (no arguments), each waited for."""
     times = []
     for _ in range(steps):
@@ -333,7 +333,7 @@ def _call_times(jax, call, steps):
     return times
 
 
-def _pipelined_ms(jax, call, steps):
+def pipelined_ms(jax, call, steps):
     """Milliseconds a call of `call` when `steps` calls are issued back to back and waited for
     once at the end: the host's dispatch overlaps the card's work, so this is close to the
     card's own time a call (the engine's "device" figure), and never above the waited median."""
@@ -362,18 +362,18 @@ def bench_decide(bundle, policy, args):
         inputs = [jnp.asarray(obs + rng.normal(0.0, 0.05, obs.shape).astype(np.float32)) for _ in range(3)]
         act = jnp.asarray(rng.uniform(-1, 1, (n, 8)).astype(np.float32))
         call = lambda: decide(inputs[0], inputs[1], inputs[2], act, True, rules)
-        (compile_s,) = _call_times(jax, call, 1)
-        times = _call_times(jax, call, args.steps)
+        (compile_s,) = call_times(jax, call, 1)
+        times = call_times(jax, call, args.steps)
         row = {"n": n, "reps": args.steps, "device": str(jax.devices()[0]), "compile_s": compile_s,
                "decide_median_ms": 1e3 * float(np.median(times)), "decide_min_ms": 1e3 * float(np.min(times)),
-               "decide_pipelined_ms": _pipelined_ms(jax, call, args.steps)}
+               "decide_pipelined_ms": pipelined_ms(jax, call, args.steps)}
         # the scores alone (Mahalanobis + ensemble, as the issue's JAX figures), float32 HIGHEST
         # and the default precision (TF32 on recent NVIDIA cards)
         for name, fn in (("scores_highest", scores_hi), ("scores_default", scores_default)):
             call = lambda: fn(inputs[0], inputs[2], act)  # noqa: B023 - called within this iteration
-            _call_times(jax, call, 2)  # compile and warm up
-            row[f"{name}_median_ms"] = 1e3 * float(np.median(_call_times(jax, call, args.steps)))
-            row[f"{name}_pipelined_ms"] = _pipelined_ms(jax, call, args.steps)
+            call_times(jax, call, 2)  # compile and warm up
+            row[f"{name}_median_ms"] = 1e3 * float(np.median(call_times(jax, call, args.steps)))
+            row[f"{name}_pipelined_ms"] = pipelined_ms(jax, call, args.steps)
         print(json.dumps(row), file=sys.stderr, flush=True)
         rows.append(row)
     return rows
