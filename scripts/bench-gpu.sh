@@ -199,8 +199,8 @@ case "$part" in
     done
     ;;
   memory)
-    # bench memory takes the adapter's flags only (MEM_FLAGS, e.g. --adapter NAME), not GPU_FLAGS
-    # kernel options
+    # bench memory takes only the adapter's flags (MEM_FLAGS, e.g. --adapter NAME), not the
+    # kernel options that GPU_FLAGS may hold
     read -r -a mflags <<<"${MEM_FLAGS:-}"
     run memory "$triage" bench memory "${mflags[@]}" --sizes-mib "${MEM_SIZES:-64,320,1024}" --json "$out/memory.json" --markdown "$out/memory.md"
     # the same streams as XLA compiles them on this card (JAX_BW=0 skips it)
