@@ -51,14 +51,17 @@ def run(sizes_mib, reps, probes=PROBES):
     fill = jax.jit(lambda v, n: jnp.full((n,), v, jnp.float32), static_argnums=1)
     total = jax.jit(lambda x: jnp.sum(x, dtype=jnp.float32))
     shift = jax.jit(lambda x, v: x + v)
+    v = jnp.float32(1.5)
     rows = []
     for mib in sizes_mib:
         n = mib * (1 << 20) // 4
         x = jnp.arange(n, dtype=jnp.int32).astype(jnp.float32) % 7.0  # small whole values: exact sums
         jax.block_until_ready(x)
-        expected_sum = float(np.sum(np.arange(n) % 7))
+        # the sum of i % 7 over i < n, in closed form: n // 7 whole cycles of 0 + ... + 6, then
+        # 0 + ... + (n % 7 - 1)
+        r = n % 7
+        expected_sum = float(21 * (n // 7) + r * (r - 1) // 2)
         for probe in probes:
-            v = jnp.float32(1.5)
             if probe == "write":
                 call = lambda: fill(v, n)  # noqa: E731
                 out = np.asarray(call()[:: max(1, n // 4096)])
