@@ -14,6 +14,13 @@ use std::sync::mpsc;
 const MLP_WGSL: &str = include_str!("../shaders/mlp.wgsl");
 const DENSE_WGSL: &str = include_str!("../shaders/dense.wgsl");
 const FUSED_WGSL: &str = include_str!("../shaders/fused.wgsl");
+const COOP_WGSL: &str = include_str!("../shaders/coop.wgsl");
+
+/// The tensor-core dense kernel's module: its `enable` lines, then mlp.wgsl and dense.wgsl (whose
+/// reads, output map and stores it shares), then coop.wgsl.
+fn coop_source() -> String {
+    format!("enable f16;\nenable wgpu_cooperative_matrix;\n{MLP_WGSL}\n{DENSE_WGSL}\n{COOP_WGSL}")
+}
 const COMMON_WGSL: &str = include_str!("../shaders/common.wgsl");
 const SCORES_WGSL: &str = include_str!("../shaders/scores.wgsl");
 const GATES_WGSL: &str = include_str!("../shaders/gates.wgsl");
@@ -52,6 +59,15 @@ const FUSED_SHARED_BYTES: u32 = 2048 * 16;
 /// (`da` and `db` in `dense.wgsl`), and the most inputs the shallow one takes (its tiles there
 /// are sized for it).
 const DB_SHARED_BYTES: u32 = 2048 * 16;
+/// The tensor-core kernel's workgroup memory (coop.wgsl): the A and B tiles as f16 pairs and a
+/// 16 x 16 block of f32 for each of its 8 subgroups.
+const COOP_SHARED_BYTES: u32 = 2 * (3072 + 2176) * 2 + 2048 * 4;
+/// The tensor-core kernel's k-step (its matrices' k): layers whose k is a multiple of it.
+const COOP_K: usize = 16;
+/// What the tensor-core kernel scales the weights by before their split into f16 (coop.wgsl's
+/// COOP_W_SCALE), and so the largest weight magnitude it takes: f16's largest finite value over it.
+const COOP_W_SCALE: f32 = 256.0;
+pub const COOP_MAX_WEIGHT: f32 = 65504.0 / COOP_W_SCALE;
 const SHALLOW_MAX_K: usize = 48;
 /// Workgroup memory of the 128 x 128 vec4 kernel built at a k-step of `k` with `sets` sets of
 /// tiles (`wa` and `wb` in `dense.wgsl`: 33 and 32 vec4s per k row and set). At k 16 or with two
@@ -180,6 +196,13 @@ pub struct GpuOptions {
     /// the head runs, the layer's inputs are whole vec4s and the partial sums fit one binding;
     /// 6% slower at 65536 rows on an H200 (stop 22, `kernels-h100.md`).
     pub head_fused_rows_from: Option<usize>,
+    /// The batch size from which the layers that [`Tiles::H100`] sends to a 128 x 128 or
+    /// 64 x 64 vec4 kernel, with k a multiple of 16 and every weight below
+    /// [`COOP_MAX_WEIGHT`] in magnitude, run on tensor cores instead (`dense_coop`, coop.wgsl:
+    /// f16 cooperative matrices into f32, each operand split into two f16). Needs the adapter's
+    /// experimental cooperative matrices (16 x 16 x 16, f16 into f32), f16 and subgroups of 32;
+    /// `None`: never.
+    pub tensor_split_rows_from: Option<usize>,
 }
 
 /// The dense layers' kernels.
@@ -289,12 +312,20 @@ struct AutoShape {
     /// Whether layers that take the 128 x 128 vec4 kernel take the tall one instead
     /// ([`GpuOptions::vec4_tall`]).
     vec4_tall: bool,
+    /// From how many rows the layer runs on the tensor-core kernel ([`Kernel::Coop`]), where
+    /// it may ([`GpuOptions::tensor_split_rows_from`], the layer's k and weights allowing).
+    coop_from: Option<usize>,
 }
 
 impl AutoShape {
     /// Whether this layer would take the 128 x 256 vec4 kernel in place of the 128 x 128 one.
     fn takes_vec4w(&self) -> bool {
         self.vec4w && self.n.div_ceil(VEC4W_COLS as usize) * VEC4W_COLS as usize <= self.n.div_ceil(WIDE_TILE as usize) * WIDE_TILE as usize
+    }
+
+    /// Whether this layer may run on the tensor-core kernel at some batch size.
+    fn coop_able(&self) -> bool {
+        self.coop_from.is_some() && self.whole_vec4s && self.k >= AUTO_MIN_K && self.k % COOP_K == 0 && self.n >= WIDE_MIN_OUTPUTS
     }
 }
 
@@ -311,6 +342,8 @@ fn auto_kernel(l: AutoShape, rows: usize, vec4_rows: usize) -> Kernel {
     let db_rows = vec4_rows.saturating_mul(AUTO_VEC4_DB_ROWS / AUTO_VEC4_ROWS);
     if l.whole_vec4s && splitk_groups <= SPLITK_MAX_GROUPS {
         Kernel::SplitK
+    } else if l.coop_able() && l.coop_from.is_some_and(|from| rows >= from) {
+        Kernel::Coop
     } else if rows >= vec4_rows {
         if (deep || (l.whole_vec4s && rows >= shallow_vec4_rows)) && l.n >= WIDE_MIN_OUTPUTS {
             if l.takes_vec4w() {
@@ -335,6 +368,9 @@ fn auto_kernel(l: AutoShape, rows: usize, vec4_rows: usize) -> Kernel {
 /// Every kernel [`auto_kernel`] may pick for a layer, at any batch size.
 fn auto_choices(l: AutoShape) -> Vec<Kernel> {
     let mut v = vec![Kernel::Tile64];
+    if l.coop_able() {
+        v.push(Kernel::Coop);
+    }
     if l.whole_vec4s {
         v.push(Kernel::SplitK);
         if l.k >= AUTO_MIN_K {
@@ -551,12 +587,68 @@ pub fn select_adapter(opts: &GpuOptions) -> Result<wgpu::Adapter> {
     })
 }
 
+/// What the tensor-core kernel needs of `adapter` (described by `info`): wgpu's experimental
+/// cooperative matrices with 16 x 16 x 16 f16 inputs into f32, f16 in shaders, subgroups of 32
+/// (its subgroups split the tile by invocation index) and its workgroup memory. The features to
+/// ask for, or an error naming what is missing.
+fn coop_features(adapter: &wgpu::Adapter, info: &AdapterSummary) -> Result<wgpu::Features> {
+    let want = wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX | wgpu::Features::SHADER_F16;
+    let missing = want - adapter.features();
+    let no = |what: String| TriageError::Config(format!("--tensor-split-rows-from: {info} {what}; run without it"));
+    if !missing.is_empty() {
+        let mut lacks = Vec::new();
+        if missing.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX) {
+            lacks.push("cooperative matrices (wgpu's EXPERIMENTAL_COOPERATIVE_MATRIX: Vulkan's VK_KHR_cooperative_matrix with its memory model)");
+        }
+        if missing.contains(wgpu::Features::SHADER_F16) {
+            lacks.push("f16 in shaders (SHADER_F16)");
+        }
+        return Err(no(format!("lacks {}", lacks.join(" and "))));
+    }
+    let offered = adapter.cooperative_matrix_properties();
+    let f16_into_f32 = offered.iter().any(|c| {
+        (c.m_size, c.n_size, c.k_size) == (16, 16, 16)
+            && c.ab_type == wgpu::wgt::CooperativeScalarType::F16
+            && c.cr_type == wgpu::wgt::CooperativeScalarType::F32
+    });
+    if !f16_into_f32 {
+        let list: Vec<String> =
+            offered.iter().map(|c| format!("{}x{}x{} {:?} into {:?}", c.m_size, c.n_size, c.k_size, c.ab_type, c.cr_type)).collect();
+        return Err(no(format!("offers no 16 x 16 x 16 cooperative matrices of f16 into f32 (it offers: {})", list.join(", "))));
+    }
+    let raw = adapter.get_info();
+    if (raw.subgroup_min_size, raw.subgroup_max_size) != (32, 32) {
+        return Err(no(format!("has subgroups of {}-{} invocations, not 32", raw.subgroup_min_size, raw.subgroup_max_size)));
+    }
+    let shared = adapter.limits().max_compute_workgroup_storage_size;
+    if shared < COOP_SHARED_BYTES {
+        return Err(no(format!("offers {shared} bytes of workgroup memory, not {COOP_SHARED_BYTES}")));
+    }
+    Ok(want)
+}
+
+/// Whether the adapter `opts` choose offers what the tensor-core kernel needs
+/// ([`GpuOptions::tensor_split_rows_from`]); the error says what is missing.
+pub fn tensor_cores_offered(opts: &GpuOptions) -> Result<()> {
+    let adapter = select_adapter(opts)?;
+    coop_features(&adapter, &summary(&adapter.get_info())).map(|_| ())
+}
+
 /// Opens a device on `adapter` (described by `info`) with its own limits and `features`.
 pub(crate) fn open_device(adapter: &wgpu::Adapter, info: &AdapterSummary, features: wgpu::Features) -> Result<(wgpu::Device, wgpu::Queue)> {
+    // the tensor-core kernel's cooperative matrices are one of wgpu's experimental features
+    let experimental = if features.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX) {
+        // SAFETY: asked for only with --tensor-split-rows-from, whose kernel the GPU parity
+        // tests check against the CPU backend on the adapters that offer it
+        unsafe { wgpu::ExperimentalFeatures::enabled() }
+    } else {
+        wgpu::ExperimentalFeatures::disabled()
+    };
     pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
         label: Some("triage"),
         required_limits: adapter.limits(),
         required_features: features,
+        experimental_features: experimental,
         ..Default::default()
     }))
     .map_err(|e| TriageError::Gpu(format!("could not open a device on {info}: {e}")))
@@ -909,10 +1001,13 @@ enum Kernel {
     Vec4Sets2,
     /// 256 x 128 tiles of 512 invocations, vec4 reads, register prefetch, k-step 8.
     Vec4Tall,
+    /// 128 x 128 tiles on tensor cores: f16 cooperative matrices into f32, each operand split
+    /// into two f16 (coop.wgsl); built only with [`GpuOptions::tensor_split_rows_from`].
+    Coop,
 }
 
 impl Kernel {
-    const ALL: [Kernel; 12] = [
+    const ALL: [Kernel; 13] = [
         Kernel::Tile64,
         Kernel::Wide,
         Kernel::Vec4,
@@ -925,6 +1020,7 @@ impl Kernel {
         Kernel::Vec4W,
         Kernel::Vec4Sets2,
         Kernel::Vec4Tall,
+        Kernel::Coop,
     ];
 
     /// The kernel's entry point in `dense.wgsl`.
@@ -942,6 +1038,7 @@ impl Kernel {
             Kernel::Vec4W => "dense_vec4w",
             Kernel::Vec4Sets2 => "dense_vec4",
             Kernel::Vec4Tall => "dense_vec4_tall",
+            Kernel::Coop => "dense_coop",
         }
     }
 
@@ -951,6 +1048,7 @@ impl Kernel {
         match self {
             Kernel::Vec4Db | Kernel::Shallow => Some(DB_SHARED_BYTES),
             Kernel::Vec4Sets2 => Some(vec4_shared_bytes(8, 2)),
+            Kernel::Coop => Some(COOP_SHARED_BYTES),
             _ => None,
         }
     }
@@ -975,7 +1073,7 @@ impl Kernel {
     fn tile(self) -> (u32, u32) {
         match self {
             Kernel::Tile64 | Kernel::Small4 | Kernel::Small4V => (TILE, TILE),
-            Kernel::Wide | Kernel::Vec4 | Kernel::Vec4Db | Kernel::Vec4Sets2 => (WIDE_TILE, WIDE_TILE),
+            Kernel::Wide | Kernel::Vec4 | Kernel::Vec4Db | Kernel::Vec4Sets2 | Kernel::Coop => (WIDE_TILE, WIDE_TILE),
             Kernel::Shallow => (TILE, TILE),
             Kernel::Vec4W => (WIDE_TILE, VEC4W_COLS),
             Kernel::Vec4Tall => (VEC4_TALL_ROWS, WIDE_TILE),
@@ -1133,7 +1231,7 @@ pub struct GpuBackend {
     queue: wgpu::Queue,
     /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order; `None` where the adapter
     /// lacks the kernel's workgroup memory (or, for the tall kernel, its 512 invocations).
-    dense: [Option<wgpu::ComputePipeline>; 12],
+    dense: [Option<wgpu::ComputePipeline>; 13],
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
     mahalanobis: wgpu::ComputePipeline,
@@ -1303,6 +1401,12 @@ impl GpuBackend {
             }
             features |= inside;
         }
+        if opts.tensor_split_rows_from.is_some() {
+            if tiles != Tiles::H100 {
+                return Err(TriageError::Config("--tensor-split-rows-from works with the h100 rules (--tiles auto on a hardware adapter, or --tiles h100)".into()));
+            }
+            features |= coop_features(&adapter, &info)?;
+        }
         let (device, queue) = open_device(&adapter, &info, features)?;
         let stamps = if opts.profile { MAX_MARKS + 1 } else { 2 };
         let timer = timestamps.then(|| Timer {
@@ -1421,7 +1525,11 @@ impl GpuBackend {
                 limits.max_compute_invocations_per_workgroup, limits.max_compute_workgroup_size_y
             )));
         }
+        let coop_src = coop_source();
         let dense_pipes = Kernel::ALL.map(|k| {
+            if k == Kernel::Coop {
+                return opts.tensor_split_rows_from.is_some().then(|| pipeline(&device, &coop_src, k.entry(), build));
+            }
             let constants: &[(&str, f64)] = match k {
                 Kernel::Vec4 => &wide,
                 Kernel::Vec4W => &vec4w,
@@ -1554,14 +1662,18 @@ impl GpuBackend {
                     let pipe = dense_pipes[k as usize].as_ref().expect("a kernel chosen only where its pipeline was built");
                     // and all but the scalar 64 x 64 kernel may store vec4s (binding 6, y again)
                     match k {
-                        Kernel::Vec4 | Kernel::Vec4W | Kernel::Vec4Sets2 | Kernel::Vec4Tall | Kernel::Small4V | Kernel::SplitK | Kernel::Vec4Db | Kernel::Shallow => {
+                        Kernel::Vec4 | Kernel::Vec4W | Kernel::Vec4Sets2 | Kernel::Vec4Tall | Kernel::Small4V | Kernel::SplitK | Kernel::Vec4Db | Kernel::Shallow | Kernel::Coop => {
                             bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y), (6, y)])
                         }
                         Kernel::Tile64 => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
                         Kernel::Wide | Kernel::Small4 | Kernel::Narrow => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y), (6, y)]),
                     }
                 };
-                let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s, vec4w: opts.vec4_wide_cols, vec4_db, vec4_tall: opts.vec4_tall };
+                // the tensor-core kernel only where every weight survives its scaled f16 split
+                let w_first = (l.w_off + s * (l.k * l.w_stride) as u32) as usize;
+                let w_fit = || pack.data[w_first..w_first + members * l.k * l.w_stride].iter().all(|w| w.abs() < COOP_MAX_WEIGHT);
+                let coop_from = opts.tensor_split_rows_from.filter(|_| w_fit());
+                let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s, vec4w: opts.vec4_wide_cols, vec4_db, vec4_tall: opts.vec4_tall, coop_from };
                 let auto = (layer_tiles == Tiles::H100).then_some(shape);
                 let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
                 passes.push(LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto, layer: i + 1, member_range: None });
@@ -2283,25 +2395,27 @@ mod tests {
                         (true, false, true, true),
                         (false, false, false, true),
                     ] {
-                        let l = AutoShape { k, n, members, whole_vec4s, vec4w, vec4_db, vec4_tall };
-                        let choices = auto_choices(l);
-                        for rows in [1, 16, 255, 256, 1024, 4095, 4096, 16383, 16384, 65536] {
-                            let pick = auto_kernel(l, rows, AUTO_VEC4_ROWS);
-                            assert!(choices.contains(&pick), "{l:?} at {rows} rows: {pick:?} not in {choices:?}");
+                        for coop_from in [None, Some(0), Some(4096)] {
+                            let l = AutoShape { k, n, members, whole_vec4s, vec4w, vec4_db, vec4_tall, coop_from };
+                            let choices = auto_choices(l);
+                            for rows in [1, 16, 255, 256, 1024, 4095, 4096, 16383, 16384, 65536] {
+                                let pick = auto_kernel(l, rows, AUTO_VEC4_ROWS);
+                                assert!(choices.contains(&pick), "{l:?} at {rows} rows: {pick:?} not in {choices:?}");
+                            }
                         }
                     }
                 }
             }
         }
-        let ens = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: false, vec4_tall: false };
-        let pol = |k, n| AutoShape { k, n, members: 1, whole_vec4s: true, vec4w: false, vec4_db: false, vec4_tall: false };
+        let ens = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: false, vec4_tall: false, coop_from: None };
+        let pol = |k, n| AutoShape { k, n, members: 1, whole_vec4s: true, vec4w: false, vec4_db: false, vec4_tall: false, coop_from: None };
         assert_eq!(auto_kernel(ens(256, 35), 256, AUTO_VEC4_ROWS), Kernel::SplitK);
         assert_eq!(auto_kernel(ens(256, 35), 1024, AUTO_VEC4_ROWS), Kernel::Small4V);
         assert_eq!(auto_kernel(ens(44, 256), 256, AUTO_VEC4_ROWS), Kernel::Tile64);
         assert_eq!(auto_kernel(ens(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4);
-        let w = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: true, vec4_db: false, vec4_tall: false };
-        let db = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: true, vec4_tall: false };
-        let tall = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: true, vec4_tall: true };
+        let w = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: true, vec4_db: false, vec4_tall: false, coop_from: None };
+        let db = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: true, vec4_tall: false, coop_from: None };
+        let tall = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: true, vec4_tall: true, coop_from: None };
         assert_eq!(auto_kernel(tall(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4Tall);
         assert_eq!(auto_kernel(tall(256, 256), 16384, AUTO_VEC4_ROWS), Kernel::Vec4Tall);
         assert_eq!(auto_kernel(tall(256, 256), 4096, AUTO_VEC4_ROWS), Kernel::Small4V);
@@ -2317,5 +2431,36 @@ mod tests {
         assert_eq!(auto_kernel(pol(64, 8), 4096, AUTO_VEC4_ROWS), Kernel::SplitK);
         assert_eq!(auto_kernel(pol(64, 8), 16384, AUTO_VEC4_ROWS), Kernel::Tile64);
         assert_eq!(auto_kernel(pol(256, 128), 4096, AUTO_VEC4_ROWS), Kernel::Small4V);
+        // the tensor-core kernel from its row count, for deep wide layers with k a multiple of 16
+        let coop = |k, n| AutoShape { k, n, members: 5, whole_vec4s: true, vec4w: false, vec4_db: true, vec4_tall: false, coop_from: Some(4096) };
+        assert_eq!(auto_kernel(coop(256, 256), 65536, AUTO_VEC4_ROWS), Kernel::Coop);
+        assert_eq!(auto_kernel(coop(256, 256), 4096, AUTO_VEC4_ROWS), Kernel::Coop);
+        assert_eq!(auto_kernel(coop(256, 256), 4095, AUTO_VEC4_ROWS), Kernel::Small4V);
+        assert_eq!(auto_kernel(coop(44, 256), 65536, AUTO_VEC4_ROWS), Kernel::Vec4Sets2);
+        assert_eq!(auto_kernel(coop(256, 35), 65536, AUTO_VEC4_ROWS), Kernel::Tile64);
+    }
+}
+
+#[cfg(test)]
+mod coop_shader {
+    use super::*;
+
+    /// The tensor-core kernel's module (what the host builds where the adapter offers it) parses,
+    /// validates with every capability and translates to SPIR-V, on any machine.
+    #[test]
+    fn coop_module_validates_and_translates() {
+        let src = coop_source();
+        let module = naga::front::wgsl::parse_str(&src).unwrap_or_else(|e| panic!("{}", e.emit_to_string(&src)));
+        let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{}", e.emit_to_string(&src)));
+        assert!(module.entry_points.iter().any(|e| e.name == "dense_coop"));
+        let opts = naga::back::spv::Options { lang_version: (1, 3), ..Default::default() };
+        let pipe = naga::back::spv::PipelineOptions { shader_stage: naga::ShaderStage::Compute, entry_point: "dense_coop".into() };
+        let constants = naga::back::PipelineConstants::default();
+        let (module, info) = naga::back::pipeline_constants::process_overrides(&module, &info, Some((naga::ShaderStage::Compute, "dense_coop")), &constants)
+            .expect("the overrides' defaults");
+        let words = naga::back::spv::write_vec(&module, &info, &opts, Some(&pipe)).expect("SPIR-V");
+        assert!(words.len() > 100);
     }
 }

@@ -314,6 +314,14 @@ struct GpuArgs {
     /// (on an H100 the scores pass was 1-2.5% slower with it at 16384-65536 rows, 39% at 4096)]
     #[arg(long)]
     head_bcast_rows_from: Option<usize>,
+    /// The batch size from which the layers the h100 rules send to a 128 x 128 or 64 x 64 vec4
+    /// kernel, with k a multiple of 16 and weights below 255 in magnitude, run on tensor cores
+    /// instead (`dense_coop`: 16 x 16 x 16 cooperative matrices of f16 into f32, each f32 operand
+    /// split into two f16 so that the products keep float32-level accuracy). Needs an adapter with
+    /// wgpu's experimental cooperative matrices, f16 and subgroups of 32 (NVIDIA through Vulkan);
+    /// elsewhere it is an error [default: never]
+    #[arg(long)]
+    tensor_split_rows_from: Option<usize>,
 }
 
 impl GpuArgs {
@@ -343,6 +351,7 @@ impl GpuArgs {
             no_workgroup_zeroing: self.no_workgroup_zeroing,
             head_fused_rows_from: self.head_fused_rows_from,
             head_bcast_rows_from: self.head_bcast_rows_from,
+            tensor_split_rows_from: self.tensor_split_rows_from,
         }
     }
 }
@@ -612,6 +621,13 @@ fn run() -> Result<()> {
                 emit("GPUs for --gpus (index: name, PCI bus id, CUDA index under CUDA_DEVICE_ORDER=PCI_BUS_ID):");
                 for (i, g) in gpus.iter().enumerate() {
                     emit(&format!("  {i}: {}, {}, CUDA {}", g.name, g.pci_bus_id, g.cuda_index.map(|c| c.to_string()).unwrap_or_else(|| "-".into())));
+                }
+            }
+            if !list.is_empty() {
+                let offer = GpuOptions { allow_software: true, ..Default::default() };
+                match triage::gpu::tensor_cores_offered(&offer) {
+                    Ok(()) => emit("tensor cores (--tensor-split-rows-from): offered by the default adapter"),
+                    Err(e) => emit(&format!("tensor cores: not offered ({e})")),
                 }
             }
             Ok(())

@@ -705,6 +705,48 @@ fn gpu_cpu_parity_vec4_tall() {
     assert!(labels.iter().any(|l| l.ends_with("dense_vec4_tall)")), "no tall kernel ran: {labels:?}");
 }
 
+/// The tensor-core kernel (`--tensor-split-rows-from`, f16 pairs on cooperative matrices) against
+/// the CPU, where the adapter offers it: the default shapes from the first row (the ensemble's
+/// 256x256 layer and the policy's 256x128 one take it), and a layer of 144 outputs (a partial
+/// column tile) after one of k = 128; the profile shows it ran. Elsewhere asking for it is a
+/// clear error; TRIAGE_REQUIRE_TENSOR_CORES=1 makes a missing offer a failure.
+#[test]
+fn gpu_cpu_parity_tensor_split() {
+    let split = GpuOptions { tiles: common::Tiles::H100, tensor_split_rows_from: Some(0), ..common::gpu_options() };
+    if let Err(why) = triage::gpu::tensor_cores_offered(&split) {
+        let msg = match &why {
+            TriageError::Config(m) => m.clone(),
+            other => other.to_string(),
+        };
+        if matches!(why, TriageError::NoAdapter(_)) && !common::gpu_required() {
+            eprintln!("SKIPPED: no GPU adapter ({msg})");
+            return;
+        }
+        assert!(msg.contains("--tensor-split-rows-from") && msg.contains("run without it"), "unclear refusal: {msg}");
+        let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("tensor_split_refused"));
+        let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+        match triage::gpu::GpuBackend::new(spec, 16, &split) {
+            Err(TriageError::Config(m)) => assert_eq!(m, msg),
+            Err(e) => panic!("refused with the wrong error: {e}"),
+            Ok(_) => panic!("the backend was built though the adapter lacks tensor cores: {msg}"),
+        }
+        assert!(std::env::var("TRIAGE_REQUIRE_TENSOR_CORES").map_or(true, |v| v != "1"), "tensor cores required: {msg}");
+        eprintln!("SKIPPED: {msg}");
+        return;
+    }
+    parity_variant(SpecShape::default(), &[1, 65, 255, 257, 1000, 4097], "parity_tensor_split", &split);
+    let odd = SpecShape { obs_dim: 30, act_dim: 3, inactive: vec![2], members: 3, ensemble_hidden: vec![128, 144], ..SpecShape::default() };
+    parity_variant(odd, &[70, 300], "parity_tensor_split_odd", &split);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("tensor_split_profile"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let Some(mut gpu) = common::gpu_from(spec.clone(), 300, &GpuOptions { profile: true, ..split }) else { return };
+    let labels = epistemic_profile(&mut gpu, &spec, 300, &mut rng);
+    if labels.is_empty() {
+        return; // no timestamps on this adapter
+    }
+    assert!(labels.iter().any(|l| l.ends_with("dense_coop)")), "no tensor-core kernel ran: {labels:?}");
+}
+
 /// The ensemble head's default switch: on a software adapter the broadcast head from 256 rows
 /// and the 16-row one below; on a hardware adapter the 16-row one at every size.
 #[test]
