@@ -94,6 +94,21 @@ fn coop_out(c: coop_mat16x16<f32, C>, o: Origin, s: u32, r0: u32, c0: u32, ob: O
   workgroupBarrier();
 }
 
+// The B tile's 16 x 16 block from column c: its hi half, or its lo half.
+fn coop_b_hi(c: u32) -> coop_mat16x16<f16, B> {
+  return coopLoadT<coop_mat16x16<f16, B>>(&cb_hi[c], CB_STRIDE);
+}
+
+fn coop_b_lo(c: u32) -> coop_mat16x16<f16, B> {
+  return coopLoadT<coop_mat16x16<f16, B>>(&cb_lo[c], CB_STRIDE);
+}
+
+// acc + a b over one k-step from the halves: a_hi b_hi + a_hi b_lo + a_lo b_hi.
+fn mma3(ah: coop_mat16x16<f16, A>, al: coop_mat16x16<f16, A>, bh: coop_mat16x16<f16, B>, bl: coop_mat16x16<f16, B>,
+        acc: coop_mat16x16<f32, C>) -> coop_mat16x16<f32, C> {
+  return coopMultiplyAdd(al, bh, coopMultiplyAdd(ah, bl, coopMultiplyAdd(ah, bh, acc)));
+}
+
 @compute @workgroup_size(256, 1, 1)
 fn dense_coop(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
   let o = tile_origin(wid, lid, CT_ROWS, CT_COLS, 256u);
@@ -121,22 +136,22 @@ fn dense_coop(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     let al0 = coopLoadT<coop_mat16x16<f16, A>>(&ca_lo[a0], CA_STRIDE);
     let ah1 = coopLoadT<coop_mat16x16<f16, A>>(&ca_hi[a1], CA_STRIDE);
     let al1 = coopLoadT<coop_mat16x16<f16, A>>(&ca_lo[a1], CA_STRIDE);
-    var bh = coopLoadT<coop_mat16x16<f16, B>>(&cb_hi[cb], CB_STRIDE);
-    var bl = coopLoadT<coop_mat16x16<f16, B>>(&cb_lo[cb], CB_STRIDE);
-    c00 = coopMultiplyAdd(ah0, bh, c00); c00 = coopMultiplyAdd(ah0, bl, c00); c00 = coopMultiplyAdd(al0, bh, c00);
-    c10 = coopMultiplyAdd(ah1, bh, c10); c10 = coopMultiplyAdd(ah1, bl, c10); c10 = coopMultiplyAdd(al1, bh, c10);
-    bh = coopLoadT<coop_mat16x16<f16, B>>(&cb_hi[cb + 16u], CB_STRIDE);
-    bl = coopLoadT<coop_mat16x16<f16, B>>(&cb_lo[cb + 16u], CB_STRIDE);
-    c01 = coopMultiplyAdd(ah0, bh, c01); c01 = coopMultiplyAdd(ah0, bl, c01); c01 = coopMultiplyAdd(al0, bh, c01);
-    c11 = coopMultiplyAdd(ah1, bh, c11); c11 = coopMultiplyAdd(ah1, bl, c11); c11 = coopMultiplyAdd(al1, bh, c11);
-    bh = coopLoadT<coop_mat16x16<f16, B>>(&cb_hi[cb + 32u], CB_STRIDE);
-    bl = coopLoadT<coop_mat16x16<f16, B>>(&cb_lo[cb + 32u], CB_STRIDE);
-    c02 = coopMultiplyAdd(ah0, bh, c02); c02 = coopMultiplyAdd(ah0, bl, c02); c02 = coopMultiplyAdd(al0, bh, c02);
-    c12 = coopMultiplyAdd(ah1, bh, c12); c12 = coopMultiplyAdd(ah1, bl, c12); c12 = coopMultiplyAdd(al1, bh, c12);
-    bh = coopLoadT<coop_mat16x16<f16, B>>(&cb_hi[cb + 48u], CB_STRIDE);
-    bl = coopLoadT<coop_mat16x16<f16, B>>(&cb_lo[cb + 48u], CB_STRIDE);
-    c03 = coopMultiplyAdd(ah0, bh, c03); c03 = coopMultiplyAdd(ah0, bl, c03); c03 = coopMultiplyAdd(al0, bh, c03);
-    c13 = coopMultiplyAdd(ah1, bh, c13); c13 = coopMultiplyAdd(ah1, bl, c13); c13 = coopMultiplyAdd(al1, bh, c13);
+    let bh0 = coop_b_hi(cb);
+    let bl0 = coop_b_lo(cb);
+    c00 = mma3(ah0, al0, bh0, bl0, c00);
+    c10 = mma3(ah1, al1, bh0, bl0, c10);
+    let bh1 = coop_b_hi(cb + 16u);
+    let bl1 = coop_b_lo(cb + 16u);
+    c01 = mma3(ah0, al0, bh1, bl1, c01);
+    c11 = mma3(ah1, al1, bh1, bl1, c11);
+    let bh2 = coop_b_hi(cb + 32u);
+    let bl2 = coop_b_lo(cb + 32u);
+    c02 = mma3(ah0, al0, bh2, bl2, c02);
+    c12 = mma3(ah1, al1, bh2, bl2, c12);
+    let bh3 = coop_b_hi(cb + 48u);
+    let bl3 = coop_b_lo(cb + 48u);
+    c03 = mma3(ah0, al0, bh3, bl3, c03);
+    c13 = mma3(ah1, al1, bh3, bl3, c13);
     workgroupBarrier();
   }
   let ob = out_bases(o.z);

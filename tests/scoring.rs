@@ -695,14 +695,20 @@ fn gpu_cpu_parity_vec4_tall() {
     parity_variant(SpecShape::default(), &[1, 65, 255, 257, 1000], "parity_vec4_tall", &tall);
     let odd = SpecShape { obs_dim: 30, act_dim: 3, inactive: vec![2], members: 3, ensemble_hidden: vec![132, 200], ..SpecShape::default() };
     parity_variant(odd, &[70, 300], "parity_vec4_tall_odd", &tall);
-    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("vec4_tall_profile"));
+    ensemble_kernel_ran(&tall, "vec4_tall_profile", "dense_vec4_tall");
+}
+
+/// With `opts` (and every dispatch timed), a batch of 300 default-shaped environments runs the
+/// ensemble on the dense kernel `entry` (where the adapter has timestamps).
+fn ensemble_kernel_ran(opts: &GpuOptions, tag: &str, entry: &str) {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed(tag));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
-    let Some(mut gpu) = common::gpu_from(spec.clone(), 300, &GpuOptions { profile: true, ..tall }) else { return };
+    let Some(mut gpu) = common::gpu_from(spec.clone(), 300, &GpuOptions { profile: true, ..opts.clone() }) else { return };
     let labels = epistemic_profile(&mut gpu, &spec, 300, &mut rng);
     if labels.is_empty() {
         return; // no timestamps on this adapter
     }
-    assert!(labels.iter().any(|l| l.ends_with("dense_vec4_tall)")), "no tall kernel ran: {labels:?}");
+    assert!(labels.iter().any(|l| l.ends_with(&format!("{entry})"))), "no {entry} ran: {labels:?}");
 }
 
 /// The tensor-core kernel (`--tensor-split-rows-from`, f16 pairs on cooperative matrices) against
@@ -737,14 +743,7 @@ fn gpu_cpu_parity_tensor_split() {
     parity_variant(SpecShape::default(), &[1, 65, 255, 257, 1000, 4097], "parity_tensor_split", &split);
     let odd = SpecShape { obs_dim: 30, act_dim: 3, inactive: vec![2], members: 3, ensemble_hidden: vec![128, 144], ..SpecShape::default() };
     parity_variant(odd, &[70, 300], "parity_tensor_split_odd", &split);
-    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("tensor_split_profile"));
-    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
-    let Some(mut gpu) = common::gpu_from(spec.clone(), 300, &GpuOptions { profile: true, ..split }) else { return };
-    let labels = epistemic_profile(&mut gpu, &spec, 300, &mut rng);
-    if labels.is_empty() {
-        return; // no timestamps on this adapter
-    }
-    assert!(labels.iter().any(|l| l.ends_with("dense_coop)")), "no tensor-core kernel ran: {labels:?}");
+    ensemble_kernel_ran(&split, "tensor_split_profile", "dense_coop");
 }
 
 /// The ensemble head's default switch: on a software adapter the broadcast head from 256 rows
