@@ -12,6 +12,8 @@ struct Dense {
   in_shift_off: u32, in_scale_off: u32, in_member: u32, flags: u32,
   out_scale_off: u32, out_shift_off: u32, out_member: u32, clip: f32,
   y_off: u32, w_stride: u32, head_quads: u32, head_w4: u32,
+  // the tensor-core kernel's scale of the weights (coop_split.wgsl)
+  coop_scale: f32, _pad0: u32, _pad1: u32, _pad2: u32,
 }
 
 // FLAG_*: mlp.wgsl (prepended by the host)

@@ -14,6 +14,8 @@
 struct Head {
   kin: u32, members: u32, quads: u32, slices: u32,
   x_stride4: u32, x_member4: u32, w_off4: u32, b_off: u32,
+  // the tensor-core head's scale of the folded weights (coop_split.wgsl)
+  coop_scale: f32, _pad0: u32, _pad1: u32, _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> m: Misc;

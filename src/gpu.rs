@@ -14,12 +14,32 @@ use std::sync::mpsc;
 const MLP_WGSL: &str = include_str!("../shaders/mlp.wgsl");
 const DENSE_WGSL: &str = include_str!("../shaders/dense.wgsl");
 const FUSED_WGSL: &str = include_str!("../shaders/fused.wgsl");
+const COOP_SPLIT_WGSL: &str = include_str!("../shaders/coop_split.wgsl");
 const COOP_WGSL: &str = include_str!("../shaders/coop.wgsl");
+const COOP_HEAD_WGSL: &str = include_str!("../shaders/coop_head.wgsl");
+const COOP_ENABLE: &str = "enable f16;\nenable wgpu_cooperative_matrix;";
 
-/// The tensor-core dense kernel's module: its `enable` lines, then mlp.wgsl and dense.wgsl (whose
-/// reads, output map and stores it shares), then coop.wgsl.
+/// The tensor-core dense kernel's module: the `enable` lines, mlp.wgsl and dense.wgsl (whose
+/// reads, output map and stores it shares), the f16 split, coop.wgsl.
 fn coop_source() -> String {
-    format!("enable f16;\nenable wgpu_cooperative_matrix;\n{MLP_WGSL}\n{DENSE_WGSL}\n{COOP_WGSL}")
+    format!("{COOP_ENABLE}\n{MLP_WGSL}\n{DENSE_WGSL}\n{COOP_SPLIT_WGSL}\n{COOP_WGSL}")
+}
+
+/// The tensor-core ensemble head's module: the `enable` lines, common.wgsl and head.wgsl (its
+/// bindings and output), the f16 split, coop_head.wgsl.
+fn coop_head_source() -> String {
+    format!("{COOP_ENABLE}\n{COMMON_WGSL}\n{HEAD_WGSL}\n{COOP_SPLIT_WGSL}\n{COOP_HEAD_WGSL}")
+}
+
+/// The power of two the tensor-core kernels scale weights `w` by before their f16 split: the
+/// largest magnitude to between 2^13 and 2^14 (f16 holds up to 65504), so that the lo halves of
+/// all but the smallest weights stay normal; 1 for all-zero weights.
+fn coop_scale(w: &[f32]) -> f32 {
+    let max = w.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    if !(max.is_finite() && max > 0.0) {
+        return 1.0;
+    }
+    2.0f32.powi((14 - max.log2().ceil() as i32).clamp(-60, 60))
 }
 const COMMON_WGSL: &str = include_str!("../shaders/common.wgsl");
 const SCORES_WGSL: &str = include_str!("../shaders/scores.wgsl");
@@ -64,10 +84,10 @@ const DB_SHARED_BYTES: u32 = 2048 * 16;
 const COOP_SHARED_BYTES: u32 = 2 * (3072 + 2176) * 2 + 2048 * 4;
 /// The tensor-core kernel's k-step (its matrices' k): layers whose k is a multiple of it.
 const COOP_K: usize = 16;
-/// What the tensor-core kernel scales the weights by before their split into f16 (coop.wgsl's
-/// COOP_W_SCALE), and so the largest weight magnitude it takes: f16's largest finite value over it.
-const COOP_W_SCALE: f32 = 256.0;
-pub const COOP_MAX_WEIGHT: f32 = 65504.0 / COOP_W_SCALE;
+/// Rows a workgroup of the tensor-core ensemble head (`ensemble_head_coop`), and the most output
+/// quads it takes (3 blocks of 16 columns).
+const COOP_HEAD_ROWS: u32 = 128;
+const COOP_HEAD_MAX_QUADS: usize = 12;
 const SHALLOW_MAX_K: usize = 48;
 /// Workgroup memory of the 128 x 128 vec4 kernel built at a k-step of `k` with `sets` sets of
 /// tiles (`wa` and `wb` in `dense.wgsl`: 33 and 32 vec4s per k row and set). At k 16 or with two
@@ -196,12 +216,13 @@ pub struct GpuOptions {
     /// the head runs, the layer's inputs are whole vec4s and the partial sums fit one binding;
     /// 6% slower at 65536 rows on an H200 (stop 22, `kernels-h100.md`).
     pub head_fused_rows_from: Option<usize>,
-    /// The batch size from which the layers that [`Tiles::H100`] sends to a 128 x 128 or
-    /// 64 x 64 vec4 kernel, with k a multiple of 16 and every weight below
-    /// [`COOP_MAX_WEIGHT`] in magnitude, run on tensor cores instead (`dense_coop`, coop.wgsl:
-    /// f16 cooperative matrices into f32, each operand split into two f16). Needs the adapter's
-    /// experimental cooperative matrices (16 x 16 x 16, f16 into f32), f16 and subgroups of 32;
-    /// `None`: never.
+    /// The batch size from which the layers that [`Tiles::H100`] sends to a vec4 kernel (64+
+    /// inputs in whole vec4s, 128+ outputs) run on tensor cores instead (`dense_coop`,
+    /// coop.wgsl: f16 cooperative matrices into f32, each operand split into two f16, the
+    /// weights scaled by a power of two first), and so does the ensemble head where its
+    /// members' hidden width is a multiple of 16 and it has at most 48 outputs
+    /// (`ensemble_head_coop`). Needs the adapter's experimental cooperative matrices
+    /// (16 x 16 x 16, f16 into f32), f16 and subgroups of 32; `None`: never.
     pub tensor_split_rows_from: Option<usize>,
 }
 
@@ -721,6 +742,9 @@ struct DenseParams {
     /// `dense_vec4_head`: the head's output quads, and its folded weights' offset in vec4s.
     head_quads: u32,
     head_w4: u32,
+    /// `dense_coop`: the power of two its weights are scaled by before their f16 split.
+    coop_scale: f32,
+    _pad: [u32; 3],
 }
 
 #[repr(C)]
@@ -760,6 +784,9 @@ struct HeadParams {
     x_member4: u32,
     w_off4: u32,
     b_off: u32,
+    /// `ensemble_head_coop`: the power of two the folded weights are scaled by before their split.
+    coop_scale: f32,
+    _pad: [u32; 3],
 }
 
 /// Where the ensemble head's folded weights lie in the weight buffer.
@@ -819,6 +846,9 @@ struct EnsembleEnd {
     _params: Option<wgpu::Buffer>,
     /// With the head: the broadcast head (`ensemble_head_bcast`), for batches from its `from` rows.
     bcast: Option<LargeHead>,
+    /// With the head: the tensor-core head (`ensemble_head_coop`), for batches from its `from`
+    /// rows (before the broadcast head).
+    coop: Option<LargeHead>,
     /// With the head: the last hidden layer and the head fused, for batches of at least its
     /// `from` rows.
     fused: Option<FusedHead>,
@@ -1639,6 +1669,11 @@ impl GpuBackend {
                     out_shift_off: maps.out_shift,
                     out_member: l.n as u32,
                     y_off: y_off as u32,
+                    // the tensor-core kernel's scale of this dispatch's weights
+                    coop_scale: {
+                        let w_first = (l.w_off + s * (l.k * l.w_stride) as u32) as usize;
+                        coop_scale(&pack.data[w_first..w_first + members * l.k * l.w_stride])
+                    },
                     ..Default::default()
                 };
                 let ubuf = uniform(&device, "dense params", std::mem::size_of::<DenseParams>() as u64);
@@ -1669,10 +1704,7 @@ impl GpuBackend {
                         Kernel::Wide | Kernel::Small4 | Kernel::Narrow => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y), (6, y)]),
                     }
                 };
-                // the tensor-core kernel only where every weight survives its scaled f16 split
-                let w_first = (l.w_off + s * (l.k * l.w_stride) as u32) as usize;
-                let w_fit = || pack.data[w_first..w_first + members * l.k * l.w_stride].iter().all(|w| w.abs() < COOP_MAX_WEIGHT);
-                let coop_from = opts.tensor_split_rows_from.filter(|_| w_fit());
+                let coop_from = opts.tensor_split_rows_from;
                 let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s, vec4w: opts.vec4_wide_cols, vec4_db, vec4_tall: opts.vec4_tall, coop_from };
                 let auto = (layer_tiles == Tiles::H100).then_some(shape);
                 let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
@@ -1776,6 +1808,8 @@ impl GpuBackend {
                     x_member4: (cap * h.kin / 4) as u32,
                     w_off4: h.w_off / 4,
                     b_off: h.b_off,
+                    coop_scale: coop_scale(&pack.data[h.w_off as usize..h.w_off as usize + k * h.kin * h.quads * 4]),
+                    ..Default::default()
                 };
                 let ubuf = uniform(&device, "head params", std::mem::size_of::<HeadParams>() as u64);
                 queue.write_buffer(&ubuf, 0, bytemuck::bytes_of(&params));
@@ -1789,6 +1823,12 @@ impl GpuBackend {
                     let pipe = pipeline(&device, &head_src, "ensemble_head_bcast", build);
                     let bind = bind(&device, &pipe, &entries);
                     LargeHead { pipe, bind, label: format!("ensemble head ({}x{a}, {k} members, ensemble_head_bcast)", h.kin), from: bcast_from }
+                });
+                // the tensor-core head, where its 16-input steps and 48 columns hold the head
+                let coop = opts.tensor_split_rows_from.filter(|_| h.kin % COOP_K == 0 && h.quads <= COOP_HEAD_MAX_QUADS).map(|from| {
+                    let pipe = pipeline(&device, &coop_head_source(), "ensemble_head_coop", build);
+                    let bind = bind(&device, &pipe, &entries);
+                    LargeHead { pipe, bind, label: format!("ensemble head ({}x{a}, {k} members, ensemble_head_coop)", h.kin), from }
                 });
                 let fused_from = opts.head_fused_rows_from.unwrap_or(usize::MAX);
                 let fused = match (&last_hidden, fused_from) {
@@ -1854,6 +1894,7 @@ impl GpuBackend {
                     label,
                     _params: Some(ubuf),
                     bcast,
+                    coop,
                     fused,
                 }
             }
@@ -1864,7 +1905,7 @@ impl GpuBackend {
                     &pipe,
                     &[(0, &misc), (1, &weights), (2, &obs_raw), (4, &ens_out), (5, &ens_in), (6, &epis), (7, &pred)],
                 );
-                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None, bcast: None, fused: None }
+                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None, bcast: None, coop: None, fused: None }
             }
         };
         let select_bind = bind(
@@ -2090,6 +2131,10 @@ impl GpuBackend {
             return;
         }
         self.encode_dense(pass, &self.ens_passes, n, "ensemble");
+        if let Some(l) = e.coop.as_ref().filter(|l| n >= l.from) {
+            self.encode_linear(pass, (&l.pipe, &l.bind, &l.label), n, COOP_HEAD_ROWS);
+            return;
+        }
         match e.bcast.as_ref().filter(|l| n >= l.from) {
             Some(l) => self.encode_linear(pass, (&l.pipe, &l.bind, &l.label), n, HEAD_BCAST_ROWS),
             None => self.encode_linear(pass, (&e.pipe, &e.bind, &e.label), n, e.rows),
@@ -2445,22 +2490,41 @@ mod tests {
 mod coop_shader {
     use super::*;
 
-    /// The tensor-core kernel's module (what the host builds where the adapter offers it) parses,
+    /// The tensor-core kernels' modules (what the host builds where the adapter offers them) parse,
     /// validates with every capability and translates to SPIR-V, on any machine.
     #[test]
-    fn coop_module_validates_and_translates() {
-        let src = coop_source();
-        let module = naga::front::wgsl::parse_str(&src).unwrap_or_else(|e| panic!("{}", e.emit_to_string(&src)));
+    fn coop_modules_validate_and_translate() {
+        for (src, entry) in [(coop_source(), "dense_coop"), (coop_head_source(), "ensemble_head_coop")] {
+            validate_and_translate(&src, entry);
+        }
+    }
+
+    fn validate_and_translate(src: &str, entry: &str) {
+        let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{entry}: {}", e.emit_to_string(src)));
         let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
             .validate(&module)
-            .unwrap_or_else(|e| panic!("{}", e.emit_to_string(&src)));
-        assert!(module.entry_points.iter().any(|e| e.name == "dense_coop"));
+            .unwrap_or_else(|e| panic!("{entry}: {}", e.emit_to_string(src)));
+        assert!(module.entry_points.iter().any(|e| e.name == entry));
         let opts = naga::back::spv::Options { lang_version: (1, 3), ..Default::default() };
-        let pipe = naga::back::spv::PipelineOptions { shader_stage: naga::ShaderStage::Compute, entry_point: "dense_coop".into() };
+        let pipe = naga::back::spv::PipelineOptions { shader_stage: naga::ShaderStage::Compute, entry_point: entry.into() };
         let constants = naga::back::PipelineConstants::default();
-        let (module, info) = naga::back::pipeline_constants::process_overrides(&module, &info, Some((naga::ShaderStage::Compute, "dense_coop")), &constants)
+        let (module, info) = naga::back::pipeline_constants::process_overrides(&module, &info, Some((naga::ShaderStage::Compute, entry)), &constants)
             .expect("the overrides' defaults");
         let words = naga::back::spv::write_vec(&module, &info, &opts, Some(&pipe)).expect("SPIR-V");
         assert!(words.len() > 100);
+    }
+
+    /// The weights' scale is a power of two that takes their largest magnitude into
+    /// [2^13, 2^14], for magnitudes on both sides of 1; all-zero weights keep 1.
+    #[test]
+    fn coop_scale_is_a_power_of_two_into_f16s_range() {
+        for max in [3e-5f32, 0.01, 0.0625, 0.3, 1.0, 1.5, 255.0, 4000.0] {
+            let w = [0.5 * max, -max, 0.0, 0.25 * max];
+            let s = coop_scale(&w);
+            assert_eq!(s.log2().fract(), 0.0, "{max}: {s}");
+            let top = max * s;
+            assert!((8192.0..=16384.0).contains(&top), "{max} x {s} = {top}");
+        }
+        assert_eq!(coop_scale(&[0.0, 0.0]), 1.0);
     }
 }

@@ -314,12 +314,14 @@ struct GpuArgs {
     /// (on an H100 the scores pass was 1-2.5% slower with it at 16384-65536 rows, 39% at 4096)]
     #[arg(long)]
     head_bcast_rows_from: Option<usize>,
-    /// The batch size from which the layers the h100 rules send to a 128 x 128 or 64 x 64 vec4
-    /// kernel, with k a multiple of 16 and weights below 255 in magnitude, run on tensor cores
-    /// instead (`dense_coop`: 16 x 16 x 16 cooperative matrices of f16 into f32, each f32 operand
-    /// split into two f16 so that the products keep float32-level accuracy). Needs an adapter with
-    /// wgpu's experimental cooperative matrices, f16 and subgroups of 32 (NVIDIA through Vulkan);
-    /// elsewhere it is an error [default: never]
+    /// The batch size from which the layers the h100 rules send to a vec4 kernel (64+ inputs,
+    /// 128+ outputs: the ensemble's 256x256 layer, the policy's 256x128) and the ensemble head
+    /// (hidden width a multiple of 16, at most 48 outputs) run on tensor cores (`dense_coop`,
+    /// `ensemble_head_coop`: 16 x 16 x 16 cooperative matrices of f16 into f32, each f32 operand
+    /// split into two f16 so that the products keep float32-level accuracy; inputs beyond ±65504
+    /// give non-finite outputs). Needs an adapter with wgpu's experimental cooperative matrices,
+    /// f16 and subgroups of 32 (NVIDIA through Vulkan; `triage adapters` says); elsewhere it is an
+    /// error [default: never]
     #[arg(long)]
     tensor_split_rows_from: Option<usize>,
 }

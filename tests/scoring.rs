@@ -711,10 +711,11 @@ fn ensemble_kernel_ran(opts: &GpuOptions, tag: &str, entry: &str) {
     assert!(labels.iter().any(|l| l.ends_with(&format!("{entry})"))), "no {entry} ran: {labels:?}");
 }
 
-/// The tensor-core kernel (`--tensor-split-rows-from`, f16 pairs on cooperative matrices) against
-/// the CPU, where the adapter offers it: the default shapes from the first row (the ensemble's
-/// 256x256 layer and the policy's 256x128 one take it), and a layer of 144 outputs (a partial
-/// column tile) after one of k = 128; the profile shows it ran. Elsewhere asking for it is a
+/// The tensor-core kernels (`--tensor-split-rows-from`, f16 pairs on cooperative matrices) against
+/// the CPU, where the adapter offers them: the default shapes from the first row (the ensemble's
+/// 256x256 layer, the policy's 256x128 one and the ensemble head take them), and a layer of 144
+/// outputs (a partial column tile) after one of k = 128, with a head of 144 x 29; the profile
+/// shows both ran. Elsewhere asking for it is a
 /// clear error; TRIAGE_REQUIRE_TENSOR_CORES=1 makes a missing offer a failure.
 #[test]
 fn gpu_cpu_parity_tensor_split() {
@@ -744,6 +745,7 @@ fn gpu_cpu_parity_tensor_split() {
     let odd = SpecShape { obs_dim: 30, act_dim: 3, inactive: vec![2], members: 3, ensemble_hidden: vec![128, 144], ..SpecShape::default() };
     parity_variant(odd, &[70, 300], "parity_tensor_split_odd", &split);
     ensemble_kernel_ran(&split, "tensor_split_profile", "dense_coop");
+    ensemble_kernel_ran(&split, "tensor_split_head_profile", "ensemble_head_coop");
 }
 
 /// The ensemble head's default switch: on a software adapter the broadcast head from 256 rows
