@@ -49,6 +49,11 @@
 #       for each of AB_VARIANTS: ';'-separated "name binary [flags...]" (default: the defaults,
 #       and --vec4-tall), so that builds and options compare on one card in one call (carry a
 #       second binary, e.g. target/release/triage-base, to compare builds)
+#   source .device/env.sh && bash scripts/bench-gpu.sh tensor    "$OUT"
+#       the tensor-core kernels (--tensor-split-rows-from): the adapters (whether the card offers
+#       them), their GPU parity test with TRIAGE_REQUIRE_TENSOR_CORES=1 (where the test binary was
+#       carried), every dispatch timed at AB_SIZES with them (TENSOR_FROM, default 1024) and without,
+#       then ROUNDS (default 2) alternating rounds of whole passes, both ways
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
@@ -73,8 +78,8 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|scaling OUT}
-out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|scaling OUT}
+part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|scaling OUT}
+out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|scaling OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
 bundle=${BUNDLE:-.device-bundle}
 sizes=${SIZES:-256,1024,4096,16384}
@@ -217,6 +222,23 @@ case "$part" in
         read -r -a w <<<"$v"
         run "ab-${w[0]}-r$i" "${w[1]}" bench kernels --backends gpu "${gflags[@]}" "${w[@]:2}" --sizes "${AB_SIZES:-4096,65536}" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/ab-${w[0]}-r$i.json"
       done
+      pack
+    done
+    ;;
+  tensor)
+    tfrom=${TENSOR_FROM:-1024}
+    tsz=${AB_SIZES:-4096,65536}
+    run adapters "$triage" adapters
+    if [ -x target/release/scoring-test ]; then
+      TRIAGE_REQUIRE_GPU=1 TRIAGE_REQUIRE_TENSOR_CORES=1 run tensor-parity target/release/scoring-test tensor_split --nocapture
+    fi
+    pack
+    run tensor-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --tensor-split-rows-from "$tfrom" --profile --sizes "$tsz" --budget-s 0.3 --json "$out/tensor-profile.json" --dispatches-json "$out/tensor-dispatches.json"
+    run default-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes "$tsz" --budget-s 0.3 --json "$out/default-profile.json" --dispatches-json "$out/default-dispatches.json"
+    pack
+    for i in $(seq 1 "${ROUNDS:-2}"); do
+      run "tensor-default-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$tsz" --budget-s 0.3 --json "$out/tensor-default-r$i.json"
+      run "tensor-split-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --tensor-split-rows-from "$tfrom" --sizes "$tsz" --budget-s 0.3 --json "$out/tensor-split-r$i.json"
       pack
     done
     ;;

@@ -1984,6 +1984,7 @@ impl GpuBackend {
                     false => format!(", broadcast head asked for but not possible here (no ensemble head, or over {} outputs)", 4 * HEAD_BCAST_MAX_QUADS),
                 }),
                 opts.no_workgroup_zeroing.then(|| ", no workgroup zeroing".to_string()),
+                opts.tensor_split_rows_from.map(|r| format!(", tensor cores (f16 pairs) from {r} rows")),
             ]
             .into_iter()
             .flatten()
