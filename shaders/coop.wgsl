@@ -30,10 +30,7 @@ fn coop_reads(o: Origin, kt: u32) -> CoopReads {
 }
 
 fn coop_store_tiles(t: u32, q: CoopReads) {
-  let ar = t / 4u;
-  let ak = (t % 4u) * 4u;
-  split_a(ar * CA_STRIDE + ak, q.a0);
-  split_a((ar + 64u) * CA_STRIDE + ak, q.a1);
+  split_a_rows(t, q.a0, q.a1);
   let bk = t / 32u;
   let bc = (t % 32u) * 4u;
   split_b(bk * CB_STRIDE + bc, q.b0, p.coop_scale);

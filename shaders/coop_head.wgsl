@@ -35,10 +35,7 @@ fn coop_head_reads(g: u32, kt: u32, t: u32) -> CoopHeadReads {
 }
 
 fn coop_head_store(t: u32, v: CoopHeadReads) {
-  let ar = t / 4u;
-  let ak = (t % 4u) * 4u;
-  split_a(ar * CA_STRIDE + ak, v.a0);
-  split_a((ar + 64u) * CA_STRIDE + ak, v.a1);
+  split_a_rows(t, v.a0, v.a1);
   if (t < 192u) {
     split_b((t / 12u) * CBH_STRIDE + (t % 12u) * 4u, v.b, hp.coop_scale);
   }

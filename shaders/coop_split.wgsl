@@ -43,6 +43,13 @@ fn split_b(i: u32, w: vec4<f32>, scale: f32) {
   cb_lo[i] = s.lo.x; cb_lo[i + 1u] = s.lo.y; cb_lo[i + 2u] = s.lo.z; cb_lo[i + 3u] = s.lo.w;
 }
 
+// Invocation t's two vec4s of a 128-row A tile (rows t / 4 and t / 4 + 64, k quad t % 4), split.
+fn split_a_rows(t: u32, a0: vec4<f32>, a1: vec4<f32>) {
+  let ak = (t % 4u) * 4u;
+  split_a((t / 4u) * CA_STRIDE + ak, a0);
+  split_a((t / 4u + 64u) * CA_STRIDE + ak, a1);
+}
+
 // The A tile's 16 x 16 block from element off (its first row's first k): hi or lo half.
 fn coop_a_hi(off: u32) -> coop_mat16x16<f16, A> {
   return coopLoadT<coop_mat16x16<f16, A>>(&ca_hi[off], CA_STRIDE);
