@@ -18,6 +18,10 @@ const COOP_SPLIT_WGSL: &str = include_str!("../shaders/coop_split.wgsl");
 const COOP_WGSL: &str = include_str!("../shaders/coop.wgsl");
 const COOP_HEAD_WGSL: &str = include_str!("../shaders/coop_head.wgsl");
 const COOP_ENABLE: &str = "enable f16;\nenable wgpu_cooperative_matrix;";
+const COMMON_WGSL: &str = include_str!("../shaders/common.wgsl");
+const SCORES_WGSL: &str = include_str!("../shaders/scores.wgsl");
+const GATES_WGSL: &str = include_str!("../shaders/gates.wgsl");
+const HEAD_WGSL: &str = include_str!("../shaders/head.wgsl");
 
 /// The tensor-core dense kernel's module: the `enable` lines, mlp.wgsl and dense.wgsl (whose
 /// reads, output map and stores it shares), the f16 split, coop.wgsl.
@@ -41,10 +45,6 @@ fn coop_scale(w: &[f32]) -> f32 {
     }
     2.0f32.powi((14 - max.log2().ceil() as i32).clamp(-60, 60))
 }
-const COMMON_WGSL: &str = include_str!("../shaders/common.wgsl");
-const SCORES_WGSL: &str = include_str!("../shaders/scores.wgsl");
-const GATES_WGSL: &str = include_str!("../shaders/gates.wgsl");
-const HEAD_WGSL: &str = include_str!("../shaders/head.wgsl");
 
 /// Largest number of active dims the Mahalanobis kernel holds per invocation.
 pub const MAX_ACTIVE_DIMS: usize = 64;
@@ -334,7 +334,7 @@ struct AutoShape {
     /// ([`GpuOptions::vec4_tall`]).
     vec4_tall: bool,
     /// From how many rows the layer runs on the tensor-core kernel ([`Kernel::Coop`]), where
-    /// it may ([`GpuOptions::tensor_split_rows_from`], the layer's k and weights allowing).
+    /// its shape allows ([`GpuOptions::tensor_split_rows_from`]; [`AutoShape::coop_able`]).
     coop_from: Option<usize>,
 }
 
