@@ -41,12 +41,10 @@ fn coop_store_tiles(t: u32, q: CoopReads) {
 // map and stores, lane l taking block row l / 2, columns 8 (l % 2) .. +7. Every invocation of the
 // workgroup calls it (its barriers).
 fn coop_out(c: coop_mat16x16<f32, C>, o: Origin, s: u32, r0: u32, c0: u32, ob: OutBases) {
-  coopStoreT(c, &cscratch[s * 256u], 16u);
-  workgroupBarrier();
   let lane = o.tid % 32u;
+  let e = coop_to_lanes(c, s, lane);
   let row = lane / 2u;
   let col = (lane % 2u) * 8u;
-  let e = s * 256u + row * 16u + col;
   let back = 1.0 / p.coop_scale;
   let v0 = vec4<f32>(cscratch[e], cscratch[e + 1u], cscratch[e + 2u], cscratch[e + 3u]) * back;
   let v1 = vec4<f32>(cscratch[e + 4u], cscratch[e + 5u], cscratch[e + 6u], cscratch[e + 7u]) * back;

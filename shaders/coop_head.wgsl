@@ -46,9 +46,7 @@ fn coop_head_store(t: u32, v: CoopHeadReads) {
 // c added, pred written) and returns their weighted squared residuals. Every invocation of the
 // workgroup calls it (its barriers).
 fn coop_head_block(c: coop_mat16x16<f32, C>, s: u32, lane: u32, i: u32, c0: u32) -> f32 {
-  coopStoreT(c, &cscratch[s * 256u], 16u);
-  workgroupBarrier();
-  let e = s * 256u + (lane / 2u) * 16u + (lane % 2u) * 8u;
+  let e = coop_to_lanes(c, s, lane);
   let j = c0 + (lane % 2u) * 8u;
   let back = 1.0 / hp.coop_scale;
   var total = 0.0;

@@ -68,6 +68,15 @@ fn coop_b_lo(c: u32, stride: u32) -> coop_mat16x16<f16, B> {
   return coopLoadT<coop_mat16x16<f16, B>>(&cb_lo[c], stride);
 }
 
+// Accumulator c into subgroup s's scratch, for its lanes to read after the barrier: returns where
+// lane l's eight values start (block row l / 2, columns 8 (l % 2) .. +7). Every invocation of the
+// workgroup calls it; the caller ends its reads of the scratch with a barrier before the next call.
+fn coop_to_lanes(c: coop_mat16x16<f32, C>, s: u32, lane: u32) -> u32 {
+  coopStoreT(c, &cscratch[s * 256u], 16u);
+  workgroupBarrier();
+  return s * 256u + (lane / 2u) * 16u + (lane % 2u) * 8u;
+}
+
 // acc + a b over one k-step from the halves: a_hi b_hi + a_hi b_lo + a_lo b_hi.
 fn mma3(ah: coop_mat16x16<f16, A>, al: coop_mat16x16<f16, A>, bh: coop_mat16x16<f16, B>, bl: coop_mat16x16<f16, B>,
         acc: coop_mat16x16<f32, C>) -> coop_mat16x16<f32, C> {

@@ -79,9 +79,10 @@ const FUSED_SHARED_BYTES: u32 = 2048 * 16;
 /// (`da` and `db` in `dense.wgsl`), and the most inputs the shallow one takes (its tiles there
 /// are sized for it).
 const DB_SHARED_BYTES: u32 = 2048 * 16;
-/// The tensor-core kernel's workgroup memory (coop.wgsl): the A and B tiles as f16 pairs and a
-/// 16 x 16 block of f32 for each of its 8 subgroups.
-const COOP_SHARED_BYTES: u32 = 2 * (3072 + 2176) * 2 + 2048 * 4;
+/// The tensor-core kernels' workgroup memory (coop_split.wgsl): the A and B tiles as f16 pairs
+/// and a 16 x 16 block of f32 for each of the 8 subgroups; the head's (coop_head.wgsl) adds one
+/// f32 an invocation. The larger, the head's, is what the adapter must offer.
+const COOP_SHARED_BYTES: u32 = 2 * (3072 + 2176) * 2 + 2048 * 4 + 256 * 4;
 /// The tensor-core kernel's k-step (its matrices' k): layers whose k is a multiple of it.
 const COOP_K: usize = 16;
 /// Rows a workgroup of the tensor-core ensemble head (`ensemble_head_coop`), and the most output

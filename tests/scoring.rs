@@ -698,8 +698,8 @@ fn gpu_cpu_parity_vec4_tall() {
     ensemble_kernel_ran(&tall, "vec4_tall_profile", "dense_vec4_tall");
 }
 
-/// With `opts` (and every dispatch timed), a batch of 300 default-shaped environments runs the
-/// ensemble on the dense kernel `entry` (where the adapter has timestamps).
+/// With `opts` (and every dispatch timed), a batch of 300 default-shaped environments runs one of
+/// the ensemble's dispatches on the kernel `entry` (where the adapter has timestamps).
 fn ensemble_kernel_ran(opts: &GpuOptions, tag: &str, entry: &str) {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed(tag));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
@@ -715,8 +715,8 @@ fn ensemble_kernel_ran(opts: &GpuOptions, tag: &str, entry: &str) {
 /// the CPU, where the adapter offers them: the default shapes from the first row (the ensemble's
 /// 256x256 layer, the policy's 256x128 one and the ensemble head take them), and a layer of 144
 /// outputs (a partial column tile) after one of k = 128, with a head of 144 x 29; the profile
-/// shows both ran. Elsewhere asking for it is a
-/// clear error; TRIAGE_REQUIRE_TENSOR_CORES=1 makes a missing offer a failure.
+/// shows both ran. Elsewhere asking for them is a clear error; TRIAGE_REQUIRE_TENSOR_CORES=1
+/// makes a missing offer a failure.
 #[test]
 fn gpu_cpu_parity_tensor_split() {
     let split = GpuOptions { tiles: common::Tiles::H100, tensor_split_rows_from: Some(0), ..common::gpu_options() };
