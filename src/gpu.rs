@@ -1382,6 +1382,22 @@ fn pipeline_with(device: &wgpu::Device, source: &str, entry: &str, build: Shader
     })
 }
 
+/// [`pipeline`] for the experimental tensor-core kernels: a shader or pipeline the driver
+/// rejects (validation or an internal compile error) comes back as a configuration error that
+/// names the option, not as wgpu's uncaptured-error panic.
+fn checked_pipeline(device: &wgpu::Device, source: &str, entry: &str, build: ShaderBuild, info: &AdapterSummary) -> Result<wgpu::ComputePipeline> {
+    let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
+    let internal = device.push_error_scope(wgpu::ErrorFilter::Internal);
+    let pipe = pipeline(device, source, entry, build);
+    let errors = [pollster::block_on(internal.pop()), pollster::block_on(validation.pop())];
+    match errors.into_iter().flatten().next() {
+        None => Ok(pipe),
+        Some(e) => Err(TriageError::Config(format!(
+            "--tensor-split-rows-from: {info} rejected the tensor-core kernel {entry} ({e}); run without it"
+        ))),
+    }
+}
+
 pub(crate) fn bind(device: &wgpu::Device, pipe: &wgpu::ComputePipeline, entries: &[(u32, &wgpu::Buffer)]) -> wgpu::BindGroup {
     let layout = pipe.get_bind_group_layout(0);
     let e: Vec<wgpu::BindGroupEntry> =
@@ -1557,9 +1573,11 @@ impl GpuBackend {
             )));
         }
         let coop_src = coop_source();
+        let mut coop_pipe =
+            opts.tensor_split_rows_from.map(|_| checked_pipeline(&device, &coop_src, Kernel::Coop.entry(), build, &info)).transpose()?;
         let dense_pipes = Kernel::ALL.map(|k| {
             if k == Kernel::Coop {
-                return opts.tensor_split_rows_from.is_some().then(|| pipeline(&device, &coop_src, k.entry(), build));
+                return coop_pipe.take();
             }
             let constants: &[(&str, f64)] = match k {
                 Kernel::Vec4 => &wide,
@@ -1826,11 +1844,15 @@ impl GpuBackend {
                     LargeHead { pipe, bind, label: format!("ensemble head ({}x{a}, {k} members, ensemble_head_bcast)", h.kin), from: bcast_from }
                 });
                 // the tensor-core head, where its 16-input steps and 48 columns hold the head
-                let coop = opts.tensor_split_rows_from.filter(|_| h.kin % COOP_K == 0 && h.quads <= COOP_HEAD_MAX_QUADS).map(|from| {
-                    let pipe = pipeline(&device, &coop_head_source(), "ensemble_head_coop", build);
-                    let bind = bind(&device, &pipe, &entries);
-                    LargeHead { pipe, bind, label: format!("ensemble head ({}x{a}, {k} members, ensemble_head_coop)", h.kin), from }
-                });
+                let coop = opts
+                    .tensor_split_rows_from
+                    .filter(|_| h.kin % COOP_K == 0 && h.quads <= COOP_HEAD_MAX_QUADS)
+                    .map(|from| {
+                        let pipe = checked_pipeline(&device, &coop_head_source(), "ensemble_head_coop", build, &info)?;
+                        let bind = bind(&device, &pipe, &entries);
+                        Ok::<_, TriageError>(LargeHead { pipe, bind, label: format!("ensemble head ({}x{a}, {k} members, ensemble_head_coop)", h.kin), from })
+                    })
+                    .transpose()?;
                 let fused_from = opts.head_fused_rows_from.unwrap_or(usize::MAX);
                 let fused = match (&last_hidden, fused_from) {
                     (_, usize::MAX) | (None, _) => None,
