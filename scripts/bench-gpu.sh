@@ -54,6 +54,10 @@
 #       them), their GPU parity test with TRIAGE_REQUIRE_TENSOR_CORES=1 (where the test binary was
 #       carried), every dispatch timed at AB_SIZES with them (TENSOR_FROM, default 1024) and without,
 #       then ROUNDS (default 2) alternating rounds of whole passes, both ways
+#   source .device/env.sh && bash scripts/bench-gpu.sh mps       "$OUT"
+#       issue 7's groups with CUDA's Multi-Process Service: at RATIO_N (default 4096) the plain loop
+#       without MPS; then, with an MPS daemon for this command only, MPS_GROUPS (default 2)
+#       groups, the plain loop, bare MJX and the JAX reference (RATIO_REF=0 skips it)
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
@@ -78,8 +82,8 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|scaling OUT}
-out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|scaling OUT}
+part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|mps|scaling OUT}
+out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|mps|scaling OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
 bundle=${BUNDLE:-.device-bundle}
 sizes=${SIZES:-256,1024,4096,16384}
@@ -224,6 +228,40 @@ case "$part" in
       done
       pack
     done
+    ;;
+  mps)
+    # issue 7's round trip hidden by groups whose MJX steps overlap on the GPU. Without help the
+    # groups' worker processes have a CUDA context each, and the GPU runs their steps in turn
+    # (stop 11); CUDA's Multi-Process Service (MPS, a user-space daemon that leaves the card's
+    # settings alone and ends with this command) runs them in one shared context, so that one
+    # group's kernels can run beside another's. At RATIO_N (default 4096): the plain loop
+    # without MPS, then with MPS the plain loop, MPS_GROUPS (default 2) groups, bare MJX
+    # through the worker and the JAX reference (RATIO_REF=0 skips it)
+    n=${RATIO_N:-4096}
+    g=${MPS_GROUPS:-2}
+    ctl=$(command -v nvidia-cuda-mps-control || true)
+    if [ -z "$ctl" ]; then
+      echo "no nvidia-cuda-mps-control on this machine: nothing to measure" | tee "$out/mps-missing.txt"
+      exit 0
+    fi
+    engine_loop "plain-g1" "$n" --spin-wait
+    pack
+    export CUDA_MPS_PIPE_DIRECTORY=/tmp/triage-mps-pipe CUDA_MPS_LOG_DIRECTORY=/tmp/triage-mps-log
+    mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+    "$ctl" -d
+    echo "   mps control daemon: rc $?"
+    engine_loop "mps-g$g" "$n" --spin-wait --groups "$g"
+    echo get_server_list | "$ctl" >"$out/mps-servers.txt" 2>&1
+    pack
+    engine_loop "mps-g1" "$n" --spin-wait
+    run "mps-physics" "$triage" bench physics --physics "$physics" --sizes "$n" --steps "$steps" --json "$out/mps-physics.json"
+    pack
+    if [ "${RATIO_REF:-1}" = 1 ]; then
+      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "mps-jax-reference" "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "$n" --steps "$steps" --json "$out/mps-jax-reference.json"
+    fi
+    echo quit | "$ctl"
+    cp "$CUDA_MPS_LOG_DIRECTORY"/*.log "$out/" 2>/dev/null
+    pack
     ;;
   tensor)
     tfrom=${TENSOR_FROM:-1024}
