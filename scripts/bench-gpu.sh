@@ -250,6 +250,15 @@ case "$part" in
     mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
     "$ctl" -d
     echo "   mps control daemon: rc $?"
+    # a client must reach the MPS server (its binary beside the control daemon's) within a
+    # minute, else the daemon goes and this part ends
+    if ! timeout 60 "$TRIAGE_PYTHON" -c "import jax; print(jax.devices())" >"$out/mps-client.log" 2>&1; then
+      echo "no MPS client came up (mps-client.log); ending the mps part" | tee -a "$out/mps-client.log"
+      echo quit | "$ctl"
+      cp "$CUDA_MPS_LOG_DIRECTORY"/*.log "$out/" 2>/dev/null
+      pack
+      exit 0
+    fi
     engine_loop "mps-g$g" "$n" --spin-wait --groups "$g"
     echo get_server_list | "$ctl" >"$out/mps-servers.txt" 2>&1
     pack
