@@ -2538,6 +2538,35 @@ mod coop_shader {
         assert!(words.len() > 100);
     }
 
+    /// A module the device rejects comes back from `checked_pipeline` as a configuration error
+    /// that names the kernel and the option (not wgpu's uncaptured-error panic), and a valid one
+    /// builds; on the default adapter (lavapipe in CI; skipped where there is none, unless
+    /// TRIAGE_REQUIRE_GPU=1).
+    #[test]
+    fn a_rejected_tensor_core_module_is_a_configuration_error() {
+        let opts = GpuOptions { allow_software: true, ..Default::default() };
+        let adapter = match select_adapter(&opts) {
+            Ok(a) => a,
+            Err(e) if std::env::var("TRIAGE_REQUIRE_GPU").as_deref() != Ok("1") => return eprintln!("SKIPPED: {e}"),
+            Err(e) => panic!("TRIAGE_REQUIRE_GPU=1 but {e}"),
+        };
+        let info = summary(&adapter.get_info());
+        let (device, _queue) = open_device(&adapter, &info, wgpu::Features::empty()).expect("a device");
+        let build = ShaderBuild { unchecked: false, zero_workgroup: true };
+        let good = "@group(0) @binding(0) var<storage, read_write> v: array<f32>;\n\
+                    @compute @workgroup_size(64) fn k(@builtin(global_invocation_id) g: vec3<u32>) { v[g.x] = 2.0 * v[g.x]; }";
+        assert!(checked_pipeline(&device, good, "k", build, &info).is_ok());
+        // one undefined function: a shader-module error; then a type error: a validation error
+        for bad in [good.replace("2.0 * v[g.x]", "undefined_fn(v[g.x])"), good.replace("2.0 * v[g.x]", "g.x")] {
+            match checked_pipeline(&device, &bad, "k", build, &info) {
+                Err(TriageError::Config(m)) => {
+                    assert!(m.contains("--tensor-split-rows-from") && m.contains("rejected the tensor-core kernel k"), "{m}")
+                }
+                other => panic!("expected a configuration error, got {:?}", other.map(|_| ())),
+            }
+        }
+    }
+
     /// The weights' scale is a power of two that takes their largest magnitude into
     /// [2^13, 2^14], for magnitudes on both sides of 1; all-zero weights keep 1.
     #[test]
