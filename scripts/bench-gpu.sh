@@ -116,6 +116,20 @@ engine_loop() {
   run "$name" "$triage" bench pipeline --backend gpu "${gflags[@]}" "${lflags[@]}" "$@" --physics "$physics" --bundle "$bundle" --sizes "$sizes" --steps "$steps" --json "$out/$name.json"
 }
 
+# bare MJX through the worker: NAME at SIZES (more `bench physics` flags after), into OUT/NAME.json
+bare_physics() {
+  local name=$1 sizes=$2
+  shift 2
+  run "$name" "$triage" bench physics --physics "$physics" "$@" --sizes "$sizes" --steps "$steps" --json "$out/$name.json"
+}
+
+# the pure-JAX reference: NAME at SIZES (more flags after, e.g. --decide-only), into OUT/NAME.json
+jax_reference() {
+  local name=$1 sizes=$2
+  shift 2
+  PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "$name" "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench "$@" --bundle "$bundle" --policy "$pol" --sizes "$sizes" --steps "$steps" --json "$out/$name.json"
+}
+
 # OUT packed into OUT/all.tgz (the device returns at most 8 files; a part that may run out of
 # time packs after each round, so that a killed run still returns what it finished)
 pack() {
@@ -162,7 +176,7 @@ case "$part" in
     pack
     # the same scoring in JAX/XLA on this card (JAX_DECIDE=0 skips it)
     if [ "${JAX_DECIDE:-1}" = 1 ]; then
-      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "${JAX_SIZES:-256,4096,65536}" --steps "$steps" --json "$out/jax-decide.json"
+      jax_reference jax-decide "${JAX_SIZES:-256,4096,65536}" --decide-only
     fi
     ;;
 esac
@@ -184,14 +198,14 @@ case "$part" in
     fi
     # bare MJX through the worker (the reference part also times bare MJX, in its own process)
     if [ "${PHYSICS_BENCH:-1}" = 1 ]; then
-      run physics "$triage" bench physics --physics "$physics" --sizes "$sizes" --steps "$steps" --json "$out/physics.json"
-      [ "${PHYSICS_PIPES:-1}" = 1 ] && run physics-pipes "$triage" bench physics --physics "$physics" --transport pipe --sizes "$sizes" --steps "$steps" --json "$out/physics-pipes.json"
+      bare_physics physics "$sizes"
+      [ "${PHYSICS_PIPES:-1}" = 1 ] && bare_physics physics-pipes "$sizes" --transport pipe
     fi
     ;;
   kernels) ;;
   reference)
-    PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "$sizes,65536" --steps "$steps" --json "$out/jax-decide.json"
-    PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-reference "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "${REF_SIZES:-$sizes}" --steps "$steps" --json "$out/jax-reference.json"
+    jax_reference jax-decide "$sizes,65536" --decide-only
+    jax_reference jax-reference "${REF_SIZES:-$sizes}"
     ;;
   ratio)
     # interleaved rounds at one size, so that the machine's drift in MJX's speed (15-20% between
@@ -200,9 +214,9 @@ case "$part" in
     n=${RATIO_N:-4096}
     for i in $(seq 1 "${ROUNDS:-3}"); do
       engine_loop "pipeline-tuned-r$i" "$n" --spin-wait
-      run "physics-r$i" "$triage" bench physics --physics "$physics" --sizes "$n" --steps "$steps" --json "$out/physics-r$i.json"
+      bare_physics "physics-r$i" "$n"
       if [ "${RATIO_REF:-1}" = 1 ]; then
-        PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "jax-reference-r$i" "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "$n" --steps "$steps" --json "$out/jax-reference-r$i.json"
+        jax_reference "jax-reference-r$i" "$n"
       fi
       pack
     done
@@ -248,29 +262,31 @@ case "$part" in
     pack
     export CUDA_MPS_PIPE_DIRECTORY=/tmp/triage-mps-pipe CUDA_MPS_LOG_DIRECTORY=/tmp/triage-mps-log
     mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+    # the daemon stopped, its logs kept with the results
+    mps_quit() {
+      echo quit | "$ctl"
+      cp "$CUDA_MPS_LOG_DIRECTORY"/*.log "$out/" 2>/dev/null
+      pack
+    }
     "$ctl" -d
     echo "   mps control daemon: rc $?"
     # a client must reach the MPS server (its binary beside the control daemon's) within a
     # minute, else the daemon goes and this part ends
     if ! timeout 60 "$TRIAGE_PYTHON" -c "import jax; print(jax.devices())" >"$out/mps-client.log" 2>&1; then
       echo "no MPS client came up (mps-client.log); ending the mps part" | tee -a "$out/mps-client.log"
-      echo quit | "$ctl"
-      cp "$CUDA_MPS_LOG_DIRECTORY"/*.log "$out/" 2>/dev/null
-      pack
+      mps_quit
       exit 0
     fi
     engine_loop "mps-g$g" "$n" --spin-wait --groups "$g"
     echo get_server_list | "$ctl" >"$out/mps-servers.txt" 2>&1
     pack
     engine_loop "mps-g1" "$n" --spin-wait
-    run "mps-physics" "$triage" bench physics --physics "$physics" --sizes "$n" --steps "$steps" --json "$out/mps-physics.json"
+    bare_physics "mps-physics" "$n"
     pack
     if [ "${RATIO_REF:-1}" = 1 ]; then
-      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "mps-jax-reference" "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --bundle "$bundle" --policy "$pol" --sizes "$n" --steps "$steps" --json "$out/mps-jax-reference.json"
+      jax_reference "mps-jax-reference" "$n"
     fi
-    echo quit | "$ctl"
-    cp "$CUDA_MPS_LOG_DIRECTORY"/*.log "$out/" 2>/dev/null
-    pack
+    mps_quit
     ;;
   tensor)
     tfrom=${TENSOR_FROM:-1024}
@@ -302,7 +318,7 @@ case "$part" in
       if [ "${#valt[@]}" -gt 0 ]; then
         run "kernels-vs-alt-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" "${valt[@]}" --sizes "$vsz" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vs-alt-r$i.json"
       fi
-      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "jax-decide-r$i" "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "$vsz" --steps "$steps" --json "$out/jax-decide-r$i.json"
+      jax_reference "jax-decide-r$i" "$vsz" --decide-only
       pack
     done
     ;;
@@ -378,7 +394,7 @@ case "$part" in
         pack
       fi
       if [ "${JAX_DECIDE:-1}" = 1 ]; then
-        PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run jax-decide "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench --decide-only --bundle "$bundle" --policy "$pol" --sizes "${JAX_SIZES:-4096,65536}" --steps "$steps" --json "$out/jax-decide.json"
+        jax_reference jax-decide "${JAX_SIZES:-4096,65536}" --decide-only
       fi
       pack
       PLAIN_SIZES=$hs plain "plain-r2"
