@@ -58,6 +58,9 @@
 #       issue 7's groups with CUDA's Multi-Process Service: at RATIO_N (default 4096) the plain loop
 #       without MPS; then, with an MPS daemon for this command only, MPS_GROUPS (default 2)
 #       groups, the plain loop, bare MJX and the JAX reference (RATIO_REF=0 skips it)
+#   source .device/env.sh && bash scripts/bench-gpu.sh first     "$OUT"
+#       a session's first call where device time may run short: the tensor part with one round
+#       and no per-dispatch profiles, then the mps part, packed into OUT/tensor.tgz and OUT/mps.tgz
 #   source .device/env.sh && bash scripts/bench-gpu.sh scaling   "$OUT"
 #       the engine's loop on 1, 2, 4 and 8 GPUs (as many as the host has) at 4096 environments per GPU
 #
@@ -82,8 +85,8 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|mps|scaling OUT}
-out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|mps|scaling OUT}
+part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|mps|first|scaling OUT}
+out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|mps|first|scaling OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
 bundle=${BUNDLE:-.device-bundle}
 sizes=${SIZES:-256,1024,4096,16384}
@@ -135,7 +138,7 @@ jax_reference() {
 pack() {
   local tmp
   tmp=$(mktemp)
-  tar czf "$tmp" -C "$out" --exclude all.tgz . && mv "$tmp" "$out/all.tgz"
+  tar czf "$tmp" -C "$out" --exclude all.tgz . && mv "$tmp" "${PACK_TO:-$out/all.tgz}"
 }
 
 nvidia-smi --query-gpu=index,name,pci.bus_id,memory.total,driver_version --format=csv >"$out/gpus.csv" 2>&1
@@ -256,6 +259,7 @@ case "$part" in
     ctl=$(command -v nvidia-cuda-mps-control || true)
     if [ -z "$ctl" ]; then
       echo "no nvidia-cuda-mps-control on this machine: nothing to measure" | tee "$out/mps-missing.txt"
+      pack
       exit 0
     fi
     engine_loop "plain-g1" "$n" --spin-wait
@@ -296,14 +300,27 @@ case "$part" in
       TRIAGE_REQUIRE_GPU=1 TRIAGE_REQUIRE_TENSOR_CORES=1 run tensor-parity target/release/scoring-test tensor_split --nocapture
     fi
     pack
-    run tensor-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --tensor-split-rows-from "$tfrom" --profile --sizes "$tsz" --budget-s 0.3 --json "$out/tensor-profile.json" --dispatches-json "$out/tensor-dispatches.json"
-    run default-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes "$tsz" --budget-s 0.3 --json "$out/default-profile.json" --dispatches-json "$out/default-dispatches.json"
-    pack
+    if [ "${TENSOR_PROFILE:-1}" = 1 ]; then
+      run tensor-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --tensor-split-rows-from "$tfrom" --profile --sizes "$tsz" --budget-s 0.3 --json "$out/tensor-profile.json" --dispatches-json "$out/tensor-dispatches.json"
+      run default-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes "$tsz" --budget-s 0.3 --json "$out/default-profile.json" --dispatches-json "$out/default-dispatches.json"
+      pack
+    fi
     for i in $(seq 1 "${ROUNDS:-2}"); do
       run "tensor-default-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$tsz" --budget-s 0.3 --json "$out/tensor-default-r$i.json"
       run "tensor-split-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --tensor-split-rows-from "$tfrom" --sizes "$tsz" --budget-s 0.3 --json "$out/tensor-split-r$i.json"
       pack
     done
+    ;;
+  first)
+    # the first call of a session whose device time may be short, most telling first: the tensor
+    # part without its per-dispatch profiles and with one round (issue 2), then the mps part
+    # (issue 7). Each part works in its own folder under /tmp and packs into OUT/tensor.tgz and
+    # OUT/mps.tgz as it goes, so that what comes back stays within the device's 8 files even
+    # when the call is cut off
+    scratch=$(mktemp -d /tmp/triage-first.XXXXXX)
+    TENSOR_PROFILE=0 ROUNDS=${ROUNDS:-1} PACK_TO="$out/tensor.tgz" bash "$0" tensor "$scratch/t"
+    PACK_TO="$out/mps.tgz" bash "$0" mps "$scratch/m"
+    exit 0
     ;;
   versus)
     # issue 2's comparison on one card: ROUNDS (default 3) alternating rounds of the engine's
@@ -516,7 +533,7 @@ case "$part" in
     done
     ;;
   *)
-    echo "bench-gpu.sh: unknown part '$part' (engine, kernels, loop, reference, ratio, versus, probe, variants or scaling)" >&2
+    echo "bench-gpu.sh: unknown part '$part' (engine, kernels, loop, reference, ratio, versus, probe, variants, memory, ab, tensor, mps, first or scaling)" >&2
     exit 2
     ;;
 esac
