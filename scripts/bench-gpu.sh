@@ -53,7 +53,8 @@
 #       the tensor-core kernels (--tensor-split-rows-from): the adapters (whether the card offers
 #       them), their GPU parity test with TRIAGE_REQUIRE_TENSOR_CORES=1 (where the test binary was
 #       carried), every dispatch timed at AB_SIZES with them (TENSOR_FROM, default 1024) and without,
-#       then ROUNDS (default 2) alternating rounds of whole passes, both ways
+#       then ROUNDS (default 2) alternating rounds of whole passes, both ways (TENSOR_PROFILE=0
+#       skips the per-dispatch runs)
 #   source .device/env.sh && bash scripts/bench-gpu.sh mps       "$OUT"
 #       issue 7's groups with CUDA's Multi-Process Service: at RATIO_N (default 4096) the plain loop
 #       without MPS; then, with an MPS daemon for this command only, MPS_GROUPS (default 2)
@@ -80,7 +81,7 @@
 # LOOP_SIZES and SIZES2 (the plain loop's sizes, and the tuned ones'; empty skips), GROUPS2=1 (also 2 groups),
 # FUSED_LOOP=1 (also the tuned loop with --tiles fused), PIPES_LOOP=0 (not stop 11's loop),
 # PHYSICS_PIPES=0 (bare MJX through the shared file only), MEM_FLAGS (the memory part's adapter flags),
-# REF_SIZES (the full reference loop's sizes; default SIZES), PROBE_STEPS (the probe's timed steps, default 30); for a dry
+# REF_SIZES (the full reference loop's sizes; default SIZES), PACK_TO (where pack writes, default OUT/all.tgz), PROBE_STEPS (the probe's timed steps, default 30); for a dry
 # run on a machine without a GPU: PHYSICS=mujoco GPU_FLAGS=--allow-software SIZES=64 STEPS=3.
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
