@@ -86,8 +86,9 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-part=${1:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|mps|first|scaling OUT}
-out=${2:?usage: bench-gpu.sh engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|mps|first|scaling OUT}
+parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|mps|first|scaling"
+part=${1:?usage: bench-gpu.sh $parts OUT}
+out=${2:?usage: bench-gpu.sh $parts OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
 bundle=${BUNDLE:-.device-bundle}
 sizes=${SIZES:-256,1024,4096,16384}
@@ -134,8 +135,8 @@ jax_reference() {
   PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "$name" "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench "$@" --bundle "$bundle" --policy "$pol" --sizes "$sizes" --steps "$steps" --json "$out/$name.json"
 }
 
-# OUT packed into OUT/all.tgz (the device returns at most 8 files; a part that may run out of
-# time packs after each round, so that a killed run still returns what it finished)
+# OUT packed into OUT/all.tgz, or PACK_TO where given (the device returns at most 8 files; a part
+# that may run out of time packs after each round, so that a killed run still returns what it finished)
 pack() {
   local tmp
   tmp=$(mktemp)
@@ -534,7 +535,7 @@ case "$part" in
     done
     ;;
   *)
-    echo "bench-gpu.sh: unknown part '$part' (engine, kernels, loop, reference, ratio, versus, probe, variants, memory, ab, tensor, mps, first or scaling)" >&2
+    echo "bench-gpu.sh: unknown part '$part' (one of $parts)" >&2
     exit 2
     ;;
 esac
