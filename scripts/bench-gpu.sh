@@ -53,8 +53,8 @@
 #       the tensor-core kernels (--tensor-split-rows-from): the adapters (whether the card offers
 #       them), their GPU parity test with TRIAGE_REQUIRE_TENSOR_CORES=1 (where the test binary was
 #       carried), every dispatch timed at AB_SIZES with them (TENSOR_FROM, default 1024) and without,
-#       then ROUNDS (default 2) alternating rounds of whole passes, both ways (TENSOR_PROFILE=0
-#       skips the per-dispatch runs)
+#       then ROUNDS (default 2) alternating rounds of whole passes, both ways and with the head
+#       over every output (--head-all-outputs) (TENSOR_PROFILE=0 skips the per-dispatch runs)
 #   source .device/env.sh && bash scripts/bench-gpu.sh mps       "$OUT"
 #       issue 7's groups with CUDA's Multi-Process Service: at RATIO_N (default 4096) the plain loop
 #       without MPS; then, with an MPS daemon for this command only, MPS_GROUPS (default 2)
@@ -310,6 +310,8 @@ case "$part" in
     for i in $(seq 1 "${ROUNDS:-2}"); do
       run "tensor-default-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$tsz" --budget-s 0.3 --json "$out/tensor-default-r$i.json"
       run "tensor-split-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --tensor-split-rows-from "$tfrom" --sizes "$tsz" --budget-s 0.3 --json "$out/tensor-split-r$i.json"
+      # and the head over every output on every call (before stop 29's head of G's outputs)
+      run "tensor-all-outputs-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --head-all-outputs --sizes "$tsz" --budget-s 0.3 --json "$out/tensor-all-outputs-r$i.json"
       pack
     done
     ;;

@@ -14,8 +14,10 @@
 struct Head {
   kin: u32, members: u32, quads: u32, slices: u32,
   x_stride4: u32, x_member4: u32, w_off4: u32, b_off: u32,
-  // the tensor-core head's scale of the folded weights (coop_split.wgsl)
-  coop_scale: f32, _pad0: u32, _pad1: u32, _pad2: u32,
+  // the tensor-core head's scale of the folded weights (coop_split.wgsl); the outputs (columns
+  // of the folded weights: all of A for the prediction, G's for the score alone) and where
+  // column c's index into A lies (as a float)
+  coop_scale: f32, cols: u32, cols_off: u32, _pad0: u32,
 }
 
 @group(0) @binding(0) var<uniform> m: Misc;
@@ -47,11 +49,13 @@ fn hidden(r: u32, off: u32) -> vec4<f32> {
   return h4[min(r, m.n - 1u) * hp.x_stride4 + off];
 }
 
-// One output: the partial sums' total plus c; pred written, the weighted squared residual
-// returned (zero outside the batch or the outputs).
-fn finish(i: u32, j: u32, v: f32) -> f32 {
-  if (i >= m.n || j >= m.a_dim) { return 0.0; }
-  let p = v + wts[hp.b_off + j];
+// One output, column c of the folded weights: the partial sums' total plus c's bias; pred
+// written (at c's index j into A), the weighted squared residual returned (zero outside the
+// batch or the outputs).
+fn finish(i: u32, c: u32, v: f32) -> f32 {
+  if (i >= m.n || c >= hp.cols) { return 0.0; }
+  let p = v + wts[hp.b_off + c];
+  let j = u32(wts[hp.cols_off + c]);
   pred[i * m.a_dim + j] = p;
   let a = u32(wts[m.active_off + j]);
   let res = p - (obs[i * m.obs_dim + a] - ens_in[i * (m.obs_dim + m.act_dim) + a]);

@@ -170,6 +170,10 @@ pub struct GpuOptions {
     /// Run the ensemble's last layer per member and the epistemic kernel after it, instead of
     /// the one-dispatch head (`ensemble_head`); for comparison in benchmarks and tests.
     pub split_head: bool,
+    /// The ensemble head computes every output of the mean prediction on every call, as it must
+    /// where the prediction is read; by default a call that wants only the epistemic score (the
+    /// step, `scores`, `epistemic` without a prediction) computes only the outputs in G.
+    pub head_all_outputs: bool,
     /// The batch size from which the Mahalanobis score runs one invocation per environment
     /// (below it: one lane per active dim). Default [`MAHAL_ROWS_FROM`] on a hardware adapter,
     /// 0 (always) on a software one.
@@ -787,15 +791,43 @@ struct HeadParams {
     b_off: u32,
     /// `ensemble_head_coop`: the power of two the folded weights are scaled by before their split.
     coop_scale: f32,
-    _pad: [u32; 3],
+    /// The head's outputs (columns of the folded weights).
+    cols: u32,
+    /// Where, in the weight buffer, column c's active dim (its index in A) lies, as a float.
+    cols_off: u32,
+    _pad: u32,
 }
 
-/// Where the ensemble head's folded weights lie in the weight buffer.
+/// Where the ensemble head's folded weights lie in the weight buffer, and which of the mean
+/// prediction's outputs (indices into A) their columns are.
 struct HeadWeights {
     kin: usize,
     quads: usize,
     w_off: u32,
     b_off: u32,
+    cols: usize,
+    cols_off: u32,
+}
+
+impl HeadWeights {
+    /// The head kernels' parameters for these weights (`slices` for `ensemble_head`).
+    fn params(&self, members: usize, cap: usize, data: &[f32]) -> HeadParams {
+        let w = &data[self.w_off as usize..self.w_off as usize + members * self.kin * self.quads * 4];
+        HeadParams {
+            kin: self.kin as u32,
+            members: members as u32,
+            quads: self.quads as u32,
+            slices: (HEAD_INVOCATIONS / (4 * self.quads)) as u32,
+            x_stride4: (self.kin / 4) as u32,
+            x_member4: (cap * self.kin / 4) as u32,
+            w_off4: self.w_off / 4,
+            b_off: self.b_off,
+            coop_scale: coop_scale(w),
+            cols: self.cols as u32,
+            cols_off: self.cols_off,
+            _pad: 0,
+        }
+    }
 }
 
 /// Whether the ensemble head (`ensemble_head`) can stand for the last layer of these members
@@ -809,30 +841,33 @@ fn head_fits(members: &[&Mlp]) -> bool {
 
 /// Packs the ensemble head's folded weights (f64 on the host, then f32): the members' last
 /// layers stacked by input, each scaled by its output scale and 1/K, columns padded to whole
-/// vec4s; and the bias, the mean over members of `b_z * s_z + t_z`.
-fn pack_head(p: &mut Packer, members: &[&Mlp]) -> HeadWeights {
+/// vec4s; and the bias, the mean over members of `b_z * s_z + t_z`. Only the outputs `cols`
+/// (indices into A), in that order: every output for the mean prediction, the distinct reliable
+/// dims G where only the epistemic score is wanted.
+fn pack_head(p: &mut Packer, members: &[&Mlp], cols: &[usize]) -> HeadWeights {
     let kf = members.len() as f64;
     let l0 = members[0].layers.last().expect("head_fits: at least two layers");
     let (kin, n) = (l0.inputs, l0.outputs);
-    let quads = n.div_ceil(4);
+    let quads = cols.len().div_ceil(4);
     let mut w = vec![0.0f32; members.len() * kin * quads * 4];
-    let mut c = vec![0.0f64; n];
+    let mut c = vec![0.0f64; cols.len()];
     for (z, m) in members.iter().enumerate() {
         let l = m.layers.last().expect("head_fits: at least two layers");
         let scale = |j: usize| m.output_denorm.as_ref().map_or(1.0, |d| d.scale[j] as f64);
         let shift = |j: usize| m.output_denorm.as_ref().map_or(0.0, |d| d.shift[j] as f64);
         for kk in 0..kin {
-            for j in 0..n {
-                w[(z * kin + kk) * quads * 4 + j] = (l.weight[kk * n + j] as f64 * scale(j) / kf) as f32;
+            for (e, &j) in cols.iter().enumerate() {
+                w[(z * kin + kk) * quads * 4 + e] = (l.weight[kk * n + j] as f64 * scale(j) / kf) as f32;
             }
         }
-        for (j, cj) in c.iter_mut().enumerate() {
+        for (cj, &j) in c.iter_mut().zip(cols) {
             *cj += (l.bias[j] as f64 * scale(j) + shift(j)) / kf;
         }
     }
     let w_off = p.push_aligned(&w);
     let b_off = p.push(&c.iter().map(|&v| v as f32).collect::<Vec<_>>());
-    HeadWeights { kin, quads, w_off, b_off }
+    let cols_off = p.push(&cols.iter().map(|&j| j as f32).collect::<Vec<_>>());
+    HeadWeights { kin, quads, w_off, b_off, cols: cols.len(), cols_off }
 }
 
 /// The kernel that ends the ensemble's pass: `epistemic` after the last layer's dispatches, or
@@ -853,10 +888,31 @@ struct EnsembleEnd {
     /// With the head: the last hidden layer and the head fused, for batches of at least its
     /// `from` rows.
     fused: Option<FusedHead>,
+    /// With the head, where G has fewer outputs than A: the head's kernels over G's outputs
+    /// alone, for calls that read only the epistemic score (not with `fused`).
+    scores_only: Option<Box<ScoresHead>>,
+}
+
+/// The ensemble head's kernels bound to the folded weights of G's outputs.
+struct ScoresHead {
+    bind: wgpu::BindGroup,
+    label: String,
+    bcast: Option<LargeHead>,
+    coop: Option<LargeHead>,
+    _params: wgpu::Buffer,
+}
+
+/// The profile's label of an ensemble head kernel.
+fn head_label(h: &HeadWeights, a: usize, k: usize, kernel: &str) -> String {
+    match h.cols == a {
+        true => format!("ensemble head ({}x{a}, {k} members, {kernel})", h.kin),
+        false => format!("ensemble head ({}x{} of {a}, the outputs in G, {k} members, {kernel})", h.kin, h.cols),
+    }
 }
 
 /// A large-batch kernel of the ensemble head: its pipeline, bind group, label and the batch
 /// size it runs from.
+#[derive(Clone)]
 struct LargeHead {
     pipe: wgpu::ComputePipeline,
     bind: wgpu::BindGroup,
@@ -1509,7 +1565,12 @@ impl GpuBackend {
         // the ensemble head's folded weights, where it stands for the last layer (it needs every
         // member's last hidden layer in one binding)
         let head_weights =
-            (!opts.split_head && !ens_fused && chunk_members == k && head_fits(&members)).then(|| pack_head(&mut pack, &members));
+            (!opts.split_head && !ens_fused && chunk_members == k && head_fits(&members)).then(|| pack_head(&mut pack, &members, &(0..a).collect::<Vec<_>>()));
+        // the head of the scores alone: the outputs in G only, where those are fewer
+        let mut g_cols = spec.reliable.clone();
+        g_cols.sort_unstable();
+        g_cols.dedup();
+        let head_g = head_weights.as_ref().filter(|_| !opts.head_all_outputs && g_cols.len() < a).map(|_| pack_head(&mut pack, &members, &g_cols));
         pack.push_aligned(&[0.0; WEIGHT_TAIL]);
         let weights = storage(&device, "weights", pack.data.len(), &limits)?;
         queue.write_buffer(&weights, 0, bytemuck::cast_slice(&pack.data));
@@ -1631,8 +1692,9 @@ impl GpuBackend {
         let flags = mk("flags", cap)?;
         let pred = mk("pred", cap * a)?;
         let out = mk("out", cap * (3 + ad))?;
-        // the largest readback, then room for the two timestamps at an 8-byte boundary
-        let staging_bytes = (cap * (3 + ad).max(a)) as u64 * 4 + 8 + timer.as_ref().map_or(TIMESTAMP_BYTES, |t| t.bytes);
+        // the largest readback (the step's packed output, or the prediction with the epistemic
+        // score), then room for the two timestamps at an 8-byte boundary
+        let staging_bytes = (cap * (3 + ad).max(a + 1)) as u64 * 4 + 8 + timer.as_ref().map_or(TIMESTAMP_BYTES, |t| t.bytes);
         buffer_bytes.set(buffer_bytes.get() + staging_bytes);
         let staging = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("staging"),
@@ -1818,30 +1880,25 @@ impl GpuBackend {
             (Some(h), Some(hidden)) => {
                 let head_src = format!("{COMMON_WGSL}\n{HEAD_WGSL}");
                 let pipe = pipeline_with(&device, &head_src, "ensemble_head", build, &[("HEAD_UNROLL", flag(opts.head_unroll))]);
-                let params = HeadParams {
-                    kin: h.kin as u32,
-                    members: k as u32,
-                    quads: h.quads as u32,
-                    slices: (HEAD_INVOCATIONS / (4 * h.quads)) as u32,
-                    x_stride4: (h.kin / 4) as u32,
-                    x_member4: (cap * h.kin / 4) as u32,
-                    w_off4: h.w_off / 4,
-                    b_off: h.b_off,
-                    coop_scale: coop_scale(&pack.data[h.w_off as usize..h.w_off as usize + k * h.kin * h.quads * 4]),
-                    ..Default::default()
+                // a head's parameters and the bind entries of its kernels
+                let head_uniform = |hw: &HeadWeights| {
+                    let ubuf = uniform(&device, "head params", std::mem::size_of::<HeadParams>() as u64);
+                    queue.write_buffer(&ubuf, 0, bytemuck::bytes_of(&hw.params(k, cap, &pack.data)));
+                    ubuf
                 };
-                let ubuf = uniform(&device, "head params", std::mem::size_of::<HeadParams>() as u64);
-                queue.write_buffer(&ubuf, 0, bytemuck::bytes_of(&params));
-                let entries = [(0, &misc), (1, &weights), (2, &weights), (3, hidden), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, &ubuf)];
+                let head_entries = |ubuf| [(0, &misc), (1, &weights), (2, &weights), (3, hidden), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, ubuf)];
+                let ubuf = head_uniform(h);
+                let ubuf_g = head_g.as_ref().map(head_uniform);
+                let entries = head_entries(&ubuf);
                 let bind_small = bind(&device, &pipe, &entries);
-                let label = format!("ensemble head ({}x{a}, {k} members, ensemble_head)", h.kin);
+                let label = head_label(h, a, k, "ensemble_head");
                 // the broadcast head is built only where some batch size takes it, and covers
                 // at most 36 outputs
                 let bcast_from = opts.head_bcast_rows_from.unwrap_or(if info.software { HEAD_BCAST_ROWS_FROM_SOFTWARE } else { usize::MAX });
                 let bcast = (bcast_from != usize::MAX && h.quads <= HEAD_BCAST_MAX_QUADS).then(|| {
                     let pipe = pipeline(&device, &head_src, "ensemble_head_bcast", build);
                     let bind = bind(&device, &pipe, &entries);
-                    LargeHead { pipe, bind, label: format!("ensemble head ({}x{a}, {k} members, ensemble_head_bcast)", h.kin), from: bcast_from }
+                    LargeHead { pipe, bind, label: head_label(h, a, k, "ensemble_head_bcast"), from: bcast_from }
                 });
                 // the tensor-core head, where its 16-input steps and 48 columns hold the head
                 let coop = opts
@@ -1850,9 +1907,21 @@ impl GpuBackend {
                     .map(|from| {
                         let pipe = checked_pipeline(&device, &coop_head_source(), "ensemble_head_coop", build, &info)?;
                         let bind = bind(&device, &pipe, &entries);
-                        Ok::<_, TriageError>(LargeHead { pipe, bind, label: format!("ensemble head ({}x{a}, {k} members, ensemble_head_coop)", h.kin), from })
+                        Ok::<_, TriageError>(LargeHead { pipe, bind, label: head_label(h, a, k, "ensemble_head_coop"), from })
                     })
                     .transpose()?;
+                // the same kernels over G's outputs alone, for the calls that want only the score
+                let scores_only = head_g.as_ref().zip(ubuf_g.as_ref()).map(|(g, ubuf)| {
+                    let entries = head_entries(ubuf);
+                    let rebind = |l: &LargeHead, kernel: &str| LargeHead { bind: bind(&device, &l.pipe, &entries), label: head_label(g, a, k, kernel), ..l.clone() };
+                    Box::new(ScoresHead {
+                        bind: bind(&device, &pipe, &entries),
+                        label: head_label(g, a, k, "ensemble_head"),
+                        bcast: bcast.as_ref().map(|l| rebind(l, "ensemble_head_bcast")),
+                        coop: coop.as_ref().map(|l| rebind(l, "ensemble_head_coop")),
+                        _params: ubuf.clone(),
+                    })
+                });
                 let fused_from = opts.head_fused_rows_from.unwrap_or(usize::MAX);
                 let fused = match (&last_hidden, fused_from) {
                     (_, usize::MAX) | (None, _) => None,
@@ -1883,6 +1952,8 @@ impl GpuBackend {
                                 slices: slices as u32,
                                 x_member4: (slice_floats / 4) as u32,
                                 b_off: h.b_off,
+                                cols: h.cols as u32,
+                                cols_off: h.cols_off,
                                 ..Default::default()
                             };
                             let fbuf = uniform(&device, "head partials params", std::mem::size_of::<HeadParams>() as u64);
@@ -1919,6 +1990,7 @@ impl GpuBackend {
                     bcast,
                     coop,
                     fused,
+                    scores_only,
                 }
             }
             _ => {
@@ -1928,7 +2000,7 @@ impl GpuBackend {
                     &pipe,
                     &[(0, &misc), (1, &weights), (2, &obs_raw), (4, &ens_out), (5, &ens_in), (6, &epis), (7, &pred)],
                 );
-                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None, bcast: None, coop: None, fused: None }
+                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None, bcast: None, coop: None, fused: None, scores_only: None }
             }
         };
         let select_bind = bind(
@@ -1998,6 +2070,7 @@ impl GpuBackend {
                 opts.vec4_tall.then(|| ", 256x128 vec4 tiles of 512 invocations where auto takes 128x128".to_string()),
                 opts.vec4_single_buffer.then(|| ", vec4 single-buffered at every size".to_string()),
                 opts.head_unroll.then(|| ", head unrolled".to_string()),
+                opts.head_all_outputs.then(|| ", head computes every output on every call".to_string()),
                 opts.head_fused_rows_from.map(|r| match head_fused {
                     true => format!(", last hidden layer and head fused from {r} rows"),
                     false => ", head fusion asked for but not possible here (no ensemble head, inputs not whole vec4s, or its partial sums over one binding)".to_string(),
@@ -2142,8 +2215,9 @@ impl GpuBackend {
         }
     }
 
-    /// The ensemble's dispatches and the epistemic score (or the head, which does both ends).
-    fn encode_ensemble(&self, pass: &mut wgpu::ComputePass<'_>, n: usize) {
+    /// The ensemble's dispatches and the epistemic score (or the head, which does both ends);
+    /// `pred`: the mean prediction is read after (the head then computes every output).
+    fn encode_ensemble(&self, pass: &mut wgpu::ComputePass<'_>, n: usize, pred: bool) {
         let e = &self.ens_end;
         if let Some(f) = e.fused.as_ref().filter(|f| n >= f.from) {
             self.encode_dense_but(pass, &self.ens_passes, n, "ensemble", 1);
@@ -2155,13 +2229,19 @@ impl GpuBackend {
             return;
         }
         self.encode_dense(pass, &self.ens_passes, n, "ensemble");
-        if let Some(l) = e.coop.as_ref().filter(|l| n >= l.from) {
+        let g = e.scores_only.as_deref().filter(|_| !pred);
+        let (coop, bcast) = match g {
+            Some(g) => (&g.coop, &g.bcast),
+            None => (&e.coop, &e.bcast),
+        };
+        if let Some(l) = coop.as_ref().filter(|l| n >= l.from) {
             self.encode_linear(pass, (&l.pipe, &l.bind, &l.label), n, COOP_HEAD_ROWS);
             return;
         }
-        match e.bcast.as_ref().filter(|l| n >= l.from) {
-            Some(l) => self.encode_linear(pass, (&l.pipe, &l.bind, &l.label), n, HEAD_BCAST_ROWS),
-            None => self.encode_linear(pass, (&e.pipe, &e.bind, &e.label), n, e.rows),
+        match (bcast.as_ref().filter(|l| n >= l.from), g) {
+            (Some(l), _) => self.encode_linear(pass, (&l.pipe, &l.bind, &l.label), n, HEAD_BCAST_ROWS),
+            (None, Some(g)) => self.encode_linear(pass, (&e.pipe, &g.bind, &g.label), n, e.rows),
+            (None, None) => self.encode_linear(pass, (&e.pipe, &e.bind, &e.label), n, e.rows),
         }
     }
 
@@ -2351,18 +2431,13 @@ impl ScoringBackend for GpuBackend {
     ) -> Result<()> {
         let n = check_epistemic(&self.spec, prev_obs, prev_act, obs, epis, pred.as_deref(), self.capacity)?;
         self.stage_epistemic(prev_obs, prev_act, obs, n);
+        let with_pred = pred.is_some();
         let encode = |p: &mut wgpu::ComputePass<'_>| {
-            self.encode_ensemble(p, n);
+            self.encode_ensemble(p, n, with_pred);
         };
         match pred {
             None => self.run_and_read(encode, &self.epis, epis),
-            Some(pred) => {
-                self.run_and_read(encode, &self.pred, pred)?;
-                let timed = self.last_device_s.get();
-                let r = self.run_and_read(|_| {}, &self.epis, epis);
-                self.last_device_s.set(timed);
-                r
-            }
+            Some(pred) => self.run_and_read_parts(encode, &mut [(&self.pred, pred), (&self.epis, epis)]),
         }
     }
 
@@ -2375,7 +2450,7 @@ impl ScoringBackend for GpuBackend {
         self.run_and_read_parts(
             |p| {
                 self.encode_mahalanobis(p, n);
-                self.encode_ensemble(p, n);
+                self.encode_ensemble(p, n, false);
             },
             &mut [(&self.alea, alea), (&self.epis, epis)],
         )
@@ -2412,7 +2487,7 @@ impl ScoringBackend for GpuBackend {
             |p| {
                 self.encode_mahalanobis(p, n);
                 if has_prev {
-                    self.encode_ensemble(p, n);
+                    self.encode_ensemble(p, n, false);
                 }
                 self.encode_linear(p, (&self.select, &self.select_bind, "select"), n * self.spec.obs_dim, LINEAR_GROUP);
                 self.encode_dense(p, &self.pol_passes_used, n, "policy");

@@ -250,6 +250,11 @@ struct GpuArgs {
     /// head cannot take).
     #[arg(long, default_value_t = false)]
     split_head: bool,
+    /// The ensemble head computes every output of the mean prediction on every call (by
+    /// default a call that wants only the scores computes the outputs in the reliable dims G,
+    /// the only ones the epistemic score reads; the prediction, where asked for, has them all)
+    #[arg(long, default_value_t = false)]
+    head_all_outputs: bool,
     /// The batch size from which the Mahalanobis score runs one invocation per environment
     /// instead of one lane per active dim [default: 32768 on a hardware adapter (where an H100
     /// measured the two equal; the lane kernel is faster below, the other above), 0 on a software one]
@@ -340,6 +345,7 @@ impl GpuArgs {
             max_groups: None,
             profile: self.profile,
             split_head: self.split_head,
+            head_all_outputs: self.head_all_outputs,
             mahal_rows_from: self.mahal_rows_from,
             vec4_k_step: Some(self.vec4_k_step),
             wide_unroll: Some(self.wide_unroll),

@@ -378,7 +378,9 @@ impl EngineSpec {
         Ok(())
     }
 
-    /// Multiply-accumulates per environment of each pass: (aleatoric, ensemble, policy).
+    /// Multiply-accumulates per environment of each pass: (aleatoric, ensemble, policy), every
+    /// output of every layer counted (the GPU's head of the scores alone computes only G's
+    /// outputs, so a rate from these counts is the model's work per second, not the kernels').
     pub fn macs_per_env(&self) -> (usize, usize, usize) {
         let a = self.obs_model.dim();
         let alea = a * (a + 1) / 2 + a;

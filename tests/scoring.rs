@@ -748,6 +748,43 @@ fn gpu_cpu_parity_tensor_split() {
     ensemble_kernel_ran(&split, "tensor_split_head_profile", "ensemble_head_coop");
 }
 
+/// Calls that read only the epistemic score run the head over the outputs in G alone (27 of the
+/// default shapes' 35), a call that reads the prediction over all of them, and
+/// `--head-all-outputs` over all of them always, as the profile says; the numbers against the
+/// CPU: G listing a dim twice (it counts twice) and out of order, G every dim (no second head),
+/// and `--head-all-outputs`, on the 16-row and the broadcast heads.
+#[test]
+fn scores_head_takes_the_outputs_in_g() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("g_head_profile"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    assert!(spec.reliable.len() < spec.obs_model.dim());
+    for all in [false, true] {
+        let opts = GpuOptions { profile: true, head_all_outputs: all, ..common::gpu_options() };
+        let Some(mut gpu) = common::gpu_from(spec.clone(), 300, &opts) else { return };
+        let n = 300;
+        let raw = rows(&mut rng, n, spec.obs_dim, 0.5);
+        let act = rows(&mut rng, n, spec.act_dim, 1.0);
+        let (mut epis, mut pred) = (vec![0.0; n], vec![0.0; n * spec.obs_model.dim()]);
+        let head = |gpu: &triage::gpu::GpuBackend| gpu.last_profile().into_iter().map(|(l, _)| l).find(|l| l.starts_with("ensemble head"));
+        gpu.epistemic(&raw, &act, &raw, &mut epis, None).unwrap();
+        let Some(scores_only) = head(&gpu) else { return }; // no timestamps on this adapter
+        gpu.epistemic(&raw, &act, &raw, &mut epis, Some(&mut pred)).unwrap();
+        let with_pred = head(&gpu).expect("a head dispatch");
+        let g = format!("256x{} of 35, the outputs in G", spec.reliable.len());
+        assert_eq!(scores_only.contains(&g), !all, "{scores_only}");
+        assert!(with_pred.starts_with("ensemble head (256x35, 5 members"), "{with_pred}");
+    }
+    // the tests' options switch to the broadcast head from 64 rows; `small`, the 16-row head always
+    let small = GpuOptions { head_bcast_rows_from: Some(usize::MAX), ..common::gpu_options() };
+    let twice = |s: &mut EngineSpec| s.reliable = vec![30, 2, 7, 2, 11, 19];
+    parity_tweaked(SpecShape::default(), &[1, 65, 300], "parity_g_head_twice", &common::gpu_options(), twice);
+    parity_tweaked(SpecShape::default(), &[1, 65, 300], "parity_g_head_twice_small", &small, twice);
+    let every = |s: &mut EngineSpec| s.reliable = (0..s.obs_model.dim()).rev().collect();
+    parity_tweaked(SpecShape::default(), &[1, 65, 300], "parity_g_head_every", &common::gpu_options(), every);
+    parity_variant(SpecShape::default(), &[1, 65, 300], "parity_g_head_all_outputs", &GpuOptions { head_all_outputs: true, ..common::gpu_options() });
+    parity_variant(SpecShape::default(), &[1, 65, 300], "parity_g_head_all_outputs_small", &GpuOptions { head_all_outputs: true, ..small });
+}
+
 /// The ensemble head's default switch: on a software adapter the broadcast head from 256 rows
 /// and the 16-row one below; on a hardware adapter the 16-row one at every size.
 #[test]

@@ -104,6 +104,15 @@ def test_scores_match_closed_forms_and_gates_follow_the_rules(tmp_path):
         preds.append((h @ ens[f"members.{k}.layers.1.weight"] + ens[f"members.{k}.layers.1.bias"]) * ens["out_std"] + ens["out_mean"])
     res = (np.mean(preds, 0) - (raw[:, active] - prev[:, active]))[:, reliable]
     np.testing.assert_allclose(epis, np.sqrt(np.mean(res ** 2, 1)), rtol=1e-4)
+    # the scores alone, every output and G's alone (G with a dim listed twice, out of order)
+    for g in (reliable, [reliable[3], reliable[0], reliable[3], reliable[7]]):
+        bundle["reliable"] = np.asarray(g, np.int32)
+        res = (np.mean(preds, 0) - (raw[:, active] - prev[:, active]))[:, g]
+        for g_only in (False, True):
+            sa, se = (np.asarray(v) for v in jax.jit(ref.make_scores(bundle, g_only=g_only))(raw, prev, act))
+            np.testing.assert_allclose(sa, want, rtol=1e-4)
+            np.testing.assert_allclose(se, np.sqrt(np.mean(res ** 2, 1)), rtol=1e-4, err_msg=f"G {g}, g_only {g_only}")
+    bundle["reliable"] = np.asarray(reliable, np.int32)
     # Decomposed: recover where alea > tau_alea, dampen where epis > tau_epis
     assert np.array_equal(r, alea > 3.0) and np.array_equal(dmp, epis > 0.5)
     used = np.where(r[:, None], rec, raw)

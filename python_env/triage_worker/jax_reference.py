@@ -174,10 +174,11 @@ def _activation(jnp, name):
     }[name.lower()]
 
 
-def make_scores(bundle, precision=None):
+def make_scores(bundle, precision=None, g_only=False):
     """A jittable function of (obs_raw, prev_obs, prev_act) returning alea and the epistemic
     score (Mahalanobis distance and the ensemble's RMS residual over G), float32 with the given
-    matmul precision (default HIGHEST)."""
+    matmul precision (default HIGHEST). With g_only, the last layer computes only the outputs
+    in G (the engine's head does so where the prediction is not read)."""
     import jax
     import jax.numpy as jnp
     from jax.scipy.linalg import solve_triangular
@@ -187,11 +188,22 @@ def make_scores(bundle, precision=None):
     active = jnp.asarray(bundle["active"])
     mean = jnp.asarray(bundle["mean"], f32)
     chol = jnp.asarray(bundle["chol"], f32)
-    reliable = jnp.asarray(bundle["reliable"])
-    ens = [(jnp.asarray(w, f32), jnp.asarray(b, f32)) for w, b in bundle["ens_layers"]]
+    reliable = np.asarray(bundle["reliable"])
+    layers = list(bundle["ens_layers"])
+    out_mean, out_std = np.asarray(bundle["out_mean"]), np.asarray(bundle["out_std"])
+    out_dims = np.arange(len(out_mean))
+    if g_only:
+        # the distinct dims of G; r's columns below index into them (a dim listed twice counts twice)
+        out_dims, reliable = np.unique(reliable, return_inverse=True)
+        w, b = layers[-1]
+        layers[-1] = (w[:, :, out_dims], b[:, out_dims])
+        out_mean, out_std = out_mean[out_dims], out_std[out_dims]
+    reliable = jnp.asarray(reliable)
+    ens = [(jnp.asarray(w, f32), jnp.asarray(b, f32)) for w, b in layers]
     ens_act = _activation(jnp, bundle["ens_activation"])
     in_mean, in_scale = jnp.asarray(bundle["in_mean"]), jnp.asarray(bundle["in_scale"])
-    out_mean, out_std = jnp.asarray(bundle["out_mean"]), jnp.asarray(bundle["out_std"])
+    out_mean, out_std = jnp.asarray(out_mean), jnp.asarray(out_std)
+    out_active = jnp.asarray(np.asarray(bundle["active"])[out_dims])
 
     def scores(obs_raw, prev_obs, prev_act):
         # aleatoric: || L^-1 (o_A - mu) ||
@@ -205,7 +217,7 @@ def make_scores(bundle, precision=None):
             if i + 1 < len(ens):
                 h = ens_act(h)
         pred = jnp.mean(h * out_std + out_mean, axis=0)
-        observed = obs_raw[:, active] - prev_obs[:, active]
+        observed = obs_raw[:, out_active] - prev_obs[:, out_active]
         r = (pred - observed)[:, reliable]
         return alea, jnp.sqrt(jnp.mean(r * r, axis=1))
 
@@ -354,6 +366,8 @@ def bench_decide(bundle, policy, args):
     decide = jax.jit(make_decide(bundle, policy, args.alpha))
     scores_hi = jax.jit(make_scores(bundle))
     scores_default = jax.jit(make_scores(bundle, jax.lax.Precision.DEFAULT))
+    # and with the last layer over G's outputs alone, as the engine's head computes the scores
+    scores_hi_g = jax.jit(make_scores(bundle, g_only=True))
     rules = jnp.asarray(METHODS[args.method], jnp.int32)
     rng = np.random.default_rng(args.seed)
     rows = []
@@ -369,7 +383,7 @@ def bench_decide(bundle, policy, args):
                "decide_pipelined_ms": pipelined_ms(jax, call, args.steps)}
         # the scores alone (Mahalanobis + ensemble, as the issue's JAX figures), float32 HIGHEST
         # and the default precision (TF32 on recent NVIDIA cards)
-        for name, fn in (("scores_highest", scores_hi), ("scores_default", scores_default)):
+        for name, fn in (("scores_highest", scores_hi), ("scores_default", scores_default), ("scores_highest_g", scores_hi_g)):
             call = lambda: fn(inputs[0], inputs[2], act)  # noqa: B023 - called within this iteration
             call_times(jax, call, 2)  # compile and warm up
             row[f"{name}_median_ms"] = 1e3 * float(np.median(call_times(jax, call, args.steps)))
