@@ -60,14 +60,7 @@ pub trait ScoringBackend {
     fn aleatoric(&mut self, obs: &[f32], alea: &mut [f32]) -> Result<()>;
     /// `epis[i]` = RMS over G of (ensemble-mean predicted Delta o_A - observed Delta o_A);
     /// `pred`, if given, receives the ensemble-mean prediction `n x |A|` in original units.
-    fn epistemic(
-        &mut self,
-        prev_obs: &[f32],
-        prev_act: &[f32],
-        obs: &[f32],
-        epis: &mut [f32],
-        pred: Option<&mut [f32]>,
-    ) -> Result<()>;
+    fn epistemic(&mut self, prev_obs: &[f32], prev_act: &[f32], obs: &[f32], epis: &mut [f32], pred: Option<&mut [f32]>) -> Result<()>;
     /// Both scores of a batch in one call: `alea` as [`aleatoric`](Self::aleatoric) gives it for
     /// `obs`, `epis` as [`epistemic`](Self::epistemic) does (the GPU runs them in one submission
     /// with one readback, the work that JAX's scoring step does in one call).
@@ -134,10 +127,7 @@ impl std::iter::Sum for HostSplit {
 /// Checks that `data` holds whole rows of `width` and returns the number of rows.
 pub fn rows_of(what: &str, data: &[f32], width: usize) -> Result<usize> {
     if width == 0 || !data.len().is_multiple_of(width) {
-        return Err(TriageError::Shape(format!(
-            "{what}: {} values is not a whole number of {width}-wide rows",
-            data.len()
-        )));
+        return Err(TriageError::Shape(format!("{what}: {} values is not a whole number of {width}-wide rows", data.len())));
     }
     Ok(data.len() / width)
 }

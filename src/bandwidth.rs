@@ -191,10 +191,7 @@ pub fn bench_memory(opts: &GpuOptions, sizes_mib: &[u64], probes: &[Probe], rep:
     let room = limits.max_storage_buffer_binding_size.min(limits.max_buffer_size);
     let (fit, over): (Vec<u64>, Vec<u64>) = sizes_mib.iter().partition(|&&m| m << 20 <= room);
     if fit.is_empty() {
-        return Err(TriageError::Config(format!(
-            "--sizes-mib {over:?}: {info} binds at most {} MiB a buffer: ask for smaller sizes",
-            room >> 20
-        )));
+        return Err(TriageError::Config(format!("--sizes-mib {over:?}: {info} binds at most {} MiB a buffer: ask for smaller sizes", room >> 20)));
     }
     if !over.is_empty() {
         eprintln!("bench memory: skipping {over:?} MiB: {info} binds at most {} MiB a buffer", room >> 20);

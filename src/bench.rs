@@ -104,9 +104,9 @@ fn time_backend(rep: Repeats, backend: &mut dyn ScoringBackend, mut call: impl F
     let device_median_us = timed.map(median);
     let timed = &profiles[profiles.len() - wall.2..];
     let dispatches = match timed.first() {
-        Some(first) if timed.iter().all(|p| p.len() == first.len()) => (0..first.len())
-            .map(|i| (first[i].0.clone(), median(timed.iter().map(|p| p[i].1 * 1e6).collect())))
-            .collect(),
+        Some(first) if timed.iter().all(|p| p.len() == first.len()) => {
+            (0..first.len()).map(|i| (first[i].0.clone(), median(timed.iter().map(|p| p[i].1 * 1e6).collect()))).collect()
+        }
         _ => Vec::new(),
     };
     Ok(Timed { wall, device_median_us, dispatches })
@@ -207,14 +207,7 @@ pub fn bench_backend_at(backend: &mut dyn ScoringBackend, n: usize, rep: Repeats
     let mut push = |pass: &str, macs: usize, t: Timed| {
         let flops = 2.0 * macs as f64 * n as f64;
         for (i, (label, us)) in t.dispatches.iter().enumerate() {
-            dispatches.push(DispatchRow {
-                backend: name.clone(),
-                n,
-                pass: pass.into(),
-                index: i + 1,
-                dispatch: label.clone(),
-                device_median_us: *us,
-            });
+            dispatches.push(DispatchRow { backend: name.clone(), n, pass: pass.into(), index: i + 1, dispatch: label.clone(), device_median_us: *us });
         }
         rows.push(KernelRow {
             backend: name.clone(),
@@ -295,7 +288,15 @@ pub fn kernel_table(rows: &[KernelRow]) -> String {
     for r in rows {
         s.push_str(&format!(
             "| {} | {} | {} | {:.1} | {:.1} | {} | {:.1} | {} | {} |\n",
-            r.backend, r.n, r.pass, r.median_us, r.min_us, r.reps, r.gflops, opt(r.device_median_us), opt(r.device_gflops)
+            r.backend,
+            r.n,
+            r.pass,
+            r.median_us,
+            r.min_us,
+            r.reps,
+            r.gflops,
+            opt(r.device_median_us),
+            opt(r.device_gflops)
         ));
     }
     s
@@ -321,13 +322,7 @@ pub struct PhysicsRow {
 }
 
 /// Full episodes of uniformly random actions (a moving arm) at batch size `n`.
-pub fn bench_physics_at(
-    physics: &mut dyn crate::worker::Physics,
-    n: usize,
-    steps: usize,
-    warmup_steps: usize,
-    seed: u64,
-) -> Result<PhysicsRow> {
+pub fn bench_physics_at(physics: &mut dyn crate::worker::Physics, n: usize, steps: usize, warmup_steps: usize, seed: u64) -> Result<PhysicsRow> {
     let ad = physics.info().act_dim;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let ones = vec![1.0f32; n];
@@ -429,12 +424,7 @@ pub struct PipelineRow {
 pub fn host_memory_mib() -> (f64, f64) {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     let field = |k: &str| {
-        s.lines()
-            .find(|l| l.starts_with(k))
-            .and_then(|l| l.split_whitespace().nth(1))
-            .and_then(|v| v.parse::<f64>().ok())
-            .map(|kb| kb / 1024.0)
-            .unwrap_or(0.0)
+        s.lines().find(|l| l.starts_with(k)).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).map(|kb| kb / 1024.0).unwrap_or(0.0)
     };
     (field("VmRSS:"), field("VmHWM:"))
 }
@@ -460,8 +450,7 @@ pub fn bench_pipeline_at(
     let name = crate::placement::groups_label(backends);
     let device: u64 = backends.iter().map(|b| b.device_bytes()).sum();
     let gates = Method::Decomposed.gates(tau_alea, tau_epis, 0.3);
-    let mut ctls: Vec<TriageController<'_>> =
-        backends.iter_mut().map(|b| TriageController::new(b.as_mut(), gates, Recovery::Oracle { samples: 5 })).collect();
+    let mut ctls: Vec<TriageController<'_>> = backends.iter_mut().map(|b| TriageController::new(b.as_mut(), gates, Recovery::Oracle { samples: 5 })).collect();
     ctls.iter_mut().for_each(|c| c.draw_ahead = draw_ahead);
     let cond = Condition::parse("compound")?;
     let per_group = n.div_ceil(groups);

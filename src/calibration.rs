@@ -352,7 +352,8 @@ pub fn calibrate(
 
     // 4. reliable dims on the held-out split
     let all_dims: Vec<usize> = (0..active.len()).collect();
-    let spec_all = EngineSpec { obs_dim: od, act_dim: ad, obs_model: obs_model.clone(), ensemble: ensemble.clone(), reliable: all_dims, policy: policy.mlp.clone() };
+    let spec_all =
+        EngineSpec { obs_dim: od, act_dim: ad, obs_model: obs_model.clone(), ensemble: ensemble.clone(), reliable: all_dims, policy: policy.mlp.clone() };
     let mut b = make_backend(spec_all, cfg.envs.max(1024))?;
     let hn = held.len(od);
     let mut pred = vec![0.0; hn * active.len()];
@@ -361,7 +362,13 @@ pub fn calibrate(
     let mut s = 0;
     while s < hn {
         let e = (s + cap).min(hn);
-        b.epistemic(&held.obs[s * od..e * od], &held.act[s * ad..e * ad], &held.next_obs[s * od..e * od], &mut tmp_e[s..e], Some(&mut pred[s * active.len()..e * active.len()]))?;
+        b.epistemic(
+            &held.obs[s * od..e * od],
+            &held.act[s * ad..e * ad],
+            &held.next_obs[s * od..e * od],
+            &mut tmp_e[s..e],
+            Some(&mut pred[s * active.len()..e * active.len()]),
+        )?;
         s = e;
     }
     let (_, yh) = ensemble_xy(&held, &active, od, ad);
@@ -370,11 +377,18 @@ pub fn calibrate(
     if reliable.is_empty() {
         return Err(TriageError::Numeric("no output dim of the ensemble reaches the R^2 threshold: the epistemic score is undefined".into()));
     }
-    let dims: Vec<DimR2> = r2.iter().enumerate().map(|(j, r)| DimR2 { a_index: j, obs_index: active[j], r2: r.is_finite().then_some(*r), reliable: reliable.contains(&j) }).collect();
+    let dims: Vec<DimR2> = r2
+        .iter()
+        .enumerate()
+        .map(|(j, r)| DimR2 { a_index: j, obs_index: active[j], r2: r.is_finite().then_some(*r), reliable: reliable.contains(&j) })
+        .collect();
     eprintln!("calibrate: {} reliable dims of {} (held-out R^2 > {})", reliable.len(), active.len(), epistemic::R2_MIN);
 
     // 5. thresholds
-    let spec = EngineSpec { reliable: reliable.clone(), ..EngineSpec { obs_dim: od, act_dim: ad, obs_model: obs_model.clone(), ensemble: ensemble.clone(), reliable: vec![0], policy: policy.mlp.clone() } };
+    let spec = EngineSpec {
+        reliable: reliable.clone(),
+        ..EngineSpec { obs_dim: od, act_dim: ad, obs_model: obs_model.clone(), ensemble: ensemble.clone(), reliable: vec![0], policy: policy.mlp.clone() }
+    };
     let mut b = make_backend(spec, cfg.envs.max(1024))?;
     let (alea_cal, _) = score(b.as_mut(), &data)?;
     let (_, epis_held) = score(b.as_mut(), &held)?;
@@ -448,7 +462,8 @@ pub fn calibrate(
 /// calibration data file may be absent (a slim copy); the model files may not.
 pub fn load_bundle(dir: &Path, obs_dim: usize, act_dim: usize, policy_sha256: Option<&str>) -> Result<Bundle> {
     let mp = dir.join("manifest.json");
-    let bytes = std::fs::read(&mp).map_err(|e| TriageError::Config(format!("{} has no readable manifest.json ({e}); run `triage calibrate --out {}`", dir.display(), dir.display())))?;
+    let bytes = std::fs::read(&mp)
+        .map_err(|e| TriageError::Config(format!("{} has no readable manifest.json ({e}); run `triage calibrate --out {}`", dir.display(), dir.display())))?;
     let v: serde_json::Value = serde_json::from_slice(&bytes).map_err(|e| TriageError::Config(format!("{}: not valid JSON: {e}", mp.display())))?;
     if v.get("format").and_then(|f| f.as_str()) != Some(BUNDLE_FORMAT) {
         return Err(TriageError::Config(format!("{} is not a TRIAGE calibration bundle", dir.display())));
@@ -497,7 +512,8 @@ pub fn load_bundle(dir: &Path, obs_dim: usize, act_dim: usize, policy_sha256: Op
     let ensemble = epistemic::load(&dir.join(ENSEMBLE_FILE))?;
     let b = Bundle { manifest, obs_model, ensemble };
     // every shape against every other
-    let probe = Mlp::random(&[obs_dim, 1, act_dim], crate::model::Activation::Identity, crate::model::Activation::Identity, &mut rand::rngs::StdRng::seed_from_u64(0));
+    let probe =
+        Mlp::random(&[obs_dim, 1, act_dim], crate::model::Activation::Identity, crate::model::Activation::Identity, &mut rand::rngs::StdRng::seed_from_u64(0));
     b.spec(&probe).validate()?;
     Ok(b)
 }
@@ -508,7 +524,13 @@ pub fn describe(dir: &Path, b: &Bundle) -> String {
     let t = &m.thresholds;
     let mut s = String::new();
     s.push_str(&format!("TRIAGE calibration bundle {}\n", dir.display()));
-    s.push_str(&format!("  format {} v{}, triage {}, python requirements sha256 {}\n", m.format, m.format_version, m.triage_version, &m.python_requirements_sha256[..12.min(m.python_requirements_sha256.len())]));
+    s.push_str(&format!(
+        "  format {} v{}, triage {}, python requirements sha256 {}\n",
+        m.format,
+        m.format_version,
+        m.triage_version,
+        &m.python_requirements_sha256[..12.min(m.python_requirements_sha256.len())]
+    ));
     s.push_str(&format!("  policy {} (sha256 {})\n", m.policy_path, m.policy_sha256));
     let slim = if dir.join(DATA_FILE).exists() { "" } else { "; the file is absent from this copy" };
     s.push_str(&format!("  data: {} nominal transitions (sha256 {}){slim}\n", m.transitions, m.data_sha256));
@@ -516,7 +538,15 @@ pub fn describe(dir: &Path, b: &Bundle) -> String {
     s.push_str(&format!("  aleatoric: Gaussian over A, 1/N covariance + {} I, Cholesky factor\n", m.lambda));
     s.push_str(&format!(
         "  ensemble: {} members, hidden {:?}, {}, noise augmentation {}, up to {} epochs (batch {}, lr {}, patience {}), seed {}\n",
-        m.ensemble.members, m.ensemble.hidden, m.ensemble.activation, m.ensemble.augmentation, m.ensemble.epochs, m.ensemble.batch, m.ensemble.lr, m.ensemble.patience, m.ensemble.seed
+        m.ensemble.members,
+        m.ensemble.hidden,
+        m.ensemble.activation,
+        m.ensemble.augmentation,
+        m.ensemble.epochs,
+        m.ensemble.batch,
+        m.ensemble.lr,
+        m.ensemble.patience,
+        m.ensemble.seed
     ));
     s.push_str(&format!("  reliable dims G ({} of {}), held-out R^2 per dim of Delta o_A:\n", m.reliable.len(), m.active.len()));
     for d in &m.dims {
@@ -524,7 +554,10 @@ pub fn describe(dir: &Path, b: &Bundle) -> String {
         s.push_str(&format!("    obs[{:>2}]  R^2 {r2:>8}  {}\n", d.obs_index, if d.reliable { "in G" } else { "dropped" }));
     }
     s.push_str(&format!("  thresholds:\n    tau_alea = Q95 {:.4} x m_a {} = {:.4}\n", t.q95_alea, t.m_a, t.tau_alea));
-    s.push_str(&format!("    tau_epis (runtime, {} steps x {} envs) = Q95 {:.5} x m_e {} = {:.5}\n", t.runtime_steps, t.runtime_envs, t.q95_epis_runtime, t.m_e, t.tau_epis));
+    s.push_str(&format!(
+        "    tau_epis (runtime, {} steps x {} envs) = Q95 {:.5} x m_e {} = {:.5}\n",
+        t.runtime_steps, t.runtime_envs, t.q95_epis_runtime, t.m_e, t.tau_epis
+    ));
     s.push_str(&format!("    tau_epis (offline, held-out transitions) = Q95 {:.5} x m_e {} = {:.5}\n", t.q95_epis_offline, t.m_e, t.tau_epis_offline));
     s.push_str(&format!(
         "  nominal closed-loop trigger rates: alea {:.2}%, epis with runtime threshold {:.2}%, epis with offline threshold {:.2}%\n",

@@ -208,14 +208,7 @@ impl ScoringBackend for CpuBackend {
         Ok(())
     }
 
-    fn epistemic(
-        &mut self,
-        prev_obs: &[f32],
-        prev_act: &[f32],
-        obs: &[f32],
-        epis: &mut [f32],
-        pred: Option<&mut [f32]>,
-    ) -> Result<()> {
+    fn epistemic(&mut self, prev_obs: &[f32], prev_act: &[f32], obs: &[f32], epis: &mut [f32], pred: Option<&mut [f32]>) -> Result<()> {
         let n = check_epistemic(&self.spec, prev_obs, prev_act, obs, epis, pred.as_deref(), self.capacity)?;
         self.predict(prev_obs, prev_act, n);
         self.epis_from_pred(prev_obs, obs, epis);

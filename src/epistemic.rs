@@ -74,9 +74,7 @@ pub fn train(python: &Path, train: &Path, val: &Path, out: &Path, opts: &Ensembl
     if !opts.augmentation {
         cmd.arg("--no-augmentation");
     }
-    let mut child = cmd
-        .spawn()
-        .map_err(|e| TriageError::Worker(format!("could not start the ensemble trainer with {}: {e}", python.display())))?;
+    let mut child = cmd.spawn().map_err(|e| TriageError::Worker(format!("could not start the ensemble trainer with {}: {e}", python.display())))?;
     let mut tail = Vec::new();
     for line in BufReader::new(child.stderr.take().expect("piped")).lines().map_while(|l| l.ok()) {
         if let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) {
@@ -112,15 +110,12 @@ pub fn load(path: &Path) -> Result<Vec<Mlp>> {
     let (in_std, _) = tensors::f32_tensor(&st, "in_std", path)?;
     let (out_mean, _) = tensors::f32_tensor(&st, "out_mean", path)?;
     let (out_std, _) = tensors::f32_tensor(&st, "out_std", path)?;
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
-        .map_err(|e| TriageError::Config(format!("{}: metadata: {e}", path.display())))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| TriageError::Config(format!("{}: metadata: {e}", path.display())))?;
     let meta = meta.metadata().clone().unwrap_or_default();
     let get = |k: &str| meta.get(k).cloned().ok_or_else(|| TriageError::Config(format!("{}: metadata lacks '{k}'", path.display())));
     let members: usize = get("members")?.parse().map_err(|_| TriageError::Config("bad 'members' metadata".into()))?;
-    let widths: Vec<usize> = get("widths")?
-        .split(',')
-        .map(|w| w.parse().map_err(|_| TriageError::Config("bad 'widths' metadata".into())))
-        .collect::<Result<_>>()?;
+    let widths: Vec<usize> =
+        get("widths")?.split(',').map(|w| w.parse().map_err(|_| TriageError::Config("bad 'widths' metadata".into()))).collect::<Result<_>>()?;
     let act = Activation::parse(&get("activation")?)?;
     let mut out = Vec::with_capacity(members);
     for k in 0..members {

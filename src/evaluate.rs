@@ -336,8 +336,8 @@ pub fn merge_shards(exp: &Experiment, roots: &[PathBuf], out: &Path) -> Result<V
         for r in roots {
             let p = results_dir(r, exp).join("cells").join(k.file_name());
             let Ok(bytes) = std::fs::read(&p) else { continue };
-            let cell: Cell = serde_json::from_slice(&bytes)
-                .map_err(|e| TriageError::Config(format!("{}: not a cell file of this version ({e})", p.display())))?;
+            let cell: Cell =
+                serde_json::from_slice(&bytes).map_err(|e| TriageError::Config(format!("{}: not a cell file of this version ({e})", p.display())))?;
             if let Some((_, prev)) = &found {
                 if prev.successes != cell.successes || prev.moments != cell.moments {
                     return Err(TriageError::Config(format!("cell {} was run by two shards with different results", k.file_name())));

@@ -351,7 +351,7 @@ impl AutoShape {
 
     /// Whether this layer may run on the tensor-core kernel at some batch size.
     fn coop_able(&self) -> bool {
-        self.coop_from.is_some() && self.whole_vec4s && self.k >= AUTO_MIN_K && self.k % COOP_K == 0 && self.n >= WIDE_MIN_OUTPUTS
+        self.coop_from.is_some() && self.whole_vec4s && self.k >= AUTO_MIN_K && self.k.is_multiple_of(COOP_K) && self.n >= WIDE_MIN_OUTPUTS
     }
 }
 
@@ -575,8 +575,7 @@ pub fn select_adapter(opts: &GpuOptions) -> Result<wgpu::Adapter> {
     let found: Vec<String> = adapters.iter().map(|a| summary(&a.get_info()).to_string()).collect();
     let listing = if found.is_empty() { "none".to_string() } else { found.join("; ") };
     if let Some(bus) = &opts.pci_bus_id {
-        let want = normalise_pci_bus_id(bus)
-            .ok_or_else(|| TriageError::Config(format!("'{bus}' is not a PCI bus id (expected e.g. 0000:18:00.0)")))?;
+        let want = normalise_pci_bus_id(bus).ok_or_else(|| TriageError::Config(format!("'{bus}' is not a PCI bus id (expected e.g. 0000:18:00.0)")))?;
         adapters.retain(|a| normalise_pci_bus_id(&a.get_info().device_pci_bus_id).as_deref() == Some(want.as_str()));
         if adapters.is_empty() {
             return Err(TriageError::NoAdapter(format!(
@@ -588,9 +587,7 @@ pub fn select_adapter(opts: &GpuOptions) -> Result<wgpu::Adapter> {
         let w = want.to_ascii_lowercase();
         adapters.retain(|a| a.get_info().name.to_ascii_lowercase().contains(&w));
         if adapters.is_empty() {
-            return Err(TriageError::NoAdapter(format!(
-                "no adapter's name contains '{want}' (found: {listing}); run `triage adapters` to list them"
-            )));
+            return Err(TriageError::NoAdapter(format!("no adapter's name contains '{want}' (found: {listing}); run `triage adapters` to list them")));
         }
     } else if !opts.allow_software {
         adapters.retain(|a| a.get_info().device_type != wgpu::DeviceType::Cpu);
@@ -638,8 +635,7 @@ fn coop_features(adapter: &wgpu::Adapter, info: &AdapterSummary) -> Result<wgpu:
             && c.cr_type == wgpu::wgt::CooperativeScalarType::F32
     });
     if !f16_into_f32 {
-        let list: Vec<String> =
-            offered.iter().map(|c| format!("{}x{}x{} {:?} into {:?}", c.m_size, c.n_size, c.k_size, c.ab_type, c.cr_type)).collect();
+        let list: Vec<String> = offered.iter().map(|c| format!("{}x{}x{} {:?} into {:?}", c.m_size, c.n_size, c.k_size, c.ab_type, c.cr_type)).collect();
         return Err(no(format!("offers no 16 x 16 x 16 cooperative matrices of f16 into f32 (it offers: {})", list.join(", "))));
     }
     let raw = adapter.get_info();
@@ -1448,16 +1444,13 @@ fn checked_pipeline(device: &wgpu::Device, source: &str, entry: &str, build: Sha
     let errors = [pollster::block_on(internal.pop()), pollster::block_on(validation.pop())];
     match errors.into_iter().flatten().next() {
         None => Ok(pipe),
-        Some(e) => Err(TriageError::Config(format!(
-            "--tensor-split-rows-from: {info} rejected the tensor-core kernel {entry} ({e}); run without it"
-        ))),
+        Some(e) => Err(TriageError::Config(format!("--tensor-split-rows-from: {info} rejected the tensor-core kernel {entry} ({e}); run without it"))),
     }
 }
 
 pub(crate) fn bind(device: &wgpu::Device, pipe: &wgpu::ComputePipeline, entries: &[(u32, &wgpu::Buffer)]) -> wgpu::BindGroup {
     let layout = pipe.get_bind_group_layout(0);
-    let e: Vec<wgpu::BindGroupEntry> =
-        entries.iter().map(|(b, buf)| wgpu::BindGroupEntry { binding: *b, resource: buf.as_entire_binding() }).collect();
+    let e: Vec<wgpu::BindGroupEntry> = entries.iter().map(|(b, buf)| wgpu::BindGroupEntry { binding: *b, resource: buf.as_entire_binding() }).collect();
     device.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &layout, entries: &e })
 }
 
@@ -1471,10 +1464,7 @@ impl GpuBackend {
     pub fn new(spec: EngineSpec, capacity: usize, opts: &GpuOptions) -> Result<Self> {
         spec.validate()?;
         if spec.obs_model.dim() > MAX_ACTIVE_DIMS {
-            return Err(TriageError::Shape(format!(
-                "{} active dims; the GPU Mahalanobis kernel holds at most {MAX_ACTIVE_DIMS}",
-                spec.obs_model.dim()
-            )));
+            return Err(TriageError::Shape(format!("{} active dims; the GPU Mahalanobis kernel holds at most {MAX_ACTIVE_DIMS}", spec.obs_model.dim())));
         }
         if capacity == 0 {
             return Err(TriageError::Config("capacity must be at least 1 environment".into()));
@@ -1506,7 +1496,9 @@ impl GpuBackend {
         }
         if opts.tensor_split_rows_from.is_some() {
             if tiles != Tiles::H100 {
-                return Err(TriageError::Config("--tensor-split-rows-from works with the h100 rules (--tiles auto on a hardware adapter, or --tiles h100)".into()));
+                return Err(TriageError::Config(
+                    "--tensor-split-rows-from works with the h100 rules (--tiles auto on a hardware adapter, or --tiles h100)".into(),
+                ));
             }
             features |= coop_features(&adapter, &info)?;
         }
@@ -1634,8 +1626,7 @@ impl GpuBackend {
             )));
         }
         let coop_src = coop_source();
-        let mut coop_pipe =
-            opts.tensor_split_rows_from.map(|_| checked_pipeline(&device, &coop_src, Kernel::Coop.entry(), build, &info)).transpose()?;
+        let mut coop_pipe = opts.tensor_split_rows_from.map(|_| checked_pipeline(&device, &coop_src, Kernel::Coop.entry(), build, &info)).transpose()?;
         let dense_pipes = Kernel::ALL.map(|k| {
             if k == Kernel::Coop {
                 return coop_pipe.take();
@@ -1778,9 +1769,15 @@ impl GpuBackend {
                     let pipe = dense_pipes[k as usize].as_ref().expect("a kernel chosen only where its pipeline was built");
                     // and all but the scalar 64 x 64 kernel may store vec4s (binding 6, y again)
                     match k {
-                        Kernel::Vec4 | Kernel::Vec4W | Kernel::Vec4Sets2 | Kernel::Vec4Tall | Kernel::Small4V | Kernel::SplitK | Kernel::Vec4Db | Kernel::Shallow | Kernel::Coop => {
-                            bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y), (6, y)])
-                        }
+                        Kernel::Vec4
+                        | Kernel::Vec4W
+                        | Kernel::Vec4Sets2
+                        | Kernel::Vec4Tall
+                        | Kernel::Small4V
+                        | Kernel::SplitK
+                        | Kernel::Vec4Db
+                        | Kernel::Shallow
+                        | Kernel::Coop => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y), (6, y)]),
                         Kernel::Tile64 => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
                         Kernel::Wide | Kernel::Small4 | Kernel::Narrow => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y), (6, y)]),
                     }
@@ -1789,7 +1786,16 @@ impl GpuBackend {
                 let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s, vec4w: opts.vec4_wide_cols, vec4_db, vec4_tall: opts.vec4_tall, coop_from };
                 let auto = (layer_tiles == Tiles::H100).then_some(shape);
                 let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
-                passes.push(LayerPass { params, uniform: ubuf, out_cols: l.n as u32, members: members as u32, kernels, auto, layer: i + 1, member_range: None });
+                passes.push(LayerPass {
+                    params,
+                    uniform: ubuf,
+                    out_cols: l.n as u32,
+                    members: members as u32,
+                    kernels,
+                    auto,
+                    layer: i + 1,
+                    member_range: None,
+                });
             }
             passes
         };
@@ -1869,7 +1875,11 @@ impl GpuBackend {
         let w_quads: Vec<f32> = (0..MAX_ACTIVE_DIMS * MAX_ACTIVE_DIMS)
             .map(|e| {
                 let (c, r) = (e / MAX_ACTIVE_DIMS, e % MAX_ACTIVE_DIMS);
-                if r < a && c <= r { w[r * a + c] as f32 } else { 0.0 }
+                if r < a && c <= r {
+                    w[r * a + c] as f32
+                } else {
+                    0.0
+                }
             })
             .collect();
         let whiten_quads = uniform(&device, "whitening", (w_quads.len() * 4) as u64);
@@ -1886,7 +1896,8 @@ impl GpuBackend {
                     queue.write_buffer(&ubuf, 0, bytemuck::bytes_of(&hw.params(k, cap, &pack.data)));
                     ubuf
                 };
-                let head_entries = |ubuf| [(0, &misc), (1, &weights), (2, &weights), (3, hidden), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, ubuf)];
+                let head_entries =
+                    |ubuf| [(0, &misc), (1, &weights), (2, &weights), (3, hidden), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, ubuf)];
                 let ubuf = head_uniform(h);
                 let ubuf_g = head_g.as_ref().map(head_uniform);
                 let entries = head_entries(&ubuf);
@@ -1913,7 +1924,8 @@ impl GpuBackend {
                 // the same kernels over G's outputs alone, for the calls that want only the score
                 let scores_only = head_g.as_ref().zip(ubuf_g.as_ref()).map(|(g, ubuf)| {
                     let entries = head_entries(ubuf);
-                    let rebind = |l: &LargeHead, kernel: &str| LargeHead { bind: bind(&device, &l.pipe, &entries), label: head_label(g, a, k, kernel), ..l.clone() };
+                    let rebind =
+                        |l: &LargeHead, kernel: &str| LargeHead { bind: bind(&device, &l.pipe, &entries), label: head_label(g, a, k, kernel), ..l.clone() };
                     Box::new(ScoresHead {
                         bind: bind(&device, &pipe, &entries),
                         label: head_label(g, a, k, "ensemble_head"),
@@ -1930,89 +1942,69 @@ impl GpuBackend {
                         let slice_floats = cap * h.quads * 4;
                         let whole_vec4s = l.k % 4 == 0 && l.x_stride % 4 == 0 && l.x_member % 4 == 0;
                         let fits = (slices * slice_floats * 4) as u64 <= limit;
-                        (whole_vec4s && fits).then(|| -> Result<FusedHead> {
-                            let partials = mk("head partials", slices * slice_floats)?;
-                            // the two-set build of the vec4 kernel where the adapter has its
-                            // workgroup memory (16-column rounds), else one set (8-column rounds)
-                            let sets = if sets2_fits { 2 } else { 1 };
-                            let pipe = pipeline_with(&device, &dense_src, "dense_vec4_head", build, &vec4_build(8, true, sets));
-                            let params = DenseParams {
-                                y_off: 0,
-                                y_member: slice_floats as u32,
-                                flags: l.flags & !FLAG_OUT_VEC4,
-                                head_quads: h.quads as u32,
-                                head_w4: h.w_off / 4,
-                                ..*l
-                            };
-                            let ubuf = uniform(&device, "fused head params", std::mem::size_of::<DenseParams>() as u64);
-                            let bind_l = bind(&device, &pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (6, &partials)]);
-                            let finish_pipe = pipeline(&device, &head_src, "ensemble_head_partials", build);
-                            let fp = HeadParams {
-                                quads: h.quads as u32,
-                                slices: slices as u32,
-                                x_member4: (slice_floats / 4) as u32,
-                                b_off: h.b_off,
-                                cols: h.cols as u32,
-                                cols_off: h.cols_off,
-                                ..Default::default()
-                            };
-                            let fbuf = uniform(&device, "head partials params", std::mem::size_of::<HeadParams>() as u64);
-                            queue.write_buffer(&fbuf, 0, bytemuck::bytes_of(&fp));
-                            let finish_bind = bind(
-                                &device,
-                                &finish_pipe,
-                                &[(0, &misc), (1, &weights), (3, &partials), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, &fbuf)],
-                            );
-                            scratch.push(partials);
-                            Ok(FusedHead {
-                                pipe,
-                                params,
-                                uniform: ubuf,
-                                bind: bind_l,
-                                members: k as u32,
-                                label: format!("ensemble layer {} ({}x{}, {k} members, dense_vec4_head)", ens_layers.len() - 1, l.k, l.n),
-                                finish_pipe,
-                                finish_bind,
-                                finish_label: format!("ensemble head ({slices} partial sums x {a}, ensemble_head_partials)"),
-                                _finish_params: fbuf,
-                                from: fused_from,
+                        (whole_vec4s && fits)
+                            .then(|| -> Result<FusedHead> {
+                                let partials = mk("head partials", slices * slice_floats)?;
+                                // the two-set build of the vec4 kernel where the adapter has its
+                                // workgroup memory (16-column rounds), else one set (8-column rounds)
+                                let sets = if sets2_fits { 2 } else { 1 };
+                                let pipe = pipeline_with(&device, &dense_src, "dense_vec4_head", build, &vec4_build(8, true, sets));
+                                let params = DenseParams {
+                                    y_off: 0,
+                                    y_member: slice_floats as u32,
+                                    flags: l.flags & !FLAG_OUT_VEC4,
+                                    head_quads: h.quads as u32,
+                                    head_w4: h.w_off / 4,
+                                    ..*l
+                                };
+                                let ubuf = uniform(&device, "fused head params", std::mem::size_of::<DenseParams>() as u64);
+                                let bind_l = bind(&device, &pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (6, &partials)]);
+                                let finish_pipe = pipeline(&device, &head_src, "ensemble_head_partials", build);
+                                let fp = HeadParams {
+                                    quads: h.quads as u32,
+                                    slices: slices as u32,
+                                    x_member4: (slice_floats / 4) as u32,
+                                    b_off: h.b_off,
+                                    cols: h.cols as u32,
+                                    cols_off: h.cols_off,
+                                    ..Default::default()
+                                };
+                                let fbuf = uniform(&device, "head partials params", std::mem::size_of::<HeadParams>() as u64);
+                                queue.write_buffer(&fbuf, 0, bytemuck::bytes_of(&fp));
+                                let finish_bind = bind(
+                                    &device,
+                                    &finish_pipe,
+                                    &[(0, &misc), (1, &weights), (3, &partials), (4, &obs_raw), (5, &ens_in), (6, &epis), (7, &pred), (8, &fbuf)],
+                                );
+                                scratch.push(partials);
+                                Ok(FusedHead {
+                                    pipe,
+                                    params,
+                                    uniform: ubuf,
+                                    bind: bind_l,
+                                    members: k as u32,
+                                    label: format!("ensemble layer {} ({}x{}, {k} members, dense_vec4_head)", ens_layers.len() - 1, l.k, l.n),
+                                    finish_pipe,
+                                    finish_bind,
+                                    finish_label: format!("ensemble head ({slices} partial sums x {a}, ensemble_head_partials)"),
+                                    _finish_params: fbuf,
+                                    from: fused_from,
+                                })
                             })
-                        })
-                        .transpose()?
+                            .transpose()?
                     }
                 };
-                EnsembleEnd {
-                    pipe,
-                    bind: bind_small,
-                    rows: HEAD_ROWS,
-                    label,
-                    _params: Some(ubuf),
-                    bcast,
-                    coop,
-                    fused,
-                    scores_only,
-                }
+                EnsembleEnd { pipe, bind: bind_small, rows: HEAD_ROWS, label, _params: Some(ubuf), bcast, coop, fused, scores_only }
             }
             _ => {
                 let pipe = pipeline(&device, &scores_src, "epistemic", build);
-                let bind = bind(
-                    &device,
-                    &pipe,
-                    &[(0, &misc), (1, &weights), (2, &obs_raw), (4, &ens_out), (5, &ens_in), (6, &epis), (7, &pred)],
-                );
+                let bind = bind(&device, &pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (4, &ens_out), (5, &ens_in), (6, &epis), (7, &pred)]);
                 EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None, bcast: None, coop: None, fused: None, scores_only: None }
             }
         };
-        let select_bind = bind(
-            &device,
-            &select_pipe,
-            &[(0, &misc), (1, &alea), (2, &epis), (3, &obs_raw), (4, &obs_rec), (5, &used), (6, &flags)],
-        );
-        let finalize_bind = bind(
-            &device,
-            &finalize_pipe,
-            &[(0, &misc), (1, &alea), (2, &epis), (5, &used), (7, &flags), (8, &pol_out), (9, &out), (10, &ens_in)],
-        );
+        let select_bind = bind(&device, &select_pipe, &[(0, &misc), (1, &alea), (2, &epis), (3, &obs_raw), (4, &obs_rec), (5, &used), (6, &flags)]);
+        let finalize_bind =
+            bind(&device, &finalize_pipe, &[(0, &misc), (1, &alea), (2, &epis), (5, &used), (7, &flags), (8, &pol_out), (9, &out), (10, &ens_in)]);
 
         let head_fused = ens_end.fused.is_some();
         let head_bcast = ens_end.bcast.is_some();
@@ -2073,7 +2065,8 @@ impl GpuBackend {
                 opts.head_all_outputs.then(|| ", head computes every output on every call".to_string()),
                 opts.head_fused_rows_from.map(|r| match head_fused {
                     true => format!(", last hidden layer and head fused from {r} rows"),
-                    false => ", head fusion asked for but not possible here (no ensemble head, inputs not whole vec4s, or its partial sums over one binding)".to_string(),
+                    false => ", head fusion asked for but not possible here (no ensemble head, inputs not whole vec4s, or its partial sums over one binding)"
+                        .to_string(),
                 }),
                 opts.head_bcast_rows_from.map(|r| match head_bcast {
                     true => format!(", broadcast head from {r} rows"),
@@ -2113,8 +2106,7 @@ impl GpuBackend {
 
     /// Fills every intermediate and output buffer with NaN (tests: a value not written shows).
     pub fn poison(&mut self) {
-        let bufs: Vec<&wgpu::Buffer> =
-            [&self.used, &self.alea, &self.epis, &self.pred, &self.out].into_iter().chain(self.scratch.iter()).collect();
+        let bufs: Vec<&wgpu::Buffer> = [&self.used, &self.alea, &self.epis, &self.pred, &self.out].into_iter().chain(self.scratch.iter()).collect();
         for b in bufs {
             let nan = vec![f32::NAN; (b.size() / 4) as usize];
             self.queue.write_buffer(b, 0, bytemuck::cast_slice(&nan));
@@ -2339,8 +2331,7 @@ impl GpuBackend {
                 self.last_device_s.set(Some(secs(ts[0], ts[ts.len() - 1])));
                 if self.profile {
                     let marks = self.marks.borrow();
-                    *self.last_profile.borrow_mut() =
-                        marks.iter().zip(ts.windows(2)).map(|(m, w)| (m.clone(), secs(w[0], w[1]))).collect();
+                    *self.last_profile.borrow_mut() = marks.iter().zip(ts.windows(2)).map(|(m, w)| (m.clone(), secs(w[0], w[1]))).collect();
                 }
             }
         }
@@ -2421,14 +2412,7 @@ impl ScoringBackend for GpuBackend {
         self.run_and_read(|p| self.encode_mahalanobis(p, n), &self.alea, alea)
     }
 
-    fn epistemic(
-        &mut self,
-        prev_obs: &[f32],
-        prev_act: &[f32],
-        obs: &[f32],
-        epis: &mut [f32],
-        pred: Option<&mut [f32]>,
-    ) -> Result<()> {
+    fn epistemic(&mut self, prev_obs: &[f32], prev_act: &[f32], obs: &[f32], epis: &mut [f32], pred: Option<&mut [f32]>) -> Result<()> {
         let n = check_epistemic(&self.spec, prev_obs, prev_act, obs, epis, pred.as_deref(), self.capacity)?;
         self.stage_epistemic(prev_obs, prev_act, obs, n);
         let with_pred = pred.is_some();

@@ -4,8 +4,8 @@
 pub mod aleatoric;
 pub mod backend;
 pub mod bandwidth;
-pub mod calibration;
 pub mod bench;
+pub mod calibration;
 pub mod controller;
 pub mod cpu;
 pub mod epistemic;
@@ -37,12 +37,7 @@ pub enum BackendKind {
 }
 
 /// Creates the requested backend; `auto` says on stderr what it picked and why.
-pub fn make_backend(
-    kind: BackendKind,
-    spec: model::EngineSpec,
-    capacity: usize,
-    opts: &gpu::GpuOptions,
-) -> Result<Box<dyn ScoringBackend>> {
+pub fn make_backend(kind: BackendKind, spec: model::EngineSpec, capacity: usize, opts: &gpu::GpuOptions) -> Result<Box<dyn ScoringBackend>> {
     match kind {
         BackendKind::Cpu => Ok(Box::new(cpu::CpuBackend::new(spec, capacity)?)),
         BackendKind::Gpu => Ok(Box::new(gpu::GpuBackend::new(spec, capacity, opts)?)),

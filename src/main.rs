@@ -593,7 +593,8 @@ fn report<T: serde::Serialize>(rows: &T, table: &str, out: OutputArgs) -> Result
 
 fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
     let (i, n) = s.split_once('/').ok_or_else(|| format!("'{s}': write the shard as I/N, e.g. 0/4"))?;
-    let (i, n): (usize, usize) = (i.trim().parse().map_err(|_| format!("'{i}' is not a number"))?, n.trim().parse().map_err(|_| format!("'{n}' is not a number"))?);
+    let (i, n): (usize, usize) =
+        (i.trim().parse().map_err(|_| format!("'{i}' is not a number"))?, n.trim().parse().map_err(|_| format!("'{n}' is not a number"))?);
     if n == 0 || i >= n {
         return Err(format!("shard {i}/{n}: need 0 <= I < N"));
     }
@@ -674,16 +675,13 @@ fn run() -> Result<()> {
             let mut dispatches = Vec::new();
             for kind in kinds {
                 let spec = bench::default_spec(seed);
-                let o = if kind == BackendKind::Gpu && opts.adapter.is_none() {
-                    GpuOptions { allow_software: true, ..opts.clone() }
-                } else {
-                    opts.clone()
-                };
+                let o = if kind == BackendKind::Gpu && opts.adapter.is_none() { GpuOptions { allow_software: true, ..opts.clone() } } else { opts.clone() };
                 let mut backend = triage::make_backend(kind, spec, cap, &o).with_context(|| format!("creating the {kind:?} backend"))?;
                 eprintln!("bench: {}", backend.name());
                 if settle_s > 0.0 {
                     let secs = |s: f64| std::time::Duration::from_secs_f64(s);
-                    let s = bench::settle(backend.as_mut(), cap, seed, secs(settle_s), secs(settle_max_s.max(settle_s))).context("settling before the first cell")?;
+                    let s = bench::settle(backend.as_mut(), cap, seed, secs(settle_s), secs(settle_max_s.max(settle_s)))
+                        .context("settling before the first cell")?;
                     eprintln!(
                         "bench: settled with {} steps of {cap} rows in {:.1} s: median step {:.1} us in the first window, {:.1} us in the last",
                         s.steps, s.seconds, s.first_us, s.last_us
@@ -711,8 +709,26 @@ fn run() -> Result<()> {
             report(&rows, &table, out)
         }
         Cmd::Calibrate {
-            policy, out, transitions, envs, steps, seed, m_a, m_e, runtime_steps, members, hidden, activation, epochs, batch, lr, patience,
-            no_augmentation, backend, worker, gpu,
+            policy,
+            out,
+            transitions,
+            envs,
+            steps,
+            seed,
+            m_a,
+            m_e,
+            runtime_steps,
+            members,
+            hidden,
+            activation,
+            epochs,
+            batch,
+            lr,
+            patience,
+            no_augmentation,
+            backend,
+            worker,
+            gpu,
         } => {
             if transitions == 0 || envs == 0 || steps == 0 || runtime_steps < 2 || members == 0 {
                 bail!("--transitions, --envs, --steps, --members must be positive and --runtime-steps at least 2");
@@ -729,7 +745,17 @@ fn run() -> Result<()> {
                 runtime_steps,
                 heldout_fraction: 0.1,
                 val_fraction: 0.05,
-                ensemble: triage::epistemic::EnsembleTraining { members, hidden, activation, epochs, batch, lr, patience, seed, augmentation: !no_augmentation },
+                ensemble: triage::epistemic::EnsembleTraining {
+                    members,
+                    hidden,
+                    activation,
+                    epochs,
+                    batch,
+                    lr,
+                    patience,
+                    seed,
+                    augmentation: !no_augmentation,
+                },
             };
             let mut w = Worker::spawn(&worker.options(PhysicsKind::Mujoco)).context("starting the worker")?;
             let python = triage::worker::resolve_python(worker.python.as_deref())?;
@@ -751,19 +777,38 @@ fn run() -> Result<()> {
         }
         Cmd::Evaluate { experiment, bundle, policy, results, resume, shard, episodes, envs, steps, machine, backend, physics, place, worker, gpu } => {
             let mut exp = triage::evaluate::Experiment::load(&experiment)?;
-            if let Some(e) = episodes { exp.episodes = e; }
-            if let Some(e) = envs { exp.envs = e; }
-            if let Some(e) = steps { exp.steps = e; }
+            if let Some(e) = episodes {
+                exp.episodes = e;
+            }
+            if let Some(e) = envs {
+                exp.envs = e;
+            }
+            if let Some(e) = steps {
+                exp.steps = e;
+            }
             exp.validate()?;
             let places = place.placements()?;
             let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
             if !bundle.join("manifest.json").exists() {
                 eprintln!("evaluate: no calibration bundle at {}; calibrating first with the defaults of `triage calibrate`", bundle.display());
                 let status = std::process::Command::new(std::env::current_exe()?)
-                    .args(["calibrate", "--out"]).arg(&bundle).arg("--policy").arg(&policy)
-                    .args(["--backend", match backend { BackendKind::Cpu => "cpu", BackendKind::Gpu => "gpu", BackendKind::Auto => "auto" }])
-                    .status().context("running triage calibrate")?;
-                if !status.success() { bail!("calibration failed ({status})"); }
+                    .args(["calibrate", "--out"])
+                    .arg(&bundle)
+                    .arg("--policy")
+                    .arg(&policy)
+                    .args([
+                        "--backend",
+                        match backend {
+                            BackendKind::Cpu => "cpu",
+                            BackendKind::Gpu => "gpu",
+                            BackendKind::Auto => "auto",
+                        },
+                    ])
+                    .status()
+                    .context("running triage calibrate")?;
+                if !status.success() {
+                    bail!("calibration failed ({status})");
+                }
             }
             let b = triage::calibration::load_bundle(&bundle, 36, 8, Some(&pol.sha256)).with_context(|| format!("loading {}", bundle.display()))?;
             let t = &b.manifest.thresholds;
@@ -792,16 +837,41 @@ fn run() -> Result<()> {
                 let mut brefs: Vec<&mut dyn triage::ScoringBackend> = bes.iter_mut().map(|b| b.as_mut() as &mut dyn triage::ScoringBackend).collect();
                 let mut wrefs: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();
                 let cell = triage::evaluate::run_cell(&exp, k, &mut brefs, &mut wrefs, tau_alea, tau_epis, |d, n| {
-                    eprint!("\r  cell {}/{} {} / {} / alpha {}: {d}/{n} episodes, {:.1} episodes/s   ", i + 1, keys.len(), k.method.key(), k.condition, k.alpha, d as f64 / ts.elapsed().as_secs_f64().max(1e-9));
-                }).with_context(|| format!("cell {} / {}", k.method.key(), k.condition))?;
-                eprintln!("\r  cell {}/{} {} / {} / alpha {}: success {:.1}%, alea trig {:.1}%, epis trig {:.1}%, {:.0} s            ", i + 1, keys.len(), k.method.key(), k.condition, k.alpha, 100.0 * cell.success_rate, 100.0 * cell.alea_trigger_rate, 100.0 * cell.epis_trigger_rate, cell.wall_s);
+                    eprint!(
+                        "\r  cell {}/{} {} / {} / alpha {}: {d}/{n} episodes, {:.1} episodes/s   ",
+                        i + 1,
+                        keys.len(),
+                        k.method.key(),
+                        k.condition,
+                        k.alpha,
+                        d as f64 / ts.elapsed().as_secs_f64().max(1e-9)
+                    );
+                })
+                .with_context(|| format!("cell {} / {}", k.method.key(), k.condition))?;
+                eprintln!(
+                    "\r  cell {}/{} {} / {} / alpha {}: success {:.1}%, alea trig {:.1}%, epis trig {:.1}%, {:.0} s            ",
+                    i + 1,
+                    keys.len(),
+                    k.method.key(),
+                    k.condition,
+                    k.alpha,
+                    100.0 * cell.success_rate,
+                    100.0 * cell.alea_trigger_rate,
+                    100.0 * cell.epis_trigger_rate,
+                    cell.wall_s
+                );
                 triage::evaluate::write_atomic(&path, serde_json::to_string(&cell)?.as_bytes())?;
             }
             for w in ws {
                 w.close().context("closing a worker")?;
             }
             if let Some((i, n)) = shard {
-                eprintln!("evaluate: shard {i}/{n} wrote {} cells to {} in {:.0} s; combine the shards with `triage merge`", keys.len(), cdir.display(), t0.elapsed().as_secs_f64());
+                eprintln!(
+                    "evaluate: shard {i}/{n} wrote {} cells to {} in {:.0} s; combine the shards with `triage merge`",
+                    keys.len(),
+                    cdir.display(),
+                    t0.elapsed().as_secs_f64()
+                );
                 return Ok(());
             }
             let cells = triage::evaluate::load_cells(&dir, &exp);
@@ -822,7 +892,12 @@ fn run() -> Result<()> {
             if data.obs.iter().chain(&data.act).chain(&data.next_obs).any(|v| !v.is_finite()) {
                 bail!("{} contains NaN or infinite values; remove those rows first", input.display());
             }
-            let probe = triage::model::Mlp::random(&[36, 1, 8], triage::model::Activation::Identity, triage::model::Activation::Identity, &mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0));
+            let probe = triage::model::Mlp::random(
+                &[36, 1, 8],
+                triage::model::Activation::Identity,
+                triage::model::Activation::Identity,
+                &mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0),
+            );
             let mut be = triage::make_backend(backend, b.spec(&probe), batch.max(1).min(n.max(1)), &gpu.options())?;
             eprintln!("score: {n} transitions on {}", be.name());
             let (alea, epis) = triage::calibration::score(be.as_mut(), &data)?;
@@ -845,13 +920,34 @@ fn run() -> Result<()> {
                 let mut ctl = triage::rollout::PolicyOnly::new(b.as_mut());
                 let o = triage::rollout::run_episodes(&mut w, &mut ctl, c, episodes, envs, steps, seed, |d, t| eprint!("\r  {}: {d}/{t} episodes", c.name))
                     .with_context(|| format!("condition {}", c.name))?;
-                eprintln!("\r  {}: success {:.1}% [{:.1}, {:.1}] over {} episodes ({} invalid), {:.0} env-steps/s", c.name, 100.0 * o.success_rate, 100.0 * o.ci95.0, 100.0 * o.ci95.1, o.episodes, o.invalid, o.env_steps_per_s);
+                eprintln!(
+                    "\r  {}: success {:.1}% [{:.1}, {:.1}] over {} episodes ({} invalid), {:.0} env-steps/s",
+                    c.name,
+                    100.0 * o.success_rate,
+                    100.0 * o.ci95.0,
+                    100.0 * o.ci95.1,
+                    o.episodes,
+                    o.invalid,
+                    o.env_steps_per_s
+                );
                 rows.push(o);
             }
             w.close().context("closing the worker")?;
-            let mut table = String::from("| condition | episodes | success % | 95% Wilson interval | invalid | env-steps/s | wall s |\n|---|---:|---:|---|---:|---:|---:|\n");
+            let mut table = String::from(
+                "| condition | episodes | success % | 95% Wilson interval | invalid | env-steps/s | wall s |\n|---|---:|---:|---|---:|---:|---:|\n",
+            );
             for o in &rows {
-                table.push_str(&format!("| {} | {} | {:.1} | [{:.1}, {:.1}] | {} | {:.0} | {:.1} |\n", o.condition, o.episodes, 100.0 * o.success_rate, 100.0 * o.ci95.0, 100.0 * o.ci95.1, o.invalid, o.env_steps_per_s, o.wall_s));
+                table.push_str(&format!(
+                    "| {} | {} | {:.1} | [{:.1}, {:.1}] | {} | {:.0} | {:.1} |\n",
+                    o.condition,
+                    o.episodes,
+                    100.0 * o.success_rate,
+                    100.0 * o.ci95.0,
+                    100.0 * o.ci95.1,
+                    o.invalid,
+                    o.env_steps_per_s,
+                    o.wall_s
+                ));
             }
             report(&rows, &table, out)
         }
@@ -876,7 +972,8 @@ fn run() -> Result<()> {
                 let mut wr: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();
                 // an untimed short run first (MJX compiles per batch size)
                 bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, 2, seed, draw_ahead)?;
-                let mut r = bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, steps, seed, draw_ahead).with_context(|| format!("N = {n}"))?;
+                let mut r =
+                    bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, steps, seed, draw_ahead).with_context(|| format!("N = {n}"))?;
                 r.placements = places.iter().map(|p| p.label.clone()).collect();
                 r.transport = ws[0].transport().as_str().to_string();
                 eprintln!("  N={:>6} {:>9.0} env-steps/s, {:.0} without resets (physics {:.2} ms, transfer {:.2} ms, sensor {:.2} ms (+{:.2} ahead), scoring+policy {:.2} ms per step)", n, r.env_steps_per_s, r.stepping_env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.sensor_ahead_ms, r.scoring_policy_ms);

@@ -55,11 +55,7 @@ impl Activation {
             "elu" => Activation::Elu,
             "silu" | "swish" => Activation::Silu,
             "tanh" => Activation::Tanh,
-            other => {
-                return Err(TriageError::Config(format!(
-                    "unknown activation '{other}': use one of identity, relu, elu, silu, tanh"
-                )))
-            }
+            other => return Err(TriageError::Config(format!("unknown activation '{other}': use one of identity, relu, elu, silu, tanh"))),
         })
     }
 }
@@ -90,11 +86,7 @@ impl Dense {
             )));
         }
         if self.bias.len() != self.outputs {
-            return Err(TriageError::Shape(format!(
-                "{what}: bias has {} values, expected {}",
-                self.bias.len(),
-                self.outputs
-            )));
+            return Err(TriageError::Shape(format!("{what}: bias has {} values, expected {}", self.bias.len(), self.outputs)));
         }
         if self.weight.iter().chain(&self.bias).any(|v| !v.is_finite()) {
             return Err(TriageError::Shape(format!("{what}: weights contain NaN or infinity")));
@@ -114,11 +106,7 @@ pub struct Standardize {
 impl Standardize {
     /// From a mean and standard deviation (`scale = 1 / max(std, eps)`).
     pub fn from_mean_std(mean: &[f32], std: &[f32], eps: f32, clip: Option<f32>) -> Self {
-        Standardize {
-            shift: mean.to_vec(),
-            scale: std.iter().map(|s| 1.0 / s.max(eps)).collect(),
-            clip,
-        }
+        Standardize { shift: mean.to_vec(), scale: std.iter().map(|s| 1.0 / s.max(eps)).collect(), clip }
     }
 
     #[inline]
@@ -166,12 +154,7 @@ impl Mlp {
         for (i, l) in self.layers.iter().enumerate() {
             l.validate(&format!("{what} layer {i}"))?;
             if i > 0 && self.layers[i - 1].outputs != l.inputs {
-                return Err(TriageError::Shape(format!(
-                    "{what}: layer {} outputs {} but layer {i} takes {}",
-                    i - 1,
-                    self.layers[i - 1].outputs,
-                    l.inputs
-                )));
+                return Err(TriageError::Shape(format!("{what}: layer {} outputs {} but layer {i} takes {}", i - 1, self.layers[i - 1].outputs, l.inputs)));
             }
         }
         if let Some(n) = &self.input_norm {
@@ -237,17 +220,11 @@ impl ObservationModel {
     pub fn from_covariance(active: Vec<usize>, mean: Vec<f64>, cov: &[f64], lambda: f64) -> Result<Self> {
         let d = active.len();
         if mean.len() != d || cov.len() != d * d {
-            return Err(TriageError::Shape(format!(
-                "observation model: {} active dims but mean has {} and covariance {} values",
-                d,
-                mean.len(),
-                cov.len()
-            )));
+            return Err(TriageError::Shape(format!("observation model: {} active dims but mean has {} and covariance {} values", d, mean.len(), cov.len())));
         }
         let m = nalgebra::DMatrix::from_row_slice(d, d, cov) + nalgebra::DMatrix::identity(d, d) * lambda;
-        let chol = nalgebra::linalg::Cholesky::new(m).ok_or_else(|| {
-            TriageError::Numeric("observation covariance is not positive definite even after regularisation".into())
-        })?;
+        let chol = nalgebra::linalg::Cholesky::new(m)
+            .ok_or_else(|| TriageError::Numeric("observation covariance is not positive definite even after regularisation".into()))?;
         let l = chol.l();
         let mut rows = Vec::with_capacity(d * d);
         for i in 0..d {
@@ -262,9 +239,7 @@ impl ObservationModel {
     pub fn whitening(&self) -> Vec<f64> {
         let d = self.dim();
         let l = nalgebra::DMatrix::from_row_slice(d, d, &self.chol);
-        let inv = l
-            .solve_lower_triangular(&nalgebra::DMatrix::identity(d, d))
-            .expect("validated Cholesky factor has a non-zero diagonal");
+        let inv = l.solve_lower_triangular(&nalgebra::DMatrix::identity(d, d)).expect("validated Cholesky factor has a non-zero diagonal");
         let mut rows = Vec::with_capacity(d * d);
         for i in 0..d {
             for j in 0..d {
@@ -280,9 +255,7 @@ impl ObservationModel {
             return Err(TriageError::Shape("observation model has no active dims".into()));
         }
         if let Some(&bad) = self.active.iter().find(|&&a| a >= obs_dim) {
-            return Err(TriageError::Shape(format!(
-                "observation model: active dim {bad} is outside the {obs_dim}-dim observation"
-            )));
+            return Err(TriageError::Shape(format!("observation model: active dim {bad} is outside the {obs_dim}-dim observation")));
         }
         if self.active.windows(2).any(|w| w[0] >= w[1]) {
             return Err(TriageError::Shape("observation model: active dims must be strictly increasing".into()));
@@ -298,9 +271,7 @@ impl ObservationModel {
         for i in 0..d {
             let v = self.chol[i * d + i];
             if !(v.is_finite() && v > 0.0) {
-                return Err(TriageError::Numeric(format!(
-                    "observation model: Cholesky diagonal {i} is {v}, not a positive number"
-                )));
+                return Err(TriageError::Numeric(format!("observation model: Cholesky diagonal {i} is {v}, not a positive number")));
             }
         }
         if self.mean.iter().chain(&self.chol).any(|v| !v.is_finite()) {
@@ -350,9 +321,7 @@ impl EngineSpec {
             }
             let first = &self.ensemble[0];
             let same = m.layers.len() == first.layers.len()
-                && m.layers.iter().zip(&first.layers).all(|(x, y)| {
-                    x.inputs == y.inputs && x.outputs == y.outputs && x.activation == y.activation
-                })
+                && m.layers.iter().zip(&first.layers).all(|(x, y)| x.inputs == y.inputs && x.outputs == y.outputs && x.activation == y.activation)
                 && m.input_norm.is_some() == first.input_norm.is_some()
                 && m.output_denorm.is_some() == first.output_denorm.is_some();
             if !same {

@@ -42,7 +42,9 @@ pub fn parse_gpus(arg: &str, found: &[GpuDevice]) -> Result<Vec<GpuDevice>> {
                 .ok_or_else(|| TriageError::Config(format!("--gpus: '{item}' is not a PCI bus id (e.g. 0000:18:00.0)")))?;
             found.iter().find(|g| g.pci_bus_id == bus)
         } else {
-            let i: usize = item.parse().map_err(|_| TriageError::Config(format!("--gpus: '{item}' is neither an index nor a PCI bus id; use all, 0,1 or 0000:18:00.0")))?;
+            let i: usize = item
+                .parse()
+                .map_err(|_| TriageError::Config(format!("--gpus: '{item}' is neither an index nor a PCI bus id; use all, 0,1 or 0000:18:00.0")))?;
             found.get(i)
         };
         let dev = dev.ok_or_else(|| TriageError::NoAdapter(format!("--gpus: no GPU '{item}' (found {})", listing())))?;
@@ -95,14 +97,7 @@ pub type Groups = (Vec<Box<dyn ScoringBackend>>, Vec<Worker>);
 
 /// A backend and a worker per placement. The mujoco workers share the host's cores (unless
 /// `worker.threads` says otherwise).
-pub fn spawn_groups(
-    places: &[Placement],
-    kind: BackendKind,
-    spec: &EngineSpec,
-    capacity: usize,
-    gpu: &GpuOptions,
-    worker: &WorkerOptions,
-) -> Result<Groups> {
+pub fn spawn_groups(places: &[Placement], kind: BackendKind, spec: &EngineSpec, capacity: usize, gpu: &GpuOptions, worker: &WorkerOptions) -> Result<Groups> {
     if places.iter().any(|p| p.pci_bus_id.is_some()) && kind == BackendKind::Cpu {
         return Err(TriageError::Config("--gpus places GPU backends: use --backend gpu or auto, or drop --gpus".into()));
     }

@@ -74,8 +74,7 @@ pub fn load(weights: &Path, obs_dim: usize, act_dim: usize) -> Result<Policy> {
     let mbytes = std::fs::read(&mpath).map_err(|e| {
         TriageError::Config(format!("policy manifest {} could not be read ({e}); a policy needs its JSON manifest beside the weights", mpath.display()))
     })?;
-    let probe: serde_json::Value = serde_json::from_slice(&mbytes)
-        .map_err(|e| TriageError::Config(format!("{} is not valid JSON: {e}", mpath.display())))?;
+    let probe: serde_json::Value = serde_json::from_slice(&mbytes).map_err(|e| TriageError::Config(format!("{} is not valid JSON: {e}", mpath.display())))?;
     if probe.get("format").and_then(|v| v.as_str()) != Some(FORMAT) {
         return Err(TriageError::Config(format!("{} is not a TRIAGE policy manifest (format must be '{FORMAT}')", mpath.display())));
     }

@@ -1,7 +1,7 @@
 //! Reports of an evaluation: the Markdown summary, CSV, JSON and SVG plots.
 
-use crate::evaluate::{pearson, Cell, Experiment, Method, HIST_BINS};
 use crate::error::{Result, TriageError};
+use crate::evaluate::{pearson, Cell, Experiment, Method, HIST_BINS};
 use std::fmt::Write;
 use std::path::Path;
 
@@ -110,11 +110,22 @@ fn svg_open(w: f64, h: f64, title: &str) -> String {
 }
 
 fn axes(s: &mut String, x0: f64, y0: f64, w: f64, h: f64, ymax: f64, ylabel: &str) {
-    let _ = writeln!(s, "<line x1=\"{x0}\" y1=\"{y0}\" x2=\"{}\" y2=\"{y0}\" stroke=\"black\"/><line x1=\"{x0}\" y1=\"{y0}\" x2=\"{x0}\" y2=\"{}\" stroke=\"black\"/>", x0 + w, y0 - h);
+    let _ = writeln!(
+        s,
+        "<line x1=\"{x0}\" y1=\"{y0}\" x2=\"{}\" y2=\"{y0}\" stroke=\"black\"/><line x1=\"{x0}\" y1=\"{y0}\" x2=\"{x0}\" y2=\"{}\" stroke=\"black\"/>",
+        x0 + w,
+        y0 - h
+    );
     for i in 0..=4 {
         let v = ymax * i as f64 / 4.0;
         let y = y0 - h * i as f64 / 4.0;
-        let _ = writeln!(s, "<text x=\"{}\" y=\"{}\" text-anchor=\"end\">{v:.2}</text><line x1=\"{x0}\" y1=\"{y}\" x2=\"{}\" y2=\"{y}\" stroke=\"#ddd\"/>", x0 - 4.0, y + 4.0, x0 + w);
+        let _ = writeln!(
+            s,
+            "<text x=\"{}\" y=\"{}\" text-anchor=\"end\">{v:.2}</text><line x1=\"{x0}\" y1=\"{y}\" x2=\"{}\" y2=\"{y}\" stroke=\"#ddd\"/>",
+            x0 - 4.0,
+            y + 4.0,
+            x0 + w
+        );
     }
     let _ = writeln!(s, "<text transform=\"translate(14,{}) rotate(-90)\" text-anchor=\"middle\">{ylabel}</text>", y0 - h / 2.0);
 }
@@ -136,14 +147,32 @@ pub fn trigger_plot(exp: &Experiment, cells: &[Cell]) -> String {
             let (lo, hi) = crate::sensor::wilson95((rate * n as f64).round() as usize, n);
             let bx = x0 + slot * i as f64 + slot * 0.2 + j as f64 * slot * 0.3;
             let bw = slot * 0.28;
-            let _ = writeln!(s, "<rect x=\"{bx:.1}\" y=\"{:.1}\" width=\"{bw:.1}\" height=\"{:.1}\" fill=\"{color}\"><title>{name} {:.3}</title></rect>", y0 - ph * rate, ph * rate, rate);
+            let _ = writeln!(
+                s,
+                "<rect x=\"{bx:.1}\" y=\"{:.1}\" width=\"{bw:.1}\" height=\"{:.1}\" fill=\"{color}\"><title>{name} {:.3}</title></rect>",
+                y0 - ph * rate,
+                ph * rate,
+                rate
+            );
             let cx = bx + bw / 2.0;
             let _ = writeln!(s, "<line x1=\"{cx:.1}\" y1=\"{:.1}\" x2=\"{cx:.1}\" y2=\"{:.1}\" stroke=\"black\"/>", y0 - ph * lo, y0 - ph * hi);
         }
         let _ = writeln!(s, "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{c}</text>", x0 + slot * (i as f64 + 0.5), y0 + 16.0);
     }
-    let _ = writeln!(s, "<rect x=\"{}\" y=\"30\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"39\">alea &gt; tau_alea</text>", w - 150.0, COLORS[0], w - 136.0);
-    let _ = writeln!(s, "<rect x=\"{}\" y=\"46\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"55\">epis &gt; tau_epis</text>", w - 150.0, COLORS[1], w - 136.0);
+    let _ = writeln!(
+        s,
+        "<rect x=\"{}\" y=\"30\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"39\">alea &gt; tau_alea</text>",
+        w - 150.0,
+        COLORS[0],
+        w - 136.0
+    );
+    let _ = writeln!(
+        s,
+        "<rect x=\"{}\" y=\"46\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"55\">epis &gt; tau_epis</text>",
+        w - 150.0,
+        COLORS[1],
+        w - 136.0
+    );
     s.push_str("</svg>\n");
     s
 }
@@ -156,7 +185,13 @@ pub fn height_plot(exp: &Experiment, cells: &[Cell], condition: &str) -> String 
     let (x0, y0, pw, ph) = (70.0, h - 50.0, w - 220.0, h - 100.0);
     let ymax = 0.5;
     axes(&mut s, x0, y0, pw, ph, ymax, "cube height (m)");
-    let _ = writeln!(s, "<line x1=\"{x0}\" y1=\"{:.1}\" x2=\"{}\" y2=\"{:.1}\" stroke=\"gray\" stroke-dasharray=\"4\"/>", y0 - ph * 0.2 / ymax, x0 + pw, y0 - ph * 0.2 / ymax);
+    let _ = writeln!(
+        s,
+        "<line x1=\"{x0}\" y1=\"{:.1}\" x2=\"{}\" y2=\"{:.1}\" stroke=\"gray\" stroke-dasharray=\"4\"/>",
+        y0 - ph * 0.2 / ymax,
+        x0 + pw,
+        y0 - ph * 0.2 / ymax
+    );
     for (k, &m) in exp.methods.iter().enumerate() {
         let Some(x) = find(cells, m, condition, alpha) else { continue };
         let Some(traj) = x.heights.first() else { continue };
@@ -166,7 +201,16 @@ pub fn height_plot(exp: &Experiment, cells: &[Cell], condition: &str) -> String 
             .map(|(t, v)| format!("{:.1},{:.1}", x0 + pw * t as f64 / exp.steps as f64, y0 - ph * (*v as f64).clamp(0.0, ymax) / ymax))
             .collect();
         let _ = writeln!(s, "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"1.5\" points=\"{}\"/>", COLORS[k % 6], pts.join(" "));
-        let _ = writeln!(s, "<rect x=\"{}\" y=\"{}\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{}</text>", w - 140.0, 40.0 + 16.0 * k as f64, COLORS[k % 6], w - 126.0, 49.0 + 16.0 * k as f64, m.label());
+        let _ = writeln!(
+            s,
+            "<rect x=\"{}\" y=\"{}\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{}</text>",
+            w - 140.0,
+            40.0 + 16.0 * k as f64,
+            COLORS[k % 6],
+            w - 126.0,
+            49.0 + 16.0 * k as f64,
+            m.label()
+        );
     }
     let _ = writeln!(s, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">control step (success: height above 0.2 m, dashed)</text>", x0 + pw / 2.0, y0 + 30.0);
     s.push_str("</svg>\n");
@@ -196,14 +240,26 @@ pub fn hist_plot(cells: &[Cell]) -> String {
             }
             let t = ((*v as f64).ln_1p() / max.ln_1p()).clamp(0.0, 1.0);
             let shade = (255.0 * (1.0 - t)) as u8;
-            let _ = writeln!(s, "<rect x=\"{:.1}\" y=\"{:.1}\" width=\"{cell:.1}\" height=\"{cell:.1}\" fill=\"rgb({shade},{shade},255)\"><title>{v}</title></rect>", x0 + cell * j as f64, y0 - cell * (i + 1) as f64);
+            let _ = writeln!(
+                s,
+                "<rect x=\"{:.1}\" y=\"{:.1}\" width=\"{cell:.1}\" height=\"{cell:.1}\" fill=\"rgb({shade},{shade},255)\"><title>{v}</title></rect>",
+                x0 + cell * j as f64,
+                y0 - cell * (i + 1) as f64
+            );
         }
     }
     let _ = writeln!(s, "<rect x=\"{x0}\" y=\"{}\" width=\"{side}\" height=\"{side}\" fill=\"none\" stroke=\"black\"/>", y0 - side);
     for k in 0..=5 {
         let v = 10f64.powi(k - 3);
         let p = side * k as f64 / 5.0;
-        let _ = writeln!(s, "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{v}</text><text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{v}</text>", x0 + p, y0 + 16.0, x0 - 4.0, y0 - p + 4.0);
+        let _ = writeln!(
+            s,
+            "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{v}</text><text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{v}</text>",
+            x0 + p,
+            y0 + 16.0,
+            x0 - 4.0,
+            y0 - p + 4.0
+        );
     }
     let _ = writeln!(s, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">sigma_alea (log scale)</text>", x0 + side / 2.0, y0 + 34.0);
     let _ = writeln!(s, "<text transform=\"translate(16,{}) rotate(-90)\" text-anchor=\"middle\">sigma_epis (log scale)</text>", y0 - side / 2.0);
@@ -230,7 +286,16 @@ pub fn alpha_plot(exp: &Experiment, cells: &[Cell]) -> String {
                 continue;
             }
             let _ = writeln!(s, "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"2\" points=\"{}\"/>", COLORS[k % 6], pts.join(" "));
-            let _ = writeln!(s, "<rect x=\"{}\" y=\"{}\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{} / {c}</text>", w - 180.0, 40.0 + 16.0 * k as f64, COLORS[k % 6], w - 166.0, 49.0 + 16.0 * k as f64, m.label());
+            let _ = writeln!(
+                s,
+                "<rect x=\"{}\" y=\"{}\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{} / {c}</text>",
+                w - 180.0,
+                40.0 + 16.0 * k as f64,
+                COLORS[k % 6],
+                w - 166.0,
+                49.0 + 16.0 * k as f64,
+                m.label()
+            );
             k += 1;
         }
     }

@@ -1,9 +1,9 @@
 //! The sensor model: Gaussian noise on chosen observation dims, with its own seeded RNG per
 //! environment so that results do not depend on how environments are batched.
 
+use crate::error::{Result, TriageError};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
-use crate::error::{Result, TriageError};
 use serde::{Deserialize, Serialize};
 
 /// Per-dimension noise standard deviations of the sensor model.
@@ -136,11 +136,7 @@ impl SensorNoise {
         }
         let dim = self.model.sigma.len();
         if clean.len() != self.rngs.len() * dim {
-            return Err(TriageError::Shape(format!(
-                "sensor model for {} environments of {dim} dims got {} values",
-                self.rngs.len(),
-                clean.len()
-            )));
+            return Err(TriageError::Shape(format!("sensor model for {} environments of {dim} dims got {} values", self.rngs.len(), clean.len())));
         }
         let vals = self.take(d)?;
         // with k = 1 the factor is exactly 1.0, so corrupt's `s * z` keeps its bits

@@ -234,14 +234,7 @@ pub struct WorkerOptions {
 
 impl Default for WorkerOptions {
     fn default() -> Self {
-        WorkerOptions {
-            python: None,
-            physics: PhysicsKind::Mujoco,
-            threads: 0,
-            timeout: Duration::from_secs(120),
-            env: Vec::new(),
-            transport: Transport::Shm,
-        }
+        WorkerOptions { python: None, physics: PhysicsKind::Mujoco, threads: 0, timeout: Duration::from_secs(120), env: Vec::new(), transport: Transport::Shm }
     }
 }
 
@@ -380,16 +373,8 @@ fn parse_obs_from(payload: &[u8], shared: Option<&[u8]>, obs_dim: usize, expecte
     let body_len = 4 * n * (obs_dim + 2);
     let body: &[u8] = match shared {
         None if payload.len() == 12 + body_len => &payload[12..],
-        None => {
-            return Err(TriageError::Worker(format!(
-                "malformed OBS frame: {n} environments need {} bytes, got {}",
-                12 + body_len,
-                payload.len()
-            )))
-        }
-        Some(_) if payload.len() != 12 => {
-            return Err(TriageError::Worker(format!("malformed OBS_SHM frame: {} bytes, its header is 12", payload.len())))
-        }
+        None => return Err(TriageError::Worker(format!("malformed OBS frame: {n} environments need {} bytes, got {}", 12 + body_len, payload.len()))),
+        Some(_) if payload.len() != 12 => return Err(TriageError::Worker(format!("malformed OBS_SHM frame: {} bytes, its header is 12", payload.len()))),
         Some(s) => s.get(..body_len).ok_or_else(|| {
             TriageError::Worker(format!("the shared file holds {} bytes, fewer than the {body_len} of {n} environments' observations", s.len()))
         })?,
@@ -435,28 +420,25 @@ impl Worker {
             },
         };
         let mut cmd = Command::new(&python);
-        cmd.arg("-m")
-            .arg("triage_worker")
-            .arg("--backend")
-            .arg(opts.physics.as_str())
-            .arg("--threads")
-            .arg(opts.threads.to_string());
+        cmd.arg("-m").arg("triage_worker").arg("--backend").arg(opts.physics.as_str()).arg("--threads").arg(opts.threads.to_string());
         if let Some(f) = &shared {
             cmd.arg("--shm").arg(&f.path);
         }
-        cmd
-            .env("PYTHONPATH", match std::env::var("PYTHONPATH") {
+        cmd.env(
+            "PYTHONPATH",
+            match std::env::var("PYTHONPATH") {
                 Ok(p) if !p.is_empty() => format!("{}:{p}", dir.display()),
                 _ => dir.display().to_string(),
-            })
-            .env("PYTHONUNBUFFERED", "1")
-            .envs(opts.env.iter().map(|(k, v)| (k, v)))
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        let mut child = cmd.spawn().map_err(|e| {
-            TriageError::Worker(format!("could not start the worker with '{}': {e}; set --python or TRIAGE_PYTHON", python.display()))
-        })?;
+            },
+        )
+        .env("PYTHONUNBUFFERED", "1")
+        .envs(opts.env.iter().map(|(k, v)| (k, v)))
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+        let mut child = cmd
+            .spawn()
+            .map_err(|e| TriageError::Worker(format!("could not start the worker with '{}': {e}; set --python or TRIAGE_PYTHON", python.display())))?;
         let mut stdout = child.stdout.take().expect("piped");
         let mut stderr = child.stderr.take().expect("piped");
         let tail = Arc::new(Mutex::new(VecDeque::with_capacity(STDERR_TAIL)));
@@ -515,8 +497,8 @@ impl Worker {
         if kind != HELLO {
             return Err(w.unexpected(kind, &payload, "HELLO"));
         }
-        let hello: Handshake = serde_json::from_slice(&payload)
-            .map_err(|e| TriageError::Worker(format!("malformed handshake ({e}): {}", String::from_utf8_lossy(&payload))))?;
+        let hello: Handshake =
+            serde_json::from_slice(&payload).map_err(|e| TriageError::Worker(format!("malformed handshake ({e}): {}", String::from_utf8_lossy(&payload))))?;
         if hello.protocol != PROTOCOL_VERSION {
             return Err(TriageError::Worker(format!(
                 "worker speaks protocol {} but this host speaks {PROTOCOL_VERSION}: the python_env/ and the triage binary come from different versions",

@@ -103,7 +103,8 @@ fn train_linear(tag: &str, augmentation: bool, seed: u64) -> Vec<Mlp> {
     epistemic::write_split(&dir.join("t.safetensors"), xt, yt, sigma.clone(), 8, 6).unwrap();
     epistemic::write_split(&dir.join("v.safetensors"), xv, yv, sigma, 8, 6).unwrap();
     let python = triage::worker::resolve_python(None).unwrap();
-    let opts = EnsembleTraining { members: 3, hidden: vec![32], activation: "elu".into(), epochs: 25, batch: 256, lr: 3e-3, patience: 5, seed: 1, augmentation };
+    let opts =
+        EnsembleTraining { members: 3, hidden: vec![32], activation: "elu".into(), epochs: 25, batch: 256, lr: 3e-3, patience: 5, seed: 1, augmentation };
     epistemic::train(&python, &dir.join("t.safetensors"), &dir.join("v.safetensors"), &dir.join("e.safetensors"), &opts).unwrap();
     let e = epistemic::load(&dir.join("e.safetensors")).unwrap();
     let _ = std::fs::remove_dir_all(&dir);
@@ -158,9 +159,7 @@ fn ensemble_on_a_linear_system_finds_the_predictable_dims_and_augmentation_helps
         let mut b = backend_for(ens);
         let (mut e, mut p) = (vec![0.0; 3000], vec![0.0; 3000 * 6]);
         b.epistemic(&on, &an, &o2n, &mut e, Some(&mut p)).unwrap();
-        (0..3000)
-            .map(|i| (0..4).map(|j| ((p[i * 6 + j] - (o2c[i * 6 + j] - oc[i * 6 + j])) as f64).powi(2)).sum::<f64>())
-            .collect::<Vec<f64>>()
+        (0..3000).map(|i| (0..4).map(|j| ((p[i * 6 + j] - (o2c[i * 6 + j] - oc[i * 6 + j])) as f64).powi(2)).sum::<f64>()).collect::<Vec<f64>>()
     };
     let (e_aug, e_clean) = (sq(aug), sq(clean));
     let rms = |v: &[f64]| (v.iter().sum::<f64>() / (4.0 * v.len() as f64)).sqrt();
@@ -314,7 +313,15 @@ fn jax_reference_makes_the_engines_decisions() {
     for method in Method::ALL {
         let gates = method.gates(tau_alea, tau_epis, 0.3);
         let mut out = triage::backend::StepOutput::default();
-        let si = triage::backend::StepInput { obs_raw: &obs_raw, obs_recovered: &obs_rec, prev_obs: &prev_obs, prev_act: &prev_act, has_prev: true, prev_is_last_step: false, gates };
+        let si = triage::backend::StepInput {
+            obs_raw: &obs_raw,
+            obs_recovered: &obs_rec,
+            prev_obs: &prev_obs,
+            prev_act: &prev_act,
+            has_prev: true,
+            prev_is_last_step: false,
+            gates,
+        };
         cpu.step(&si, &mut out).unwrap();
         let res = dir.join(format!("jax_{}.safetensors", method.key()));
         let o = std::process::Command::new(&python)

@@ -105,7 +105,11 @@ fn resume_after_an_interruption_gives_the_same_results() {
     let _ = std::fs::remove_dir_all(&root);
     std::fs::create_dir_all(&root).unwrap();
     let expf = root.join("small.toml");
-    std::fs::write(&expf, "name = 'small'\nmethods = ['vanilla', 'decomposed']\nconditions = ['nominal', 'sensor']\nepisodes = 16\nenvs = 16\nsteps = 30\nseed = 4\n").unwrap();
+    std::fs::write(
+        &expf,
+        "name = 'small'\nmethods = ['vanilla', 'decomposed']\nconditions = ['nominal', 'sensor']\nepisodes = 16\nenvs = 16\nsteps = 30\nseed = 4\n",
+    )
+    .unwrap();
     let run = |results: &Path, resume: bool| {
         let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_triage"));
         cmd.args(["evaluate", "--backend", "cpu", "--experiment"]).arg(&expf).arg("--bundle").arg(bdir).arg("--results").arg(results);
@@ -144,7 +148,11 @@ fn shards_run_at_once_and_merged_equal_the_unsharded_run() {
     let _ = std::fs::remove_dir_all(&root);
     std::fs::create_dir_all(&root).unwrap();
     let expf = root.join("sh.toml");
-    std::fs::write(&expf, "name = 'sh'\nmethods = ['vanilla', 'total_u', 'decomposed']\nconditions = ['nominal', 'compound']\nepisodes = 16\nenvs = 16\nsteps = 30\nseed = 6\n").unwrap();
+    std::fs::write(
+        &expf,
+        "name = 'sh'\nmethods = ['vanilla', 'total_u', 'decomposed']\nconditions = ['nominal', 'compound']\nepisodes = 16\nenvs = 16\nsteps = 30\nseed = 6\n",
+    )
+    .unwrap();
     let cmd = |args: &[&str], results: &Path| {
         let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_triage"));
         c.args(args).arg("--experiment").arg(&expf).arg("--results").arg(results);

@@ -8,8 +8,8 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use triage::backend::{StepInput, StepOutput};
 use triage::controller::{GateRule, Gates};
-use triage::model::{Activation, Dense, Destandardize, EngineSpec, Mlp, ObservationModel, SpecShape};
 use triage::gpu::GpuOptions;
+use triage::model::{Activation, Dense, Destandardize, EngineSpec, Mlp, ObservationModel, SpecShape};
 use triage::{ScoringBackend, TriageError};
 
 /// Every output of a step as bits (NaN included), for exact comparisons.
@@ -30,13 +30,7 @@ fn small_spec(obs_dim: usize, act_dim: usize, model: ObservationModel, member_bi
         .iter()
         .map(|b| Mlp {
             input_norm: None,
-            layers: vec![Dense {
-                inputs: a + act_dim,
-                outputs: a,
-                weight: vec![0.0; (a + act_dim) * a],
-                bias: b.clone(),
-                activation: Activation::Identity,
-            }],
+            layers: vec![Dense { inputs: a + act_dim, outputs: a, weight: vec![0.0; (a + act_dim) * a], bias: b.clone(), activation: Activation::Identity }],
             output_denorm: Some(Destandardize { scale: vec![0.5; a], shift: vec![0.01; a] }),
         })
         .collect();
@@ -60,11 +54,8 @@ fn identity_covariance_gives_euclidean_norm(device: Device) {
     let obs = rows(&mut rng, n, 6, 3.0);
     let mut alea = vec![f32::NAN; n];
     b.aleatoric(&obs, &mut alea).unwrap();
-    let want: Vec<f32> = (0..n)
-        .map(|i| {
-            active.iter().enumerate().map(|(j, &a)| (obs[i * 6 + a] as f64 - mean[j]).powi(2)).sum::<f64>().sqrt() as f32
-        })
-        .collect();
+    let want: Vec<f32> =
+        (0..n).map(|i| active.iter().enumerate().map(|(j, &a)| (obs[i * 6 + a] as f64 - mean[j]).powi(2)).sum::<f64>().sqrt() as f32).collect();
     check_close("alea", &alea, &want, 1e-5, 1e-6);
 }
 
@@ -118,11 +109,7 @@ fn epistemic_closed_form(device: Device) {
     b.epistemic(&prev, &act, &obs, &mut epis, Some(&mut pred)).unwrap();
     for i in 0..n {
         check_close("pred", &pred[i * 3..i * 3 + 3], &fbar, 1e-6, 1e-6);
-        let want = if i % 2 == 0 {
-            0.0
-        } else {
-            ((delta[i * 3].powi(2) + delta[i * 3 + 2].powi(2)) / 2.0).sqrt()
-        };
+        let want = if i % 2 == 0 { 0.0 } else { ((delta[i * 3].powi(2) + delta[i * 3 + 2].powi(2)) / 2.0).sqrt() };
         assert!((epis[i] - want).abs() <= 2e-6 * (1.0 + want), "epis[{i}] = {}, want {want}", epis[i]);
     }
 }
@@ -223,7 +210,21 @@ fn parity(shape: SpecShape, sizes: &[usize], tag: &str) {
 /// whole-k 64 x 64 for shallow layers, the software rule, and whole MLPs fused),
 /// with and without wgpu's shader runtime checks, against the CPU.
 fn parity_chunked(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>) {
-    for tiles in [common::Tiles::Small, common::Tiles::Wide, common::Tiles::Vec4, common::Tiles::Vec4w, common::Tiles::Auto, common::Tiles::H100, common::Tiles::Small4, common::Tiles::Narrow, common::Tiles::Splitk, common::Tiles::Vec4db, common::Tiles::Shallow, common::Tiles::Software, common::Tiles::Fused] {
+    for tiles in [
+        common::Tiles::Small,
+        common::Tiles::Wide,
+        common::Tiles::Vec4,
+        common::Tiles::Vec4w,
+        common::Tiles::Auto,
+        common::Tiles::H100,
+        common::Tiles::Small4,
+        common::Tiles::Narrow,
+        common::Tiles::Splitk,
+        common::Tiles::Vec4db,
+        common::Tiles::Shallow,
+        common::Tiles::Software,
+        common::Tiles::Fused,
+    ] {
         for checked in [false, true] {
             let name = format!("{tag}_{tiles:?}{}", if checked { "_checked" } else { "" });
             let opts = GpuOptions { members_per_dispatch: members, tiles, checked_shaders: checked, ..common::gpu_options() };
@@ -292,7 +293,8 @@ fn parity_tweaked(shape: SpecShape, sizes: &[usize], tag: &str, opts: &GpuOption
             s.sort_by(|a, b| a.partial_cmp(b).unwrap());
             s[s.len() / 2]
         };
-        let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: median(&c) * 1.003, tau_epis: median(&ce) * 1.003, alpha: 0.3 };
+        let gates =
+            Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: median(&c) * 1.003, tau_epis: median(&ce) * 1.003, alpha: 0.3 };
         let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
         let (mut co, mut go) = (StepOutput::default(), StepOutput::default());
         cpu.step(&input, &mut co).unwrap();
@@ -349,14 +351,7 @@ fn gpu_cpu_parity_odd_shapes() {
 #[test]
 fn gpu_cpu_parity_elu_silu_identity() {
     for (i, act) in [Activation::Elu, Activation::Silu, Activation::Identity].into_iter().enumerate() {
-        let shape = SpecShape {
-            ensemble_hidden: vec![48],
-            ensemble_act: act,
-            policy_hidden: vec![33],
-            policy_act: act,
-            members: 2,
-            ..SpecShape::default()
-        };
+        let shape = SpecShape { ensemble_hidden: vec![48], ensemble_act: act, policy_hidden: vec![33], policy_act: act, members: 2, ..SpecShape::default() };
         parity(shape, &[65, 200], &format!("parity_act{i}"));
     }
 }
@@ -416,7 +411,11 @@ fn gpu_loop_with_the_previous_step_kept_on_the_device() {
     let mut prev = raws[0].clone();
     let mut act = rows(&mut rng, n, ad, 1.0);
     let g0 = Gates { recover: GateRule::Never, dampen: GateRule::Never, tau_alea: 0.0, tau_epis: 0.0, alpha: 0.3 };
-    cpu.step(&StepInput { obs_raw: &raws[1], obs_recovered: &recs[1], prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates: g0 }, &mut probe).unwrap();
+    cpu.step(
+        &StepInput { obs_raw: &raws[1], obs_recovered: &recs[1], prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates: g0 },
+        &mut probe,
+    )
+    .unwrap();
     let median = |v: &[f32]| {
         let mut s = v.to_vec();
         s.sort_by(f32::total_cmp);
@@ -428,7 +427,8 @@ fn gpu_loop_with_the_previous_step_kept_on_the_device() {
     for t in 0..8 {
         let recover = if t == 5 { GateRule::Never } else { GateRule::AleaAbove };
         let gates = Gates { recover, dampen: GateRule::EpisAbove, tau_alea: ta, tau_epis: te, alpha: 0.3 };
-        let input = |reuse| StepInput { obs_raw: &raws[t], obs_recovered: &recs[t], prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: reuse, gates };
+        let input =
+            |reuse| StepInput { obs_raw: &raws[t], obs_recovered: &recs[t], prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: reuse, gates };
         let (mut a, mut b, mut c) = (StepOutput::default(), StepOutput::default(), StepOutput::default());
         if t == 3 {
             // another call overwrites the device's copy: the promise must then be ignored
@@ -551,11 +551,26 @@ fn cpu_results_do_not_depend_on_the_thread_count() {
 /// k-step (44 and 36 inputs: the last k-step partly outside the matrix).
 #[test]
 fn gpu_cpu_parity_wide_variants() {
-    let variants = [(16, false, false, false), (8, false, false, false), (16, true, false, false), (16, false, true, false), (8, true, true, false), (8, true, false, true), (8, false, false, true)];
+    let variants = [
+        (16, false, false, false),
+        (8, false, false, false),
+        (16, true, false, false),
+        (16, false, true, false),
+        (8, true, true, false),
+        (8, true, false, true),
+        (8, false, false, true),
+    ];
     for (k_step, unroll, no_prefetch, double) in variants {
         for tiles in [common::Tiles::Vec4, common::Tiles::Wide] {
             let tag = format!("parity_wide_k{k_step}_unroll{unroll}_noprefetch{no_prefetch}_db{double}_{tiles:?}");
-            let opts = GpuOptions { tiles, vec4_k_step: Some(k_step), wide_unroll: Some(unroll), vec4_no_prefetch: no_prefetch, vec4_double_buffer: double, ..common::gpu_options() };
+            let opts = GpuOptions {
+                tiles,
+                vec4_k_step: Some(k_step),
+                wide_unroll: Some(unroll),
+                vec4_no_prefetch: no_prefetch,
+                vec4_double_buffer: double,
+                ..common::gpu_options()
+            };
             parity_variant(SpecShape::default(), &[1, 65, 130, 1000], &tag, &opts);
         }
     }
@@ -572,7 +587,16 @@ fn gpu_cpu_parity_wide_variants() {
 /// (`--no-workgroup-zeroing`): each must write its workgroup arrays before it reads them.
 #[test]
 fn gpu_cpu_parity_no_workgroup_zeroing() {
-    let tiles = [common::Tiles::H100, common::Tiles::Small4, common::Tiles::Narrow, common::Tiles::Splitk, common::Tiles::Shallow, common::Tiles::Software, common::Tiles::Fused, common::Tiles::Wide];
+    let tiles = [
+        common::Tiles::H100,
+        common::Tiles::Small4,
+        common::Tiles::Narrow,
+        common::Tiles::Splitk,
+        common::Tiles::Shallow,
+        common::Tiles::Software,
+        common::Tiles::Fused,
+        common::Tiles::Wide,
+    ];
     for tiles in tiles {
         for split_head in [false, true] {
             let tag = format!("parity_no_zeroing_{tiles:?}_split{split_head}");

@@ -1,8 +1,8 @@
 //! Helpers shared by the integration tests: backend construction per device and seeds.
 #![allow(dead_code)]
 
-use triage::gpu::{GpuBackend, GpuOptions};
 pub use triage::gpu::Tiles;
+use triage::gpu::{GpuBackend, GpuOptions};
 use triage::model::EngineSpec;
 use triage::{ScoringBackend, TriageError};
 
@@ -15,9 +15,10 @@ pub enum Device {
 
 /// A fresh seed per run (printed, and overridable with TRIAGE_TEST_SEED to reproduce).
 pub fn seed(test: &str) -> u64 {
-    let s = std::env::var("TRIAGE_TEST_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or_else(|| {
-        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64
-    });
+    let s = std::env::var("TRIAGE_TEST_SEED")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64);
     eprintln!("{test}: seed {s} (TRIAGE_TEST_SEED={s} reproduces it)");
     s
 }
@@ -107,11 +108,5 @@ pub fn check_close(what: &str, got: &[f32], want: &[f32], rtol: f32, atol: f32) 
         }
     }
     let i = worst.1;
-    assert!(
-        worst.0 <= 1.0,
-        "{what}[{i}]: got {}, want {} (error {:.2} x tolerance rtol={rtol} atol={atol}*rms {rms})",
-        got[i],
-        want[i],
-        worst.0
-    );
+    assert!(worst.0 <= 1.0, "{what}[{i}]: got {}, want {} (error {:.2} x tolerance rtol={rtol} atol={atol}*rms {rms})", got[i], want[i], worst.0);
 }
