@@ -109,6 +109,18 @@ fn svg_open(w: f64, h: f64, title: &str) -> String {
     format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\"><rect width=\"100%\" height=\"100%\" fill=\"white\"/><text x=\"{}\" y=\"18\" text-anchor=\"middle\" font-size=\"14\">{title}</text>\n", w / 2.0)
 }
 
+/// Legend entry `k` of a plot: a swatch of series k's colour at `x`, then its label.
+fn legend(s: &mut String, x: f64, k: usize, label: &str) {
+    let y = 40.0 + 16.0 * k as f64;
+    let _ = writeln!(
+        s,
+        "<rect x=\"{x}\" y=\"{y}\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{label}</text>",
+        COLORS[k % 6],
+        x + 14.0,
+        y + 9.0
+    );
+}
+
 fn axes(s: &mut String, x0: f64, y0: f64, w: f64, h: f64, ymax: f64, ylabel: &str) {
     let _ = writeln!(
         s,
@@ -201,16 +213,7 @@ pub fn height_plot(exp: &Experiment, cells: &[Cell], condition: &str) -> String 
             .map(|(t, v)| format!("{:.1},{:.1}", x0 + pw * t as f64 / exp.steps as f64, y0 - ph * (*v as f64).clamp(0.0, ymax) / ymax))
             .collect();
         let _ = writeln!(s, "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"1.5\" points=\"{}\"/>", COLORS[k % 6], pts.join(" "));
-        let _ = writeln!(
-            s,
-            "<rect x=\"{}\" y=\"{}\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{}</text>",
-            w - 140.0,
-            40.0 + 16.0 * k as f64,
-            COLORS[k % 6],
-            w - 126.0,
-            49.0 + 16.0 * k as f64,
-            m.label()
-        );
+        legend(&mut s, w - 140.0, k, &m.label());
     }
     let _ = writeln!(s, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">control step (success: height above 0.2 m, dashed)</text>", x0 + pw / 2.0, y0 + 30.0);
     s.push_str("</svg>\n");
@@ -286,16 +289,7 @@ pub fn alpha_plot(exp: &Experiment, cells: &[Cell]) -> String {
                 continue;
             }
             let _ = writeln!(s, "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"2\" points=\"{}\"/>", COLORS[k % 6], pts.join(" "));
-            let _ = writeln!(
-                s,
-                "<rect x=\"{}\" y=\"{}\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{} / {c}</text>",
-                w - 180.0,
-                40.0 + 16.0 * k as f64,
-                COLORS[k % 6],
-                w - 166.0,
-                49.0 + 16.0 * k as f64,
-                m.label()
-            );
+            legend(&mut s, w - 180.0, k, &format!("{} / {c}", m.label()));
             k += 1;
         }
     }
