@@ -17,9 +17,10 @@
 #       tuned loop, bare MJX through the worker, the JAX reference (RATIO_REF=0 skips it); the
 #       report gives each round's ratios and their median
 #   source .device/env.sh && bash scripts/bench-gpu.sh versus    "$OUT"
-#       ROUNDS (default 3) alternating rounds of the engine's scoring passes and JAX's same
-#       scores on this card at VERSUS_SIZES (default 4096,65536): issue 2's comparison (and
-#       the engine with VERSUS_ALT's flags in each round, where given)
+#       ROUNDS (default 3) alternating rounds of the engine's scoring passes (the default
+#       shapes' random weights, and the bundle's models with --bundle) and JAX's same scores
+#       on this card at VERSUS_SIZES (default 4096,65536): issue 2's comparison (and the
+#       engine with VERSUS_ALT's flags in each round, where given)
 #   source .device/env.sh && bash scripts/bench-gpu.sh probe     "$OUT"
 #       whether two groups' MJX steps overlap on the GPU in one process (overlap_probe.py; three
 #       MJX compilations, about a minute without a warm JAX_COMPILATION_CACHE_DIR); with
@@ -328,13 +329,16 @@ case "$part" in
     ;;
   versus)
     # issue 2's comparison on one card: ROUNDS (default 3) alternating rounds of the engine's
-    # whole scoring passes (`bench kernels`, defaults) and the same scores in JAX/XLA
+    # whole scoring passes (`bench kernels`: the default shapes' random weights, then the
+    # bundle's models with --bundle) and the same scores in JAX/XLA on the bundle's models
     # (float32 HIGHEST and default precision; waited calls, and calls issued back to back) at
     # VERSUS_SIZES (default 4096,65536)
     vsz=${VERSUS_SIZES:-4096,65536}
     read -r -a valt <<<"${VERSUS_ALT:-}"
     for i in $(seq 1 "${ROUNDS:-3}"); do
       run "kernels-vs-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --settle-s 2 --sizes "$vsz" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vs-r$i.json"
+      # and the bundle's own models, the ones JAX scores below (its G and active dims)
+      run "kernels-vs-bundle-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --bundle "$bundle" --policy "$pol" --sizes "$vsz" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vs-bundle-r$i.json"
       # and the engine with VERSUS_ALT's flags, where given
       if [ "${#valt[@]}" -gt 0 ]; then
         run "kernels-vs-alt-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" "${valt[@]}" --sizes "$vsz" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels-vs-alt-r$i.json"

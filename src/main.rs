@@ -399,6 +399,14 @@ enum BenchCmd {
         /// Seed of the random weights and inputs.
         #[arg(long, default_value_t = 7)]
         seed: u64,
+        /// Score this calibration bundle's models (with --policy's policy) instead of random
+        /// weights of the default shapes: its reliable dims G and weights, as the JAX
+        /// reference's scoring step loads them (the inputs stay random)
+        #[arg(long)]
+        bundle: Option<PathBuf>,
+        /// The policy that goes with --bundle (its sha256 must be the bundle's)
+        #[arg(long, default_value_os_t = triage::policy::default_path())]
+        policy: PathBuf,
         /// With --profile: also write each dispatch's device time (JSON rows) here.
         #[arg(long)]
         dispatches_json: Option<PathBuf>,
@@ -641,7 +649,21 @@ fn run() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Bench(BenchCmd::Kernels { sizes, backends, warmup, settle_s, settle_max_s, min_reps, budget_s, seed, dispatches_json, out, gpu }) => {
+        Cmd::Bench(BenchCmd::Kernels {
+            sizes,
+            backends,
+            warmup,
+            settle_s,
+            settle_max_s,
+            min_reps,
+            budget_s,
+            seed,
+            bundle,
+            policy,
+            dispatches_json,
+            out,
+            gpu,
+        }) => {
             if sizes.is_empty() || sizes.contains(&0) {
                 bail!("--sizes needs positive batch sizes");
             }
@@ -652,6 +674,16 @@ fn run() -> Result<()> {
             }
             let rep = Repeats { warmup, min_reps: min_reps.max(1), max_reps: 200, budget: std::time::Duration::from_secs_f64(budget_s) };
             let cap = *sizes.iter().max().unwrap();
+            let spec = match &bundle {
+                None => bench::default_spec(seed),
+                Some(dir) => {
+                    let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
+                    let b = triage::calibration::load_bundle(dir, 36, 8, Some(&pol.sha256))
+                        .with_context(|| format!("loading {} (run `triage calibrate` first, or leave out --bundle for random weights)", dir.display()))?;
+                    eprintln!("bench: the models of {}: {} reliable dims of {} active", dir.display(), b.manifest.reliable.len(), b.obs_model.dim());
+                    b.spec(&pol.mlp)
+                }
+            };
             let opts = gpu.options();
             let mut kinds = Vec::new();
             for b in backends {
@@ -674,7 +706,7 @@ fn run() -> Result<()> {
             let mut rows = Vec::new();
             let mut dispatches = Vec::new();
             for kind in kinds {
-                let spec = bench::default_spec(seed);
+                let spec = spec.clone();
                 let o = if kind == BackendKind::Gpu && opts.adapter.is_none() { GpuOptions { allow_software: true, ..opts.clone() } } else { opts.clone() };
                 let mut backend = triage::make_backend(kind, spec, cap, &o).with_context(|| format!("creating the {kind:?} backend"))?;
                 eprintln!("bench: {}", backend.name());

@@ -237,6 +237,22 @@ fn bundle_round_trip_and_refusals() {
     assert_eq!(alea, a2);
     assert_eq!(epis, e2);
 
+    // `triage bench kernels --bundle` times this bundle's models (its active dims and G)
+    let json = dir.join("kernels.json");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_triage"))
+        .args(["bench", "kernels", "--backends", "cpu", "--sizes", "17", "--warmup", "0", "--min-reps", "1", "--budget-s", "0", "--settle-s", "0", "--bundle"])
+        .arg(&dir)
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let said = format!("{} reliable dims of {} active", back.manifest.reliable.len(), back.obs_model.dim());
+    assert!(err.contains(&said), "{said}: {err}");
+    let rows: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert!(rows.to_string().contains("ensemble+epistemic"), "{rows}");
+
     let msg = |r: triage::Result<triage::calibration::Bundle>| r.err().map(|e| e.to_string()).unwrap_or_else(|| "accepted".into());
     assert!(msg(load_bundle(&dir, 36, 8, Some("0000"))).contains("not this one"));
     assert!(msg(load_bundle(&dir, 35, 8, None)).contains("the task has 35"));
