@@ -870,9 +870,22 @@ fn pack_head(p: &mut Packer, members: &[&Mlp], cols: &[usize]) -> HeadWeights {
 /// `ensemble_head` in their place.
 struct EnsembleEnd {
     pipe: wgpu::ComputePipeline,
-    bind: wgpu::BindGroup,
     /// Environments per workgroup.
     rows: u32,
+    /// The kernels bound to every output of the mean prediction.
+    all: EndBinds,
+    /// With the head: the last hidden layer and the head fused, for batches of at least its
+    /// `from` rows.
+    fused: Option<FusedHead>,
+    /// With the head, where G has fewer outputs than A: the same kernels bound to G's outputs
+    /// alone, for calls that read only the epistemic score (not with `fused`).
+    scores_only: Option<Box<EndBinds>>,
+}
+
+/// The ensemble's last kernels bound to one set of the head's folded weights (or the epistemic
+/// kernel's bindings, without a head).
+struct EndBinds {
+    bind: wgpu::BindGroup,
     label: String,
     /// `ensemble_head`'s parameters (kept alive with the bind group).
     _params: Option<wgpu::Buffer>,
@@ -881,21 +894,6 @@ struct EnsembleEnd {
     /// With the head: the tensor-core head (`ensemble_head_coop`), for batches from its `from`
     /// rows (before the broadcast head).
     coop: Option<LargeHead>,
-    /// With the head: the last hidden layer and the head fused, for batches of at least its
-    /// `from` rows.
-    fused: Option<FusedHead>,
-    /// With the head, where G has fewer outputs than A: the head's kernels over G's outputs
-    /// alone, for calls that read only the epistemic score (not with `fused`).
-    scores_only: Option<Box<ScoresHead>>,
-}
-
-/// The ensemble head's kernels bound to the folded weights of G's outputs.
-struct ScoresHead {
-    bind: wgpu::BindGroup,
-    label: String,
-    bcast: Option<LargeHead>,
-    coop: Option<LargeHead>,
-    _params: wgpu::Buffer,
 }
 
 /// The profile's label of an ensemble head kernel.
@@ -1926,12 +1924,12 @@ impl GpuBackend {
                     let entries = head_entries(ubuf);
                     let rebind =
                         |l: &LargeHead, kernel: &str| LargeHead { bind: bind(&device, &l.pipe, &entries), label: head_label(g, a, k, kernel), ..l.clone() };
-                    Box::new(ScoresHead {
+                    Box::new(EndBinds {
                         bind: bind(&device, &pipe, &entries),
                         label: head_label(g, a, k, "ensemble_head"),
                         bcast: bcast.as_ref().map(|l| rebind(l, "ensemble_head_bcast")),
                         coop: coop.as_ref().map(|l| rebind(l, "ensemble_head_coop")),
-                        _params: ubuf.clone(),
+                        _params: Some(ubuf.clone()),
                     })
                 });
                 let fused_from = opts.head_fused_rows_from.unwrap_or(usize::MAX);
@@ -1994,12 +1992,13 @@ impl GpuBackend {
                             .transpose()?
                     }
                 };
-                EnsembleEnd { pipe, bind: bind_small, rows: HEAD_ROWS, label, _params: Some(ubuf), bcast, coop, fused, scores_only }
+                EnsembleEnd { pipe, rows: HEAD_ROWS, all: EndBinds { bind: bind_small, label, _params: Some(ubuf), bcast, coop }, fused, scores_only }
             }
             _ => {
                 let pipe = pipeline(&device, &scores_src, "epistemic", build);
                 let bind = bind(&device, &pipe, &[(0, &misc), (1, &weights), (2, &obs_raw), (4, &ens_out), (5, &ens_in), (6, &epis), (7, &pred)]);
-                EnsembleEnd { pipe, bind, rows: SCORE_ROWS, label: "epistemic".into(), _params: None, bcast: None, coop: None, fused: None, scores_only: None }
+                let all = EndBinds { bind, label: "epistemic".into(), _params: None, bcast: None, coop: None };
+                EnsembleEnd { pipe, rows: SCORE_ROWS, all, fused: None, scores_only: None }
             }
         };
         let select_bind = bind(&device, &select_pipe, &[(0, &misc), (1, &alea), (2, &epis), (3, &obs_raw), (4, &obs_rec), (5, &used), (6, &flags)]);
@@ -2007,7 +2006,7 @@ impl GpuBackend {
             bind(&device, &finalize_pipe, &[(0, &misc), (1, &alea), (2, &epis), (5, &used), (7, &flags), (8, &pol_out), (9, &out), (10, &ens_in)]);
 
         let head_fused = ens_end.fused.is_some();
-        let head_bcast = ens_end.bcast.is_some();
+        let head_bcast = ens_end.all.bcast.is_some();
         Ok(GpuBackend {
             spec,
             capacity,
@@ -2221,19 +2220,14 @@ impl GpuBackend {
             return;
         }
         self.encode_dense(pass, &self.ens_passes, n, "ensemble");
-        let g = e.scores_only.as_deref().filter(|_| !pred);
-        let (coop, bcast) = match g {
-            Some(g) => (&g.coop, &g.bcast),
-            None => (&e.coop, &e.bcast),
-        };
-        if let Some(l) = coop.as_ref().filter(|l| n >= l.from) {
+        let b = e.scores_only.as_deref().filter(|_| !pred).unwrap_or(&e.all);
+        if let Some(l) = b.coop.as_ref().filter(|l| n >= l.from) {
             self.encode_linear(pass, (&l.pipe, &l.bind, &l.label), n, COOP_HEAD_ROWS);
             return;
         }
-        match (bcast.as_ref().filter(|l| n >= l.from), g) {
-            (Some(l), _) => self.encode_linear(pass, (&l.pipe, &l.bind, &l.label), n, HEAD_BCAST_ROWS),
-            (None, Some(g)) => self.encode_linear(pass, (&e.pipe, &g.bind, &g.label), n, e.rows),
-            (None, None) => self.encode_linear(pass, (&e.pipe, &e.bind, &e.label), n, e.rows),
+        match b.bcast.as_ref().filter(|l| n >= l.from) {
+            Some(l) => self.encode_linear(pass, (&l.pipe, &l.bind, &l.label), n, HEAD_BCAST_ROWS),
+            None => self.encode_linear(pass, (&e.pipe, &b.bind, &b.label), n, e.rows),
         }
     }
 
