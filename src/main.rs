@@ -580,6 +580,19 @@ impl WorkerArgs {
     }
 }
 
+/// The task's policy (36 observations, 8 actions) at `path`.
+fn load_policy(path: &std::path::Path) -> Result<triage::policy::Policy> {
+    triage::policy::load(path, 36, 8).with_context(|| format!("loading the policy {}", path.display()))
+}
+
+/// The policy at `policy` and the calibration bundle at `bundle` made with it (its sha256 checked).
+fn load_calibrated(policy: &std::path::Path, bundle: &std::path::Path) -> Result<(triage::policy::Policy, triage::calibration::Bundle)> {
+    let pol = load_policy(policy)?;
+    let b = triage::calibration::load_bundle(bundle, 36, 8, Some(&pol.sha256))
+        .with_context(|| format!("loading {} (run `triage calibrate` first)", bundle.display()))?;
+    Ok((pol, b))
+}
+
 /// Prints to stdout; a closed pipe (e.g. `| head`) ends the output quietly instead of panicking.
 fn emit(text: &str) {
     use std::io::Write;
@@ -677,9 +690,7 @@ fn run() -> Result<()> {
             let spec = match &bundle {
                 None => bench::default_spec(seed),
                 Some(dir) => {
-                    let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
-                    let b = triage::calibration::load_bundle(dir, 36, 8, Some(&pol.sha256))
-                        .with_context(|| format!("loading {} (run `triage calibrate` first, or leave out --bundle for random weights)", dir.display()))?;
+                    let (pol, b) = load_calibrated(&policy, dir).context("--bundle (leave it out for random weights of the default shapes)")?;
                     eprintln!("bench: the models of {}: {} reliable dims of {} active", dir.display(), b.manifest.reliable.len(), b.obs_model.dim());
                     b.spec(&pol.mlp)
                 }
@@ -766,7 +777,7 @@ fn run() -> Result<()> {
                 bail!("--transitions, --envs, --steps, --members must be positive and --runtime-steps at least 2");
             }
             triage::model::Activation::parse(&activation)?;
-            let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
+            let pol = load_policy(&policy)?;
             let cfg = triage::calibration::CalibrationConfig {
                 transitions,
                 envs,
@@ -820,7 +831,7 @@ fn run() -> Result<()> {
             }
             exp.validate()?;
             let places = place.placements()?;
-            let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
+            let pol = load_policy(&policy)?;
             if !bundle.join("manifest.json").exists() {
                 eprintln!("evaluate: no calibration bundle at {}; calibrating first with the defaults of `triage calibrate`", bundle.display());
                 let status = std::process::Command::new(std::env::current_exe()?)
@@ -942,7 +953,7 @@ fn run() -> Result<()> {
         }
         Cmd::Rollout { policy, conditions, episodes, envs, steps, seed, backend, physics, worker, gpu, out } => {
             let conds = conditions.iter().map(|c| triage::rollout::Condition::parse(c)).collect::<Result<Vec<_>, _>>()?;
-            let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
+            let pol = load_policy(&policy)?;
             let spec = triage::model::EngineSpec::policy_only(pol.mlp.clone());
             let mut b = triage::make_backend(backend, spec, envs, &gpu.options()).context("creating the scoring backend")?;
             eprintln!("rollout: policy {} (sha256 {}), backend {}", policy.display(), &pol.sha256[..12], b.name());
@@ -988,9 +999,7 @@ fn run() -> Result<()> {
                 bail!("--sizes needs positive batch sizes and --steps at least 2");
             }
             let places = place.placements()?;
-            let pol = triage::policy::load(&policy, 36, 8).with_context(|| format!("loading the policy {}", policy.display()))?;
-            let b = triage::calibration::load_bundle(&bundle, 36, 8, Some(&pol.sha256))
-                .with_context(|| format!("loading {} (run `triage calibrate` first)", bundle.display()))?;
+            let (pol, b) = load_calibrated(&policy, &bundle)?;
             let t = &b.manifest.thresholds;
             let cap = sizes.iter().max().unwrap().div_ceil(places.len());
             let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), cap, &gpu.options(), &worker.options(physics))

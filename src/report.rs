@@ -213,7 +213,7 @@ pub fn height_plot(exp: &Experiment, cells: &[Cell], condition: &str) -> String 
             .map(|(t, v)| format!("{:.1},{:.1}", x0 + pw * t as f64 / exp.steps as f64, y0 - ph * (*v as f64).clamp(0.0, ymax) / ymax))
             .collect();
         let _ = writeln!(s, "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"1.5\" points=\"{}\"/>", COLORS[k % 6], pts.join(" "));
-        legend(&mut s, w - 140.0, k, &m.label());
+        legend(&mut s, w - 140.0, k, m.label());
     }
     let _ = writeln!(s, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">control step (success: height above 0.2 m, dashed)</text>", x0 + pw / 2.0, y0 + 30.0);
     s.push_str("</svg>\n");
