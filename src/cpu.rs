@@ -28,7 +28,12 @@ pub struct CpuBackend {
     capacity: usize,
     scratch: Vec<Scratch>,
     ens_in: Vec<f32>,
+    /// The ensemble with only the outputs in G (in G's order), for calls that read only the
+    /// scores; `None` where G is every active dim in order.
+    ensemble_g: Option<Vec<Mlp>>,
+    /// The last mean prediction: `n x |A|`, or `n x |G|` where `pred_by_g`.
     pred: Vec<f32>,
+    pred_by_g: bool,
     used: Vec<f32>,
     policy_out: Vec<f32>,
 }
@@ -44,12 +49,16 @@ impl CpuBackend {
     /// As [`CpuBackend::new`] with at most `threads` threads (at least 1).
     pub fn with_threads(spec: EngineSpec, capacity: usize, threads: usize) -> Result<Self> {
         spec.validate()?;
+        let every = spec.reliable.iter().copied().eq(0..spec.obs_model.active.len());
+        let ensemble_g = (!every).then(|| spec.ensemble.iter().map(|m| m.select_outputs(&spec.reliable)).collect());
         Ok(CpuBackend {
+            ensemble_g,
             spec,
             capacity,
             scratch: (0..threads.max(1)).map(|_| Scratch::default()).collect(),
             ens_in: Vec::new(),
             pred: Vec::new(),
+            pred_by_g: false,
             used: Vec::new(),
             policy_out: Vec::new(),
         })
@@ -79,8 +88,9 @@ impl CpuBackend {
         }
     }
 
-    /// Ensemble-mean prediction of Delta o_A into `self.pred` (`n x |A|`).
-    fn predict(&mut self, prev_obs: &[f32], prev_act: &[f32], n: usize) {
+    /// Ensemble-mean prediction of Delta o_A into `self.pred` (`n x |A|`), or with `only_g` of
+    /// Delta o over G alone (`n x |G|`, G's order).
+    fn predict(&mut self, prev_obs: &[f32], prev_act: &[f32], n: usize, only_g: bool) {
         let spec = &self.spec;
         let active = &spec.obs_model.active;
         let d = active.len();
@@ -95,24 +105,30 @@ impl CpuBackend {
             }
             dst[d..].copy_from_slice(a);
         }
+        let members = match (&self.ensemble_g, only_g) {
+            (Some(g), true) => g,
+            _ => &spec.ensemble,
+        };
+        self.pred_by_g = only_g && self.ensemble_g.is_some();
         self.pred.clear();
-        self.pred.resize(n * d, 0.0);
-        let inv_k = 1.0 / spec.ensemble.len() as f32;
-        forward_sum(&spec.ensemble, inv_k, &self.ens_in, n, &mut self.pred, &mut self.scratch);
+        self.pred.resize(n * members[0].outputs(), 0.0);
+        let inv_k = 1.0 / members.len() as f32;
+        forward_sum(members, inv_k, &self.ens_in, n, &mut self.pred, &mut self.scratch);
     }
 
     fn epis_from_pred(&self, prev_obs: &[f32], obs: &[f32], epis: &mut [f32]) {
         let spec = &self.spec;
         let active = &spec.obs_model.active;
-        let d = active.len();
         let od = spec.obs_dim;
         let g = spec.reliable.len() as f32;
+        // a row of the prediction holds every active dim, or G's alone (see `predict`)
+        let (by_g, width) = if self.pred_by_g { (true, spec.reliable.len()) } else { (false, active.len()) };
         for (i, e) in epis.iter_mut().enumerate() {
             let mut s = 0.0f32;
-            for &j in &spec.reliable {
+            for (c, &j) in spec.reliable.iter().enumerate() {
                 let a = active[j];
                 let observed = obs[i * od + a] - prev_obs[i * od + a];
-                let r = self.pred[i * d + j] - observed;
+                let r = self.pred[i * width + if by_g { c } else { j }] - observed;
                 s += r * r;
             }
             *e = (s / g).sqrt();
@@ -210,7 +226,7 @@ impl ScoringBackend for CpuBackend {
 
     fn epistemic(&mut self, prev_obs: &[f32], prev_act: &[f32], obs: &[f32], epis: &mut [f32], pred: Option<&mut [f32]>) -> Result<()> {
         let n = check_epistemic(&self.spec, prev_obs, prev_act, obs, epis, pred.as_deref(), self.capacity)?;
-        self.predict(prev_obs, prev_act, n);
+        self.predict(prev_obs, prev_act, n, pred.is_none());
         self.epis_from_pred(prev_obs, obs, epis);
         if let Some(p) = pred {
             p.copy_from_slice(&self.pred);
@@ -231,7 +247,7 @@ impl ScoringBackend for CpuBackend {
         out.resize(n, ad);
         self.aleatoric_into(input.obs_raw, &mut out.alea);
         if input.has_prev {
-            self.predict(input.prev_obs, input.prev_act, n);
+            self.predict(input.prev_obs, input.prev_act, n, true);
             self.epis_from_pred(input.prev_obs, input.obs_raw, &mut out.epis);
         } else {
             out.epis.fill(f32::NAN);

@@ -180,6 +180,24 @@ impl Mlp {
         Ok(())
     }
 
+    /// The same MLP with only the outputs `cols` (in that order, repeats allowed): the last
+    /// layer's columns and the output de-standardisation picked out; the hidden layers shared
+    /// by copy. Output `c` of the result is output `cols[c]` of `self`.
+    pub fn select_outputs(&self, cols: &[usize]) -> Mlp {
+        let mut m = self.clone();
+        if let Some(last) = m.layers.last_mut() {
+            let n = last.outputs;
+            last.weight = (0..last.inputs).flat_map(|k| cols.iter().map(move |&j| (k, j))).map(|(k, j)| last.weight[k * n + j]).collect();
+            last.bias = cols.iter().map(|&j| last.bias[j]).collect();
+            last.outputs = cols.len();
+        }
+        if let Some(d) = m.output_denorm.as_mut() {
+            d.scale = cols.iter().map(|&j| d.scale[j]).collect();
+            d.shift = cols.iter().map(|&j| d.shift[j]).collect();
+        }
+        m
+    }
+
     /// A randomly initialised MLP (uniform fan-in scaling), used by tests and benchmarks.
     pub fn random(widths: &[usize], hidden: Activation, output: Activation, rng: &mut impl rand::Rng) -> Self {
         let layers = widths

@@ -169,6 +169,44 @@ fn step_gates_recovery_and_dampening(device: Device) {
     }
 }
 
+/// A call that reads only the scores (which may run the ensemble's last layer over G's outputs
+/// alone) gives the RMS residual over G of the prediction that a call reading it returns,
+/// computed here in f64; the step's score is the same. G: the random spec's strict subset,
+/// one listing dims twice and out of order, and every dim in reverse.
+fn scores_alone_match_the_prediction(device: Device) {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("scores_alone"));
+    let base = EngineSpec::random(&SpecShape { ensemble_hidden: vec![48, 40], policy_hidden: vec![16], ..SpecShape::default() }, &mut rng);
+    let d = base.obs_model.dim();
+    for reliable in [base.reliable.clone(), vec![30, 2, 7, 2, 11, 19, 30], (0..d).rev().collect()] {
+        let spec = EngineSpec { reliable: reliable.clone(), ..base.clone() };
+        let active = spec.obs_model.active.clone();
+        let Some(mut b) = common::backend(device, spec, 150) else { return };
+        let n = 131;
+        let prev = rows(&mut rng, n, 36, 1.0);
+        let act = rows(&mut rng, n, 8, 1.0);
+        let obs: Vec<f32> = prev.iter().zip(rows(&mut rng, n, 36, 0.05)).map(|(p, e)| p + e).collect();
+        let (mut epis, mut pred) = (vec![f32::NAN; n], vec![f32::NAN; n * d]);
+        b.epistemic(&prev, &act, &obs, &mut epis, Some(&mut pred)).unwrap();
+        let want: Vec<f32> = (0..n)
+            .map(|i| {
+                let s: f64 =
+                    reliable.iter().map(|&j| (pred[i * d + j] as f64 - (obs[i * 36 + active[j]] as f64 - prev[i * 36 + active[j]] as f64)).powi(2)).sum();
+                (s / reliable.len() as f64).sqrt() as f32
+            })
+            .collect();
+        let tag = format!("G of {} ({:?}...)", reliable.len(), &reliable[..3]);
+        check_close(&format!("epis with the prediction, {tag}"), &epis, &want, 1e-5, 1e-6);
+        let mut alone = vec![f32::NAN; n];
+        b.epistemic(&prev, &act, &obs, &mut alone, None).unwrap();
+        check_close(&format!("epis alone, {tag}"), &alone, &want, 1e-5, 1e-6);
+        let gates = Gates { recover: GateRule::Never, dampen: GateRule::Never, tau_alea: 1.0, tau_epis: 1.0, alpha: 0.0 };
+        let input = StepInput { obs_raw: &obs, obs_recovered: &obs, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
+        let mut out = StepOutput::default();
+        b.step(&input, &mut out).unwrap();
+        check_close(&format!("the step's epis, {tag}"), &out.epis, &want, 1e-5, 1e-6);
+    }
+}
+
 /// Mismatched shapes and over-capacity batches are errors, never panics.
 fn shape_errors(device: Device) {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("shape_errors"));
@@ -196,7 +234,14 @@ fn shape_errors(device: Device) {
     assert!(b.epistemic(&[0.0; 36 * 3], &[0.0; 8 * 2], &[0.0; 36 * 3], &mut epis, None).is_err());
 }
 
-per_device_tests!(identity_covariance_gives_euclidean_norm, known_2d_covariance, epistemic_closed_form, step_gates_recovery_and_dampening, shape_errors);
+per_device_tests!(
+    identity_covariance_gives_euclidean_norm,
+    known_2d_covariance,
+    epistemic_closed_form,
+    step_gates_recovery_and_dampening,
+    scores_alone_match_the_prediction,
+    shape_errors
+);
 
 /// GPU against CPU on fresh random weights and inputs at sizes around the workgroup size,
 /// with every device buffer poisoned with NaN before each call.
