@@ -420,6 +420,26 @@ pub struct PipelineRow {
     pub draw_ahead: bool,
 }
 
+/// Host bytes that one row of `bench kernels` holds at the least: the benchmark's inputs and
+/// outputs and the CPU backend's per-row buffers (a lower bound, for refusing sizes that cannot
+/// fit before allocating them).
+pub fn kernels_host_bytes_per_row(spec: &EngineSpec) -> usize {
+    let (od, ad, d) = (spec.obs_dim, spec.act_dim, spec.obs_model.dim());
+    // inputs (obs, recovered, prev, act); the passes' outputs (alea and epis twice, actions);
+    // the step's (alea, epis, actions); the CPU backend's (ensemble input, prediction, used
+    // observation, policy output); the step's two flags
+    let floats = (3 * od + ad) + (4 + ad) + (2 + ad) + (d + ad) + d + od + ad;
+    4 * floats + 2
+}
+
+/// Memory available to new allocations without swapping (Linux's MemAvailable), bytes; `None`
+/// where it cannot be read.
+pub fn available_memory_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kb: u64 = s.lines().find(|l| l.starts_with("MemAvailable:"))?.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
 /// Resident and peak resident memory of this process, MiB (Linux; 0 elsewhere).
 pub fn host_memory_mib() -> (f64, f64) {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();

@@ -371,7 +371,8 @@ enum BenchCmd {
     /// readback), with GFLOP/s, for the default shapes (36-dim observation,
     /// 35 active dims, 8-dim action, K = 5 members 2 x 256 SiLU, policy 36-256-128-64-8 ELU).
     Kernels {
-        /// Batch sizes (environments).
+        /// Batch sizes (environments); refused at once where the largest one's host buffers (about
+        /// 1 KB a row in the default shapes) exceed the memory available.
         #[arg(long, value_delimiter = ',', default_value = "256,1024,4096,16384,65536")]
         sizes: Vec<usize>,
         /// Backends to measure: cpu, gpu (each must be available) or auto (every one present).
@@ -695,6 +696,15 @@ fn run() -> Result<()> {
                     b.spec(&pol.mlp)
                 }
             };
+            let need = cap as u64 * bench::kernels_host_bytes_per_row(&spec) as u64;
+            if let Some(avail) = bench::available_memory_bytes().filter(|&a| need > a) {
+                let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+                bail!(
+                    "--sizes: {cap} rows need at least {:.1} GiB of host memory for the benchmark's buffers, and {:.1} GiB is available; use smaller sizes",
+                    gib(need),
+                    gib(avail)
+                );
+            }
             let opts = gpu.options();
             let mut kinds = Vec::new();
             for b in backends {

@@ -928,7 +928,7 @@ fn software_tiles_choose_their_kernels() {
 /// `triage bench kernels` on the CPU backend at two tiny sizes: it settles first (and says so),
 /// writes a row per pass and size to its JSON, and refuses seconds that are not seconds.
 #[test]
-fn bench_kernels_settles_writes_json_and_refuses_bad_seconds() {
+fn bench_kernels_settles_writes_json_and_refuses_bad_seconds_and_sizes() {
     let dir = std::env::temp_dir().join(format!("triage-bench-kernels-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let json = dir.join("k.json");
@@ -954,6 +954,14 @@ fn bench_kernels_settles_writes_json_and_refuses_bad_seconds() {
         let out = bench(&[&format!("{flag}={v}")]);
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success() && err.contains(flag) && err.contains("seconds"), "{flag}={v}: {err}");
+    }
+    // a size whose buffers no host holds (about 1 KB a row, here 1.7 TB) is refused at once,
+    // before anything is allocated
+    let out =
+        std::process::Command::new(env!("CARGO_BIN_EXE_triage")).args(["bench", "kernels", "--backends", "cpu", "--sizes", "8,1700000000"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    if triage::bench::available_memory_bytes().is_some() {
+        assert!(!out.status.success() && err.contains("--sizes: 1700000000 rows need at least") && err.contains("use smaller sizes"), "{err}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
