@@ -20,6 +20,13 @@ struct Scratch {
     b: Vec<f32>,
 }
 
+/// The ensemble's members cut down to the distinct outputs in G ([`EngineSpec::reliable_outputs`]).
+struct OutputsInG {
+    members: Vec<Mlp>,
+    /// For each entry of G, its column among those outputs.
+    col: Vec<usize>,
+}
+
 /// The nalgebra backend. The MLPs run on blocks of rows in parallel, one block per core (each
 /// row's arithmetic is the same whatever the blocking, so results do not depend on the core
 /// count); scratch buffers grow to the largest batch seen and are reused.
@@ -28,12 +35,11 @@ pub struct CpuBackend {
     capacity: usize,
     scratch: Vec<Scratch>,
     ens_in: Vec<f32>,
-    /// The ensemble with only the outputs in G (in G's order), for calls that read only the
-    /// scores; `None` where G is every active dim in order.
-    ensemble_g: Option<Vec<Mlp>>,
-    /// The last mean prediction: `n x |A|`, or `n x |G|` where `pred_by_g`.
+    /// The ensemble over G's outputs alone, for calls that read only the scores; `None` where
+    /// G takes every active dim.
+    ensemble_g: Option<OutputsInG>,
+    /// The last mean prediction: `n x |A|`, or `n x` G's distinct outputs (see `predict`).
     pred: Vec<f32>,
-    pred_by_g: bool,
     used: Vec<f32>,
     policy_out: Vec<f32>,
 }
@@ -49,8 +55,11 @@ impl CpuBackend {
     /// As [`CpuBackend::new`] with at most `threads` threads (at least 1).
     pub fn with_threads(spec: EngineSpec, capacity: usize, threads: usize) -> Result<Self> {
         spec.validate()?;
-        let every = spec.reliable.iter().copied().eq(0..spec.obs_model.active.len());
-        let ensemble_g = (!every).then(|| spec.ensemble.iter().map(|m| m.select_outputs(&spec.reliable)).collect());
+        let cols = spec.reliable_outputs();
+        let ensemble_g = (cols.len() < spec.obs_model.dim()).then(|| OutputsInG {
+            members: spec.ensemble.iter().map(|m| m.select_outputs(&cols)).collect(),
+            col: spec.reliable.iter().map(|j| cols.partition_point(|c| c < j)).collect(),
+        });
         Ok(CpuBackend {
             ensemble_g,
             spec,
@@ -58,7 +67,6 @@ impl CpuBackend {
             scratch: (0..threads.max(1)).map(|_| Scratch::default()).collect(),
             ens_in: Vec::new(),
             pred: Vec::new(),
-            pred_by_g: false,
             used: Vec::new(),
             policy_out: Vec::new(),
         })
@@ -88,9 +96,9 @@ impl CpuBackend {
         }
     }
 
-    /// Ensemble-mean prediction of Delta o_A into `self.pred` (`n x |A|`), or with `only_g` of
-    /// Delta o over G alone (`n x |G|`, G's order).
-    fn predict(&mut self, prev_obs: &[f32], prev_act: &[f32], n: usize, only_g: bool) {
+    /// Ensemble-mean prediction of Delta o_A into `self.pred` (`n x |A|`), or with `only_g`
+    /// over G's distinct outputs alone where they are fewer; returns whether it was the latter.
+    fn predict(&mut self, prev_obs: &[f32], prev_act: &[f32], n: usize, only_g: bool) -> bool {
         let spec = &self.spec;
         let active = &spec.obs_model.active;
         let d = active.len();
@@ -105,30 +113,29 @@ impl CpuBackend {
             }
             dst[d..].copy_from_slice(a);
         }
-        let members = match (&self.ensemble_g, only_g) {
-            (Some(g), true) => g,
-            _ => &spec.ensemble,
-        };
-        self.pred_by_g = only_g && self.ensemble_g.is_some();
+        let cut = self.ensemble_g.as_ref().filter(|_| only_g);
+        let members = cut.map_or(&spec.ensemble, |g| &g.members);
         self.pred.clear();
         self.pred.resize(n * members[0].outputs(), 0.0);
         let inv_k = 1.0 / members.len() as f32;
         forward_sum(members, inv_k, &self.ens_in, n, &mut self.pred, &mut self.scratch);
+        cut.is_some()
     }
 
-    fn epis_from_pred(&self, prev_obs: &[f32], obs: &[f32], epis: &mut [f32]) {
+    /// The RMS residual over G from `self.pred`, as `predict` left it (`by_g`: its return).
+    fn epis_from_pred(&self, prev_obs: &[f32], obs: &[f32], epis: &mut [f32], by_g: bool) {
         let spec = &self.spec;
         let active = &spec.obs_model.active;
         let od = spec.obs_dim;
         let g = spec.reliable.len() as f32;
-        // a row of the prediction holds every active dim, or G's alone (see `predict`)
-        let (by_g, width) = if self.pred_by_g { (true, spec.reliable.len()) } else { (false, active.len()) };
+        let cut = self.ensemble_g.as_ref().filter(|_| by_g);
+        let width = cut.map_or(active.len(), |g| g.members[0].outputs());
         for (i, e) in epis.iter_mut().enumerate() {
             let mut s = 0.0f32;
             for (c, &j) in spec.reliable.iter().enumerate() {
                 let a = active[j];
                 let observed = obs[i * od + a] - prev_obs[i * od + a];
-                let r = self.pred[i * width + if by_g { c } else { j }] - observed;
+                let r = self.pred[i * width + cut.map_or(j, |g| g.col[c])] - observed;
                 s += r * r;
             }
             *e = (s / g).sqrt();
@@ -226,8 +233,8 @@ impl ScoringBackend for CpuBackend {
 
     fn epistemic(&mut self, prev_obs: &[f32], prev_act: &[f32], obs: &[f32], epis: &mut [f32], pred: Option<&mut [f32]>) -> Result<()> {
         let n = check_epistemic(&self.spec, prev_obs, prev_act, obs, epis, pred.as_deref(), self.capacity)?;
-        self.predict(prev_obs, prev_act, n, pred.is_none());
-        self.epis_from_pred(prev_obs, obs, epis);
+        let by_g = self.predict(prev_obs, prev_act, n, pred.is_none());
+        self.epis_from_pred(prev_obs, obs, epis, by_g);
         if let Some(p) = pred {
             p.copy_from_slice(&self.pred);
         }
@@ -247,8 +254,8 @@ impl ScoringBackend for CpuBackend {
         out.resize(n, ad);
         self.aleatoric_into(input.obs_raw, &mut out.alea);
         if input.has_prev {
-            self.predict(input.prev_obs, input.prev_act, n, true);
-            self.epis_from_pred(input.prev_obs, input.obs_raw, &mut out.epis);
+            let by_g = self.predict(input.prev_obs, input.prev_act, n, true);
+            self.epis_from_pred(input.prev_obs, input.obs_raw, &mut out.epis, by_g);
         } else {
             out.epis.fill(f32::NAN);
         }

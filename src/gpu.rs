@@ -1557,9 +1557,7 @@ impl GpuBackend {
         let head_weights =
             (!opts.split_head && !ens_fused && chunk_members == k && head_fits(&members)).then(|| pack_head(&mut pack, &members, &(0..a).collect::<Vec<_>>()));
         // the head of the scores alone: the outputs in G only, where those are fewer
-        let mut g_cols = spec.reliable.clone();
-        g_cols.sort_unstable();
-        g_cols.dedup();
+        let g_cols = spec.reliable_outputs();
         let head_g = head_weights.as_ref().filter(|_| !opts.head_all_outputs && g_cols.len() < a).map(|_| pack_head(&mut pack, &members, &g_cols));
         pack.push_aligned(&[0.0; WEIGHT_TAIL]);
         let weights = storage(&device, "weights", pack.data.len(), &limits)?;

@@ -187,7 +187,7 @@ impl Mlp {
         let mut m = self.clone();
         if let Some(last) = m.layers.last_mut() {
             let n = last.outputs;
-            last.weight = (0..last.inputs).flat_map(|k| cols.iter().map(move |&j| (k, j))).map(|(k, j)| last.weight[k * n + j]).collect();
+            last.weight = last.weight.chunks_exact(n).flat_map(|row| cols.iter().map(|&j| row[j])).collect();
             last.bias = cols.iter().map(|&j| last.bias[j]).collect();
             last.outputs = cols.len();
         }
@@ -318,6 +318,15 @@ pub struct EngineSpec {
 }
 
 impl EngineSpec {
+    /// The distinct dims of A that G lists, ascending: the ensemble outputs that the epistemic
+    /// score reads.
+    pub fn reliable_outputs(&self) -> Vec<usize> {
+        let mut cols = self.reliable.clone();
+        cols.sort_unstable();
+        cols.dedup();
+        cols
+    }
+
     /// Checks every shape against every other; a backend refuses a spec that fails this.
     pub fn validate(&self) -> Result<()> {
         self.obs_model.validate(self.obs_dim)?;
