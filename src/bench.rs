@@ -432,21 +432,22 @@ pub fn kernels_host_bytes_per_row(spec: &EngineSpec) -> usize {
     4 * floats + 2
 }
 
+/// A "Key:  value kB" field of a Linux /proc file's text, in kB.
+fn proc_kb(text: &str, key: &str) -> Option<u64> {
+    text.lines().find(|l| l.starts_with(key))?.split_whitespace().nth(1)?.parse().ok()
+}
+
 /// Memory available to new allocations without swapping (Linux's MemAvailable), bytes; `None`
 /// where it cannot be read.
 pub fn available_memory_bytes() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let kb: u64 = s.lines().find(|l| l.starts_with("MemAvailable:"))?.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
+    proc_kb(&std::fs::read_to_string("/proc/meminfo").ok()?, "MemAvailable:").map(|kb| kb * 1024)
 }
 
 /// Resident and peak resident memory of this process, MiB (Linux; 0 elsewhere).
 pub fn host_memory_mib() -> (f64, f64) {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    let field = |k: &str| {
-        s.lines().find(|l| l.starts_with(k)).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).map(|kb| kb / 1024.0).unwrap_or(0.0)
-    };
-    (field("VmRSS:"), field("VmHWM:"))
+    let mib = |k: &str| proc_kb(&s, k).map_or(0.0, |kb| kb as f64 / 1024.0);
+    (mib("VmRSS:"), mib("VmHWM:"))
 }
 
 /// The Decomposed loop under the compound condition for `steps` steps on `n` environments,
