@@ -842,28 +842,30 @@ fn head_fits(members: &[&Mlp]) -> bool {
 /// dims G where only the epistemic score is wanted.
 fn pack_head(p: &mut Packer, members: &[&Mlp], cols: &[usize]) -> HeadWeights {
     let kf = members.len() as f64;
-    let l0 = members[0].layers.last().expect("head_fits: at least two layers");
-    let (kin, n) = (l0.inputs, l0.outputs);
-    let quads = cols.len().div_ceil(4);
+    // each member cut down to the outputs `cols`, in their order (the CPU backend's cut)
+    let members: Vec<Mlp> = members.iter().map(|m| m.select_outputs(cols)).collect();
+    let kin = members[0].layers.last().expect("head_fits: at least two layers").inputs;
+    let n = cols.len();
+    let quads = n.div_ceil(4);
     let mut w = vec![0.0f32; members.len() * kin * quads * 4];
-    let mut c = vec![0.0f64; cols.len()];
+    let mut c = vec![0.0f64; n];
     for (z, m) in members.iter().enumerate() {
         let l = m.layers.last().expect("head_fits: at least two layers");
         let scale = |j: usize| m.output_denorm.as_ref().map_or(1.0, |d| d.scale[j] as f64);
         let shift = |j: usize| m.output_denorm.as_ref().map_or(0.0, |d| d.shift[j] as f64);
         for kk in 0..kin {
-            for (e, &j) in cols.iter().enumerate() {
-                w[(z * kin + kk) * quads * 4 + e] = (l.weight[kk * n + j] as f64 * scale(j) / kf) as f32;
+            for j in 0..n {
+                w[(z * kin + kk) * quads * 4 + j] = (l.weight[kk * n + j] as f64 * scale(j) / kf) as f32;
             }
         }
-        for (cj, &j) in c.iter_mut().zip(cols) {
+        for (j, cj) in c.iter_mut().enumerate() {
             *cj += (l.bias[j] as f64 * scale(j) + shift(j)) / kf;
         }
     }
     let w_off = p.push_aligned(&w);
     let b_off = p.push(&c.iter().map(|&v| v as f32).collect::<Vec<_>>());
     let cols_off = p.push(&cols.iter().map(|&j| j as f32).collect::<Vec<_>>());
-    HeadWeights { kin, quads, w_off, b_off, cols: cols.len(), cols_off }
+    HeadWeights { kin, quads, w_off, b_off, cols: n, cols_off }
 }
 
 /// The kernel that ends the ensemble's pass: `epistemic` after the last layer's dispatches, or
