@@ -591,7 +591,14 @@ impl Worker {
             Some(s) => s.write_all(bytes).and_then(|_| s.flush()),
             None => Err(std::io::Error::new(std::io::ErrorKind::BrokenPipe, "stdin closed")),
         };
-        r.map_err(|e| self.dead(&format!("writing to it failed: {e}")))
+        match r {
+            Ok(()) => Ok(()),
+            // a worker that stopped reading has usually said why first: report its ERROR frame
+            Err(e) => match self.frames.recv_timeout(Duration::from_millis(500)) {
+                Ok(Ok(Some((ERROR, payload)))) => Err(self.unexpected(ERROR, &payload, "reply")),
+                _ => Err(self.dead(&format!("writing to it failed: {e}"))),
+            },
+        }
     }
 
     /// Reads the next frame; an ERROR frame becomes an error (tests use it after `send_raw`).
@@ -670,12 +677,25 @@ impl Physics for Worker {
         if mass_scale.iter().chain(friction_scale).any(|v| !(v.is_finite() && *v > 0.0)) {
             return Err(TriageError::Config("mass and friction scales must be finite and positive".into()));
         }
-        let mut p = Vec::with_capacity(12 + 8 * n);
+        let reset_len = 12 + 8 * n;
+        let bytes = 4 * n * (self.hello.act_dim + self.hello.obs_dim + 2);
+        // the largest frame of the episode: the RESET itself, or (through the pipes) the arrays
+        let largest = if self.shared.is_some() { reset_len } else { reset_len.max(bytes + 64) };
+        if largest + 1 > MAX_FRAME {
+            let per_env = largest.div_ceil(n);
+            return Err(TriageError::Config(format!(
+                "{n} environments in one worker make a frame of {} MiB, over the worker protocol's {} MiB: \
+                 use at most {} environments per worker (fewer environments, or more groups)",
+                largest >> 20,
+                MAX_FRAME >> 20,
+                (MAX_FRAME - 64) / per_env
+            )));
+        }
+        let mut p = Vec::with_capacity(reset_len);
         p.extend_from_slice(&(n as u32).to_le_bytes());
         p.extend_from_slice(&seed.to_le_bytes());
         p.extend_from_slice(bytemuck::cast_slice(mass_scale));
         p.extend_from_slice(bytemuck::cast_slice(friction_scale));
-        let bytes = 4 * n * (self.hello.act_dim + self.hello.obs_dim + 2);
         if let Some(f) = self.shared.as_mut() {
             f.ensure(bytes)?;
         }

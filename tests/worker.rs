@@ -151,3 +151,26 @@ fn shm_and_pipe_transports_give_the_same_episodes() {
     assert!(foreign.exists(), "a file of another pid namespace was removed");
     std::fs::remove_file(&foreign).unwrap();
 }
+
+#[test]
+fn frames_over_the_protocol_limit_are_refused_with_a_reason() {
+    // through the pipes, 6M environments' observations would make a frame over 1 GiB: refused
+    // on the host before anything is sent, naming the limit and how many fit
+    let mut w = Worker::spawn(&WorkerOptions { physics: PhysicsKind::Mujoco, threads: 2, transport: triage::worker::Transport::Pipe, ..Default::default() })
+        .expect("worker starts");
+    let n = 6_000_000;
+    let ones = vec![1.0f32; n];
+    let msg = w.reset(1, &ones, &ones).unwrap_err().to_string();
+    assert!(msg.contains("6000000 environments in one worker") && msg.contains("over the worker protocol's 1024 MiB"), "{msg}");
+    let most: usize = msg.split("use at most ").nth(1).and_then(|t| t.split(' ').next()).and_then(|t| t.parse().ok()).expect("a count");
+    assert!(most > 1_000_000 && most < n, "{msg}");
+    // the worker is untouched and still answers
+    let small = vec![1.0f32; 4];
+    assert_eq!(w.reset(1, &small, &small).unwrap().step, 0);
+    // a header the worker refuses, then more bytes than the pipe holds: the host's write fails
+    // once the worker has stopped reading, and the error is the worker's own reason
+    let mut f = vec![0xF0u8, 0xFF, 0xFF, 0xFF];
+    f.resize(64 << 20, 0);
+    let msg = w.send_raw(&f).unwrap_err().to_string();
+    assert!(msg.contains("worker reported") && msg.contains("out of range"), "{msg}");
+}
