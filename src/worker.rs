@@ -679,16 +679,16 @@ impl Physics for Worker {
         }
         let reset_len = 12 + 8 * n;
         let bytes = 4 * n * (self.hello.act_dim + self.hello.obs_dim + 2);
-        // the largest frame of the episode: the RESET itself, or (through the pipes) the arrays
-        let largest = if self.shared.is_some() { reset_len } else { reset_len.max(bytes + 64) };
-        if largest + 1 > MAX_FRAME {
-            let per_env = largest.div_ceil(n);
+        // the largest frame of the episode, as fixed bytes plus bytes per environment: the RESET
+        // itself, or (through the pipes) the arrays, which are larger
+        let (fixed, per_env) = if self.shared.is_some() { (12, 8) } else { (64, 4 * (self.hello.act_dim + self.hello.obs_dim + 2)) };
+        if fixed + per_env * n + 1 > MAX_FRAME {
             return Err(TriageError::Config(format!(
                 "{n} environments in one worker make a frame of {} MiB, over the worker protocol's {} MiB: \
                  use at most {} environments per worker (fewer environments, or more groups)",
-                largest >> 20,
+                (fixed + per_env * n) >> 20,
                 MAX_FRAME >> 20,
-                (MAX_FRAME - 64) / per_env
+                (MAX_FRAME - 1 - fixed) / per_env
             )));
         }
         let mut p = Vec::with_capacity(reset_len);
