@@ -613,6 +613,47 @@ fn report<T: serde::Serialize>(rows: &T, table: &str, out: OutputArgs) -> Result
     Ok(())
 }
 
+/// Reports the rows a loop measured (`run`: how the loop ended). Where it stopped on an error
+/// after some rows, those rows are printed and written as usual, the table saying where the loop
+/// stopped, and the error is returned with where they went: nothing measured is lost.
+fn report_rows<R: serde::Serialize>(rows: &[R], table: impl Fn(&[R]) -> String, out: OutputArgs, run: Result<()>) -> Result<()> {
+    let e = match run {
+        Ok(()) => return report(&rows, &table(rows), out),
+        Err(e) if rows.is_empty() => return Err(e),
+        Err(e) => e,
+    };
+    let written: Vec<String> = [&out.json, &out.markdown].into_iter().flatten().map(|p| p.display().to_string()).collect();
+    let done = format!("{} row{}", rows.len(), if rows.len() == 1 { "" } else { "s" });
+    let t = format!("{}\nStopped early, after {done}: {e:#}\n", table(rows));
+    report(&rows, &t, out).context("writing the rows measured before the error")?;
+    let at = if written.is_empty() {
+        "printed above (add --json PATH to keep them)".to_string()
+    } else {
+        format!("printed and written to {}", written.join(" and "))
+    };
+    Err(e.context(format!("stopped after {done}, {at}")))
+}
+
+/// The Markdown table of `rollout`'s conditions.
+fn rollout_table(rows: &[triage::rollout::Outcome]) -> String {
+    let mut table =
+        String::from("| condition | episodes | success % | 95% Wilson interval | invalid | env-steps/s | wall s |\n|---|---:|---:|---|---:|---:|---:|\n");
+    for o in rows {
+        table.push_str(&format!(
+            "| {} | {} | {:.1} | [{:.1}, {:.1}] | {} | {:.0} | {:.1} |\n",
+            o.condition,
+            o.episodes,
+            100.0 * o.success_rate,
+            100.0 * o.ci95.0,
+            100.0 * o.ci95.1,
+            o.invalid,
+            o.env_steps_per_s,
+            o.wall_s
+        ));
+    }
+    table
+}
+
 fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
     let (i, n) = s.split_once('/').ok_or_else(|| format!("'{s}': write the shard as I/N, e.g. 0/4"))?;
     let (i, n): (usize, usize) =
@@ -726,40 +767,46 @@ fn run() -> Result<()> {
             kinds.dedup();
             let mut rows = Vec::new();
             let mut dispatches = Vec::new();
-            for kind in kinds {
-                let spec = spec.clone();
-                let o = if kind == BackendKind::Gpu && opts.adapter.is_none() { GpuOptions { allow_software: true, ..opts.clone() } } else { opts.clone() };
-                let mut backend = triage::make_backend(kind, spec, cap, &o).with_context(|| format!("creating the {kind:?} backend"))?;
-                eprintln!("bench: {}", backend.name());
-                if settle_s > 0.0 {
-                    let secs = |s: f64| std::time::Duration::from_secs_f64(s);
-                    let s = bench::settle(backend.as_mut(), cap, seed, secs(settle_s), secs(settle_max_s.max(settle_s)))
-                        .context("settling before the first cell")?;
-                    eprintln!(
-                        "bench: settled with {} steps of {cap} rows in {:.1} s: median step {:.1} us in the first window, {:.1} us in the last",
-                        s.steps, s.seconds, s.first_us, s.last_us
-                    );
-                }
-                for &n in &sizes {
-                    let r = bench::bench_backend_at(backend.as_mut(), n, rep, seed).with_context(|| format!("N = {n}"))?;
-                    for x in &r.rows {
-                        eprintln!("  N={:>6} {:<20} {:>12.1} us  {:>8.1} GFLOP/s", x.n, x.pass, x.median_us, x.gflops);
+            let run = (|| -> Result<()> {
+                for kind in kinds {
+                    let spec = spec.clone();
+                    let o = if kind == BackendKind::Gpu && opts.adapter.is_none() { GpuOptions { allow_software: true, ..opts.clone() } } else { opts.clone() };
+                    let mut backend = triage::make_backend(kind, spec, cap, &o).with_context(|| format!("creating the {kind:?} backend"))?;
+                    eprintln!("bench: {}", backend.name());
+                    if settle_s > 0.0 {
+                        let secs = |s: f64| std::time::Duration::from_secs_f64(s);
+                        let s = bench::settle(backend.as_mut(), cap, seed, secs(settle_s), secs(settle_max_s.max(settle_s)))
+                            .context("settling before the first cell")?;
+                        eprintln!(
+                            "bench: settled with {} steps of {cap} rows in {:.1} s: median step {:.1} us in the first window, {:.1} us in the last",
+                            s.steps, s.seconds, s.first_us, s.last_us
+                        );
                     }
-                    rows.extend(r.rows);
-                    dispatches.extend(r.dispatches);
+                    for &n in &sizes {
+                        let r = bench::bench_backend_at(backend.as_mut(), n, rep, seed).with_context(|| format!("N = {n}"))?;
+                        for x in &r.rows {
+                            eprintln!("  N={:>6} {:<20} {:>12.1} us  {:>8.1} GFLOP/s", x.n, x.pass, x.median_us, x.gflops);
+                        }
+                        rows.extend(r.rows);
+                        dispatches.extend(r.dispatches);
+                    }
                 }
-            }
-            let mut table = bench::kernel_table(&rows);
-            if gpu.profile && dispatches.is_empty() {
+                Ok(())
+            })();
+            if gpu.profile && dispatches.is_empty() && run.is_ok() {
                 eprintln!("bench: --profile gave no per-dispatch times (no GPU backend ran, or its adapter has no timestamps)");
             }
-            if !dispatches.is_empty() {
-                table.push_str(&bench::dispatch_table(&dispatches, "step in the loop"));
-            }
-            if let Some(p) = dispatches_json {
+            if let Some(p) = dispatches_json.filter(|_| run.is_ok() || !dispatches.is_empty()) {
                 std::fs::write(&p, serde_json::to_string_pretty(&dispatches)?).with_context(|| format!("writing {}", p.display()))?;
             }
-            report(&rows, &table, out)
+            let table = |rows: &[bench::KernelRow]| {
+                let mut table = bench::kernel_table(rows);
+                if !dispatches.is_empty() {
+                    table.push_str(&bench::dispatch_table(&dispatches, "step in the loop"));
+                }
+                table
+            };
+            report_rows(&rows, table, out, run)
         }
         Cmd::Calibrate {
             policy,
@@ -969,40 +1016,26 @@ fn run() -> Result<()> {
             eprintln!("rollout: policy {} (sha256 {}), backend {}", policy.display(), &pol.sha256[..12], b.name());
             let mut w = Worker::spawn(&worker.options(physics)).context("starting the worker")?;
             let mut rows = Vec::new();
-            for c in &conds {
-                let mut ctl = triage::rollout::PolicyOnly::new(b.as_mut());
-                let o = triage::rollout::run_episodes(&mut w, &mut ctl, c, episodes, envs, steps, seed, |d, t| eprint!("\r  {}: {d}/{t} episodes", c.name))
-                    .with_context(|| format!("condition {}", c.name))?;
-                eprintln!(
-                    "\r  {}: success {:.1}% [{:.1}, {:.1}] over {} episodes ({} invalid), {:.0} env-steps/s",
-                    c.name,
-                    100.0 * o.success_rate,
-                    100.0 * o.ci95.0,
-                    100.0 * o.ci95.1,
-                    o.episodes,
-                    o.invalid,
-                    o.env_steps_per_s
-                );
-                rows.push(o);
-            }
-            w.close().context("closing the worker")?;
-            let mut table = String::from(
-                "| condition | episodes | success % | 95% Wilson interval | invalid | env-steps/s | wall s |\n|---|---:|---:|---|---:|---:|---:|\n",
-            );
-            for o in &rows {
-                table.push_str(&format!(
-                    "| {} | {} | {:.1} | [{:.1}, {:.1}] | {} | {:.0} | {:.1} |\n",
-                    o.condition,
-                    o.episodes,
-                    100.0 * o.success_rate,
-                    100.0 * o.ci95.0,
-                    100.0 * o.ci95.1,
-                    o.invalid,
-                    o.env_steps_per_s,
-                    o.wall_s
-                ));
-            }
-            report(&rows, &table, out)
+            let run = (|| -> Result<()> {
+                for c in &conds {
+                    let mut ctl = triage::rollout::PolicyOnly::new(b.as_mut());
+                    let o = triage::rollout::run_episodes(&mut w, &mut ctl, c, episodes, envs, steps, seed, |d, t| eprint!("\r  {}: {d}/{t} episodes", c.name))
+                        .with_context(|| format!("condition {}", c.name))?;
+                    eprintln!(
+                        "\r  {}: success {:.1}% [{:.1}, {:.1}] over {} episodes ({} invalid), {:.0} env-steps/s",
+                        c.name,
+                        100.0 * o.success_rate,
+                        100.0 * o.ci95.0,
+                        100.0 * o.ci95.1,
+                        o.episodes,
+                        o.invalid,
+                        o.env_steps_per_s
+                    );
+                    rows.push(o);
+                }
+                w.close().context("closing the worker")
+            })();
+            report_rows(&rows, rollout_table, out, run)
         }
         Cmd::Bench(BenchCmd::Pipeline { sizes, steps, bundle, policy, backend, physics, seed, draw_ahead, place, worker, gpu, out }) => {
             if sizes.is_empty() || sizes.contains(&0) || steps < 2 {
@@ -1019,22 +1052,25 @@ fn run() -> Result<()> {
                 eprintln!("  group on {}", p.label);
             }
             let mut rows = Vec::new();
-            for &n in &sizes {
-                let mut wr: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();
-                // an untimed short run first (MJX compiles per batch size)
-                bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, 2, seed, draw_ahead)?;
-                let mut r =
-                    bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, steps, seed, draw_ahead).with_context(|| format!("N = {n}"))?;
-                r.placements = places.iter().map(|p| p.label.clone()).collect();
-                r.transport = ws[0].transport().as_str().to_string();
-                eprintln!("  N={:>6} {:>9.0} env-steps/s, {:.0} without resets (physics {:.2} ms, transfer {:.2} ms, sensor {:.2} ms (+{:.2} ahead), scoring+policy {:.2} ms per step)", n, r.env_steps_per_s, r.stepping_env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.sensor_ahead_ms, r.scoring_policy_ms);
-                rows.push(r);
-            }
-            for w in ws {
-                w.close().context("closing a worker")?;
-            }
-            let table = bench::pipeline_table(&rows);
-            report(&rows, &table, out)
+            let run = (|| -> Result<()> {
+                for &n in &sizes {
+                    let mut wr: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();
+                    // an untimed short run first (MJX compiles per batch size)
+                    bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, 2, seed, draw_ahead)
+                        .with_context(|| format!("N = {n} (warm-up)"))?;
+                    let mut r =
+                        bench::bench_pipeline_at(&mut wr, &mut bes, t.tau_alea, t.tau_epis, n, steps, seed, draw_ahead).with_context(|| format!("N = {n}"))?;
+                    r.placements = places.iter().map(|p| p.label.clone()).collect();
+                    r.transport = ws[0].transport().as_str().to_string();
+                    eprintln!("  N={:>6} {:>9.0} env-steps/s, {:.0} without resets (physics {:.2} ms, transfer {:.2} ms, sensor {:.2} ms (+{:.2} ahead), scoring+policy {:.2} ms per step)", n, r.env_steps_per_s, r.stepping_env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.sensor_ahead_ms, r.scoring_policy_ms);
+                    rows.push(r);
+                }
+                for w in ws.drain(..) {
+                    w.close().context("closing a worker")?;
+                }
+                Ok(())
+            })();
+            report_rows(&rows, bench::pipeline_table, out, run)
         }
         Cmd::Bench(BenchCmd::Memory { sizes_mib, probes, per_submission, warmup, min_reps, budget_s, pick, checked_shaders, out }) => {
             if sizes_mib.is_empty() || sizes_mib.contains(&0) {
@@ -1056,18 +1092,20 @@ fn run() -> Result<()> {
                 bail!("--sizes needs positive batch sizes and --steps a positive count");
             }
             let mut rows = Vec::new();
-            for kind in physics {
-                let mut w = Worker::spawn(&worker.options(kind)).with_context(|| format!("starting the {} worker", kind.as_str()))?;
-                eprintln!("bench physics: worker {} ({} threads)", kind.as_str(), triage::worker::Physics::info(&w).threads);
-                for &n in &sizes {
-                    let r = bench::bench_physics_at(&mut w, n, steps, warmup_steps, seed).with_context(|| format!("{} at N = {n}", kind.as_str()))?;
-                    eprintln!("  N={:>6} {:>10.0} env-steps/s (warm-up {:.1} s, {} invalid)", n, r.env_steps_per_s, r.warmup_s, r.invalid_envs);
-                    rows.push(r);
+            let run = (|| -> Result<()> {
+                for kind in physics {
+                    let mut w = Worker::spawn(&worker.options(kind)).with_context(|| format!("starting the {} worker", kind.as_str()))?;
+                    eprintln!("bench physics: worker {} ({} threads)", kind.as_str(), triage::worker::Physics::info(&w).threads);
+                    for &n in &sizes {
+                        let r = bench::bench_physics_at(&mut w, n, steps, warmup_steps, seed).with_context(|| format!("{} at N = {n}", kind.as_str()))?;
+                        eprintln!("  N={:>6} {:>10.0} env-steps/s (warm-up {:.1} s, {} invalid)", n, r.env_steps_per_s, r.warmup_s, r.invalid_envs);
+                        rows.push(r);
+                    }
+                    w.close().context("closing the worker")?;
                 }
-                w.close().context("closing the worker")?;
-            }
-            let table = bench::physics_table(&rows);
-            report(&rows, &table, out)
+                Ok(())
+            })();
+            report_rows(&rows, bench::physics_table, out, run)
         }
     }
 }

@@ -174,3 +174,32 @@ fn frames_over_the_protocol_limit_are_refused_with_a_reason() {
     let msg = w.send_raw(&f).unwrap_err().to_string();
     assert!(msg.contains("worker reported") && msg.contains("out of range"), "{msg}");
 }
+
+#[test]
+fn a_size_over_host_memory_is_refused_and_the_rows_before_it_are_kept() {
+    // more environments than MemAvailable holds at the simulation's data buffer alone (a lower
+    // bound of what the worker measures per simulation): the worker refuses the reset before
+    // allocating, and `bench physics` writes the row it measured before that size
+    let meminfo = std::fs::read_to_string("/proc/meminfo").expect("Linux");
+    let kb: u64 = meminfo.lines().find(|l| l.starts_with("MemAvailable:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse().ok()).unwrap();
+    let big = (4 * kb * 1024 / 20_000).min(50_000_000);
+    let dir = std::env::temp_dir().join(format!("triage-partial-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let json = dir.join("rows.json");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_triage"))
+        .args(["bench", "physics", "--physics", "mujoco", "--steps", "3", "--warmup-steps", "1", "--sizes"])
+        .arg(format!("16,{big}"))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("MemoryError") && err.contains(&format!("{big} environments need about")) && err.contains("fit"), "{err}");
+    assert!(err.contains("stopped after 1 row, printed and written to"), "{err}");
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(rows.len(), 1, "{rows:?}");
+    assert_eq!(rows[0]["n"], 16);
+    assert!(rows[0]["env_steps_per_s"].as_f64().unwrap() > 0.0);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -152,3 +152,30 @@ def test_shared_file_frames(tmp_path):
     gone = protocol.SharedArrays(str(tmp_path / "gone.f32"), od, ad)
     with pytest.raises(protocol.ProtocolError, match="--transport pipe"):
         gone.remap()
+
+
+def test_host_memory_check_refuses_past_what_is_available(monkeypatch):
+    per = 200 * 1024
+    backends.check_host_memory(1000, per, "x", available=1000 * per)  # exactly fits
+    with pytest.raises(MemoryError) as e:
+        backends.check_host_memory(1001, per, "MuJoCo's simulations", available=1000 * per)
+    msg = str(e.value)
+    assert "1001 environments" in msg and "about 1000 fit" in msg and "MuJoCo's simulations" in msg
+    monkeypatch.setattr(backends, "_proc_kb", lambda path, key: None)
+    backends.check_host_memory(10**12, per, "x")  # MemAvailable unknown: not checked
+
+
+def test_reset_over_host_memory_is_refused_before_allocating(phys, monkeypatch):
+    per = phys.bytes_per_env()
+    # at least the simulation's data buffer, and no more than a megabyte (measured: ~200 KiB)
+    assert 20_000 < per < 1 << 20
+    real = backends._proc_kb
+    monkeypatch.setattr(backends, "_proc_kb", lambda path, key: 300 * per if key == "MemAvailable:" else real(path, key))
+    n = 301
+    with pytest.raises(MemoryError, match="about 300 fit"):
+        phys.reset(n, 1, np.ones(n), np.ones(n))
+    assert phys.batch is None and phys.episode is None
+    with pytest.raises(RuntimeError, match="step before reset"):
+        phys.step(np.zeros((n, task.ACT_DIM)))
+    obs, _, _ = phys.reset(300, 1, np.ones(300), np.ones(300))
+    assert obs.shape == (300, 36)

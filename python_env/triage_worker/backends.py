@@ -34,6 +34,36 @@ class Episode:
         return obs, height, success
 
 
+def _proc_kb(path, key):
+    """A "Key:  value kB" field of a Linux /proc file, in bytes; None where it cannot be read."""
+    try:
+        with open(path) as f:
+            for line in f:
+                if line.startswith(key):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_host_memory(n, bytes_per_env, what, available=None):
+    """Raises MemoryError, before anything is allocated, where `n` environments at
+    `bytes_per_env` each would not fit in the memory Linux says is available without swapping
+    (MemAvailable); the message names the sizes and how many environments fit. Nothing is
+    checked where the figure cannot be read (not Linux)."""
+    if available is None:
+        available = _proc_kb("/proc/meminfo", "MemAvailable:")
+    need = n * bytes_per_env
+    if available is None or need <= available:
+        return
+    fits = int(available // bytes_per_env)
+    raise MemoryError(
+        f"{n} environments need about {need / 2**30:.1f} GiB of host memory for {what} "
+        f"(about {bytes_per_env / 1024:.0f} KiB each), and {available / 2**30:.1f} GiB is available; "
+        f"about {fits} fit: use fewer environments per worker, or more machines"
+    )
+
+
 def _check_scales(n, mass_scale, friction_scale):
     mass_scale = np.asarray(mass_scale, dtype=np.float64).reshape(-1)
     friction_scale = np.asarray(friction_scale, dtype=np.float64).reshape(-1)
@@ -56,6 +86,26 @@ class MujocoBackend:
         self.episode = None
         self.cube_body = self.model.body("cube").id
         self.cube_geom = self.model.geom("cube").id
+        self._per_env = None
+
+    def bytes_per_env(self):
+        """Resident host bytes one simulation of mujoco.batch takes once stepped, measured once
+        on a small batch (the growth of this process's resident memory, per simulation), plus
+        the worker's own float64 arrays of an environment; at least the simulation's data
+        buffer."""
+        if self._per_env is None:
+            probe = 64
+            before = _proc_kb("/proc/self/status", "VmRSS:")
+            b = mujoco.batch.Batch(self.model, probe, nthread=1, persistent=True)
+            b.reset(keyframe=-1, stage=mujoco.mjtStage.mjSTAGE_NONE)
+            b.forward()
+            b.step(nstep=task.SUBSTEPS, stage=mujoco.mjtStage.mjSTAGE_VEL)
+            after = _proc_kb("/proc/self/status", "VmRSS:")
+            del b
+            measured = 0 if before is None or after is None else max(0, after - before) // probe
+            arrays = 8 * (4 * task.OBS_DIM + 4 * task.ACT_DIM + 8)
+            self._per_env = max(measured, mujoco.MjData(self.model).nbuffer) + arrays
+        return self._per_env
 
     def threads(self):
         return self.batch.nthread if self.batch is not None else self.nthread
@@ -63,6 +113,9 @@ class MujocoBackend:
     def reset(self, n, seed, mass_scale, friction_scale):
         mass_scale, friction_scale = _check_scales(n, mass_scale, friction_scale)
         if self.batch is None or self.batch.nsim != n:
+            # the old batch and its views go before the new one is made
+            self.batch = self.qpos = self.qvel = self.ctrl = self.episode = None
+            check_host_memory(n, self.bytes_per_env(), "MuJoCo's simulations")
             self.batch = mujoco.batch.Batch(self.model, n, nthread=self.nthread, persistent=True)
             self.qpos = self.batch.bind("qpos")
             self.qvel = self.batch.bind("qvel")
