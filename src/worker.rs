@@ -677,11 +677,14 @@ impl Physics for Worker {
         if mass_scale.iter().chain(friction_scale).any(|v| !(v.is_finite() && *v > 0.0)) {
             return Err(TriageError::Config("mass and friction scales must be finite and positive".into()));
         }
-        let reset_len = 12 + 8 * n;
-        let bytes = 4 * n * (self.hello.act_dim + self.hello.obs_dim + 2);
+        // the RESET frame: count and seed, then two scales per environment
+        let (reset_fixed, reset_per_env) = (12, 8);
+        // an environment's arrays (actions, observation, height, success)
+        let arrays_per_env = 4 * (self.hello.act_dim + self.hello.obs_dim + 2);
+        let bytes = n * arrays_per_env;
         // the largest frame of the episode, as fixed bytes plus bytes per environment: the RESET
         // itself, or (through the pipes) the arrays, which are larger
-        let (fixed, per_env) = if self.shared.is_some() { (12, 8) } else { (64, 4 * (self.hello.act_dim + self.hello.obs_dim + 2)) };
+        let (fixed, per_env) = if self.shared.is_some() { (reset_fixed, reset_per_env) } else { (64, arrays_per_env) };
         if fixed + per_env * n + 1 > MAX_FRAME {
             return Err(TriageError::Config(format!(
                 "{n} environments in one worker make a frame of {} MiB, over the worker protocol's {} MiB: \
@@ -691,7 +694,7 @@ impl Physics for Worker {
                 (MAX_FRAME - 1 - fixed) / per_env
             )));
         }
-        let mut p = Vec::with_capacity(reset_len);
+        let mut p = Vec::with_capacity(reset_fixed + reset_per_env * n);
         p.extend_from_slice(&(n as u32).to_le_bytes());
         p.extend_from_slice(&seed.to_le_bytes());
         p.extend_from_slice(bytemuck::cast_slice(mass_scale));

@@ -180,9 +180,8 @@ fn a_size_over_host_memory_is_refused_and_the_rows_before_it_are_kept() {
     // more environments than MemAvailable holds at the simulation's data buffer alone (a lower
     // bound of what the worker measures per simulation): the worker refuses the reset before
     // allocating, and `bench physics` writes the row it measured before that size
-    let meminfo = std::fs::read_to_string("/proc/meminfo").expect("Linux");
-    let kb: u64 = meminfo.lines().find(|l| l.starts_with("MemAvailable:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse().ok()).unwrap();
-    let big = (4 * kb * 1024 / 20_000).min(50_000_000);
+    let avail = triage::bench::available_memory_bytes().expect("Linux's MemAvailable");
+    let big = (4 * avail / 20_000).min(50_000_000);
     let dir = std::env::temp_dir().join(format!("triage-partial-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let json = dir.join("rows.json");
