@@ -796,8 +796,23 @@ fn run() -> Result<()> {
             if gpu.profile && dispatches.is_empty() && run.is_ok() {
                 eprintln!("bench: --profile gave no per-dispatch times (no GPU backend ran, or its adapter has no timestamps)");
             }
+            let mut run = run;
             if let Some(p) = dispatches_json.filter(|_| run.is_ok() || !dispatches.is_empty()) {
-                std::fs::write(&p, serde_json::to_string_pretty(&dispatches)?).with_context(|| format!("writing {}", p.display()))?;
+                // a failing write of the dispatches is reported beside the run's own error, never
+                // in place of it, and the kernel rows are still printed and written
+                let written = serde_json::to_string_pretty(&dispatches)
+                    .map_err(anyhow::Error::from)
+                    .and_then(|s| std::fs::write(&p, s).map_err(anyhow::Error::from))
+                    .with_context(|| format!("writing the per-dispatch times to {}", p.display()));
+                if let Err(w) = written {
+                    run = match run {
+                        Ok(()) => Err(w),
+                        Err(e) => {
+                            eprintln!("bench: {w:#}");
+                            Err(e)
+                        }
+                    };
+                }
             }
             let table = |rows: &[bench::KernelRow]| {
                 let mut table = bench::kernel_table(rows);
