@@ -179,3 +179,23 @@ def test_reset_over_host_memory_is_refused_before_allocating(phys, monkeypatch):
         phys.step(np.zeros((n, task.ACT_DIM)))
     obs, _, _ = phys.reset(300, 1, np.ones(300), np.ones(300))
     assert obs.shape == (300, 36)
+
+
+def test_mjx_reset_over_device_memory_is_refused_before_allocating(monkeypatch):
+    # building the backend compiles nothing (put_model and the jit wrappers only), so this runs
+    # on the CPU too; the device's figures are given, as a GPU's memory_stats() gives them
+    ph = backends.make("mjx")
+    per = ph.bytes_per_env()
+    # at least two copies of the simulation's state (qpos alone is 16 floats), under a megabyte
+    assert 2 * 8 * ph.model.nq < per < 1 << 20
+    stats = {"bytes_limit": 1000 * per, "bytes_in_use": 700 * per}
+    monkeypatch.setattr(backends, "_device_memory_stats", lambda jax: stats)
+    n = 301
+    with pytest.raises(MemoryError, match="about 300 fit") as e:
+        ph.reset(n, 1, np.ones(n), np.ones(n))
+    assert "GPU memory" in str(e.value) and "MJX" in str(e.value)
+    assert ph.episode is None and ph.d is None
+    with pytest.raises(RuntimeError, match="step before reset"):
+        ph.step(np.zeros((n, task.ACT_DIM)))
+    backends.check_device_memory(300, per, "x", stats)  # exactly fits
+    backends.check_device_memory(10**9, per, "x", None)  # no figures (the CPU): not checked

@@ -46,6 +46,20 @@ def _proc_kb(path, key):
     return None
 
 
+def _refuse_past(n, bytes_per_env, available, what, where):
+    """MemoryError where `n` environments at `bytes_per_env` each exceed `available` bytes of
+    `where`; the message names the sizes and how many environments fit."""
+    need = n * bytes_per_env
+    if available is None or need <= available:
+        return
+    fits = int(max(available, 0) // bytes_per_env)
+    raise MemoryError(
+        f"{n} environments need about {need / 2**30:.1f} GiB of {where} for {what} "
+        f"(about {bytes_per_env / 1024:.0f} KiB each), and {max(available, 0) / 2**30:.1f} GiB is available; "
+        f"about {fits} fit: use fewer environments per worker, or more machines"
+    )
+
+
 def check_host_memory(n, bytes_per_env, what, available=None):
     """Raises MemoryError, before anything is allocated, where `n` environments at
     `bytes_per_env` each would not fit in the memory Linux says is available without swapping
@@ -53,15 +67,26 @@ def check_host_memory(n, bytes_per_env, what, available=None):
     checked where the figure cannot be read (not Linux)."""
     if available is None:
         available = _proc_kb("/proc/meminfo", "MemAvailable:")
-    need = n * bytes_per_env
-    if available is None or need <= available:
+    _refuse_past(n, bytes_per_env, available, what, "host memory")
+
+
+def _device_memory_stats(jax):
+    """JAX's figures for its first device's memory (bytes_limit, bytes_in_use), or None where the
+    device gives none (the CPU)."""
+    try:
+        return jax.devices()[0].memory_stats()
+    except Exception:  # a backend without the call
+        return None
+
+
+def check_device_memory(n, bytes_per_env, what, stats):
+    """Raises MemoryError where `n` environments at `bytes_per_env` each would not fit in what
+    JAX's allocator has left on the device (`stats`: its memory_stats(), bytes_limit less
+    bytes_in_use); nothing is checked where the device gives no figures."""
+    if not stats or "bytes_limit" not in stats:
         return
-    fits = int(available // bytes_per_env)
-    raise MemoryError(
-        f"{n} environments need about {need / 2**30:.1f} GiB of host memory for {what} "
-        f"(about {bytes_per_env / 1024:.0f} KiB each), and {available / 2**30:.1f} GiB is available; "
-        f"about {fits} fit: use fewer environments per worker, or more machines"
-    )
+    available = stats["bytes_limit"] - stats.get("bytes_in_use", 0)
+    _refuse_past(n, bytes_per_env, available, what, "GPU memory (JAX's pool)")
 
 
 def _check_scales(n, mass_scale, friction_scale):
@@ -206,6 +231,17 @@ class MjxBackend:
     def threads(self):
         return self.nthread
 
+    def bytes_per_env(self):
+        """A lower bound on the device bytes one environment takes: its mjx.Data twice (the
+        step's input and its output are both live), its batched model fields, and its
+        observation; XLA's scratch for the step comes on top."""
+        jax = self.jax
+        data = jax.eval_shape(self.mjx.make_data, self.mx)
+        data_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(data))
+        m = self.model
+        fields = 8 * (m.body_mass.size + m.body_inertia.size + m.geom_friction.size)
+        return 2 * data_bytes + fields + 4 * (task.OBS_DIM + 1)
+
     def _axes(self):
         axes = self.jax.tree_util.tree_map(lambda _: None, self.mx)
         return axes.tree_replace({"body_mass": 0, "body_inertia": 0, "geom_friction": 0})
@@ -213,6 +249,13 @@ class MjxBackend:
     def reset(self, n, seed, mass_scale, friction_scale):
         jnp = self.jnp
         mass_scale, friction_scale = _check_scales(n, mass_scale, friction_scale)
+        # the old batch goes before the new one is made
+        self.d = self.mb = self.episode = None
+        stats = _device_memory_stats(self.jax)
+        if stats:
+            check_device_memory(n, self.bytes_per_env(), "MJX's simulations", stats)
+        else:  # JAX on the CPU: its arrays live in host memory
+            check_host_memory(n, self.bytes_per_env(), "MJX's simulations")
         bm = np.tile(self.model.body_mass, (n, 1))
         bm[:, self.cube_body] *= mass_scale
         bi = np.tile(self.model.body_inertia, (n, 1, 1))
