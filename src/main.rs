@@ -805,13 +805,11 @@ fn run() -> Result<()> {
                     .and_then(|s| std::fs::write(&p, s).map_err(anyhow::Error::from))
                     .with_context(|| format!("writing the per-dispatch times to {}", p.display()));
                 if let Err(w) = written {
-                    run = match run {
-                        Ok(()) => Err(w),
-                        Err(e) => {
-                            eprintln!("bench: {w:#}");
-                            Err(e)
-                        }
-                    };
+                    if run.is_ok() {
+                        run = Err(w);
+                    } else {
+                        eprintln!("bench: {w:#}");
+                    }
                 }
             }
             let table = |rows: &[bench::KernelRow]| {

@@ -201,6 +201,7 @@ class MjxBackend:
         self.episode = None
         self.n = None
         self.nthread = nthread
+        self._per_env = None
 
         def control_step(m, d, actions):
             ctrl = task.action_to_ctrl(jnp, actions)
@@ -234,13 +235,15 @@ class MjxBackend:
     def bytes_per_env(self):
         """A lower bound on the device bytes one environment takes: its mjx.Data twice (the
         step's input and its output are both live), its batched model fields, and its
-        observation; XLA's scratch for the step comes on top."""
-        jax = self.jax
-        data = jax.eval_shape(self.mjx.make_data, self.mx)
-        data_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(data))
-        m = self.model
-        fields = 8 * (m.body_mass.size + m.body_inertia.size + m.geom_friction.size)
-        return 2 * data_bytes + fields + 4 * (task.OBS_DIM + 1)
+        observation; XLA's scratch for the step comes on top. Traced from shapes once."""
+        if self._per_env is None:
+            jax = self.jax
+            data = jax.eval_shape(self.mjx.make_data, self.mx)
+            data_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(data))
+            m = self.model
+            fields = 8 * (m.body_mass.size + m.body_inertia.size + m.geom_friction.size)
+            self._per_env = 2 * data_bytes + fields + 4 * (task.OBS_DIM + 1)
+        return self._per_env
 
     def _axes(self):
         axes = self.jax.tree_util.tree_map(lambda _: None, self.mx)
@@ -252,10 +255,11 @@ class MjxBackend:
         # the old batch goes before the new one is made
         self.d = self.mb = self.episode = None
         stats = _device_memory_stats(self.jax)
+        per, what = self.bytes_per_env(), "MJX's simulations"
         if stats:
-            check_device_memory(n, self.bytes_per_env(), "MJX's simulations", stats)
+            check_device_memory(n, per, what, stats)
         else:  # JAX on the CPU: its arrays live in host memory
-            check_host_memory(n, self.bytes_per_env(), "MJX's simulations")
+            check_host_memory(n, per, what)
         bm = np.tile(self.model.body_mass, (n, 1))
         bm[:, self.cube_body] *= mass_scale
         bi = np.tile(self.model.body_inertia, (n, 1, 1))
