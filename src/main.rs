@@ -796,17 +796,18 @@ fn run() -> Result<()> {
             if gpu.profile && dispatches.is_empty() && run.is_ok() {
                 eprintln!("bench: --profile gave no per-dispatch times (no GPU backend ran, or its adapter has no timestamps)");
             }
-            let mut run = run;
+            // a failing write of the dispatches is reported beside the run's own error, never in
+            // place of it; the kernel rows are still printed and written, and a run that finished
+            // is not reported as stopped early
+            let mut write_error = None;
             if let Some(p) = dispatches_json.filter(|_| run.is_ok() || !dispatches.is_empty()) {
-                // a failing write of the dispatches is reported beside the run's own error, never
-                // in place of it, and the kernel rows are still printed and written
                 let written = serde_json::to_string_pretty(&dispatches)
                     .map_err(anyhow::Error::from)
                     .and_then(|s| std::fs::write(&p, s).map_err(anyhow::Error::from))
                     .with_context(|| format!("writing the per-dispatch times to {}", p.display()));
                 if let Err(w) = written {
                     if run.is_ok() {
-                        run = Err(w);
+                        write_error = Some(w);
                     } else {
                         eprintln!("bench: {w:#}");
                     }
@@ -819,7 +820,8 @@ fn run() -> Result<()> {
                 }
                 table
             };
-            report_rows(&rows, table, out, run)
+            report_rows(&rows, table, out, run)?;
+            write_error.map_or(Ok(()), |w| Err(w.context("the kernel rows were printed and written as asked")))
         }
         Cmd::Calibrate {
             policy,
