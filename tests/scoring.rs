@@ -955,6 +955,16 @@ fn bench_kernels_settles_writes_json_and_refuses_bad_seconds_and_sizes() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success() && err.contains(flag) && err.contains("seconds"), "{flag}={v}: {err}");
     }
+    // a run that finished but cannot write its per-dispatch times fails, naming the write, while
+    // its rows are still printed and written, and it is not reported as stopped early
+    let _ = std::fs::remove_file(&json);
+    let missing = dir.join("no-such-folder").join("d.json");
+    let out = bench(&["--budget-s", "0.05", "--json", json.to_str().unwrap(), "--dispatches-json", missing.to_str().unwrap()]);
+    let (err, table) = (String::from_utf8_lossy(&out.stderr), String::from_utf8_lossy(&out.stdout));
+    assert!(!out.status.success() && err.contains("writing the per-dispatch times to") && err.contains("no-such-folder"), "{err}");
+    assert!(!table.contains("Stopped early") && table.contains("| step |"), "{table}");
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert!(rows.iter().any(|r| r["n"] == 16 && r["pass"] == "step"), "{rows:?}");
     // a size whose buffers no host holds (about 1 KB a row, here 1.7 TB) is refused at once,
     // before anything is allocated
     let out =
