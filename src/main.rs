@@ -820,8 +820,16 @@ fn run() -> Result<()> {
                 }
                 table
             };
-            report_rows(&rows, table, out, run)?;
-            write_error.map_or(Ok(()), |w| Err(w.context("the kernel rows were printed and written as asked")))
+            let reported = report_rows(&rows, table, out, run);
+            match write_error {
+                // both writes failed: the dispatches' error is shown, the rows' error returned
+                Some(w) if reported.is_err() => {
+                    eprintln!("bench: {w:#}");
+                    reported
+                }
+                Some(w) => Err(w.context("the kernel rows were printed and written as asked")),
+                None => reported,
+            }
         }
         Cmd::Calibrate {
             policy,
