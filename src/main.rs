@@ -796,23 +796,16 @@ fn run() -> Result<()> {
             if gpu.profile && dispatches.is_empty() && run.is_ok() {
                 eprintln!("bench: --profile gave no per-dispatch times (no GPU backend ran, or its adapter has no timestamps)");
             }
-            // a failing write of the dispatches is reported beside the run's own error, never in
-            // place of it; the kernel rows are still printed and written, and a run that finished
-            // is not reported as stopped early
-            let mut write_error = None;
-            if let Some(p) = dispatches_json.filter(|_| run.is_ok() || !dispatches.is_empty()) {
-                let written = serde_json::to_string_pretty(&dispatches)
+            // a failing write of the dispatches is reported beside the run's (or the rows') own
+            // error, never in place of it; the kernel rows are still printed and written, and a
+            // run that finished is not reported as stopped early
+            let write_error = dispatches_json.filter(|_| run.is_ok() || !dispatches.is_empty()).and_then(|p| {
+                serde_json::to_string_pretty(&dispatches)
                     .map_err(anyhow::Error::from)
                     .and_then(|s| std::fs::write(&p, s).map_err(anyhow::Error::from))
-                    .with_context(|| format!("writing the per-dispatch times to {}", p.display()));
-                if let Err(w) = written {
-                    if run.is_ok() {
-                        write_error = Some(w);
-                    } else {
-                        eprintln!("bench: {w:#}");
-                    }
-                }
-            }
+                    .with_context(|| format!("writing the per-dispatch times to {}", p.display()))
+                    .err()
+            });
             let table = |rows: &[bench::KernelRow]| {
                 let mut table = bench::kernel_table(rows);
                 if !dispatches.is_empty() {
@@ -820,15 +813,14 @@ fn run() -> Result<()> {
                 }
                 table
             };
-            let reported = report_rows(&rows, table, out, run);
-            match write_error {
-                // both writes failed: the dispatches' error is shown, the rows' error returned
-                Some(w) if reported.is_err() => {
+            match (write_error, report_rows(&rows, table, out, run)) {
+                // the run or the rows' writes failed too: the dispatches' error is shown, that one returned
+                (Some(w), Err(e)) => {
                     eprintln!("bench: {w:#}");
-                    reported
+                    Err(e)
                 }
-                Some(w) => Err(w.context("the kernel rows were printed and written as asked")),
-                None => reported,
+                (Some(w), Ok(())) => Err(w.context("the kernel rows were printed and written as asked")),
+                (None, reported) => reported,
             }
         }
         Cmd::Calibrate {
