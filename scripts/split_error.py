@@ -23,3 +23,27 @@ for name,v in [("f32 matmul",f32),("3xf16 split",sp)]:
 ah,al=split(a32); bh,bl=split(w32,1.0)
 sp1=(ah@bh+ah@bl+al@bh)
 e=np.abs(sp1-ref32); print(f"unscaled split: max abs {e.max():.2e}, max rel to |a||w| {np.max(e/(np.abs(a32)@np.abs(w32))):.2e}")
+# Stop 40's guess for the failed parity on hardware: f16 subnormals flushed to zero (the lo halves
+# of small activations lost), on a 512-row slice, as a fraction of the outputs' rms; and the
+# variant with the lo halves scaled by 2^11 (experiments/results/h200/stop40/tensor/coop-scaled-lo.diff),
+# which flushing leaves exact. On the H200 that variant failed as the committed split did, so
+# flushing was not the cause.
+def f16(v,ftz):
+    h=v.astype(np.float16).astype(np.float64)
+    if ftz: h[np.abs(h)<2.0**-14]=0
+    return h
+a5=a32[:512]; ref5=a5.astype(np.float64)@w32.astype(np.float64); rms=np.sqrt(np.mean(ref5**2))
+def committed(ftz):
+    s=2.0**(14-np.ceil(np.log2(np.abs(w32).max())))
+    ah=f16(a5,ftz); al=f16((a5-ah).astype(np.float32),ftz)
+    ws=(w32*s).astype(np.float32); bh=f16(ws,ftz); bl=f16((ws-bh).astype(np.float32),ftz)
+    return (ah@bh+ah@bl+al@bh)/s
+def scaled_lo(ftz):
+    s=2.0**(4-np.ceil(np.log2(np.abs(w32).max())))
+    ah=f16(a5,ftz); al=f16(((a5-ah)*2048).astype(np.float32),ftz)
+    ws=(w32*s).astype(np.float32); bh=f16(ws,ftz); bb=f16((bh*2048).astype(np.float32),ftz)
+    bl=f16(((ws-bh)*2048).astype(np.float32),ftz)
+    return (ah@bb+ah@bl+al@bh)/(s*2048)
+for name,f in [("committed split",committed),("lo scaled by 2^11",scaled_lo)]:
+    for ftz in (False,True):
+        e=np.abs(f(ftz)-ref5); print(f"{name}, subnormals {'flushed' if ftz else 'kept'}: max abs error {e.max()/rms:.2e} of the rms")

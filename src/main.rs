@@ -323,16 +323,29 @@ struct GpuArgs {
     /// 128+ outputs: the ensemble's 256x256 layer, the policy's 256x128) and the ensemble head
     /// (hidden width a multiple of 16, at most 48 outputs) run on tensor cores (`dense_coop`,
     /// `ensemble_head_coop`: 16 x 16 x 16 cooperative matrices of f16 into f32, each f32 operand
-    /// split into two f16 so that the products keep float32-level accuracy; inputs beyond ±65504
+    /// split into two f16, meant to keep float32-level accuracy; inputs beyond ±65504
     /// give non-finite outputs). Needs an adapter with wgpu's experimental cooperative matrices,
     /// f16 and subgroups of 32 (NVIDIA through Vulkan; `triage adapters` says); elsewhere it is an
-    /// error [default: never]
+    /// error. Experimental: on an H100 and an H200 (stop 40) its outputs missed the GPU parity
+    /// test's float32 tolerance (errors about 5e-4 of the outputs' rms, 30-40x the tolerance) and
+    /// it ran slower than the default kernels (H200, 65536 rows: scores 2286 against 2052 us)
+    /// [default: never]
     #[arg(long)]
     tensor_split_rows_from: Option<usize>,
 }
 
 impl GpuArgs {
     fn options(&self) -> GpuOptions {
+        if self.tensor_split_rows_from.is_some() {
+            static WARNED: std::sync::Once = std::sync::Once::new();
+            WARNED.call_once(|| {
+                eprintln!(
+                    "warning: --tensor-split-rows-from is experimental: on an H100 and an H200 its outputs missed float32 \
+                     parity with the CPU backend (errors about 5e-4 of the outputs' rms) and it ran slower than the default \
+                     kernels; use it to experiment, not for results"
+                )
+            });
+        }
         GpuOptions {
             adapter: self.pick.adapter.clone(),
             allow_software: self.pick.allow_software,
