@@ -53,7 +53,8 @@
 #   source .device/env.sh && bash scripts/bench-gpu.sh tensor    "$OUT"
 #       the tensor-core kernels (--tensor-split-rows-from): the adapters (whether the card offers
 #       them), their GPU parity test with TRIAGE_REQUIRE_TENSOR_CORES=1 (where the test binary was
-#       carried), every dispatch timed at AB_SIZES with them (TENSOR_FROM, default 1024) and without,
+#       carried), an untimed warm-up run (WARMUP_S a cell, default 2), every dispatch timed at
+#       AB_SIZES with them (TENSOR_FROM, default 1024) and without,
 #       then ROUNDS (default 2) alternating rounds of whole passes, both ways and with the head
 #       over every output (--head-all-outputs) (TENSOR_PROFILE=0 skips the per-dispatch runs)
 #   source .device/env.sh && bash scripts/bench-gpu.sh mps       "$OUT"
@@ -303,6 +304,10 @@ case "$part" in
       TRIAGE_REQUIRE_GPU=1 TRIAGE_REQUIRE_TENSOR_CORES=1 run tensor-parity target/release/scoring-test tensor_split --nocapture
     fi
     pack
+    # a fresh machine's first `bench kernels` came out slow despite its settling steps (stop 40,
+    # H100: the defaults' scores pass at 370.6 us at 4096 rows, 201.6 two minutes later with
+    # --head-all-outputs), so one run whose figures nobody compares comes first
+    run tensor-warmup "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$tsz" --budget-s "${WARMUP_S:-2}"
     if [ "${TENSOR_PROFILE:-1}" = 1 ]; then
       run tensor-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --tensor-split-rows-from "$tfrom" --profile --sizes "$tsz" --budget-s 0.3 --json "$out/tensor-profile.json" --dispatches-json "$out/tensor-dispatches.json"
       run default-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes "$tsz" --budget-s 0.3 --json "$out/default-profile.json" --dispatches-json "$out/default-dispatches.json"
