@@ -327,9 +327,9 @@ struct GpuArgs {
     /// give non-finite outputs). Needs an adapter with wgpu's experimental cooperative matrices,
     /// f16 and subgroups of 32 (NVIDIA through Vulkan; `triage adapters` says); elsewhere it is an
     /// error. Experimental: on an H100 and an H200 (stop 40) its outputs missed the GPU parity
-    /// test's float32 tolerance (errors about 5e-4 of the outputs' rms, 30-40x the tolerance) and
-    /// it ran slower than the default kernels (H200, 65536 rows: scores 2286 against 2052 us)
-    /// [default: never]
+    /// test's float32 tolerance (errors about 5e-4 of the outputs' rms, 30-40x the tolerance),
+    /// and on the H200 a variant of it ran slower than the default kernels (65536 rows: scores
+    /// 2286 against 2052 us) [default: never]
     #[arg(long)]
     tensor_split_rows_from: Option<usize>,
 }
@@ -341,8 +341,8 @@ impl GpuArgs {
             WARNED.call_once(|| {
                 eprintln!(
                     "warning: --tensor-split-rows-from is experimental: on an H100 and an H200 its outputs missed float32 \
-                     parity with the CPU backend (errors about 5e-4 of the outputs' rms) and it ran slower than the default \
-                     kernels; use it to experiment, not for results"
+                     parity with the CPU backend (errors about 5e-4 of the outputs' rms) and, where timed, ran slower than the \
+                     default kernels; use it to experiment, not for results"
                 )
             });
         }
