@@ -2,7 +2,8 @@
 // layers) and coop_head.wgsl (the ensemble head): every f32 operand is split into two f16,
 // x = hi + lo with hi = f16(x) and lo = f16(x - hi), and
 //   a b ~ a_hi b_hi + a_hi b_lo + a_lo b_hi
-// is accumulated in f32 on 16 x 16 x 16 matrices (the dropped a_lo b_lo is below 2^-22 |a b|).
+// is taken on 16 x 16 x 16 matrices a k-step at a time and summed in f32 (`mma3`; the dropped
+// a_lo b_lo is below 2^-22 |a b|).
 // The weights are scaled by a power of two before their split (the host's `coop_scale`: their
 // largest magnitude to about 2^14; exact), so that their lo parts stay out of f16's subnormal
 // range, and the sums are scaled back before the epilogue. The activations are not scaled: f16
@@ -77,9 +78,14 @@ fn coop_to_lanes(c: coop_mat16x16<f32, C>, s: u32, lane: u32) -> u32 {
   return s * 256u + (lane / 2u) * 16u + (lane % 2u) * 8u;
 }
 
-// acc + a b over one k-step from the halves: a_hi b_hi + a_hi b_lo + a_lo b_hi.
+// acc + a b over one k-step from the halves: a_hi b_hi + a_hi b_lo + a_lo b_hi. The k-step's
+// products are summed from zero on the tensor cores and then added to acc as f32 matrices
+// (rounded adds), not accumulated into acc there: with acc as the tensor cores' addend the
+// parity test failed on an H100 and an H200 by about 2^-11 of the outputs (stop 40), as it would
+// if their f32 accumulation kept fewer bits than f32 or truncated. (Untested on hardware.)
 fn mma3(ah: coop_mat16x16<f16, A>, al: coop_mat16x16<f16, A>, bh: coop_mat16x16<f16, B>, bl: coop_mat16x16<f16, B>,
         acc: coop_mat16x16<f32, C>) -> coop_mat16x16<f32, C> {
-  return coopMultiplyAdd(al, bh, coopMultiplyAdd(ah, bl, coopMultiplyAdd(ah, bh, acc)));
+  let step = coopMultiplyAdd(al, bh, coopMultiplyAdd(ah, bl, coopMultiplyAdd(ah, bh, coop_mat16x16<f32, C>())));
+  return acc + step;
 }
 
