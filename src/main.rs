@@ -329,7 +329,8 @@ struct GpuArgs {
     /// error. Experimental: on an H100 and an H200 (stop 40) its outputs missed the GPU parity
     /// test's float32 tolerance (errors about 5e-4 of the outputs' rms, 30-40x the tolerance),
     /// and on the H200 a variant of it ran slower than the default kernels (65536 rows: scores
-    /// 2286 against 2052 us) [default: never]
+    /// 2286 against 2052 us); its accumulation has changed since and has not run on a card
+    /// [default: never]
     #[arg(long)]
     tensor_split_rows_from: Option<usize>,
 }
@@ -342,7 +343,7 @@ impl GpuArgs {
                 eprintln!(
                     "warning: --tensor-split-rows-from is experimental: on an H100 and an H200 its outputs missed float32 \
                      parity with the CPU backend (errors about 5e-4 of the outputs' rms) and, where timed, ran slower than the \
-                     default kernels; use it to experiment, not for results"
+                     default kernels; its accumulation has changed since, untested on a card; use it to experiment, not for results"
                 )
             });
         }
