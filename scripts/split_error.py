@@ -47,3 +47,21 @@ def scaled_lo(ftz):
 for name,f in [("committed split",committed),("lo scaled by 2^11",scaled_lo)]:
     for ftz in (False,True):
         e=np.abs(f(ftz)-ref5); print(f"{name}, subnormals {'flushed' if ftz else 'kept'}: max abs error {e.max()/rms:.2e} of the rms")
+# The suspect left: the tensor cores' f32 accumulation keeping p bits and truncating. Each mma
+# modelled as RZ_p(C + A B) over a k-step of 16; "inside" chains the sums through C as the
+# kernels did in stop 40's runs, "outside" sums each k-step from zero and adds it in f32 (mma3 now).
+def rz(v,p):
+    m,e=np.frexp(v); return np.ldexp(np.trunc(m*2.0**p)/2.0**p,e)
+a6=a32[:64]; w6=w32[:,:64]; ref6=a6.astype(np.float64)@w6.astype(np.float64); rms6=np.sqrt(np.mean(ref6**2))
+s6=2.0**(14-np.ceil(np.log2(np.abs(w6).max())))
+ah=f16(a6,False); al=f16((a6-ah).astype(np.float32),False)
+ws=(w6*s6).astype(np.float32); bh=f16(ws,False); bl=f16((ws-bh).astype(np.float32),False)
+def mma(A,B,C,p): return rz(C+A@B,p)
+for p in (24,20,18,16):
+    inside=np.zeros(ref6.shape); outside=np.zeros(ref6.shape,np.float32)
+    for k in range(0,K,16):
+        sl=slice(k,k+16)
+        inside=mma(al[:,sl],bh[sl],mma(ah[:,sl],bl[sl],mma(ah[:,sl],bh[sl],inside,p),p),p)
+        step=mma(al[:,sl],bh[sl],mma(ah[:,sl],bl[sl],mma(ah[:,sl],bh[sl],np.zeros(ref6.shape),p),p),p)
+        outside=(outside+step.astype(np.float32)).astype(np.float32)
+    print(f"{p}-bit truncating accumulator: inside {np.abs(inside/s6-ref6).max()/rms6:.2e}, outside {np.abs(outside/s6-ref6).max()/rms6:.2e} of the rms")
