@@ -10,11 +10,18 @@ w=rng.normal(0,1/16,(K,N))
 ref=a@w                                            # f64
 a32=a.astype(np.float32); w32=w.astype(np.float32)
 f32=(a32@w32).astype(np.float64)                   # float32 inputs, f32 sums (BLAS)
-def split(v,scale=1.0):
+def flush(h,ftz):
+    # f16 values as float64, subnormals zeroed where ftz
+    h=h.astype(np.float64)
+    if ftz: h[np.abs(h)<2.0**-14]=0
+    return h
+def split(v,scale=1.0,ftz=False):
     v=(v*scale).astype(np.float32)
-    hi=v.astype(np.float16); lo=(v-hi.astype(np.float32)).astype(np.float16)
-    return hi.astype(np.float64),lo.astype(np.float64)
-sc=2.0**(14-np.ceil(np.log2(np.abs(w32).max())))   # gpu.rs coop_scale
+    hi=flush(v.astype(np.float16),ftz); lo=flush((v-hi.astype(np.float32)).astype(np.float16),ftz)
+    return hi,lo
+def coop_scale(w,top=14):                            # gpu.rs coop_scale (top 14)
+    return 2.0**(top-np.ceil(np.log2(np.abs(w).max())))
+sc=coop_scale(w32)
 ah,al=split(a32); bh,bl=split(w32,sc)
 sp=((ah@bh+ah@bl+al@bh)/sc)
 ref32=a32.astype(np.float64)@w32.astype(np.float64)  # exact for the f32 inputs
@@ -28,21 +35,15 @@ e=np.abs(sp1-ref32); print(f"unscaled split: max abs {e.max():.2e}, max rel to |
 # variant with the lo halves scaled by 2^11 (experiments/results/h200/stop40/tensor/coop-scaled-lo.diff),
 # which flushing leaves exact. On the H200 that variant failed as the committed split did, so
 # flushing was not the cause.
-def f16(v,ftz):
-    h=v.astype(np.float16).astype(np.float64)
-    if ftz: h[np.abs(h)<2.0**-14]=0
-    return h
 a5=a32[:512]; ref5=a5.astype(np.float64)@w32.astype(np.float64); rms=np.sqrt(np.mean(ref5**2))
 def committed(ftz):
-    s=2.0**(14-np.ceil(np.log2(np.abs(w32).max())))
-    ah=f16(a5,ftz); al=f16((a5-ah).astype(np.float32),ftz)
-    ws=(w32*s).astype(np.float32); bh=f16(ws,ftz); bl=f16((ws-bh).astype(np.float32),ftz)
-    return (ah@bh+ah@bl+al@bh)/s
+    ah,al=split(a5,1.0,ftz); bh,bl=split(w32,sc,ftz)
+    return (ah@bh+ah@bl+al@bh)/sc
 def scaled_lo(ftz):
-    s=2.0**(4-np.ceil(np.log2(np.abs(w32).max())))
-    ah=f16(a5,ftz); al=f16(((a5-ah)*2048).astype(np.float32),ftz)
-    ws=(w32*s).astype(np.float32); bh=f16(ws,ftz); bb=f16((bh*2048).astype(np.float32),ftz)
-    bl=f16(((ws-bh)*2048).astype(np.float32),ftz)
+    s=coop_scale(w32,4)
+    ah=flush(a5.astype(np.float16),ftz); al=flush(((a5-ah)*2048).astype(np.float16),ftz)
+    ws=(w32*s).astype(np.float32); bh=flush(ws.astype(np.float16),ftz); bb=flush((bh*2048).astype(np.float16),ftz)
+    bl=flush(((ws-bh)*2048).astype(np.float16),ftz)
     return (ah@bb+ah@bl+al@bh)/(s*2048)
 for name,f in [("committed split",committed),("lo scaled by 2^11",scaled_lo)]:
     for ftz in (False,True):
@@ -53,15 +54,14 @@ for name,f in [("committed split",committed),("lo scaled by 2^11",scaled_lo)]:
 def rz(v,p):
     m,e=np.frexp(v); return np.ldexp(np.trunc(m*2.0**p)/2.0**p,e)
 a6=a32[:64]; w6=w32[:,:64]; ref6=a6.astype(np.float64)@w6.astype(np.float64); rms6=np.sqrt(np.mean(ref6**2))
-s6=2.0**(14-np.ceil(np.log2(np.abs(w6).max())))
-ah=f16(a6,False); al=f16((a6-ah).astype(np.float32),False)
-ws=(w6*s6).astype(np.float32); bh=f16(ws,False); bl=f16((ws-bh).astype(np.float32),False)
+s6=coop_scale(w6)
+ah,al=split(a6); bh,bl=split(w6,s6)
 def mma(A,B,C,p): return rz(C+A@B,p)
+def k_step(sl,C,p): return mma(al[:,sl],bh[sl],mma(ah[:,sl],bl[sl],mma(ah[:,sl],bh[sl],C,p),p),p)
 for p in (24,20,18,16):
     inside=np.zeros(ref6.shape); outside=np.zeros(ref6.shape,np.float32)
     for k in range(0,K,16):
         sl=slice(k,k+16)
-        inside=mma(al[:,sl],bh[sl],mma(ah[:,sl],bl[sl],mma(ah[:,sl],bh[sl],inside,p),p),p)
-        step=mma(al[:,sl],bh[sl],mma(ah[:,sl],bl[sl],mma(ah[:,sl],bh[sl],np.zeros(ref6.shape),p),p),p)
-        outside=(outside+step.astype(np.float32)).astype(np.float32)
+        inside=k_step(sl,inside,p)
+        outside=(outside+k_step(sl,np.zeros(ref6.shape),p).astype(np.float32)).astype(np.float32)
     print(f"{p}-bit truncating accumulator: inside {np.abs(inside/s6-ref6).max()/rms6:.2e}, outside {np.abs(outside/s6-ref6).max()/rms6:.2e} of the rms")
