@@ -57,6 +57,13 @@
 #       AB_SIZES with them (TENSOR_FROM, default 1024) and without,
 #       then ROUNDS (default 2) alternating rounds of whole passes, both ways and with the head
 #       over every output (--head-all-outputs) (TENSOR_PROFILE=0 skips the per-dispatch runs)
+#   source .device/env.sh && bash scripts/bench-gpu.sh act       "$OUT"
+#       the dense kernels built per activation (the default) against --runtime-activation: the
+#       GPU parity tests (where the test binary was carried; ACT_PARITY=0 skips them), an
+#       untimed warm-up run, every dispatch timed both ways at 65536 rows, then ROUNDS (default
+#       3) alternating rounds of whole passes at AB_SIZES (default 4096,16384,65536), then the
+#       tensor-core kernels' parity test (TENSOR_PARITY=0 skips it) and, with FULL_TABLE=1, the
+#       defaults at every size (kernels.json / kernels.md: issue 2's table)
 #   source .device/env.sh && bash scripts/bench-gpu.sh mps       "$OUT"
 #       issue 7's groups with CUDA's Multi-Process Service: at RATIO_N (default 4096) the plain loop
 #       without MPS; then, with an MPS daemon for this command only, MPS_GROUPS (default 2)
@@ -88,7 +95,7 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|mps|first|scaling"
+parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|act|mps|first|scaling"
 part=${1:?usage: bench-gpu.sh $parts OUT}
 out=${2:?usage: bench-gpu.sh $parts OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
@@ -320,6 +327,31 @@ case "$part" in
       run "tensor-all-outputs-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --head-all-outputs --sizes "$tsz" --budget-s 0.3 --json "$out/tensor-all-outputs-r$i.json"
       pack
     done
+    ;;
+  act)
+    asz=${AB_SIZES:-4096,16384,65536}
+    run adapters "$triage" adapters
+    if [ -x target/release/scoring-test ] && [ "${ACT_PARITY:-1}" = 1 ]; then
+      TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 2
+    fi
+    pack
+    run act-warmup "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$asz" --budget-s "${WARMUP_S:-2}"
+    run act-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes 65536 --budget-s 0.3 --json "$out/act-profile.json" --dispatches-json "$out/act-dispatches.json"
+    run runtime-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --runtime-activation --profile --sizes 65536 --budget-s 0.3 --json "$out/runtime-profile.json" --dispatches-json "$out/runtime-dispatches.json"
+    pack
+    for i in $(seq 1 "${ROUNDS:-3}"); do
+      run "act-default-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$asz" --budget-s 0.3 --json "$out/act-default-r$i.json"
+      run "act-runtime-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --runtime-activation --sizes "$asz" --budget-s 0.3 --json "$out/act-runtime-r$i.json"
+      pack
+    done
+    if [ -x target/release/scoring-test ] && [ "${TENSOR_PARITY:-1}" = 1 ]; then
+      TRIAGE_REQUIRE_GPU=1 TRIAGE_REQUIRE_TENSOR_CORES=1 run tensor-parity target/release/scoring-test tensor_split --nocapture
+      pack
+    fi
+    if [ "${FULL_TABLE:-0}" = 1 ]; then
+      run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes 256,1024,4096,16384,65536 --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels.json" --markdown "$out/kernels.md"
+      pack
+    fi
     ;;
   first)
     # the first call of a session whose device time may be short, most telling first: the tensor

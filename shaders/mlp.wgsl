@@ -15,8 +15,15 @@ fn expm1_(v: f32) -> f32 {
   return exp(v) - 1.0;
 }
 
+// The activation a pipeline is built for (the host's per-layer pipelines of dense.wgsl: a
+// constant, so that each output's activation compiles to straight-line code, not a switch on a
+// uniform between every two outputs); ACT_RUNTIME: the `a` of each call (the fused kernel, whose
+// layers differ, and pipelines built with `--runtime-activation`).
+const ACT_RUNTIME: u32 = 255u;
+override ACT: u32 = 255u;
+
 fn activate(v: f32, a: u32) -> f32 {
-  switch a {
+  switch select(a, ACT, ACT != ACT_RUNTIME) {
     case 1u: { return max(v, 0.0); }
     case 2u: { if (v > 0.0) { return v; } return expm1_(v); }
     case 3u: { return v / (1.0 + exp(-v)); }

@@ -229,6 +229,10 @@ pub struct GpuOptions {
     /// (`ensemble_head_coop`). Needs the adapter's experimental cooperative matrices
     /// (16 x 16 x 16, f16 into f32), f16 and subgroups of 32; `None`: never.
     pub tensor_split_rows_from: Option<usize>,
+    /// Build one pipeline per dense kernel for every activation, each reading its layer's
+    /// activation from the layer's parameters, instead of a pipeline per kernel and activation
+    /// with the activation a constant (`ACT` in mlp.wgsl; the default); for comparison.
+    pub runtime_activation: bool,
 }
 
 /// The dense layers' kernels.
@@ -1045,9 +1049,10 @@ struct LayerPass {
     uniform: wgpu::Buffer,
     out_cols: u32,
     members: u32,
-    /// The kernels the layer may run on, each with its bind group: one, or with `Tiles::H100`
-    /// every kernel [`auto_kernel`] may pick for it.
-    kernels: Vec<(Kernel, wgpu::BindGroup)>,
+    /// The kernels the layer may run on, each with its pipeline (built for the layer's
+    /// activation) and bind group: one, or with `Tiles::H100` every kernel [`auto_kernel`] may
+    /// pick for it.
+    kernels: Vec<(Kernel, wgpu::ComputePipeline, wgpu::BindGroup)>,
     /// With `Tiles::H100`: the layer's shape, from which the kernel is chosen per call.
     auto: Option<AutoShape>,
     /// The layer's place in its MLP (1 for the first), for the profile's labels.
@@ -1058,7 +1063,7 @@ struct LayerPass {
 }
 
 /// Which dense kernel a layer runs on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 enum Kernel {
     /// 64 x 64 tiles, scalar reads.
     Tile64,
@@ -1090,22 +1095,6 @@ enum Kernel {
 }
 
 impl Kernel {
-    const ALL: [Kernel; 13] = [
-        Kernel::Tile64,
-        Kernel::Wide,
-        Kernel::Vec4,
-        Kernel::Small4,
-        Kernel::Small4V,
-        Kernel::Narrow,
-        Kernel::SplitK,
-        Kernel::Vec4Db,
-        Kernel::Shallow,
-        Kernel::Vec4W,
-        Kernel::Vec4Sets2,
-        Kernel::Vec4Tall,
-        Kernel::Coop,
-    ];
-
     /// The kernel's entry point in `dense.wgsl`.
     fn entry(self) -> &'static str {
         match self {
@@ -1312,9 +1301,6 @@ pub struct GpuBackend {
     adapter: AdapterSummary,
     device: wgpu::Device,
     queue: wgpu::Queue,
-    /// One pipeline per dense kernel, in [`Kernel::ALL`]'s order; `None` where the adapter
-    /// lacks the kernel's workgroup memory (or, for the tall kernel, its 512 invocations).
-    dense: [Option<wgpu::ComputePipeline>; 13],
     /// `mlp_fused`, with `Tiles::Fused`.
     fused: Option<wgpu::ComputePipeline>,
     mahalanobis: wgpu::ComputePipeline,
@@ -1624,22 +1610,35 @@ impl GpuBackend {
             )));
         }
         let coop_src = coop_source();
-        let mut coop_pipe = opts.tensor_split_rows_from.map(|_| checked_pipeline(&device, &coop_src, Kernel::Coop.entry(), build, &info)).transpose()?;
-        let dense_pipes = Kernel::ALL.map(|k| {
+        let coop_pipe = opts.tensor_split_rows_from.map(|_| checked_pipeline(&device, &coop_src, Kernel::Coop.entry(), build, &info)).transpose()?;
+        // the dense kernels' pipelines, built as layers take them: one per kernel and
+        // activation (the activation a constant of the build), or with `runtime_activation` one
+        // per kernel; `None` where the adapter lacks the kernel's workgroup memory (or, for the
+        // tall kernel, its 512 invocations)
+        let dense_built = std::cell::RefCell::new(std::collections::HashMap::new());
+        let dense_pipe = |k: Kernel, act: u32| -> Option<wgpu::ComputePipeline> {
             if k == Kernel::Coop {
-                return coop_pipe.take();
+                return coop_pipe.clone();
             }
-            let constants: &[(&str, f64)] = match k {
-                Kernel::Vec4 => &wide,
-                Kernel::Vec4W => &vec4w,
-                Kernel::Vec4Sets2 => &sets2,
-                Kernel::Vec4Tall => &tall,
-                Kernel::Wide => &wide[..1],
-                Kernel::Small4 | Kernel::Small4V => &small4,
-                _ => &[],
-            };
-            k.fits(&limits).then(|| pipeline_with(&device, &dense_src, k.entry(), build, constants))
-        });
+            let act = (!opts.runtime_activation).then_some(act);
+            let mut built = dense_built.borrow_mut();
+            built
+                .entry((k, act))
+                .or_insert_with(|| {
+                    let mut constants: Vec<(&str, f64)> = match k {
+                        Kernel::Vec4 => wide.to_vec(),
+                        Kernel::Vec4W => vec4w.to_vec(),
+                        Kernel::Vec4Sets2 => sets2.to_vec(),
+                        Kernel::Vec4Tall => tall.to_vec(),
+                        Kernel::Wide => wide[..1].to_vec(),
+                        Kernel::Small4 | Kernel::Small4V => small4.to_vec(),
+                        _ => Vec::new(),
+                    };
+                    constants.extend(act.map(|a| ("ACT", a as f64)));
+                    k.fits(&limits).then(|| pipeline_with(&device, &dense_src, k.entry(), build, &constants))
+                })
+                .clone()
+        };
         if let (Tiles::Vec4db | Tiles::Shallow | Tiles::Software, false) = (tiles, DB_SHARED_BYTES <= shared) {
             return Err(TriageError::Config(format!(
                 "--tiles {} needs {DB_SHARED_BYTES} bytes of workgroup memory; {info} offers {shared}; use another --tiles",
@@ -1764,9 +1763,10 @@ impl GpuBackend {
                 };
                 // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
                 let bind_for = |k: Kernel| {
-                    let pipe = dense_pipes[k as usize].as_ref().expect("a kernel chosen only where its pipeline was built");
+                    let pipe = dense_pipe(k, l.act).expect("a kernel chosen only where its pipeline can be built");
+                    let pipe = &pipe;
                     // and all but the scalar 64 x 64 kernel may store vec4s (binding 6, y again)
-                    match k {
+                    let bind = match k {
                         Kernel::Vec4
                         | Kernel::Vec4W
                         | Kernel::Vec4Sets2
@@ -1778,12 +1778,13 @@ impl GpuBackend {
                         | Kernel::Coop => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (4, &weights), (5, x), (3, y), (6, y)]),
                         Kernel::Tile64 => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y)]),
                         Kernel::Wide | Kernel::Small4 | Kernel::Narrow => bind(&device, pipe, &[(0, &ubuf), (1, &weights), (2, x), (3, y), (6, y)]),
-                    }
+                    };
+                    (k, pipe.clone(), bind)
                 };
                 let coop_from = opts.tensor_split_rows_from;
                 let shape = AutoShape { k: l.k, n: l.n, members, whole_vec4s, vec4w: opts.vec4_wide_cols, vec4_db, vec4_tall: opts.vec4_tall, coop_from };
                 let auto = (layer_tiles == Tiles::H100).then_some(shape);
-                let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(|k| (k, bind_for(k))).collect();
+                let kernels = auto.map_or_else(|| vec![kernel], auto_choices).into_iter().map(bind_for).collect();
                 passes.push(LayerPass {
                     params,
                     uniform: ubuf,
@@ -2013,7 +2014,6 @@ impl GpuBackend {
             adapter: info,
             device,
             queue,
-            dense: dense_pipes,
             fused: fused_pipe,
             mahalanobis: mahal_pipe,
             mahal_lanes: mahal_lanes_pipe,
@@ -2182,16 +2182,15 @@ impl GpuBackend {
             }
         };
         for l in &layers[..layers.len().saturating_sub(skip)] {
-            let (kernel, bind) = match l.auto {
+            let (kernel, pipe, bind) = match l.auto {
                 Some(shape) => {
                     let k = auto_kernel(shape, n, self.auto_vec4_rows);
-                    let (_, b) = l.kernels.iter().find(|(c, _)| *c == k).expect("auto_choices holds every kernel auto_kernel picks");
-                    (k, b)
+                    l.kernels.iter().find(|(c, _, _)| *c == k).expect("auto_choices holds every kernel auto_kernel picks")
                 }
-                None => (l.kernels[0].0, &l.kernels[0].1),
+                None => &l.kernels[0],
             };
             let (rows, cols) = kernel.tile();
-            pass.set_pipeline(self.dense[kernel as usize].as_ref().expect("a kernel chosen only where its pipeline was built"));
+            pass.set_pipeline(pipe);
             pass.set_bind_group(0, bind, &[]);
             pass.dispatch_workgroups(l.out_cols.div_ceil(cols), groups(n, rows), l.members);
             self.mark(pass, || {

@@ -333,6 +333,11 @@ struct GpuArgs {
     /// [default: never]
     #[arg(long)]
     tensor_split_rows_from: Option<usize>,
+    /// Build one pipeline per dense kernel that reads each layer's activation at run time (a
+    /// switch between every two outputs), instead of one per kernel and activation with the
+    /// activation a constant of the build (the default); for comparison
+    #[arg(long, default_value_t = false)]
+    runtime_activation: bool,
 }
 
 impl GpuArgs {
@@ -374,6 +379,7 @@ impl GpuArgs {
             head_fused_rows_from: self.head_fused_rows_from,
             head_bcast_rows_from: self.head_bcast_rows_from,
             tensor_split_rows_from: self.tensor_split_rows_from,
+            runtime_activation: self.runtime_activation,
         }
     }
 }

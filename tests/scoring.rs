@@ -401,6 +401,25 @@ fn gpu_cpu_parity_elu_silu_identity() {
     }
 }
 
+/// Each activation on the dense kernels built for it (the activation a constant of the
+/// pipeline, the default) and on those that read it at run time (`runtime_activation`), two
+/// activations in one ensemble's layers and another in the policy's, against the CPU.
+#[test]
+fn gpu_cpu_parity_activation_builds() {
+    let acts = [Activation::Relu, Activation::Elu, Activation::Silu, Activation::Tanh, Activation::Identity];
+    for (i, &act) in acts.iter().enumerate() {
+        let policy_act = acts[(i + 2) % acts.len()];
+        let shape =
+            SpecShape { ensemble_hidden: vec![68, 132], ensemble_act: act, policy_hidden: vec![130, 36], policy_act, members: 2, ..SpecShape::default() };
+        for runtime in [false, true] {
+            for tiles in [common::Tiles::H100, common::Tiles::Software] {
+                let opts = GpuOptions { tiles, runtime_activation: runtime, ..common::gpu_options() };
+                parity_variant(shape.clone(), &[65, 300], &format!("parity_build_act{i}_{tiles:?}_{runtime}"), &opts);
+            }
+        }
+    }
+}
+
 /// CI sets TRIAGE_REQUIRE_GPU=1: then an adapter (lavapipe at least) must be found.
 #[test]
 fn an_adapter_is_found_when_required() {
