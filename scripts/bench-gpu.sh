@@ -64,6 +64,11 @@
 #       3) alternating rounds of whole passes at AB_SIZES (default 4096,16384,65536), then the
 #       tensor-core kernels' parity test (TENSOR_PARITY=0 skips it) and, with FULL_TABLE=1, the
 #       defaults at every size (kernels.json / kernels.md: issue 2's table)
+#   source .device/env.sh && bash scripts/bench-gpu.sh repeat    "$OUT"
+#       REPEATS (default 6) runs of `bench kernels` at REPEAT_SIZES (default 65536) with the
+#       default shapes' random weights, each followed by one with the bundle's models, while
+#       nvidia-smi logs the card's clocks, power, temperature and throttle reasons every 250 ms
+#       (clocks.csv), so that a slow run can be set against what the card was doing
 #   source .device/env.sh && bash scripts/bench-gpu.sh mps       "$OUT"
 #       issue 7's groups with CUDA's Multi-Process Service: at RATIO_N (default 4096) the plain loop
 #       without MPS; then, with an MPS daemon for this command only, MPS_GROUPS (default 2)
@@ -95,7 +100,7 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|act|mps|first|scaling"
+parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|act|repeat|mps|first|scaling"
 part=${1:?usage: bench-gpu.sh $parts OUT}
 out=${2:?usage: bench-gpu.sh $parts OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
@@ -352,6 +357,20 @@ case "$part" in
       run kernels "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes 256,1024,4096,16384,65536 --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/kernels.json" --markdown "$out/kernels.md"
       pack
     fi
+    ;;
+  repeat)
+    rsz=${REPEAT_SIZES:-65536}
+    nvidia-smi --query-gpu=timestamp,clocks.sm,clocks.mem,power.draw,temperature.gpu,utilization.gpu,clocks_throttle_reasons.active --format=csv -lms 250 >"$out/clocks.csv" 2>&1 &
+    smi=$!
+    for i in $(seq 1 "${REPEATS:-6}"); do
+      date +"%T.%N random-r$i" >>"$out/marks.txt"
+      run "repeat-random-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$rsz" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/repeat-random-r$i.json"
+      date +"%T.%N bundle-r$i" >>"$out/marks.txt"
+      run "repeat-bundle-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --bundle "$bundle" --policy "$pol" --sizes "$rsz" --budget-s "${KERNEL_BUDGET:-0.3}" --json "$out/repeat-bundle-r$i.json"
+    done
+    date +"%T.%N end" >>"$out/marks.txt"
+    kill "$smi" 2>/dev/null
+    pack
     ;;
   first)
     # the first call of a session whose device time may be short, most telling first: the tensor
