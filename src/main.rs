@@ -329,8 +329,8 @@ struct GpuArgs {
     /// error. Experimental: on an H100 and an H200 (stop 40) its outputs missed the GPU parity
     /// test's float32 tolerance (errors about 5e-4 of the outputs' rms, 30-40x the tolerance),
     /// and on the H200 a variant of it ran slower than the default kernels (65536 rows: scores
-    /// 2286 against 2052 us); its accumulation has changed since and has not run on a card
-    /// [default: never]
+    /// 2286 against 2052 us); with each k-step's products added outside the tensor cores (since
+    /// stop 40) it still missed on an H100 (stop 41: 12x the tolerance) [default: never]
     #[arg(long)]
     tensor_split_rows_from: Option<usize>,
     /// Build one pipeline per dense kernel that reads each layer's activation at run time (a
@@ -348,7 +348,7 @@ impl GpuArgs {
                 eprintln!(
                     "warning: --tensor-split-rows-from is experimental: on an H100 and an H200 its outputs missed float32 \
                      parity with the CPU backend (errors about 5e-4 of the outputs' rms) and, where timed, ran slower than the \
-                     default kernels; its accumulation has changed since, untested on a card; use it to experiment, not for results"
+                     default kernels (on an H100 it still missed with its accumulation changed, stop 41); use it to experiment, not for results"
                 )
             });
         }

@@ -1,0 +1,115 @@
+"""Where the worker's MJX step spends its time beyond the card's own work (issue 7).
+
+A benchmark, not used by the engine. The worker steps MJX synchronously: the host's actions go
+to the device, the jitted step runs, and the observation comes back before the host can score
+it. The pure-JAX reference issues its steps back to back instead, so that the host's dispatch
+of one step overlaps the card's work on the previous one. This times, per control step of N
+environments, with one compiled step (the worker's own):
+
+- `worker`: as the worker does it: actions to the device, the step, the observation to the host
+- `worker_async_copy`: the same, with the observation's copy to the host requested as soon as
+  the step is dispatched (`copy_to_host_async`)
+- `on_device`: the actions already on the device and the observation left there (waited for)
+- `dispatch`: how long the step's call takes to return (the host's dispatch, not the card's work)
+- `pipelined`: steps issued back to back on device-resident actions, waited for once at the end
+  (close to the card's own time a step, as the reference's loop sees it)
+
+Run on the GPU machine: python -m triage_worker.step_probe --n 4096 --json OUT.json
+"""
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from . import backends, task
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=4096, help="environments (default 4096)")
+    ap.add_argument("--steps", type=int, default=50, help="timed control steps per variant (default 50)")
+    ap.add_argument("--rounds", type=int, default=2, help="times every variant runs, in turn (default 2)")
+    ap.add_argument("--json", help="write the results here (after every round)")
+    args = ap.parse_args(argv)
+    if args.n < 1 or args.steps < 1 or args.rounds < 1:
+        ap.error("--n, --steps and --rounds must be at least 1")
+
+    import jax
+
+    b = backends.MjxBackend()
+    jnp = b.jnp
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    b.reset(args.n, 0, np.ones(args.n), np.ones(args.n))
+    reset_s = time.perf_counter() - t0
+    dtype = b.d.qpos.dtype
+    host_actions = [rng.uniform(-1, 1, (args.n, task.ACT_DIM)).astype(np.float32) for _ in range(8)]
+    dev_actions = [jnp.asarray(a, dtype=dtype) for a in host_actions]
+    # two steps before timing: the first step's output differs from the reset state in its
+    # arrays' weak types, so the second compiles again (as in jax_reference)
+    t0 = time.perf_counter()
+    for i in range(2):
+        b.d, packed = b._step(b.mb, b.d, dev_actions[i], b.target)
+    np.asarray(packed)
+    results = {"n": args.n, "steps": args.steps, "device": str(jax.devices()[0]), "reset_s": reset_s, "compile_s": time.perf_counter() - t0, "rounds": []}
+
+    def worker(i, async_copy):
+        d, packed = b._step(b.mb, b.d, jnp.asarray(host_actions[i % 8], dtype=dtype), b.target)
+        if async_copy:
+            packed.copy_to_host_async()
+        b.d = d
+        return np.asarray(packed)
+
+    def on_device(i):
+        b.d, packed = b._step(b.mb, b.d, dev_actions[i % 8], b.target)
+        return jax.block_until_ready(packed)
+
+    def timed_steps(step):
+        times = []
+        for i in range(args.steps):
+            t = time.perf_counter()
+            step(i)
+            times.append(time.perf_counter() - t)
+        return 1e3 * float(np.median(times)), 1e3 * float(np.mean(times))
+
+    def dispatch():
+        calls = []
+        for i in range(args.steps):
+            t = time.perf_counter()
+            b.d, packed = b._step(b.mb, b.d, dev_actions[i % 8], b.target)
+            calls.append(time.perf_counter() - t)
+            jax.block_until_ready(packed)
+        return 1e3 * float(np.median(calls)), 1e3 * float(np.mean(calls))
+
+    def pipelined():
+        t = time.perf_counter()
+        packed = None
+        for i in range(args.steps):
+            b.d, packed = b._step(b.mb, b.d, dev_actions[i % 8], b.target)
+        jax.block_until_ready((b.d, packed))
+        ms = 1e3 * (time.perf_counter() - t) / args.steps
+        return ms, ms
+
+    for r in range(args.rounds):
+        row = {}
+        for name, fn in (
+            ("worker", lambda: timed_steps(lambda i: worker(i, False))),
+            ("worker_async_copy", lambda: timed_steps(lambda i: worker(i, True))),
+            ("on_device", lambda: timed_steps(on_device)),
+            ("dispatch", dispatch),
+            ("pipelined", pipelined),
+        ):
+            med, mean = fn()
+            row[f"{name}_median_ms"] = med
+            row[f"{name}_mean_ms"] = mean
+        results["rounds"].append(row)
+        print(json.dumps(row), flush=True)
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(results, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
