@@ -69,6 +69,11 @@
 #       default shapes' random weights, each followed by one with the bundle's models, while
 #       nvidia-smi logs the card's clocks, power, temperature and throttle reasons every 250 ms
 #       (clocks.csv), so that a slow run can be set against what the card was doing
+#   source .device/env.sh && bash scripts/bench-gpu.sh step      "$OUT"
+#       where the worker's MJX step spends its time beyond the card's own work, at RATIO_N
+#       (default 4096): the worker's synchronous step, with the observation's copy requested
+#       early, without the transfers, the dispatch alone, and steps issued back to back
+#       (triage_worker.step_probe; one MJX compilation)
 #   source .device/env.sh && bash scripts/bench-gpu.sh mps       "$OUT"
 #       issue 7's groups with CUDA's Multi-Process Service: at RATIO_N (default 4096) the plain loop
 #       without MPS; then, with an MPS daemon for this command only, MPS_GROUPS (default 2)
@@ -100,7 +105,7 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|act|repeat|mps|first|scaling"
+parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|act|repeat|step|mps|first|scaling"
 part=${1:?usage: bench-gpu.sh $parts OUT}
 out=${2:?usage: bench-gpu.sh $parts OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
@@ -370,6 +375,10 @@ case "$part" in
     done
     date +"%T.%N end" >>"$out/marks.txt"
     kill "$smi" 2>/dev/null
+    pack
+    ;;
+  step)
+    PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run step-probe "$TRIAGE_PYTHON" -m triage_worker.step_probe --n "${RATIO_N:-4096}" --json "$out/step-probe.json"
     pack
     ;;
   first)
