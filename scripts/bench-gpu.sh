@@ -74,6 +74,11 @@
 #       (default 4096): the worker's synchronous step, with the observation's copy requested
 #       early, without the transfers, the dispatch alone, and steps issued back to back
 #       (triage_worker.step_probe; one MJX compilation)
+#   source .device/env.sh && bash scripts/bench-gpu.sh early     "$OUT"
+#       the MJX worker's early copy of each observation to the host (the default) against
+#       TRIAGE_MJX_EARLY_COPY=0: ROUNDS (default 2) alternating rounds at RATIO_N (default 4096)
+#       of the engine's tuned loop and bare MJX through the worker, each both ways, then the JAX
+#       reference once (RATIO_REF=0 skips it)
 #   source .device/env.sh && bash scripts/bench-gpu.sh mps       "$OUT"
 #       issue 7's groups with CUDA's Multi-Process Service: at RATIO_N (default 4096) the plain loop
 #       without MPS; then, with an MPS daemon for this command only, MPS_GROUPS (default 2)
@@ -105,7 +110,7 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|act|repeat|step|mps|first|scaling"
+parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|act|repeat|step|early|mps|first|scaling"
 part=${1:?usage: bench-gpu.sh $parts OUT}
 out=${2:?usage: bench-gpu.sh $parts OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
@@ -380,6 +385,20 @@ case "$part" in
   step)
     PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run step-probe "$TRIAGE_PYTHON" -m triage_worker.step_probe --n "${RATIO_N:-4096}" --json "$out/step-probe.json"
     pack
+    ;;
+  early)
+    n=${RATIO_N:-4096}
+    for i in $(seq 1 "${ROUNDS:-2}"); do
+      TRIAGE_MJX_EARLY_COPY=1 engine_loop "pipeline-early-r$i" "$n" --spin-wait
+      TRIAGE_MJX_EARLY_COPY=0 engine_loop "pipeline-plain-r$i" "$n" --spin-wait
+      TRIAGE_MJX_EARLY_COPY=1 bare_physics "physics-early-r$i" "$n"
+      TRIAGE_MJX_EARLY_COPY=0 bare_physics "physics-plain-r$i" "$n"
+      pack
+    done
+    if [ "${RATIO_REF:-1}" = 1 ]; then
+      jax_reference "jax-reference" "$n"
+      pack
+    fi
     ;;
   first)
     # the first call of a session whose device time may be short, most telling first: the tensor

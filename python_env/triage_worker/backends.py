@@ -4,6 +4,7 @@ Both keep the episode's bookkeeping (target command, previous action, highest cu
 `Episode` and assemble observations with `task.assemble_obs`.
 """
 
+import os
 import time
 
 import mujoco
@@ -202,6 +203,9 @@ class MjxBackend:
         self.n = None
         self.nthread = nthread
         self._per_env = None
+        # TRIAGE_MJX_EARLY_COPY=0: each step's observation copied to the host only when read
+        # (the build before stop 41), for comparison in benchmarks
+        self.early_copy = os.environ.get("TRIAGE_MJX_EARLY_COPY", "1") != "0"
 
         def control_step(m, d, actions):
             ctrl = task.action_to_ctrl(jnp, actions)
@@ -280,6 +284,10 @@ class MjxBackend:
             raise RuntimeError("step before reset")
         dtype = self.d.qpos.dtype
         self.d, packed = self._step(self.mb, self.d, self.jnp.asarray(actions, dtype=dtype), self.target)
+        if self.early_copy:
+            # the observation's copy to the host queued behind the step at once, not when numpy
+            # asks for it below (step_probe.py times both)
+            packed.copy_to_host_async()
         ep.prev_action = actions.astype(np.float64)
         ep.step += 1
         packed = np.asarray(packed)
