@@ -138,6 +138,20 @@ run() {
   tail -n 4 "$out/$name.log"
 }
 
+# the tensor-core kernels' GPU parity test, required to find them (where the test binary was carried)
+tensor_parity() {
+  if [ -x target/release/scoring-test ]; then
+    TRIAGE_REQUIRE_GPU=1 TRIAGE_REQUIRE_TENSOR_CORES=1 run tensor-parity target/release/scoring-test tensor_split --nocapture
+  fi
+}
+
+# an untimed `bench kernels` run NAME at SIZES (WARMUP_S a cell, default 2): a fresh machine's
+# first run came out slow despite its settling steps (stop 40, H100: the defaults' scores pass at
+# 370.6 us at 4096 rows, 201.6 two minutes later with --head-all-outputs)
+warmup() {
+  run "$1" "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$2" --budget-s "${WARMUP_S:-2}"
+}
+
 # the engine's loop: run NAME at SIZES with this run's own flags, into OUT/NAME.json
 engine_loop() {
   local name=$1 sizes=$2
@@ -322,14 +336,9 @@ case "$part" in
     tfrom=${TENSOR_FROM:-1024}
     tsz=${AB_SIZES:-4096,65536}
     run adapters "$triage" adapters
-    if [ -x target/release/scoring-test ]; then
-      TRIAGE_REQUIRE_GPU=1 TRIAGE_REQUIRE_TENSOR_CORES=1 run tensor-parity target/release/scoring-test tensor_split --nocapture
-    fi
+    tensor_parity
     pack
-    # a fresh machine's first `bench kernels` came out slow despite its settling steps (stop 40,
-    # H100: the defaults' scores pass at 370.6 us at 4096 rows, 201.6 two minutes later with
-    # --head-all-outputs), so one run whose figures nobody compares comes first
-    run tensor-warmup "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$tsz" --budget-s "${WARMUP_S:-2}"
+    warmup tensor-warmup "$tsz"
     if [ "${TENSOR_PROFILE:-1}" = 1 ]; then
       run tensor-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --tensor-split-rows-from "$tfrom" --profile --sizes "$tsz" --budget-s 0.3 --json "$out/tensor-profile.json" --dispatches-json "$out/tensor-dispatches.json"
       run default-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes "$tsz" --budget-s 0.3 --json "$out/default-profile.json" --dispatches-json "$out/default-dispatches.json"
@@ -350,7 +359,7 @@ case "$part" in
       TRIAGE_REQUIRE_GPU=1 run parity target/release/scoring-test --test-threads 2
     fi
     pack
-    run act-warmup "$triage" bench kernels --backends gpu "${gflags[@]}" --sizes "$asz" --budget-s "${WARMUP_S:-2}"
+    warmup act-warmup "$asz"
     run act-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --profile --sizes 65536 --budget-s 0.3 --json "$out/act-profile.json" --dispatches-json "$out/act-dispatches.json"
     run runtime-profile "$triage" bench kernels --backends gpu "${gflags[@]}" --runtime-activation --profile --sizes 65536 --budget-s 0.3 --json "$out/runtime-profile.json" --dispatches-json "$out/runtime-dispatches.json"
     pack
@@ -359,8 +368,8 @@ case "$part" in
       run "act-runtime-r$i" "$triage" bench kernels --backends gpu "${gflags[@]}" --runtime-activation --sizes "$asz" --budget-s 0.3 --json "$out/act-runtime-r$i.json"
       pack
     done
-    if [ -x target/release/scoring-test ] && [ "${TENSOR_PARITY:-1}" = 1 ]; then
-      TRIAGE_REQUIRE_GPU=1 TRIAGE_REQUIRE_TENSOR_CORES=1 run tensor-parity target/release/scoring-test tensor_split --nocapture
+    if [ "${TENSOR_PARITY:-1}" = 1 ]; then
+      tensor_parity
       pack
     fi
     if [ "${FULL_TABLE:-0}" = 1 ]; then

@@ -82,7 +82,8 @@ fn coop_to_lanes(c: coop_mat16x16<f32, C>, s: u32, lane: u32) -> u32 {
 // products are summed from zero on the tensor cores and then added to acc as f32 matrices
 // (rounded adds), not accumulated into acc there: with acc as the tensor cores' addend the
 // parity test failed on an H100 and an H200 by about 2^-11 of the outputs (stop 40), as it would
-// if their f32 accumulation kept fewer bits than f32 or truncated. (Untested on hardware.)
+// if their f32 accumulation kept fewer bits than f32 or truncated. On an H100 this still missed
+// the tolerance (stop 41: 12x, from 29x).
 fn mma3(ah: coop_mat16x16<f16, A>, al: coop_mat16x16<f16, A>, bh: coop_mat16x16<f16, B>, bl: coop_mat16x16<f16, B>,
         acc: coop_mat16x16<f32, C>) -> coop_mat16x16<f32, C> {
   let step = coopMultiplyAdd(al, bh, coopMultiplyAdd(ah, bl, coopMultiplyAdd(ah, bh, coop_mat16x16<f32, C>())));

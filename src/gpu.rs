@@ -1763,8 +1763,7 @@ impl GpuBackend {
                 };
                 // the vec4 kernels read the weights and the input as vec4 arrays (bindings 4, 5)
                 let bind_for = |k: Kernel| {
-                    let pipe = dense_pipe(k, l.act).expect("a kernel chosen only where its pipeline can be built");
-                    let pipe = &pipe;
+                    let pipe = &dense_pipe(k, l.act).expect("a kernel chosen only where its pipeline can be built");
                     // and all but the scalar 64 x 64 kernel may store vec4s (binding 6, y again)
                     let bind = match k {
                         Kernel::Vec4

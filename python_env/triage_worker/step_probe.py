@@ -6,9 +6,10 @@ it. The pure-JAX reference issues its steps back to back instead, so that the ho
 of one step overlaps the card's work on the previous one. This times, per control step of N
 environments, with one compiled step (the worker's own):
 
-- `worker`: as the worker does it: actions to the device, the step, the observation to the host
-- `worker_async_copy`: the same, with the observation's copy to the host requested as soon as
-  the step is dispatched (`copy_to_host_async`)
+- `worker`: the worker's own step (`MjxBackend.step`) with the observation copied to the host
+  when read: actions to the device, the step, the observation to the host
+- `worker_async_copy`: the same with the copy requested as soon as the step is dispatched
+  (`copy_to_host_async`, the worker's default)
 - `on_device`: the actions already on the device and the observation left there (waited for)
 - `dispatch`: how long the step's call takes to return (the host's dispatch, not the card's work)
 - `pipelined`: steps issued back to back on device-resident actions, waited for once at the end
@@ -55,12 +56,10 @@ def main(argv=None):
     np.asarray(packed)
     results = {"n": args.n, "steps": args.steps, "device": str(jax.devices()[0]), "reset_s": reset_s, "compile_s": time.perf_counter() - t0, "rounds": []}
 
-    def worker(i, async_copy):
-        d, packed = b._step(b.mb, b.d, jnp.asarray(host_actions[i % 8], dtype=dtype), b.target)
-        if async_copy:
-            packed.copy_to_host_async()
-        b.d = d
-        return np.asarray(packed)
+    def worker(i, early_copy):
+        # the worker's own step, its early copy set either way
+        b.early_copy = early_copy
+        return b.step(host_actions[i % 8])
 
     def on_device(i):
         b.d, packed = b._step(b.mb, b.d, dev_actions[i % 8], b.target)
