@@ -74,6 +74,13 @@
 #       (default 4096): the worker's synchronous step, with the observation's copy requested
 #       early, without the transfers, the dispatch alone, and steps issued back to back
 #       (triage_worker.step_probe; one MJX compilation)
+#   source .device/env.sh && bash scripts/bench-gpu.sh device    "$OUT"
+#       issue 7's device transport (the observation and actions in Vulkan buffers the MJX
+#       worker maps through CUDA): first its checks on this card (DEVICE_TESTS=0 skips them:
+#       the MJX step on the shared buffers against the host step, and the shared step's GPU
+#       parity test where the test binary was carried), then ROUNDS (default 2) rounds at
+#       RATIO_N (default 4096) of the engine's loop on the device and shm transports, bare MJX
+#       through the worker and (round 1 only, RATIO_REF=0 skips it) the JAX reference
 #   source .device/env.sh && bash scripts/bench-gpu.sh early     "$OUT"
 #       the MJX worker's early copy of each observation to the host (the default) against
 #       TRIAGE_MJX_EARLY_COPY=0: ROUNDS (default 2) alternating rounds at RATIO_N (default 4096)
@@ -110,7 +117,7 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|act|repeat|step|early|mps|first|scaling"
+parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|act|repeat|step|early|device|mps|first|scaling"
 part=${1:?usage: bench-gpu.sh $parts OUT}
 out=${2:?usage: bench-gpu.sh $parts OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
@@ -391,8 +398,27 @@ case "$part" in
     kill "$smi" 2>/dev/null
     pack
     ;;
+  device)
+    n=${RATIO_N:-4096}
+    if [ "${DEVICE_TESTS:-1}" = 1 ]; then
+      TRIAGE_MJX_TESTS=1 PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run mjx-device-test "$TRIAGE_PYTHON" -m pytest -q -p no:cacheprovider python_env/tests/test_mjx.py -k device_transport
+      if [ -x target/release/scoring-test ]; then
+        TRIAGE_REQUIRE_GPU=1 run scoring-shared target/release/scoring-test shared --nocapture
+      fi
+      pack
+    fi
+    for i in $(seq 1 "${ROUNDS:-2}"); do
+      engine_loop "pipeline-device-r$i" "$n" --spin-wait --transport device
+      engine_loop "pipeline-shm-r$i" "$n" --spin-wait
+      bare_physics "physics-r$i" "$n"
+      if [ "$i" = 1 ] && [ "${RATIO_REF:-1}" = 1 ]; then
+        jax_reference "jax-reference-r$i" "$n"
+      fi
+      pack
+    done
+    ;;
   step)
-    PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run step-probe "$TRIAGE_PYTHON" -m triage_worker.step_probe --n "${RATIO_N:-4096}" --json "$out/step-probe.json"
+    PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run step-probe "$TRIAGE_PYTHON" -m triage_worker.step_probe --n "${RATIO_N:-4096}" ${STEP_FLAGS:-} --json "$out/step-probe.json"
     pack
     ;;
   early)

@@ -26,6 +26,21 @@ pub struct StepInput<'a> {
     pub gates: Gates,
 }
 
+/// Inputs of one fused control step whose observations are already on the device, in the
+/// buffer shared with the physics worker (the `device` transport): only the sensor model's
+/// offsets cross from the host.
+#[derive(Debug, Clone, Copy)]
+pub struct SharedStepInput<'a> {
+    pub n: usize,
+    /// o_raw - o for each value, `n x obs_dim` (the sensor draws as `SensorNoise` adds them).
+    pub noise_raw: &'a [f32],
+    /// o_recovered - o, `n x obs_dim`; read only where the recovery gate can fire.
+    pub noise_recovered: &'a [f32],
+    /// False at t = 0; at t > 0 the previous step must be this backend's last shared step.
+    pub has_prev: bool,
+    pub gates: Gates,
+}
+
 /// Outputs of one fused control step; the vectors are resized to the batch, not reallocated.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct StepOutput {
@@ -95,6 +110,17 @@ pub trait ScoringBackend {
     /// Where the host's time of the last `step` went (GPU); None on the CPU.
     fn last_host_split(&self) -> Option<HostSplit> {
         None
+    }
+    /// Makes the buffers the physics worker writes observations into and reads actions from,
+    /// exported for the worker to map (the `device` transport; GPU on Vulkan only).
+    fn share_with_physics(&mut self) -> Result<crate::interop::SharedExport> {
+        Err(TriageError::Config(format!("the device transport needs the GPU backend; {} has no device buffers: use --transport shm", self.name())))
+    }
+    /// [`step`](Self::step) on the observations in the shared buffer: `out` as `step` gives it
+    /// for o_raw = o + noise_raw (and o_recovered likewise), and a' written to the shared
+    /// action buffer.
+    fn step_shared(&mut self, _input: &SharedStepInput<'_>, _out: &mut StepOutput) -> Result<()> {
+        Err(TriageError::Config(format!("{} has no buffers shared with the physics: use --transport shm", self.name())))
     }
 }
 

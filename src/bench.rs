@@ -418,6 +418,13 @@ pub struct PipelineRow {
     pub transport: String,
     /// Whether the sensor draws were taken while the physics ran.
     pub draw_ahead: bool,
+    /// What the loop decided, for comparing transports and groupings on the same seeds:
+    /// successful episodes, recovered and dampened environment-steps, and a SHA-256 of every
+    /// recorded score's bits (alea, then epis).
+    pub successes: usize,
+    pub recovered: usize,
+    pub dampened: usize,
+    pub scores_sha256: String,
 }
 
 /// Host bytes that one row of `bench kernels` holds at the least: the benchmark's inputs and
@@ -479,6 +486,7 @@ pub fn bench_pipeline_at(
     let o = run_episodes_grouped(physics, &mut refs, &cond, n, per_group, steps, seed, |_, _| {})?;
     drop(refs);
     let sensor_s: f64 = ctls.iter().map(|c| c.sensor_s).sum();
+    let record = crate::rollout::StepRecord::merge(ctls.iter().map(|c| c.record.clone()));
     let score_s: f64 = ctls.iter().map(|c| c.score_s).sum();
     let device_s: Option<f64> = ctls.iter().map(|c| c.device_s).sum();
     let split: Option<crate::backend::HostSplit> = ctls.iter().map(|c| c.host_split).sum();
@@ -514,13 +522,24 @@ pub fn bench_pipeline_at(
         placements: Vec::new(),
         transport: String::new(),
         draw_ahead: draw_ahead.unwrap_or(!physics[0].on_host_cores()),
+        successes: o.successes,
+        recovered: record.recovered,
+        dampened: record.dampened,
+        scores_sha256: {
+            use sha2::Digest;
+            let mut h = sha2::Sha256::new();
+            for v in record.alea.iter().chain(&record.epis) {
+                h.update(v.to_bits().to_le_bytes());
+            }
+            h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+        },
     })
 }
 
 /// A Markdown table of pipeline rows.
 pub fn pipeline_table(rows: &[PipelineRow]) -> String {
     let mut s = String::from(
-        "| backend | physics | transport | draw ahead | N | env-steps/s | env-steps/s stepping (no resets) | physics ms | transfer ms | sensor ms | sensor drawn ahead ms | scoring+policy ms | of which GPU ms | host: upload / submit / wait / read ms | bookkeeping ms | reset/other ms (of which resets) | host RSS MiB (peak) | device buffers MiB |\n|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| backend | physics | transport | draw ahead | N | env-steps/s | env-steps/s stepping (no resets) | physics ms | transfer ms | sensor ms | sensor drawn ahead ms | scoring+policy ms | of which GPU ms | host: upload / submit / wait / read ms | bookkeeping ms | reset/other ms (of which resets) | host RSS MiB (peak) | device buffers MiB | successes | recovered / dampened | scores SHA-256 |\n|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n",
     );
     for r in rows {
         let dev = r.scoring_device_ms.map(|d| format!("{d:.2}")).unwrap_or_else(|| "-".into());
@@ -529,8 +548,9 @@ pub fn pipeline_table(rows: &[PipelineRow]) -> String {
             _ => "-".into(),
         };
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {:.0} | {:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {dev} | {host} | {:.2} | {:.2} ({:.2}) | {:.0} ({:.0}) | {:.1} |\n",
-            r.backend, r.physics, r.transport, if r.draw_ahead { "yes" } else { "no" }, r.n, r.env_steps_per_s, r.stepping_env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.sensor_ahead_ms, r.scoring_policy_ms, r.bookkeeping_ms, r.reset_other_ms, r.reset_ms, r.host_rss_mib, r.host_peak_mib, r.device_buffers_mib
+            "| {} | {} | {} | {} | {} | {:.0} | {:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {dev} | {host} | {:.2} | {:.2} ({:.2}) | {:.0} ({:.0}) | {:.1} | {} | {} / {} | {} |\n",
+            r.backend, r.physics, r.transport, if r.draw_ahead { "yes" } else { "no" }, r.n, r.env_steps_per_s, r.stepping_env_steps_per_s, r.physics_ms, r.transfer_ms, r.sensor_ms, r.sensor_ahead_ms, r.scoring_policy_ms, r.bookkeeping_ms, r.reset_other_ms, r.reset_ms, r.host_rss_mib, r.host_peak_mib, r.device_buffers_mib,
+            r.successes, r.recovered, r.dampened, &r.scores_sha256[..16.min(r.scores_sha256.len())]
         ));
     }
     s

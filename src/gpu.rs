@@ -5,7 +5,7 @@
 //! its own bind group and parameter block. A step is one queue submission (the uploads, all
 //! dispatches and one copy into a staging buffer) and one mapped readback.
 
-use crate::backend::{check_aleatoric, check_epistemic, check_policy, check_step, ScoringBackend, StepInput, StepOutput};
+use crate::backend::{check_aleatoric, check_epistemic, check_policy, check_rows, check_step, ScoringBackend, SharedStepInput, StepInput, StepOutput};
 use crate::error::{Result, TriageError};
 use crate::model::{EngineSpec, Mlp};
 use bytemuck::{Pod, Zeroable};
@@ -21,6 +21,7 @@ const COOP_ENABLE: &str = "enable f16;\nenable wgpu_cooperative_matrix;";
 const COMMON_WGSL: &str = include_str!("../shaders/common.wgsl");
 const SCORES_WGSL: &str = include_str!("../shaders/scores.wgsl");
 const GATES_WGSL: &str = include_str!("../shaders/gates.wgsl");
+const SHARED_WGSL: &str = include_str!("../shaders/shared.wgsl");
 const HEAD_WGSL: &str = include_str!("../shaders/head.wgsl");
 
 /// The tensor-core dense kernel's module: the `enable` lines, mlp.wgsl and dense.wgsl (whose
@@ -1357,6 +1358,24 @@ pub struct GpuBackend {
     host_in: Vec<f32>,
     weight_bytes: u64,
     buffer_bytes: u64,
+    build: ShaderBuild,
+    /// The device transport's buffers, once made.
+    shared: Option<SharedIo>,
+}
+
+/// The buffers a backend shares with its physics worker (the `device` transport) and the
+/// kernels at the two ends of a shared step (`shaders/shared.wgsl`).
+struct SharedIo {
+    /// `capacity x (obs_dim + 1)`: the worker's observation rows and cube heights.
+    phys: wgpu::Buffer,
+    /// `capacity x act_dim`: the applied actions, for the worker.
+    act: wgpu::Buffer,
+    /// The sensor offsets of a step: raw's `n x obs_dim`, then recovery's.
+    noise: wgpu::Buffer,
+    sense: wgpu::ComputePipeline,
+    sense_bind: wgpu::BindGroup,
+    emit: wgpu::ComputePipeline,
+    emit_bind: wgpu::BindGroup,
 }
 
 fn storage(device: &wgpu::Device, label: &str, floats: usize, limits: &wgpu::Limits) -> Result<wgpu::Buffer> {
@@ -2084,6 +2103,8 @@ impl GpuBackend {
             host_in: Vec::with_capacity(cap * (od + ad)),
             weight_bytes,
             buffer_bytes: buffer_bytes.get(),
+            build,
+            shared: None,
         })
     }
 
@@ -2441,7 +2462,6 @@ impl ScoringBackend for GpuBackend {
 
     fn step(&mut self, input: &StepInput<'_>, out: &mut StepOutput) -> Result<()> {
         let n = check_step(&self.spec, input, self.capacity)?;
-        let ad = self.spec.act_dim;
         let t_upload = std::time::Instant::now();
         self.set_batch(n);
         self.write_misc(n, input.has_prev, Some(&input.gates));
@@ -2455,19 +2475,70 @@ impl ScoringBackend for GpuBackend {
         }
         self.carried = None;
         let upload_s = t_upload.elapsed().as_secs_f64();
+        self.run_step(n, input.has_prev, false, upload_s, out)
+    }
+
+    fn share_with_physics(&mut self) -> Result<crate::interop::SharedExport> {
+        self.make_shared(true)?.ok_or_else(|| TriageError::Gpu("the shared buffers were made without an export".into()))
+    }
+
+    fn step_shared(&mut self, input: &SharedStepInput<'_>, out: &mut StepOutput) -> Result<()> {
+        let (n, od) = (input.n, self.spec.obs_dim);
+        if self.shared.is_none() {
+            return Err(TriageError::Config("a shared step before the buffers shared with the physics were made (share_with_physics)".into()));
+        }
+        if n == 0 || n > self.capacity {
+            return Err(TriageError::Capacity { requested: n, capacity: self.capacity });
+        }
+        let recover = input.gates.recover != crate::controller::GateRule::Never;
+        check_rows("noise_raw", input.noise_raw, od, n, self.capacity)?;
+        if recover {
+            check_rows("noise_recovered", input.noise_recovered, od, n, self.capacity)?;
+        }
+        if input.has_prev && self.carried != Some(n) {
+            return Err(TriageError::Config(format!(
+                "a shared step at t > 0 needs this backend's previous step to have been the shared step of the same {n} environments"
+            )));
+        }
+        let t_upload = std::time::Instant::now();
+        self.set_batch(n);
+        self.write_misc(n, input.has_prev, Some(&input.gates));
+        let noise = &self.shared.as_ref().expect("checked above").noise;
+        self.queue.write_buffer(noise, 0, bytemuck::cast_slice(input.noise_raw));
+        if recover {
+            self.queue.write_buffer(noise, (n * od * 4) as u64, bytemuck::cast_slice(input.noise_recovered));
+        }
+        self.carried = None;
+        let upload_s = t_upload.elapsed().as_secs_f64();
+        self.run_step(n, input.has_prev, true, upload_s, out)
+    }
+}
+
+impl GpuBackend {
+    /// The fused step's dispatches after its uploads, its readback and unpacking into `out`;
+    /// `shared`: the observation comes from the buffer shared with the physics (`sense`) and
+    /// the actions go back to it (`emit`).
+    fn run_step(&mut self, n: usize, has_prev: bool, shared: bool, upload_s: f64, out: &mut StepOutput) -> Result<()> {
+        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim);
         let stride = 3 + ad;
         let mut packed = std::mem::take(&mut self.host_in);
         packed.resize(n * stride, 0.0);
-        let has_prev = input.has_prev;
+        let io = self.shared.as_ref().filter(|_| shared);
         let res = self.run_and_read(
             |p| {
+                if let Some(io) = io {
+                    self.encode_linear(p, (&io.sense, &io.sense_bind, "sense"), n * od, LINEAR_GROUP);
+                }
                 self.encode_mahalanobis(p, n);
                 if has_prev {
                     self.encode_ensemble(p, n, false);
                 }
-                self.encode_linear(p, (&self.select, &self.select_bind, "select"), n * self.spec.obs_dim, LINEAR_GROUP);
+                self.encode_linear(p, (&self.select, &self.select_bind, "select"), n * od, LINEAR_GROUP);
                 self.encode_dense(p, &self.pol_passes_used, n, "policy");
-                self.encode_linear(p, (&self.finalize, &self.finalize_bind, "finalize"), n * (self.spec.obs_dim + self.spec.act_dim), LINEAR_GROUP);
+                self.encode_linear(p, (&self.finalize, &self.finalize_bind, "finalize"), n * (od + ad), LINEAR_GROUP);
+                if let Some(io) = io {
+                    self.encode_linear(p, (&io.emit, &io.emit_bind, "emit"), n * ad, LINEAR_GROUP);
+                }
             },
             &self.out,
             &mut packed,
@@ -2491,6 +2562,55 @@ impl ScoringBackend for GpuBackend {
         split.read_s += t_unpack.elapsed().as_secs_f64();
         self.last_split.set(split);
         res
+    }
+
+    /// Makes the buffers shared with the physics and their kernels: exported as Vulkan external
+    /// memory for the worker to map, or (`export` false) plain buffers that the caller writes in
+    /// the worker's place ([`share_locally`](Self::share_locally)).
+    fn make_shared(&mut self, export: bool) -> Result<Option<crate::interop::SharedExport>> {
+        use crate::interop;
+        let (cap, od, ad) = (self.capacity, self.spec.obs_dim, self.spec.act_dim);
+        let limits = self.device.limits();
+        let (phys_bytes, act_bytes) = ((cap * (od + 1) * 4) as u64, (cap * ad * 4) as u64);
+        let (phys, act, exported) = if export {
+            let (phys, pe) = interop::exportable_buffer(&self.device, "shared_obs", phys_bytes)?;
+            let (act, ae) = interop::exportable_buffer(&self.device, "shared_act", act_bytes)?;
+            let device_uuid = interop::device_uuid(&self.device)?;
+            (phys, act, Some(interop::SharedExport { obs: pe, act: ae, capacity: cap, device_uuid }))
+        } else {
+            (storage(&self.device, "shared_obs", cap * (od + 1), &limits)?, storage(&self.device, "shared_act", cap * ad, &limits)?, None)
+        };
+        let noise = storage(&self.device, "sensor_offsets", 2 * cap * od, &limits)?;
+        let src = format!("{COMMON_WGSL}\n{SHARED_WGSL}");
+        let sense = pipeline(&self.device, &src, "sense", self.build);
+        let emit = pipeline(&self.device, &src, "emit", self.build);
+        let sense_bind = bind(&self.device, &sense, &[(0, &self.misc), (1, &phys), (2, &noise), (3, &self.obs_raw), (4, &self.obs_rec)]);
+        let emit_bind = bind(&self.device, &emit, &[(0, &self.misc), (5, &self.out), (6, &act)]);
+        self.buffer_bytes += phys_bytes + act_bytes + (2 * cap * od * 4) as u64;
+        self.shared = Some(SharedIo { phys, act, noise, sense, sense_bind, emit, emit_bind });
+        Ok(exported)
+    }
+
+    /// The shared buffers as plain device buffers, with no worker: tests write the worker's
+    /// rows with [`write_shared_obs`](Self::write_shared_obs) and read its actions back.
+    pub fn share_locally(&mut self) -> Result<()> {
+        self.make_shared(false).map(|_| ())
+    }
+
+    /// Writes observation rows `[o (obs_dim), height]` into the shared buffer, as the worker does.
+    pub fn write_shared_obs(&self, rows: &[f32]) -> Result<()> {
+        let io = self.shared.as_ref().ok_or_else(|| TriageError::Config("no shared buffers (share_locally first)".into()))?;
+        check_rows("shared observation rows", rows, self.spec.obs_dim + 1, rows.len() / (self.spec.obs_dim + 1), self.capacity)?;
+        self.queue.write_buffer(&io.phys, 0, bytemuck::cast_slice(rows));
+        Ok(())
+    }
+
+    /// The `n x act_dim` actions the last shared step left for the worker.
+    pub fn read_shared_actions(&self, n: usize) -> Result<Vec<f32>> {
+        let io = self.shared.as_ref().ok_or_else(|| TriageError::Config("no shared buffers (share_locally first)".into()))?;
+        let mut v = vec![0.0; n * self.spec.act_dim];
+        self.run_and_read(|_| {}, &io.act, &mut v)?;
+        Ok(v)
     }
 }
 

@@ -12,6 +12,7 @@ pub mod epistemic;
 pub mod error;
 pub mod evaluate;
 pub mod gpu;
+pub mod interop;
 pub mod model;
 pub mod placement;
 pub mod policy;
@@ -21,7 +22,7 @@ pub mod sensor;
 pub mod tensors;
 pub mod worker;
 
-pub use backend::{ScoringBackend, StepInput, StepOutput};
+pub use backend::{ScoringBackend, SharedStepInput, StepInput, StepOutput};
 pub use error::{Result, TriageError};
 
 /// Which scoring backend to use.

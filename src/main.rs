@@ -583,7 +583,10 @@ struct WorkerArgs {
     #[arg(long, default_value_t = 300.0)]
     worker_timeout: f64,
     /// How observations and actions cross: shm (a file both processes map, under /dev/shm;
-    /// falls back to pipe where it cannot be made) or pipe (in the frames).
+    /// falls back to pipe where it cannot be made), pipe (in the frames), or device (GPU
+    /// buffers the scoring backend exports and the MJX worker maps through CUDA, so that
+    /// neither array reaches host memory: --backend gpu on Vulkan, --physics mjx, an NVIDIA
+    /// card; the grouped commands only: evaluate and bench pipeline).
     #[arg(long, value_enum, default_value_t = triage::worker::Transport::Shm)]
     transport: triage::worker::Transport,
 }

@@ -113,7 +113,13 @@ pub fn spawn_groups(places: &[Placement], kind: BackendKind, spec: &EngineSpec, 
             w.threads = (std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) / places.len()).max(1);
         }
         w.env.extend(p.worker_env.iter().cloned());
-        workers.push(Worker::spawn(&w)?);
+        if w.transport == crate::worker::Transport::Device {
+            // the worker maps the buffers of its group's backend, on the same card
+            let export = backends.last_mut().expect("pushed above").share_with_physics()?;
+            workers.push(Worker::spawn_shared(&w, export)?);
+        } else {
+            workers.push(Worker::spawn(&w)?);
+        }
     }
     Ok((backends, workers))
 }

@@ -62,6 +62,11 @@ pub trait Controller {
     /// `obs_phys` is the clean observation; `noise` the sensor model's per-environment streams;
     /// `valid` marks environments whose state is still finite.
     fn act(&mut self, t: usize, obs_phys: &[f32], valid: &[bool], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()>;
+    /// As `act`, with the clean observation in the buffer the scoring backend shares with the
+    /// physics (the `device` transport), and the actions left there for it.
+    fn act_shared(&mut self, _t: usize, _n: usize, _valid: &[bool], _noise: &mut SensorNoise) -> Result<()> {
+        Err(TriageError::Config("this controller needs the observations on the host: use --transport shm".into()))
+    }
     /// The batch's last observation, after its last step.
     fn end(&mut self, _obs_phys: &[f32], _valid: &[bool]) {}
     /// Called while the physics of the next step runs: take that step's sensor draws now
@@ -83,11 +88,12 @@ pub struct PolicyOnly<'a> {
     /// [`Controller::draw_ahead`]); None: only where the physics is off the host's cores.
     pub draw_ahead: Option<bool>,
     raw: Vec<f32>,
+    out: crate::backend::StepOutput,
 }
 
 impl<'a> PolicyOnly<'a> {
     pub fn new(backend: &'a mut dyn ScoringBackend) -> Self {
-        PolicyOnly { backend, draw_ahead: None, raw: Vec::new() }
+        PolicyOnly { backend, draw_ahead: None, raw: Vec::new(), out: Default::default() }
     }
 }
 
@@ -97,6 +103,12 @@ impl Controller for PolicyOnly<'_> {
         self.raw.resize(obs_phys.len(), 0.0);
         noise.corrupt(obs_phys, &mut self.raw)?;
         self.backend.policy(&self.raw, actions)
+    }
+    fn act_shared(&mut self, t: usize, n: usize, _valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
+        // the fused step with no gate: its policy reads o_used = o_raw, as `policy` would
+        noise.offsets(None, &mut self.raw)?;
+        let input = crate::backend::SharedStepInput { n, noise_raw: &self.raw, noise_recovered: &[], has_prev: t > 0, gates: crate::controller::Gates::vanilla() };
+        self.backend.step_shared(&input, &mut self.out)
     }
     fn draw_ahead(&mut self, noise: &mut SensorNoise, physics_on_host_cores: bool) {
         if draws_ahead(self.draw_ahead, physics_on_host_cores) {
@@ -197,10 +209,18 @@ pub fn run_episodes_grouped(
                     physics_s += o.physics_seconds as f64;
                 }
                 let tc = std::time::Instant::now();
-                controllers[*g].act(t, &o.obs, &o.valid, noise, actions)?;
+                if o.on_device {
+                    controllers[*g].act_shared(t, o.n, &o.valid, noise)?;
+                } else {
+                    controllers[*g].act(t, &o.obs, &o.valid, noise, actions)?;
+                }
                 let tw = std::time::Instant::now();
                 controller_s += (tw - tc).as_secs_f64();
-                physics[*g].send_step(actions)?;
+                if o.on_device {
+                    physics[*g].send_step_shared()?;
+                } else {
+                    physics[*g].send_step(actions)?;
+                }
                 let ta = std::time::Instant::now();
                 worker_call_s += (ta - tw).as_secs_f64();
                 if t + 1 < steps {
@@ -315,6 +335,8 @@ pub struct TriageController<'a> {
     prev_used: Vec<f32>,
     prev_act: Vec<f32>,
     out: crate::backend::StepOutput,
+    /// The sensor offsets of a shared step (raw, recovered).
+    offsets: (Vec<f32>, Vec<f32>),
 }
 
 impl<'a> TriageController<'a> {
@@ -338,6 +360,24 @@ impl<'a> TriageController<'a> {
             prev_used: vec![],
             prev_act: vec![],
             out: Default::default(),
+            offsets: Default::default(),
+        }
+    }
+}
+
+impl TriageController<'_> {
+    /// Adds the last step's scores and gates of the valid environments to the record.
+    fn keep_record(&mut self, t: usize, valid: &[bool]) {
+        let r = &mut self.record;
+        for (i, _) in valid.iter().enumerate().filter(|(_, v)| **v) {
+            r.alea.push(self.out.alea[i]);
+            if t > 0 {
+                r.epis.push(self.out.epis[i]);
+                r.alea_at_epis.push(self.out.alea[i]);
+            }
+            r.steps += 1;
+            r.recovered += self.out.recovered[i] as usize;
+            r.dampened += self.out.dampened[i] as usize;
         }
     }
 }
@@ -399,21 +439,36 @@ impl Controller for TriageController<'_> {
         for i in 0..n {
             let src = if self.out.recovered[i] { &self.rec } else { &self.raw };
             self.prev_used[i * od..(i + 1) * od].copy_from_slice(&src[i * od..(i + 1) * od]);
-            if !valid[i] {
-                continue;
-            }
-            let r = &mut self.record;
-            r.alea.push(self.out.alea[i]);
-            if t > 0 {
-                r.epis.push(self.out.epis[i]);
-                r.alea_at_epis.push(self.out.alea[i]);
-            }
-            r.steps += 1;
-            r.recovered += self.out.recovered[i] as usize;
-            r.dampened += self.out.dampened[i] as usize;
         }
+        self.keep_record(t, valid);
         self.prev_act.copy_from_slice(&self.out.actions);
         actions.copy_from_slice(&self.out.actions);
+        Ok(())
+    }
+
+    fn act_shared(&mut self, t: usize, n: usize, valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
+        use crate::controller::GateRule;
+        let recover = self.gates.recover != GateRule::Never;
+        let t_sensor = std::time::Instant::now();
+        let (raw, rec) = &mut self.offsets;
+        noise.offsets(None, raw)?;
+        match self.recovery {
+            _ if !recover => rec.clear(),
+            Recovery::Oracle { samples } => noise.offsets(Some(samples), rec)?,
+            Recovery::Filter { .. } => {
+                return Err(TriageError::Config(
+                    "the filter recovery needs the raw observations on the host: use --recovery oracle or --transport shm".into(),
+                ))
+            }
+        }
+        self.sensor_s += t_sensor.elapsed().as_secs_f64();
+        let input = crate::backend::SharedStepInput { n, noise_raw: raw, noise_recovered: rec, has_prev: t > 0, gates: self.gates };
+        let t_score = std::time::Instant::now();
+        self.backend.step_shared(&input, &mut self.out)?;
+        self.score_s += t_score.elapsed().as_secs_f64();
+        self.device_s = self.device_s.zip(self.backend.last_device_seconds()).map(|(a, b)| a + b);
+        self.host_split = self.host_split.zip(self.backend.last_host_split()).map(|(a, b)| a + b);
+        self.keep_record(t, valid);
         Ok(())
     }
 

@@ -130,16 +130,21 @@ impl SensorNoise {
     /// `out = clean + scale * draws` on the noisy dims, where the draws are sums of `k` normals.
     fn apply(&mut self, d: Draw, clean: &[f32], out: &mut [f32]) -> Result<()> {
         out.copy_from_slice(clean);
+        self.add_draws(d, clean.len(), out)
+    }
+
+    /// Adds draw `d`'s `sigma * sum / k` to the noisy dims of `out`, rows of the model's dims
+    /// for every stream (`len` values): what `apply` adds to the clean observation.
+    fn add_draws(&mut self, d: Draw, len: usize, out: &mut [f32]) -> Result<()> {
         let k = d.samples();
         if self.noisy.is_empty() || k == 0 {
             return Ok(());
         }
         let dim = self.model.sigma.len();
-        if clean.len() != self.rngs.len() * dim {
-            return Err(TriageError::Shape(format!("sensor model for {} environments of {dim} dims got {} values", self.rngs.len(), clean.len())));
+        if len != self.rngs.len() * dim || out.len() != len {
+            return Err(TriageError::Shape(format!("sensor model for {} environments of {dim} dims got {len} values", self.rngs.len())));
         }
         let vals = self.take(d)?;
-        // with k = 1 the factor is exactly 1.0, so corrupt's `s * z` keeps its bits
         let inv = 1.0 / k as f32;
         let m = self.noisy.len();
         for (row, z) in out.chunks_exact_mut(dim).zip(vals.chunks_exact(m)) {
@@ -149,6 +154,17 @@ impl SensorNoise {
         }
         self.spare.push(vals);
         Ok(())
+    }
+
+    /// The offsets that [`corrupt`](Self::corrupt) (`recover_samples` None) or
+    /// [`recover`](Self::recover) would add to a clean observation, `n x dim` (zeros on the clean
+    /// dims): for adding on the device, where the observation is (the same draws, and the same
+    /// bits once added: one f32 addition either way).
+    pub fn offsets(&mut self, recover_samples: Option<usize>, out: &mut Vec<f32>) -> Result<()> {
+        let len = self.rngs.len() * self.model.sigma.len();
+        out.clear();
+        out.resize(len, 0.0);
+        self.add_draws(recover_samples.map_or(Draw::Corrupt, Draw::Recover), len, out)
     }
 
     /// `out = clean + eps`, row by row.

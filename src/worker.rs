@@ -15,7 +15,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// Protocol version this host speaks.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 pub const RESET: u8 = 0x01;
 pub const STEP: u8 = 0x02;
 pub const CLOSE: u8 = 0x03;
@@ -25,6 +25,11 @@ pub const HELLO: u8 = 0x10;
 pub const OBS: u8 = 0x11;
 /// OBS whose arrays are in the shared-memory file (payload: the 12-byte header only).
 pub const OBS_SHM: u8 = 0x13;
+/// STEP on the actions in the buffer shared on the GPU (the `device` transport; payload: u32 n).
+pub const STEP_DEV: u8 = 0x05;
+/// OBS whose observation is in the buffer shared on the GPU (payload: the 12-byte header, then
+/// f32[n] flags: 1 success, 2 valid).
+pub const OBS_DEV: u8 = 0x14;
 pub const BYE: u8 = 0x12;
 pub const ERROR: u8 = 0x1F;
 const MAX_FRAME: usize = 1 << 30;
@@ -59,6 +64,9 @@ pub enum Transport {
     /// In a file both processes map (under /dev/shm where it exists), the frames carrying only
     /// headers; falls back to `pipe`, with a message, where the file cannot be made.
     Shm,
+    /// In GPU buffers that the scoring backend (Vulkan) and the MJX worker (CUDA) share on one
+    /// card: the observation and the actions never reach host memory (GPU backend and MJX only).
+    Device,
 }
 
 impl Transport {
@@ -66,6 +74,7 @@ impl Transport {
         match self {
             Transport::Pipe => "pipe",
             Transport::Shm => "shm",
+            Transport::Device => "device",
         }
     }
 }
@@ -254,6 +263,9 @@ pub struct Observation {
     pub success: Vec<bool>,
     /// False once an environment produced a NaN or infinite value in this episode.
     pub valid: Vec<bool>,
+    /// The observation (and the height) are in the buffer shared with the scoring backend on
+    /// the GPU, not in `obs` (the `device` transport): step with `send_step_shared`.
+    pub on_device: bool,
 }
 
 /// A physics seam: reset environments with per-environment dynamics, step them with actions.
@@ -271,6 +283,11 @@ pub trait Physics {
     fn send_step(&mut self, actions: &[f32]) -> Result<()>;
     /// Waits for the observation of the step started by `send_step`.
     fn recv_step(&mut self) -> Result<Observation>;
+    /// Starts a step on the actions the scoring backend left in the buffer it shares with this
+    /// worker (the `device` transport; after an observation with `on_device`).
+    fn send_step_shared(&mut self) -> Result<()> {
+        Err(TriageError::Config("this physics shares no buffers with the scoring backend: use --transport shm".into()))
+    }
     /// Environments marked invalid (non-finite state) since the last reset.
     fn invalid_count(&self) -> usize;
     /// Whether the physics runs on this host's cores (MuJoCo's thread pool), so that host work
@@ -385,7 +402,7 @@ fn parse_obs_from(payload: &[u8], shared: Option<&[u8]>, obs_dim: usize, expecte
     let obs = f32s(&body[..4 * n * obs_dim]);
     let height = f32s(&body[4 * n * obs_dim..4 * n * (obs_dim + 1)]);
     let success = f32s(&body[4 * n * (obs_dim + 1)..]).into_iter().map(|v| v > 0.5).collect();
-    Ok(Observation { n, step, physics_seconds: secs, obs, height, success, valid: vec![true; n] })
+    Ok(Observation { n, step, physics_seconds: secs, obs, height, success, valid: vec![true; n], on_device: false })
 }
 
 type FrameResult = Result<Option<(u8, Vec<u8>)>>;
@@ -402,15 +419,34 @@ pub struct Worker {
     valid: Vec<bool>,
     /// The `shm` transport's file (None: the arrays go through the pipes).
     shared: Option<SharedFile>,
+    /// The device transport's capacity in environments (None: another transport).
+    device: Option<usize>,
 }
 
 impl Worker {
-    /// Starts the worker and checks its handshake.
+    /// Starts the worker and checks its handshake (pipe or shm transport; the device transport
+    /// starts with [`spawn_shared`](Self::spawn_shared)).
     pub fn spawn(opts: &WorkerOptions) -> Result<Self> {
+        Self::spawn_with(opts, None)
+    }
+
+    /// Starts an MJX worker on the device transport: it maps `export`'s buffers (the scoring
+    /// backend's, on the same card) and steps on them.
+    pub fn spawn_shared(opts: &WorkerOptions, export: crate::interop::SharedExport) -> Result<Self> {
+        if opts.physics != PhysicsKind::Mjx {
+            return Err(TriageError::Config("the device transport needs --physics mjx (MuJoCo's C engine steps in host memory): use --transport shm".into()));
+        }
+        Self::spawn_with(opts, Some(export))
+    }
+
+    fn spawn_with(opts: &WorkerOptions, export: Option<crate::interop::SharedExport>) -> Result<Self> {
         let python = resolve_python(opts.python.as_deref())?;
         let dir = python_env_dir();
         let shared = match opts.transport {
-            Transport::Pipe => None,
+            Transport::Device if export.is_none() => {
+                return Err(TriageError::Config("the device transport needs the GPU backend's shared buffers (spawn the worker with them)".into()))
+            }
+            Transport::Pipe | Transport::Device => None,
             Transport::Shm => match SharedFile::create() {
                 Ok(f) => Some(f),
                 Err(e) => {
@@ -423,6 +459,23 @@ impl Worker {
         cmd.arg("-m").arg("triage_worker").arg("--backend").arg(opts.physics.as_str()).arg("--threads").arg(opts.threads.to_string());
         if let Some(f) = &shared {
             cmd.arg("--shm").arg(&f.path);
+        }
+        if let Some(x) = &export {
+            use std::os::fd::AsRawFd;
+            // the two descriptors stay open across the exec (the child maps them, then this
+            // process's copies close with `export` below)
+            for fd in [x.obs.fd.as_raw_fd(), x.act.fd.as_raw_fd()] {
+                // SAFETY: fcntl on descriptors this process owns
+                if unsafe { libc::fcntl(fd, libc::F_SETFD, 0) } != 0 {
+                    return Err(TriageError::Worker(format!("could not pass the shared buffers to the worker: {}", std::io::Error::last_os_error())));
+                }
+            }
+            cmd.arg("--device-buffers")
+                .arg(format!("{}:{},{}:{}", x.obs.fd.as_raw_fd(), x.obs.allocation_bytes, x.act.fd.as_raw_fd(), x.act.allocation_bytes))
+                .arg("--device-capacity")
+                .arg(x.capacity.to_string())
+                .arg("--device-uuid")
+                .arg(x.uuid_hex());
         }
         cmd.env(
             "PYTHONPATH",
@@ -439,6 +492,7 @@ impl Worker {
         let mut child = cmd
             .spawn()
             .map_err(|e| TriageError::Worker(format!("could not start the worker with '{}': {e}; set --python or TRIAGE_PYTHON", python.display())))?;
+        let device = export.map(|x| x.capacity);
         let mut stdout = child.stdout.take().expect("piped");
         let mut stderr = child.stderr.take().expect("piped");
         let tail = Arc::new(Mutex::new(VecDeque::with_capacity(STDERR_TAIL)));
@@ -492,6 +546,7 @@ impl Worker {
             n: 0,
             valid: vec![],
             shared,
+            device,
         };
         let (kind, payload) = w.recv()?;
         if kind != HELLO {
@@ -518,10 +573,10 @@ impl Worker {
 
     /// The transport in use.
     pub fn transport(&self) -> Transport {
-        if self.shared.is_some() {
-            Transport::Shm
-        } else {
-            Transport::Pipe
+        match (&self.shared, self.device) {
+            (_, Some(_)) => Transport::Device,
+            (Some(_), None) => Transport::Shm,
+            (None, None) => Transport::Pipe,
         }
     }
 
@@ -622,6 +677,9 @@ impl Worker {
 
     fn read_obs(&mut self) -> Result<Observation> {
         let (kind, payload) = self.recv()?;
+        if kind == OBS_DEV {
+            return self.device_obs(&payload);
+        }
         if kind != OBS && kind != OBS_SHM {
             return Err(self.unexpected(kind, &payload, "OBS"));
         }
@@ -632,7 +690,30 @@ impl Worker {
             _ => parse_obs(&payload, od, self.n)?,
         };
         self.mark_invalid(&mut o);
+        // the device transport: the worker wrote the reset's observation to the shared buffer too
+        o.on_device = self.device.is_some();
         Ok(o)
+    }
+
+    /// An OBS_DEV frame: the header and each environment's flags (the worker keeps an
+    /// environment invalid once its actions or state were not finite, and zeroes its row).
+    fn device_obs(&mut self, payload: &[u8]) -> Result<Observation> {
+        let n = self.n;
+        if self.device.is_none() {
+            return Err(TriageError::Worker("OBS_DEV frame, but this worker is not on the device transport".into()));
+        }
+        if payload.len() != 12 + 4 * n || u32::from_le_bytes(payload[0..4].try_into().unwrap()) as usize != n {
+            return Err(TriageError::Worker(format!("malformed OBS_DEV frame: {} bytes for {n} environments (expected {})", payload.len(), 12 + 4 * n)));
+        }
+        let step = u32::from_le_bytes(payload[4..8].try_into().unwrap());
+        let secs = f32::from_le_bytes(payload[8..12].try_into().unwrap());
+        let mut success = vec![false; n];
+        for (i, f) in f32s(&payload[12..]).into_iter().enumerate() {
+            let f = f as u32;
+            self.valid[i] &= f & 2 != 0;
+            success[i] = self.valid[i] && f & 1 != 0;
+        }
+        Ok(Observation { n, step, physics_seconds: secs, obs: vec![], height: vec![], success, valid: self.valid.clone(), on_device: true })
     }
 
     /// Marks environments with non-finite values invalid for the episode and zeroes their rows.
@@ -702,6 +783,9 @@ impl Physics for Worker {
         if let Some(f) = self.shared.as_mut() {
             f.ensure(bytes)?;
         }
+        if let Some(cap) = self.device.filter(|c| n > *c) {
+            return Err(TriageError::Capacity { requested: n, capacity: cap });
+        }
         self.n = n;
         self.valid = vec![true; n];
         self.request_obs(encode_frame(RESET, &p))
@@ -742,6 +826,16 @@ impl Physics for Worker {
 
     fn recv_step(&mut self) -> Result<Observation> {
         self.read_obs()
+    }
+
+    fn send_step_shared(&mut self) -> Result<()> {
+        if self.device.is_none() {
+            return Err(TriageError::Config("this worker shares no buffers with the scoring backend: start it on the device transport".into()));
+        }
+        if self.n == 0 {
+            return Err(TriageError::Config("step before reset".into()));
+        }
+        self.send_raw(&encode_frame(STEP_DEV, &(self.n as u32).to_le_bytes()))
     }
 
     fn invalid_count(&self) -> usize {

@@ -994,3 +994,111 @@ fn bench_kernels_settles_writes_json_and_refuses_bad_seconds_and_sizes() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The device transport's step: observation rows in the buffer shared with the physics, the
+/// sensor offsets added on the GPU, the actions left in the shared action buffer. Against the
+/// same backend's step on the host's o_raw = o + eps (the same draws, one f32 addition either
+/// way: the same bits) and the CPU backend; over steps with both gates and a step without
+/// recovery, so that the ensemble input carried on the device is the shared step's.
+#[test]
+fn gpu_shared_step_matches_the_uploaded_step() {
+    use triage::sensor::{SensorModel, SensorNoise};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("gpu_shared_step"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let (n, od, ad) = (300, spec.obs_dim, spec.act_dim);
+    let Some(mut shared) = common::gpu(spec.clone(), n) else { return };
+    let Some(mut upload) = common::gpu(spec.clone(), n) else { return };
+    let mut cpu = triage::cpu::CpuBackend::new(spec.clone(), n).unwrap();
+    shared.share_locally().unwrap();
+    let model = SensorModel { sigma: (0..od).map(|j| if j % 3 == 2 { 0.0 } else { rng.gen_range(0.01..0.2) }).collect() };
+    let (mut noise_dev, mut noise_host) = (SensorNoise::new(model.clone(), 9, 40, n), SensorNoise::new(model, 9, 40, n));
+    let (mut prev, mut act) = (vec![0.0; n * od], vec![0.0; n * ad]);
+    let (mut off_raw, mut off_rec) = (Vec::new(), Vec::new());
+    let mut fired = (0, 0);
+    let mut taus = (0.0, 0.0);
+    for t in 0..4 {
+        let clean = rows(&mut rng, n, od, 0.6);
+        let heights = rows(&mut rng, n, 1, 0.2);
+        let phys: Vec<f32> = (0..n).flat_map(|i| clean[i * od..(i + 1) * od].iter().copied().chain([heights[i]])).collect();
+        shared.write_shared_obs(&phys).unwrap();
+        let recover = if t == 2 { GateRule::Never } else { GateRule::AleaAbove };
+        let gates = Gates { recover, dampen: GateRule::EpisAbove, tau_alea: taus.0, tau_epis: taus.1, alpha: 0.3 };
+        noise_dev.offsets(None, &mut off_raw).unwrap();
+        if recover != GateRule::Never {
+            noise_dev.offsets(Some(4), &mut off_rec).unwrap();
+        } else {
+            off_rec.clear();
+        }
+        let (mut raw, mut rec) = (vec![0.0; n * od], vec![0.0; n * od]);
+        noise_host.corrupt(&clean, &mut raw).unwrap();
+        if recover != GateRule::Never {
+            noise_host.recover(&clean, 4, &mut rec).unwrap();
+        }
+        let (mut a, mut b, mut c) = (StepOutput::default(), StepOutput::default(), StepOutput::default());
+        let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_rec, has_prev: t > 0, gates };
+        shared.step_shared(&input, &mut a).unwrap();
+        let host = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: false, gates };
+        upload.step(&host, &mut b).unwrap();
+        cpu.step(&host, &mut c).unwrap();
+        assert_eq!(output_bits(&a), output_bits(&b), "step {t}: shared vs uploaded");
+        assert_eq!(shared.read_shared_actions(n).unwrap(), a.actions, "step {t}: the actions left for the worker");
+        check_close(&format!("step {t} alea"), &a.alea, &c.alea, 2e-5, 1e-6);
+        check_close(&format!("step {t} actions"), &a.actions, &c.actions, 1e-4, 1e-5);
+        if t == 0 {
+            // thresholds from the first step's scores, so that both sides of each gate occur
+            let median = |v: &[f32]| {
+                let mut s = v.to_vec();
+                s.sort_by(f32::total_cmp);
+                s[s.len() / 2]
+            };
+            taus = (median(&a.alea), 0.0);
+        } else {
+            check_close(&format!("step {t} epis"), &a.epis, &c.epis, 1e-4, 1e-5);
+            if t == 1 {
+                let mut e = a.epis.clone();
+                e.sort_by(f32::total_cmp);
+                taus.1 = e[n / 2];
+            }
+        }
+        fired.0 += a.recovered.iter().filter(|r| **r).count();
+        fired.1 += a.dampened.iter().filter(|d| **d).count();
+        for i in 0..n {
+            let src = if a.recovered[i] { &rec } else { &raw };
+            prev[i * od..(i + 1) * od].copy_from_slice(&src[i * od..(i + 1) * od]);
+        }
+        act.copy_from_slice(&a.actions);
+    }
+    assert!(fired.0 > 0 && fired.1 > 0, "both gates fired somewhere: {fired:?}");
+    // a shared step at t > 0 after another call wrote the ensemble input is refused
+    let mut e = vec![0.0; n];
+    shared.epistemic(&prev, &act, &prev, &mut e, None).unwrap();
+    let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_raw, has_prev: true, gates: Gates::vanilla() };
+    let err = shared.step_shared(&input, &mut StepOutput::default()).unwrap_err().to_string();
+    assert!(err.contains("previous step"), "{err}");
+}
+
+/// Exporting the shared buffers either works (descriptors open, allocations large enough) or
+/// says what is missing and the transport to use; the CPU backend has none to share.
+#[test]
+fn shared_buffers_export_or_say_why_not() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("shared_export"));
+    let spec = EngineSpec::random(&SpecShape { members: 1, ensemble_hidden: vec![8], policy_hidden: vec![8], ..Default::default() }, &mut rng);
+    let mut cpu = triage::cpu::CpuBackend::new(spec.clone(), 64).unwrap();
+    let err = cpu.share_with_physics().unwrap_err().to_string();
+    assert!(err.contains("--transport shm"), "{err}");
+    let Some(mut gpu) = common::gpu(spec.clone(), 64) else { return };
+    match gpu.share_with_physics() {
+        Ok(x) => {
+            use std::os::fd::AsRawFd;
+            assert!(x.obs.allocation_bytes >= 64 * 37 * 4 && x.act.allocation_bytes >= 64 * 8 * 4, "{x:?}");
+            assert!(x.obs.fd.as_raw_fd() >= 0 && x.act.fd.as_raw_fd() != x.obs.fd.as_raw_fd());
+            assert_eq!(x.uuid_hex().len(), 32);
+            eprintln!("exported on {}: {x:?}", gpu.name());
+        }
+        Err(e) => {
+            let m = e.to_string();
+            assert!(m.contains("--transport shm"), "{m}");
+            eprintln!("no export on {}: {m}", gpu.name());
+        }
+    }
+}

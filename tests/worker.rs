@@ -202,3 +202,38 @@ fn a_size_over_host_memory_is_refused_and_the_rows_before_it_are_kept() {
     assert!(rows[0]["env_steps_per_s"].as_f64().unwrap() > 0.0);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The device transport: refused without the backend's buffers and on MuJoCo's C engine; with
+/// a GPU backend's exported buffers (lavapipe exports them too) the descriptors reach an MJX
+/// worker, which says what stops it where there is no CUDA driver (this machine, CI) and names
+/// the transport to use.
+#[test]
+fn device_transport_needs_the_gpu_backend_mjx_and_cuda() {
+    use triage::worker::Transport;
+    let opts = |physics| WorkerOptions { physics, threads: 1, transport: Transport::Device, ..Default::default() };
+    let e = Worker::spawn(&opts(PhysicsKind::Mjx)).err().expect("no buffers").to_string();
+    assert!(e.contains("shared buffers"), "{e}");
+    let spec = triage::model::EngineSpec::random(
+        &triage::model::SpecShape { members: 1, ensemble_hidden: vec![8], policy_hidden: vec![8], ..Default::default() },
+        &mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(3),
+    );
+    let gpu = triage::gpu::GpuOptions { allow_software: true, ..Default::default() };
+    let place = [triage::placement::Placement { label: "default".into(), pci_bus_id: None, worker_env: vec![] }];
+    let e = triage::placement::spawn_groups(&place, triage::BackendKind::Cpu, &spec, 8, &gpu, &opts(PhysicsKind::Mjx)).err().expect("cpu").to_string();
+    assert!(e.contains("needs the GPU backend"), "{e}");
+    let mut b = match triage::gpu::GpuBackend::new(spec.clone(), 8, &gpu) {
+        Ok(b) => b,
+        Err(e) => return eprintln!("SKIPPED: {e}"),
+    };
+    let export = match triage::ScoringBackend::share_with_physics(&mut b) {
+        Ok(x) => x,
+        Err(e) => return eprintln!("SKIPPED: {e}"),
+    };
+    let e = Worker::spawn_shared(&opts(PhysicsKind::Mujoco), triage::ScoringBackend::share_with_physics(&mut b).unwrap()).err().expect("mujoco").to_string();
+    assert!(e.contains("--physics mjx"), "{e}");
+    if std::path::Path::new("/dev/nvidia0").exists() {
+        return eprintln!("SKIPPED: a CUDA device is here; the GPU runs cover the mapping");
+    }
+    let e = Worker::spawn_shared(&opts(PhysicsKind::Mjx), export).err().expect("no CUDA here").to_string();
+    assert!(e.contains("device transport") && e.contains("--transport shm"), "{e}");
+}

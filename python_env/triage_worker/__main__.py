@@ -2,8 +2,11 @@
 
 import argparse
 import os
+import struct
 import sys
 import traceback
+
+import numpy as np
 
 from . import backends, protocol, task
 
@@ -27,11 +30,30 @@ def grow_pipes(*streams, size=1 << 20):
             pass
 
 
+def attach_device(phys, args):
+    """Maps the host's two buffers into CUDA on the same card and steps on them."""
+    from . import cuda_interop
+
+    if args.backend != "mjx":
+        raise ValueError("the device transport needs the mjx backend")
+    if args.device_capacity < 1:
+        raise ValueError("--device-capacity must be at least 1")
+    obs, act = cuda_interop.parse_buffers(args.device_buffers)
+    drv = cuda_interop.Driver()
+    phys.jax.devices()  # JAX's CUDA context first: the buffers map into the one JAX uses
+    if args.device_uuid is not None and drv.uuid().hex() != args.device_uuid.lower():
+        raise ValueError(f"the host's buffers are on the card of UUID {args.device_uuid}, and CUDA device 0 is {drv.uuid().hex()}: give the worker that card (CUDA_VISIBLE_DEVICES)")
+    phys.attach_shared(cuda_interop.SharedBuffers(drv, obs, act, args.device_capacity, task.OBS_DIM, task.ACT_DIM))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="triage_worker", description=__doc__)
     ap.add_argument("--backend", default="mujoco", choices=sorted(backends.BACKENDS))
     ap.add_argument("--threads", type=int, default=0, help="mujoco thread pool size (0: all cores)")
     ap.add_argument("--shm", default=None, help="the host's shared file for the arrays (the shm transport)")
+    ap.add_argument("--device-buffers", default=None, help="FD:BYTES,FD:BYTES: the host's Vulkan buffers for observations and actions (the device transport)")
+    ap.add_argument("--device-capacity", type=int, default=0, help="environments the device transport's buffers hold")
+    ap.add_argument("--device-uuid", default=None, help="the card's UUID as the host's Vulkan adapter gives it (32 hex digits)")
     args = ap.parse_args(argv)
     out = sys.stdout.buffer
     inp = sys.stdin.buffer
@@ -43,7 +65,15 @@ def main(argv=None):
         protocol.error(out, f"could not start the {args.backend} backend: {e!r}")
         return 2
     shared = None if args.shm is None else protocol.SharedArrays(args.shm, task.OBS_DIM, task.ACT_DIM)
-    info = task.handshake(args.backend, args.threads or os.cpu_count(), "pipe" if shared is None else "shm")
+    transport = "pipe" if shared is None else "shm"
+    if args.device_buffers is not None:
+        try:
+            attach_device(phys, args)
+        except Exception as e:  # noqa: BLE001 - reported to the host
+            protocol.error(out, f"could not map the host's GPU buffers (device transport): {e}")
+            return 2
+        transport = "device"
+    info = task.handshake(args.backend, args.threads or os.cpu_count(), transport)
     protocol.hello(out, info)
     print(f"triage_worker: ready, backend {args.backend}, pid {os.getpid()}", file=sys.stderr, flush=True)
     while True:
@@ -74,6 +104,16 @@ def main(argv=None):
                     )
                 (obs, height, success), dt = backends.timed(phys.step, actions)
                 protocol.obs_frame(out, phys.episode.step, dt, obs, height, success, shared)
+            elif kind == protocol.STEP_DEV:
+                n = protocol.parse_step_dev(payload)
+                if phys.episode is None or n != phys.episode.n or getattr(phys, "shared", None) is None:
+                    raise protocol.ProtocolError(
+                        f"STEP_DEV for {n} environments, but the episode has "
+                        f"{None if phys.episode is None else phys.episode.n} and the device transport is "
+                        f"{'on' if getattr(phys, 'shared', None) is not None else 'off'} (send RESET first)"
+                    )
+                flags, dt = backends.timed(phys.step_shared)
+                protocol.write_frame(out, protocol.OBS_DEV, struct.pack("<IIf", n, phys.episode.step, dt), np.ascontiguousarray(flags, dtype="<f4"))
             elif kind == protocol.CLOSE:
                 protocol.write_frame(out, protocol.BYE)
                 return 0

@@ -227,6 +227,23 @@ class MjxBackend:
 
         self._step = jax.jit(step_and_observe)
 
+        def step_shared(m, d, actions, target, max_h, valid):
+            # the device transport's step: the host's checks of the pipe transports done here
+            # (an environment whose actions or state are not finite is invalid for the episode,
+            # steps on zero actions and reports a zero row), and the episode's success
+            valid = valid & jnp.all(jnp.isfinite(actions), axis=1)
+            actions = jnp.where(valid[:, None], actions, 0.0)
+            d, packed = step_and_observe(m, d, actions, target)
+            valid = valid & jnp.all(jnp.isfinite(packed), axis=1)
+            packed = jnp.where(valid[:, None], packed, 0.0)
+            max_h = jnp.maximum(max_h, packed[:, task.OBS_DIM].astype(max_h.dtype))
+            success = valid & (max_h > task.SUCCESS_HEIGHT)
+            flags = success.astype(jnp.float32) + 2.0 * valid.astype(jnp.float32)
+            return d, packed, max_h, valid, flags
+
+        self._step_shared = jax.jit(step_shared)
+        self.shared = None
+
         def init(m, qpos):
             d = mjx.make_data(m).replace(qpos=qpos)
             return mjx.forward(m, d)
@@ -276,14 +293,50 @@ class MjxBackend:
         self.n = n
         self.episode = Episode(n, target)
         self.target = jnp.asarray(target, dtype=self.d.qpos.dtype)
-        return self.episode.observe(np.asarray(self.d.qpos, dtype=np.float64), np.asarray(self.d.qvel, dtype=np.float64))
+        obs, height, success = self.episode.observe(np.asarray(self.d.qpos, dtype=np.float64), np.asarray(self.d.qvel, dtype=np.float64))
+        self.all_valid = jnp.ones(n, bool)
+        self.max_h = jnp.asarray(height, self.d.qpos.dtype)
+        if self.shared is not None:
+            self._reset_shared(obs, height)
+        return obs, height, success
+
+    def attach_shared(self, shared):
+        """Steps on the device transport's buffers (a cuda_interop.SharedBuffers) from now on."""
+        self.shared = shared
+
+    def _reset_shared(self, obs, height):
+        """The reset's observation into the shared buffer, and the device-side episode state."""
+        jnp = self.jnp
+        n = obs.shape[0]
+        if self.d.qpos.dtype != jnp.float32:
+            raise ValueError(f"the device transport carries float32, and MJX runs in {self.d.qpos.dtype} here (unset JAX_ENABLE_X64)")
+        self.shared.check(n)
+        rows = np.ascontiguousarray(np.concatenate([obs, height[:, None]], axis=1), dtype=np.float32)
+        self.shared.write_obs(rows)
+        self.valid = jnp.asarray(np.all(np.isfinite(rows), axis=1))
+        self.act_in = self.jax.device_put(np.zeros((n, task.ACT_DIM), np.float32))
+
+    def step_shared(self):
+        """One control step on the actions in the shared buffer; the observation rows go to the
+        shared buffer and only each environment's flags (1 success, 2 valid) to the host."""
+        ep = self.episode
+        if ep is None or self.shared is None:
+            raise RuntimeError("step before reset" if ep is None else "no shared buffers")
+        self.shared.read_actions(self.act_in)
+        self.d, packed, self.max_h, self.valid, flags = self._step_shared(self.mb, self.d, self.act_in, self.target, self.max_h, self.valid)
+        flags.copy_to_host_async()
+        self.shared.write_obs_from(packed)
+        ep.step += 1
+        return np.asarray(flags)
 
     def step(self, actions):
         ep = self.episode
         if ep is None:
             raise RuntimeError("step before reset")
         dtype = self.d.qpos.dtype
-        self.d, packed = self._step(self.mb, self.d, self.jnp.asarray(actions, dtype=dtype), self.target)
+        # the device transport's program, its validity and success left to the host here: both
+        # transports then step one compiled program, to the bit
+        self.d, packed, _, _, _ = self._step_shared(self.mb, self.d, self.jnp.asarray(actions, dtype=dtype), self.target, self.max_h, self.all_valid)
         if self.early_copy:
             # the observation's copy to the host queued behind the step at once, not when numpy
             # asks for it below (step_probe.py times both)

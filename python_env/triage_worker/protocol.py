@@ -5,15 +5,23 @@ and the payload. Arrays travel as raw little-endian float32. Kinds:
 
 host -> worker: RESET (u32 n, u64 seed, f32[n] mass scale, f32[n] friction scale),
                 STEP (u32 n, f32[n*act] actions), CLOSE,
-                STEP_SHM (u32 n; the actions are in the shared file).
+                STEP_SHM (u32 n; the actions are in the shared file),
+                STEP_DEV (u32 n; the actions are in the host's GPU buffer).
 worker -> host: HELLO (UTF-8 JSON handshake), OBS (u32 n, u32 step, f32 physics seconds,
                 f32[n*obs] observations, f32[n] cube height, f32[n] success), BYE,
                 ERROR (UTF-8 message),
-                OBS_SHM (the OBS header only; the arrays are in the shared file).
+                OBS_SHM (the OBS header only; the arrays are in the shared file),
+                OBS_DEV (the OBS header, then f32[n] flags: 1 success, 2 valid; the
+                observation rows and heights are in the host's GPU buffer).
 
 With `--shm PATH` (the `shm` transport) the host's file at PATH holds, as float32, the
 `n x act` actions, then the `n x obs` observations, `n` heights and `n` success flags; the host
 sizes it before each RESET, and each side touches it only between the frames that hand it over.
+
+With `--device-buffers` (the `device` transport, MJX only) the host's two Vulkan buffers on the
+same card hold `n x (obs + 1)` observation rows with the cube height and `n x act` actions;
+the worker maps them through CUDA (cuda_interop). RESET's reply is a whole OBS frame and its
+observation is written to the buffer too.
 """
 
 import json
@@ -21,8 +29,8 @@ import struct
 
 import numpy as np
 
-RESET, STEP, CLOSE, STEP_SHM = 0x01, 0x02, 0x03, 0x04
-HELLO, OBS, BYE, ERROR, OBS_SHM = 0x10, 0x11, 0x12, 0x1F, 0x13
+RESET, STEP, CLOSE, STEP_SHM, STEP_DEV = 0x01, 0x02, 0x03, 0x04, 0x05
+HELLO, OBS, BYE, ERROR, OBS_SHM, OBS_DEV = 0x10, 0x11, 0x12, 0x1F, 0x13, 0x14
 MAX_FRAME = 1 << 30
 
 
@@ -147,3 +155,9 @@ def parse_step_shm(payload, shared):
         raise ProtocolError("STEP_SHM, but this worker was started without --shm")
     (n,) = struct.unpack_from("<I", payload)
     return np.array(shared.views(n)[0])
+
+
+def parse_step_dev(payload):
+    if len(payload) != 4:
+        raise ProtocolError(f"STEP_DEV payload is {len(payload)} bytes, not 4")
+    return struct.unpack_from("<I", payload)[0]

@@ -15,6 +15,11 @@ environments, with one compiled step (the worker's own):
 - `pipelined`: steps issued back to back on device-resident actions, waited for once at the end
   (close to the card's own time a step, as the reference's loop sees it)
 
+With `--interleaved`, instead: `worker`, `on_device` and `shared` take turns step by step (so
+that the card's drift falls on each alike); `shared` is the device transport's step, the actions
+copied on the card from a buffer standing in for the host's Vulkan one and the observation
+copied into another (cuda_interop), each copy waited for.
+
 Run on the GPU machine: python -m triage_worker.step_probe --n 4096 --json OUT.json
 """
 
@@ -33,6 +38,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=50, help="timed control steps per variant (default 50)")
     ap.add_argument("--rounds", type=int, default=2, help="times every variant runs, in turn (default 2)")
     ap.add_argument("--json", help="write the results here (after every round)")
+    ap.add_argument("--interleaved", action="store_true", help="worker, on_device and shared steps in turn, step by step")
     args = ap.parse_args(argv)
     if args.n < 1 or args.steps < 1 or args.rounds < 1:
         ap.error("--n, --steps and --rounds must be at least 1")
@@ -90,6 +96,45 @@ def main(argv=None):
         jax.block_until_ready((b.d, packed))
         ms = 1e3 * (time.perf_counter() - t) / args.steps
         return ms, ms
+
+    if args.interleaved:
+        from . import cuda_interop
+
+        drv = cuda_interop.Driver()
+        act_bytes = args.n * task.ACT_DIM * 4
+        obs_bytes = args.n * (task.OBS_DIM + 1) * 4
+        if np.dtype(dtype).itemsize != 4:
+            raise SystemExit(f"MJX runs in {dtype}; the device transport carries float32")
+        src, dst = drv.alloc(act_bytes), drv.alloc(obs_bytes)
+        # the stand-in for the host's buffer holds real actions (the state stays finite)
+        drv.copy(src, cuda_interop.device_pointer(dev_actions[0]), act_bytes)
+        act_in = jax.device_put(np.zeros((args.n, task.ACT_DIM), dtype))
+        act_ptr = cuda_interop.device_pointer(act_in)
+
+        def shared(i):
+            drv.copy(act_ptr, src, act_bytes)
+            drv.sync()
+            b.d, packed = b._step(b.mb, b.d, act_in, b.target)
+            drv.copy(dst, cuda_interop.device_pointer(packed), obs_bytes)
+            drv.sync()
+
+        variants = {"worker": lambda i: worker(i, True), "on_device": on_device, "shared": shared}
+        for r in range(args.rounds):
+            times = {k: [] for k in variants}
+            names = list(variants)
+            for i in range(args.steps):
+                for k in names[i % 3:] + names[:i % 3]:
+                    t = time.perf_counter()
+                    variants[k](i)
+                    times[k].append(time.perf_counter() - t)
+            row = {f"{k}_median_ms": 1e3 * float(np.median(v)) for k, v in times.items()}
+            row.update({f"{k}_mean_ms": 1e3 * float(np.mean(v)) for k, v in times.items()})
+            results["rounds"].append(row)
+            print(json.dumps(row), flush=True)
+            if args.json:
+                with open(args.json, "w") as f:
+                    json.dump(results, f, indent=1)
+        return
 
     for r in range(args.rounds):
         row = {}
