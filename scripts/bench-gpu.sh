@@ -79,8 +79,9 @@
 #       worker maps through CUDA): first its checks on this card (DEVICE_TESTS=0 skips them:
 #       the MJX step on the shared buffers against the host step, and the shared step's GPU
 #       parity test where the test binary was carried), then ROUNDS (default 2) rounds at
-#       RATIO_N (default 4096) of the engine's loop on the device and shm transports, bare MJX
-#       through the worker and (round 1 only, RATIO_REF=0 skips it) the JAX reference
+#       RATIO_N (default 4096) of the engine's loop on the device transport, the JAX reference
+#       (round 1 only, or every round with REF_EVERY=1; RATIO_REF=0 skips it), the engine on the
+#       shm transport and bare MJX through the worker
 #   source .device/env.sh && bash scripts/bench-gpu.sh early     "$OUT"
 #       the MJX worker's early copy of each observation to the host (the default) against
 #       TRIAGE_MJX_EARLY_COPY=0: ROUNDS (default 2) alternating rounds at RATIO_N (default 4096)
@@ -407,13 +408,16 @@ case "$part" in
       fi
       pack
     fi
+    # the reference between the engine's two transports, so that the card's drift falls alike
     for i in $(seq 1 "${ROUNDS:-2}"); do
       engine_loop "pipeline-device-r$i" "$n" --spin-wait --transport device
+      pack
+      if [ "${RATIO_REF:-1}" = 1 ] && { [ "$i" = 1 ] || [ "${REF_EVERY:-0}" = 1 ]; }; then
+        jax_reference "jax-reference-r$i" "$n"
+        pack
+      fi
       engine_loop "pipeline-shm-r$i" "$n" --spin-wait
       bare_physics "physics-r$i" "$n"
-      if [ "$i" = 1 ] && [ "${RATIO_REF:-1}" = 1 ]; then
-        jax_reference "jax-reference-r$i" "$n"
-      fi
       pack
     done
     ;;

@@ -39,6 +39,9 @@ pub struct SharedStepInput<'a> {
     /// False at t = 0; at t > 0 the previous step must be this backend's last shared step.
     pub has_prev: bool,
     pub gates: Gates,
+    /// The offsets were given ahead ([`ScoringBackend::stage_sensor_offsets`]); the two
+    /// slices are then unused.
+    pub staged: bool,
 }
 
 /// Outputs of one fused control step; the vectors are resized to the batch, not reallocated.
@@ -120,6 +123,11 @@ pub trait ScoringBackend {
     /// for o_raw = o + noise_raw (and o_recovered likewise), and a' written to the shared
     /// action buffer.
     fn step_shared(&mut self, _input: &SharedStepInput<'_>, _out: &mut StepOutput) -> Result<()> {
+        Err(TriageError::Config(format!("{} has no buffers shared with the physics: use --transport shm", self.name())))
+    }
+    /// The next shared step's sensor offsets for `n` environments, given while the physics
+    /// steps (so that their upload is off the loop's path); that step then sets `staged`.
+    fn stage_sensor_offsets(&mut self, _n: usize, _noise_raw: &[f32], _noise_recovered: &[f32]) -> Result<()> {
         Err(TriageError::Config(format!("{} has no buffers shared with the physics: use --transport shm", self.name())))
     }
 }

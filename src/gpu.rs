@@ -1361,6 +1361,9 @@ pub struct GpuBackend {
     build: ShaderBuild,
     /// The device transport's buffers, once made.
     shared: Option<SharedIo>,
+    /// The batch size whose sensor offsets the shared buffers hold for the next shared step.
+    /// (and whether with the recovered ones).
+    staged_noise: Option<(usize, bool)>,
 }
 
 /// The buffers a backend shares with its physics worker (the `device` transport) and the
@@ -2105,6 +2108,7 @@ impl GpuBackend {
             buffer_bytes: buffer_bytes.get(),
             build,
             shared: None,
+            staged_noise: None,
         })
     }
 
@@ -2483,34 +2487,49 @@ impl ScoringBackend for GpuBackend {
     }
 
     fn step_shared(&mut self, input: &SharedStepInput<'_>, out: &mut StepOutput) -> Result<()> {
-        let (n, od) = (input.n, self.spec.obs_dim);
-        if self.shared.is_none() {
-            return Err(TriageError::Config("a shared step before the buffers shared with the physics were made (share_with_physics)".into()));
-        }
-        if n == 0 || n > self.capacity {
-            return Err(TriageError::Capacity { requested: n, capacity: self.capacity });
-        }
-        let recover = input.gates.recover != crate::controller::GateRule::Never;
-        check_rows("noise_raw", input.noise_raw, od, n, self.capacity)?;
-        if recover {
-            check_rows("noise_recovered", input.noise_recovered, od, n, self.capacity)?;
-        }
+        let n = input.n;
         if input.has_prev && self.carried != Some(n) {
             return Err(TriageError::Config(format!(
                 "a shared step at t > 0 needs this backend's previous step to have been the shared step of the same {n} environments"
             )));
         }
         let t_upload = std::time::Instant::now();
+        if !input.staged {
+            self.stage_sensor_offsets(n, input.noise_raw, input.noise_recovered)?;
+        }
+        match self.staged_noise {
+            Some((m, _)) if m != n => return Err(TriageError::Config(format!("the staged sensor offsets are for {m} environments, this shared step has {n}"))),
+            Some((_, false)) if input.gates.recover != crate::controller::GateRule::Never => {
+                return Err(TriageError::Config("the recovery gate can fire, and no recovered sensor offsets were given".into()))
+            }
+            Some(_) => {}
+            None => return Err(TriageError::Config(format!("a shared step of {n} environments said its sensor offsets were staged, and they were not"))),
+        }
+        self.staged_noise = None;
         self.set_batch(n);
         self.write_misc(n, input.has_prev, Some(&input.gates));
-        let noise = &self.shared.as_ref().expect("checked above").noise;
-        self.queue.write_buffer(noise, 0, bytemuck::cast_slice(input.noise_raw));
-        if recover {
-            self.queue.write_buffer(noise, (n * od * 4) as u64, bytemuck::cast_slice(input.noise_recovered));
-        }
         self.carried = None;
         let upload_s = t_upload.elapsed().as_secs_f64();
         self.run_step(n, input.has_prev, true, upload_s, out)
+    }
+
+    fn stage_sensor_offsets(&mut self, n: usize, noise_raw: &[f32], noise_recovered: &[f32]) -> Result<()> {
+        let od = self.spec.obs_dim;
+        let Some(io) = self.shared.as_ref() else {
+            return Err(TriageError::Config("a shared step before the buffers shared with the physics were made (share_with_physics)".into()));
+        };
+        if n == 0 || n > self.capacity {
+            return Err(TriageError::Capacity { requested: n, capacity: self.capacity });
+        }
+        check_rows("noise_raw", noise_raw, od, n, self.capacity)?;
+        if !noise_recovered.is_empty() {
+            check_rows("noise_recovered", noise_recovered, od, n, self.capacity)?;
+        }
+        // (the previous step's submission is done: its readback was waited for)
+        self.queue.write_buffer(&io.noise, 0, bytemuck::cast_slice(noise_raw));
+        self.queue.write_buffer(&io.noise, (n * od * 4) as u64, bytemuck::cast_slice(noise_recovered));
+        self.staged_noise = Some((n, !noise_recovered.is_empty()));
+        Ok(())
     }
 }
 

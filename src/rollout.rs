@@ -107,7 +107,7 @@ impl Controller for PolicyOnly<'_> {
     fn act_shared(&mut self, t: usize, n: usize, _valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
         // the fused step with no gate: its policy reads o_used = o_raw, as `policy` would
         noise.offsets(None, &mut self.raw)?;
-        let input = crate::backend::SharedStepInput { n, noise_raw: &self.raw, noise_recovered: &[], has_prev: t > 0, gates: crate::controller::Gates::vanilla() };
+        let input = crate::backend::SharedStepInput { n, noise_raw: &self.raw, noise_recovered: &[], has_prev: t > 0, gates: crate::controller::Gates::vanilla(), staged: false };
         self.backend.step_shared(&input, &mut self.out)
     }
     fn draw_ahead(&mut self, noise: &mut SensorNoise, physics_on_host_cores: bool) {
@@ -337,6 +337,12 @@ pub struct TriageController<'a> {
     out: crate::backend::StepOutput,
     /// The sensor offsets of a shared step (raw, recovered).
     offsets: (Vec<f32>, Vec<f32>),
+    /// The device transport's batch size, once a shared step ran (draws ahead then stage the
+    /// next step's offsets on the GPU).
+    on_device: Option<usize>,
+    /// The next shared step's offsets are made, and on the GPU already.
+    prepared: bool,
+    staged: bool,
 }
 
 impl<'a> TriageController<'a> {
@@ -361,11 +367,30 @@ impl<'a> TriageController<'a> {
             prev_act: vec![],
             out: Default::default(),
             offsets: Default::default(),
+            on_device: None,
+            prepared: false,
+            staged: false,
         }
     }
 }
 
 impl TriageController<'_> {
+    /// The next shared step's sensor offsets (raw, and recovered where the gate can fire).
+    fn shared_offsets(&mut self, noise: &mut SensorNoise) -> Result<()> {
+        let (raw, rec) = &mut self.offsets;
+        noise.offsets(None, raw)?;
+        match self.recovery {
+            _ if self.gates.recover == crate::controller::GateRule::Never => rec.clear(),
+            Recovery::Oracle { samples } => noise.offsets(Some(samples), rec)?,
+            Recovery::Filter { .. } => {
+                return Err(TriageError::Config(
+                    "the filter recovery needs the raw observations on the host: use --recovery oracle or --transport shm".into(),
+                ))
+            }
+        }
+        Ok(())
+    }
+
     /// Adds the last step's scores and gates of the valid environments to the record.
     fn keep_record(&mut self, t: usize, valid: &[bool]) {
         let r = &mut self.record;
@@ -384,6 +409,9 @@ impl TriageController<'_> {
 
 impl Controller for TriageController<'_> {
     fn begin(&mut self, n: usize) {
+        self.on_device = None;
+        self.prepared = false;
+        self.staged = false;
         if self.batches == 0 {
             self.heights = vec![Vec::new(); self.keep_heights.min(n)];
         }
@@ -447,22 +475,15 @@ impl Controller for TriageController<'_> {
     }
 
     fn act_shared(&mut self, t: usize, n: usize, valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
-        use crate::controller::GateRule;
-        let recover = self.gates.recover != GateRule::Never;
-        let t_sensor = std::time::Instant::now();
-        let (raw, rec) = &mut self.offsets;
-        noise.offsets(None, raw)?;
-        match self.recovery {
-            _ if !recover => rec.clear(),
-            Recovery::Oracle { samples } => noise.offsets(Some(samples), rec)?,
-            Recovery::Filter { .. } => {
-                return Err(TriageError::Config(
-                    "the filter recovery needs the raw observations on the host: use --recovery oracle or --transport shm".into(),
-                ))
-            }
+        self.on_device = Some(n);
+        let staged = std::mem::take(&mut self.staged);
+        if !std::mem::take(&mut self.prepared) {
+            let t_sensor = std::time::Instant::now();
+            self.shared_offsets(noise)?;
+            self.sensor_s += t_sensor.elapsed().as_secs_f64();
         }
-        self.sensor_s += t_sensor.elapsed().as_secs_f64();
-        let input = crate::backend::SharedStepInput { n, noise_raw: raw, noise_recovered: rec, has_prev: t > 0, gates: self.gates };
+        let (raw, rec) = &self.offsets;
+        let input = crate::backend::SharedStepInput { n, noise_raw: raw, noise_recovered: rec, has_prev: t > 0, gates: self.gates, staged };
         let t_score = std::time::Instant::now();
         self.backend.step_shared(&input, &mut self.out)?;
         self.score_s += t_score.elapsed().as_secs_f64();
@@ -474,6 +495,14 @@ impl Controller for TriageController<'_> {
 
     fn draw_ahead(&mut self, noise: &mut SensorNoise, physics_on_host_cores: bool) {
         if !draws_ahead(self.draw_ahead, physics_on_host_cores) {
+            return;
+        }
+        if let Some(n) = self.on_device {
+            // the device transport: the next step's offsets made and staged on the GPU now (the
+            // same draws as made then); a failure is left for that step to find and report
+            // (offsets made but not staged go to the step as they are, which stages them again)
+            self.prepared = self.shared_offsets(noise).is_ok();
+            self.staged = self.prepared && self.backend.stage_sensor_offsets(n, &self.offsets.0, &self.offsets.1).is_ok();
             return;
         }
         match self.recovery {

@@ -1035,7 +1035,12 @@ fn gpu_shared_step_matches_the_uploaded_step() {
             noise_host.recover(&clean, 4, &mut rec).unwrap();
         }
         let (mut a, mut b, mut c) = (StepOutput::default(), StepOutput::default(), StepOutput::default());
-        let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_rec, has_prev: t > 0, gates };
+        // odd steps give the offsets ahead (as the loop does while the physics steps)
+        let staged = t % 2 == 1;
+        if staged {
+            shared.stage_sensor_offsets(n, &off_raw, &off_rec).unwrap();
+        }
+        let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_rec, has_prev: t > 0, gates, staged };
         shared.step_shared(&input, &mut a).unwrap();
         let host = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: false, gates };
         upload.step(&host, &mut b).unwrap();
@@ -1072,9 +1077,17 @@ fn gpu_shared_step_matches_the_uploaded_step() {
     // a shared step at t > 0 after another call wrote the ensemble input is refused
     let mut e = vec![0.0; n];
     shared.epistemic(&prev, &act, &prev, &mut e, None).unwrap();
-    let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_raw, has_prev: true, gates: Gates::vanilla() };
+    let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_raw, has_prev: true, gates: Gates::vanilla(), staged: false };
     let err = shared.step_shared(&input, &mut StepOutput::default()).unwrap_err().to_string();
     assert!(err.contains("previous step"), "{err}");
+    // offsets said to be staged and not, or staged without the recovered ones where the gate can fire
+    let unstaged = triage::SharedStepInput { has_prev: false, staged: true, ..input };
+    let err = shared.step_shared(&unstaged, &mut StepOutput::default()).unwrap_err().to_string();
+    assert!(err.contains("were not"), "{err}");
+    shared.stage_sensor_offsets(n, &off_raw, &[]).unwrap();
+    let gates = Gates { recover: GateRule::Always, ..Gates::vanilla() };
+    let err = shared.step_shared(&triage::SharedStepInput { gates, ..unstaged }, &mut StepOutput::default()).unwrap_err().to_string();
+    assert!(err.contains("no recovered sensor offsets"), "{err}");
 }
 
 /// Exporting the shared buffers either works (descriptors open, allocations large enough) or
