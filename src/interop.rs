@@ -50,7 +50,9 @@ pub fn exportable_buffer(device: &wgpu::Device, label: &str, bytes: u64) -> Resu
             .as_hal::<Vulkan>()
             .ok_or_else(|| TriageError::Gpu(format!("the device transport needs wgpu's Vulkan backend (WGPU_BACKEND=vulkan), or {NO_TRANSPORT}")))?;
         if !hal.enabled_device_extensions().contains(&ash::khr::external_memory_fd::NAME) {
-            return Err(TriageError::Gpu(format!("this adapter's Vulkan driver does not offer VK_KHR_external_memory_fd, which the device transport needs; {NO_TRANSPORT}")));
+            return Err(TriageError::Gpu(format!(
+                "this adapter's Vulkan driver does not offer VK_KHR_external_memory_fd, which the device transport needs; {NO_TRANSPORT}"
+            )));
         }
         let raw = hal.raw_device();
         let instance = hal.shared_instance().raw_instance();
@@ -64,9 +66,9 @@ pub fn exportable_buffer(device: &wgpu::Device, label: &str, bytes: u64) -> Resu
         let buffer = raw.create_buffer(&info, None).map_err(vk_err("vkCreateBuffer"))?;
         let req = raw.get_buffer_memory_requirements(buffer);
         let props = instance.get_physical_device_memory_properties(hal.raw_physical_device());
-        let Some(type_index) = (0..props.memory_type_count).find(|&i| {
-            req.memory_type_bits & (1 << i) != 0 && props.memory_types[i as usize].property_flags.contains(vk::MemoryPropertyFlags::DEVICE_LOCAL)
-        }) else {
+        let Some(type_index) = (0..props.memory_type_count)
+            .find(|&i| req.memory_type_bits & (1 << i) != 0 && props.memory_types[i as usize].property_flags.contains(vk::MemoryPropertyFlags::DEVICE_LOCAL))
+        else {
             raw.destroy_buffer(buffer, None);
             return Err(TriageError::Gpu(format!("no device-local memory type can hold the device transport's buffers; {NO_TRANSPORT}")));
         };
@@ -87,10 +89,8 @@ pub fn exportable_buffer(device: &wgpu::Device, label: &str, bytes: u64) -> Resu
         };
         raw.bind_buffer_memory(buffer, memory, 0).map_err(vk_err("vkBindBufferMemory")).map_err(fail)?;
         let fd_fn = ash::khr::external_memory_fd::Device::new(instance, raw);
-        let fd = fd_fn
-            .get_memory_fd(&vk::MemoryGetFdInfoKHR::default().memory(memory).handle_type(handle))
-            .map_err(vk_err("vkGetMemoryFdKHR"))
-            .map_err(fail)?;
+        let fd =
+            fd_fn.get_memory_fd(&vk::MemoryGetFdInfoKHR::default().memory(memory).handle_type(handle)).map_err(vk_err("vkGetMemoryFdKHR")).map_err(fail)?;
         let hal_buffer = wgpu::hal::vulkan::Buffer::from_raw_managed(buffer, memory, 0, req.size);
         drop(hal);
         let buf = device.create_buffer_from_hal::<Vulkan>(
@@ -112,7 +112,9 @@ pub fn device_uuid(device: &wgpu::Device) -> Result<[u8; 16]> {
     use ash::vk;
     // SAFETY: a query on the live device's physical device
     unsafe {
-        let hal = device.as_hal::<wgpu::hal::api::Vulkan>().ok_or_else(|| TriageError::Gpu(format!("the device transport needs wgpu's Vulkan backend; {NO_TRANSPORT}")))?;
+        let hal = device
+            .as_hal::<wgpu::hal::api::Vulkan>()
+            .ok_or_else(|| TriageError::Gpu(format!("the device transport needs wgpu's Vulkan backend; {NO_TRANSPORT}")))?;
         let mut id = vk::PhysicalDeviceIDProperties::default();
         let mut props = vk::PhysicalDeviceProperties2::default().push_next(&mut id);
         hal.shared_instance().raw_instance().get_physical_device_properties2(hal.raw_physical_device(), &mut props);

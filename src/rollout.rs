@@ -107,7 +107,14 @@ impl Controller for PolicyOnly<'_> {
     fn act_shared(&mut self, t: usize, n: usize, _valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
         // the fused step with no gate: its policy reads o_used = o_raw, as `policy` would
         noise.offsets(None, &mut self.raw)?;
-        let input = crate::backend::SharedStepInput { n, noise_raw: &self.raw, noise_recovered: &[], has_prev: t > 0, gates: crate::controller::Gates::vanilla(), staged: false };
+        let input = crate::backend::SharedStepInput {
+            n,
+            noise_raw: &self.raw,
+            noise_recovered: &[],
+            has_prev: t > 0,
+            gates: crate::controller::Gates::vanilla(),
+            staged: false,
+        };
         self.backend.step_shared(&input, &mut self.out)
     }
     fn draw_ahead(&mut self, noise: &mut SensorNoise, physics_on_host_cores: bool) {
@@ -383,9 +390,7 @@ impl TriageController<'_> {
             _ if self.gates.recover == crate::controller::GateRule::Never => rec.clear(),
             Recovery::Oracle { samples } => noise.offsets(Some(samples), rec)?,
             Recovery::Filter { .. } => {
-                return Err(TriageError::Config(
-                    "the filter recovery needs the raw observations on the host: use --recovery oracle or --transport shm".into(),
-                ))
+                return Err(TriageError::Config("the filter recovery needs the raw observations on the host: use --recovery oracle or --transport shm".into()))
             }
         }
         Ok(())
