@@ -417,6 +417,7 @@ case "$part" in
         pack
       fi
       engine_loop "pipeline-shm-r$i" "$n" --spin-wait
+      pack
       bare_physics "physics-r$i" "$n"
       pack
     done

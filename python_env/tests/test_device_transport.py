@@ -3,6 +3,7 @@ MJX step on it need an NVIDIA GPU (test_mjx.py, TRIAGE_MJX_TESTS=1)."""
 
 import ctypes
 import io
+import os
 import struct
 import subprocess
 import sys
@@ -47,9 +48,11 @@ def test_the_worker_refuses_the_device_transport_on_mujoco():
     # the first frame is the ERROR saying why; nothing is stepped
     p = subprocess.run(
         [sys.executable, "-m", "triage_worker", "--backend", "mujoco", "--device-buffers", "3:4096,4:4096", "--device-capacity", "8"],
-        input=b"", capture_output=True, timeout=120,
+        input=b"", capture_output=True, timeout=120, cwd=os.path.dirname(os.path.dirname(os.path.abspath(cuda_interop.__file__))),
     )
-    kind, payload = protocol.read_frame(io.BytesIO(p.stdout))
+    frame = protocol.read_frame(io.BytesIO(p.stdout))
+    assert frame is not None, p.stderr[-1000:]
+    kind, payload = frame
     assert kind == protocol.ERROR, (kind, payload, p.stderr[-500:])
     assert b"needs the mjx backend" in payload
     assert p.returncode == 2
