@@ -63,8 +63,8 @@ pub trait Controller {
     /// `valid` marks environments whose state is still finite.
     fn act(&mut self, t: usize, obs_phys: &[f32], valid: &[bool], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()>;
     /// As `act`, with the clean observation in the buffer the scoring backend shares with the
-    /// physics (the `device` transport), and the actions left there for it.
-    fn act_shared(&mut self, _t: usize, _n: usize, _valid: &[bool], _noise: &mut SensorNoise) -> Result<()> {
+    /// physics (the `device` transport), and the actions left there for it; `height`: the cube's.
+    fn act_shared(&mut self, _t: usize, _height: &[f32], _valid: &[bool], _noise: &mut SensorNoise) -> Result<()> {
         Err(TriageError::Config("this controller needs the observations on the host: use --transport shm".into()))
     }
     /// The batch's last observation, after its last step.
@@ -104,7 +104,8 @@ impl Controller for PolicyOnly<'_> {
         noise.corrupt(obs_phys, &mut self.raw)?;
         self.backend.policy(&self.raw, actions)
     }
-    fn act_shared(&mut self, t: usize, n: usize, _valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
+    fn act_shared(&mut self, t: usize, height: &[f32], _valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
+        let n = height.len();
         // the fused step with no gate: its policy reads o_used = o_raw, as `policy` would
         noise.offsets(None, &mut self.raw)?;
         let input = crate::backend::SharedStepInput {
@@ -217,7 +218,7 @@ pub fn run_episodes_grouped(
                 }
                 let tc = std::time::Instant::now();
                 if o.on_device {
-                    controllers[*g].act_shared(t, o.n, &o.valid, noise)?;
+                    controllers[*g].act_shared(t, &o.height, &o.valid, noise)?;
                 } else {
                     controllers[*g].act(t, &o.obs, &o.valid, noise, actions)?;
                 }
@@ -479,8 +480,14 @@ impl Controller for TriageController<'_> {
         Ok(())
     }
 
-    fn act_shared(&mut self, t: usize, n: usize, valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
+    fn act_shared(&mut self, t: usize, height: &[f32], valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
+        let n = height.len();
         self.on_device = Some(n);
+        if self.batches == 1 {
+            for (h, &z) in self.heights.iter_mut().zip(height) {
+                h.push(z);
+            }
+        }
         let staged = std::mem::take(&mut self.staged);
         if !std::mem::take(&mut self.prepared) {
             let t_sensor = std::time::Instant::now();

@@ -28,7 +28,7 @@ pub const OBS_SHM: u8 = 0x13;
 /// STEP on the actions in the buffer shared on the GPU (the `device` transport; payload: u32 n).
 pub const STEP_DEV: u8 = 0x05;
 /// OBS whose observation is in the buffer shared on the GPU (payload: the 12-byte header, then
-/// f32[n] flags: 1 success, 2 valid).
+/// f32[n] flags: 1 success, 2 valid, then f32[n] cube heights).
 pub const OBS_DEV: u8 = 0x14;
 pub const BYE: u8 = 0x12;
 pub const ERROR: u8 = 0x1F;
@@ -702,18 +702,23 @@ impl Worker {
         if self.device.is_none() {
             return Err(TriageError::Worker("OBS_DEV frame, but this worker is not on the device transport".into()));
         }
-        if payload.len() != 12 + 4 * n || u32::from_le_bytes(payload[0..4].try_into().unwrap()) as usize != n {
-            return Err(TriageError::Worker(format!("malformed OBS_DEV frame: {} bytes for {n} environments (expected {})", payload.len(), 12 + 4 * n)));
+        if payload.len() != 12 + 8 * n || u32::from_le_bytes(payload[0..4].try_into().unwrap()) as usize != n {
+            return Err(TriageError::Worker(format!("malformed OBS_DEV frame: {} bytes for {n} environments (expected {})", payload.len(), 12 + 8 * n)));
         }
         let step = u32::from_le_bytes(payload[4..8].try_into().unwrap());
         let secs = f32::from_le_bytes(payload[8..12].try_into().unwrap());
+        let info = f32s(&payload[12..]);
+        let (flags, mut height) = (&info[..n], info[n..].to_vec());
         let mut success = vec![false; n];
-        for (i, f) in f32s(&payload[12..]).into_iter().enumerate() {
-            let f = f as u32;
+        for (i, f) in flags.iter().enumerate() {
+            let f = *f as u32;
             self.valid[i] &= f & 2 != 0;
             success[i] = self.valid[i] && f & 1 != 0;
+            if !self.valid[i] {
+                height[i] = 0.0;
+            }
         }
-        Ok(Observation { n, step, physics_seconds: secs, obs: vec![], height: vec![], success, valid: self.valid.clone(), on_device: true })
+        Ok(Observation { n, step, physics_seconds: secs, obs: vec![], height, success, valid: self.valid.clone(), on_device: true })
     }
 
     /// Marks environments with non-finite values invalid for the episode and zeroes their rows.

@@ -28,40 +28,85 @@ def test_observation_assembled_on_the_device_matches_the_host_assembly():
         assert success.shape == (n,)
 
 
-def test_device_transport_step_gives_the_host_steps_bits():
-    """The device transport's step (actions from a device buffer, observation rows into one)
-    against the host transports' step on the same actions, to the bit; a non-finite action makes
-    its environment invalid with a zero row. Needs an NVIDIA GPU."""
+class HostShared:
+    """A numpy stand-in for cuda_interop.SharedBuffers, for MJX on the CPU (JAX's arrays in host
+    memory): the same calls, the buffers as arrays."""
+
+    def __init__(self, capacity, obs_dim, act_dim):
+        self.capacity = capacity
+        self.obs = np.zeros((capacity, obs_dim + 1), np.float32)
+        self.act = np.zeros((capacity, act_dim), np.float32)
+
+    def check(self, n):
+        assert n <= self.capacity
+
+    def write_obs(self, rows):
+        self.obs[: rows.shape[0]] = rows
+
+    def write_obs_from(self, packed):
+        self.obs[: packed.shape[0]] = np.asarray(packed)
+
+    def read_actions(self, into):
+        import jax
+
+        return jax.device_put(self.act[: into.shape[0]].copy())
+
+
+@pytest.mark.parametrize("buffers", ["cuda", "host"])
+def test_device_transport_step_gives_the_host_steps_bits(buffers):
+    """The device transport's step (actions from the shared buffer, observation rows into it,
+    flags and heights to the host) against the host transports' step on the same actions, to
+    the bit; a non-finite action makes its environment invalid with a zero row. `cuda`: device
+    buffers mapped through the CUDA driver (an NVIDIA GPU); `host`: numpy stand-ins."""
     from triage_worker import backends, cuda_interop, task
 
-    try:
-        drv = cuda_interop.Driver()
-    except cuda_interop.CudaError as e:
-        pytest.skip(str(e))
+    od, ad = task.OBS_DIM, task.ACT_DIM
     n = 16
+    if buffers == "cuda":
+        try:
+            drv = cuda_interop.Driver()
+        except cuda_interop.CudaError as e:
+            pytest.skip(str(e))
+        shared = cuda_interop.SharedBuffers.allocated(drv, n, od, ad)
+
+        def put_actions(a):
+            drv.copy_from_host(shared.act_ptr, np.ascontiguousarray(a))
+
+        def rows():
+            r = np.zeros((n, od + 1), np.float32)
+            drv.copy_to_host(r, shared.obs_ptr)
+            return r
+    else:
+        shared = HostShared(n, od, ad)
+
+        def put_actions(a):
+            shared.act[:] = a
+
+        def rows():
+            return shared.obs.copy()
+
     host, dev = backends.make("mjx"), backends.make("mjx")
-    shared = cuda_interop.SharedBuffers.allocated(drv, n, task.OBS_DIM, task.ACT_DIM)
     dev.attach_shared(shared)
     mass, fric = np.linspace(0.5, 2.0, n), np.ones(n)
     obs0, h0, _ = host.reset(n, 11, mass, fric)
-    dobs0, dh0, _ = dev.reset(n, 11, mass, fric)
-    rows = np.zeros((n, task.OBS_DIM + 1), np.float32)
-    drv.copy_to_host(rows, shared.obs_ptr)
-    np.testing.assert_array_equal(rows[:, :task.OBS_DIM], obs0)
+    dev.reset(n, 11, mass, fric)
+    np.testing.assert_array_equal(rows()[:, :od], obs0)
     rng = np.random.default_rng(5)
     for t in range(4):
-        a = rng.uniform(-1, 1, (n, task.ACT_DIM)).astype(np.float32)
+        a = rng.uniform(-1, 1, (n, ad)).astype(np.float32)
         if t == 2:
             a[3, 1] = np.nan
-        obs, height, success = host.step(np.where(np.isfinite(a), a, 0.0).astype(np.float32) if t < 2 else a)
-        drv.copy_from_host(shared.act_ptr, np.ascontiguousarray(a))
-        flags = dev.step_shared()
-        drv.copy_to_host(rows, shared.obs_ptr)
+        put_actions(a)
+        info = dev.step_shared()
+        flags, heights = info[:n], info[n:]
+        r = rows()
         if t < 2:
-            np.testing.assert_array_equal(rows[:, :task.OBS_DIM], obs)
-            np.testing.assert_array_equal(rows[:, task.OBS_DIM], height)
+            obs, height, success = host.step(a)
+            np.testing.assert_array_equal(r[:, :od], obs)
+            np.testing.assert_array_equal(r[:, od], height)
+            np.testing.assert_array_equal(heights, height)
             assert np.array_equal(flags, success + 2.0), (flags, success)
         else:
             # environment 3 stepped on zero actions and is invalid for the rest of the episode
-            assert flags[3] < 2 and np.all(rows[3] == 0.0)
+            assert flags[3] < 2 and np.all(r[3] == 0.0) and heights[3] == 0.0
             assert np.all(flags[np.arange(n) != 3] >= 2)

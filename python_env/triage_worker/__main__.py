@@ -112,8 +112,8 @@ def main(argv=None):
                         f"{None if phys.episode is None else phys.episode.n} and the device transport is "
                         f"{'on' if getattr(phys, 'shared', None) is not None else 'off'} (send RESET first)"
                     )
-                flags, dt = backends.timed(phys.step_shared)
-                protocol.write_frame(out, protocol.OBS_DEV, struct.pack("<IIf", n, phys.episode.step, dt), np.ascontiguousarray(flags, dtype="<f4"))
+                info, dt = backends.timed(phys.step_shared)
+                protocol.write_frame(out, protocol.OBS_DEV, struct.pack("<IIf", n, phys.episode.step, dt), np.ascontiguousarray(info, dtype="<f4"))
             elif kind == protocol.CLOSE:
                 protocol.write_frame(out, protocol.BYE)
                 return 0

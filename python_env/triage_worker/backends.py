@@ -239,7 +239,9 @@ class MjxBackend:
             max_h = jnp.maximum(max_h, packed[:, task.OBS_DIM].astype(max_h.dtype))
             success = valid & (max_h > task.SUCCESS_HEIGHT)
             flags = success.astype(jnp.float32) + 2.0 * valid.astype(jnp.float32)
-            return d, packed, max_h, valid, flags
+            # what crosses to the host on the device transport: the flags, then the heights
+            info = jnp.concatenate([flags, packed[:, task.OBS_DIM]])
+            return d, packed, max_h, valid, info
 
         self._step_shared = jax.jit(step_shared)
         self.shared = None
@@ -318,16 +320,17 @@ class MjxBackend:
 
     def step_shared(self):
         """One control step on the actions in the shared buffer; the observation rows go to the
-        shared buffer and only each environment's flags (1 success, 2 valid) to the host."""
+        shared buffer, and to the host only each environment's flags (1 success, 2 valid), then
+        its cube height (one float32 array of 2n)."""
         ep = self.episode
         if ep is None or self.shared is None:
             raise RuntimeError("step before reset" if ep is None else "no shared buffers")
-        self.shared.read_actions(self.act_in)
-        self.d, packed, self.max_h, self.valid, flags = self._step_shared(self.mb, self.d, self.act_in, self.target, self.max_h, self.valid)
-        flags.copy_to_host_async()
+        self.act_in = self.shared.read_actions(self.act_in)
+        self.d, packed, self.max_h, self.valid, info = self._step_shared(self.mb, self.d, self.act_in, self.target, self.max_h, self.valid)
+        info.copy_to_host_async()
         self.shared.write_obs_from(packed)
         ep.step += 1
-        return np.asarray(flags)
+        return np.asarray(info)
 
     def step(self, actions):
         ep = self.episode

@@ -152,10 +152,12 @@ class SharedBuffers:
 
     def read_actions(self, into):
         """The host's actions into the JAX array `into` (float32, `n x act_dim`), in place on the
-        card: the array was made for this and nothing else holds it; waits for the copy."""
+        card (the array was made for this and nothing else holds it), which it returns; waits
+        for the copy."""
         self.check(into.shape[0])
         self.drv.copy(device_pointer(into), self.act_ptr, into.nbytes)
         self.drv.sync()
+        return into
 
 
 def parse_buffers(spec):

@@ -11,8 +11,8 @@ worker -> host: HELLO (UTF-8 JSON handshake), OBS (u32 n, u32 step, f32 physics 
                 f32[n*obs] observations, f32[n] cube height, f32[n] success), BYE,
                 ERROR (UTF-8 message),
                 OBS_SHM (the OBS header only; the arrays are in the shared file),
-                OBS_DEV (the OBS header, then f32[n] flags: 1 success, 2 valid; the
-                observation rows and heights are in the host's GPU buffer).
+                OBS_DEV (the OBS header, then f32[n] flags: 1 success, 2 valid, then
+                f32[n] cube heights; the observation rows are in the host's GPU buffer).
 
 With `--shm PATH` (the `shm` transport) the host's file at PATH holds, as float32, the
 `n x act` actions, then the `n x obs` observations, `n` heights and `n` success flags; the host
