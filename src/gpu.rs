@@ -2610,25 +2610,72 @@ impl GpuBackend {
         Ok(exported)
     }
 
-    /// The shared buffers as plain device buffers, with no worker: tests write the worker's
-    /// rows with [`write_shared_obs`](Self::write_shared_obs) and read its actions back.
+    /// The shared buffers as plain device buffers, with no worker: a stand-in physics writes
+    /// the worker's rows and reads its actions through [`shared_tap`](Self::shared_tap).
     pub fn share_locally(&mut self) -> Result<()> {
         self.make_shared(false).map(|_| ())
     }
 
-    /// Writes observation rows `[o (obs_dim), height]` into the shared buffer, as the worker does.
-    pub fn write_shared_obs(&self, rows: &[f32]) -> Result<()> {
-        let io = self.shared.as_ref().ok_or_else(|| TriageError::Config("no shared buffers (share_locally first)".into()))?;
-        check_rows("shared observation rows", rows, self.spec.obs_dim + 1, rows.len() / (self.spec.obs_dim + 1), self.capacity)?;
-        self.queue.write_buffer(&io.phys, 0, bytemuck::cast_slice(rows));
+    /// The worker's side of the shared buffers, for a stand-in physics (tests); None before
+    /// they are made.
+    pub fn shared_tap(&self) -> Option<SharedTap> {
+        let io = self.shared.as_ref()?;
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("tap"),
+            size: io.act.size(),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim);
+        Some(SharedTap {
+            device: self.device.clone(),
+            queue: self.queue.clone(),
+            phys: io.phys.clone(),
+            act: io.act.clone(),
+            staging,
+            od,
+            ad,
+            capacity: self.capacity,
+        })
+    }
+}
+
+/// The physics' side of a backend's shared buffers, as the worker uses them: observation rows
+/// `[o (obs_dim), height]` in, the actions out (tests' stand-in physics).
+#[derive(Clone)]
+pub struct SharedTap {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    phys: wgpu::Buffer,
+    act: wgpu::Buffer,
+    staging: wgpu::Buffer,
+    od: usize,
+    ad: usize,
+    capacity: usize,
+}
+
+impl SharedTap {
+    /// Writes observation rows `[o (obs_dim), height]` into the shared buffer.
+    pub fn write_obs(&self, rows: &[f32]) -> Result<()> {
+        check_rows("shared observation rows", rows, self.od + 1, rows.len() / (self.od + 1), self.capacity)?;
+        self.queue.write_buffer(&self.phys, 0, bytemuck::cast_slice(rows));
+        self.queue.submit([]);
         Ok(())
     }
 
-    /// The `n x act_dim` actions the last shared step left for the worker.
-    pub fn read_shared_actions(&self, n: usize) -> Result<Vec<f32>> {
-        let io = self.shared.as_ref().ok_or_else(|| TriageError::Config("no shared buffers (share_locally first)".into()))?;
-        let mut v = vec![0.0; n * self.spec.act_dim];
-        self.run_and_read(|_| {}, &io.act, &mut v)?;
+    /// The `n x act_dim` actions the last shared step left for the physics.
+    pub fn read_actions(&self, n: usize) -> Result<Vec<f32>> {
+        if n > self.capacity {
+            return Err(TriageError::Capacity { requested: n, capacity: self.capacity });
+        }
+        let bytes = (n * self.ad * 4) as u64;
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("tap") });
+        enc.copy_buffer_to_buffer(&self.act, 0, &self.staging, 0, bytes);
+        self.queue.submit([enc.finish()]);
+        let slice = self.staging.slice(0..bytes);
+        map_for_reading(&self.device, &slice, false)?;
+        let v = bytemuck::cast_slice(&slice.get_mapped_range().map_err(|e| TriageError::Gpu(format!("readback: {e}")))?).to_vec();
+        self.staging.unmap();
         Ok(v)
     }
 }

@@ -1010,6 +1010,7 @@ fn gpu_shared_step_matches_the_uploaded_step() {
     let Some(mut upload) = common::gpu(spec.clone(), n) else { return };
     let mut cpu = triage::cpu::CpuBackend::new(spec.clone(), n).unwrap();
     shared.share_locally().unwrap();
+    let tap = shared.shared_tap().expect("made");
     let model = SensorModel { sigma: (0..od).map(|j| if j % 3 == 2 { 0.0 } else { rng.gen_range(0.01..0.2) }).collect() };
     let (mut noise_dev, mut noise_host) = (SensorNoise::new(model.clone(), 9, 40, n), SensorNoise::new(model, 9, 40, n));
     let (mut prev, mut act) = (vec![0.0; n * od], vec![0.0; n * ad]);
@@ -1020,7 +1021,7 @@ fn gpu_shared_step_matches_the_uploaded_step() {
         let clean = rows(&mut rng, n, od, 0.6);
         let heights = rows(&mut rng, n, 1, 0.2);
         let phys: Vec<f32> = (0..n).flat_map(|i| clean[i * od..(i + 1) * od].iter().copied().chain([heights[i]])).collect();
-        shared.write_shared_obs(&phys).unwrap();
+        tap.write_obs(&phys).unwrap();
         let recover = if t == 2 { GateRule::Never } else { GateRule::AleaAbove };
         let gates = Gates { recover, dampen: GateRule::EpisAbove, tau_alea: taus.0, tau_epis: taus.1, alpha: 0.3 };
         noise_dev.offsets(None, &mut off_raw).unwrap();
@@ -1046,7 +1047,7 @@ fn gpu_shared_step_matches_the_uploaded_step() {
         upload.step(&host, &mut b).unwrap();
         cpu.step(&host, &mut c).unwrap();
         assert_eq!(output_bits(&a), output_bits(&b), "step {t}: shared vs uploaded");
-        assert_eq!(shared.read_shared_actions(n).unwrap(), a.actions, "step {t}: the actions left for the worker");
+        assert_eq!(tap.read_actions(n).unwrap(), a.actions, "step {t}: the actions left for the worker");
         check_close(&format!("step {t} alea"), &a.alea, &c.alea, 2e-5, 1e-6);
         check_close(&format!("step {t} actions"), &a.actions, &c.actions, 1e-4, 1e-5);
         if t == 0 {

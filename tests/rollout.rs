@@ -1,0 +1,143 @@
+//! The closed loop on the device transport's path (observations in the GPU backend's shared
+//! buffer, actions left there, sensor offsets staged while the physics steps) against the same
+//! loop on the host's path, with a stand-in physics: the same decisions and records, to the bit.
+
+mod common;
+
+use rand::{Rng, SeedableRng};
+use triage::controller::{GateRule, Gates};
+use triage::gpu::SharedTap;
+use triage::model::{EngineSpec, SpecShape};
+use triage::rollout::{run_episodes, Condition, Recovery, TriageController};
+use triage::worker::{Handshake, Observation, Physics};
+use triage::Result;
+
+/// A deterministic toy dynamics on the host: o' = 0.9 o + 0.1 tanh(a) spread over the dims.
+/// With a tap it hands its observations over through the shared buffer (as the MJX worker does
+/// on the device transport) and takes its actions from there.
+struct Toy {
+    hello: Handshake,
+    tap: Option<SharedTap>,
+    state: Vec<f32>,
+    n: usize,
+    pending: Vec<f32>,
+}
+
+impl Toy {
+    fn new(tap: Option<SharedTap>) -> Self {
+        let hello: Handshake = serde_json::from_value(serde_json::json!({
+            "protocol": 3, "task": "toy", "backend": "toy", "threads": 1, "obs_dim": 36, "act_dim": 8,
+            "layout": [], "substeps": 1, "timestep": 0.02, "episode_steps": 10, "success_height": 0.3,
+            "action_scale": 1.0, "q_default": []
+        }))
+        .unwrap();
+        Toy { hello, tap, state: vec![], n: 0, pending: vec![] }
+    }
+
+    fn observe(&self, step: u32) -> Result<Observation> {
+        let n = self.n;
+        let height: Vec<f32> = (0..n).map(|i| self.state[i * 36 + 20]).collect();
+        let on_device = self.tap.is_some();
+        if let Some(tap) = &self.tap {
+            let rows: Vec<f32> = (0..n).flat_map(|i| self.state[i * 36..(i + 1) * 36].iter().copied().chain([height[i]])).collect();
+            tap.write_obs(&rows)?;
+        }
+        let success = height.iter().map(|h| *h > 0.3).collect();
+        // the device transport's observations after the reset stay on the device
+        let obs = if on_device && step > 0 { vec![] } else { self.state.clone() };
+        Ok(Observation { n, step, physics_seconds: 0.0, obs, height, success, valid: vec![true; n], on_device })
+    }
+
+    fn advance(&mut self, actions: &[f32]) {
+        for i in 0..self.n {
+            for j in 0..36 {
+                let a = actions[i * 8 + j % 8];
+                let s = &mut self.state[i * 36 + j];
+                *s = 0.9 * *s + 0.1 * a.tanh();
+            }
+        }
+    }
+}
+
+impl Physics for Toy {
+    fn info(&self) -> &Handshake {
+        &self.hello
+    }
+    fn reset(&mut self, seed: u64, mass_scale: &[f32], _friction_scale: &[f32]) -> Result<Observation> {
+        self.n = mass_scale.len();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        self.state = (0..self.n * 36).map(|_| rng.gen_range(-0.5..0.5)).collect();
+        self.observe(0)
+    }
+    fn send_step(&mut self, actions: &[f32]) -> Result<()> {
+        assert!(self.tap.is_none(), "the device path steps with send_step_shared");
+        self.pending = actions.to_vec();
+        Ok(())
+    }
+    fn send_step_shared(&mut self) -> Result<()> {
+        self.pending = self.tap.as_ref().expect("a tap").read_actions(self.n)?;
+        Ok(())
+    }
+    fn recv_step(&mut self) -> Result<Observation> {
+        let a = std::mem::take(&mut self.pending);
+        self.advance(&a);
+        self.observe(1)
+    }
+    fn invalid_count(&self) -> usize {
+        0
+    }
+}
+
+#[test]
+fn device_path_loop_gives_the_host_paths_decisions_and_records() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("device_path_loop"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let n = 48;
+    let Some(mut host_be) = common::gpu(spec.clone(), n) else { return };
+    let Some(mut dev_be) = common::gpu(spec.clone(), n) else { return };
+    dev_be.share_locally().unwrap();
+    let tap = dev_be.shared_tap().expect("made");
+    let cond = Condition::parse("compound").unwrap();
+    let seed = rng.gen();
+    // thresholds inside the scores' range, so that both gates fire and not everywhere
+    let mut probe = TriageController::new(&mut host_be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
+    run_episodes(&mut Toy::new(None), &mut probe, &cond, n, n, 3, seed, |_, _| {}).unwrap();
+    let median = |v: &[f32]| {
+        let mut s = v.to_vec();
+        s.sort_by(f32::total_cmp);
+        s[s.len() / 2]
+    };
+    let gates = Gates {
+        recover: GateRule::AleaAbove,
+        dampen: GateRule::EpisAbove,
+        tau_alea: median(&probe.record.alea),
+        tau_epis: median(&probe.record.epis),
+        alpha: 0.3,
+    };
+    drop(probe);
+    let run = |be: &mut dyn triage::ScoringBackend, tap: Option<SharedTap>| {
+        let mut ctl = TriageController::new(be, gates, Recovery::Oracle { samples: 3 });
+        ctl.keep_heights = 5;
+        // draws ahead on both paths (the device path then stages the offsets on the GPU)
+        ctl.draw_ahead = Some(true);
+        let o = run_episodes(&mut Toy::new(tap), &mut ctl, &cond, 2 * n, n, 6, seed, |_, _| {}).unwrap();
+        (o.successes, ctl.record.clone(), ctl.heights.clone())
+    };
+    let (hs, hr, hh) = run(&mut host_be, None);
+    let (ds, dr, dh) = run(&mut dev_be, Some(tap));
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(hs, ds, "successes");
+    assert_eq!((hr.steps, hr.recovered, hr.dampened), (dr.steps, dr.recovered, dr.dampened));
+    assert!(
+        hr.recovered > 0 && hr.dampened > 0 && hr.recovered < hr.steps,
+        "both gates fired, not everywhere: {} {} of {}",
+        hr.recovered,
+        hr.dampened,
+        hr.steps
+    );
+    assert_eq!(bits(&hr.alea), bits(&dr.alea), "alea");
+    assert_eq!(bits(&hr.epis), bits(&dr.epis), "epis");
+    assert_eq!(hh, dh, "the kept height trajectories");
+    assert_eq!(hh.len(), 5);
+    assert!(hh.iter().all(|h| h.len() == 6));
+}
