@@ -444,7 +444,9 @@ impl Worker {
         let dir = python_env_dir();
         let shared = match opts.transport {
             Transport::Device if export.is_none() => {
-                return Err(TriageError::Config("the device transport needs the GPU backend's shared buffers (spawn the worker with them)".into()))
+                return Err(TriageError::Config(
+                    "the device transport needs the GPU backend's shared buffers, which only evaluate and bench pipeline make (with --backend gpu): use --transport shm here".into(),
+                ))
             }
             Transport::Pipe | Transport::Device => None,
             Transport::Shm => match SharedFile::create() {
