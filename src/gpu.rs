@@ -2658,8 +2658,8 @@ impl SharedTap {
     /// Writes observation rows `[o (obs_dim), height]` into the shared buffer.
     pub fn write_obs(&self, rows: &[f32]) -> Result<()> {
         check_rows("shared observation rows", rows, self.od + 1, rows.len() / (self.od + 1), self.capacity)?;
+        // (applied before the queue's next submission: the backend's shared step)
         self.queue.write_buffer(&self.phys, 0, bytemuck::cast_slice(rows));
-        self.queue.submit([]);
         Ok(())
     }
 

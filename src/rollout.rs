@@ -397,6 +397,13 @@ impl TriageController<'_> {
         Ok(())
     }
 
+    /// Adds the backend's step since `t_score` to the step's timings (wall, device, host stages).
+    fn add_step_times(&mut self, t_score: std::time::Instant) {
+        self.score_s += t_score.elapsed().as_secs_f64();
+        self.device_s = self.device_s.zip(self.backend.last_device_seconds()).map(|(a, b)| a + b);
+        self.host_split = self.host_split.zip(self.backend.last_host_split()).map(|(a, b)| a + b);
+    }
+
     /// Adds the last step's scores and gates of the valid environments to the record.
     fn keep_record(&mut self, t: usize, valid: &[bool]) {
         let r = &mut self.record;
@@ -467,9 +474,7 @@ impl Controller for TriageController<'_> {
         };
         let t_score = std::time::Instant::now();
         self.backend.step(&input, &mut self.out)?;
-        self.score_s += t_score.elapsed().as_secs_f64();
-        self.device_s = self.device_s.zip(self.backend.last_device_seconds()).map(|(a, b)| a + b);
-        self.host_split = self.host_split.zip(self.backend.last_host_split()).map(|(a, b)| a + b);
+        self.add_step_times(t_score);
         for i in 0..n {
             let src = if self.out.recovered[i] { &self.rec } else { &self.raw };
             self.prev_used[i * od..(i + 1) * od].copy_from_slice(&src[i * od..(i + 1) * od]);
@@ -498,9 +503,7 @@ impl Controller for TriageController<'_> {
         let input = crate::backend::SharedStepInput { n, noise_raw: raw, noise_recovered: rec, has_prev: t > 0, gates: self.gates, staged };
         let t_score = std::time::Instant::now();
         self.backend.step_shared(&input, &mut self.out)?;
-        self.score_s += t_score.elapsed().as_secs_f64();
-        self.device_s = self.device_s.zip(self.backend.last_device_seconds()).map(|(a, b)| a + b);
-        self.host_split = self.host_split.zip(self.backend.last_host_split()).map(|(a, b)| a + b);
+        self.add_step_times(t_score);
         self.keep_record(t, valid);
         Ok(())
     }

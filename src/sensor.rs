@@ -145,6 +145,7 @@ impl SensorNoise {
             return Err(TriageError::Shape(format!("sensor model for {} environments of {dim} dims got {len} values", self.rngs.len())));
         }
         let vals = self.take(d)?;
+        // with k = 1 the factor is exactly 1.0, so corrupt's `s * z` keeps its bits
         let inv = 1.0 / k as f32;
         let m = self.noisy.len();
         for (row, z) in out.chunks_exact_mut(dim).zip(vals.chunks_exact(m)) {

@@ -106,11 +106,12 @@ def main(argv=None):
                 protocol.obs_frame(out, phys.episode.step, dt, obs, height, success, shared)
             elif kind == protocol.STEP_DEV:
                 n = protocol.parse_step_dev(payload)
-                if phys.episode is None or n != phys.episode.n or getattr(phys, "shared", None) is None:
+                on = getattr(phys, "shared", None) is not None
+                if phys.episode is None or n != phys.episode.n or not on:
                     raise protocol.ProtocolError(
                         f"STEP_DEV for {n} environments, but the episode has "
                         f"{None if phys.episode is None else phys.episode.n} and the device transport is "
-                        f"{'on' if getattr(phys, 'shared', None) is not None else 'off'} (send RESET first)"
+                        f"{'on' if on else 'off'} (send RESET first)"
                     )
                 info, dt = backends.timed(phys.step_shared)
                 protocol.write_frame(out, protocol.OBS_DEV, struct.pack("<IIf", n, phys.episode.step, dt), np.ascontiguousarray(info, dtype="<f4"))

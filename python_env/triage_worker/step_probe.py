@@ -101,22 +101,16 @@ def main(argv=None):
         from . import cuda_interop
 
         drv = cuda_interop.Driver()
-        act_bytes = args.n * task.ACT_DIM * 4
-        obs_bytes = args.n * (task.OBS_DIM + 1) * 4
         if np.dtype(dtype).itemsize != 4:
             raise SystemExit(f"MJX runs in {dtype}; the device transport carries float32")
-        src, dst = drv.alloc(act_bytes), drv.alloc(obs_bytes)
+        shared_bufs = cuda_interop.SharedBuffers.allocated(drv, args.n, task.OBS_DIM, task.ACT_DIM)
         # the stand-in for the host's buffer holds real actions (the state stays finite)
-        drv.copy(src, cuda_interop.device_pointer(dev_actions[0]), act_bytes)
+        drv.copy(shared_bufs.act_ptr, cuda_interop.device_pointer(dev_actions[0]), args.n * task.ACT_DIM * 4)
         act_in = jax.device_put(np.zeros((args.n, task.ACT_DIM), dtype))
-        act_ptr = cuda_interop.device_pointer(act_in)
 
         def shared(i):
-            drv.copy(act_ptr, src, act_bytes)
-            drv.sync()
-            b.d, packed = b._step(b.mb, b.d, act_in, b.target)
-            drv.copy(dst, cuda_interop.device_pointer(packed), obs_bytes)
-            drv.sync()
+            b.d, packed = b._step(b.mb, b.d, shared_bufs.read_actions(act_in), b.target)
+            shared_bufs.write_obs_from(packed)
 
         variants = {"worker": lambda i: worker(i, True), "on_device": on_device, "shared": shared}
         for r in range(args.rounds):
