@@ -91,6 +91,10 @@ pub trait ScoringBackend {
     /// One fused control step (DESIGN.md steps 2 to 7): scores, gates, observation selection,
     /// policy and dampening.
     fn step(&mut self, input: &StepInput<'_>, out: &mut StepOutput) -> Result<()>;
+    /// Encodes the work of a coming [`step`](Self::step) (`shared`: [`step_shared`](Self::step_shared))
+    /// of `n` environments now, while the physics runs, so that the step only submits it; a step
+    /// of another kind encodes its own (GPU; nothing on the CPU). Results are the same either way.
+    fn prepare_step(&mut self, _n: usize, _has_prev: bool, _shared: bool) {}
     /// Bytes of device buffers the backend holds (0 for the CPU).
     fn device_bytes(&self) -> u64 {
         0

@@ -160,6 +160,10 @@ pub struct GpuOptions {
     /// call, one host core busy while the GPU works): 42 us instead of 70 us for an empty call on
     /// an H100.
     pub spin_wait: bool,
+    /// Encode each step's work when the step is called, not ahead while the physics runs
+    /// ([`prepare_step`](ScoringBackend::prepare_step) then does nothing): the build before
+    /// stop 44, kept for comparison in benchmarks. Same results either way.
+    pub encode_late: bool,
     /// At most this many workgroups per dispatch of the score and gate kernels, which then
     /// stride through the batch (default 65535, Vulkan's guaranteed minimum; the tests lower it
     /// to exercise the stride).
@@ -982,6 +986,14 @@ struct FusedPass {
     members: u32,
 }
 
+/// A step's work encoded and not yet submitted: its command buffer, the bytes of data it copies
+/// to staging and the timestamps after them.
+struct Encoded {
+    commands: wgpu::CommandBuffer,
+    bytes: u64,
+    stamps: u32,
+}
+
 /// One MLP's dispatches: one per layer (per chunk of members), or the whole MLP fused.
 enum MlpPasses {
     Layers(Vec<LayerPass>),
@@ -1347,6 +1359,7 @@ pub struct GpuBackend {
     auto_vec4_rows: usize,
     checked: bool,
     spin_wait: bool,
+    encode_late: bool,
     split_head: bool,
     /// The shader-build choices that differ from the defaults, for the name.
     build_note: String,
@@ -1354,6 +1367,9 @@ pub struct GpuBackend {
     profile: bool,
     /// With `profile`: the labels of the current call's dispatches, then their device times.
     marks: std::cell::RefCell<Vec<String>>,
+    /// The next step's work encoded ahead ([`prepare_step`](ScoringBackend::prepare_step)), with
+    /// the (n, has_prev, shared) it was encoded for.
+    ahead: Option<((usize, bool, bool), Encoded)>,
     last_profile: std::cell::RefCell<Vec<(String, f64)>>,
     host_in: Vec<f32>,
     weight_bytes: u64,
@@ -2073,6 +2089,7 @@ impl GpuBackend {
             auto_vec4_rows: opts.auto_vec4_rows.unwrap_or(AUTO_VEC4_ROWS),
             checked: opts.checked_shaders,
             spin_wait: opts.spin_wait,
+            encode_late: opts.encode_late,
             split_head: opts.split_head,
             build_note: [
                 (vec4_k != VEC4_K_STEP).then(|| format!(", vec4 k-step {vec4_k}")),
@@ -2104,6 +2121,7 @@ impl GpuBackend {
             // (new() refused `profile` above unless the adapter has timestamps)
             profile: opts.profile,
             marks: Default::default(),
+            ahead: None,
             last_profile: Default::default(),
             host_in: Vec::with_capacity(cap * (od + ad)),
             weight_bytes,
@@ -2294,8 +2312,16 @@ impl GpuBackend {
     /// back side by side in the one staging buffer (their total within its size).
     fn run_and_read_parts(&self, encode: impl FnOnce(&mut wgpu::ComputePass<'_>), parts: &mut [(&wgpu::Buffer, &mut [f32])]) -> Result<()> {
         let t_submit = std::time::Instant::now();
+        let srcs: Vec<(&wgpu::Buffer, u64)> = parts.iter().map(|(b, d)| (*b, (d.len() * 4) as u64)).collect();
+        let encoded = self.encode_with_readback(encode, &srcs);
+        self.submit_and_read(encoded, t_submit, parts)
+    }
+
+    /// `encode`'s pass and the copies of the leading `len` bytes of each source buffer to
+    /// staging (with the timestamps after them), as a command buffer not yet submitted.
+    fn encode_with_readback(&self, encode: impl FnOnce(&mut wgpu::ComputePass<'_>), srcs: &[(&wgpu::Buffer, u64)]) -> Encoded {
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
-        let bytes: u64 = parts.iter().map(|(_, d)| (d.len() * 4) as u64).sum();
+        let bytes: u64 = srcs.iter().map(|(_, len)| len).sum();
         // the timestamps travel in the same readback, after the data
         let timer = self.timer.as_ref().filter(|_| bytes > 0);
         let ts_off = bytes.div_ceil(8) * 8;
@@ -2314,20 +2340,30 @@ impl GpuBackend {
             encode(&mut pass);
         }
         let mut at = 0;
-        for (src, dst) in parts.iter() {
-            let len = (dst.len() * 4) as u64;
-            if len > 0 {
-                enc.copy_buffer_to_buffer(src, 0, &self.staging, at, len);
+        for (src, len) in srcs {
+            if *len > 0 {
+                enc.copy_buffer_to_buffer(src, 0, &self.staging, at, *len);
             }
             at += len;
         }
         let stamps = if self.profile { self.marks.borrow().len() as u32 + 1 } else { 2 };
-        let stamp_bytes = stamps as u64 * 8;
         if let Some(t) = timer {
             enc.resolve_query_set(&t.set, 0..stamps, &t.resolve, 0);
-            enc.copy_buffer_to_buffer(&t.resolve, 0, &self.staging, ts_off, stamp_bytes);
+            enc.copy_buffer_to_buffer(&t.resolve, 0, &self.staging, ts_off, stamps as u64 * 8);
         }
-        self.queue.submit([enc.finish()]);
+        Encoded { commands: enc.finish(), bytes, stamps }
+    }
+
+    /// Submits `encoded` (after the queue's pending writes) and reads its staged values into
+    /// `parts` (their lengths those it was encoded with); `t_submit`: when this call's host
+    /// work began, for the host split.
+    fn submit_and_read(&self, encoded: Encoded, t_submit: std::time::Instant, parts: &mut [(&wgpu::Buffer, &mut [f32])]) -> Result<()> {
+        let Encoded { commands, bytes, stamps } = encoded;
+        debug_assert_eq!(bytes, parts.iter().map(|(_, d)| (d.len() * 4) as u64).sum::<u64>());
+        let timer = self.timer.as_ref().filter(|_| bytes > 0);
+        let ts_off = bytes.div_ceil(8) * 8;
+        let stamp_bytes = stamps as u64 * 8;
+        self.queue.submit([commands]);
         let t_wait = std::time::Instant::now();
         if bytes == 0 {
             return Ok(());
@@ -2391,8 +2427,9 @@ impl ScoringBackend for GpuBackend {
         };
         let checks = if self.checked { ", checked shaders" } else { "" };
         let spin = if self.spin_wait { ", spin wait" } else { "" };
+        let late = if self.encode_late { ", encoded on call" } else { "" };
         let head = if self.split_head { ", split head" } else { "" };
-        format!("gpu ({}{tiles}{checks}{spin}{head}{})", self.adapter, self.build_note)
+        format!("gpu ({}{tiles}{checks}{spin}{late}{head}{})", self.adapter, self.build_note)
     }
 
     fn spec(&self) -> &EngineSpec {
@@ -2484,6 +2521,15 @@ impl ScoringBackend for GpuBackend {
         self.run_step(n, input.has_prev, false, upload_s, out)
     }
 
+    fn prepare_step(&mut self, n: usize, has_prev: bool, shared: bool) {
+        // profiling labels each dispatch as it is encoded, for the step that reads them back
+        if self.encode_late || self.profile || n == 0 || n > self.capacity {
+            return;
+        }
+        let shared = shared && self.shared.is_some();
+        self.ahead = Some(((n, has_prev, shared), self.encode_step(n, has_prev, shared)));
+    }
+
     fn share_with_physics(&mut self) -> Result<crate::interop::SharedExport> {
         self.make_shared(true)?.ok_or_else(|| TriageError::Gpu("the shared buffers were made without an export".into()))
     }
@@ -2536,34 +2582,47 @@ impl ScoringBackend for GpuBackend {
 }
 
 impl GpuBackend {
-    /// The fused step's dispatches after its uploads, its readback and unpacking into `out`;
-    /// `shared`: the observation comes from the buffer shared with the physics (`sense`) and
-    /// the actions go back to it (`emit`).
-    fn run_step(&mut self, n: usize, has_prev: bool, shared: bool, upload_s: f64, out: &mut StepOutput) -> Result<()> {
-        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim);
-        let stride = 3 + ad;
-        let mut packed = std::mem::take(&mut self.host_in);
-        packed.resize(n * stride, 0.0);
+    /// The fused step's dispatches for `n` environments (the ensemble where `has_prev`; the
+    /// `sense` and `emit` kernels where `shared`) and the readback of its packed results.
+    fn encode_step(&self, n: usize, has_prev: bool, shared: bool) -> Encoded {
         let io = self.shared.as_ref().filter(|_| shared);
-        let res = self.run_and_read(
+        let bytes = (n * (3 + self.spec.act_dim) * 4) as u64;
+        self.encode_with_readback(
             |p| {
                 if let Some(io) = io {
-                    self.encode_linear(p, (&io.sense, &io.sense_bind, "sense"), n * od, LINEAR_GROUP);
+                    self.encode_linear(p, (&io.sense, &io.sense_bind, "sense"), n * self.spec.obs_dim, LINEAR_GROUP);
                 }
                 self.encode_mahalanobis(p, n);
                 if has_prev {
                     self.encode_ensemble(p, n, false);
                 }
-                self.encode_linear(p, (&self.select, &self.select_bind, "select"), n * od, LINEAR_GROUP);
+                self.encode_linear(p, (&self.select, &self.select_bind, "select"), n * self.spec.obs_dim, LINEAR_GROUP);
                 self.encode_dense(p, &self.pol_passes_used, n, "policy");
-                self.encode_linear(p, (&self.finalize, &self.finalize_bind, "finalize"), n * (od + ad), LINEAR_GROUP);
+                self.encode_linear(p, (&self.finalize, &self.finalize_bind, "finalize"), n * (self.spec.obs_dim + self.spec.act_dim), LINEAR_GROUP);
                 if let Some(io) = io {
-                    self.encode_linear(p, (&io.emit, &io.emit_bind, "emit"), n * ad, LINEAR_GROUP);
+                    self.encode_linear(p, (&io.emit, &io.emit_bind, "emit"), n * self.spec.act_dim, LINEAR_GROUP);
                 }
             },
-            &self.out,
-            &mut packed,
-        );
+            &[(&self.out, bytes)],
+        )
+    }
+
+    /// The fused step's dispatches after its uploads, its readback and unpacking into `out`;
+    /// `shared`: the observation comes from the buffer shared with the physics (`sense`) and
+    /// the actions go back to it (`emit`).
+    fn run_step(&mut self, n: usize, has_prev: bool, shared: bool, upload_s: f64, out: &mut StepOutput) -> Result<()> {
+        let ad = self.spec.act_dim;
+        let stride = 3 + ad;
+        let mut packed = std::mem::take(&mut self.host_in);
+        packed.resize(n * stride, 0.0);
+        let shared = shared && self.shared.is_some();
+        let t_submit = std::time::Instant::now();
+        // the step's work as encoded ahead (`prepare_step`) where it was for this step
+        let encoded = match self.ahead.take() {
+            Some((key, e)) if key == (n, has_prev, shared) => e,
+            _ => self.encode_step(n, has_prev, shared),
+        };
+        let res = self.submit_and_read(encoded, t_submit, &mut [(&self.out, &mut packed[..])]);
         let t_unpack = std::time::Instant::now();
         if res.is_ok() {
             out.resize(n, ad);
@@ -2590,6 +2649,8 @@ impl GpuBackend {
     /// the worker's place ([`share_locally`](Self::share_locally)).
     fn make_shared(&mut self, export: bool) -> Result<Option<crate::interop::SharedExport>> {
         use crate::interop;
+        // work encoded ahead names the buffers replaced here
+        self.ahead = None;
         let (cap, od, ad) = (self.capacity, self.spec.obs_dim, self.spec.act_dim);
         let limits = self.device.limits();
         let (phys_bytes, act_bytes) = ((cap * (od + 1) * 4) as u64, (cap * ad * 4) as u64);

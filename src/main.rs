@@ -240,6 +240,11 @@ struct GpuArgs {
     /// on an H100, off by default because it takes a core from the CPU backend and the worker.
     #[arg(long, default_value_t = false)]
     spin_wait: bool,
+    /// Encode each step's GPU work when the step is called, not ahead while the worker steps the
+    /// physics (the build before stop 44, for comparison): the same results, with the encoding's
+    /// host time (0.15-0.23 ms a step with lavapipe on a 2-core machine) back on the loop's path
+    #[arg(long, default_value_t = false)]
+    encode_late: bool,
     /// A GPU timestamp after every dispatch: `bench kernels` then adds each dispatch's device
     /// time in the step (needs timestamps inside passes; Vulkan adapters usually have them).
     /// Each timestamp adds about 7 us of device time on an H100.
@@ -361,6 +366,7 @@ impl GpuArgs {
             pci_bus_id: None,
             checked_shaders: self.checked_shaders,
             spin_wait: self.spin_wait,
+            encode_late: self.encode_late,
             max_groups: None,
             profile: self.profile,
             split_head: self.split_head,

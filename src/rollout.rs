@@ -70,7 +70,8 @@ pub trait Controller {
     /// The batch's last observation, after its last step.
     fn end(&mut self, _obs_phys: &[f32], _valid: &[bool]) {}
     /// Called while the physics of the next step runs: take that step's sensor draws now
-    /// ([`SensorNoise::draw_ahead`]), so that `act` only adds them. Same bits either way.
+    /// ([`SensorNoise::draw_ahead`]), so that `act` only adds them, and have the backend encode
+    /// that step's work ([`ScoringBackend::prepare_step`]). Same bits either way.
     /// `physics_on_host_cores`: the physics runs on this host's cores (the draws would slow it).
     fn draw_ahead(&mut self, _noise: &mut SensorNoise, _physics_on_host_cores: bool) {}
 }
@@ -509,6 +510,9 @@ impl Controller for TriageController<'_> {
     }
 
     fn draw_ahead(&mut self, noise: &mut SensorNoise, physics_on_host_cores: bool) {
+        // the next step's work encoded now, off the loop's path (the GPU's; nothing on the CPU)
+        let n = self.on_device.unwrap_or(self.raw.len() / self.backend.spec().obs_dim.max(1));
+        self.backend.prepare_step(n, true, self.on_device.is_some());
         if !draws_ahead(self.draw_ahead, physics_on_host_cores) {
             return;
         }

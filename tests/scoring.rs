@@ -499,6 +499,13 @@ fn gpu_loop_with_the_previous_step_kept_on_the_device() {
             let mut e = vec![0.0; n];
             carry.epistemic(&raws[0], &act, &raws[1], &mut e, None).unwrap();
         }
+        // odd steps are encoded ahead (as the loop does while the physics runs); step 4's is
+        // encoded for another batch size, and must be left unused
+        if t % 2 == 1 {
+            carry.prepare_step(n, t > 0, false);
+        } else if t == 4 {
+            carry.prepare_step(n - 1, true, false);
+        }
         let t0 = std::time::Instant::now();
         carry.step(&input(t > 0), &mut a).unwrap();
         let wall = t0.elapsed().as_secs_f64();
@@ -1010,8 +1017,10 @@ fn gpu_shared_step_matches_the_uploaded_step() {
     let Some(mut upload) = common::gpu(spec.clone(), n) else { return };
     let mut cpu = triage::cpu::CpuBackend::new(spec.clone(), n).unwrap();
     shared.share_locally().unwrap();
-    // made again (as for a second worker): the earlier buffers are replaced and counted once
+    // made again (as for a second worker): the earlier buffers are replaced and counted once,
+    // and work encoded ahead for them is not used
     let bytes = shared.memory().1;
+    shared.prepare_step(n, false, true);
     shared.share_locally().unwrap();
     assert_eq!(shared.memory().1, bytes, "the shared buffers' bytes were counted twice");
     let tap = shared.shared_tap().expect("made");
@@ -1044,6 +1053,7 @@ fn gpu_shared_step_matches_the_uploaded_step() {
         let staged = t % 2 == 1;
         if staged {
             shared.stage_sensor_offsets(n, &off_raw, &off_rec).unwrap();
+            shared.prepare_step(n, t > 0, true);
         }
         let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_rec, has_prev: t > 0, gates, staged };
         shared.step_shared(&input, &mut a).unwrap();
