@@ -86,6 +86,10 @@
 #       then ROUNDS (default 1) rounds of the loop as it is, with --draw-ahead false, with the
 #       worker on two cores (with their hyperthread siblings) and the host on the rest (taskset),
 #       and the JAX reference (RATIO_REF=0 skips it); CPU_XLA_FLAGS, where given, go to all
+#   source .device/env.sh && bash scripts/bench-gpu.sh encode    "$OUT"
+#       the GPU step's work encoded ahead while the physics runs (the default) against
+#       --encode-late: ROUNDS (default 2) alternating rounds at RATIO_N (default 4096) of the loop
+#       on the device transport both ways, the JAX reference after round 1 (RATIO_REF=0 skips it)
 #   source .device/env.sh && bash scripts/bench-gpu.sh device    "$OUT"
 #       issue 7's device transport (the observation and actions in Vulkan buffers the MJX
 #       worker maps through CUDA): first its checks on this card (DEVICE_TESTS=0 skips them:
@@ -130,7 +134,7 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|act|repeat|step|graphs|cpu|early|device|mps|first|scaling"
+parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|act|repeat|step|graphs|cpu|encode|early|device|mps|first|scaling"
 part=${1:?usage: bench-gpu.sh $parts OUT}
 out=${2:?usage: bench-gpu.sh $parts OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
@@ -474,6 +478,19 @@ PY
       pack
       if [ "${RATIO_REF:-1}" = 1 ]; then
         jax_reference "cpu-reference-r$i" "$n"
+        pack
+      fi
+    done
+    ;;
+  encode)
+    n=${RATIO_N:-4096}
+    for i in $(seq 1 "${ROUNDS:-2}"); do
+      engine_loop "encode-ahead-r$i" "$n" --spin-wait --transport device
+      pack
+      engine_loop "encode-late-r$i" "$n" --spin-wait --transport device --encode-late
+      pack
+      if [ "$i" = 1 ] && [ "${RATIO_REF:-1}" = 1 ]; then
+        jax_reference "encode-reference" "$n"
         pack
       fi
     done
