@@ -472,9 +472,13 @@ PY
       pack
       engine_loop "cpu-nodraw-r$i" "$n" --spin-wait --transport device --draw-ahead false
       pack
-      loop_prefix=(taskset -c "$host_cpus")
-      TRIAGE_PYTHON=$pinned_py engine_loop "cpu-pinned-r$i" "$n" --spin-wait --transport device
-      loop_prefix=()
+      if [ -n "$host_cpus" ]; then
+        loop_prefix=(taskset -c "$host_cpus")
+        TRIAGE_PYTHON=$pinned_py engine_loop "cpu-pinned-r$i" "$n" --spin-wait --transport device
+        loop_prefix=()
+      else
+        echo "== cpu-pinned-r$i: skipped: two cores with their siblings leave no CPU for the host here" | tee "$out/cpu-pinned-r$i.log"
+      fi
       pack
       if [ "${RATIO_REF:-1}" = 1 ]; then
         jax_reference "cpu-reference-r$i" "$n"
