@@ -55,12 +55,15 @@ def main(argv=None):
     dtype = b.d.qpos.dtype
     host_actions = [rng.uniform(-1, 1, (args.n, task.ACT_DIM)).astype(np.float32) for _ in range(8)]
     dev_actions = [jnp.asarray(a, dtype=dtype) for a in host_actions]
-    # two steps before timing: the first step's output differs from the reset state in its
-    # arrays' weak types, so the second compiles again (as in jax_reference)
+    # two steps of each program before timing (the probe's own step, and the worker's, which
+    # `worker` times): the first step's output differs from the reset state in its arrays' weak
+    # types, so the second compiles again (as in jax_reference)
     t0 = time.perf_counter()
     for i in range(2):
         b.d, packed = b._step(b.mb, b.d, dev_actions[i], b.target)
     np.asarray(packed)
+    for i in range(2):
+        b.step(host_actions[i])
     results = {"n": args.n, "steps": args.steps, "device": str(jax.devices()[0]), "jax": jax.__version__,
                "xla_flags": os.environ.get("XLA_FLAGS", ""), "reset_s": reset_s, "compile_s": time.perf_counter() - t0, "rounds": []}
 
