@@ -91,6 +91,12 @@ const COOP_K: usize = 16;
 const COOP_HEAD_ROWS: u32 = 128;
 const COOP_HEAD_MAX_QUADS: usize = 12;
 const SHALLOW_MAX_K: usize = 48;
+/// Floats of one environment's record in the step's packed output: alea, epis, the gate flags,
+/// then a' (`act_dim`).
+const fn packed_row(act_dim: usize) -> usize {
+    3 + act_dim
+}
+
 /// Workgroup memory of the 128 x 128 vec4 kernel built at a k-step of `k` with `sets` sets of
 /// tiles (`wa` and `wb` in `dense.wgsl`: 33 and 32 vec4s per k row and set). At k 16 or with two
 /// sets it is a little over WebGPU's guaranteed 16 KiB.
@@ -1604,7 +1610,7 @@ impl GpuBackend {
             whiten_off,
             g_mult_off,
             ens_stride: (cap * a) as u32,
-            out_stride: (3 + ad) as u32,
+            out_stride: packed_row(ad) as u32,
             ..Default::default()
         };
 
@@ -1719,10 +1725,10 @@ impl GpuBackend {
         let epis = mk("epis", cap)?;
         let flags = mk("flags", cap)?;
         let pred = mk("pred", cap * a)?;
-        let out = mk("out", cap * (3 + ad))?;
+        let out = mk("out", cap * packed_row(ad))?;
         // the largest readback (the step's packed output, or the prediction with the epistemic
         // score), then room for the two timestamps at an 8-byte boundary
-        let staging_bytes = (cap * (3 + ad).max(a + 1)) as u64 * 4 + 8 + timer.as_ref().map_or(TIMESTAMP_BYTES, |t| t.bytes);
+        let staging_bytes = (cap * packed_row(ad).max(a + 1)) as u64 * 4 + 8 + timer.as_ref().map_or(TIMESTAMP_BYTES, |t| t.bytes);
         buffer_bytes.set(buffer_bytes.get() + staging_bytes);
         let staging = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("staging"),
@@ -2586,7 +2592,7 @@ impl GpuBackend {
     /// `sense` and `emit` kernels where `shared`) and the readback of its packed results.
     fn encode_step(&self, n: usize, has_prev: bool, shared: bool) -> Encoded {
         let io = self.shared.as_ref().filter(|_| shared);
-        let bytes = (n * (3 + self.spec.act_dim) * 4) as u64;
+        let bytes = (n * packed_row(self.spec.act_dim) * 4) as u64;
         self.encode_with_readback(
             |p| {
                 if let Some(io) = io {
@@ -2612,7 +2618,7 @@ impl GpuBackend {
     /// the actions go back to it (`emit`).
     fn run_step(&mut self, n: usize, has_prev: bool, shared: bool, upload_s: f64, out: &mut StepOutput) -> Result<()> {
         let ad = self.spec.act_dim;
-        let stride = 3 + ad;
+        let stride = packed_row(ad);
         let mut packed = std::mem::take(&mut self.host_in);
         packed.resize(n * stride, 0.0);
         let shared = shared && self.shared.is_some();

@@ -241,8 +241,9 @@ struct GpuArgs {
     #[arg(long, default_value_t = false)]
     spin_wait: bool,
     /// Encode each step's GPU work when the step is called, not ahead while the worker steps the
-    /// physics (the build before stop 44, for comparison): the same results, with the encoding's
-    /// host time (0.15-0.23 ms a step with lavapipe on a 2-core machine) back on the loop's path
+    /// physics (the build before stop 44, for comparison): the same results, with the encoding
+    /// back on the loop's path (on an H100, submitting took 0.21-0.24 ms a step this way against
+    /// 0.10-0.11 encoded ahead)
     #[arg(long, default_value_t = false)]
     encode_late: bool,
     /// A GPU timestamp after every dispatch: `bench kernels` then adds each dispatch's device
