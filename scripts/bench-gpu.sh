@@ -90,6 +90,22 @@
 #       the GPU step's work encoded ahead while the physics runs (the default) against
 #       --encode-late: ROUNDS (default 2) alternating rounds at RATIO_N (default 4096) of the loop
 #       on the device transport both ways, the JAX reference after round 1 (RATIO_REF=0 skips it)
+#   source .device/env.sh && bash scripts/bench-gpu.sh ahead     "$OUT"
+#       the MJX worker's first substep's state part run ahead, while the host scores
+#       (TRIAGE_MJX_STATE_AHEAD=1; measured slower in stop 45, so not the default), against the
+#       whole step (TRIAGE_MJX_STATE_AHEAD=0): first the step probe's
+#       --split variants at RATIO_N (default 4096; AHEAD_PROBE=0 skips it: PROBE_STEPS steps a
+#       block, PROBE_ROUNDS rounds, default 4), then ROUNDS (default 2) alternating rounds of the
+#       loop on the device transport both ways, the JAX reference after round 1 and after the
+#       last (RATIO_REF=0 skips it); AHEAD_FIRST=0 runs the whole step first in each round
+#   source .device/env.sh && bash scripts/bench-gpu.sh calls     "$OUT"
+#       how the MJX worker calls its step: first the step probe's --calls variants at RATIO_N
+#       (default 4096; CALLS_PROBE=0 skips it; PROBE_STEPS steps a block, PROBE_ROUNDS rounds,
+#       default 4), then ROUNDS (default 1) rounds of the loop on the device transport with the
+#       model's unbatched fields as constants and the state donated (CALLS_ON, default
+#       "TRIAGE_MJX_MODEL_CONSTANT=1 TRIAGE_MJX_DONATE=1") and without (CALLS_OFF, default both
+#       0), then the JAX reference as it is and with --model-constant (REF_PLAIN=0 and
+#       REF_CONSTANT=0 skip them; RATIO_REF=0 both)
 #   source .device/env.sh && bash scripts/bench-gpu.sh device    "$OUT"
 #       issue 7's device transport (the observation and actions in Vulkan buffers the MJX
 #       worker maps through CUDA): first its checks on this card (DEVICE_TESTS=0 skips them:
@@ -134,7 +150,7 @@
 # Every step writes <name>.log, and JSON where it makes rows, under OUT; a failing step is
 # reported and the next one still runs.
 set -uo pipefail
-parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|act|repeat|step|graphs|cpu|encode|early|device|mps|first|scaling"
+parts="engine|kernels|loop|reference|ratio|versus|probe|variants|memory|ab|tensor|act|repeat|step|graphs|cpu|encode|ahead|calls|early|device|mps|first|scaling"
 part=${1:?usage: bench-gpu.sh $parts OUT}
 out=${2:?usage: bench-gpu.sh $parts OUT}
 triage=${TRIAGE_BIN:-target/release/triage}
@@ -496,6 +512,46 @@ PY
       if [ "$i" = 1 ] && [ "${RATIO_REF:-1}" = 1 ]; then
         jax_reference "encode-reference" "$n"
         pack
+      fi
+    done
+    ;;
+  ahead)
+    n=${RATIO_N:-4096}
+    if [ "${AHEAD_PROBE:-1}" = 1 ]; then
+      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run ahead-probe "$TRIAGE_PYTHON" -m triage_worker.step_probe --split --n "$n" --rounds "${PROBE_ROUNDS:-4}" --steps "${PROBE_STEPS:-30}" --json "$out/ahead-probe.json"
+      pack
+    fi
+    rounds=${ROUNDS:-2}
+    order="1 0"
+    [ "${AHEAD_FIRST:-1}" = 1 ] || order="0 1"
+    for i in $(seq 1 "$rounds"); do
+      for a in $order; do
+        if [ "$a" = 1 ]; then v=ahead; else v=whole; fi
+        TRIAGE_MJX_STATE_AHEAD=$a engine_loop "ahead-$v-r$i" "$n" --spin-wait --transport device
+        pack
+      done
+      if [ "${RATIO_REF:-1}" = 1 ] && { [ "$i" = 1 ] || [ "$i" = "$rounds" ]; }; then
+        jax_reference "ahead-reference-r$i" "$n"
+        pack
+      fi
+    done
+    ;;
+  calls)
+    n=${RATIO_N:-4096}
+    if [ "${CALLS_PROBE:-1}" = 1 ]; then
+      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run calls-probe "$TRIAGE_PYTHON" -m triage_worker.step_probe --calls --n "$n" --rounds "${PROBE_ROUNDS:-4}" --steps "${PROBE_STEPS:-30}" --json "$out/calls-probe.json"
+      pack
+    fi
+    read -r -a on_env <<<"${CALLS_ON:-TRIAGE_MJX_MODEL_CONSTANT=1 TRIAGE_MJX_DONATE=1}"
+    read -r -a off_env <<<"${CALLS_OFF:-TRIAGE_MJX_MODEL_CONSTANT=0 TRIAGE_MJX_DONATE=0}"
+    for i in $(seq 1 "${ROUNDS:-1}"); do
+      (export "${on_env[@]}" && engine_loop "calls-on-r$i" "$n" --spin-wait --transport device)
+      pack
+      (export "${off_env[@]}" && engine_loop "calls-off-r$i" "$n" --spin-wait --transport device)
+      pack
+      if [ "${RATIO_REF:-1}" = 1 ]; then
+        [ "${REF_PLAIN:-1}" = 1 ] && jax_reference "calls-reference-r$i" "$n" && pack
+        [ "${REF_CONSTANT:-1}" = 1 ] && jax_reference "calls-reference-constant-r$i" "$n" --model-constant && pack
       fi
     done
     ;;

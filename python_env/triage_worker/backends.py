@@ -5,6 +5,7 @@ Both keep the episode's bookkeeping (target command, previous action, highest cu
 """
 
 import os
+import sys
 import time
 
 import mujoco
@@ -136,6 +137,9 @@ class MujocoBackend:
     def threads(self):
         return self.batch.nthread if self.batch is not None else self.nthread
 
+    def prepare(self):
+        """Nothing to queue ahead: mujoco.batch steps whole (see MjxBackend.prepare)."""
+
     def reset(self, n, seed, mass_scale, friction_scale):
         mass_scale, friction_scale = _check_scales(n, mass_scale, friction_scale)
         if self.batch is None or self.batch.nsim != n:
@@ -183,6 +187,76 @@ class MujocoBackend:
         return self.batch.expanded(name)
 
 
+def split_step():
+    """MJX's step (its JAX implementation, as `mujoco.mjx.step` runs it) in two parts:
+    `state_part(m, d)`, which depends on the positions and velocities alone (kinematics, the
+    mass matrix and its factor, collisions, constraints, passive and bias forces, the position
+    and velocity sensors), and `action_part(m, d)`, the rest from the actuation on (the
+    constraint solver and the integrator). `action_part(m, state_part(m, d))` is `mjx.step(m, d)`
+    where `d.ctrl` is set in between, so the first part can run before the actions are known.
+    None where this MJX lacks the pieces (then the step is not split)."""
+    try:
+        from mujoco.mjx._src import forward as fw
+        from mujoco.mjx._src import sensor, solver
+        from mujoco.mjx._src.types import IntegratorType
+    except ImportError:
+        return None
+    integrate = {IntegratorType.EULER: fw.euler, IntegratorType.RK4: fw.rungekutta4, IntegratorType.IMPLICITFAST: fw.implicit}
+
+    def state_part(m, d):
+        d = fw.fwd_position(m, d)
+        d = sensor.sensor_pos(m, d)
+        d = fw.fwd_velocity(m, d)
+        return sensor.sensor_vel(m, d)
+
+    def action_part(m, d):
+        # the order of mjx.forward from the actuation on, then mjx.step's integrator
+        d = fw.fwd_actuation(m, d)
+        d = fw.fwd_acceleration(m, d)
+        if d._impl.efc_J.size == 0:
+            d = d.replace(qacc=d.qacc_smooth)
+        else:
+            d = solver.solve(m, d)
+            d = sensor.sensor_acc(m, d)
+        if m.opt.integrator not in integrate:
+            raise NotImplementedError(f"integrator {m.opt.integrator} not implemented")
+        return integrate[m.opt.integrator](m, d)
+
+    return state_part, action_part
+
+
+def _observed_steps(jnp, stepped):
+    """The worker's two programs around a batched control step `stepped(m, d, actions)`:
+    step_and_observe(m, d, actions, target) -> (d, packed rows) and the device transport's
+    step_shared(m, d, actions, target, max_h, valid) -> (d, packed, max_h, valid, info)."""
+
+    def step_and_observe(m, d, actions, target):
+        # the observation and the cube height assembled on the device, in one array, so
+        # that one transfer brings them to the host (not qpos and qvel, then numpy)
+        d = stepped(m, d, actions)
+        obs = task.assemble_obs(jnp, d.qpos, d.qvel, target, actions)
+        height = d.qpos[:, task.CUBE_QPOS + 2:task.CUBE_QPOS + 3]
+        return d, jnp.concatenate([obs, height], axis=1).astype(jnp.float32)
+
+    def step_shared(m, d, actions, target, max_h, valid):
+        # the device transport's step: the host's checks of the pipe transports done here
+        # (an environment whose actions or state are not finite is invalid for the episode,
+        # steps on zero actions and reports a zero row), and the episode's success
+        valid = valid & jnp.all(jnp.isfinite(actions), axis=1)
+        actions = jnp.where(valid[:, None], actions, 0.0)
+        d, packed = step_and_observe(m, d, actions, target)
+        valid = valid & jnp.all(jnp.isfinite(packed), axis=1)
+        packed = jnp.where(valid[:, None], packed, 0.0)
+        max_h = jnp.maximum(max_h, packed[:, task.OBS_DIM].astype(max_h.dtype))
+        success = valid & (max_h > task.SUCCESS_HEIGHT)
+        flags = success.astype(jnp.float32) + 2.0 * valid.astype(jnp.float32)
+        # what crosses to the host on the device transport: the flags, then the heights
+        info = jnp.concatenate([flags, packed[:, task.OBS_DIM]])
+        return d, packed, max_h, valid, info
+
+    return step_and_observe, step_shared
+
+
 class MjxBackend:
     """MJX: one jit-compiled, vmapped control step (a loop of 4 substeps) with per-environment masses
     and frictions as batched model fields."""
@@ -216,34 +290,35 @@ class MjxBackend:
 
         stepped = jax.vmap(control_step, in_axes=(self._axes(), 0, 0))
         self.control = stepped  # (model, data, actions) -> data, for callers that jit it in their own step
-
-        def step_and_observe(m, d, actions, target):
-            # the observation and the cube height assembled on the device, in one array, so
-            # that one transfer brings them to the host (not qpos and qvel, then numpy)
-            d = stepped(m, d, actions)
-            obs = task.assemble_obs(jnp, d.qpos, d.qvel, target, actions)
-            height = d.qpos[:, task.CUBE_QPOS + 2:task.CUBE_QPOS + 3]
-            return d, jnp.concatenate([obs, height], axis=1).astype(jnp.float32)
-
+        step_and_observe, step_shared = _observed_steps(jnp, stepped)
         self._step = jax.jit(step_and_observe)
+        self._shared_fns = {False: step_shared}
 
-        def step_shared(m, d, actions, target, max_h, valid):
-            # the device transport's step: the host's checks of the pipe transports done here
-            # (an environment whose actions or state are not finite is invalid for the episode,
-            # steps on zero actions and reports a zero row), and the episode's success
-            valid = valid & jnp.all(jnp.isfinite(actions), axis=1)
-            actions = jnp.where(valid[:, None], actions, 0.0)
-            d, packed = step_and_observe(m, d, actions, target)
-            valid = valid & jnp.all(jnp.isfinite(packed), axis=1)
-            packed = jnp.where(valid[:, None], packed, 0.0)
-            max_h = jnp.maximum(max_h, packed[:, task.OBS_DIM].astype(max_h.dtype))
-            success = valid & (max_h > task.SUCCESS_HEIGHT)
-            flags = success.astype(jnp.float32) + 2.0 * valid.astype(jnp.float32)
-            # what crosses to the host on the device transport: the flags, then the heights
-            info = jnp.concatenate([flags, packed[:, task.OBS_DIM]])
-            return d, packed, max_h, valid, info
+        # How the step is called (stop 45; TRIAGE_MJX_DONATE=1 / TRIAGE_MJX_MODEL_CONSTANT=1):
+        # the state's buffers donated to the step, so that its output reuses them instead of
+        # new ones; and the model's unbatched fields compiled into the step as constants, so
+        # that a call passes only the batched ones (3 arrays, not the model's 124).
+        self.donate = os.environ.get("TRIAGE_MJX_DONATE", "0") == "1"
+        self.model_constant = os.environ.get("TRIAGE_MJX_MODEL_CONSTANT", "0") == "1"
+        self._programs = {}
 
-        self._step_shared = jax.jit(step_shared)
+        # The first substep's state part computed ahead (TRIAGE_MJX_STATE_AHEAD=1; measured
+        # slower on an H100 in stop 45, so off by default): `prepare` runs it on the state while
+        # the host scores the observation, and the step then starts from its actuation.
+        parts = split_step()
+        self.state_ahead = parts is not None and os.environ.get("TRIAGE_MJX_STATE_AHEAD", "0") == "1"
+        self.ahead = False  # whether self.d holds the state part of its next substep
+        self._state_part = None
+        if parts is not None:
+            state_part, action_part = parts
+
+            def control_after_state(m, d, actions):
+                d = action_part(m, d.replace(ctrl=task.action_to_ctrl(jnp, actions)))
+                return jax.lax.fori_loop(1, task.SUBSTEPS, lambda _, dd: mjx.step(m, dd), d)
+
+            after = jax.vmap(control_after_state, in_axes=(self._axes(), 0, 0))
+            self._state_part = jax.jit(jax.vmap(state_part, in_axes=(self._axes(), 0)))
+            self._shared_fns[True] = _observed_steps(jnp, after)[1]
         self.shared = None
 
         def init(m, qpos):
@@ -254,6 +329,44 @@ class MjxBackend:
 
     def threads(self):
         return self.nthread
+
+    def prepare(self):
+        """Queues the state part of the next step's first substep (`split_step`), to run on the
+        card while the host works on the last observation; the next step then runs only the
+        rest. Nothing where that is off or already done."""
+        if self.state_ahead and not self.ahead and self.episode is not None:
+            try:
+                self.d = self._state_part(self.mb, self.d)
+                self.ahead = True
+            except Exception as e:  # noqa: BLE001 - the step then runs whole, and reports its own error
+                print(f"triage_worker: the state part of the next step could not be queued ahead ({e!r}); the step runs whole", file=sys.stderr, flush=True)
+
+    def program(self, ahead=False, donate=None, constant=None):
+        """The device transport's step program, jitted once per way of calling it:
+        `call(d, actions, target, max_h, valid) -> (d, packed, max_h, valid, info)` on this
+        episode's model. `ahead`: from a state whose first substep's state part is done;
+        `donate` and `constant` (default: this worker's settings): see __init__. A donated
+        state must not be used after the call."""
+        donate = self.donate if donate is None else donate
+        constant = self.model_constant if constant is None else constant
+        key = (ahead, donate, constant)
+        if key not in self._programs:
+            fn = self._shared_fns[ahead]
+            if constant:
+                base = self.mx  # closed over: the unbatched fields become the program's constants
+
+                def fn(fields, d, actions, target, max_h, valid, fn=fn):
+                    return fn(base.tree_replace(fields), d, actions, target, max_h, valid)
+
+            self._programs[key] = self.jax.jit(fn, donate_argnums=(1,) if donate else ())
+        jitted = self._programs[key]
+        m = self.fields if constant else self.mb
+        return lambda d, actions, target, max_h, valid: jitted(m, d, actions, target, max_h, valid)
+
+    def _shared_program(self):
+        """The step program for the state self.d is in (its state part done ahead or not)."""
+        ahead, self.ahead = self.ahead, False
+        return self.program(ahead)
 
     def bytes_per_env(self):
         """A lower bound on the device bytes one environment takes: its mjx.Data twice (the
@@ -276,7 +389,8 @@ class MjxBackend:
         jnp = self.jnp
         mass_scale, friction_scale = _check_scales(n, mass_scale, friction_scale)
         # the old batch goes before the new one is made
-        self.d = self.mb = self.episode = None
+        self.d = self.mb = self.fields = self.episode = None
+        self.ahead = False
         stats = _device_memory_stats(self.jax)
         per, what = self.bytes_per_env(), "MJX's simulations"
         if stats:
@@ -289,7 +403,8 @@ class MjxBackend:
         bi[:, self.cube_body] *= mass_scale[:, None]
         gf = np.tile(self.model.geom_friction, (n, 1, 1))
         gf[:, self.cube_geom, 0] *= friction_scale
-        self.mb = self.mx.tree_replace({"body_mass": jnp.asarray(bm), "body_inertia": jnp.asarray(bi), "geom_friction": jnp.asarray(gf)})
+        self.fields = {"body_mass": jnp.asarray(bm), "body_inertia": jnp.asarray(bi), "geom_friction": jnp.asarray(gf)}
+        self.mb = self.mx.tree_replace(self.fields)
         cube, target = task.sample_reset(n, seed)
         self.d = self._init(self.mb, jnp.asarray(task.initial_qpos(self.model.qpos0, cube)))
         self.n = n
@@ -326,7 +441,7 @@ class MjxBackend:
         if ep is None or self.shared is None:
             raise RuntimeError("step before reset" if ep is None else "no shared buffers")
         self.act_in = self.shared.read_actions(self.act_in)
-        self.d, packed, self.max_h, self.valid, info = self._step_shared(self.mb, self.d, self.act_in, self.target, self.max_h, self.valid)
+        self.d, packed, self.max_h, self.valid, info = self._shared_program()(self.d, self.act_in, self.target, self.max_h, self.valid)
         info.copy_to_host_async()
         self.shared.write_obs_from(packed)
         ep.step += 1
@@ -339,7 +454,7 @@ class MjxBackend:
         dtype = self.d.qpos.dtype
         # the device transport's program, its validity and success left to the host here: both
         # transports then step one compiled program, to the bit
-        self.d, packed, _, _, _ = self._step_shared(self.mb, self.d, self.jnp.asarray(actions, dtype=dtype), self.target, self.max_h, self.all_valid)
+        self.d, packed, _, _, _ = self._shared_program()(self.d, self.jnp.asarray(actions, dtype=dtype), self.target, self.max_h, self.all_valid)
         if self.early_copy:
             # the observation's copy to the host queued behind the step at once, not when numpy
             # asks for it below (step_probe.py times both)

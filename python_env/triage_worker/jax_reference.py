@@ -286,9 +286,11 @@ def cmd_decide(args):
     })
 
 
-def make_loop(bundle, policy, method, alpha, sensor_scale, samples):
+def make_loop(bundle, policy, method, alpha, sensor_scale, samples, model_constant=False):
     """The reference loop's jitted control step on MJX and its initial state for N environments
-    (one function: reset(n, seed, mass_scale, friction_scale) -> (state, step))."""
+    (one function: reset(n, seed, mass_scale, friction_scale) -> (state, step)). With
+    `model_constant`, the model's unbatched fields are compiled into the step as constants and
+    a call passes only the batched ones (as the engine's worker can, TRIAGE_MJX_MODEL_CONSTANT)."""
     import jax
     import jax.numpy as jnp
 
@@ -316,7 +318,17 @@ def make_loop(bundle, policy, method, alpha, sensor_scale, samples):
         stats = (jnp.sum(r), jnp.sum(dmp))
         return (d, target, actions, max_h, key, used, actions, jnp.bool_(True)), stats
 
-    step_jit = jax.jit(step)
+    def bare(mb, d, key):
+        key, k = jax.random.split(key)
+        a = jax.random.uniform(k, (d.qpos.shape[0], task.ACT_DIM), d.qpos.dtype, -1.0, 1.0)
+        return control(mb, d, a), key
+
+    if model_constant:
+        base = mjx_backend.mx  # closed over: its arrays become the programs' constants
+        step_jit = jax.jit(lambda fields, state: step(base.tree_replace(fields), state))
+        bare_jit = jax.jit(lambda fields, d, key: bare(base.tree_replace(fields), d, key))
+    else:
+        step_jit, bare_jit = jax.jit(step), jax.jit(bare)
 
     def reset(n, seed, mass_scale, friction_scale):
         obs0, _, _ = mjx_backend.reset(n, seed, np.full(n, mass_scale), np.full(n, friction_scale))
@@ -325,14 +337,9 @@ def make_loop(bundle, policy, method, alpha, sensor_scale, samples):
         zeros_a = jnp.zeros((n, task.ACT_DIM), d.qpos.dtype)
         state = (d, target, zeros_a, d.qpos[:, task.CUBE_QPOS + 2], jax.random.PRNGKey(seed),
                  jnp.asarray(obs0), zeros_a, jnp.bool_(False))
-        return mjx_backend.mb, state
+        return (mjx_backend.fields if model_constant else mjx_backend.mb), state
 
-    def bare(mb, d, key):
-        key, k = jax.random.split(key)
-        a = jax.random.uniform(k, (d.qpos.shape[0], task.ACT_DIM), d.qpos.dtype, -1.0, 1.0)
-        return control(mb, d, a), key
-
-    return reset, step_jit, jax.jit(bare)
+    return reset, step_jit, bare_jit
 
 
 def call_times(jax, call, steps):
@@ -400,7 +407,7 @@ def cmd_bench(args):
     if args.decide_only:
         _emit(bench_decide(bundle, policy, args), args.json)
         return
-    reset, step, bare = make_loop(bundle, policy, args.method, args.alpha, args.sensor_scale, args.samples)
+    reset, step, bare = make_loop(bundle, policy, args.method, args.alpha, args.sensor_scale, args.samples, args.model_constant)
     rows = []
     for n in [int(s) for s in args.sizes.split(",")]:
         mb, state = reset(n, args.seed, args.mass_scale, args.friction_scale)
@@ -431,6 +438,7 @@ def cmd_bench(args):
         bare_s = time.perf_counter() - t0
         row = {
             "n": n, "steps": args.steps, "method": args.method, "device": str(jax.devices()[0]),
+            "model_constant": bool(args.model_constant),
             "compile_s": compile_s,
             "reference_ms_per_step": 1e3 * loop_s / args.steps,
             "reference_env_steps_per_s": n * args.steps / loop_s,
@@ -476,6 +484,7 @@ def main(argv=None):
     b.add_argument("--friction-scale", type=float, default=1.0)
     b.add_argument("--samples", type=int, default=5, help="sensor samples averaged by the oracle recovery (default 5)")
     b.add_argument("--json", help="also write the rows to this file")
+    b.add_argument("--model-constant", action="store_true", help="the model's unbatched fields compiled into the step as constants (the default passes the whole model to every call, as MJX's examples do)")
     b.add_argument("--decide-only", action="store_true", help="time only the jitted scoring, gates and policy (no MJX): the engine's scoring step")
     args = p.parse_args(argv)
     try:
