@@ -75,8 +75,9 @@ def main(argv=None):
         transport = "device"
     info = task.handshake(args.backend, args.threads or os.cpu_count(), transport)
     protocol.hello(out, info)
-    ahead = getattr(phys, "state_ahead", False)
-    print(f"triage_worker: ready, backend {args.backend}, pid {os.getpid()}{', state part run ahead' if ahead else ''}", file=sys.stderr, flush=True)
+    # how the MJX step is called, where it is not the default (backends.MjxBackend.__init__)
+    notes = [text for attr, on, text in [("state_ahead", True, "state part run ahead"), ("model_constant", False, "the whole model passed to each step"), ("donate", False, "the state not donated")] if getattr(phys, attr, not on) == on]
+    print(f"triage_worker: ready, backend {args.backend}, pid {os.getpid()}{''.join(', ' + t for t in notes)}", file=sys.stderr, flush=True)
     while True:
         try:
             frame = protocol.read_frame(inp)

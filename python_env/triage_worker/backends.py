@@ -294,12 +294,15 @@ class MjxBackend:
         self._step = jax.jit(step_and_observe)
         self._shared_fns = {False: step_shared}
 
-        # How the step is called (stop 45; TRIAGE_MJX_DONATE=1 / TRIAGE_MJX_MODEL_CONSTANT=1):
-        # the state's buffers donated to the step, so that its output reuses them instead of
-        # new ones; and the model's unbatched fields compiled into the step as constants, so
-        # that a call passes only the batched ones (3 arrays, not the model's 124).
-        self.donate = os.environ.get("TRIAGE_MJX_DONATE", "0") == "1"
-        self.model_constant = os.environ.get("TRIAGE_MJX_MODEL_CONSTANT", "0") == "1"
+        # How the step is called (TRIAGE_MJX_DONATE, TRIAGE_MJX_MODEL_CONSTANT; both on by
+        # default, =0 turns one off): the state's buffers donated to the step, so that its
+        # output reuses them instead of new ones; and the model's unbatched fields compiled into
+        # the step as constants, so that a call passes only the batched ones (3 arrays, not the
+        # model's 124, whose flattening and checks cost the host about 1 ms a call on the
+        # critical path). Both together: the engine's loop 9% faster on an H100 (bench-h100.md,
+        # stop 46), the same decisions.
+        self.donate = os.environ.get("TRIAGE_MJX_DONATE", "1") != "0"
+        self.model_constant = os.environ.get("TRIAGE_MJX_MODEL_CONSTANT", "1") != "0"
         self._programs = {}
 
         # The first substep's state part computed ahead (TRIAGE_MJX_STATE_AHEAD=1; measured
