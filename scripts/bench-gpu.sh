@@ -215,6 +215,39 @@ jax_reference() {
   PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "$name" "$TRIAGE_PYTHON" -m triage_worker.jax_reference bench "$@" --bundle "$bundle" --policy "$pol" --sizes "$sizes" --steps "$steps" --json "$out/$name.json"
 }
 
+# triage_worker.step_probe (the worker's MJX step taken apart) at N, more probe flags after, into
+# OUT/NAME.json
+step_probe() {
+  local name=$1 n=$2
+  shift 2
+  PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "$name" "$TRIAGE_PYTHON" -m triage_worker.step_probe --n "$n" "$@" --json "$out/$name.json"
+}
+
+# a part's step-probe variants (MODE: --split, --calls) at N, PROBE_ROUNDS rounds of PROBE_STEPS
+# steps, into OUT/NAME.json and packed; nothing where ENABLED is not 1
+part_probe() {
+  local enabled=$1 name=$2 n=$3 mode=$4
+  [ "$enabled" = 1 ] || return 0
+  step_probe "$name" "$n" "$mode" --rounds "${PROBE_ROUNDS:-4}" --steps "${PROBE_STEPS:-30}"
+  pack
+}
+
+# ROUNDS rounds at N of the engine's loop on the device transport (--spin-wait) under two worker
+# environments, each given as "LABEL:VAR=VALUE ...", into OUT/PREFIX-LABEL-rI.json and packed after
+# each; after each round, REFS I ROUNDS (a function: the reference runs that round wants)
+env_rounds() {
+  local prefix=$1 n=$2 rounds=$3 first=$4 second=$5 refs=$6 i v
+  local -a venv
+  for i in $(seq 1 "$rounds"); do
+    for v in "$first" "$second"; do
+      read -r -a venv <<<"${v#*:}"
+      (export "${venv[@]}" && engine_loop "$prefix-${v%%:*}-r$i" "$n" --spin-wait --transport device)
+      pack
+    done
+    "$refs" "$i" "$rounds"
+  done
+}
+
 # OUT packed into OUT/all.tgz, or PACK_TO where given (the device returns at most 8 files; a part
 # that may run out of time packs after each round, so that a killed run still returns what it finished)
 pack() {
@@ -517,56 +550,45 @@ PY
     ;;
   ahead)
     n=${RATIO_N:-4096}
-    if [ "${AHEAD_PROBE:-1}" = 1 ]; then
-      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run ahead-probe "$TRIAGE_PYTHON" -m triage_worker.step_probe --split --n "$n" --rounds "${PROBE_ROUNDS:-4}" --steps "${PROBE_STEPS:-30}" --json "$out/ahead-probe.json"
-      pack
-    fi
-    rounds=${ROUNDS:-2}
-    order="1 0"
-    [ "${AHEAD_FIRST:-1}" = 1 ] || order="0 1"
-    for i in $(seq 1 "$rounds"); do
-      for a in $order; do
-        if [ "$a" = 1 ]; then v=ahead; else v=whole; fi
-        TRIAGE_MJX_STATE_AHEAD=$a engine_loop "ahead-$v-r$i" "$n" --spin-wait --transport device
-        pack
-      done
-      if [ "${RATIO_REF:-1}" = 1 ] && { [ "$i" = 1 ] || [ "$i" = "$rounds" ]; }; then
-        jax_reference "ahead-reference-r$i" "$n"
-        pack
+    part_probe "${AHEAD_PROBE:-1}" ahead-probe "$n" --split
+    on="ahead:TRIAGE_MJX_STATE_AHEAD=1" off="whole:TRIAGE_MJX_STATE_AHEAD=0"
+    ahead_refs() {
+      if [ "${RATIO_REF:-1}" = 1 ] && { [ "$1" = 1 ] || [ "$1" = "$2" ]; }; then
+        jax_reference "ahead-reference-r$1" "$n" && pack
       fi
-    done
+    }
+    if [ "${AHEAD_FIRST:-1}" = 1 ]; then
+      env_rounds ahead "$n" "${ROUNDS:-2}" "$on" "$off" ahead_refs
+    else
+      env_rounds ahead "$n" "${ROUNDS:-2}" "$off" "$on" ahead_refs
+    fi
     ;;
   calls)
     n=${RATIO_N:-4096}
-    if [ "${CALLS_PROBE:-1}" = 1 ]; then
-      PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run calls-probe "$TRIAGE_PYTHON" -m triage_worker.step_probe --calls --n "$n" --rounds "${PROBE_ROUNDS:-4}" --steps "${PROBE_STEPS:-30}" --json "$out/calls-probe.json"
-      pack
-    fi
-    read -r -a on_env <<<"${CALLS_ON:-TRIAGE_MJX_MODEL_CONSTANT=1 TRIAGE_MJX_DONATE=1}"
-    read -r -a off_env <<<"${CALLS_OFF:-TRIAGE_MJX_MODEL_CONSTANT=0 TRIAGE_MJX_DONATE=0}"
-    for i in $(seq 1 "${ROUNDS:-1}"); do
-      (export "${on_env[@]}" && engine_loop "calls-on-r$i" "$n" --spin-wait --transport device)
-      pack
-      (export "${off_env[@]}" && engine_loop "calls-off-r$i" "$n" --spin-wait --transport device)
-      pack
+    part_probe "${CALLS_PROBE:-1}" calls-probe "$n" --calls
+    calls_refs() {
       if [ "${RATIO_REF:-1}" = 1 ]; then
-        [ "${REF_PLAIN:-1}" = 1 ] && jax_reference "calls-reference-r$i" "$n" && pack
-        [ "${REF_CONSTANT:-1}" = 1 ] && jax_reference "calls-reference-constant-r$i" "$n" --model-constant && pack
+        [ "${REF_PLAIN:-1}" = 1 ] && jax_reference "calls-reference-r$1" "$n" && pack
+        [ "${REF_CONSTANT:-1}" = 1 ] && jax_reference "calls-reference-constant-r$1" "$n" --model-constant && pack
       fi
-    done
+      return 0
+    }
+    env_rounds calls "$n" "${ROUNDS:-1}" "on:${CALLS_ON:-TRIAGE_MJX_MODEL_CONSTANT=1 TRIAGE_MJX_DONATE=1}" \
+      "off:${CALLS_OFF:-TRIAGE_MJX_MODEL_CONSTANT=0 TRIAGE_MJX_DONATE=0}" calls_refs
     ;;
   graphs)
     IFS=';' read -r -a gvariants <<<"${GRAPH_VARIANTS:-default=;while=--xla_gpu_enable_command_buffer=+WHILE;off=--xla_gpu_enable_command_buffer=;while_unroll=--xla_gpu_enable_command_buffer=+WHILE --xla_gpu_command_buffer_unroll_loops=true}"
     for sz in ${GRAPH_SIZES:-4096 2048}; do
       for v in "${gvariants[@]}"; do
         gname=${v%%=*}
-        XLA_FLAGS="${v#*=}" PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run "graphs-$gname-$sz" "$TRIAGE_PYTHON" -m triage_worker.step_probe --n "$sz" --rounds 1 --steps "${PROBE_STEPS:-30}" --json "$out/graphs-$gname-$sz.json"
+        XLA_FLAGS="${v#*=}" step_probe "graphs-$gname-$sz" "$sz" --rounds 1 --steps "${PROBE_STEPS:-30}"
         pack
       done
     done
     ;;
   step)
-    PYTHONPATH=python_env${PYTHONPATH:+:$PYTHONPATH} run step-probe "$TRIAGE_PYTHON" -m triage_worker.step_probe --n "${RATIO_N:-4096}" ${STEP_FLAGS:-} --json "$out/step-probe.json"
+    # shellcheck disable=SC2086 # STEP_FLAGS is a list of flags
+    step_probe step-probe "${RATIO_N:-4096}" ${STEP_FLAGS:-}
     pack
     ;;
   early)

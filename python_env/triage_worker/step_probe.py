@@ -162,11 +162,7 @@ def main(argv=None):
                     times[k].append(time.perf_counter() - t)
             row = {f"{k}_median_ms": 1e3 * float(np.median(v)) for k, v in times.items()}
             row.update({f"{k}_mean_ms": 1e3 * float(np.mean(v)) for k, v in times.items()})
-            results["rounds"].append(row)
-            print(json.dumps(row), flush=True)
-            if args.json:
-                with open(args.json, "w") as f:
-                    json.dump(results, f, indent=1)
+            record_round(row, args, results)
         return
 
     for r in range(args.rounds):
@@ -183,11 +179,24 @@ def main(argv=None):
             row[f"{name}_mean_ms"] = mean
             row[f"{name}_cpu_ms"] = cpu
             row[f"{name}_wall_ms"] = wall
-        results["rounds"].append(row)
-        print(json.dumps(row), flush=True)
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(results, f, indent=1)
+        record_round(row, args, results)
+
+
+def record_round(row, args, results):
+    """Appends a round's row to the results, prints it, and rewrites --json after every round
+    (so that a probe cut short keeps the rounds it finished)."""
+    results["rounds"].append(row)
+    print(json.dumps(row), flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
+
+
+def round_order(names, r):
+    """The variants' order in round r: as listed in even rounds, reversed in odd ones (so that a
+    drifting machine does not favour the variant that always runs first)."""
+    names = list(names)
+    return names[::-1] if r % 2 else names
 
 
 def split_probe(b, jax, dev_actions, args, results):
@@ -247,17 +256,10 @@ def split_probe(b, jax, dev_actions, args, results):
         "state_part": (state_part_alone, False, 0.0),
     }
     for r in range(args.rounds):
-        names = list(variants)
-        if r % 2:
-            names.reverse()
-        times = {k: variants[k][0](variants[k][1], variants[k][2]) for k in names}
+        times = {k: variants[k][0](variants[k][1], variants[k][2]) for k in round_order(variants, r)}
         row = {"host_ms": args.host_ms}
         row.update({f"{k}_ms": v for k, v in times.items()})
-        results["rounds"].append(row)
-        print(json.dumps(row), flush=True)
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(results, f, indent=1)
+        record_round(row, args, results)
 
 
 def calls_probe(b, jax, dev_actions, args, results):
@@ -315,18 +317,11 @@ def calls_probe(b, jax, dev_actions, args, results):
         return 1e3 * (time.perf_counter() - t) / args.steps
 
     for r in range(args.rounds):
-        names = list(programs)
-        if r % 2:
-            names.reverse()
         row = {k: None for k in programs}
-        for k in names:
+        for k in round_order(programs, r):
             row[k] = block(programs[k])
         row = {f"{k}_ms": v for k, v in row.items()}
-        results["rounds"].append(row)
-        print(json.dumps(row), flush=True)
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(results, f, indent=1)
+        record_round(row, args, results)
 
 
 if __name__ == "__main__":
