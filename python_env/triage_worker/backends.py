@@ -300,7 +300,7 @@ class MjxBackend:
         # the step as constants, so that a call passes only the batched ones (3 arrays, not the
         # model's 124, whose flattening and checks cost the host about 1 ms a call on the
         # critical path). Both together: the engine's loop 9% faster on an H100 (bench-h100.md,
-        # stop 46), the same decisions.
+        # stop 45), the same decisions.
         self.donate = os.environ.get("TRIAGE_MJX_DONATE", "1") != "0"
         self.model_constant = os.environ.get("TRIAGE_MJX_MODEL_CONSTANT", "1") != "0"
         self._programs = {}
