@@ -356,15 +356,23 @@ class MjxBackend:
         if key not in self._programs:
             fn = self._shared_fns[ahead]
             if constant:
-                base = self.mx  # closed over: the unbatched fields become the program's constants
-
-                def fn(fields, d, actions, target, max_h, valid, fn=fn):
-                    return fn(base.tree_replace(fields), d, actions, target, max_h, valid)
-
+                fn = self.with_constant_model(fn)
             self._programs[key] = self.jax.jit(fn, donate_argnums=(1,) if donate else ())
         jitted = self._programs[key]
-        m = self.fields if constant else self.mb
+        m = self.model_arg(constant)
         return lambda d, actions, target, max_h, valid: jitted(m, d, actions, target, max_h, valid)
+
+    def with_constant_model(self, fn):
+        """`fn(m, *rest)` as `f(fields, *rest)`: the model's unbatched fields closed over, so that
+        jit compiles them in as constants, and only its per-environment ones passed (`fields`, as
+        `model_arg(True)` gives them)."""
+        base = self.mx
+        return lambda fields, *rest: fn(base.tree_replace(fields), *rest)
+
+    def model_arg(self, constant):
+        """This episode's model as a program takes it: the per-environment fields for one built
+        with `with_constant_model` (`constant`), else the whole batched model."""
+        return self.fields if constant else self.mb
 
     def _shared_program(self):
         """The step program for the state self.d is in (its state part done ahead or not)."""

@@ -323,12 +323,8 @@ def make_loop(bundle, policy, method, alpha, sensor_scale, samples, model_consta
         a = jax.random.uniform(k, (d.qpos.shape[0], task.ACT_DIM), d.qpos.dtype, -1.0, 1.0)
         return control(mb, d, a), key
 
-    if model_constant:
-        base = mjx_backend.mx  # closed over: its arrays become the programs' constants
-        step_jit = jax.jit(lambda fields, state: step(base.tree_replace(fields), state))
-        bare_jit = jax.jit(lambda fields, d, key: bare(base.tree_replace(fields), d, key))
-    else:
-        step_jit, bare_jit = jax.jit(step), jax.jit(bare)
+    model = mjx_backend.with_constant_model if model_constant else (lambda fn: fn)
+    step_jit, bare_jit = jax.jit(model(step)), jax.jit(model(bare))
 
     def reset(n, seed, mass_scale, friction_scale):
         obs0, _, _ = mjx_backend.reset(n, seed, np.full(n, mass_scale), np.full(n, friction_scale))
@@ -337,7 +333,7 @@ def make_loop(bundle, policy, method, alpha, sensor_scale, samples, model_consta
         zeros_a = jnp.zeros((n, task.ACT_DIM), d.qpos.dtype)
         state = (d, target, zeros_a, d.qpos[:, task.CUBE_QPOS + 2], jax.random.PRNGKey(seed),
                  jnp.asarray(obs0), zeros_a, jnp.bool_(False))
-        return (mjx_backend.fields if model_constant else mjx_backend.mb), state
+        return mjx_backend.model_arg(model_constant), state
 
     return reset, step_jit, bare_jit
 
