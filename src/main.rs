@@ -599,8 +599,10 @@ struct WorkerArgs {
 }
 
 impl WorkerArgs {
-    fn options(&self, physics: PhysicsKind) -> WorkerOptions {
+    /// Options of a worker for `physics` that applies `action_mode` (the policy's).
+    fn options(&self, physics: PhysicsKind, action_mode: triage::worker::ActionMode) -> WorkerOptions {
         WorkerOptions {
+            action_mode,
             python: self.python.clone(),
             physics,
             threads: self.threads,
@@ -902,7 +904,7 @@ fn run() -> Result<()> {
                     augmentation: !no_augmentation,
                 },
             };
-            let mut w = Worker::spawn(&worker.options(PhysicsKind::Mujoco)).context("starting the worker")?;
+            let mut w = Worker::spawn(&worker.options(PhysicsKind::Mujoco, pol.action_mode())).context("starting the worker")?;
             let python = triage::worker::resolve_python(worker.python.as_deref())?;
             let opts = gpu.options();
             let mut mk = |spec: triage::model::EngineSpec, cap: usize| triage::make_backend(backend, spec, cap, &opts);
@@ -959,7 +961,7 @@ fn run() -> Result<()> {
             let t = &b.manifest.thresholds;
             let tau_alea = t.q95_alea * exp.m_a;
             let tau_epis = if exp.offline_threshold { t.q95_epis_offline } else { t.q95_epis_runtime } * exp.m_e;
-            let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), exp.envs, &gpu.options(), &worker.options(physics))
+            let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), exp.envs, &gpu.options(), &worker.options(physics, pol.action_mode()))
                 .context("creating the groups' backends and workers")?;
             let scoring = triage::placement::groups_label(&bes);
             eprintln!("evaluate: {} on {scoring}, {} physics; tau_alea {tau_alea:.4}, tau_epis {tau_epis:.5}", exp.name, physics.as_str());
@@ -1059,7 +1061,7 @@ fn run() -> Result<()> {
             let spec = triage::model::EngineSpec::policy_only(pol.mlp.clone());
             let mut b = triage::make_backend(backend, spec, envs, &gpu.options()).context("creating the scoring backend")?;
             eprintln!("rollout: policy {} (sha256 {}), backend {}", policy.display(), &pol.sha256[..12], b.name());
-            let mut w = Worker::spawn(&worker.options(physics)).context("starting the worker")?;
+            let mut w = Worker::spawn(&worker.options(physics, pol.action_mode())).context("starting the worker")?;
             let mut rows = Vec::new();
             let run = (|| -> Result<()> {
                 for c in &conds {
@@ -1090,7 +1092,7 @@ fn run() -> Result<()> {
             let (pol, b) = load_calibrated(&policy, &bundle)?;
             let t = &b.manifest.thresholds;
             let cap = sizes.iter().max().unwrap().div_ceil(places.len());
-            let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), cap, &gpu.options(), &worker.options(physics))
+            let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), cap, &gpu.options(), &worker.options(physics, pol.action_mode()))
                 .context("creating the groups' backends and workers")?;
             eprintln!("bench pipeline: {} group(s) of {} with {} workers", places.len(), bes[0].name(), physics.as_str());
             for p in places.iter().filter(|p| p.pci_bus_id.is_some()) {
@@ -1139,7 +1141,7 @@ fn run() -> Result<()> {
             let mut rows = Vec::new();
             let run = (|| -> Result<()> {
                 for kind in physics {
-                    let mut w = Worker::spawn(&worker.options(kind)).with_context(|| format!("starting the {} worker", kind.as_str()))?;
+                    let mut w = Worker::spawn(&worker.options(kind, Default::default())).with_context(|| format!("starting the {} worker", kind.as_str()))?;
                     eprintln!("bench physics: worker {} ({} threads)", kind.as_str(), triage::worker::Physics::info(&w).threads);
                     for &n in &sizes {
                         let r = bench::bench_physics_at(&mut w, n, steps, warmup_steps, seed).with_context(|| format!("{} at N = {n}", kind.as_str()))?;

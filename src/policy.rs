@@ -4,12 +4,14 @@
 use crate::error::{Result, TriageError};
 use crate::model::{Activation, Dense, Mlp, Standardize};
 use crate::tensors;
+use crate::worker::ActionMode;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
-/// Manifest format this host reads.
+/// Manifest format this host reads: version 2 names the action mode; version 1 (without it)
+/// is read as the absolute mode it was trained for.
 pub const FORMAT: &str = "triage-policy";
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 #[derive(Debug, Clone, Deserialize, serde::Serialize)]
 pub struct Architecture {
@@ -32,6 +34,14 @@ pub struct ObservationSpec {
     pub normalisation: Normalisation,
 }
 
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
+pub struct ActionSpec {
+    pub dim: usize,
+    /// Absent in version 1 manifests (absolute).
+    #[serde(default)]
+    pub mode: Option<ActionMode>,
+}
+
 /// The fields of the manifest the host checks (the rest is for people).
 #[derive(Debug, Clone, Deserialize, serde::Serialize)]
 pub struct Manifest {
@@ -40,6 +50,7 @@ pub struct Manifest {
     pub task: String,
     pub architecture: Architecture,
     pub observation: ObservationSpec,
+    pub action: ActionSpec,
     pub sha256: String,
 }
 
@@ -51,6 +62,13 @@ pub struct Policy {
     /// sha256 of the weights file.
     pub sha256: String,
     pub weights_path: PathBuf,
+}
+
+impl Policy {
+    /// The action mode the policy was trained for (the worker must apply the same).
+    pub fn action_mode(&self) -> ActionMode {
+        self.manifest.action.mode.unwrap_or(ActionMode::Absolute)
+    }
 }
 
 /// The manifest beside a weights file: `x.safetensors` -> `x.json`.
@@ -79,15 +97,21 @@ pub fn load(weights: &Path, obs_dim: usize, act_dim: usize) -> Result<Policy> {
         return Err(TriageError::Config(format!("{} is not a TRIAGE policy manifest (format must be '{FORMAT}')", mpath.display())));
     }
     let version = probe.get("format_version").and_then(|v| v.as_u64());
-    if version != Some(FORMAT_VERSION as u64) {
+    if !matches!(version, Some(v) if v == 1 || v == FORMAT_VERSION as u64) {
         return Err(TriageError::Config(format!(
-            "{}: manifest format version {version:?}, this host reads version {FORMAT_VERSION}; retrain or convert the policy",
+            "{}: manifest format version {version:?}, this host reads versions 1 and {FORMAT_VERSION}; retrain or convert the policy",
             mpath.display()
         )));
     }
     let manifest: Manifest = serde_json::from_value(probe).map_err(|e| TriageError::Config(format!("{}: {e}", mpath.display())))?;
+    if version == Some(FORMAT_VERSION as u64) && manifest.action.mode.is_none() {
+        return Err(TriageError::Config(format!(
+            "{}: a version {FORMAT_VERSION} manifest names its action mode (action.mode: integral or absolute); retrain the policy",
+            mpath.display()
+        )));
+    }
     let a = &manifest.architecture;
-    if a.inputs != obs_dim || a.outputs != act_dim || manifest.observation.dim != obs_dim {
+    if a.inputs != obs_dim || a.outputs != act_dim || manifest.observation.dim != obs_dim || manifest.action.dim != act_dim {
         return Err(TriageError::Shape(format!(
             "policy {} maps {} -> {} but the task has {obs_dim} observations and {act_dim} actions",
             weights.display(),

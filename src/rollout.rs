@@ -2,7 +2,7 @@
 //! over a batch of environments.
 
 use crate::error::{Result, TriageError};
-use crate::sensor::{wilson95, Draw, SensorModel, SensorNoise};
+use crate::sensor::{wilson95, Draw, SensorGroups, SensorModel, SensorNoise};
 use crate::worker::Physics;
 use crate::ScoringBackend;
 use serde::{Deserialize, Serialize};
@@ -11,46 +11,99 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Condition {
     pub name: String,
-    /// Multiplier of the task's sensor sigmas (0 = clean).
-    pub sensor_scale: f32,
+    /// Multipliers of the task's sensor sigmas per group (0 = clean).
+    pub sensor: SensorGroups,
     pub mass_scale: f32,
     pub friction_scale: f32,
 }
 
-impl Condition {
-    /// Named conditions: nominal, sensor, mass2 (or massX.Y), friction0.5 ..., and
-    /// compound-<shift> (sensor plus the shift); `compound` is sensor + mass x2.
-    pub fn parse(name: &str) -> Result<Self> {
-        let bad = || TriageError::Config(format!("unknown condition '{name}': use nominal, sensor, mass<k>, friction<k>, compound or compound-<shift>"));
-        let shift = |s: &str| -> Result<(f32, f32)> {
-            if let Some(v) = s.strip_prefix("mass") {
-                let k: f32 = if v.is_empty() { 2.0 } else { v.parse().map_err(|_| bad())? };
-                Ok((k, 1.0))
-            } else if let Some(v) = s.strip_prefix("friction") {
-                let k: f32 = v.parse().map_err(|_| bad())?;
-                Ok((1.0, k))
-            } else {
-                Err(bad())
-            }
-        };
-        let (sensor, (m, f)) = match name {
-            "nominal" => (0.0, (1.0, 1.0)),
-            "sensor" => (1.0, (1.0, 1.0)),
-            "compound" => (1.0, (2.0, 1.0)),
-            n if n.starts_with("compound-") => (1.0, shift(&n["compound-".len()..])?),
-            n => (0.0, shift(n)?),
-        };
-        if !(m > 0.0 && f > 0.0 && m.is_finite() && f.is_finite()) {
-            return Err(bad());
+/// The condition names `Condition::parse` accepts, for error messages and `--help`.
+pub const CONDITION_FORMS: &str = "nominal; sensor<k> (noise at k x the task's sigmas; sensor = sensor1), \
+sensor-arm<k>, sensor-fingers<k>, sensor-cube<k> (one group of entries); mass<k> (cube mass x k; mass = mass2), \
+friction<k> (cube friction x k); A+B, two of them from different groups (e.g. sensor0.45+mass5, mass2+friction0.5); \
+compound (sensor+mass2) and compound-<shift> (sensor+<shift>)";
+
+/// One part of a condition's name.
+enum Part {
+    Sensor(SensorGroups),
+    Mass(f32),
+    Friction(f32),
+}
+
+/// A severity after a prefix: empty gives `default`; else a finite number at least 0.
+fn severity(v: &str, default: Option<f32>) -> Option<f32> {
+    if v.is_empty() {
+        return default;
+    }
+    v.parse::<f32>().ok().filter(|k| k.is_finite() && *k >= 0.0)
+}
+
+fn part(s: &str) -> Option<Part> {
+    let groups: [(&str, fn(f32) -> SensorGroups); 4] = [
+        ("sensor-arm", |k| SensorGroups { arm: k, fingers: 0.0, cube: 0.0 }),
+        ("sensor-fingers", |k| SensorGroups { arm: 0.0, fingers: k, cube: 0.0 }),
+        ("sensor-cube", |k| SensorGroups { arm: 0.0, fingers: 0.0, cube: k }),
+        ("sensor", SensorGroups::all),
+    ];
+    for (prefix, make) in groups {
+        if let Some(v) = s.strip_prefix(prefix) {
+            return severity(v, Some(1.0)).map(|k| Part::Sensor(make(k)));
         }
-        Ok(Condition { name: name.to_string(), sensor_scale: sensor, mass_scale: m, friction_scale: f })
+    }
+    if let Some(v) = s.strip_prefix("mass") {
+        return severity(v, Some(2.0)).filter(|k| *k > 0.0).map(Part::Mass);
+    }
+    if let Some(v) = s.strip_prefix("friction") {
+        return severity(v, None).filter(|k| *k > 0.0).map(Part::Friction);
+    }
+    None
+}
+
+impl Condition {
+    /// A condition from its name (see [`CONDITION_FORMS`]).
+    pub fn parse(name: &str) -> Result<Self> {
+        let bad = |why: &str| TriageError::Config(format!("condition '{name}' {why}: the accepted forms are {CONDITION_FORMS}"));
+        let spelled = match name {
+            "compound" => "sensor+mass2".to_string(),
+            n if n.starts_with("compound-") => format!("sensor+{}", &n["compound-".len()..]),
+            n => n.to_string(),
+        };
+        let mut c = Condition { name: name.to_string(), sensor: SensorGroups::all(0.0), mass_scale: 1.0, friction_scale: 1.0 };
+        if spelled == "nominal" {
+            return Ok(c);
+        }
+        let parts: Vec<&str> = spelled.split('+').collect();
+        if parts.len() > 2 {
+            return Err(bad("combines more than two perturbations"));
+        }
+        let (mut sensor, mut mass, mut friction) = (false, false, false);
+        for p in parts {
+            let seen = match part(p).ok_or_else(|| bad(&format!("has an unknown or malformed part '{p}'")))? {
+                Part::Sensor(g) => {
+                    c.sensor = g;
+                    &mut sensor
+                }
+                Part::Mass(k) => {
+                    c.mass_scale = k;
+                    &mut mass
+                }
+                Part::Friction(k) => {
+                    c.friction_scale = k;
+                    &mut friction
+                }
+            };
+            if std::mem::replace(seen, true) {
+                return Err(bad("combines two perturbations of one group"));
+            }
+        }
+        Ok(c)
     }
 
     pub fn sensor(&self, obs_dim: usize) -> SensorModel {
-        if self.sensor_scale == 0.0 {
+        if self.sensor.is_clean() {
             SensorModel::clean(obs_dim)
         } else {
-            SensorModel::lift_task(self.sensor_scale)
+            SensorModel::lift_task_groups(self.sensor)
         }
     }
 }
@@ -542,5 +595,66 @@ mod tests {
         assert!(draws_ahead(None, false), "mjx: the host is idle while the GPU steps");
         assert!(!draws_ahead(None, true), "mujoco: the draws would take its cores");
         assert!(draws_ahead(Some(true), true) && !draws_ahead(Some(false), false), "a setting wins");
+    }
+
+    /// The task's sigmas written out per dim: the reference the parsed conditions are checked against.
+    fn task_sigma(dim: usize) -> f32 {
+        match dim {
+            0..=8 | 18..=20 => 0.05,
+            9..=17 => 0.1,
+            _ => 0.0,
+        }
+    }
+
+    #[test]
+    fn sensor_severities_scale_the_task_sigmas_per_group() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(rand::random());
+        for _ in 0..20 {
+            let k: f32 = (rng.gen_range(0.0f32..3.0) * 100.0).round() / 100.0;
+            let groups: [(&str, fn(usize) -> bool); 4] = [
+                ("sensor", |_| true),
+                ("sensor-arm", |j| j < 7 || (9..16).contains(&j)),
+                ("sensor-fingers", |j| (7..9).contains(&j) || (16..18).contains(&j)),
+                ("sensor-cube", |j| (18..21).contains(&j)),
+            ];
+            for (prefix, member) in groups {
+                let c = Condition::parse(&format!("{prefix}{k}")).unwrap();
+                let sigma = c.sensor(36).sigma;
+                for (j, s) in sigma.iter().enumerate() {
+                    let want = if member(j) { k * task_sigma(j) } else { 0.0 };
+                    assert!((s - want).abs() <= 1e-6 * want.max(1.0), "{prefix}{k} dim {j}: {s} against {want}");
+                }
+                assert_eq!((c.mass_scale, c.friction_scale), (1.0, 1.0));
+            }
+        }
+        assert_eq!(Condition::parse("sensor").unwrap().sensor(36), SensorModel::lift_task(1.0));
+        assert!(Condition::parse("sensor0").unwrap().sensor(36).is_clean());
+    }
+
+    #[test]
+    fn dynamics_and_compound_forms() {
+        let c = |n: &str| {
+            let c = Condition::parse(n).unwrap();
+            (c.sensor.arm, c.sensor.cube, c.mass_scale, c.friction_scale)
+        };
+        assert_eq!(c("nominal"), (0.0, 0.0, 1.0, 1.0));
+        assert_eq!(c("mass"), (0.0, 0.0, 2.0, 1.0));
+        assert_eq!(c("mass5"), (0.0, 0.0, 5.0, 1.0));
+        assert_eq!(c("friction0.2"), (0.0, 0.0, 1.0, 0.2));
+        assert_eq!(c("compound"), (1.0, 1.0, 2.0, 1.0));
+        assert_eq!(c("compound-friction0.5"), (1.0, 1.0, 1.0, 0.5));
+        assert_eq!(c("sensor0.45+mass10"), (0.45, 0.45, 10.0, 1.0));
+        assert_eq!(c("mass5+sensor-cube2"), (0.0, 2.0, 5.0, 1.0));
+        assert_eq!(c("mass2+friction0.5"), (0.0, 0.0, 2.0, 0.5));
+        assert_eq!(Condition::parse("sensor0.45+mass10").unwrap().name, "sensor0.45+mass10");
+    }
+
+    #[test]
+    fn malformed_conditions_are_refused_with_the_accepted_forms() {
+        for bad in ["", "sensors", "massive", "friction", "mass0", "friction-1", "sensor-2", "sensornan", "sensor+sensor-cube", "mass2+mass5", "sensor+mass2+friction0.5", "compound-sensor", "nominal+mass2", "+mass2"] {
+            let e = Condition::parse(bad).unwrap_err().to_string();
+            assert!(e.contains(&format!("'{bad}'")) && e.contains("sensor<k>") && e.contains("friction<k>"), "{bad}: {e}");
+        }
     }
 }

@@ -6,6 +6,28 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+/// Factors on the task's sensor sigmas per group of observation entries.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SensorGroups {
+    /// The 7 arm joints' positions and velocities.
+    pub arm: f32,
+    /// The 2 fingers' positions and velocities.
+    pub fingers: f32,
+    /// The cube's position.
+    pub cube: f32,
+}
+
+impl SensorGroups {
+    /// Every group at `k`.
+    pub fn all(k: f32) -> Self {
+        SensorGroups { arm: k, fingers: k, cube: k }
+    }
+
+    pub fn is_clean(&self) -> bool {
+        self.arm == 0.0 && self.fingers == 0.0 && self.cube == 0.0
+    }
+}
+
 /// Per-dimension noise standard deviations of the sensor model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SensorModel {
@@ -17,10 +39,18 @@ impl SensorModel {
     /// The task's sensor perturbation: joint positions 0.05, joint velocities 0.1, cube
     /// position 0.05, everything else clean (36-dim layout).
     pub fn lift_task(scale: f32) -> Self {
+        Self::lift_task_groups(SensorGroups::all(scale))
+    }
+
+    /// The task's sensor perturbation with each group's sigmas scaled by its own factor.
+    pub fn lift_task_groups(g: SensorGroups) -> Self {
         let mut sigma = vec![0.0; 36];
-        sigma[0..9].iter_mut().for_each(|s| *s = 0.05 * scale);
-        sigma[9..18].iter_mut().for_each(|s| *s = 0.1 * scale);
-        sigma[18..21].iter_mut().for_each(|s| *s = 0.05 * scale);
+        let mut set = |range: std::ops::Range<usize>, value: f32| sigma[range].iter_mut().for_each(|s| *s = value);
+        set(0..7, 0.05 * g.arm); // arm joint positions
+        set(7..9, 0.05 * g.fingers); // finger positions
+        set(9..16, 0.1 * g.arm); // arm joint velocities
+        set(16..18, 0.1 * g.fingers); // finger velocities
+        set(18..21, 0.05 * g.cube); // cube position
         SensorModel { sigma }
     }
 

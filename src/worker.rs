@@ -54,6 +54,30 @@ impl PhysicsKind {
     }
 }
 
+
+/// How the task's 7 arm actions set the joint targets (a policy's manifest names the mode it
+/// was trained for; the worker applies it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionMode {
+    /// `target = q_default + 0.5 a`: dampening pulls the target toward the default pose (the
+    /// shipped policy's mode).
+    #[default]
+    Absolute,
+    /// `target = base + 0.5 a`, the base a running sum (`base + 0.05 a` each step) from the
+    /// targets that hold the default pose: dampening slows the arm's motion, the policy's
+    /// feedback finishes it.
+    Integral,
+}
+
+impl ActionMode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ActionMode::Integral => "integral",
+            ActionMode::Absolute => "absolute",
+        }
+    }
+}
 /// How actions and observations cross between the host and the worker. Control frames always
 /// go through the pipes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, Deserialize)]
@@ -216,6 +240,9 @@ pub struct Handshake {
     pub success_height: f64,
     pub action_scale: f64,
     pub q_default: Vec<f64>,
+    /// The action mode the worker applies (workers that do not say apply the absolute one).
+    #[serde(default = "absolute")]
+    pub action_mode: ActionMode,
     /// The transport the worker serves.
     #[serde(default = "pipe")]
     pub transport: Transport,
@@ -223,6 +250,10 @@ pub struct Handshake {
 
 fn pipe() -> Transport {
     Transport::Pipe
+}
+
+fn absolute() -> ActionMode {
+    ActionMode::Absolute
 }
 
 /// How to start the worker.
@@ -239,11 +270,13 @@ pub struct WorkerOptions {
     pub env: Vec<(String, String)>,
     /// How the arrays cross.
     pub transport: Transport,
+    /// How the arm actions set the joint targets: the policy's (`Policy::action_mode`).
+    pub action_mode: ActionMode,
 }
 
 impl Default for WorkerOptions {
     fn default() -> Self {
-        WorkerOptions { python: None, physics: PhysicsKind::Mujoco, threads: 0, timeout: Duration::from_secs(120), env: Vec::new(), transport: Transport::Shm }
+        WorkerOptions { python: None, physics: PhysicsKind::Mujoco, threads: 0, timeout: Duration::from_secs(120), env: Vec::new(), transport: Transport::Shm, action_mode: ActionMode::Absolute }
     }
 }
 
@@ -459,6 +492,7 @@ impl Worker {
         };
         let mut cmd = Command::new(&python);
         cmd.arg("-m").arg("triage_worker").arg("--backend").arg(opts.physics.as_str()).arg("--threads").arg(opts.threads.to_string());
+        cmd.arg("--action-mode").arg(opts.action_mode.as_str());
         if let Some(f) = &shared {
             cmd.arg("--shm").arg(&f.path);
         }
@@ -542,6 +576,7 @@ impl Worker {
                 success_height: 0.0,
                 action_scale: 0.0,
                 q_default: vec![],
+                action_mode: ActionMode::Absolute,
                 transport: Transport::Pipe,
             },
             timeout: opts.timeout,
@@ -564,6 +599,13 @@ impl Worker {
         }
         if hello.backend != opts.physics.as_str() {
             return Err(TriageError::Worker(format!("asked for backend {} but the worker runs {}", opts.physics.as_str(), hello.backend)));
+        }
+        if hello.action_mode != opts.action_mode {
+            return Err(TriageError::Worker(format!(
+                "asked for the {} action mode but the worker applies {}: the python_env/ and the triage binary come from different versions",
+                opts.action_mode.as_str(),
+                hello.action_mode.as_str()
+            )));
         }
         let asked = w.transport();
         if hello.transport != asked {

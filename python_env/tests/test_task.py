@@ -101,11 +101,44 @@ def test_episode_length_and_moving_arm(phys):
 
 def test_action_mapping():
     a = np.array([[1.0] * 7 + [-0.5], [0.0] * 7 + [0.0], [-10.0] * 7 + [0.3]])
-    c = task.action_to_ctrl(np, a)
+    base = np.random.default_rng(0).uniform(-0.3, 0.3, (3, 7)) + task.Q_DEFAULT[:7]
+    c, kept = task.action_to_ctrl(np, a, base, "absolute")
+    assert np.array_equal(kept, base), "the absolute mode ignores the base"
     assert np.allclose(c[1, :7], task.Q_DEFAULT[:7])
     assert np.allclose(c[0, :7], np.clip(task.Q_DEFAULT[:7] + 0.5, task.ARM_LOW, task.ARM_HIGH))
     assert np.allclose(c[2, :7], np.clip(task.Q_DEFAULT[:7] - 5.0, task.ARM_LOW, task.ARM_HIGH))
     assert list(c[:, 7]) == [task.FINGER_CLOSED, task.FINGER_OPEN, task.FINGER_OPEN]
+    # integral: the base moves by 0.05 a, the target sits 0.5 a beyond it (both clipped)
+    c, nxt = task.action_to_ctrl(np, a, base, "integral")
+    want_base = np.clip(base + 0.05 * a[:, :7], task.ARM_LOW, task.ARM_HIGH)
+    assert np.allclose(nxt, want_base)
+    assert np.allclose(c[:, :7], np.clip(want_base + 0.5 * a[:, :7], task.ARM_LOW, task.ARM_HIGH))
+    assert list(c[:, 7]) == [task.FINGER_CLOSED, task.FINGER_OPEN, task.FINGER_OPEN]
+    with pytest.raises(ValueError, match="absolute, integral"):
+        task.check_action_mode("relative")
+
+
+def test_integral_mode_holds_the_default_pose_and_sums_actions():
+    # zero actions from the reset: the arm stays at rest at its default pose (the reset's
+    # targets hold it against gravity), where the absolute mode sags under gravity
+    held, sagged = backends.make("mujoco", 2, "integral"), backends.make("mujoco", 2, "absolute")
+    n = 3
+    for ph in (held, sagged):
+        ph.reset(n, 1, np.ones(n), np.ones(n))
+        for _ in range(50):
+            obs, _, _ = ph.step(np.zeros((n, 8), np.float32))
+        ph.final = obs
+    assert np.abs(held.final[:, :7]).max() < 0.01, np.abs(held.final[:, :7]).max()
+    assert np.abs(sagged.final[:, :7]).max() > 0.05
+    # the base is the running sum of 0.05 a from the holding targets
+    rng = np.random.default_rng(2)
+    held.reset(n, 1, np.ones(n), np.ones(n))
+    acts = rng.uniform(-0.5, 0.5, (10, n, 8)).astype(np.float32)
+    for a in acts:
+        held.step(a)
+    want = held.ctrl0[:7] + 0.05 * acts[:, :, :7].astype(np.float64).sum(axis=0)
+    assert np.allclose(held.base, want, atol=1e-5)
+    assert np.allclose(held.ctrl[:, :7], want + 0.5 * acts[-1, :, :7], atol=1e-5)
 
 
 def test_protocol_frames():

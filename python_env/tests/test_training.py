@@ -7,7 +7,7 @@ from triage_worker import backends, expert, train_policy
 
 
 def test_short_bc_run_reduces_imitation_loss():
-    phys = backends.make("mujoco", 2)
+    phys = backends.make("mujoco", 2, "integral")
     X, Y, _ = expert.rollout(phys, 4, seed=3, steps=80)  # 320 labelled states
     assert X.shape == (320, 36) and Y.shape == (320, 8)
     mean, std = train_policy.normaliser(X)
@@ -21,6 +21,6 @@ def test_short_bc_run_reduces_imitation_loss():
 
 
 def test_expert_lifts_most_cubes():
-    phys = backends.make("mujoco", 2)
+    phys = backends.make("mujoco", 2, "integral")
     _, _, success = expert.rollout(phys, 32, seed=5)
     assert success.mean() >= 0.9, success.mean()

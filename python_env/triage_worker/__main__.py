@@ -50,6 +50,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(prog="triage_worker", description=__doc__)
     ap.add_argument("--backend", default="mujoco", choices=sorted(backends.BACKENDS))
     ap.add_argument("--threads", type=int, default=0, help="mujoco thread pool size (0: all cores)")
+    ap.add_argument("--action-mode", default=task.DEFAULT_ACTION_MODE, choices=task.ACTION_MODES, help="how arm actions set joint targets (the policy's manifest names it)")
     ap.add_argument("--shm", default=None, help="the host's shared file for the arrays (the shm transport)")
     ap.add_argument("--device-buffers", default=None, help="FD:BYTES,FD:BYTES: the host's Vulkan buffers for observations and actions (the device transport)")
     ap.add_argument("--device-capacity", type=int, default=0, help="environments the device transport's buffers hold")
@@ -60,7 +61,7 @@ def main(argv=None):
     sys.stdout = sys.stderr  # nothing but frames on the channel
     grow_pipes(out, inp)
     try:
-        phys = backends.make(args.backend, args.threads)
+        phys = backends.make(args.backend, args.threads, args.action_mode)
     except Exception as e:  # noqa: BLE001 - reported to the host
         protocol.error(out, f"could not start the {args.backend} backend: {e!r}")
         return 2
@@ -73,7 +74,7 @@ def main(argv=None):
             protocol.error(out, f"could not map the host's GPU buffers (device transport): {e}")
             return 2
         transport = "device"
-    info = task.handshake(args.backend, args.threads or os.cpu_count(), transport)
+    info = task.handshake(args.backend, args.threads or os.cpu_count(), transport, args.action_mode)
     protocol.hello(out, info)
     # how the MJX step is called, where it is not the default (backends.MjxBackend.__init__)
     notes = [text for attr, on, text in [("state_ahead", True, "state part run ahead"), ("model_constant", False, "the whole model passed to each step"), ("donate", False, "the state not donated")] if getattr(phys, attr, not on) == on]

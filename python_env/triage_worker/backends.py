@@ -106,9 +106,11 @@ class MujocoBackend:
 
     name = "mujoco"
 
-    def __init__(self, nthread=0):
+    def __init__(self, nthread=0, action_mode=task.DEFAULT_ACTION_MODE):
         self.model = mujoco.MjModel.from_xml_path(task.MODEL_PATH)
         self.nthread = nthread
+        self.action_mode = task.check_action_mode(action_mode)
+        self.ctrl0 = task.reset_ctrl(self.model, self.action_mode)
         self.batch = None
         self.episode = None
         self.cube_body = self.model.body("cube").id
@@ -144,12 +146,13 @@ class MujocoBackend:
         mass_scale, friction_scale = _check_scales(n, mass_scale, friction_scale)
         if self.batch is None or self.batch.nsim != n:
             # the old batch and its views go before the new one is made
-            self.batch = self.qpos = self.qvel = self.ctrl = self.episode = None
+            self.batch = self.qpos = self.qvel = self.ctrl = self.base = self.episode = None
             check_host_memory(n, self.bytes_per_env(), "MuJoCo's simulations")
             self.batch = mujoco.batch.Batch(self.model, n, nthread=self.nthread, persistent=True)
             self.qpos = self.batch.bind("qpos")
             self.qvel = self.batch.bind("qvel")
             self.ctrl = self.batch.bind("ctrl")
+            self.base = self.batch.bind("userdata")
         b = self.batch
         b.reset(keyframe=-1, stage=mujoco.mjtStage.mjSTAGE_NONE)
         body = b.body("cube")
@@ -162,7 +165,8 @@ class MujocoBackend:
         cube, target = task.sample_reset(n, seed)
         self.qpos[:] = task.initial_qpos(self.model.qpos0, cube)
         self.qvel[:] = 0.0
-        self.ctrl[:] = task.action_to_ctrl(np, np.zeros((n, task.ACT_DIM)))
+        self.ctrl[:] = self.ctrl0
+        self.base[:] = self.ctrl0[: task.N_ARM]
         b.forward()
         self.episode = Episode(n, target)
         return self.episode.observe(self.qpos, self.qvel)
@@ -171,7 +175,7 @@ class MujocoBackend:
         ep = self.episode
         if ep is None:
             raise RuntimeError("step before reset")
-        self.ctrl[:] = task.action_to_ctrl(np, actions.astype(np.float64))
+        self.ctrl[:], self.base[:] = task.action_to_ctrl(np, actions.astype(np.float64), self.base, self.action_mode)
         self.batch.step(nstep=task.SUBSTEPS, stage=mujoco.mjtStage.mjSTAGE_VEL)
         ep.prev_action = actions.astype(np.float64)
         ep.step += 1
@@ -263,7 +267,7 @@ class MjxBackend:
 
     name = "mjx"
 
-    def __init__(self, nthread=0):
+    def __init__(self, nthread=0, action_mode=task.DEFAULT_ACTION_MODE):
         import jax
         import jax.numpy as jnp
         from mujoco import mjx
@@ -276,14 +280,16 @@ class MjxBackend:
         self.episode = None
         self.n = None
         self.nthread = nthread
+        self.action_mode = mode = task.check_action_mode(action_mode)
+        ctrl0 = task.reset_ctrl(self.model, mode)
         self._per_env = None
         # TRIAGE_MJX_EARLY_COPY=0: each step's observation copied to the host only when read
         # (the build before stop 41), for comparison in benchmarks
         self.early_copy = os.environ.get("TRIAGE_MJX_EARLY_COPY", "1") != "0"
 
         def control_step(m, d, actions):
-            ctrl = task.action_to_ctrl(jnp, actions)
-            d = d.replace(ctrl=ctrl)
+            ctrl, base = task.action_to_ctrl(jnp, actions, d.userdata, mode)
+            d = d.replace(ctrl=ctrl, userdata=base)
             # a loop, not SUBSTEPS unrolled copies of the step: XLA compiles one copy (measured
             # on this 2-core CPU at N = 2: 27 s against 100 s unrolled)
             return jax.lax.fori_loop(0, task.SUBSTEPS, lambda _, dd: mjx.step(m, dd), d)
@@ -316,7 +322,8 @@ class MjxBackend:
             state_part, action_part = parts
 
             def control_after_state(m, d, actions):
-                d = action_part(m, d.replace(ctrl=task.action_to_ctrl(jnp, actions)))
+                ctrl, base = task.action_to_ctrl(jnp, actions, d.userdata, mode)
+                d = action_part(m, d.replace(ctrl=ctrl, userdata=base))
                 return jax.lax.fori_loop(1, task.SUBSTEPS, lambda _, dd: mjx.step(m, dd), d)
 
             after = jax.vmap(control_after_state, in_axes=(self._axes(), 0, 0))
@@ -325,7 +332,7 @@ class MjxBackend:
         self.shared = None
 
         def init(m, qpos):
-            d = mjx.make_data(m).replace(qpos=qpos)
+            d = mjx.make_data(m).replace(qpos=qpos, ctrl=jnp.asarray(ctrl0, dtype=qpos.dtype), userdata=jnp.asarray(ctrl0[: task.N_ARM], dtype=qpos.dtype))
             return mjx.forward(m, d)
 
         self._init = jax.jit(jax.vmap(init, in_axes=(self._axes(), 0)))
@@ -479,10 +486,10 @@ class MjxBackend:
 BACKENDS = {"mujoco": MujocoBackend, "mjx": MjxBackend}
 
 
-def make(name, nthread=0):
+def make(name, nthread=0, action_mode=task.DEFAULT_ACTION_MODE):
     if name not in BACKENDS:
         raise ValueError(f"unknown physics backend '{name}': use one of {', '.join(BACKENDS)}")
-    return BACKENDS[name](nthread)
+    return BACKENDS[name](nthread, action_mode)
 
 
 def timed(fn, *args):

@@ -27,7 +27,7 @@ import numpy as np
 BUNDLE_FORMAT = "triage-bundle"
 BUNDLE_VERSION = 1
 POLICY_FORMAT = "triage-policy"
-POLICY_VERSION = 1
+POLICY_VERSIONS = (1, 2)  # 2 names the action mode
 # Gate rule codes, as in the Rust host's controller module.
 NEVER, ALWAYS, ALEA_ABOVE, EPIS_ABOVE, EITHER = range(5)
 METHODS = {
@@ -140,8 +140,8 @@ def load_policy(weights):
     """The frozen policy: layers, normalisation and activations from its safetensors file and
     JSON manifest (the sha256 in the manifest is checked)."""
     man = _read_json(os.path.splitext(weights)[0] + ".json", "policy manifest")
-    if man.get("format") != POLICY_FORMAT or man.get("format_version") != POLICY_VERSION:
-        raise ReferenceError(f"{weights}: not a version-{POLICY_VERSION} TRIAGE policy")
+    if man.get("format") != POLICY_FORMAT or man.get("format_version") not in POLICY_VERSIONS:
+        raise ReferenceError(f"{weights}: not a TRIAGE policy of version {' or '.join(map(str, POLICY_VERSIONS))}")
     if _sha(weights) != man["sha256"]:
         raise ReferenceError(f"{weights}: sha256 differs from its manifest")
     st, _ = read_safetensors(weights)
@@ -156,6 +156,8 @@ def load_policy(weights):
         "obs_scale": 1.0 / np.maximum(st["obs_std"], norm["std_floor"]),
         "clip": float(norm["clip"]),
         "sha256": man["sha256"],
+        # version 1 manifests predate the action modes: absolute
+        "action_mode": man.get("action", {}).get("mode", "absolute"),
     }
 
 
@@ -297,7 +299,7 @@ def make_loop(bundle, policy, method, alpha, sensor_scale, samples, model_consta
     from . import task
     from .backends import MjxBackend
 
-    mjx_backend = MjxBackend()
+    mjx_backend = MjxBackend(action_mode=policy["action_mode"])
     decide = make_decide(bundle, policy, alpha)
     rules = jnp.asarray(METHODS[method], jnp.int32)
     sigma = jnp.asarray(bundle["sensor_sigma"] * sensor_scale)

@@ -15,8 +15,20 @@ ACT_DIM = 8
 N_ARM = 7
 N_JOINTS = 9  # 7 arm + 2 fingers
 SUBSTEPS = 4  # 4 x 5 ms = 20 ms: 50 Hz control
+CONTROL_DT = SUBSTEPS * 0.005
 EPISODE_STEPS = 250
-ACTION_SCALE = 0.5
+ACTION_SCALE = 0.5  # the absolute mode's offset: target = q_default + 0.5 a
+INTEGRAL_P = 0.5  # the integral mode's offset: target = base + 0.5 a ...
+INTEGRAL_I = 0.05  # ... with the base moved by 0.05 a (rad) each control step
+# How the 7 arm actions set the joint targets (a policy's manifest names its mode):
+# - "absolute" (the default: the shipped policy's): target = q_default + 0.5 a, so that
+#   dampening pulls the target toward the default pose;
+# - "integral": target = base + INTEGRAL_P a, the base a running sum (base + INTEGRAL_I a each
+#   step) from the targets that hold the default pose, so that the policy's feedback holds the
+#   arm against gravity and a load without a feed-forward term, and a dampened action
+#   (1 - alpha) a slows the motion instead of moving its end point.
+ACTION_MODES = ("absolute", "integral")
+DEFAULT_ACTION_MODE = "absolute"
 SUCCESS_HEIGHT = 0.2
 CUBE_QPOS = 9  # the cube's free joint starts after the 9 robot joints
 CUBE_QVEL = 9
@@ -55,12 +67,42 @@ def assemble_obs(xp, qpos, qvel, target, prev_action):
     return xp.concatenate([q, dq, cube, target.astype(qpos.dtype), prev_action.astype(qpos.dtype)], axis=1)
 
 
-def action_to_ctrl(xp, actions):
-    """Maps actions (..., 8) to actuator controls: arm target q_default + 0.5 a clipped to the
-    joint range; gripper open (0.04) for a >= 0, closed (0.0) for a < 0."""
-    arm = xp.clip(xp.asarray(Q_DEFAULT[:N_ARM]) + ACTION_SCALE * actions[..., :N_ARM], ARM_LOW, ARM_HIGH)
+def check_action_mode(mode):
+    if mode not in ACTION_MODES:
+        raise ValueError(f"unknown action mode '{mode}': use one of {', '.join(ACTION_MODES)}")
+    return mode
+
+
+def reset_ctrl(model, mode):
+    """The controls at reset (8), the gripper open. The arm's targets: the default pose in the
+    absolute mode (a zero action); in the integral mode the targets that hold the arm at its
+    default pose against gravity (the default pose plus the gravity torque over the drives'
+    stiffness), so that an episode starts at rest and a zero action keeps it there."""
+    import mujoco
+
+    arm = Q_DEFAULT[:N_ARM].copy()
+    if mode == "integral":
+        d = mujoco.MjData(model)
+        d.qpos[:N_JOINTS] = Q_DEFAULT
+        mujoco.mj_forward(model, d)
+        arm += d.qfrc_bias[:N_ARM] / model.actuator_gainprm[:N_ARM, 0]
+    return np.concatenate([arm, [FINGER_OPEN]])
+
+
+def action_to_ctrl(xp, actions, base, mode):
+    """Maps actions (..., 8) to actuator controls and the next base (..., 7). Arm targets,
+    clipped to the joint range: in the "integral" mode the base moves to `base + 0.05 a`
+    (clipped too) and the target is `base + 0.5 a`; in the "absolute" mode the target is
+    `q_default + 0.5 a` and the base stays the default pose. Gripper open (0.04) for a >= 0,
+    closed (0.0) for a < 0."""
+    arm_a = actions[..., :N_ARM]
+    if mode == "integral":
+        base = xp.clip(base + INTEGRAL_I * arm_a, ARM_LOW, ARM_HIGH)
+        arm = xp.clip(base + INTEGRAL_P * arm_a, ARM_LOW, ARM_HIGH)
+    else:
+        arm = xp.clip(xp.asarray(Q_DEFAULT[:N_ARM]) + ACTION_SCALE * arm_a, ARM_LOW, ARM_HIGH)
     grip = xp.where(actions[..., N_ARM:N_ARM + 1] >= 0.0, FINGER_OPEN, FINGER_CLOSED)
-    return xp.concatenate([arm, grip], axis=-1)
+    return xp.concatenate([arm, grip], axis=-1), base
 
 
 def sample_reset(n, seed):
@@ -86,7 +128,7 @@ def initial_qpos(model_qpos0, cube):
     return qpos
 
 
-def handshake(backend, nthread, transport="pipe"):
+def handshake(backend, nthread, transport="pipe", action_mode=DEFAULT_ACTION_MODE):
     """The worker's self-description, sent as the first frame."""
     from . import PROTOCOL_VERSION
 
@@ -102,7 +144,8 @@ def handshake(backend, nthread, transport="pipe"):
         "timestep": 0.005,
         "episode_steps": EPISODE_STEPS,
         "success_height": SUCCESS_HEIGHT,
-        "action_scale": ACTION_SCALE,
+        "action_mode": action_mode,
+        "action_scale": INTEGRAL_P if action_mode == "integral" else ACTION_SCALE,
         "q_default": Q_DEFAULT.tolist(),
         "transport": transport,
     }

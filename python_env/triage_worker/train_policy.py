@@ -3,10 +3,17 @@
 python -m triage_worker.train_policy --out ../experiments/policy
 
 The student is an MLP 36-256-128-64-8 (ELU) with running-mean observation normalisation
-(mean and standard deviation over all data seen, inputs clipped to +-5 standard deviations).
-Round 0 rolls out the expert; every later round lets the student drive while the expert labels
-each visited state, aggregates the data and continues training. Deterministic from --seed.
-Writes `lift_policy.safetensors` and `lift_policy.json` (the manifest the Rust host checks).
+(mean and standard deviation over all data seen, inputs clipped to +-5 standard deviations),
+in the task's "integral" action mode. Round 0 rolls out the expert with DART noise on its arm
+actions; every later round lets the student drive while the expert labels each visited state
+from the clean simulator state, aggregates the data and continues training.
+
+The data are collected under a distribution strictly milder than the evaluated perturbations:
+each environment sees observation noise at k x the task's sensor sigmas with k uniform in
+[0, --max-obs-noise] (0.5), half of the environments have every executed action scaled by a
+factor uniform in [--min-action-scale, 1] (0.6), and the cube's mass and friction are scaled
+by factors uniform in [0.8, 1.2]. Deterministic from --seed. Writes `lift_policy.safetensors`
+and `lift_policy.json` (the manifest the Rust host checks).
 """
 
 import argparse
@@ -25,7 +32,9 @@ from safetensors.numpy import save_file
 from . import backends, expert, task
 
 FORMAT = "triage-policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# the task's sensor sigmas per observation dim (joint positions, joint velocities, cube position)
+SENSOR_SIGMA = np.concatenate([np.full(9, 0.05), np.full(9, 0.1), np.full(3, 0.05), np.zeros(15)]).astype(np.float32)
 HIDDEN = (256, 128, 64)
 CLIP = 5.0
 STD_FLOOR = 1e-3
@@ -101,6 +110,19 @@ def save(out_dir, params, mean, std, manifest):
     return path
 
 
+def training_perturbations(a, n, rng):
+    """Per-environment perturbations of one round's data collection (see the module's doc)."""
+    k = rng.uniform(0.0, a.max_obs_noise, size=(n, 1)).astype(np.float32)
+    scale = np.where(rng.random(n) < 0.5, rng.uniform(a.min_action_scale, 1.0, size=n), 1.0)
+    lo, hi = 1.0 - a.dynamics_range, 1.0 + a.dynamics_range
+    return {
+        "obs_noise": k * SENSOR_SIGMA[None, :],
+        "act_scale": scale,
+        "mass": rng.uniform(lo, hi, size=n),
+        "fric": rng.uniform(lo, hi, size=n),
+    }
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "..", "experiments", "policy"))
@@ -112,11 +134,18 @@ def main(argv=None):
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--eval-envs", type=int, default=512)
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--max-obs-noise", type=float, default=0.5, help="largest observation noise in training, x the task's sensor sigmas (at most 0.5)")
+    ap.add_argument("--min-action-scale", type=float, default=0.6, help="smallest factor on the executed actions of the scaled half of the environments")
+    ap.add_argument("--dynamics-range", type=float, default=0.2, help="cube mass and friction scaled by factors in [1 - r, 1 + r] (r at most 0.2)")
+    ap.add_argument("--dart", type=float, default=0.1, help="sigma of the noise on the expert's executed arm actions in round 0 (DART)")
+    ap.add_argument("--fixture", default=None, help="where to write the Rust parity test's fixture (default: tests/fixtures/policy_forward.safetensors)")
     a = ap.parse_args(argv)
+    if not (0.0 <= a.max_obs_noise <= 0.5 and 0.0 <= a.dynamics_range <= 0.2 and 0.0 < a.min_action_scale <= 1.0):
+        ap.error("the training distribution must stay milder than the evaluated conditions: --max-obs-noise in [0, 0.5], --dynamics-range in [0, 0.2], --min-action-scale in (0, 1]")
 
     t0 = time.time()
     rng = np.random.default_rng(a.seed)
-    phys = backends.make("mujoco", a.threads)
+    phys = backends.make("mujoco", a.threads, "integral")
     widths = (task.OBS_DIM, *HIDDEN, task.ACT_DIM)
     params = init_params(jax.random.PRNGKey(a.seed), widths)
     total = a.steps_per_round * (a.rounds + 1)
@@ -127,12 +156,14 @@ def main(argv=None):
     fwd = jax.jit(forward)
     for r in range(a.rounds + 1):
         seed = a.seed * 1000 + r
+        perturb = training_perturbations(a, a.envs, rng)
         if r == 0:
-            X, Y, succ = expert.rollout(phys, a.envs, seed)
+            dart = np.concatenate([np.full(task.N_ARM, a.dart), [0.0]]).astype(np.float32)
+            X, Y, succ = expert.rollout(phys, a.envs, seed, act_noise=dart, rng=rng, **perturb)
             driver = "expert"
         else:
             m, s = mean, std
-            X, Y, succ = expert.rollout(phys, a.envs, seed, policy=lambda o: np.asarray(fwd(params, m, s, o)))
+            X, Y, succ = expert.rollout(phys, a.envs, seed, policy=lambda o: np.asarray(fwd(params, m, s, o)), rng=rng, **perturb)
             driver = "student"
         Xs.append(X)
         Ys.append(Y)
@@ -155,9 +186,18 @@ def main(argv=None):
             file=sys.stderr,
             flush=True,
         )
-    # Final evaluation of the frozen student on fresh seeds (nominal).
-    _, _, succ = expert.rollout(phys, a.eval_envs, 10**6 + a.seed, policy=lambda o: np.asarray(fwd(params, mean, std, o)))
-    print(f"final student success over {a.eval_envs} nominal episodes: {succ.mean():.3f}", file=sys.stderr)
+    # A quick check of the frozen student on fresh seeds (the premise itself is measured through
+    # the Rust host: `triage rollout`, experiments/robustness.toml).
+    student = lambda o: np.asarray(fwd(params, mean, std, o))  # noqa: E731
+    checks = {}
+    for name, kw in [
+        ("nominal", {}),
+        ("dampen0.3", {"act_scale": np.full(a.eval_envs, 0.7)}),
+        ("sensor0.45", {"obs_noise": 0.45 * SENSOR_SIGMA}),
+    ]:
+        _, _, succ = expert.rollout(phys, a.eval_envs, 10**6 + a.seed, policy=student, rng=np.random.default_rng(10**6 + a.seed), **kw)
+        checks[name] = float(succ.mean())
+        print(f"student success over {a.eval_envs} episodes, {name}: {succ.mean():.3f}", file=sys.stderr, flush=True)
     manifest = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -177,11 +217,16 @@ def main(argv=None):
         },
         "action": {
             "dim": task.ACT_DIM,
-            "arm": "joint targets q_default + 0.5 a, clipped to the joint range (7 dims)",
+            "mode": "integral",
+            "arm": "joint targets base + 0.5 a, the base moving by 0.05 a each control step from the targets that hold the default pose (7 dims, clipped to the joint range)",
             "gripper": "a_7 < 0 closes, a_7 >= 0 opens",
         },
         "training": {
-            "method": "behaviour cloning on a scripted expert, then DAgger (student drives, expert labels)",
+            "method": "behaviour cloning on a scripted feedback expert with DART noise, then DAgger (student drives, expert labels from the clean state)",
+            "max_obs_noise": a.max_obs_noise,
+            "min_action_scale": a.min_action_scale,
+            "dynamics_range": a.dynamics_range,
+            "dart": a.dart,
             "seed": a.seed,
             "envs_per_round": a.envs,
             "rounds": a.rounds,
@@ -194,16 +239,16 @@ def main(argv=None):
             "jax": jax.__version__,
             "seconds": round(time.time() - t0, 1),
         },
-        "nominal_success": {"episodes": a.eval_envs, "rate": float(succ.mean()), "backend": "mujoco (python rollout)"},
+        "training_check": {"episodes": a.eval_envs, "success": checks, "backend": "mujoco (python rollout)"},
     }
     path = save(a.out, params, mean, std, manifest)
     print(f"wrote {path} and its manifest", file=sys.stderr)
     # A fixture for the Rust parity test: observations from the last round and JAX's actions.
     fx = np.concatenate(Xs)[rng.integers(0, sum(x.shape[0] for x in Xs), size=97)].astype(np.float32)
     fixture = {"obs": fx, "actions": np.asarray(fwd(params, mean, std, fx), np.float32)}
-    fdir = os.path.join(os.path.dirname(__file__), "..", "..", "tests", "fixtures")
-    os.makedirs(fdir, exist_ok=True)
-    save_file(fixture, os.path.join(fdir, "policy_forward.safetensors"))
+    fpath = a.fixture or os.path.join(os.path.dirname(__file__), "..", "..", "tests", "fixtures", "policy_forward.safetensors")
+    os.makedirs(os.path.dirname(os.path.abspath(fpath)), exist_ok=True)
+    save_file(fixture, fpath)
     return 0
 
 

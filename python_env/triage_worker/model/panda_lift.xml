@@ -19,6 +19,8 @@
   <option timestep="0.005" iterations="5" ls_iterations="8" integrator="implicitfast">
     <flag eulerdamp="disable"/>
   </option>
+  <!-- userdata: the arm's base targets of the "integral" action mode (task.action_to_ctrl) -->
+  <size nuserdata="7"/>
   <custom>
     <numeric data="12" name="max_contact_points"/>
   </custom>
