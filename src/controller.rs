@@ -63,4 +63,14 @@ impl Gates {
     pub fn vanilla() -> Self {
         Gates { recover: GateRule::Never, dampen: GateRule::Never, tau_alea: 0.0, tau_epis: 0.0, alpha: 0.0 }
     }
+
+    /// Dampen-only at `alpha`: every action scaled, no score read.
+    pub fn dampen_only(alpha: f32) -> Self {
+        Gates { dampen: GateRule::Always, alpha, ..Self::vanilla() }
+    }
+
+    /// The factor on a dampened action: a' = (1 - alpha) a.
+    pub fn keep(&self) -> f32 {
+        1.0 - self.alpha
+    }
 }

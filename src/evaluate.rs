@@ -126,6 +126,15 @@ fn d_traj() -> usize {
     4
 }
 
+/// An experiment's name names its results folder: a plain name of letters, digits, `-` and
+/// `_`, so that the results stay under the results root.
+pub fn check_name(name: &str) -> Result<()> {
+    if name.is_empty() || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+        return Err(TriageError::Config(format!("name = {name:?}: an experiment's name is a plain name of letters, digits, '-' and '_' (it names the results folder)")));
+    }
+    Ok(())
+}
+
 impl Experiment {
     /// Reads and checks an experiment file.
     pub fn load(path: &Path) -> Result<Self> {
@@ -136,6 +145,7 @@ impl Experiment {
     }
 
     pub fn validate(&self) -> Result<()> {
+        check_name(&self.name)?;
         if self.methods.is_empty() || self.conditions.is_empty() || self.alphas.is_empty() {
             return Err(TriageError::Config("methods, conditions and alphas must not be empty".into()));
         }

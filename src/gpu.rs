@@ -2186,7 +2186,7 @@ impl GpuBackend {
             m.dampen_rule = g.dampen.code();
             m.tau_alea = g.tau_alea;
             m.tau_epis = g.tau_epis;
-            m.keep = 1.0 - g.alpha;
+            m.keep = g.keep();
         }
         self.queue.write_buffer(&self.misc, 0, bytemuck::bytes_of(&m));
     }

@@ -17,6 +17,7 @@ pub mod model;
 pub mod placement;
 pub mod policy;
 pub mod report;
+pub mod robustness;
 pub mod rollout;
 pub mod sensor;
 pub mod tensors;

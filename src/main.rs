@@ -175,15 +175,53 @@ enum Cmd {
         #[command(flatten)]
         gpu: GpuArgs,
     },
+    /// The frozen policies' robustness curves: Vanilla's success against sensor noise, cube mass
+    /// and friction severities, and Dampen-only's against alpha, one curve per policy of the
+    /// experiment file; writes robustness.json, robustness.csv, summary.md and one SVG per axis
+    /// to <results>/<name>/.
+    Robustness {
+        /// Experiment file (policies by path, the axes' values, episodes per point).
+        #[arg(long, default_value = "experiments/robustness.toml")]
+        experiment: PathBuf,
+        /// Results root: outputs go to <root>/<experiment name>/.
+        #[arg(long, default_value = "experiments/results")]
+        results: PathBuf,
+        /// Override the experiment's episodes per point.
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Override the experiment's parallel environments.
+        #[arg(long)]
+        envs: Option<usize>,
+        /// A label for the machine, written into the reports.
+        #[arg(long, default_value_t = default_machine())]
+        machine: String,
+        /// Scoring backend running the policy: cpu, gpu, or auto.
+        #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
+        backend: BackendKind,
+        /// Physics backend of the worker: mujoco (CPU) or mjx (JAX, for a GPU).
+        #[arg(long, value_enum, default_value_t = PhysicsKind::Mujoco)]
+        physics: PhysicsKind,
+        #[command(flatten)]
+        worker: WorkerArgs,
+        #[command(flatten)]
+        gpu: GpuArgs,
+    },
     /// Run the frozen policy with no intervention over episodes under named conditions and
     /// report its success rate with a 95% Wilson interval.
     Rollout {
         /// Policy weights (its manifest `.json` must sit beside them).
         #[arg(long, default_value_os_t = triage::policy::default_path())]
         policy: PathBuf,
-        /// Conditions: nominal, sensor, mass<k> (mass2), friction<k>, compound, compound-<shift>.
+        /// Conditions: nominal; sensor<k> (noise at k x the task's sigmas; sensor = sensor1),
+        /// sensor-arm<k>, sensor-fingers<k>, sensor-cube<k> (one group of entries); mass<k>
+        /// (cube mass x k; mass = mass2), friction<k>; A+B, two of them from different groups
+        /// (sensor0.45+mass5); compound (sensor+mass2), compound-<shift> (sensor+<shift>).
         #[arg(long, value_delimiter = ',', default_value = "nominal,sensor,mass2")]
         conditions: Vec<String>,
+        /// Dampening factors: each condition also runs Dampen-only at each alpha > 0 (every
+        /// action scaled by 1 - alpha); 0 is Vanilla.
+        #[arg(long, value_delimiter = ',', default_value = "0")]
+        alphas: Vec<f32>,
         /// Episodes per condition.
         #[arg(long, default_value_t = 1000)]
         episodes: usize,
@@ -669,11 +707,12 @@ fn report_rows<R: serde::Serialize>(rows: &[R], table: impl Fn(&[R]) -> String, 
 /// The Markdown table of `rollout`'s conditions.
 fn rollout_table(rows: &[triage::rollout::Outcome]) -> String {
     let mut table =
-        String::from("| condition | episodes | success % | 95% Wilson interval | invalid | env-steps/s | wall s |\n|---|---:|---:|---|---:|---:|---:|\n");
+        String::from("| condition | alpha | episodes | success % | 95% Wilson interval | invalid | env-steps/s | wall s |\n|---|---:|---:|---:|---|---:|---:|---:|\n");
     for o in rows {
         table.push_str(&format!(
-            "| {} | {} | {:.1} | [{:.1}, {:.1}] | {} | {:.0} | {:.1} |\n",
+            "| {} | {} | {} | {:.1} | [{:.1}, {:.1}] | {} | {:.0} | {:.1} |\n",
             o.condition,
+            o.alpha,
             o.episodes,
             100.0 * o.success_rate,
             100.0 * o.ci95.0,
@@ -1055,7 +1094,41 @@ fn run() -> Result<()> {
             eprintln!("score: wrote {}", out.display());
             Ok(())
         }
-        Cmd::Rollout { policy, conditions, episodes, envs, steps, seed, backend, physics, worker, gpu, out } => {
+        Cmd::Robustness { experiment, results, episodes, envs, machine, backend, physics, worker, gpu } => {
+            let mut exp = triage::robustness::RobustnessExperiment::load(&experiment)?;
+            exp.episodes = episodes.unwrap_or(exp.episodes);
+            exp.envs = envs.unwrap_or(exp.envs);
+            exp.validate().with_context(|| format!("{} with the overrides", experiment.display()))?;
+            let runs = exp.runs()?;
+            let dir = results.join(&exp.name);
+            let command = format!("triage robustness --experiment {} --physics {} --episodes {}", experiment.display(), physics.as_str(), exp.episodes);
+            let mut rows = Vec::new();
+            for entry in &exp.policies {
+                let pol = load_policy(&entry.path)?;
+                let spec = triage::model::EngineSpec::policy_only(pol.mlp.clone());
+                let mut b = triage::make_backend(backend, spec, exp.envs, &gpu.options()).context("creating the scoring backend")?;
+                eprintln!("robustness: {} ({}, {} mode, sha256 {}), backend {}", entry.label, entry.path.display(), pol.action_mode().as_str(), &pol.sha256[..12], b.name());
+                let mut w = Worker::spawn(&worker.options(physics, pol.action_mode())).context("starting the worker")?;
+                let mut outcomes = Vec::new();
+                for (i, (c, alpha)) in runs.iter().enumerate() {
+                    let label = if *alpha == 0.0 { c.name.clone() } else { format!("{}, dampened {alpha}", c.name) };
+                    let o = triage::rollout::run_policy(&mut w, b.as_mut(), c, *alpha, exp.episodes, exp.envs, exp.steps, exp.seed, |d, t| {
+                        eprint!("\r  [{}/{}] {label}: {d}/{t} episodes", i + 1, runs.len())
+                    })
+                    .with_context(|| format!("{}: {label}", entry.label))?;
+                    eprintln!("\r  [{}/{}] {label}: success {:.1}% [{:.1}, {:.1}] ({} invalid)", i + 1, runs.len(), 100.0 * o.success_rate, 100.0 * o.ci95.0, 100.0 * o.ci95.1, o.invalid);
+                    outcomes.push((c.clone(), *alpha, o));
+                }
+                w.close().context("closing the worker")?;
+                rows.extend(triage::robustness::measured(&exp, &entry.label, &outcomes));
+                // what is measured so far stays written, should a later policy fail
+                triage::robustness::write_all(&dir, &exp, &rows, &machine, &command).with_context(|| format!("writing {}", dir.display()))?;
+            }
+            emit(&triage::robustness::summary(&exp, &rows, &machine, &command));
+            eprintln!("robustness: wrote {}", dir.display());
+            Ok(())
+        }
+        Cmd::Rollout { policy, conditions, alphas, episodes, envs, steps, seed, backend, physics, worker, gpu, out } => {
             let conds = conditions.iter().map(|c| triage::rollout::Condition::parse(c)).collect::<Result<Vec<_>, _>>()?;
             let pol = load_policy(&policy)?;
             let spec = triage::model::EngineSpec::policy_only(pol.mlp.clone());
@@ -1065,20 +1138,21 @@ fn run() -> Result<()> {
             let mut rows = Vec::new();
             let run = (|| -> Result<()> {
                 for c in &conds {
-                    let mut ctl = triage::rollout::PolicyOnly::new(b.as_mut());
-                    let o = triage::rollout::run_episodes(&mut w, &mut ctl, c, episodes, envs, steps, seed, |d, t| eprint!("\r  {}: {d}/{t} episodes", c.name))
-                        .with_context(|| format!("condition {}", c.name))?;
-                    eprintln!(
-                        "\r  {}: success {:.1}% [{:.1}, {:.1}] over {} episodes ({} invalid), {:.0} env-steps/s",
-                        c.name,
-                        100.0 * o.success_rate,
-                        100.0 * o.ci95.0,
-                        100.0 * o.ci95.1,
-                        o.episodes,
-                        o.invalid,
-                        o.env_steps_per_s
-                    );
-                    rows.push(o);
+                    for &alpha in &alphas {
+                        let label = if alpha == 0.0 { c.name.clone() } else { format!("{}, dampened {alpha}", c.name) };
+                        let o = triage::rollout::run_policy(&mut w, b.as_mut(), c, alpha, episodes, envs, steps, seed, |d, t| eprint!("\r  {label}: {d}/{t} episodes"))
+                            .with_context(|| format!("condition {label}"))?;
+                        eprintln!(
+                            "\r  {label}: success {:.1}% [{:.1}, {:.1}] over {} episodes ({} invalid), {:.0} env-steps/s",
+                            100.0 * o.success_rate,
+                            100.0 * o.ci95.0,
+                            100.0 * o.ci95.1,
+                            o.episodes,
+                            o.invalid,
+                            o.env_steps_per_s
+                        );
+                        rows.push(o);
+                    }
                 }
                 w.close().context("closing the worker")
             })();

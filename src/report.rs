@@ -327,3 +327,40 @@ pub fn write_all(dir: &Path, exp: &Experiment, cells: &[Cell], machine: &str) ->
     }
     Ok(())
 }
+
+/// One curve of [`curve_plot`]: its label and points (x, y, the interval's low and high ends).
+pub struct Curve {
+    pub label: String,
+    pub points: Vec<(f64, f64, f64, f64)>,
+}
+
+/// Success rate (0..1) against a severity, one polyline per curve, each point with its
+/// interval as an error bar; x ticks at every point's x.
+pub fn curve_plot(title: &str, xlabel: &str, curves: &[Curve]) -> String {
+    let (w, h) = (640.0, 360.0);
+    let mut s = svg_open(w, h, title);
+    let (x0, y0, pw, ph) = (70.0, h - 50.0, w - 260.0, h - 100.0);
+    axes(&mut s, x0, y0, pw, ph, 1.0, "success rate");
+    let xs: Vec<f64> = curves.iter().flat_map(|c| c.points.iter().map(|p| p.0)).collect();
+    let (xmin, xmax) = xs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+    let span = (xmax - xmin).max(1e-9);
+    let px = |x: f64| x0 + pw * (x - xmin) / span;
+    for (k, c) in curves.iter().enumerate() {
+        let colour = COLORS[k % 6];
+        let pts: Vec<String> = c.points.iter().map(|p| format!("{:.1},{:.1}", px(p.0), y0 - ph * p.1)).collect();
+        let _ = writeln!(s, "<polyline fill=\"none\" stroke=\"{colour}\" stroke-width=\"2\" points=\"{}\"/>", pts.join(" "));
+        for p in &c.points {
+            let _ = writeln!(s, "<line x1=\"{0:.1}\" y1=\"{1:.1}\" x2=\"{0:.1}\" y2=\"{2:.1}\" stroke=\"{colour}\"/>", px(p.0), y0 - ph * p.2, y0 - ph * p.3);
+        }
+        legend(&mut s, w - 180.0, k, &c.label);
+    }
+    let mut ticks = xs.clone();
+    ticks.sort_by(f64::total_cmp);
+    ticks.dedup();
+    for x in ticks {
+        let _ = writeln!(s, "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{x}</text>", px(x), y0 + 16.0);
+    }
+    let _ = writeln!(s, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{xlabel}</text>", x0 + pw / 2.0, y0 + 36.0);
+    s.push_str("</svg>\n");
+    s
+}

@@ -135,9 +135,12 @@ fn draws_ahead(setting: Option<bool>, physics_on_host_cores: bool) -> bool {
     setting.unwrap_or(!physics_on_host_cores)
 }
 
-/// The frozen policy on raw (sensor) observations, with no intervention.
+/// The frozen policy on raw (sensor) observations, with no intervention (Vanilla), or with
+/// every action dampened (Dampen-only: [`PolicyOnly::dampened`]); no score is computed.
 pub struct PolicyOnly<'a> {
     pub backend: &'a mut dyn ScoringBackend,
+    /// Vanilla's gates, or Dampen-only's.
+    gates: crate::controller::Gates,
     /// Take each step's sensor draws while the physics runs (same bits; see
     /// [`Controller::draw_ahead`]); None: only where the physics is off the host's cores.
     pub draw_ahead: Option<bool>,
@@ -147,7 +150,13 @@ pub struct PolicyOnly<'a> {
 
 impl<'a> PolicyOnly<'a> {
     pub fn new(backend: &'a mut dyn ScoringBackend) -> Self {
-        PolicyOnly { backend, draw_ahead: None, raw: Vec::new(), out: Default::default() }
+        PolicyOnly { backend, gates: crate::controller::Gates::vanilla(), draw_ahead: None, raw: Vec::new(), out: Default::default() }
+    }
+
+    /// Dampen-only at `alpha` (every action scaled by 1 - alpha); alpha 0 is Vanilla.
+    pub fn dampened(backend: &'a mut dyn ScoringBackend, alpha: f32) -> Self {
+        let gates = if alpha == 0.0 { crate::controller::Gates::vanilla() } else { crate::controller::Gates::dampen_only(alpha) };
+        PolicyOnly { gates, ..Self::new(backend) }
     }
 }
 
@@ -156,7 +165,12 @@ impl Controller for PolicyOnly<'_> {
     fn act(&mut self, _t: usize, obs_phys: &[f32], _valid: &[bool], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()> {
         self.raw.resize(obs_phys.len(), 0.0);
         noise.corrupt(obs_phys, &mut self.raw)?;
-        self.backend.policy(&self.raw, actions)
+        self.backend.policy(&self.raw, actions)?;
+        if self.gates.dampen == crate::controller::GateRule::Always {
+            let keep = self.gates.keep();
+            actions.iter_mut().for_each(|a| *a *= keep);
+        }
+        Ok(())
     }
     fn act_shared(&mut self, t: usize, height: &[f32], _valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
         let n = height.len();
@@ -167,7 +181,7 @@ impl Controller for PolicyOnly<'_> {
             noise_raw: &self.raw,
             noise_recovered: &[],
             has_prev: t > 0,
-            gates: crate::controller::Gates::vanilla(),
+            gates: self.gates,
             staged: false,
         };
         self.backend.step_shared(&input, &mut self.out)
@@ -183,6 +197,8 @@ impl Controller for PolicyOnly<'_> {
 #[derive(Debug, Clone, Serialize)]
 pub struct Outcome {
     pub condition: String,
+    /// Dampening factor applied to every action (0: none).
+    pub alpha: f32,
     pub episodes: usize,
     pub successes: usize,
     pub invalid: usize,
@@ -201,6 +217,29 @@ pub struct Outcome {
     /// Seconds of the batches' resets (the worker's reset and the controllers' set-up), which
     /// bare stepping benchmarks leave out of their time.
     pub reset_s: f64,
+}
+
+/// The frozen policy's episodes under `cond`: Vanilla, or Dampen-only at `alpha` > 0 (every
+/// action scaled by 1 - alpha), as [`run_episodes`] runs them.
+#[allow(clippy::too_many_arguments)]
+pub fn run_policy(
+    physics: &mut dyn Physics,
+    backend: &mut dyn ScoringBackend,
+    cond: &Condition,
+    alpha: f32,
+    episodes: usize,
+    envs: usize,
+    steps: usize,
+    seed: u64,
+    progress: impl FnMut(usize, usize),
+) -> Result<Outcome> {
+    if !(0.0..1.0).contains(&alpha) {
+        return Err(TriageError::Config(format!("alpha {alpha} is outside [0, 1): a' = (1 - alpha) a")));
+    }
+    let mut ctl = PolicyOnly::dampened(backend, alpha);
+    let mut o = run_episodes(physics, &mut ctl, cond, episodes, envs, steps, seed, progress)?;
+    o.alpha = alpha;
+    Ok(o)
 }
 
 /// Runs `episodes` episodes of `steps` control steps in batches of up to `envs`.
@@ -306,6 +345,7 @@ pub fn run_episodes_grouped(
     let valid = episodes - invalid;
     Ok(Outcome {
         condition: cond.name.clone(),
+        alpha: 0.0,
         episodes,
         successes,
         invalid,

@@ -82,3 +82,27 @@ fn damaged_or_mismatched_policies_are_refused() {
     assert!(policy::load(&w, 36, 8).is_err());
     let _ = std::fs::remove_dir_all(&d);
 }
+
+#[test]
+fn the_manifest_names_the_action_mode() {
+    use triage::worker::ActionMode;
+    let d = tmpdir("mode");
+    let w = copy_policy(&d);
+    let mode = |w: &Path| policy::load(w, 36, 8).map(|p| p.action_mode()).map_err(|e| e.to_string());
+    // version 1 predates the modes: absolute, whatever it says
+    edit_manifest(&w, |v| {
+        v["format_version"] = 1.into();
+        v["action"].as_object_mut().unwrap().remove("mode");
+    });
+    assert_eq!(mode(&w), Ok(ActionMode::Absolute));
+    // version 2 must name it
+    edit_manifest(&w, |v| v["format_version"] = 2.into());
+    assert!(mode(&w).unwrap_err().contains("action.mode"), "{:?}", mode(&w));
+    for (name, want) in [("integral", ActionMode::Integral), ("absolute", ActionMode::Absolute)] {
+        edit_manifest(&w, |v| v["action"]["mode"] = name.into());
+        assert_eq!(mode(&w), Ok(want));
+    }
+    edit_manifest(&w, |v| v["action"]["mode"] = "relative".into());
+    assert!(mode(&w).unwrap_err().contains("relative"), "{:?}", mode(&w));
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -237,3 +237,38 @@ fn device_transport_needs_the_gpu_backend_mjx_and_cuda() {
     let e = Worker::spawn_shared(&opts(PhysicsKind::Mjx), export).err().expect("no CUDA here").to_string();
     assert!(e.contains("device transport") && e.contains("--transport shm"), "{e}");
 }
+
+/// The action modes, through the worker, against their closed forms on the base joint (a yaw
+/// axis: no gravity torque). A step of action `a` on it, then zero actions until it settles: the
+/// absolute mode's target returns to the default pose, the integral mode's keeps 0.05 of every
+/// action it was sent (the running sum).
+#[test]
+fn action_modes_set_the_joint_targets_as_their_forms_say() {
+    use triage::worker::ActionMode;
+    let (n, push, settle) = (3usize, 40usize, 100usize);
+    let amp = [0.1f32, 0.2, -0.3];
+    for mode in [ActionMode::Absolute, ActionMode::Integral] {
+        let mut w = Worker::spawn(&WorkerOptions { physics: PhysicsKind::Mujoco, threads: 2, action_mode: mode, ..Default::default() }).expect("worker starts");
+        assert_eq!(w.info().action_mode, mode, "the handshake names the mode applied");
+        let ones = vec![1.0f32; n];
+        w.reset(5, &ones, &ones).unwrap();
+        let mut a = vec![0.0f32; n * 8];
+        let mut last = Vec::new();
+        for t in 0..push + settle {
+            for (i, k) in amp.iter().enumerate() {
+                a[i * 8] = if t < push { *k } else { 0.0 };
+                a[i * 8 + 7] = 1.0; // gripper open
+            }
+            last = w.step(&a).unwrap().obs;
+        }
+        for (i, k) in amp.iter().enumerate() {
+            let q0 = last[i * 36];
+            let want = match mode {
+                ActionMode::Absolute => 0.0,
+                ActionMode::Integral => 0.05 * k * push as f32,
+            };
+            assert!((q0 - want).abs() < 0.02, "{mode:?}, env {i}: joint 1 at {q0}, its closed form {want}");
+        }
+        w.close().unwrap();
+    }
+}

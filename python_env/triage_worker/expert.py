@@ -19,20 +19,19 @@ import numpy as np
 
 from . import task
 
-HOVER = 0.10  # m above the cube centre
-ALIGN_XY = 0.008  # m: horizontal error under which the hand descends all the way
-ALIGN_BAND = 0.03  # m: over this much more horizontal error it rises to the hover height
-GRASP_DIST = 0.012  # m: distance to the grasp point under which the gripper closes ...
-GRASP_XY = 0.008  # m: ... with the hand's horizontal error under this
 GRASP_DZ = -0.012  # m: the grasp point below the cube centre (the palm clears the top, the cube does not tip)
-RELEASE_DIST = 0.06  # m: a closed gripper opens again only when the cube is this far
-CLOSED_FINGER = 0.0215  # m: finger opening at which the cube counts as held (cube half-width 0.02)
+GRASP_DIST = 0.02  # m: distance to the grasp point under which the gripper closes ...
+RELEASE_DIST = 0.06  # m: ... and over which a closed gripper opens again
+GRIP_MEMORY = 0.75  # the gripper command's first-order filter: g = m g_prev + (1 - m) (+-1)
+HELD_BELOW = -0.35  # the cube counts as held once the filtered command is under this (a dampened command settles near -0.5)
+Z_GAIN = 0.5  # the vertical error's weight against the horizontal one's: the hand aligns, then descends
 MAX_STEP = 0.05  # m: largest Cartesian step toward the goal per control step
 CARRY_STEP = 0.015  # m: the same while the cube is held (a gentle lift that does not shake it loose)
 GAIN = 1.0  # fraction of the Cartesian error taken as the step toward the goal
 P_GAIN = 6.0  # action per radian of the joint step toward the goal
 VEL_DAMP = 0.3  # action per rad/s of joint velocity (damping: 0.5 x 0.3 x kp = 12 N m s/rad)
 DAMPING = 0.05
+ARM_MEMORY = 0.0  # the arm command's first-order filter over the previous (executed) action: a = m a_prev + (1 - m) u
 NULL_GAIN = 0.1  # fraction of the distance to the default pose taken each step in the Jacobian's null space
 R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # site frame: z down, fingers close along y
 
@@ -53,35 +52,43 @@ class Expert:
         self.site = m.site("grasp").id
         self.hand_body = m.site_bodyid[self.site]
 
+    def sense(self):
+        """What the law reads of the state: the grasp site's position and frame, the cube's
+        position and the joint velocities (all batched)."""
+        p, b = self.phys, self.phys.batch
+        n = b.nsim
+        site_xpos = b.bind("site_xpos")[:, self.site]
+        site_xmat = b.bind("site_xmat")[:, self.site].reshape(n, 3, 3)
+        return site_xpos, site_xmat, p.qpos[:, task.CUBE_QPOS : task.CUBE_QPOS + 3], p.qvel[:, : task.N_ARM]
+
     def act(self):
         p = self.phys
         b = p.batch
         n = b.nsim
-        qpos, qvel = p.qpos, p.qvel
-        site_xpos = b.bind("site_xpos")[:, self.site]
-        site_xmat = b.bind("site_xmat")[:, self.site].reshape(n, 3, 3)
-        cube = qpos[:, task.CUBE_QPOS : task.CUBE_QPOS + 3]
+        qpos = p.qpos
+        site_xpos, site_xmat, cube, qvel = self.sense()
         target = p.episode.target[:, :3]
-        finger = qpos[:, 7]
-        was_closed = p.episode.prev_action[:, task.N_ARM] < 0.0
+        g_prev = p.episode.prev_action[:, task.N_ARM]
 
+        # The gripper: a first-order filter of "the grasp point is within reach" (wider once
+        # closed), kept in the previous action's gripper entry, which the observation carries:
+        # it closes after a few steps of evidence, and its value says how long it has been closed.
         rel = cube + np.array([0.0, 0.0, GRASP_DZ]) - site_xpos
         dist = np.linalg.norm(rel, axis=1)
-        dxy = np.linalg.norm(rel[:, :2], axis=1)
-        closed = np.where(was_closed, dist < RELEASE_DIST, (dist < GRASP_DIST) & (dxy < GRASP_XY))
-        held = closed & (finger < CLOSED_FINGER)
-        # Height above the cube grows with the horizontal error: aligned, the hand descends onto
-        # the cube; misaligned, it hovers (a continuous goal, no switching).
-        lift = HOVER * np.clip((dxy - ALIGN_XY) / ALIGN_BAND, 0.0, 1.0)
-        goal = cube + (GRASP_DZ + lift[:, None]) * np.array([0.0, 0.0, 1.0])
-        goal = np.where(held[:, None], target, goal)
-        err = GAIN * (goal - site_xpos)
+        near = dist < np.where(g_prev < 0.0, RELEASE_DIST, GRASP_DIST)
+        g = np.clip(GRIP_MEMORY * g_prev + (1.0 - GRIP_MEMORY) * np.where(near, -1.0, 1.0), -1.0, 1.0)
+        held = g_prev < HELD_BELOW
+        # The arm: toward the grasp point, the vertical error weighted down so that the hand
+        # aligns before it descends (a linear law, no switch on a noisy distance); once held,
+        # toward the target, gently.
+        goal = np.where(held[:, None], target, cube + np.array([0.0, 0.0, GRASP_DZ]))
+        err = GAIN * (goal - site_xpos) * np.where(held[:, None], 1.0, np.array([1.0, 1.0, Z_GAIN]))
         norm = np.linalg.norm(err, axis=1, keepdims=True)
         cap = np.where(held, CARRY_STEP, MAX_STEP)[:, None]
         err = err * np.minimum(1.0, cap / np.maximum(norm, 1e-9))
         rerr = GAIN * rotation_error(site_xmat, R_DOWN)
 
-        jacp, jacr = b.jac(np.full(n, self.hand_body), site_xpos)
+        jacp, jacr = b.jac(np.full(n, self.hand_body), b.bind("site_xpos")[:, self.site])
         J = np.concatenate([jacp[:, :, : task.N_ARM], jacr[:, :, : task.N_ARM]], axis=1)  # (n,6,7)
         e = np.concatenate([err, rerr], axis=1)
         JJt = J @ np.transpose(J, (0, 2, 1)) + (DAMPING**2) * np.eye(6)
@@ -91,8 +98,9 @@ class Expert:
         null = np.eye(task.N_ARM) - Jpinv @ J
         dq = dq + NULL_GAIN * (null @ (task.Q_DEFAULT[: task.N_ARM] - qpos[:, : task.N_ARM])[:, :, None])
         a = np.empty((n, task.ACT_DIM))
-        a[:, : task.N_ARM] = P_GAIN * dq[:, :, 0] - VEL_DAMP * qvel[:, : task.N_ARM]
-        a[:, task.N_ARM] = np.where(closed, -1.0, 1.0)
+        u = P_GAIN * dq[:, :, 0] - VEL_DAMP * qvel
+        a[:, : task.N_ARM] = ARM_MEMORY * p.episode.prev_action[:, : task.N_ARM] + (1.0 - ARM_MEMORY) * u
+        a[:, task.N_ARM] = g
         return a.astype(np.float32)
 
 
