@@ -274,6 +274,13 @@ pub struct WorkerOptions {
     pub action_mode: ActionMode,
 }
 
+impl WorkerOptions {
+    /// The default options, for a worker that applies `policy`'s action mode.
+    pub fn for_policy(policy: &crate::policy::Policy) -> Self {
+        WorkerOptions { action_mode: policy.action_mode(), ..Default::default() }
+    }
+}
+
 impl Default for WorkerOptions {
     fn default() -> Self {
         WorkerOptions { python: None, physics: PhysicsKind::Mujoco, threads: 0, timeout: Duration::from_secs(120), env: Vec::new(), transport: Transport::Shm, action_mode: ActionMode::Absolute }

@@ -177,7 +177,7 @@ fn small_bundle(tag: &str) -> (std::path::PathBuf, triage::policy::Policy, triag
     use triage::calibration::{calibrate, CalibrationConfig};
     let weights = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/policy/lift_policy.safetensors");
     let pol = triage::policy::load(&weights, 36, 8).unwrap();
-    let mut w = triage::worker::Worker::spawn(&Default::default()).unwrap();
+    let mut w = triage::worker::Worker::spawn(&triage::worker::WorkerOptions::for_policy(&pol)).unwrap();
     let python = triage::worker::resolve_python(None).unwrap();
     let cfg = CalibrationConfig {
         transitions: 3000,

@@ -16,7 +16,7 @@ fn bundle() -> &'static (PathBuf, Bundle) {
     static B: OnceLock<(PathBuf, Bundle)> = OnceLock::new();
     B.get_or_init(|| {
         let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
-        let mut w = triage::worker::Worker::spawn(&Default::default()).unwrap();
+        let mut w = triage::worker::Worker::spawn(&triage::worker::WorkerOptions::for_policy(&pol)).unwrap();
         let python = triage::worker::resolve_python(None).unwrap();
         let cfg = CalibrationConfig {
             transitions: 4000,
@@ -50,7 +50,7 @@ fn run_all(exp: &Experiment) -> Vec<triage::evaluate::Cell> {
     let (_, b) = bundle();
     let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
     let mut be = triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), exp.envs, &Default::default()).unwrap();
-    let mut w = triage::worker::Worker::spawn(&Default::default()).unwrap();
+    let mut w = triage::worker::Worker::spawn(&triage::worker::WorkerOptions::for_policy(&pol)).unwrap();
     let t = &b.manifest.thresholds;
     exp.cells().iter().map(|k| run_cell(exp, k, &mut [be.as_mut()], &mut [&mut w], t.tau_alea, t.tau_epis, |_, _| {}).unwrap()).collect()
 }
@@ -196,7 +196,7 @@ fn grouped_loop_with_two_workers_and_draws_ahead_equals_the_plain_loop() {
     let gates = Method::Decomposed.gates(t.tau_alea, t.tau_epis, 0.3);
     let cond = Condition::parse("compound").unwrap();
     let mk = || triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), 12, &Default::default()).unwrap();
-    let opts = triage::worker::WorkerOptions { threads: 1, ..Default::default() };
+    let opts = triage::worker::WorkerOptions { threads: 1, ..triage::worker::WorkerOptions::for_policy(&pol) };
     // plain: 3 batches of 12 one after the other, the sensor noise drawn on use (the groups
     // below draw it ahead, while their physics runs: the same bits)
     let mut be = mk();
@@ -236,7 +236,7 @@ fn a_cell_on_two_groups_equals_the_cell_on_one() {
     let exp = small_experiment("two_groups");
     let key = exp.cells().into_iter().find(|k| k.method == Method::Decomposed && k.condition == "compound").unwrap();
     let mk = || triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), exp.envs, &Default::default()).unwrap();
-    let opts = triage::worker::WorkerOptions { threads: 1, ..Default::default() };
+    let opts = triage::worker::WorkerOptions { threads: 1, ..triage::worker::WorkerOptions::for_policy(&pol) };
     let mut be = mk();
     let mut w = triage::worker::Worker::spawn(&opts).unwrap();
     let one = run_cell(&exp, &key, &mut [be.as_mut()], &mut [&mut w], t.tau_alea, t.tau_epis, |_, _| {}).unwrap();

@@ -20,7 +20,7 @@ import numpy as np
 from . import task
 
 GRASP_DZ = -0.012  # m: the grasp point below the cube centre (the palm clears the top, the cube does not tip)
-GRASP_DIST = 0.02  # m: distance to the grasp point under which the gripper closes ...
+GRASP_DIST = 0.012  # m: distance to the grasp point under which the gripper closes ...
 RELEASE_DIST = 0.06  # m: ... and over which a closed gripper opens again
 GRIP_MEMORY = 0.75  # the gripper command's first-order filter: g = m g_prev + (1 - m) (+-1)
 HELD_BELOW = -0.35  # the cube counts as held once the filtered command is under this (a dampened command settles near -0.5)

@@ -9,8 +9,8 @@ actions; every later round lets the student drive while the expert labels each v
 from the clean simulator state, aggregates the data and continues training.
 
 The data are collected under a distribution strictly milder than the evaluated perturbations:
-each environment sees observation noise at k x the task's sensor sigmas with k uniform in
-[0, --max-obs-noise] (0.5), half of the environments have every executed action scaled by a
+a quarter of the environments (--clean-fraction) sees clean observations and the others
+observation noise at k x the task's sensor sigmas with k uniform in [0, --max-obs-noise] (0.5), half of the environments have every executed action scaled by a
 factor uniform in [--min-action-scale, 1] (0.6), and the cube's mass and friction are scaled
 by factors uniform in [0.8, 1.2]. Deterministic from --seed. Writes `lift_policy.safetensors`
 and `lift_policy.json` (the manifest the Rust host checks).
@@ -112,7 +112,7 @@ def save(out_dir, params, mean, std, manifest):
 
 def training_perturbations(a, n, rng):
     """Per-environment perturbations of one round's data collection (see the module's doc)."""
-    k = rng.uniform(0.0, a.max_obs_noise, size=(n, 1)).astype(np.float32)
+    k = np.where(rng.random((n, 1)) < a.clean_fraction, 0.0, rng.uniform(0.0, a.max_obs_noise, size=(n, 1))).astype(np.float32)
     scale = np.where(rng.random(n) < 0.5, rng.uniform(a.min_action_scale, 1.0, size=n), 1.0)
     lo, hi = 1.0 - a.dynamics_range, 1.0 + a.dynamics_range
     return {
@@ -135,6 +135,7 @@ def main(argv=None):
     ap.add_argument("--eval-envs", type=int, default=512)
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--max-obs-noise", type=float, default=0.5, help="largest observation noise in training, x the task's sensor sigmas (at most 0.5)")
+    ap.add_argument("--clean-fraction", type=float, default=0.25, help="fraction of each round's environments with clean observations")
     ap.add_argument("--min-action-scale", type=float, default=0.6, help="smallest factor on the executed actions of the scaled half of the environments")
     ap.add_argument("--dynamics-range", type=float, default=0.2, help="cube mass and friction scaled by factors in [1 - r, 1 + r] (r at most 0.2)")
     ap.add_argument("--dart", type=float, default=0.1, help="sigma of the noise on the expert's executed arm actions in round 0 (DART)")
@@ -224,6 +225,7 @@ def main(argv=None):
         "training": {
             "method": "behaviour cloning on a scripted feedback expert with DART noise, then DAgger (student drives, expert labels from the clean state)",
             "max_obs_noise": a.max_obs_noise,
+            "clean_fraction": a.clean_fraction,
             "min_action_scale": a.min_action_scale,
             "dynamics_range": a.dynamics_range,
             "dart": a.dart,
