@@ -130,7 +130,9 @@ fn d_traj() -> usize {
 /// `_`, so that the results stay under the results root.
 pub fn check_name(name: &str) -> Result<()> {
     if name.is_empty() || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
-        return Err(TriageError::Config(format!("name = {name:?}: an experiment's name is a plain name of letters, digits, '-' and '_' (it names the results folder)")));
+        return Err(TriageError::Config(format!(
+            "name = {name:?}: an experiment's name is a plain name of letters, digits, '-' and '_' (it names the results folder)"
+        )));
     }
     Ok(())
 }

@@ -651,6 +651,32 @@ impl WorkerArgs {
     }
 }
 
+/// Vanilla (alpha 0) or Dampen-only episodes of the policy on `backend` under `c`, with a
+/// progress line and a result line on stderr; `run` is (episodes, envs, steps, seed).
+fn policy_run(
+    w: &mut Worker,
+    b: &mut dyn triage::ScoringBackend,
+    c: &triage::rollout::Condition,
+    alpha: f32,
+    run: (usize, usize, usize, u64),
+    prefix: &str,
+) -> Result<triage::rollout::Outcome> {
+    let (episodes, envs, steps, seed) = run;
+    let label = if alpha == 0.0 { c.name.clone() } else { format!("{}, dampened {alpha}", c.name) };
+    let o = triage::rollout::run_policy(w, b, c, alpha, episodes, envs, steps, seed, |d, t| eprint!("\r  {prefix}{label}: {d}/{t} episodes"))
+        .with_context(|| format!("condition {label}"))?;
+    eprintln!(
+        "\r  {prefix}{label}: success {:.1}% [{:.1}, {:.1}] over {} episodes ({} invalid), {:.0} env-steps/s",
+        100.0 * o.success_rate,
+        100.0 * o.ci95.0,
+        100.0 * o.ci95.1,
+        o.episodes,
+        o.invalid,
+        o.env_steps_per_s
+    );
+    Ok(o)
+}
+
 /// The task's policy (36 observations, 8 actions) at `path`.
 fn load_policy(path: &std::path::Path) -> Result<triage::policy::Policy> {
     triage::policy::load(path, 36, 8).with_context(|| format!("loading the policy {}", path.display()))
@@ -706,8 +732,9 @@ fn report_rows<R: serde::Serialize>(rows: &[R], table: impl Fn(&[R]) -> String, 
 
 /// The Markdown table of `rollout`'s conditions.
 fn rollout_table(rows: &[triage::rollout::Outcome]) -> String {
-    let mut table =
-        String::from("| condition | alpha | episodes | success % | 95% Wilson interval | invalid | env-steps/s | wall s |\n|---|---:|---:|---:|---|---:|---:|---:|\n");
+    let mut table = String::from(
+        "| condition | alpha | episodes | success % | 95% Wilson interval | invalid | env-steps/s | wall s |\n|---|---:|---:|---:|---|---:|---:|---:|\n",
+    );
     for o in rows {
         table.push_str(&format!(
             "| {} | {} | {} | {:.1} | [{:.1}, {:.1}] | {} | {:.0} | {:.1} |\n",
@@ -1000,8 +1027,9 @@ fn run() -> Result<()> {
             let t = &b.manifest.thresholds;
             let tau_alea = t.q95_alea * exp.m_a;
             let tau_epis = if exp.offline_threshold { t.q95_epis_offline } else { t.q95_epis_runtime } * exp.m_e;
-            let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), exp.envs, &gpu.options(), &worker.options(physics, pol.action_mode()))
-                .context("creating the groups' backends and workers")?;
+            let (mut bes, mut ws) =
+                triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), exp.envs, &gpu.options(), &worker.options(physics, pol.action_mode()))
+                    .context("creating the groups' backends and workers")?;
             let scoring = triage::placement::groups_label(&bes);
             eprintln!("evaluate: {} on {scoring}, {} physics; tau_alea {tau_alea:.4}, tau_epis {tau_epis:.5}", exp.name, physics.as_str());
             let dir = triage::evaluate::results_dir(&results, &exp);
@@ -1107,16 +1135,19 @@ fn run() -> Result<()> {
                 let pol = load_policy(&entry.path)?;
                 let spec = triage::model::EngineSpec::policy_only(pol.mlp.clone());
                 let mut b = triage::make_backend(backend, spec, exp.envs, &gpu.options()).context("creating the scoring backend")?;
-                eprintln!("robustness: {} ({}, {} mode, sha256 {}), backend {}", entry.label, entry.path.display(), pol.action_mode().as_str(), &pol.sha256[..12], b.name());
+                eprintln!(
+                    "robustness: {} ({}, {} mode, sha256 {}), backend {}",
+                    entry.label,
+                    entry.path.display(),
+                    pol.action_mode().as_str(),
+                    &pol.sha256[..12],
+                    b.name()
+                );
                 let mut w = Worker::spawn(&worker.options(physics, pol.action_mode())).context("starting the worker")?;
                 let mut outcomes = Vec::new();
                 for (i, (c, alpha)) in runs.iter().enumerate() {
-                    let label = if *alpha == 0.0 { c.name.clone() } else { format!("{}, dampened {alpha}", c.name) };
-                    let o = triage::rollout::run_policy(&mut w, b.as_mut(), c, *alpha, exp.episodes, exp.envs, exp.steps, exp.seed, |d, t| {
-                        eprint!("\r  [{}/{}] {label}: {d}/{t} episodes", i + 1, runs.len())
-                    })
-                    .with_context(|| format!("{}: {label}", entry.label))?;
-                    eprintln!("\r  [{}/{}] {label}: success {:.1}% [{:.1}, {:.1}] ({} invalid)", i + 1, runs.len(), 100.0 * o.success_rate, 100.0 * o.ci95.0, 100.0 * o.ci95.1, o.invalid);
+                    let o = policy_run(&mut w, b.as_mut(), c, *alpha, (exp.episodes, exp.envs, exp.steps, exp.seed), &format!("[{}/{}] ", i + 1, runs.len()))
+                        .with_context(|| entry.label.clone())?;
                     outcomes.push((c.clone(), *alpha, o));
                 }
                 w.close().context("closing the worker")?;
@@ -1139,19 +1170,7 @@ fn run() -> Result<()> {
             let run = (|| -> Result<()> {
                 for c in &conds {
                     for &alpha in &alphas {
-                        let label = if alpha == 0.0 { c.name.clone() } else { format!("{}, dampened {alpha}", c.name) };
-                        let o = triage::rollout::run_policy(&mut w, b.as_mut(), c, alpha, episodes, envs, steps, seed, |d, t| eprint!("\r  {label}: {d}/{t} episodes"))
-                            .with_context(|| format!("condition {label}"))?;
-                        eprintln!(
-                            "\r  {label}: success {:.1}% [{:.1}, {:.1}] over {} episodes ({} invalid), {:.0} env-steps/s",
-                            100.0 * o.success_rate,
-                            100.0 * o.ci95.0,
-                            100.0 * o.ci95.1,
-                            o.episodes,
-                            o.invalid,
-                            o.env_steps_per_s
-                        );
-                        rows.push(o);
+                        rows.push(policy_run(&mut w, b.as_mut(), c, alpha, (episodes, envs, steps, seed), "")?);
                     }
                 }
                 w.close().context("closing the worker")
@@ -1166,8 +1185,9 @@ fn run() -> Result<()> {
             let (pol, b) = load_calibrated(&policy, &bundle)?;
             let t = &b.manifest.thresholds;
             let cap = sizes.iter().max().unwrap().div_ceil(places.len());
-            let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), cap, &gpu.options(), &worker.options(physics, pol.action_mode()))
-                .context("creating the groups' backends and workers")?;
+            let (mut bes, mut ws) =
+                triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), cap, &gpu.options(), &worker.options(physics, pol.action_mode()))
+                    .context("creating the groups' backends and workers")?;
             eprintln!("bench pipeline: {} group(s) of {} with {} workers", places.len(), bes[0].name(), physics.as_str());
             for p in places.iter().filter(|p| p.pci_bus_id.is_some()) {
                 eprintln!("  group on {}", p.label);

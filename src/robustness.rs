@@ -201,7 +201,18 @@ pub fn csv(rows: &[Measured]) -> String {
         let _ = writeln!(
             s,
             "{},{},{},{},{},{},{},{},{:.6},{:.6},{:.6},{:.0}",
-            r.policy, r.point.axis, r.point.value, r.point.condition, r.point.alpha, r.episodes, r.successes, r.invalid, r.success_rate, r.ci95.0, r.ci95.1, r.env_steps_per_s
+            r.policy,
+            r.point.axis,
+            r.point.value,
+            r.point.condition,
+            r.point.alpha,
+            r.episodes,
+            r.successes,
+            r.invalid,
+            r.success_rate,
+            r.ci95.0,
+            r.ci95.1,
+            r.env_steps_per_s
         );
     }
     s
@@ -265,7 +276,10 @@ path = "a.safetensors"
         e.validate().unwrap();
         let names: Vec<(String, f32)> = e.runs().unwrap().into_iter().map(|(c, a)| (c.name, a)).collect();
         // the nominal point of three axes runs once
-        assert_eq!(names, [("nominal".to_string(), 0.0), ("sensor0.45".into(), 0.0), ("nominal".into(), 0.3), ("mass5".into(), 0.0), ("friction0.2".into(), 0.0)]);
+        assert_eq!(
+            names,
+            [("nominal".to_string(), 0.0), ("sensor0.45".into(), 0.0), ("nominal".into(), 0.3), ("mass5".into(), 0.0), ("friction0.2".into(), 0.0)]
+        );
         assert_eq!(e.points().len(), 7);
     }
 

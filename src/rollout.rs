@@ -176,14 +176,7 @@ impl Controller for PolicyOnly<'_> {
         let n = height.len();
         // the fused step with no gate: its policy reads o_used = o_raw, as `policy` would
         noise.offsets(None, &mut self.raw)?;
-        let input = crate::backend::SharedStepInput {
-            n,
-            noise_raw: &self.raw,
-            noise_recovered: &[],
-            has_prev: t > 0,
-            gates: self.gates,
-            staged: false,
-        };
+        let input = crate::backend::SharedStepInput { n, noise_raw: &self.raw, noise_recovered: &[], has_prev: t > 0, gates: self.gates, staged: false };
         self.backend.step_shared(&input, &mut self.out)
     }
     fn draw_ahead(&mut self, noise: &mut SensorNoise, physics_on_host_cores: bool) {
@@ -692,7 +685,22 @@ mod tests {
 
     #[test]
     fn malformed_conditions_are_refused_with_the_accepted_forms() {
-        for bad in ["", "sensors", "massive", "friction", "mass0", "friction-1", "sensor-2", "sensornan", "sensor+sensor-cube", "mass2+mass5", "sensor+mass2+friction0.5", "compound-sensor", "nominal+mass2", "+mass2"] {
+        for bad in [
+            "",
+            "sensors",
+            "massive",
+            "friction",
+            "mass0",
+            "friction-1",
+            "sensor-2",
+            "sensornan",
+            "sensor+sensor-cube",
+            "mass2+mass5",
+            "sensor+mass2+friction0.5",
+            "compound-sensor",
+            "nominal+mass2",
+            "+mass2",
+        ] {
             let e = Condition::parse(bad).unwrap_err().to_string();
             assert!(e.contains(&format!("'{bad}'")) && e.contains("sensor<k>") && e.contains("friction<k>"), "{bad}: {e}");
         }

@@ -54,7 +54,6 @@ impl PhysicsKind {
     }
 }
 
-
 /// How the task's 7 arm actions set the joint targets (a policy's manifest names the mode it
 /// was trained for; the worker applies it).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, Deserialize, clap::ValueEnum)]
@@ -283,7 +282,15 @@ impl WorkerOptions {
 
 impl Default for WorkerOptions {
     fn default() -> Self {
-        WorkerOptions { python: None, physics: PhysicsKind::Mujoco, threads: 0, timeout: Duration::from_secs(120), env: Vec::new(), transport: Transport::Shm, action_mode: ActionMode::Absolute }
+        WorkerOptions {
+            python: None,
+            physics: PhysicsKind::Mujoco,
+            threads: 0,
+            timeout: Duration::from_secs(120),
+            env: Vec::new(),
+            transport: Transport::Shm,
+            action_mode: ActionMode::Absolute,
+        }
     }
 }
 

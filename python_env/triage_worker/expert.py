@@ -1,17 +1,23 @@
 """A scripted expert for the lift task, from the clean simulator state.
 
-A feedback law in the task's "delta" action mode (each arm action an increment of the joint
-target): from the hand, the cube and the target it picks a goal for the grasp site (hover above
-the cube, descend onto it, or carry it to the target) and moves the joint targets a fraction of
-the way there each control step, by damped least squares on the site's Jacobian, less a little
-of the joint velocity (damping). The target so integrates the Cartesian error, so that the
-gravity load and a slowed (dampened) action are made up by feedback, not by a feed-forward
-term that a scaled action would cut. The gripper closes once the grasp site is at the cube and
-stays closed while the cube is near (a latch on the previous action, which the observation
-carries), so that one noisy reading does not open it.
+A feedback law in the task's "integral" action mode (target = base + 0.5 a, the base moving by
+0.05 a a step). The arm's action is a joint step toward a Cartesian goal for the grasp site (by
+damped least squares on the site's Jacobian, the redundant degree of freedom held near the
+default pose), times a gain, less a little of the joint velocity (damping). Before the grasp
+the goal is a point just below the cube's centre, the vertical error weighted down so that the
+hand aligns before it descends; once the cube is held, the hand rises straight up toward the
+target's height. The base integrates the error, so that the gravity load, a heavier cube and a
+dampened action are made up by feedback rather than by a feed-forward term that scaling would
+cut.
 
-Every label is a function of the observation's clean quantities (joint positions and
-velocities, cube position, target, previous action), so that a student can learn it.
+The gripper command is a saturating filter kept in the previous action's gripper entry (which
+the observation carries, clean): it steps toward closing while the grasp point is within reach
+(a wider reach once closed) and toward opening otherwise, so that it closes after a few steps
+of evidence, one noisy reading does not open it, and its value says how long it has been
+closed (the cube counts as held from then on).
+
+Every label is a function of what the observation carries (joint positions and velocities,
+cube position, target, previous action) in clean form, so that a student can learn it.
 """
 
 import mujoco
@@ -22,11 +28,13 @@ from . import task
 GRASP_DZ = -0.012  # m: the grasp point below the cube centre (the palm clears the top, the cube does not tip)
 GRASP_DIST = 0.012  # m: distance to the grasp point under which the gripper closes ...
 RELEASE_DIST = 0.06  # m: ... and over which a closed gripper opens again
-GRIP_MEMORY = 0.75  # the gripper command's first-order filter: g = m g_prev + (1 - m) (+-1)
-HELD_BELOW = -0.35  # the cube counts as held once the filtered command is under this (a dampened command settles near -0.5)
+GRIP_MEMORY = 0.75  # the gripper command's filter: g = clip(m g_prev + GRIP_GAIN (+-1), -1, 1) ...
+GRIP_GAIN = 0.5  # ... which saturates, so that a dampened command (g_prev scaled) still settles beyond HELD_BELOW
+HELD_BELOW = -0.45  # the cube counts as held once the previous command is under this
 Z_GAIN = 0.5  # the vertical error's weight against the horizontal one's: the hand aligns, then descends
 MAX_STEP = 0.05  # m: largest Cartesian step toward the goal per control step
-CARRY_STEP = 0.015  # m: the same while the cube is held (a gentle lift that does not shake it loose)
+CARRY_STEP = 0.015  # m: the lift's step while the cube is held (gentle: it does not shake the cube loose)
+CARRY_TURN = 0.2  # the orientation error's weight while the cube is held
 GAIN = 1.0  # fraction of the Cartesian error taken as the step toward the goal
 P_GAIN = 6.0  # action per radian of the joint step toward the goal
 VEL_DAMP = 0.3  # action per rad/s of joint velocity (damping: 0.5 x 0.3 x kp = 12 N m s/rad)
@@ -70,23 +78,25 @@ class Expert:
         target = p.episode.target[:, :3]
         g_prev = p.episode.prev_action[:, task.N_ARM]
 
-        # The gripper: a first-order filter of "the grasp point is within reach" (wider once
+        # The gripper: a saturating filter of "the grasp point is within reach" (wider once
         # closed), kept in the previous action's gripper entry, which the observation carries:
         # it closes after a few steps of evidence, and its value says how long it has been closed.
         rel = cube + np.array([0.0, 0.0, GRASP_DZ]) - site_xpos
         dist = np.linalg.norm(rel, axis=1)
         near = dist < np.where(g_prev < 0.0, RELEASE_DIST, GRASP_DIST)
-        g = np.clip(GRIP_MEMORY * g_prev + (1.0 - GRIP_MEMORY) * np.where(near, -1.0, 1.0), -1.0, 1.0)
+        g = np.clip(GRIP_MEMORY * g_prev + GRIP_GAIN * np.where(near, -1.0, 1.0), -1.0, 1.0)
         held = g_prev < HELD_BELOW
         # The arm: toward the grasp point, the vertical error weighted down so that the hand
         # aligns before it descends (a linear law, no switch on a noisy distance); once held,
-        # toward the target, gently.
-        goal = np.where(held[:, None], target, cube + np.array([0.0, 0.0, GRASP_DZ]))
-        err = GAIN * (goal - site_xpos) * np.where(held[:, None], 1.0, np.array([1.0, 1.0, Z_GAIN]))
+        # straight up toward the target's height at CARRY_STEP a step, a command that reads no
+        # position until the hand nears that height (success needs the height alone).
+        grasp = cube + np.array([0.0, 0.0, GRASP_DZ])
+        err = GAIN * (grasp - site_xpos) * np.array([1.0, 1.0, Z_GAIN])
         norm = np.linalg.norm(err, axis=1, keepdims=True)
-        cap = np.where(held, CARRY_STEP, MAX_STEP)[:, None]
-        err = err * np.minimum(1.0, cap / np.maximum(norm, 1e-9))
-        rerr = GAIN * rotation_error(site_xmat, R_DOWN)
+        err = err * np.minimum(1.0, MAX_STEP / np.maximum(norm, 1e-9))
+        rise = np.clip(target[:, 2] - site_xpos[:, 2], -CARRY_STEP, CARRY_STEP)
+        err = np.where(held[:, None], np.stack([np.zeros(n), np.zeros(n), rise], axis=1), err)
+        rerr = GAIN * rotation_error(site_xmat, R_DOWN) * np.where(held, CARRY_TURN, 1.0)[:, None]
 
         jacp, jacr = b.jac(np.full(n, self.hand_body), b.bind("site_xpos")[:, self.site])
         J = np.concatenate([jacp[:, :, : task.N_ARM], jacr[:, :, : task.N_ARM]], axis=1)  # (n,6,7)

@@ -128,7 +128,7 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "..", "experiments", "policy"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--envs", type=int, default=512, help="parallel environments per round")
-    ap.add_argument("--rounds", type=int, default=16, help="DAgger rounds after the behaviour-cloning round")
+    ap.add_argument("--rounds", type=int, default=20, help="DAgger rounds after the behaviour-cloning round")
     ap.add_argument("--steps-per-round", type=int, default=4000, help="gradient steps per round")
     ap.add_argument("--batch", type=int, default=2048)
     ap.add_argument("--lr", type=float, default=1e-3)
