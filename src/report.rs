@@ -364,3 +364,34 @@ pub fn curve_plot(title: &str, xlabel: &str, curves: &[Curve]) -> String {
     s.push_str("</svg>\n");
     s
 }
+
+/// Today's date in UTC, `YYYY-MM-DD`, from the system clock (for the reports' headers).
+pub fn utc_date() -> String {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    civil_date((secs / 86_400) as i64)
+}
+
+/// The proleptic Gregorian date `days` after 1970-01-01 (eras of 400 years, March-based years).
+fn civil_date(days: i64) -> String {
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!("{year:04}-{month:02}-{day:02}")
+}
+
+#[cfg(test)]
+mod date_tests {
+    #[test]
+    fn civil_dates_against_known_days() {
+        // day counts from the epoch, worked out by hand from the calendar
+        for (days, want) in [(0, "1970-01-01"), (59, "1970-03-01"), (10_957, "2000-01-01"), (11_016, "2000-02-29"), (20_810, "2026-12-23"), (-1, "1969-12-31")] {
+            assert_eq!(super::civil_date(days), want, "{days}");
+        }
+    }
+}

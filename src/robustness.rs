@@ -162,8 +162,9 @@ pub fn summary(exp: &RobustnessExperiment, rows: &[Measured], machine: &str, com
     let _ = writeln!(s, "# Robustness of the frozen policy: {}\n", exp.name);
     let _ = writeln!(
         s,
-        "Made by `{command}` on {machine}, {} episodes a point ({} parallel environments, {} steps, seed {}). Success %, \
+        "Made by `{command}` on {machine}, {}, {} episodes a point ({} parallel environments, {} steps, seed {}). Success %, \
          with the 95% Wilson interval; Vanilla, except on the alpha axis (Dampen-only, nominal physics).\n",
+        crate::report::utc_date(),
         exp.episodes, exp.envs, exp.steps, exp.seed
     );
     for (axis, meaning) in AXES {
@@ -222,7 +223,7 @@ pub fn csv(rows: &[Measured]) -> String {
 pub fn write_all(dir: &Path, exp: &RobustnessExperiment, rows: &[Measured], machine: &str, command: &str) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| TriageError::Io { path: dir.display().to_string(), source: e })?;
     let write = |name: &str, text: &str| crate::evaluate::write_atomic(&dir.join(name), text.as_bytes());
-    let json = serde_json::json!({ "experiment": exp, "machine": machine, "command": command, "points": rows });
+    let json = serde_json::json!({ "experiment": exp, "machine": machine, "date": crate::report::utc_date(), "command": command, "points": rows });
     write("robustness.json", &serde_json::to_string_pretty(&json).expect("serialisable"))?;
     write("robustness.csv", &csv(rows))?;
     write("summary.md", &summary(exp, rows, machine, command))?;

@@ -59,14 +59,13 @@ impl PhysicsKind {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum ActionMode {
-    /// `target = q_default + 0.5 a`: dampening pulls the target toward the default pose (the
-    /// shipped policy's mode).
-    #[default]
-    Absolute,
     /// `target = base + 0.5 a`, the base a running sum (`base + 0.05 a` each step) from the
     /// targets that hold the default pose: dampening slows the arm's motion, the policy's
-    /// feedback finishes it.
+    /// feedback finishes it (the shipped policy's mode).
+    #[default]
     Integral,
+    /// `target = q_default + 0.5 a`: dampening pulls the target toward the default pose.
+    Absolute,
 }
 
 impl ActionMode {
@@ -289,7 +288,7 @@ impl Default for WorkerOptions {
             timeout: Duration::from_secs(120),
             env: Vec::new(),
             transport: Transport::Shm,
-            action_mode: ActionMode::Absolute,
+            action_mode: ActionMode::Integral,
         }
     }
 }

@@ -114,7 +114,7 @@ def test_action_mapping():
     assert np.allclose(nxt, want_base)
     assert np.allclose(c[:, :7], np.clip(want_base + 0.5 * a[:, :7], task.ARM_LOW, task.ARM_HIGH))
     assert list(c[:, 7]) == [task.FINGER_CLOSED, task.FINGER_OPEN, task.FINGER_OPEN]
-    with pytest.raises(ValueError, match="absolute, integral"):
+    with pytest.raises(ValueError, match="integral, absolute"):
         task.check_action_mode("relative")
 
 

@@ -21,14 +21,14 @@ ACTION_SCALE = 0.5  # the absolute mode's offset: target = q_default + 0.5 a
 INTEGRAL_P = 0.5  # the integral mode's offset: target = base + 0.5 a ...
 INTEGRAL_I = 0.05  # ... with the base moved by 0.05 a (rad) each control step
 # How the 7 arm actions set the joint targets (a policy's manifest names its mode):
-# - "absolute" (the default: the shipped policy's): target = q_default + 0.5 a, so that
-#   dampening pulls the target toward the default pose;
-# - "integral": target = base + INTEGRAL_P a, the base a running sum (base + INTEGRAL_I a each
+# - "integral" (the default: the shipped policy's): target = base + INTEGRAL_P a, the base a running sum (base + INTEGRAL_I a each
 #   step) from the targets that hold the default pose, so that the policy's feedback holds the
 #   arm against gravity and a load without a feed-forward term, and a dampened action
-#   (1 - alpha) a slows the motion instead of moving its end point.
-ACTION_MODES = ("absolute", "integral")
-DEFAULT_ACTION_MODE = "absolute"
+#   (1 - alpha) a slows the motion instead of moving its end point;
+# - "absolute" (the earlier policy's): target = q_default + 0.5 a, so that dampening pulls the
+#   target toward the default pose.
+ACTION_MODES = ("integral", "absolute")
+DEFAULT_ACTION_MODE = "integral"
 SUCCESS_HEIGHT = 0.2
 CUBE_QPOS = 9  # the cube's free joint starts after the 9 robot joints
 CUBE_QVEL = 9
