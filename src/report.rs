@@ -390,7 +390,8 @@ mod date_tests {
     #[test]
     fn civil_dates_against_known_days() {
         // day counts from the epoch, worked out by hand from the calendar
-        for (days, want) in [(0, "1970-01-01"), (59, "1970-03-01"), (10_957, "2000-01-01"), (11_016, "2000-02-29"), (20_810, "2026-12-23"), (-1, "1969-12-31")] {
+        for (days, want) in [(0, "1970-01-01"), (59, "1970-03-01"), (10_957, "2000-01-01"), (11_016, "2000-02-29"), (20_810, "2026-12-23"), (-1, "1969-12-31")]
+        {
             assert_eq!(super::civil_date(days), want, "{days}");
         }
     }

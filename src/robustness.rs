@@ -165,7 +165,10 @@ pub fn summary(exp: &RobustnessExperiment, rows: &[Measured], machine: &str, com
         "Made by `{command}` on {machine}, {}, {} episodes a point ({} parallel environments, {} steps, seed {}). Success %, \
          with the 95% Wilson interval; Vanilla, except on the alpha axis (Dampen-only, nominal physics).\n",
         crate::report::utc_date(),
-        exp.episodes, exp.envs, exp.steps, exp.seed
+        exp.episodes,
+        exp.envs,
+        exp.steps,
+        exp.seed
     );
     for (axis, meaning) in AXES {
         let points: Vec<Point> = exp.points().into_iter().filter(|p| p.axis == axis).collect();
