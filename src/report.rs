@@ -358,7 +358,8 @@ pub fn curve_plot(title: &str, xlabel: &str, curves: &[Curve]) -> String {
     ticks.sort_by(f64::total_cmp);
     ticks.dedup();
     for x in ticks {
-        let _ = writeln!(s, "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{x}</text>", px(x), y0 + 16.0);
+        // the severities are f32 values in the experiment file: print them as written there
+        let _ = writeln!(s, "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{}</text>", px(x), y0 + 16.0, x as f32);
     }
     let _ = writeln!(s, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{xlabel}</text>", x0 + pw / 2.0, y0 + 36.0);
     s.push_str("</svg>\n");
