@@ -137,13 +137,18 @@ pub fn check_name(name: &str) -> Result<()> {
     Ok(())
 }
 
+/// Reads a TOML experiment file and checks it with `validate`; errors name the file.
+pub fn load_toml<T: serde::de::DeserializeOwned>(path: &Path, validate: impl FnOnce(&T) -> Result<()>) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|e| TriageError::Io { path: path.display().to_string(), source: e })?;
+    let e: T = toml::from_str(&text).map_err(|e| TriageError::Config(format!("{}: {e}", path.display())))?;
+    validate(&e).map_err(|err| TriageError::Config(format!("{}: {err}", path.display())))?;
+    Ok(e)
+}
+
 impl Experiment {
     /// Reads and checks an experiment file.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| TriageError::Io { path: path.display().to_string(), source: e })?;
-        let e: Experiment = toml::from_str(&text).map_err(|e| TriageError::Config(format!("{}: {e}", path.display())))?;
-        e.validate().map_err(|err| TriageError::Config(format!("{}: {err}", path.display())))?;
-        Ok(e)
+        load_toml(path, Self::validate)
     }
 
     pub fn validate(&self) -> Result<()> {

@@ -86,10 +86,7 @@ const AXES: [(&str, &str); 4] = [
 impl RobustnessExperiment {
     /// Reads and checks an experiment file.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| TriageError::Io { path: path.display().to_string(), source: e })?;
-        let e: RobustnessExperiment = toml::from_str(&text).map_err(|e| TriageError::Config(format!("{}: {e}", path.display())))?;
-        e.validate().map_err(|err| TriageError::Config(format!("{}: {err}", path.display())))?;
-        Ok(e)
+        crate::evaluate::load_toml(path, Self::validate)
     }
 
     pub fn validate(&self) -> Result<()> {
