@@ -348,6 +348,7 @@ fn parity_tweaked(shape: SpecShape, sizes: &[usize], tag: &str, opts: &GpuOption
         check_close(&what("step alea"), &go.alea, &co.alea, 2e-5, 1e-6);
         check_close(&what("step epis"), &go.epis, &co.epis, 1e-4, 1e-5);
         let mut compared = 0;
+        let (mut got_act, mut want_act) = (Vec::new(), Vec::new());
         for i in 0..n {
             // Scores within float32 noise of a threshold may fall either side of it.
             let near = (c[i] - gates.tau_alea).abs() < 1e-4 * gates.tau_alea || (ce[i] - gates.tau_epis).abs() < 1e-3 * gates.tau_epis;
@@ -356,9 +357,14 @@ fn parity_tweaked(shape: SpecShape, sizes: &[usize], tag: &str, opts: &GpuOption
             }
             assert_eq!(go.recovered[i], co.recovered[i], "{} R of env {i}", what("step"));
             assert_eq!(go.dampened[i], co.dampened[i], "{} D of env {i}", what("step"));
-            check_close(&what("step actions"), &go.actions[i * ad..(i + 1) * ad], &co.actions[i * ad..(i + 1) * ad], 1e-4, 1e-4);
+            got_act.extend_from_slice(&go.actions[i * ad..(i + 1) * ad]);
+            want_act.extend_from_slice(&co.actions[i * ad..(i + 1) * ad]);
             compared += 1;
         }
+        // the actions of every compared environment at once: the absolute part of the tolerance
+        // scales with the batch's actions, as for `policy` above (an environment whose actions
+        // all lie near zero carries the rounding of terms the size of the batch's)
+        check_close(&what("step actions"), &got_act, &want_act, 1e-4, 1e-5);
         // most environments compared (a few may lie in the bands around the thresholds: in
         // small batches of clustered scores, one in ten is not enough room)
         let skipped = n - compared;
