@@ -11,9 +11,8 @@ struct Dense {
   w_off: u32, w_member: u32, b_off: u32, b_member: u32,
   in_shift_off: u32, in_scale_off: u32, in_member: u32, flags: u32,
   out_scale_off: u32, out_shift_off: u32, out_member: u32, clip: f32,
-  y_off: u32, w_stride: u32, head_quads: u32, head_w4: u32,
-  // the tensor-core kernel's scale of the weights (coop_split.wgsl)
-  coop_scale: f32, _pad0: u32, _pad1: u32, _pad2: u32,
+  y_off: u32, w_stride: u32, _pad0: u32, _pad1: u32,
+  _pad2: u32, _pad3: u32, _pad4: u32, _pad5: u32,
 }
 
 // FLAG_*: mlp.wgsl (prepended by the host)
@@ -145,7 +144,7 @@ fn out_bases(z: u32) -> OutBases {
 
 // Column gc's output from its sum v: bias, activation and the optional affine map.
 fn out_value(gc: u32, v: f32, ob: OutBases) -> f32 {
-  var o = activate(v + wts[ob.bias + gc], p.act);
+  var o = activate(v + wts[ob.bias + gc]);
   if ((p.flags & FLAG_OUT_AFFINE) != 0u) {
     o = o * wts[p.out_scale_off + ob.affine + gc] + wts[p.out_shift_off + ob.affine + gc];
   }
@@ -170,59 +169,16 @@ const WK: u32 = 16u;
 // fall into one memory bank (a 16-way conflict); with it at most 2 share a bank.
 const WA_ROW: u32 = 33u;
 
-// The 128 x 128 vec4 kernel's k-step (16, or 8: half the workgroup memory, one vec4 of each
-// tile per invocation and k-step) and whether the 128 x 128 kernels' k loop over a tile is
-// written out rather than looped. Pipeline-overridable (the host's `--vec4-k-step` and
-// `--wide-unroll`, which default to 8 and written out); a pipeline built with VEC4_K = 8 holds
-// only that kernel's tiles, the others keep these defaults, which every other kernel's tiles fit.
+// The 128 x 128 vec4 kernel's k-step and tile sets (1, or 2: each k-step stores the next one's
+// tiles into the other set, one barrier a k-step instead of two). The host builds that kernel
+// with VEC4_K = 8 and VEC4_SETS 1 or 2; every other kernel keeps these defaults, whose arrays
+// its own tiles fit.
 override VEC4_K: u32 = 16u;
-override WIDE_UNROLL: bool = false;
-// Whether the vec4 kernel reads the next k-step's tiles into registers during the current
-// one's products (the default), or reads each k-step's tiles at its start (fewer registers live
-// across the products: more workgroups may fit an SM). The host's `--vec4-no-prefetch`.
-override VEC4_PREFETCH: bool = true;
-// Tile sets of the vec4 kernel: 1, or 2 (double buffering: each k-step stores the next one's
-// tiles into the other set, one barrier a k-step instead of two; `--vec4-double-buffer`).
 override VEC4_SETS: u32 = 1u;
-// Whether the 64 x 64 vec4-read kernels write out (four at a time) their k loop over a tile.
-override SMALL4_UNROLL: bool = false;
 override WA_LEN: u32 = VEC4_SETS * VEC4_K * WA_ROW;
 override WB_LEN: u32 = VEC4_SETS * VEC4_K * 32u;
 var<workgroup> wa: array<vec4<f32>, WA_LEN>; // [VEC4_K][WM / 4 + 1]
 var<workgroup> wb: array<vec4<f32>, WB_LEN>; // [VEC4_K][WN / 4]
-
-// The transposed A tile of k-step kt into `wa` (k rows `stride` vec4s apart): 2048 inputs,
-// `ksteps` consecutive k of 2048 / ksteps rows, 8 per invocation.
-fn load_a_tile(o: Origin, kt: u32, ksteps: u32, stride: u32) {
-  for (var i = 0u; i < 8u; i++) {
-    let e = o.tid + i * 256u;
-    let r = e / ksteps;
-    let kk = e % ksteps;
-    wa[kk * stride + r / 4u][r % 4u] = load_x(o.row0 + r, kt + kk, o.xbase, o.nbase);
-  }
-}
-
-@compute @workgroup_size(16, 16, 1)
-fn dense_wide(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let o = tile_origin(wid, lid, WM, WN, 16u);
-  var acc: Block8x8; // zero-initialised (WGSL)
-
-  for (var kt = 0u; kt < p.k; kt += WK) {
-    load_a_tile(o, kt, WK, WA_ROW);
-    for (var i = 0u; i < 8u; i++) {
-      let e = o.tid + i * 256u;
-      let kk = e / WN;
-      let c = e % WN;
-      let v = load_w(kt + kk, o.col0 + c, o.wbase);
-      wb[kk * 32u + c / 4u][c % 4u] = v;
-    }
-    workgroupBarrier();
-    multiply_tile(&acc, lid.x, lid.y, WK, 0u);
-    workgroupBarrier();
-  }
-
-  store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
-}
 
 // An invocation's 8 x 8 block of the wide kernels, as 16 vec4 fields (named, so that no
 // private array is indexed at run time): row i, columns ca..ca+3 in ci0 and cb..cb+3 in ci1.
@@ -234,19 +190,13 @@ struct Block8x8 {
 }
 
 // The block's products over one k-step (`ksteps` k: 8 or 16, from tile k row k0) of the tiles
-// in workgroup memory (wa transposed, padded rows; wb as it is).
+// in workgroup memory (wa transposed, padded rows; wb as it is), written out.
 fn multiply_tile(acc: ptr<function, Block8x8>, lx: u32, ly: u32, ksteps: u32, k0: u32) {
-  if (WIDE_UNROLL) {
-    multiply_k(acc, lx, ly, k0 + 0u); multiply_k(acc, lx, ly, k0 + 1u); multiply_k(acc, lx, ly, k0 + 2u); multiply_k(acc, lx, ly, k0 + 3u);
-    multiply_k(acc, lx, ly, k0 + 4u); multiply_k(acc, lx, ly, k0 + 5u); multiply_k(acc, lx, ly, k0 + 6u); multiply_k(acc, lx, ly, k0 + 7u);
-    if (ksteps > 8u) {
-      multiply_k(acc, lx, ly, k0 + 8u); multiply_k(acc, lx, ly, k0 + 9u); multiply_k(acc, lx, ly, k0 + 10u); multiply_k(acc, lx, ly, k0 + 11u);
-      multiply_k(acc, lx, ly, k0 + 12u); multiply_k(acc, lx, ly, k0 + 13u); multiply_k(acc, lx, ly, k0 + 14u); multiply_k(acc, lx, ly, k0 + 15u);
-    }
-    return;
-  }
-  for (var kk = k0; kk < k0 + ksteps; kk++) {
-    multiply_k(acc, lx, ly, kk);
+  multiply_k(acc, lx, ly, k0 + 0u); multiply_k(acc, lx, ly, k0 + 1u); multiply_k(acc, lx, ly, k0 + 2u); multiply_k(acc, lx, ly, k0 + 3u);
+  multiply_k(acc, lx, ly, k0 + 4u); multiply_k(acc, lx, ly, k0 + 5u); multiply_k(acc, lx, ly, k0 + 6u); multiply_k(acc, lx, ly, k0 + 7u);
+  if (ksteps > 8u) {
+    multiply_k(acc, lx, ly, k0 + 8u); multiply_k(acc, lx, ly, k0 + 9u); multiply_k(acc, lx, ly, k0 + 10u); multiply_k(acc, lx, ly, k0 + 11u);
+    multiply_k(acc, lx, ly, k0 + 12u); multiply_k(acc, lx, ly, k0 + 13u); multiply_k(acc, lx, ly, k0 + 14u); multiply_k(acc, lx, ly, k0 + 15u);
   }
 }
 
@@ -398,107 +348,13 @@ fn vec4_products(acc: ptr<function, Block8x8>, o: Origin, lid: vec3<u32>) {
       ts = 1u - ts;
       continue;
     }
-    if (!VEC4_PREFETCH && kt > 0u) {
-      q = load_quads128(o, kt, r, VEC4_K);
-    }
     store_tiles128(q, r, 0u);
     workgroupBarrier();
-    if (VEC4_PREFETCH && kn < p.k) {
+    if (kn < p.k) {
       q = load_quads128(o, kn, r, VEC4_K);
     }
     multiply_tile(acc, lid.x, lid.y, VEC4_K, 0u);
     workgroupBarrier();
-  }
-}
-
-// The ensemble's last hidden layer with the head's products on its tile (`--head-fused-rows-from`):
-// the 128 x 128 vec4 kernel's products, activated, then multiplied by the head's folded weights
-// H of the tile's 128 columns (rows z * n + column of H; head.wgsl). What it writes is not the
-// hidden layer but the tile's partial sums of the mean prediction, 128 rows x `head_quads` vec4s,
-// into slice z * (column tiles) + column tile of the output (slices `y_member` floats apart);
-// `ensemble_head_partials` adds the slices up. The activated block goes through workgroup memory
-// a round of columns at a time (8 or 16: `wb` transposed, [column][row]), with those columns'
-// rows of H in `wa`; invocation t < 16 * quads accumulates rows 8 (t / quads) .. +7 of output quad
-// t % quads over every round.
-@compute @workgroup_size(16, 16, 1)
-fn dense_vec4_head(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let o = tile_origin(wid, lid, WM, WN, 16u);
-  var acc: Block8x8; // zero-initialised (WGSL)
-  vec4_products(&acc, o, lid);
-  let ob = out_bases(o.z);
-  let ca = o.col0 + lid.x * 4u;
-  let h = Block8x8(
-    hidden_quad(acc.c00, ca, ob), hidden_quad(acc.c01, ca + 64u, ob), hidden_quad(acc.c10, ca, ob), hidden_quad(acc.c11, ca + 64u, ob),
-    hidden_quad(acc.c20, ca, ob), hidden_quad(acc.c21, ca + 64u, ob), hidden_quad(acc.c30, ca, ob), hidden_quad(acc.c31, ca + 64u, ob),
-    hidden_quad(acc.c40, ca, ob), hidden_quad(acc.c41, ca + 64u, ob), hidden_quad(acc.c50, ca, ob), hidden_quad(acc.c51, ca + 64u, ob),
-    hidden_quad(acc.c60, ca, ob), hidden_quad(acc.c61, ca + 64u, ob), hidden_quad(acc.c70, ca, ob), hidden_quad(acc.c71, ca + 64u, ob));
-  let q = p.head_quads;
-  let t = o.tid;
-  let rg = t / q;
-  let oq = t % q;
-  let rc = WB_LEN / 32u; // columns a round
-  var pr: Rows8; // zero-initialised (WGSL)
-  for (var c0 = 0u; c0 < WN; c0 += rc) {
-    // the round's columns of the block, from the invocations that hold them
-    let hi = c0 >= 64u;
-    let first = lid.x * 4u + select(0u, 64u, hi);
-    if (first >= c0 && first < c0 + rc) {
-      for (var j = 0u; j < 4u; j++) {
-        let c = block_col(h, hi, j);
-        let e = (first - c0 + j) * 32u + lid.y * 2u;
-        wb[e] = c.lo;
-        wb[e + 1u] = c.hi;
-      }
-    }
-    // and their rows of H (zero past the layer's columns)
-    if (t < rc * q) {
-      let gc = o.col0 + c0 + t / q;
-      var w = vec4<f32>(0.0);
-      if (gc < p.n) { w = wts4[p.head_w4 + (o.z * p.n + gc) * q + t % q]; }
-      wa[t] = w;
-    }
-    workgroupBarrier();
-    if (t < 16u * q) {
-      for (var i = 0u; i < rc; i++) {
-        rows8_fma(&pr, wb[i * 32u + rg * 2u], wb[i * 32u + rg * 2u + 1u], wa[i * q + oq]);
-      }
-    }
-    workgroupBarrier();
-  }
-  if (t < 16u * q) {
-    let slice = o.z * ((p.n + WN - 1u) / WN) + wid.x;
-    let r0 = o.row0 + rg * 8u;
-    partial_store(slice, r0, oq, pr.r0); partial_store(slice, r0 + 1u, oq, pr.r1);
-    partial_store(slice, r0 + 2u, oq, pr.r2); partial_store(slice, r0 + 3u, oq, pr.r3);
-    partial_store(slice, r0 + 4u, oq, pr.r4); partial_store(slice, r0 + 5u, oq, pr.r5);
-    partial_store(slice, r0 + 6u, oq, pr.r6); partial_store(slice, r0 + 7u, oq, pr.r7);
-  }
-}
-
-// Four hidden outputs from column c: bias and activation; zero past the layer's columns.
-fn hidden_quad(v: vec4<f32>, c: u32, ob: OutBases) -> vec4<f32> {
-  var o = vec4<f32>(0.0);
-  if (c < p.n) { o.x = out_value(c, v.x, ob); }
-  if (c + 1u < p.n) { o.y = out_value(c + 1u, v.y, ob); }
-  if (c + 2u < p.n) { o.z = out_value(c + 2u, v.z, ob); }
-  if (c + 3u < p.n) { o.w = out_value(c + 3u, v.w, ob); }
-  return o;
-}
-
-// Column j (0-3) of a block's first (hi false) or second four columns: rows 0-3 and 4-7.
-struct Col8 { lo: vec4<f32>, hi: vec4<f32> }
-
-fn block_col(b: Block8x8, hi: bool, j: u32) -> Col8 {
-  if (hi) {
-    return Col8(vec4<f32>(b.c01[j], b.c11[j], b.c21[j], b.c31[j]), vec4<f32>(b.c41[j], b.c51[j], b.c61[j], b.c71[j]));
-  }
-  return Col8(vec4<f32>(b.c00[j], b.c10[j], b.c20[j], b.c30[j]), vec4<f32>(b.c40[j], b.c50[j], b.c60[j], b.c70[j]));
-}
-
-// Row r's output quad oq of one slice of partial sums (rows of `head_quads` vec4s); nothing past the batch.
-fn partial_store(slice: u32, r: u32, oq: u32, v: vec4<f32>) {
-  if (r < p.m) {
-    y4[(p.y_off + slice * p.y_member) / 4u + r * p.head_quads + oq] = v;
   }
 }
 
@@ -535,7 +391,7 @@ fn store_quad_e(r: u32, c: u32, v: vec4<f32>, e: Epi4, ob: OutBases) {
   if ((p.flags & FLAG_OUT_VEC4) != 0u) {
     if (r < p.m && c < p.n) {
       let u = v + e.bias;
-      let a = vec4<f32>(activate(u.x, p.act), activate(u.y, p.act), activate(u.z, p.act), activate(u.w, p.act));
+      let a = vec4<f32>(activate(u.x), activate(u.y), activate(u.z), activate(u.w));
       y4[(ob.y + r * p.y_stride + c) / 4u] = a * e.scale + e.shift;
     }
     return;
@@ -558,18 +414,7 @@ struct Block4x4 { c0: vec4<f32>, c1: vec4<f32>, c2: vec4<f32>, c3: vec4<f32> }
 // The block's products over one k-step (`ksteps` k, from tile k row `k0`) of the tiles in
 // workgroup memory: the transposed A tile's k rows `a_stride` vec4s apart in `wa`, the B tile's
 // `b_stride` in `wb`.
-// With SMALL4_UNROLL (the host's `--small4-unroll`), a k-step of 16 is written out.
 fn multiply_tile4(acc: ptr<function, Block4x4>, lx: u32, ly: u32, k0: u32, ksteps: u32, a_stride: u32, b_stride: u32) {
-  if (SMALL4_UNROLL && ksteps == 16u) {
-    for (var h = 0u; h < 16u; h += 4u) {
-      let kk = k0 + h;
-      multiply_k4(acc, wa[kk * a_stride + ly], wb[kk * b_stride + lx]);
-      multiply_k4(acc, wa[(kk + 1u) * a_stride + ly], wb[(kk + 1u) * b_stride + lx]);
-      multiply_k4(acc, wa[(kk + 2u) * a_stride + ly], wb[(kk + 2u) * b_stride + lx]);
-      multiply_k4(acc, wa[(kk + 3u) * a_stride + ly], wb[(kk + 3u) * b_stride + lx]);
-    }
-    return;
-  }
   for (var kk = k0; kk < k0 + ksteps; kk++) {
     multiply_k4(acc, wa[kk * a_stride + ly], wb[kk * b_stride + lx]);
   }
@@ -641,34 +486,8 @@ fn dense_small4v(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgrou
   store_block4(o, lid.x, lid.y, &acc);
 }
 
-// The narrow kernel for layers of few outputs (the ensemble's 35, the policy's 8), which waste
-// most of a 64-column tile: 256 rows x 16 columns per workgroup, each invocation 4 rows x 4
-// consecutive columns, k in steps of 8, vec4 reads of workgroup memory. Any layer shape.
-const NM: u32 = 256u;
-const NN: u32 = 16u;
-const NK: u32 = 8u;
-const NA_ROW: u32 = 65u; // A tile rows padded by one vec4 against bank conflicts
 // Its tiles live in the wide kernels' arrays: A as [NK][NM / 4 + 1] in `wa`, B as [NK][NN / 4]
 // in `wb`.
-
-@compute @workgroup_size(4, 64, 1)
-fn dense_narrow(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let o = tile_origin(wid, lid, NM, NN, 4u);
-  var acc: Block4x4; // zero-initialised (WGSL)
-  for (var kt = 0u; kt < p.k; kt += NK) {
-    // A: 256 rows x 8 k, 8 per invocation; B: 8 k x 16 columns, one each for the first 128
-    load_a_tile(o, kt, NK, NA_ROW);
-    if (o.tid < NK * NN) {
-      let kk = o.tid / NN;
-      let c = o.tid % NN;
-      wb[kk * 4u + c / 4u][c % 4u] = load_w(kt + kk, o.col0 + c, o.wbase);
-    }
-    workgroupBarrier();
-    multiply_tile4(&acc, lid.x, lid.y, 0u, NK, NA_ROW, NN / 4u);
-    workgroupBarrier();
-  }
-  store_block4(o, lid.x, lid.y, &acc);
-}
 
 // The split-k kernel for layers bound by latency (few rows, or few outputs), whose input rows
 // and weight rows are whole vec4s: a 16 x 64 tile whose k range is split over 4 groups of 64
@@ -801,156 +620,3 @@ fn dense_vec4db(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup
   store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
 }
 
-// The 64 x 64 kernel for shallow layers (at most 48 inputs, the host's SHALLOW_MAX_K, which the
-// tiles below are sized for; whole vec4s: the first layers' 36 and 44): the whole k range of
-// both tiles read at once (vec4 global reads, the A tile stored transposed with padded rows),
-// one barrier, then each invocation's 4 rows x 4 consecutive columns over every k from workgroup
-// memory (the 64 x 64 kernels take one barrier pair per 16 k).
-const SH_ROW: u32 = 17u; // A tile: [k][BM / 4 + 1] vec4s in `da`; B tile: [k][BN / 4] in `db`
-
-@compute @workgroup_size(16, 16, 1)
-fn dense_shallow(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let o = tile_origin(wid, lid, BM, BN, 16u);
-  let kq = p.k / 4u;
-  for (var e = o.tid; e < BM * kq; e += 256u) {
-    let r = e / kq;
-    let ka = (e % kq) * 4u;
-    let v = load_x4(o.row0 + r, ka, o.xbase, o.nbase);
-    let q = r / 4u;
-    let c = r % 4u;
-    da[ka * SH_ROW + q][c] = v.x;
-    da[(ka + 1u) * SH_ROW + q][c] = v.y;
-    da[(ka + 2u) * SH_ROW + q][c] = v.z;
-    da[(ka + 3u) * SH_ROW + q][c] = v.w;
-  }
-  for (var e = o.tid; e < p.k * 16u; e += 256u) {
-    db[e] = load_w4(e / 16u, o.col0 + (e % 16u) * 4u, o.wbase);
-  }
-  workgroupBarrier();
-  var acc: Block4x4; // zero-initialised (WGSL)
-  for (var kk = 0u; kk < p.k; kk++) {
-    let a = da[kk * SH_ROW + lid.y];
-    let b = db[kk * 16u + lid.x];
-    acc.c0 = fma(vec4<f32>(a.x), b, acc.c0);
-    acc.c1 = fma(vec4<f32>(a.y), b, acc.c1);
-    acc.c2 = fma(vec4<f32>(a.z), b, acc.c2);
-    acc.c3 = fma(vec4<f32>(a.w), b, acc.c3);
-  }
-  store_block4(o, lid.x, lid.y, &acc);
-}
-
-// The 128 x 256 vec4 kernel (`dense_vec4w`): the 128 x 128 vec4 kernel at a k-step of 8 with
-// twice the columns per invocation, 8 rows x 16 columns (column quads lx, lx + 16, lx + 32 and
-// lx + 48 of the tile). A k of an 8 x 8 block costs four vec4 reads of workgroup memory for 64
-// products; here six for 128. On a card with as many float32 lanes per SM as bytes of workgroup
-// memory it reads a clock (the H100: 128 of each), the 8 x 8 block is bound by those reads.
-// The A tile lives in `wa` ([VW_K][WA_ROW], transposed, as the vec4 kernel's), the B tile in
-// `wbw` ([VW_K][VW_N / 4]).
-const VW_N: u32 = 256u;
-const VW_K: u32 = 8u;
-var<workgroup> wbw: array<vec4<f32>, 512>;
-
-// An invocation's reads of one k-step: A row tid / 2 at k quad tid % 2, B rows tid / 64 and
-// tid / 64 + 4 at column quad tid % 64.
-struct ReadsW { a: vec4<f32>, b0: vec4<f32>, b1: vec4<f32> }
-
-fn vw_reads(o: Origin, kt: u32) -> ReadsW {
-  let bc = o.col0 + (o.tid % 64u) * 4u;
-  let bk = kt + o.tid / 64u;
-  return ReadsW(
-    load_x4(o.row0 + o.tid / 2u, kt + (o.tid % 2u) * 4u, o.xbase, o.nbase),
-    load_w4(bk, bc, o.wbase),
-    load_w4(bk + 4u, bc, o.wbase),
-  );
-}
-
-fn vw_store(o: Origin, v: ReadsW) {
-  store_a_quad((o.tid % 2u) * 4u, WA_ROW, o.tid / 2u, v.a);
-  wbw[o.tid] = v.b0;
-  wbw[o.tid + 256u] = v.b1;
-}
-
-// One k (tile row kk) of an invocation's 8 x 16 block: column quads lx and lx + 16 in `lo`,
-// lx + 32 and lx + 48 in `hi`.
-fn vw_k(lo: ptr<function, Block8x8>, hi: ptr<function, Block8x8>, lx: u32, ly: u32, kk: u32) {
-  let alo = wa[kk * WA_ROW + ly * 2u];
-  let ahi = wa[kk * WA_ROW + ly * 2u + 1u];
-  let b = kk * 64u + lx;
-  fma8x8(lo, alo, ahi, wbw[b], wbw[b + 16u]);
-  fma8x8(hi, alo, ahi, wbw[b + 32u], wbw[b + 48u]);
-}
-
-@compute @workgroup_size(16, 16, 1)
-fn dense_vec4w(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let o = tile_origin(wid, lid, WM, VW_N, 16u);
-  var v = vw_reads(o, 0u);
-  var lo: Block8x8; // zero-initialised (WGSL)
-  var hi: Block8x8;
-  for (var kt = 0u; kt < p.k; kt += VW_K) {
-    vw_store(o, v);
-    workgroupBarrier();
-    if (kt + VW_K < p.k) {
-      v = vw_reads(o, kt + VW_K);
-    }
-    vw_k(&lo, &hi, lid.x, lid.y, 0u); vw_k(&lo, &hi, lid.x, lid.y, 1u); vw_k(&lo, &hi, lid.x, lid.y, 2u); vw_k(&lo, &hi, lid.x, lid.y, 3u);
-    vw_k(&lo, &hi, lid.x, lid.y, 4u); vw_k(&lo, &hi, lid.x, lid.y, 5u); vw_k(&lo, &hi, lid.x, lid.y, 6u); vw_k(&lo, &hi, lid.x, lid.y, 7u);
-    workgroupBarrier();
-  }
-  let r0 = o.row0 + lid.y * 8u;
-  let c0 = o.col0 + lid.x * 4u;
-  store_block(r0, c0, c0 + 64u, o.z, &lo);
-  store_block(r0, c0 + 128u, c0 + 192u, o.z, &hi);
-}
-
-// The tall vec4 kernel (`dense_vec4_tall`): 256 rows x 128 columns a workgroup of 16 x 32
-// invocations, each the vec4 kernel's 8 x 8 block, at a k-step of 8 with the next one read into
-// registers during the products. A workgroup of 512 invocations leaves the driver at most 128
-// registers an invocation (65536 a multiprocessor), so at least 16 warps of it fit one; a
-// workgroup of 256 may take up to 255 and fit once. The A tile lives in `wa` ([VT_K][VT_ROW],
-// transposed, rows padded by one vec4; the pipeline sets WA_LEN to VT_K * VT_ROW), the B tile
-// in `wb` ([VT_K][WN / 4]).
-const VT_M: u32 = 256u;
-const VT_K: u32 = 8u;
-const VT_ROW: u32 = 65u;
-
-// An invocation's reads of one k-step: A row tid / 2 at k quad tid % 2; the first 256
-// invocations also B row tid / 32 at column quad tid % 32.
-struct ReadsT { a: vec4<f32>, b: vec4<f32> }
-
-fn vt_reads(o: Origin, kt: u32) -> ReadsT {
-  var b = vec4<f32>(0.0);
-  if (o.tid < 256u) {
-    b = load_w4(kt + o.tid / 32u, o.col0 + (o.tid % 32u) * 4u, o.wbase);
-  }
-  return ReadsT(load_x4(o.row0 + o.tid / 2u, kt + (o.tid % 2u) * 4u, o.xbase, o.nbase), b);
-}
-
-fn vt_store(o: Origin, v: ReadsT) {
-  store_a_quad((o.tid % 2u) * 4u, VT_ROW, o.tid / 2u, v.a);
-  if (o.tid < 256u) {
-    wb[o.tid] = v.b;
-  }
-}
-
-// One k (tile row kk) of an invocation's 8 x 8 block.
-fn vt_k(acc: ptr<function, Block8x8>, lx: u32, ly: u32, kk: u32) {
-  fma8x8(acc, wa[kk * VT_ROW + ly * 2u], wa[kk * VT_ROW + ly * 2u + 1u], wb[kk * 32u + lx], wb[kk * 32u + 16u + lx]);
-}
-
-@compute @workgroup_size(16, 32, 1)
-fn dense_vec4_tall(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-  let o = tile_origin(wid, lid, VT_M, WN, 16u);
-  var v = vt_reads(o, 0u);
-  var acc: Block8x8; // zero-initialised (WGSL)
-  for (var kt = 0u; kt < p.k; kt += VT_K) {
-    vt_store(o, v);
-    workgroupBarrier();
-    if (kt + VT_K < p.k) {
-      v = vt_reads(o, kt + VT_K);
-    }
-    vt_k(&acc, lid.x, lid.y, 0u); vt_k(&acc, lid.x, lid.y, 1u); vt_k(&acc, lid.x, lid.y, 2u); vt_k(&acc, lid.x, lid.y, 3u);
-    vt_k(&acc, lid.x, lid.y, 4u); vt_k(&acc, lid.x, lid.y, 5u); vt_k(&acc, lid.x, lid.y, 6u); vt_k(&acc, lid.x, lid.y, 7u);
-    workgroupBarrier();
-  }
-  store_block(o.row0 + lid.y * 8u, o.col0 + lid.x * 4u, o.col0 + 64u + lid.x * 4u, o.z, &acc);
-}

@@ -14,10 +14,9 @@
 struct Head {
   kin: u32, members: u32, quads: u32, slices: u32,
   x_stride4: u32, x_member4: u32, w_off4: u32, b_off: u32,
-  // the tensor-core head's scale of the folded weights (coop_split.wgsl); the outputs (columns
-  // of the folded weights: all of A for the prediction, G's for the score alone) and where
-  // column c's index into A lies (as a float)
-  coop_scale: f32, cols: u32, cols_off: u32, _pad0: u32,
+  // the outputs (columns of the folded weights: all of A for the prediction, G's for the score
+  // alone) and where column c's index into A lies (as a float)
+  _pad1: u32, cols: u32, cols_off: u32, _pad0: u32,
 }
 
 @group(0) @binding(0) var<uniform> m: Misc;
@@ -31,10 +30,6 @@ struct Head {
 @group(0) @binding(8) var<uniform> hp: Head;
 
 const HEAD_ROWS: u32 = 16u;
-// Whether `ensemble_head` walks its slice member by member, two input quads a step with every
-// read of a step issued before its products (the host's `--head-unroll`), instead of one quad a
-// step with a test for the member's end in each.
-override HEAD_UNROLL: bool = false;
 // row stride of `sq`: at most 16 column quads (64 outputs)
 const HEAD_QUADS: u32 = 16u;
 
@@ -62,23 +57,6 @@ fn finish(i: u32, c: u32, v: f32) -> f32 {
   return wts[m.g_mult_off + j] * res * res;
 }
 
-// An invocation's 4 rows x 4 columns (`HEAD_UNROLL`), and one input quad's reads: the rows'
-// vec4s at `off` (rows' first vec4s in rb), four rows of H from w, `q` vec4s apart.
-struct Acc4 { a0: vec4<f32>, a1: vec4<f32>, a2: vec4<f32>, a3: vec4<f32> }
-struct HeadQuad { h0: vec4<f32>, h1: vec4<f32>, h2: vec4<f32>, h3: vec4<f32>, w0: vec4<f32>, w1: vec4<f32>, w2: vec4<f32>, w3: vec4<f32> }
-
-fn head_reads4(rb: vec4<u32>, off: u32, w: u32, q: u32) -> HeadQuad {
-  return HeadQuad(h4[rb.x + off], h4[rb.y + off], h4[rb.z + off], h4[rb.w + off],
-    wts4[w], wts4[w + q], wts4[w + 2u * q], wts4[w + 3u * q]);
-}
-
-fn head_fma(acc: ptr<function, Acc4>, v: HeadQuad) {
-  (*acc).a0 = fma(vec4<f32>(v.h0.x), v.w0, (*acc).a0); (*acc).a0 = fma(vec4<f32>(v.h0.y), v.w1, (*acc).a0); (*acc).a0 = fma(vec4<f32>(v.h0.z), v.w2, (*acc).a0); (*acc).a0 = fma(vec4<f32>(v.h0.w), v.w3, (*acc).a0);
-  (*acc).a1 = fma(vec4<f32>(v.h1.x), v.w0, (*acc).a1); (*acc).a1 = fma(vec4<f32>(v.h1.y), v.w1, (*acc).a1); (*acc).a1 = fma(vec4<f32>(v.h1.z), v.w2, (*acc).a1); (*acc).a1 = fma(vec4<f32>(v.h1.w), v.w3, (*acc).a1);
-  (*acc).a2 = fma(vec4<f32>(v.h2.x), v.w0, (*acc).a2); (*acc).a2 = fma(vec4<f32>(v.h2.y), v.w1, (*acc).a2); (*acc).a2 = fma(vec4<f32>(v.h2.z), v.w2, (*acc).a2); (*acc).a2 = fma(vec4<f32>(v.h2.w), v.w3, (*acc).a2);
-  (*acc).a3 = fma(vec4<f32>(v.h3.x), v.w0, (*acc).a3); (*acc).a3 = fma(vec4<f32>(v.h3.y), v.w1, (*acc).a3); (*acc).a3 = fma(vec4<f32>(v.h3.z), v.w2, (*acc).a3); (*acc).a3 = fma(vec4<f32>(v.h3.w), v.w3, (*acc).a3);
-}
-
 @compute @workgroup_size(256, 1, 1)
 fn ensemble_head(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                  @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -98,35 +76,7 @@ fn ensemble_head(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id)
     var a1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0);
     var a3 = vec4<f32>(0.0);
-    if (s < hp.slices && HEAD_UNROLL) {
-      var acc = Acc4(a0, a1, a2, a3);
-      // the rows' first vec4s, clamped into the batch as `hidden` does
-      let last = m.n - 1u;
-      let rb = vec4<u32>(min(r0, last), min(r0 + 1u, last), min(r0 + 2u, last), min(r0 + 3u, last)) * hp.x_stride4;
-      var kq = kq0;
-      while (kq < kq1) {
-        let z = kq / kin4;
-        let end = min(kq1, (z + 1u) * kin4);
-        var off = z * hp.x_member4 + kq - z * kin4;
-        var w = hp.w_off4 + kq * 4u * q + cq;
-        for (; kq + 2u <= end; kq += 2u) {
-          let p0 = head_reads4(rb, off, w, q);
-          let p1 = head_reads4(rb, off + 1u, w + 4u * q, q);
-          head_fma(&acc, p0);
-          head_fma(&acc, p1);
-          off += 2u;
-          w += 8u * q;
-        }
-        if (kq < end) {
-          head_fma(&acc, head_reads4(rb, off, w, q));
-          kq++;
-        }
-      }
-      a0 = acc.a0;
-      a1 = acc.a1;
-      a2 = acc.a2;
-      a3 = acc.a3;
-    } else if (s < hp.slices) {
+    if (s < hp.slices) {
       // member z, its vec4 c of the hidden layer
       var z = kq0 / kin4;
       var c = kq0 - z * kin4;
@@ -196,33 +146,6 @@ fn write_epis(g: u32, t: u32, q: u32) {
       }
       epis[i] = sqrt(total / f32(m.g_count));
     }
-  }
-}
-
-// The head after `dense_vec4_head` (dense.wgsl), which leaves per tile of the last hidden layer
-// the partial sums of the mean prediction: each row's prediction is the sum of its `slices`
-// partial sums (`x_member4` vec4s apart, rows `quads` vec4s long) plus c; then as
-// `ensemble_head`. A workgroup takes HEAD_ROWS rows, an invocation one row's output quad.
-@compute @workgroup_size(256, 1, 1)
-fn ensemble_head_partials(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
-                          @builtin(num_workgroups) nwg: vec3<u32>) {
-  let q = hp.quads;
-  for (var g = wid.x; g * HEAD_ROWS < m.n; g += nwg.x) {
-    if (t < HEAD_ROWS * q) {
-      let row = t / q;
-      let oq = t % q;
-      let i = g * HEAD_ROWS + row;
-      var v = vec4<f32>(0.0);
-      if (i < m.n) {
-        for (var s = 0u; s < hp.slices; s++) {
-          v += h4[s * hp.x_member4 + i * q + oq];
-        }
-      }
-      sq[row * HEAD_QUADS + oq] = finish_quad(i, oq, v);
-    }
-    workgroupBarrier();
-    write_epis(g, t, q);
-    workgroupBarrier();
   }
 }
 

@@ -1,7 +1,7 @@
 //! The scoring-backend seam: one trait, a CPU (nalgebra) and a GPU (wgpu/WGSL) implementation.
 
-use crate::controller::Gates;
 use crate::error::{Result, TriageError};
+use crate::method::Gates;
 use crate::model::EngineSpec;
 
 /// Inputs of one fused control step for a batch of `n` environments (row-major arrays).

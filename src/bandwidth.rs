@@ -209,7 +209,7 @@ pub fn bench_memory(opts: &GpuOptions, sizes_mib: &[u64], probes: &[Probe], rep:
     });
     let stamp_read = buffer(&device, "stamps read", 16, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST);
     let gpu = Gpu { device, queue, stamps, stamp_read };
-    let build = ShaderBuild { unchecked: !opts.checked_shaders, zero_workgroup: true };
+    let build = ShaderBuild { unchecked: !opts.checked_shaders };
     let pipe = |entry: &str| pipeline(&gpu.device, BANDWIDTH_WGSL, entry, build);
     let (p_write, p_read, p_copy, p_tile) = (pipe("probe_write"), pipe("probe_read"), pipe("probe_copy"), pipe("probe_tile_store"));
     let storage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST;

@@ -1,8 +1,8 @@
 //! Benchmarks (`triage bench ...`): medians of repeated runs after warm-up, as JSON and a table.
 
 use crate::backend::{ScoringBackend, StepInput, StepOutput};
-use crate::controller::{GateRule, Gates};
 use crate::error::Result;
+use crate::method::{GateRule, Gates};
 use crate::model::{EngineSpec, SpecShape};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
@@ -472,8 +472,9 @@ pub fn bench_pipeline_at(
     seed: u64,
     draw_ahead: Option<bool>,
 ) -> Result<PipelineRow> {
-    use crate::evaluate::Method;
-    use crate::rollout::{run_episodes_grouped, Condition, Controller, Recovery, TriageController};
+    use crate::method::Method;
+    use crate::method::Recovery;
+    use crate::rollout::{run_episodes_grouped, Condition, Controller, TriageController};
     let groups = backends.len();
     let name = crate::placement::groups_label(backends);
     let device: u64 = backends.iter().map(|b| b.device_bytes()).sum();

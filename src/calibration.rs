@@ -2,9 +2,9 @@
 //! thresholds, saved as a versioned bundle directory and loaded back with every check.
 
 use crate::aleatoric;
-use crate::controller::Gates;
 use crate::epistemic::{self, EnsembleTraining};
 use crate::error::{Result, TriageError};
+use crate::method::Gates;
 use crate::model::{EngineSpec, Mlp, ObservationModel};
 use crate::policy::Policy;
 use crate::rollout::{run_episodes, Condition, Controller, TriageController};
@@ -127,6 +127,24 @@ pub struct CalibrationConfig {
     pub heldout_fraction: f64,
     pub val_fraction: f64,
     pub ensemble: EnsembleTraining,
+}
+
+impl Default for CalibrationConfig {
+    /// The defaults `triage calibrate` shows.
+    fn default() -> Self {
+        CalibrationConfig {
+            transitions: 256_000,
+            envs: 1024,
+            steps: 250,
+            seed: 0,
+            m_a: 1.0,
+            m_e: 1.5,
+            runtime_steps: 300,
+            heldout_fraction: 0.1,
+            val_fraction: 0.05,
+            ensemble: EnsembleTraining::default(),
+        }
+    }
 }
 
 /// Thresholds and the nominal trigger rates that come with them.
@@ -269,6 +287,27 @@ fn rate_above(v: &[f32], tau: f32) -> f64 {
     v.iter().filter(|x| **x > tau).count() as f64 / v.len().max(1) as f64
 }
 
+/// The bundle at `dir` for `policy`, calibrated first with [`CalibrationConfig::default`] (on
+/// MuJoCo's C engine, scoring on `kind`) where `dir` holds none.
+pub fn ensure_bundle(
+    dir: &Path,
+    policy: &Policy,
+    kind: crate::BackendKind,
+    gpu: &crate::gpu::GpuOptions,
+    worker: &crate::worker::WorkerOptions,
+) -> Result<Bundle> {
+    if !dir.join("manifest.json").exists() {
+        eprintln!("calibrate: no calibration bundle at {}; calibrating it with the defaults of `triage calibrate`", dir.display());
+        let opts = crate::worker::WorkerOptions { physics: crate::worker::PhysicsKind::Mujoco, ..worker.clone() };
+        let mut w = crate::worker::Worker::spawn(&opts)?;
+        let python = crate::worker::resolve_python(opts.python.as_deref())?;
+        let mut mk = |spec: EngineSpec, cap: usize| crate::make_backend(kind, spec, cap, gpu);
+        calibrate(&CalibrationConfig::default(), policy, &mut w, &python, &mut mk, dir).map_err(|e| e.context("calibrating the missing bundle"))?;
+        w.close()?;
+    }
+    load_bundle(dir, policy.mlp.layers[0].inputs, policy.mlp.layers.last().map_or(0, |l| l.outputs), Some(&policy.sha256))
+}
+
 /// Runs a whole calibration and writes the bundle to `out`.
 #[allow(clippy::too_many_arguments)]
 pub fn calibrate(
@@ -396,14 +435,13 @@ pub fn calibrate(
     let q95_epis_offline = aleatoric::quantile(&epis_held, 0.95)?;
     eprintln!("calibrate: runtime calibration, {} nominal closed-loop steps on {} environments", cfg.runtime_steps, cfg.envs);
     let t2 = std::time::Instant::now();
-    let mut ctl = TriageController::new(b.as_mut(), Gates::vanilla(), crate::rollout::Recovery::Oracle { samples: 5 });
+    let mut ctl = TriageController::new(b.as_mut(), Gates::vanilla(), crate::method::Recovery::Oracle { samples: 5 });
     run_episodes(physics, &mut ctl, &nominal, cfg.envs, cfg.envs, cfg.runtime_steps, cfg.seed.wrapping_add(1 << 20), |_, _| {})?;
     seconds.insert("runtime".into(), t2.elapsed().as_secs_f64());
     let rec = ctl.record;
     let q95_epis_runtime = aleatoric::quantile(&rec.epis, 0.95)?;
-    let tau_alea = q95_alea * cfg.m_a;
-    let tau_epis = q95_epis_runtime * cfg.m_e;
-    let tau_epis_offline = q95_epis_offline * cfg.m_e;
+    let (tau_alea, tau_epis) = crate::method::thresholds(q95_alea, q95_epis_runtime, q95_epis_offline, cfg.m_a, cfg.m_e, false);
+    let (_, tau_epis_offline) = crate::method::thresholds(q95_alea, q95_epis_runtime, q95_epis_offline, cfg.m_a, cfg.m_e, true);
     let thresholds = Thresholds {
         q95_alea,
         m_a: cfg.m_a,

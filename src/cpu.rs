@@ -272,13 +272,8 @@ impl ScoringBackend for CpuBackend {
         self.policy_out.clear();
         self.policy_out.resize(n * ad, 0.0);
         forward_sum(std::slice::from_ref(&self.spec.policy), 1.0, &self.used, n, &mut self.policy_out, &mut self.scratch);
-        let keep = g.keep();
-        for i in 0..n {
-            let factor = if out.dampened[i] { keep } else { 1.0 };
-            for j in 0..ad {
-                out.actions[i * ad + j] = self.policy_out[i * ad + j] * factor;
-            }
-        }
+        out.actions[..n * ad].copy_from_slice(&self.policy_out[..n * ad]);
+        crate::method::dampen(&mut out.actions[..n * ad], &out.dampened[..n], ad, g.keep());
         Ok(())
     }
 }

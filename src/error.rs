@@ -25,6 +25,16 @@ pub enum TriageError {
         #[source]
         source: std::io::Error,
     },
+    /// An error with what was being done when it happened (the inner error's message follows).
+    #[error("{what}: {inner}")]
+    During { what: String, inner: Box<TriageError> },
+}
+
+impl TriageError {
+    /// This error, prefixed by what was being done (`cell 3/20 vanilla / sensor / alpha 0.3`).
+    pub fn context(self, what: &str) -> TriageError {
+        TriageError::During { what: what.to_string(), inner: Box::new(self) }
+    }
 }
 
 /// Library result type.

@@ -1,62 +1,14 @@
 //! Evaluation: methods x conditions cells from an experiment file, each cell written atomically,
 //! with metrics, a summary table, CSV, JSON and SVG plots.
 
-use crate::controller::{GateRule, Gates};
 use crate::error::{Result, TriageError};
+use crate::method::Method;
 use crate::rollout::{run_episodes_grouped, Condition, TriageController};
 use crate::sensor::wilson95;
 use crate::worker::Physics;
 use crate::ScoringBackend;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-
-/// The five controllers.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, PartialOrd, Ord)]
-#[serde(rename_all = "snake_case")]
-pub enum Method {
-    Vanilla,
-    RecoveryOnly,
-    DampenOnly,
-    TotalU,
-    Decomposed,
-}
-
-impl Method {
-    pub const ALL: [Method; 5] = [Method::Vanilla, Method::RecoveryOnly, Method::DampenOnly, Method::TotalU, Method::Decomposed];
-
-    /// The gate table of DESIGN.md.
-    pub fn gates(self, tau_alea: f32, tau_epis: f32, alpha: f32) -> Gates {
-        use GateRule::*;
-        let (recover, dampen) = match self {
-            Method::Vanilla => (Never, Never),
-            Method::RecoveryOnly => (Always, Never),
-            Method::DampenOnly => (Never, Always),
-            Method::TotalU => (Either, Either),
-            Method::Decomposed => (AleaAbove, EpisAbove),
-        };
-        Gates { recover, dampen, tau_alea, tau_epis, alpha }
-    }
-
-    pub fn label(self) -> &'static str {
-        match self {
-            Method::Vanilla => "Vanilla",
-            Method::RecoveryOnly => "Obs. recovery only",
-            Method::DampenOnly => "Dampen only",
-            Method::TotalU => "Total-U",
-            Method::Decomposed => "Decomposed",
-        }
-    }
-
-    pub fn key(self) -> &'static str {
-        match self {
-            Method::Vanilla => "vanilla",
-            Method::RecoveryOnly => "recovery_only",
-            Method::DampenOnly => "dampen_only",
-            Method::TotalU => "total_u",
-            Method::Decomposed => "decomposed",
-        }
-    }
-}
 
 /// An experiment file (`experiments/*.toml`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -168,7 +120,7 @@ impl Experiment {
         if !(self.m_a > 0.0 && self.m_e > 0.0) {
             return Err(TriageError::Config("m_a and m_e must be positive".into()));
         }
-        crate::rollout::Recovery::parse(&self.recovery, self.recovery_samples)?;
+        crate::method::Recovery::parse(&self.recovery, self.recovery_samples)?;
         Ok(())
     }
 
@@ -278,7 +230,7 @@ pub fn run_cell(
 ) -> Result<Cell> {
     let cond = Condition::parse(&key.condition)?;
     let gates = key.method.gates(tau_alea, tau_epis, key.alpha);
-    let recovery = crate::rollout::Recovery::parse(&exp.recovery, exp.recovery_samples)?;
+    let recovery = crate::method::Recovery::parse(&exp.recovery, exp.recovery_samples)?;
     let mut ctls: Vec<TriageController<'_>> = backends.iter_mut().map(|b| TriageController::new(&mut **b, gates, recovery)).collect();
     ctls[0].keep_heights = exp.trajectories;
     let mut refs: Vec<&mut dyn crate::rollout::Controller> = ctls.iter_mut().map(|c| c as &mut dyn crate::rollout::Controller).collect();
@@ -317,6 +269,85 @@ pub fn run_cell(
         tau_alea,
         tau_epis,
     })
+}
+
+/// How [`run_experiment`] runs an experiment's cells and where it writes them.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Results root: the cells go to `<root>/<experiment name>/cells/`, the reports beside them.
+    pub results: PathBuf,
+    /// Keep the finished cells of an earlier run and run only the others.
+    pub resume: bool,
+    /// Run only shard I of N (cells k with k mod N = I) and write no report.
+    pub shard: Option<(usize, usize)>,
+    /// The machine's label in the reports.
+    pub machine: String,
+}
+
+/// What [`run_experiment`] did: the results folder, the cells it ran (or kept), and whether it
+/// wrote the reports (not for a shard).
+#[derive(Debug, Clone)]
+pub struct RunSummary {
+    pub dir: PathBuf,
+    pub cells: usize,
+    pub wall_s: f64,
+    pub reported: bool,
+}
+
+/// Runs an experiment: its cells (this shard's, those not finished earlier with `resume`), each
+/// written atomically as it finishes, then the reports over every finished cell. The thresholds
+/// follow from the bundle's percentiles and the experiment's multipliers
+/// ([`crate::method::thresholds`]); `backends` and `physics` are the groups the episodes are
+/// spread over. Progress goes to stderr.
+pub fn run_experiment(
+    exp: &Experiment,
+    thresholds: &crate::calibration::Thresholds,
+    backends: &mut [Box<dyn ScoringBackend>],
+    physics: &mut [&mut dyn Physics],
+    opts: &RunOptions,
+) -> Result<RunSummary> {
+    let t = thresholds;
+    let (tau_alea, tau_epis) = crate::method::thresholds(t.q95_alea, t.q95_epis_runtime, t.q95_epis_offline, exp.m_a, exp.m_e, exp.offline_threshold);
+    let scoring = crate::placement::groups_label(backends);
+    eprintln!("evaluate: {} on {scoring}; tau_alea {tau_alea:.4}, tau_epis {tau_epis:.5}", exp.name);
+    let dir = results_dir(&opts.results, exp);
+    let cdir = dir.join("cells");
+    std::fs::create_dir_all(&cdir).map_err(|e| TriageError::Io { path: cdir.display().to_string(), source: e })?;
+    let keys: Vec<CellKey> = match opts.shard {
+        Some((i, n)) => exp.cells().into_iter().enumerate().filter(|(k, _)| k % n == i).map(|(_, c)| c).collect(),
+        None => exp.cells(),
+    };
+    let t0 = std::time::Instant::now();
+    for (i, k) in keys.iter().enumerate() {
+        let what = format!("cell {}/{} {} / {} / alpha {}", i + 1, keys.len(), k.method.key(), k.condition, k.alpha);
+        let path = cdir.join(k.file_name());
+        if opts.resume && path.exists() {
+            eprintln!("  {what}: finished earlier, kept");
+            continue;
+        }
+        let ts = std::time::Instant::now();
+        let mut brefs: Vec<&mut dyn ScoringBackend> = backends.iter_mut().map(|b| b.as_mut() as &mut dyn ScoringBackend).collect();
+        let cell = run_cell(exp, k, &mut brefs, physics, tau_alea, tau_epis, |d, n| {
+            crate::report::progress(&format!("  {what}: {d}/{n} episodes, {:.1} episodes/s", d as f64 / ts.elapsed().as_secs_f64().max(1e-9)));
+        })
+        .map_err(|e| e.context(&format!("{what}")))?;
+        crate::report::progress_done(&format!(
+            "  {what}: success {:.1}%, alea trig {:.1}%, epis trig {:.1}%, {:.0} s",
+            100.0 * cell.success_rate,
+            100.0 * cell.alea_trigger_rate,
+            100.0 * cell.epis_trigger_rate,
+            cell.wall_s
+        ));
+        let json = serde_json::to_string(&cell).map_err(|e| TriageError::Config(format!("cell {}: {e}", k.file_name())))?;
+        write_atomic(&path, json.as_bytes())?;
+    }
+    let wall_s = t0.elapsed().as_secs_f64();
+    if opts.shard.is_some() {
+        return Ok(RunSummary { dir, cells: keys.len(), wall_s, reported: false });
+    }
+    let cells = load_cells(&dir, exp);
+    crate::report::write_all(&dir, exp, &cells, &format!("{}, scoring on {scoring}", opts.machine))?;
+    Ok(RunSummary { dir, cells: cells.len(), wall_s, reported: true })
 }
 
 /// Writes `value` as JSON to `path` atomically (temp file, then rename).

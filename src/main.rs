@@ -278,153 +278,23 @@ struct GpuArgs {
     /// on an H100, off by default because it takes a core from the CPU backend and the worker.
     #[arg(long, default_value_t = false)]
     spin_wait: bool,
-    /// Encode each step's GPU work when the step is called, not ahead while the worker steps the
-    /// physics (the build before stop 44, for comparison): the same results, with the encoding
-    /// back on the loop's path (on an H100, submitting took 0.21-0.24 ms a step this way against
-    /// 0.10-0.11 encoded ahead)
-    #[arg(long, default_value_t = false)]
-    encode_late: bool,
     /// A GPU timestamp after every dispatch: `bench kernels` then adds each dispatch's device
     /// time in the step (needs timestamps inside passes; Vulkan adapters usually have them).
     /// Each timestamp adds about 7 us of device time on an H100.
     #[arg(long, default_value_t = false)]
     profile: bool,
-    /// Run the ensemble's last layer per member, then the epistemic kernel, instead of the
-    /// one-dispatch head that folds both (the older path, kept for comparison and for MLPs the
-    /// head cannot take).
-    #[arg(long, default_value_t = false)]
-    split_head: bool,
-    /// The ensemble head computes every output of the mean prediction on every call (by
-    /// default a call that wants only the scores computes the outputs in the reliable dims G,
-    /// the only ones the epistemic score reads; the prediction, where asked for, has them all)
-    #[arg(long, default_value_t = false)]
-    head_all_outputs: bool,
-    /// The batch size from which the Mahalanobis score runs one invocation per environment
-    /// instead of one lane per active dim [default: 32768 on a hardware adapter (where an H100
-    /// measured the two equal; the lane kernel is faster below, the other above), 0 on a software one]
-    #[arg(long)]
-    mahal_rows_from: Option<usize>,
-    /// The 128 x 128 vec4 kernel's k-step: 8 (half the workgroup memory of 16, so more
-    /// workgroups fit an SM; one vec4 of each tile per invocation and k-step; with the loop
-    /// written out 12.5% faster on the 256x256 layer at 65536 rows on an H100), or 16
-    #[arg(long, default_value_t = triage::gpu::VEC4_K_STEP, value_parser = clap::value_parser!(u32).range(8..=16))]
-    vec4_k_step: u32,
-    /// Write out the 128 x 128 kernels' k loop over a tile (calls with constant offsets)
-    /// instead of leaving its unrolling to the driver's compiler; `false` keeps the loop
-    #[arg(long, default_value_t = triage::gpu::WIDE_UNROLL, action = clap::ArgAction::Set)]
-    wide_unroll: bool,
-    /// The 128 x 128 vec4 kernel reads each k-step's tiles at the step's start instead of
-    /// during the previous step's products (fewer registers held across them)
-    #[arg(long, default_value_t = false)]
-    vec4_no_prefetch: bool,
-    /// The 128 x 128 vec4 kernel with two sets of tiles in workgroup memory, one barrier a
-    /// k-step instead of two (needs --vec4-k-step 8)
-    #[arg(long, default_value_t = false)]
-    vec4_double_buffer: bool,
-    /// Write out (four k at a time) the 64 x 64 vec4-read kernels' k loop over a tile
-    #[arg(long, default_value_t = false)]
-    small4_unroll: bool,
-    /// With the h100 rules (--tiles auto on a hardware adapter, or h100): the layers they send
-    /// to the 128 x 128 vec4 kernel go to the 128 x 256 one instead (8 x 16 outputs an
-    /// invocation), where it pads no more columns (the ensemble's 256-wide layers); 1.9x slower
-    /// on an H100, so off
-    #[arg(long, default_value_t = false)]
-    vec4_wide_cols: bool,
-    /// With the h100 rules: the layers they send to the 128 x 128 vec4 kernel go to the tall one
-    /// instead (256 x 128 tiles, 512 invocations of the same 8 x 8 block, so that the driver can
-    /// give an invocation at most 128 registers); needs workgroups of 512 invocations. 4.5%
-    /// slower on the 256x256 layer on an H200, which already runs two 128 x 128 workgroups an SM
-    #[arg(long, default_value_t = false)]
-    vec4_tall: bool,
-    /// With the h100 rules: keep the single-set 128 x 128 vec4 kernel at every size (by default
-    /// its layers take the two-set build, one barrier a k-step, from 65536 rows: 1.3% faster
-    /// there on an H100, 18% slower at 16384)
-    #[arg(long, default_value_t = false)]
-    vec4_single_buffer: bool,
-    /// The 16-row ensemble head walks its inputs member by member, two vec4s a step, every
-    /// read of a step issued before its products (instead of one vec4 a step with a test for
-    /// the member's end in each); 3% slower on an H200, so off
-    #[arg(long, default_value_t = false)]
-    head_unroll: bool,
-    /// Build the kernels without zeroing their workgroup memory when each workgroup starts
-    /// (WebGPU's rule, kept by default; every kernel writes its workgroup memory before it reads it)
-    #[arg(long, default_value_t = false)]
-    no_workgroup_zeroing: bool,
-    /// The batch size from which the ensemble's last hidden layer runs with the head's products
-    /// on its tiles (`dense_vec4_head`: the hidden layer never goes to memory; a second kernel
-    /// adds the tiles' partial sums) [default: never: 6% slower at 65536 rows on an H200, 25%
-    /// at 4096]
-    #[arg(long)]
-    head_fused_rows_from: Option<usize>,
-    /// The batch size from which the ensemble head runs with its weights broadcast
-    /// (`ensemble_head_bcast`: 128 rows a workgroup, hidden tile and weights staged in workgroup
-    /// memory, each group of 32 invocations on 9 output columns, at most 36 outputs) [default: 256 on a software
-    /// adapter (lavapipe measured it 25-31% faster there from 256 rows), never on a hardware one
-    /// (on an H100 the scores pass was 1-2.5% slower with it at 16384-65536 rows, 39% at 4096)]
-    #[arg(long)]
-    head_bcast_rows_from: Option<usize>,
-    /// The batch size from which the layers the h100 rules send to a vec4 kernel (64+ inputs,
-    /// 128+ outputs: the ensemble's 256x256 layer, the policy's 256x128) and the ensemble head
-    /// (hidden width a multiple of 16, at most 48 outputs) run on tensor cores (`dense_coop`,
-    /// `ensemble_head_coop`: 16 x 16 x 16 cooperative matrices of f16 into f32, each f32 operand
-    /// split into two f16, meant to keep float32-level accuracy; inputs beyond ±65504
-    /// give non-finite outputs). Needs an adapter with wgpu's experimental cooperative matrices,
-    /// f16 and subgroups of 32 (NVIDIA through Vulkan; `triage adapters` says); elsewhere it is an
-    /// error. Experimental: on an H100 and an H200 (stop 40) its outputs missed the GPU parity
-    /// test's float32 tolerance (errors about 5e-4 of the outputs' rms, 30-40x the tolerance),
-    /// and on the H200 a variant of it ran slower than the default kernels (65536 rows: scores
-    /// 2286 against 2052 us); with each k-step's products added outside the tensor cores (since
-    /// stop 40) it still missed on an H100 (stop 41: 12x the tolerance) [default: never]
-    #[arg(long)]
-    tensor_split_rows_from: Option<usize>,
-    /// Build one pipeline per dense kernel that reads each layer's activation at run time (a
-    /// switch between every two outputs), instead of one per kernel and activation with the
-    /// activation a constant of the build (the default); for comparison
-    #[arg(long, default_value_t = false)]
-    runtime_activation: bool,
 }
 
 impl GpuArgs {
     fn options(&self) -> GpuOptions {
-        if self.tensor_split_rows_from.is_some() {
-            static WARNED: std::sync::Once = std::sync::Once::new();
-            WARNED.call_once(|| {
-                eprintln!(
-                    "warning: --tensor-split-rows-from is experimental: on an H100 and an H200 its outputs missed float32 \
-                     parity with the CPU backend (errors about 5e-4 of the outputs' rms) and, where timed, ran slower than the \
-                     default kernels (on an H100 it still missed with its accumulation changed, stop 41); use it to experiment, not for results"
-                )
-            });
-        }
         GpuOptions {
             adapter: self.pick.adapter.clone(),
             allow_software: self.pick.allow_software,
-            members_per_dispatch: None,
             tiles: self.tiles,
-            auto_vec4_rows: None,
-            pci_bus_id: None,
             checked_shaders: self.checked_shaders,
             spin_wait: self.spin_wait,
-            encode_late: self.encode_late,
-            max_groups: None,
             profile: self.profile,
-            split_head: self.split_head,
-            head_all_outputs: self.head_all_outputs,
-            mahal_rows_from: self.mahal_rows_from,
-            vec4_k_step: Some(self.vec4_k_step),
-            wide_unroll: Some(self.wide_unroll),
-            vec4_no_prefetch: self.vec4_no_prefetch,
-            vec4_double_buffer: self.vec4_double_buffer,
-            small4_unroll: self.small4_unroll,
-            vec4_wide_cols: self.vec4_wide_cols,
-            vec4_tall: self.vec4_tall,
-            vec4_single_buffer: self.vec4_single_buffer,
-            head_unroll: self.head_unroll,
-            no_workgroup_zeroing: self.no_workgroup_zeroing,
-            head_fused_rows_from: self.head_fused_rows_from,
-            head_bcast_rows_from: self.head_bcast_rows_from,
-            tensor_split_rows_from: self.tensor_split_rows_from,
-            runtime_activation: self.runtime_activation,
+            ..Default::default()
         }
     }
 }
@@ -793,13 +663,6 @@ fn run() -> Result<()> {
                     emit(&format!("  {i}: {}, {}, CUDA {}", g.name, g.pci_bus_id, g.cuda_index.map(|c| c.to_string()).unwrap_or_else(|| "-".into())));
                 }
             }
-            if !list.is_empty() {
-                let offer = GpuOptions { allow_software: true, ..Default::default() };
-                match triage::gpu::tensor_cores_offered(&offer) {
-                    Ok(()) => emit("tensor cores (--tensor-split-rows-from): offered by the default adapter"),
-                    Err(e) => emit(&format!("tensor cores: not offered ({e})")),
-                }
-            }
             Ok(())
         }
         Cmd::Bench(BenchCmd::Kernels {
@@ -1002,96 +865,30 @@ fn run() -> Result<()> {
             exp.validate()?;
             let places = place.placements()?;
             let pol = load_policy(&policy)?;
-            if !bundle.join("manifest.json").exists() {
-                eprintln!("evaluate: no calibration bundle at {}; calibrating first with the defaults of `triage calibrate`", bundle.display());
-                let status = std::process::Command::new(std::env::current_exe()?)
-                    .args(["calibrate", "--out"])
-                    .arg(&bundle)
-                    .arg("--policy")
-                    .arg(&policy)
-                    .args([
-                        "--backend",
-                        match backend {
-                            BackendKind::Cpu => "cpu",
-                            BackendKind::Gpu => "gpu",
-                            BackendKind::Auto => "auto",
-                        },
-                    ])
-                    .status()
-                    .context("running triage calibrate")?;
-                if !status.success() {
-                    bail!("calibration failed ({status})");
-                }
-            }
-            let b = triage::calibration::load_bundle(&bundle, 36, 8, Some(&pol.sha256)).with_context(|| format!("loading {}", bundle.display()))?;
-            let t = &b.manifest.thresholds;
-            let tau_alea = t.q95_alea * exp.m_a;
-            let tau_epis = if exp.offline_threshold { t.q95_epis_offline } else { t.q95_epis_runtime } * exp.m_e;
-            let (mut bes, mut ws) =
-                triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), exp.envs, &gpu.options(), &worker.options(physics, pol.action_mode()))
-                    .context("creating the groups' backends and workers")?;
-            let scoring = triage::placement::groups_label(&bes);
-            eprintln!("evaluate: {} on {scoring}, {} physics; tau_alea {tau_alea:.4}, tau_epis {tau_epis:.5}", exp.name, physics.as_str());
-            let dir = triage::evaluate::results_dir(&results, &exp);
-            let cdir = dir.join("cells");
-            std::fs::create_dir_all(&cdir).with_context(|| format!("creating {}", cdir.display()))?;
-            let all = exp.cells();
-            let keys: Vec<_> = match shard {
-                Some((i, n)) => all.into_iter().enumerate().filter(|(k, _)| k % n == i).map(|(_, c)| c).collect(),
-                None => all,
-            };
-            let t0 = std::time::Instant::now();
-            for (i, k) in keys.iter().enumerate() {
-                let path = cdir.join(k.file_name());
-                if resume && path.exists() {
-                    eprintln!("  cell {}/{} {} / {} / alpha {}: finished earlier, kept", i + 1, keys.len(), k.method.key(), k.condition, k.alpha);
-                    continue;
-                }
-                let ts = std::time::Instant::now();
-                let mut brefs: Vec<&mut dyn triage::ScoringBackend> = bes.iter_mut().map(|b| b.as_mut() as &mut dyn triage::ScoringBackend).collect();
-                let mut wrefs: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();
-                let cell = triage::evaluate::run_cell(&exp, k, &mut brefs, &mut wrefs, tau_alea, tau_epis, |d, n| {
-                    eprint!(
-                        "\r  cell {}/{} {} / {} / alpha {}: {d}/{n} episodes, {:.1} episodes/s   ",
-                        i + 1,
-                        keys.len(),
-                        k.method.key(),
-                        k.condition,
-                        k.alpha,
-                        d as f64 / ts.elapsed().as_secs_f64().max(1e-9)
-                    );
-                })
-                .with_context(|| format!("cell {} / {}", k.method.key(), k.condition))?;
-                eprintln!(
-                    "\r  cell {}/{} {} / {} / alpha {}: success {:.1}%, alea trig {:.1}%, epis trig {:.1}%, {:.0} s            ",
-                    i + 1,
-                    keys.len(),
-                    k.method.key(),
-                    k.condition,
-                    k.alpha,
-                    100.0 * cell.success_rate,
-                    100.0 * cell.alea_trigger_rate,
-                    100.0 * cell.epis_trigger_rate,
-                    cell.wall_s
-                );
-                triage::evaluate::write_atomic(&path, serde_json::to_string(&cell)?.as_bytes())?;
-            }
+            let wopts = worker.options(physics, pol.action_mode());
+            let b = triage::calibration::ensure_bundle(&bundle, &pol, backend, &gpu.options(), &wopts)
+                .with_context(|| format!("the bundle {}", bundle.display()))?;
+            let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), exp.envs, &gpu.options(), &wopts)
+                .context("creating the groups' backends and workers")?;
+            eprintln!("evaluate: {} physics", physics.as_str());
+            let opts = triage::evaluate::RunOptions { results, resume, shard, machine };
+            let mut wrefs: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();
+            let run = triage::evaluate::run_experiment(&exp, &b.manifest.thresholds, &mut bes, &mut wrefs, &opts)?;
+            drop(wrefs);
             for w in ws {
                 w.close().context("closing a worker")?;
             }
             if let Some((i, n)) = shard {
                 eprintln!(
                     "evaluate: shard {i}/{n} wrote {} cells to {} in {:.0} s; combine the shards with `triage merge`",
-                    keys.len(),
-                    cdir.display(),
-                    t0.elapsed().as_secs_f64()
+                    run.cells,
+                    run.dir.join("cells").display(),
+                    run.wall_s
                 );
                 return Ok(());
             }
-            let cells = triage::evaluate::load_cells(&dir, &exp);
-            triage::report::write_all(&dir, &exp, &cells, &format!("{machine}, scoring on {scoring}"))?;
-            eprintln!("evaluate: {} cells in {:.0} s; wrote {}", cells.len(), t0.elapsed().as_secs_f64(), dir.display());
-            emit(&std::fs::read_to_string(dir.join("summary.md"))?);
+            eprintln!("evaluate: {} cells in {:.0} s; wrote {}", run.cells, run.wall_s, run.dir.display());
+            emit(&std::fs::read_to_string(run.dir.join("summary.md"))?);
             Ok(())
         }
         Cmd::Inspect { dir } => {
@@ -1247,24 +1044,6 @@ fn run() -> Result<()> {
                 Ok(())
             })();
             report_rows(&rows, bench::physics_table, out, run)
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use clap::CommandFactory;
-
-    /// The defaults that `--help` states in words are the library's constants.
-    #[test]
-    fn help_states_the_library_defaults() {
-        let mut cli = super::Cli::command();
-        let kernels = cli.find_subcommand_mut("bench").and_then(|b| b.find_subcommand_mut("kernels")).expect("bench kernels exists");
-        let help = kernels.render_long_help().to_string();
-        for (what, v) in [("--mahal-rows-from", triage::gpu::MAHAL_ROWS_FROM), ("--head-bcast-rows-from", triage::gpu::HEAD_BCAST_ROWS_FROM_SOFTWARE)] {
-            let at = help.find(what).unwrap_or_else(|| panic!("{what} missing from the help"));
-            let text = &help[at..help[at..].find("\n\n").map_or(help.len(), |e| at + e)];
-            assert!(text.contains(&format!("[default: {v} ")), "{what}'s help does not state {v}: {text}");
         }
     }
 }

@@ -1,7 +1,8 @@
 //! Reports of an evaluation: the Markdown summary, CSV, JSON and SVG plots.
 
 use crate::error::{Result, TriageError};
-use crate::evaluate::{pearson, Cell, Experiment, Method, HIST_BINS};
+use crate::evaluate::{pearson, Cell, Experiment, HIST_BINS};
+use crate::method::Method;
 use std::fmt::Write;
 use std::path::Path;
 
@@ -396,4 +397,35 @@ mod date_tests {
             assert_eq!(super::civil_date(days), want, "{days}");
         }
     }
+}
+
+/// The last time a progress line went to a stderr that is not a terminal.
+static LAST_PROGRESS: std::sync::Mutex<Option<std::time::Instant>> = std::sync::Mutex::new(None);
+
+/// A progress line on stderr: on a terminal rewritten in place (the line cleared first, so that
+/// no fragment of a longer earlier line stays); in a captured log, one whole line at most every
+/// 10 seconds.
+pub fn progress(line: &str) {
+    use std::io::IsTerminal;
+    if std::io::stderr().is_terminal() {
+        eprint!("\r\x1b[2K{line}");
+        return;
+    }
+    let mut last = LAST_PROGRESS.lock().unwrap_or_else(|p| p.into_inner());
+    if last.is_none_or(|t| t.elapsed().as_secs_f64() >= 10.0) {
+        eprintln!("{line}");
+        *last = Some(std::time::Instant::now());
+    }
+}
+
+/// The final line of a piece of work whose progress [`progress`] showed: on a terminal it
+/// replaces the progress line.
+pub fn progress_done(line: &str) {
+    use std::io::IsTerminal;
+    if std::io::stderr().is_terminal() {
+        eprintln!("\r\x1b[2K{line}");
+    } else {
+        eprintln!("{line}");
+    }
+    *LAST_PROGRESS.lock().unwrap_or_else(|p| p.into_inner()) = None;
 }

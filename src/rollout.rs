@@ -2,6 +2,7 @@
 //! over a batch of environments.
 
 use crate::error::{Result, TriageError};
+use crate::method::Recovery;
 use crate::sensor::{wilson95, Draw, SensorGroups, SensorModel, SensorNoise};
 use crate::worker::Physics;
 use crate::ScoringBackend;
@@ -140,7 +141,7 @@ fn draws_ahead(setting: Option<bool>, physics_on_host_cores: bool) -> bool {
 pub struct PolicyOnly<'a> {
     pub backend: &'a mut dyn ScoringBackend,
     /// Vanilla's gates, or Dampen-only's.
-    gates: crate::controller::Gates,
+    gates: crate::method::Gates,
     /// Take each step's sensor draws while the physics runs (same bits; see
     /// [`Controller::draw_ahead`]); None: only where the physics is off the host's cores.
     pub draw_ahead: Option<bool>,
@@ -150,12 +151,12 @@ pub struct PolicyOnly<'a> {
 
 impl<'a> PolicyOnly<'a> {
     pub fn new(backend: &'a mut dyn ScoringBackend) -> Self {
-        PolicyOnly { backend, gates: crate::controller::Gates::vanilla(), draw_ahead: None, raw: Vec::new(), out: Default::default() }
+        PolicyOnly { backend, gates: crate::method::Gates::vanilla(), draw_ahead: None, raw: Vec::new(), out: Default::default() }
     }
 
     /// Dampen-only at `alpha` (every action scaled by 1 - alpha); alpha 0 is Vanilla.
     pub fn dampened(backend: &'a mut dyn ScoringBackend, alpha: f32) -> Self {
-        let gates = if alpha == 0.0 { crate::controller::Gates::vanilla() } else { crate::controller::Gates::dampen_only(alpha) };
+        let gates = if alpha == 0.0 { crate::method::Gates::vanilla() } else { crate::method::Gates::dampen_only(alpha) };
         PolicyOnly { gates, ..Self::new(backend) }
     }
 }
@@ -166,7 +167,7 @@ impl Controller for PolicyOnly<'_> {
         self.raw.resize(obs_phys.len(), 0.0);
         noise.corrupt(obs_phys, &mut self.raw)?;
         self.backend.policy(&self.raw, actions)?;
-        if self.gates.dampen == crate::controller::GateRule::Always {
+        if self.gates.dampen == crate::method::GateRule::Always {
             let keep = self.gates.keep();
             actions.iter_mut().for_each(|a| *a *= keep);
         }
@@ -382,32 +383,10 @@ impl StepRecord {
     }
 }
 
-/// How the recovered observation is built.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Recovery {
-    /// The mean of n fresh sensor samples of the clean observation (needs the simulator's state).
-    Oracle { samples: usize },
-    /// A per-environment exponential filter of raw observations with this weight on the newest
-    /// one (uses raw observations only).
-    Filter { weight: f32 },
-}
-
-impl Recovery {
-    /// `oracle` (n = samples) or `filter`.
-    pub fn parse(name: &str, samples: usize) -> Result<Self> {
-        match name {
-            "oracle" => Ok(Recovery::Oracle { samples }),
-            "filter" => Ok(Recovery::Filter { weight: 0.3 }),
-            other => Err(TriageError::Config(format!("unknown recovery mode '{other}': use oracle or filter"))),
-        }
-    }
-}
-
 /// The TRIAGE loop (DESIGN.md's order of operations) on a scoring backend with a method's gates.
 pub struct TriageController<'a> {
     pub backend: &'a mut dyn ScoringBackend,
-    pub gates: crate::controller::Gates,
+    pub gates: crate::method::Gates,
     pub recovery: Recovery,
     pub record: StepRecord,
     /// Take each step's sensor draws while the physics runs (same bits; see
@@ -441,7 +420,7 @@ pub struct TriageController<'a> {
 }
 
 impl<'a> TriageController<'a> {
-    pub fn new(backend: &'a mut dyn ScoringBackend, gates: crate::controller::Gates, recovery: Recovery) -> Self {
+    pub fn new(backend: &'a mut dyn ScoringBackend, gates: crate::method::Gates, recovery: Recovery) -> Self {
         TriageController {
             backend,
             gates,
@@ -475,7 +454,7 @@ impl TriageController<'_> {
         let (raw, rec) = &mut self.offsets;
         noise.offsets(None, raw)?;
         match self.recovery {
-            _ if self.gates.recover == crate::controller::GateRule::Never => rec.clear(),
+            _ if self.gates.recover == crate::method::GateRule::Never => rec.clear(),
             Recovery::Oracle { samples } => noise.offsets(Some(samples), rec)?,
             Recovery::Filter { .. } => {
                 return Err(TriageError::Config("the filter recovery needs the raw observations on the host: use --recovery oracle or --transport shm".into()))
@@ -526,18 +505,9 @@ impl Controller for TriageController<'_> {
         let t_sensor = std::time::Instant::now();
         noise.corrupt(obs_phys, &mut self.raw)?;
         match self.recovery {
-            _ if self.gates.recover == crate::controller::GateRule::Never => self.rec.copy_from_slice(&self.raw),
+            _ if self.gates.recover == crate::method::GateRule::Never => self.rec.copy_from_slice(&self.raw),
             Recovery::Oracle { samples } => noise.recover(obs_phys, samples, &mut self.rec)?,
-            Recovery::Filter { weight } => {
-                if t == 0 || self.filter.len() != self.raw.len() {
-                    self.filter = self.raw.clone();
-                } else {
-                    for (f, r) in self.filter.iter_mut().zip(&self.raw) {
-                        *f = (1.0 - weight) * *f + weight * r;
-                    }
-                }
-                self.rec.copy_from_slice(&self.filter);
-            }
+            Recovery::Filter { weight } => self.rec.copy_from_slice(Recovery::filter_step(weight, t == 0, &self.raw, &mut self.filter)),
         }
         self.sensor_s += t_sensor.elapsed().as_secs_f64();
         if self.batches == 1 {
@@ -611,9 +581,7 @@ impl Controller for TriageController<'_> {
             return;
         }
         match self.recovery {
-            Recovery::Oracle { samples } if self.gates.recover != crate::controller::GateRule::Never => {
-                noise.draw_ahead(&[Draw::Corrupt, Draw::Recover(samples)])
-            }
+            Recovery::Oracle { samples } if self.gates.recover != crate::method::GateRule::Never => noise.draw_ahead(&[Draw::Corrupt, Draw::Recover(samples)]),
             _ => noise.draw_ahead(&[Draw::Corrupt]),
         }
     }

@@ -290,7 +290,7 @@ fn bundle_round_trip_and_refusals() {
 #[test]
 fn jax_reference_makes_the_engines_decisions() {
     use std::collections::BTreeMap;
-    use triage::evaluate::Method;
+    use triage::method::Method;
     let (dir, pol, bundle) = small_bundle("jaxref");
     let seed = common::seed("jax_reference_makes_the_engines_decisions");
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);

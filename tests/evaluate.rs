@@ -5,7 +5,8 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use triage::calibration::{calibrate, load_bundle, Bundle, CalibrationConfig};
 use triage::epistemic::EnsembleTraining;
-use triage::evaluate::{run_cell, Experiment, Method};
+use triage::evaluate::{run_cell, Experiment};
+use triage::method::Method;
 
 fn policy_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/policy/lift_policy.safetensors")
@@ -189,7 +190,8 @@ fn shards_run_at_once_and_merged_equal_the_unsharded_run() {
 
 #[test]
 fn grouped_loop_with_two_workers_and_draws_ahead_equals_the_plain_loop() {
-    use triage::rollout::{run_episodes, run_episodes_grouped, Condition, Recovery, TriageController};
+    use triage::method::Recovery;
+    use triage::rollout::{run_episodes, run_episodes_grouped, Condition, TriageController};
     let (_, b) = bundle();
     let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
     let t = &b.manifest.thresholds;

@@ -5,10 +5,11 @@
 mod common;
 
 use rand::{Rng, SeedableRng};
-use triage::controller::{GateRule, Gates};
 use triage::gpu::SharedTap;
+use triage::method::Recovery;
+use triage::method::{GateRule, Gates};
 use triage::model::{EngineSpec, SpecShape};
-use triage::rollout::{run_episodes, Condition, Recovery, TriageController};
+use triage::rollout::{run_episodes, Condition, TriageController};
 use triage::worker::{Handshake, Observation, Physics};
 use triage::Result;
 

@@ -7,8 +7,8 @@ use common::{check_close, Device};
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use triage::backend::{StepInput, StepOutput};
-use triage::controller::{GateRule, Gates};
 use triage::gpu::GpuOptions;
+use triage::method::{GateRule, Gates};
 use triage::model::{Activation, Dense, Destandardize, EngineSpec, Mlp, ObservationModel, SpecShape};
 use triage::{ScoringBackend, TriageError};
 
@@ -249,32 +249,14 @@ fn parity(shape: SpecShape, sizes: &[usize], tag: &str) {
     parity_chunked(shape, sizes, tag, None)
 }
 
-/// Every tile kernel choice (64 x 64, 128 x 128, 128 x 128 with vec4 reads, auto (the adapter's
-/// choice), h100 (the H100's per-layer rules, which here switch kernels from 64 rows), 64 x 64
-/// with vec4 reads, 128 x 256 with vec4 reads, 256 x 16 for narrow layers, split-k 16 x 64 tiles, double-buffered 128 x 128,
-/// whole-k 64 x 64 for shallow layers, the software rule, and whole MLPs fused),
-/// with and without wgpu's shader runtime checks, against the CPU.
+/// Every kernel choice: the H100's per-layer rules (which here switch kernels from 64 rows, so
+/// that the sizes run each of their kernels), the software rule, vec4-read 64 x 64 tiles
+/// throughout, and the adapter's own choice with wgpu's shader runtime checks, against the CPU.
 fn parity_chunked(shape: SpecShape, sizes: &[usize], tag: &str, members: Option<usize>) {
-    for tiles in [
-        common::Tiles::Small,
-        common::Tiles::Wide,
-        common::Tiles::Vec4,
-        common::Tiles::Vec4w,
-        common::Tiles::Auto,
-        common::Tiles::H100,
-        common::Tiles::Small4,
-        common::Tiles::Narrow,
-        common::Tiles::Splitk,
-        common::Tiles::Vec4db,
-        common::Tiles::Shallow,
-        common::Tiles::Software,
-        common::Tiles::Fused,
-    ] {
-        for checked in [false, true] {
-            let name = format!("{tag}_{tiles:?}{}", if checked { "_checked" } else { "" });
-            let opts = GpuOptions { members_per_dispatch: members, tiles, checked_shaders: checked, ..common::gpu_options() };
-            parity_variant(shape.clone(), sizes, &name, &opts);
-        }
+    for (tiles, checked) in [(common::Tiles::H100, false), (common::Tiles::Software, false), (common::Tiles::Small4, false), (common::Tiles::Auto, true)] {
+        let name = format!("{tag}_{tiles:?}{}", if checked { "_checked" } else { "" });
+        let opts = GpuOptions { members_per_dispatch: members, tiles, checked_shaders: checked, ..common::gpu_options() };
+        parity_variant(shape.clone(), sizes, &name, &opts);
     }
 }
 
@@ -408,8 +390,7 @@ fn gpu_cpu_parity_elu_silu_identity() {
 }
 
 /// Each activation on the dense kernels built for it (the activation a constant of the
-/// pipeline, the default) and on those that read it at run time (`runtime_activation`), two
-/// activations in one ensemble's layers and another in the policy's, against the CPU.
+/// pipeline), one in the ensemble's layers and another in the policy's, against the CPU.
 #[test]
 fn gpu_cpu_parity_activation_builds() {
     let acts = [Activation::Relu, Activation::Elu, Activation::Silu, Activation::Tanh, Activation::Identity];
@@ -417,11 +398,9 @@ fn gpu_cpu_parity_activation_builds() {
         let policy_act = acts[(i + 2) % acts.len()];
         let shape =
             SpecShape { ensemble_hidden: vec![68, 132], ensemble_act: act, policy_hidden: vec![130, 36], policy_act, members: 2, ..SpecShape::default() };
-        for runtime in [false, true] {
-            for tiles in [common::Tiles::H100, common::Tiles::Software] {
-                let opts = GpuOptions { tiles, runtime_activation: runtime, ..common::gpu_options() };
-                parity_variant(shape.clone(), &[65, 300], &format!("parity_build_act{i}_{tiles:?}_{runtime}"), &opts);
-            }
+        for tiles in [common::Tiles::H100, common::Tiles::Software] {
+            let opts = GpuOptions { tiles, ..common::gpu_options() };
+            parity_variant(shape.clone(), &[65, 300], &format!("parity_build_act{i}_{tiles:?}"), &opts);
         }
     }
 }
@@ -622,78 +601,6 @@ fn cpu_results_do_not_depend_on_the_thread_count() {
     }
 }
 
-/// The 128 x 128 kernels' variants (the vec4 kernel's k-step of 16, the k loop looped, the
-/// vec4 kernel without its prefetch or double-buffered, and combinations; the 64 x 64 vec4-read
-/// kernels' k loop written out) against the CPU, on the default shapes and on layers whose k is not a multiple of the
-/// k-step (44 and 36 inputs: the last k-step partly outside the matrix).
-#[test]
-fn gpu_cpu_parity_wide_variants() {
-    let variants = [
-        (16, false, false, false),
-        (8, false, false, false),
-        (16, true, false, false),
-        (16, false, true, false),
-        (8, true, true, false),
-        (8, true, false, true),
-        (8, false, false, true),
-    ];
-    for (k_step, unroll, no_prefetch, double) in variants {
-        for tiles in [common::Tiles::Vec4, common::Tiles::Wide] {
-            let tag = format!("parity_wide_k{k_step}_unroll{unroll}_noprefetch{no_prefetch}_db{double}_{tiles:?}");
-            let opts = GpuOptions {
-                tiles,
-                vec4_k_step: Some(k_step),
-                wide_unroll: Some(unroll),
-                vec4_no_prefetch: no_prefetch,
-                vec4_double_buffer: double,
-                ..common::gpu_options()
-            };
-            parity_variant(SpecShape::default(), &[1, 65, 130, 1000], &tag, &opts);
-        }
-    }
-    for tiles in [common::Tiles::Small4, common::Tiles::H100, common::Tiles::Splitk] {
-        let opts = GpuOptions { tiles, small4_unroll: true, ..common::gpu_options() };
-        parity_variant(SpecShape::default(), &[1, 65, 130, 1000], &format!("parity_small4_unroll_{tiles:?}"), &opts);
-    }
-    // the h100 rules with the 128 x 256 kernel in place of the 128 x 128 one (from 64 rows here)
-    let opts = GpuOptions { tiles: common::Tiles::H100, vec4_wide_cols: true, ..common::gpu_options() };
-    parity_variant(SpecShape::default(), &[1, 65, 130, 1000], "parity_h100_vec4_wide_cols", &opts);
-}
-
-/// Every kernel family built without zeroing workgroup memory at each workgroup's start
-/// (`--no-workgroup-zeroing`): each must write its workgroup arrays before it reads them.
-#[test]
-fn gpu_cpu_parity_no_workgroup_zeroing() {
-    let tiles = [
-        common::Tiles::H100,
-        common::Tiles::Small4,
-        common::Tiles::Narrow,
-        common::Tiles::Splitk,
-        common::Tiles::Shallow,
-        common::Tiles::Software,
-        common::Tiles::Fused,
-        common::Tiles::Wide,
-    ];
-    for tiles in tiles {
-        for split_head in [false, true] {
-            let tag = format!("parity_no_zeroing_{tiles:?}_split{split_head}");
-            let opts = GpuOptions { tiles, split_head, no_workgroup_zeroing: true, ..common::gpu_options() };
-            parity_variant(SpecShape::default(), &[1, 63, 130, 1000], &tag, &opts);
-        }
-    }
-}
-
-/// Fused tiles on MLPs the fused kernel cannot hold (a layer wider than 256) fall back to the
-/// per-layer kernels; and on ones it holds with a single layer (input straight to output).
-#[test]
-fn gpu_cpu_parity_fused_limits() {
-    let wide = SpecShape { ensemble_hidden: vec![300], policy_hidden: vec![260, 20], members: 2, ..SpecShape::default() };
-    let shallow = SpecShape { ensemble_hidden: vec![], policy_hidden: vec![], members: 2, ..SpecShape::default() };
-    for (shape, tag) in [(wide, "parity_fused_wide"), (shallow, "parity_fused_shallow")] {
-        parity_variant(shape, &[33, 130], tag, &GpuOptions { tiles: common::Tiles::Fused, ..common::gpu_options() });
-    }
-}
-
 /// The ensemble head (last layer, mean and epistemic score in one dispatch) against the CPU at
 /// its edges: one output quad with one member and a single vec4 of hidden inputs (most slices
 /// empty), 64 outputs (16 quads, 4 slices), members without an output de-standardisation; and
@@ -702,11 +609,8 @@ fn gpu_cpu_parity_fused_limits() {
 fn gpu_cpu_parity_ensemble_head() {
     let one_quad = SpecShape { obs_dim: 6, act_dim: 2, inactive: vec![1, 2, 4], members: 1, ensemble_hidden: vec![4], ..SpecShape::default() };
     let wide = SpecShape { obs_dim: 64, act_dim: 3, inactive: vec![], members: 3, ensemble_hidden: vec![12, 20], ..SpecShape::default() };
-    // and the 16-row head at every size with its loop unrolled (`--head-unroll`)
-    let unrolled = GpuOptions { head_unroll: true, head_bcast_rows_from: Some(usize::MAX), ..common::gpu_options() };
     for (shape, tag) in [(one_quad, "parity_head_one_quad"), (wide, "parity_head_64"), (SpecShape::default(), "parity_head_default")] {
-        parity_variant(shape.clone(), &[1, 17, 300], tag, &common::gpu_options());
-        parity_variant(shape, &[1, 17, 300], &format!("{tag}_unrolled"), &unrolled);
+        parity_variant(shape, &[1, 17, 300], tag, &common::gpu_options());
     }
     parity_variant(SpecShape::default(), &[1, 65, 1000], "parity_split_head", &GpuOptions { split_head: true, ..common::gpu_options() });
     // members without an output de-standardisation (the head folds in a scale of 1)
@@ -724,42 +628,11 @@ fn epistemic_profile(gpu: &mut triage::gpu::GpuBackend, spec: &EngineSpec, n: us
     gpu.last_profile().into_iter().map(|(l, _)| l).collect()
 }
 
-/// The last hidden layer fused with the head (`--head-fused-rows-from`: `dense_vec4_head`,
-/// then `ensemble_head_partials`) against the CPU: a hidden layer narrower than one column tile
-/// with 64 outputs (16 quads: every invocation of the tile accumulates), the default shapes (two
-/// column tiles, 9 quads) at the sizes, and either side of a switch at 64 rows. The
-/// profile shows which kernels ran, so that a path that was silently not taken fails.
-#[test]
-fn gpu_cpu_parity_fused_head() {
-    let wide = SpecShape { obs_dim: 64, act_dim: 3, inactive: vec![], members: 3, ensemble_hidden: vec![12, 20], ..SpecShape::default() };
-    let fused = GpuOptions { head_fused_rows_from: Some(0), ..common::gpu_options() };
-    parity_variant(wide.clone(), &[1, 17, 300], "parity_fused_head_64", &fused);
-    parity_variant(SpecShape::default(), &[1, 63, 64, 65, 1000, 4097], "parity_fused_head_default", &fused);
-    parity_variant(SpecShape::default(), &[63, 64, 200], "parity_fused_head_switch", &GpuOptions { head_fused_rows_from: Some(64), ..common::gpu_options() });
-    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("fused_head_profile"));
-    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
-    let opts = GpuOptions { profile: true, head_fused_rows_from: Some(64), ..common::gpu_options() };
-    let Some(mut gpu) = common::gpu_from(spec.clone(), 100, &opts) else { return };
-    for (n, want) in [(63, false), (100, true)] {
-        let labels = epistemic_profile(&mut gpu, &spec, n, &mut rng);
-        if labels.is_empty() {
-            return; // no timestamps on this adapter
-        }
-        let has = |s: &str| labels.iter().any(|l| l.ends_with(s));
-        assert_eq!(has("dense_vec4_head)"), want, "N={n}: {labels:?}");
-        assert_eq!(has("ensemble_head_partials)"), want, "N={n}: {labels:?}");
-        assert_eq!(has(", ensemble_head)"), !want, "N={n}: {labels:?}");
-        // the first hidden layer runs either way, the last one only unfused
-        assert!(labels.iter().any(|l| l.starts_with("ensemble layer 1 (44x256")), "{labels:?}");
-        assert_eq!(labels.iter().any(|l| l.starts_with("ensemble layer 2 (256x256") && !l.ends_with("dense_vec4_head)")), !want, "N={n}: {labels:?}");
-    }
-}
-
-/// The broadcast head (`--head-bcast-rows-from`: `ensemble_head_bcast`) against the CPU: one
+/// The broadcast head (`ensemble_head_bcast`) against the CPU: one
 /// member with one vec4 of hidden inputs (a k-step mostly past the inputs), 29 outputs (8 quads:
 /// a column group partly empty) with 20 inputs a member (members meeting inside a k-step), the
 /// default shapes at the sizes, and either side of a switch at 64 rows, whose profile
-/// shows the kernel ran; with more than 36 outputs it is not built, and the note says so.
+/// shows the kernel ran.
 #[test]
 fn gpu_cpu_parity_bcast_head() {
     let one_quad = SpecShape { obs_dim: 6, act_dim: 2, inactive: vec![1, 2, 4], members: 1, ensemble_hidden: vec![4], ..SpecShape::default() };
@@ -781,86 +654,19 @@ fn gpu_cpu_parity_bcast_head() {
         let head = labels.iter().find(|l| l.starts_with("ensemble head")).unwrap_or_else(|| panic!("no head dispatch: {labels:?}"));
         assert_eq!(head.ends_with("ensemble_head_bcast)"), want, "N={n}: {head}");
     }
-    let wide = SpecShape { obs_dim: 64, act_dim: 3, inactive: vec![], members: 3, ensemble_hidden: vec![12, 20], ..SpecShape::default() };
-    let spec = EngineSpec::random(&wide, &mut rng);
-    let Some(gpu) = common::gpu_from(spec, 100, &bcast) else { return };
-    assert!(gpu.name().contains("broadcast head asked for but not possible"), "{}", gpu.name());
-}
-
-/// The tall vec4 kernel (`--vec4-tall`: 256 x 128 tiles of 512 invocations) in place of the
-/// 128 x 128 one under the h100 rules (from 64 rows in the tests): batches either side of a
-/// tall tile and odd layer widths, and the profile shows it ran.
-#[test]
-fn gpu_cpu_parity_vec4_tall() {
-    let tall = GpuOptions { tiles: common::Tiles::H100, vec4_tall: true, ..common::gpu_options() };
-    parity_variant(SpecShape::default(), &[1, 65, 255, 257, 1000], "parity_vec4_tall", &tall);
-    let odd = SpecShape { obs_dim: 30, act_dim: 3, inactive: vec![2], members: 3, ensemble_hidden: vec![132, 200], ..SpecShape::default() };
-    parity_variant(odd, &[70, 300], "parity_vec4_tall_odd", &tall);
-    ensemble_kernel_ran(&tall, "vec4_tall_profile", "dense_vec4_tall");
-}
-
-/// With `opts` (and every dispatch timed), a batch of 300 default-shaped environments runs one of
-/// the ensemble's dispatches on the kernel `entry` (where the adapter has timestamps).
-fn ensemble_kernel_ran(opts: &GpuOptions, tag: &str, entry: &str) {
-    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed(tag));
-    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
-    let Some(mut gpu) = common::gpu_from(spec.clone(), 300, &GpuOptions { profile: true, ..opts.clone() }) else { return };
-    let labels = epistemic_profile(&mut gpu, &spec, 300, &mut rng);
-    if labels.is_empty() {
-        return; // no timestamps on this adapter
-    }
-    assert!(labels.iter().any(|l| l.ends_with(&format!("{entry})"))), "no {entry} ran: {labels:?}");
-}
-
-/// The tensor-core kernels (`--tensor-split-rows-from`, f16 pairs on cooperative matrices) against
-/// the CPU, where the adapter offers them: the default shapes from the first row (the ensemble's
-/// 256x256 layer, the policy's 256x128 one and the ensemble head take them), and a layer of 144
-/// outputs (a partial column tile) after one of k = 128, with a head of 144 x 29; the profile
-/// shows both ran. Elsewhere asking for them is a clear error; TRIAGE_REQUIRE_TENSOR_CORES=1
-/// makes a missing offer a failure.
-#[test]
-fn gpu_cpu_parity_tensor_split() {
-    let split = GpuOptions { tiles: common::Tiles::H100, tensor_split_rows_from: Some(0), ..common::gpu_options() };
-    if let Err(why) = triage::gpu::tensor_cores_offered(&split) {
-        let msg = match &why {
-            TriageError::Config(m) => m.clone(),
-            other => other.to_string(),
-        };
-        if matches!(why, TriageError::NoAdapter(_)) && !common::gpu_required() {
-            eprintln!("SKIPPED: no GPU adapter ({msg})");
-            return;
-        }
-        assert!(msg.contains("--tensor-split-rows-from") && msg.contains("run without it"), "unclear refusal: {msg}");
-        let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("tensor_split_refused"));
-        let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
-        match triage::gpu::GpuBackend::new(spec, 16, &split) {
-            Err(TriageError::Config(m)) => assert_eq!(m, msg),
-            Err(e) => panic!("refused with the wrong error: {e}"),
-            Ok(_) => panic!("the backend was built though the adapter lacks tensor cores: {msg}"),
-        }
-        assert!(std::env::var("TRIAGE_REQUIRE_TENSOR_CORES").map_or(true, |v| v != "1"), "tensor cores required: {msg}");
-        eprintln!("SKIPPED: {msg}");
-        return;
-    }
-    parity_variant(SpecShape::default(), &[1, 65, 255, 257, 1000, 4097], "parity_tensor_split", &split);
-    let odd = SpecShape { obs_dim: 30, act_dim: 3, inactive: vec![2], members: 3, ensemble_hidden: vec![128, 144], ..SpecShape::default() };
-    parity_variant(odd, &[70, 300], "parity_tensor_split_odd", &split);
-    ensemble_kernel_ran(&split, "tensor_split_profile", "dense_coop");
-    ensemble_kernel_ran(&split, "tensor_split_head_profile", "ensemble_head_coop");
 }
 
 /// Calls that read only the epistemic score run the head over the outputs in G alone (27 of the
-/// default shapes' 35), a call that reads the prediction over all of them, and
-/// `--head-all-outputs` over all of them always, as the profile says; the numbers against the
-/// CPU: G listing a dim twice (it counts twice) and out of order, G every dim (no second head),
-/// and `--head-all-outputs`, on the 16-row and the broadcast heads.
+/// default shapes' 35) and a call that reads the prediction over all of them, as the profile
+/// says; the numbers against the CPU: G listing a dim twice (it counts twice) and out of order,
+/// and G every dim (no second head), on the 16-row and the broadcast heads.
 #[test]
 fn scores_head_takes_the_outputs_in_g() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("g_head_profile"));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
     assert!(spec.reliable.len() < spec.obs_model.dim());
-    for all in [false, true] {
-        let opts = GpuOptions { profile: true, head_all_outputs: all, ..common::gpu_options() };
+    {
+        let opts = GpuOptions { profile: true, ..common::gpu_options() };
         let Some(mut gpu) = common::gpu_from(spec.clone(), 300, &opts) else { return };
         let n = 300;
         let raw = rows(&mut rng, n, spec.obs_dim, 0.5);
@@ -872,7 +678,7 @@ fn scores_head_takes_the_outputs_in_g() {
         gpu.epistemic(&raw, &act, &raw, &mut epis, Some(&mut pred)).unwrap();
         let with_pred = head(&gpu).expect("a head dispatch");
         let g = format!("256x{} of 35, the outputs in G", spec.reliable.len());
-        assert_eq!(scores_only.contains(&g), !all, "{scores_only}");
+        assert!(scores_only.contains(&g), "{scores_only}");
         assert!(with_pred.starts_with("ensemble head (256x35, 5 members"), "{with_pred}");
     }
     // the tests' options switch to the broadcast head from 64 rows; `small`, the 16-row head always
@@ -882,8 +688,7 @@ fn scores_head_takes_the_outputs_in_g() {
     parity_tweaked(SpecShape::default(), &[1, 65, 300], "parity_g_head_twice_small", &small, twice);
     let every = |s: &mut EngineSpec| s.reliable = (0..s.obs_model.dim()).rev().collect();
     parity_tweaked(SpecShape::default(), &[1, 65, 300], "parity_g_head_every", &common::gpu_options(), every);
-    parity_variant(SpecShape::default(), &[1, 65, 300], "parity_g_head_all_outputs", &GpuOptions { head_all_outputs: true, ..common::gpu_options() });
-    parity_variant(SpecShape::default(), &[1, 65, 300], "parity_g_head_all_outputs_small", &GpuOptions { head_all_outputs: true, ..small });
+    parity_tweaked(SpecShape::default(), &[1, 65, 300], "parity_g_head_every_small", &small, every);
 }
 
 /// The ensemble head's default switch: on a software adapter the broadcast head from 256 rows

@@ -112,42 +112,9 @@ def test_device_transport_step_gives_the_host_steps_bits(buffers):
             assert np.all(flags[np.arange(n) != 3] >= 2)
 
 
-def test_step_with_its_state_part_run_ahead_matches_the_whole_step():
-    """The worker's step after `prepare` (the first substep's state part run ahead, while the
-    host would score) against the whole step from the same reset and actions: the same
-    observations, heights and success within float32 rounding (XLA compiles the two programs
-    apart, so their fusions may round differently), over several steps; and a step without
-    `prepare` after one with it runs whole again."""
-    from triage_worker import backends, task
-
-    n = 4
-    assert backends.split_step() is not None, "split_step found nothing to split in this MJX"
-    ph = backends.make("mjx")
-    ph.state_ahead = True  # off by default (measured slower on an H100, stop 45)
-    mass, fric = np.array([0.5, 1.0, 2.0, 3.0]), np.array([1.0, 0.7, 1.3, 1.0])
-    rng = np.random.default_rng(9)
-    actions = [rng.uniform(-1, 1, (n, task.ACT_DIM)).astype(np.float32) for _ in range(4)]
-    ph.reset(n, 21, mass, fric)
-    whole = [ph.step(a) for a in actions]
-    ph.reset(n, 21, mass, fric)
-    ahead = []
-    for t, a in enumerate(actions):
-        if t != 2:  # step 2 runs whole, from a state stepped ahead before
-            ph.prepare()
-            assert ph.ahead
-        ahead.append(ph.step(a))
-        assert not ph.ahead
-    # the arm moves: a tolerance that hid a wrong step would have to be this wide
-    assert np.max(np.abs(whole[-1][0] - whole[0][0])) > 1e-2
-    for (ow, hw, sw), (oa, ha, sa) in zip(whole, ahead):
-        np.testing.assert_allclose(oa, ow, rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(ha, hw, rtol=1e-5, atol=1e-6)
-        np.testing.assert_array_equal(sa, sw)
-
-
 def test_step_called_with_the_model_as_constants_and_the_state_donated_matches_the_plain_call():
     """The worker's step compiled with the model's unbatched fields as constants and its state
-    donated (TRIAGE_MJX_MODEL_CONSTANT=1, TRIAGE_MJX_DONATE=1) against the plain call, from the
+    donated (the worker's program) against the plain call, from the
     same reset and random actions, with per-environment masses and frictions (the batched fields
     the constant program still takes per call): the same observations within float32 rounding
     (constant folding may round differently) and the same success, over several steps."""
@@ -158,13 +125,14 @@ def test_step_called_with_the_model_as_constants_and_the_state_donated_matches_t
     mass, fric = np.array([0.5, 2.0, 3.0]), np.array([1.2, 0.6, 1.0])
     rng = np.random.default_rng(17)
     actions = [rng.uniform(-1, 1, (n, task.ACT_DIM)).astype(np.float32) for _ in range(3)]
-    ph.donate, ph.model_constant = False, False
+    worker_program = ph.program
+    ph.program = lambda: worker_program(donate=False, constant=False)
     ph.reset(n, 5, mass, fric)
     plain = [ph.step(a) for a in actions]
-    ph.donate, ph.model_constant = True, True
+    del ph.program  # the class's program again: donated, the model as constants
     ph.reset(n, 5, mass, fric)
     called = [ph.step(a) for a in actions]
-    assert (True, True) in {k[1:] for k in ph._programs}, "the constant, donated program was not used"
+    assert set(ph._programs) == {(False, False), (True, True)}, ph._programs.keys()
     assert np.max(np.abs(plain[-1][0] - plain[0][0])) > 1e-2
     for (op, hp, sp), (oc, hc, sc) in zip(plain, called):
         np.testing.assert_allclose(oc, op, rtol=1e-4, atol=1e-5)

@@ -76,9 +76,7 @@ def main(argv=None):
         transport = "device"
     info = task.handshake(args.backend, args.threads or os.cpu_count(), transport, args.action_mode)
     protocol.hello(out, info)
-    # how the MJX step is called, where it is not the default (backends.MjxBackend.__init__)
-    notes = [text for attr, on, text in [("state_ahead", True, "state part run ahead"), ("model_constant", False, "the whole model passed to each step"), ("donate", False, "the state not donated")] if getattr(phys, attr, not on) == on]
-    print(f"triage_worker: ready, backend {args.backend}, pid {os.getpid()}{''.join(', ' + t for t in notes)}", file=sys.stderr, flush=True)
+    print(f"triage_worker: ready, backend {args.backend}, pid {os.getpid()}", file=sys.stderr, flush=True)
     while True:
         try:
             frame = protocol.read_frame(inp)
@@ -95,7 +93,6 @@ def main(argv=None):
                     shared.remap()
                 (obs, height, success), dt = backends.timed(phys.reset, n, seed, mass, fric)
                 protocol.obs_frame(out, 0, dt, obs, height, success, shared)
-                phys.prepare()
             elif kind in (protocol.STEP, protocol.STEP_SHM):
                 if kind == protocol.STEP:
                     actions = protocol.parse_step(payload, task.ACT_DIM)
@@ -108,7 +105,6 @@ def main(argv=None):
                     )
                 (obs, height, success), dt = backends.timed(phys.step, actions)
                 protocol.obs_frame(out, phys.episode.step, dt, obs, height, success, shared)
-                phys.prepare()
             elif kind == protocol.STEP_DEV:
                 n = protocol.parse_step_dev(payload)
                 on = getattr(phys, "shared", None) is not None
@@ -120,8 +116,6 @@ def main(argv=None):
                     )
                 info, dt = backends.timed(phys.step_shared)
                 protocol.write_frame(out, protocol.OBS_DEV, struct.pack("<IIf", n, phys.episode.step, dt), np.ascontiguousarray(info, dtype="<f4"))
-                # the next step's state part runs on the card while the host scores this one
-                phys.prepare()
             elif kind == protocol.CLOSE:
                 protocol.write_frame(out, protocol.BYE)
                 return 0

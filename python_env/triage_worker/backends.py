@@ -139,9 +139,6 @@ class MujocoBackend:
     def threads(self):
         return self.batch.nthread if self.batch is not None else self.nthread
 
-    def prepare(self):
-        """Nothing to queue ahead: mujoco.batch steps whole (see MjxBackend.prepare)."""
-
     def reset(self, n, seed, mass_scale, friction_scale):
         mass_scale, friction_scale = _check_scales(n, mass_scale, friction_scale)
         if self.batch is None or self.batch.nsim != n:
@@ -189,44 +186,6 @@ class MujocoBackend:
     def model_field(self, name):
         """Per-simulation values of a model field (tests)."""
         return self.batch.expanded(name)
-
-
-def split_step():
-    """MJX's step (its JAX implementation, as `mujoco.mjx.step` runs it) in two parts:
-    `state_part(m, d)`, which depends on the positions and velocities alone (kinematics, the
-    mass matrix and its factor, collisions, constraints, passive and bias forces, the position
-    and velocity sensors), and `action_part(m, d)`, the rest from the actuation on (the
-    constraint solver and the integrator). `action_part(m, state_part(m, d))` is `mjx.step(m, d)`
-    where `d.ctrl` is set in between, so the first part can run before the actions are known.
-    None where this MJX lacks the pieces (then the step is not split)."""
-    try:
-        from mujoco.mjx._src import forward as fw
-        from mujoco.mjx._src import sensor, solver
-        from mujoco.mjx._src.types import IntegratorType
-    except ImportError:
-        return None
-    integrate = {IntegratorType.EULER: fw.euler, IntegratorType.RK4: fw.rungekutta4, IntegratorType.IMPLICITFAST: fw.implicit}
-
-    def state_part(m, d):
-        d = fw.fwd_position(m, d)
-        d = sensor.sensor_pos(m, d)
-        d = fw.fwd_velocity(m, d)
-        return sensor.sensor_vel(m, d)
-
-    def action_part(m, d):
-        # the order of mjx.forward from the actuation on, then mjx.step's integrator
-        d = fw.fwd_actuation(m, d)
-        d = fw.fwd_acceleration(m, d)
-        if d._impl.efc_J.size == 0:
-            d = d.replace(qacc=d.qacc_smooth)
-        else:
-            d = solver.solve(m, d)
-            d = sensor.sensor_acc(m, d)
-        if m.opt.integrator not in integrate:
-            raise NotImplementedError(f"integrator {m.opt.integrator} not implemented")
-        return integrate[m.opt.integrator](m, d)
-
-    return state_part, action_part
 
 
 def _observed_steps(jnp, stepped):
@@ -283,9 +242,6 @@ class MjxBackend:
         self.action_mode = mode = task.check_action_mode(action_mode)
         ctrl0 = task.reset_ctrl(self.model, mode)
         self._per_env = None
-        # TRIAGE_MJX_EARLY_COPY=0: each step's observation copied to the host only when read
-        # (the build before stop 41), for comparison in benchmarks
-        self.early_copy = os.environ.get("TRIAGE_MJX_EARLY_COPY", "1") != "0"
 
         def control_step(m, d, actions):
             ctrl, base = task.action_to_ctrl(jnp, actions, d.userdata, mode)
@@ -298,37 +254,16 @@ class MjxBackend:
         self.control = stepped  # (model, data, actions) -> data, for callers that jit it in their own step
         step_and_observe, step_shared = _observed_steps(jnp, stepped)
         self._step = jax.jit(step_and_observe)
-        self._shared_fns = {False: step_shared}
+        self._step_shared = step_shared
 
-        # How the step is called (TRIAGE_MJX_DONATE, TRIAGE_MJX_MODEL_CONSTANT; both on by
-        # default, =0 turns one off): the state's buffers donated to the step, so that its
-        # output reuses them instead of new ones; and the model's unbatched fields compiled into
-        # the step as constants, so that a call passes only the batched ones (3 arrays, not the
+        # How the step is called: the state's buffers donated to the step, so that its output
+        # reuses them instead of new ones; and the model's unbatched fields compiled into the
+        # step as constants, so that a call passes only the batched ones (3 arrays, not the
         # model's 124, whose flattening and checks cost the host about 1 ms a call on the
-        # critical path). Both together: the engine's loop 9% faster on an H100 (bench-h100.md,
-        # stop 45), the same decisions.
-        self.donate = os.environ.get("TRIAGE_MJX_DONATE", "1") != "0"
-        self.model_constant = os.environ.get("TRIAGE_MJX_MODEL_CONSTANT", "1") != "0"
+        # critical path): together the engine's loop 9% faster on an H100
+        # (docs/performance.md), the same decisions.
         self._programs = {}
 
-        # The first substep's state part computed ahead (TRIAGE_MJX_STATE_AHEAD=1; measured
-        # slower on an H100 in stop 45, so off by default): `prepare` runs it on the state while
-        # the host scores the observation, and the step then starts from its actuation.
-        parts = split_step()
-        self.state_ahead = parts is not None and os.environ.get("TRIAGE_MJX_STATE_AHEAD", "0") == "1"
-        self.ahead = False  # whether self.d holds the state part of its next substep
-        self._state_part = None
-        if parts is not None:
-            state_part, action_part = parts
-
-            def control_after_state(m, d, actions):
-                ctrl, base = task.action_to_ctrl(jnp, actions, d.userdata, mode)
-                d = action_part(m, d.replace(ctrl=ctrl, userdata=base))
-                return jax.lax.fori_loop(1, task.SUBSTEPS, lambda _, dd: mjx.step(m, dd), d)
-
-            after = jax.vmap(control_after_state, in_axes=(self._axes(), 0, 0))
-            self._state_part = jax.jit(jax.vmap(state_part, in_axes=(self._axes(), 0)))
-            self._shared_fns[True] = _observed_steps(jnp, after)[1]
         self.shared = None
 
         def init(m, qpos):
@@ -340,28 +275,14 @@ class MjxBackend:
     def threads(self):
         return self.nthread
 
-    def prepare(self):
-        """Queues the state part of the next step's first substep (`split_step`), to run on the
-        card while the host works on the last observation; the next step then runs only the
-        rest. Nothing where that is off or already done."""
-        if self.state_ahead and not self.ahead and self.episode is not None:
-            try:
-                self.d = self._state_part(self.mb, self.d)
-                self.ahead = True
-            except Exception as e:  # noqa: BLE001 - the step then runs whole, and reports its own error
-                print(f"triage_worker: the state part of the next step could not be queued ahead ({e!r}); the step runs whole", file=sys.stderr, flush=True)
-
-    def program(self, ahead=False, donate=None, constant=None):
+    def program(self, donate=True, constant=True):
         """The device transport's step program, jitted once per way of calling it:
         `call(d, actions, target, max_h, valid) -> (d, packed, max_h, valid, info)` on this
-        episode's model. `ahead`: from a state whose first substep's state part is done;
-        `donate` and `constant` (default: this worker's settings): see __init__. A donated
-        state must not be used after the call."""
-        donate = self.donate if donate is None else donate
-        constant = self.model_constant if constant is None else constant
-        key = (ahead, donate, constant)
+        episode's model. `donate` and `constant`: see __init__ (the plain call, both off, is
+        the tests' reference). A donated state must not be used after the call."""
+        key = (donate, constant)
         if key not in self._programs:
-            fn = self._shared_fns[ahead]
+            fn = self._step_shared
             if constant:
                 fn = self.with_constant_model(fn)
             self._programs[key] = self.jax.jit(fn, donate_argnums=(1,) if donate else ())
@@ -380,11 +301,6 @@ class MjxBackend:
         """This episode's model as a program takes it: the per-environment fields for one built
         with `with_constant_model` (`constant`), else the whole batched model."""
         return self.fields if constant else self.mb
-
-    def _shared_program(self):
-        """The step program for the state self.d is in (its state part done ahead or not)."""
-        ahead, self.ahead = self.ahead, False
-        return self.program(ahead)
 
     def bytes_per_env(self):
         """A lower bound on the device bytes one environment takes: its mjx.Data twice (the
@@ -408,7 +324,6 @@ class MjxBackend:
         mass_scale, friction_scale = _check_scales(n, mass_scale, friction_scale)
         # the old batch goes before the new one is made
         self.d = self.mb = self.fields = self.episode = None
-        self.ahead = False
         stats = _device_memory_stats(self.jax)
         per, what = self.bytes_per_env(), "MJX's simulations"
         if stats:
@@ -459,7 +374,7 @@ class MjxBackend:
         if ep is None or self.shared is None:
             raise RuntimeError("step before reset" if ep is None else "no shared buffers")
         self.act_in = self.shared.read_actions(self.act_in)
-        self.d, packed, self.max_h, self.valid, info = self._shared_program()(self.d, self.act_in, self.target, self.max_h, self.valid)
+        self.d, packed, self.max_h, self.valid, info = self.program()(self.d, self.act_in, self.target, self.max_h, self.valid)
         info.copy_to_host_async()
         self.shared.write_obs_from(packed)
         ep.step += 1
@@ -472,11 +387,10 @@ class MjxBackend:
         dtype = self.d.qpos.dtype
         # the device transport's program, its validity and success left to the host here: both
         # transports then step one compiled program, to the bit
-        self.d, packed, _, _, _ = self._shared_program()(self.d, self.jnp.asarray(actions, dtype=dtype), self.target, self.max_h, self.all_valid)
-        if self.early_copy:
-            # the observation's copy to the host queued behind the step at once, not when numpy
-            # asks for it below (step_probe.py times both)
-            packed.copy_to_host_async()
+        self.d, packed, _, _, _ = self.program()(self.d, self.jnp.asarray(actions, dtype=dtype), self.target, self.max_h, self.all_valid)
+        # the observation's copy to the host queued behind the step at once, not when numpy
+        # asks for it below
+        packed.copy_to_host_async()
         ep.prev_action = actions.astype(np.float64)
         ep.step += 1
         packed = np.asarray(packed)
