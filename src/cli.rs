@@ -88,6 +88,7 @@ pub(crate) enum Cmd {
     /// Run an experiment: methods x conditions (x alphas) cells of episodes, each written
     /// atomically under the results folder, then summary.md, cells.csv, metrics.json and plots.
     /// Calibrates first when the bundle does not exist.
+    #[command(after_long_help = triage::evaluate::EXPERIMENT_KEYS)]
     Evaluate {
         /// Experiment file.
         #[arg(long, default_value = "experiments/table1.toml")]

@@ -78,6 +78,25 @@ fn d_traj() -> usize {
     4
 }
 
+/// The keys of an experiment file with their defaults, as `triage evaluate --help` prints them
+/// (a test checks them against the defaults the loader applies).
+pub const EXPERIMENT_KEYS: &str = "Experiment file keys (TOML), with the defaults of those that may be left out:
+  name = \"table1\"             results folder name: letters, digits, '-' and '_' (required)
+  methods = [...]             vanilla, recovery_only, dampen_only, total_u, decomposed (required)
+  conditions = [...]          nominal, sensor<k>, sensor-arm<k>, sensor-fingers<k>, sensor-cube<k>,
+                              mass<k>, friction<k>, A+B, compound (required)
+  episodes = 1000             episodes per cell
+  envs = 500                  parallel environments
+  steps = 250                 control steps per episode
+  seed = 1                    seed of resets and sensor noise
+  alphas = [0.3]              dampening factors, each its own set of cells
+  m_a = 1.0                   aleatoric threshold multiplier
+  m_e = 1.5                   epistemic threshold multiplier
+  recovery = \"oracle\"         oracle (n fresh sensor samples) or filter (raw observations only)
+  recovery_samples = 5        n of the oracle recovery
+  offline_threshold = false   the offline epistemic threshold instead of the runtime one
+  trajectories = 4            episodes whose cube height trajectory each cell keeps";
+
 /// An experiment's name names its results folder: a plain name of letters, digits, `-` and
 /// `_`, so that the results stay under the results root.
 pub fn check_name(name: &str) -> Result<()> {
@@ -414,6 +433,29 @@ pub fn merge_shards(exp: &Experiment, roots: &[PathBuf], out: &Path) -> Result<V
 
 #[cfg(test)]
 mod tests {
+
+    /// The key listing `--help` prints states the defaults the loader applies.
+    #[test]
+    fn the_key_listing_states_the_defaults() {
+        let minimal = "name = \"x\"\nmethods = [\"vanilla\"]\nconditions = [\"nominal\"]\n";
+        let e: Experiment = toml::from_str(minimal).unwrap();
+        let value = |key: &str| {
+            let line = EXPERIMENT_KEYS.lines().find(|l| l.trim_start().starts_with(&format!("{key} = "))).unwrap_or_else(|| panic!("{key} not listed"));
+            line.split_once(" = ").unwrap().1.split_whitespace().next().unwrap().to_string()
+        };
+        assert_eq!(value("episodes"), e.episodes.to_string());
+        assert_eq!(value("envs"), e.envs.to_string());
+        assert_eq!(value("steps"), e.steps.to_string());
+        assert_eq!(value("seed"), e.seed.to_string());
+        assert_eq!(value("alphas"), format!("{:?}", e.alphas));
+        assert_eq!(value("m_a").parse::<f32>().unwrap(), e.m_a);
+        assert_eq!(value("m_e").parse::<f32>().unwrap(), e.m_e);
+        assert_eq!(value("recovery"), format!("{:?}", e.recovery));
+        assert_eq!(value("recovery_samples"), e.recovery_samples.to_string());
+        assert_eq!(value("offline_threshold"), e.offline_threshold.to_string());
+        assert_eq!(value("trajectories"), e.trajectories.to_string());
+    }
+
     use super::*;
 
     /// Hand-made score sequences through each method's gates (t = 0 has undefined epis).
