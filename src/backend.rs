@@ -65,9 +65,38 @@ impl StepOutput {
     }
 }
 
+/// What a backend reports about its last call for the benchmarks (`triage bench`): device
+/// time, memory, the host's stages. Every method has a default for a backend with nothing to
+/// report (the CPU's).
+pub trait Instrumented {
+    /// Bytes of device buffers the backend holds (0 for the CPU).
+    fn device_bytes(&self) -> u64 {
+        0
+    }
+    /// One submission of an empty pass and a 4-byte readback: the fixed cost of every call
+    /// (nothing on the CPU).
+    fn round_trip(&mut self) -> Result<()> {
+        Ok(())
+    }
+    /// Seconds the device spent in the last call's compute pass, from GPU timestamps (None on
+    /// the CPU, or where the adapter has no timestamp queries).
+    fn last_device_seconds(&self) -> Option<f64> {
+        None
+    }
+    /// Device seconds of each dispatch of the last call, labelled (GPU with profiling on;
+    /// empty otherwise).
+    fn last_profile(&self) -> Vec<(String, f64)> {
+        Vec::new()
+    }
+    /// Where the host's time of the last `step` went (GPU); None on the CPU.
+    fn last_host_split(&self) -> Option<HostSplit> {
+        None
+    }
+}
+
 /// A batched scorer: configured once from an [`EngineSpec`], then fed batches of up to
-/// `capacity()` environments.
-pub trait ScoringBackend {
+/// `capacity()` environments. Its benchmarking hooks are on [`Instrumented`].
+pub trait ScoringBackend: Instrumented {
     /// A human-readable name, e.g. `cpu (nalgebra)` or `gpu (NVIDIA H100, Vulkan)`.
     fn name(&self) -> String;
     /// The spec the backend was configured with.
@@ -95,29 +124,6 @@ pub trait ScoringBackend {
     /// of `n` environments now, while the physics runs, so that the step only submits it; a step
     /// of another kind encodes its own (GPU; nothing on the CPU). Results are the same either way.
     fn prepare_step(&mut self, _n: usize, _has_prev: bool, _shared: bool) {}
-    /// Bytes of device buffers the backend holds (0 for the CPU).
-    fn device_bytes(&self) -> u64 {
-        0
-    }
-    /// One submission of an empty pass and a 4-byte readback: the fixed cost of every call
-    /// (nothing on the CPU).
-    fn round_trip(&mut self) -> Result<()> {
-        Ok(())
-    }
-    /// Seconds the device spent in the last call's compute pass, from GPU timestamps (None on
-    /// the CPU, or where the adapter has no timestamp queries).
-    fn last_device_seconds(&self) -> Option<f64> {
-        None
-    }
-    /// Device seconds of each dispatch of the last call, labelled (GPU with profiling on;
-    /// empty otherwise).
-    fn last_profile(&self) -> Vec<(String, f64)> {
-        Vec::new()
-    }
-    /// Where the host's time of the last `step` went (GPU); None on the CPU.
-    fn last_host_split(&self) -> Option<HostSplit> {
-        None
-    }
     /// Makes the buffers the physics worker writes observations into and reads actions from,
     /// exported for the worker to map (the `device` transport; GPU on Vulkan only).
     fn share_with_physics(&mut self) -> Result<crate::interop::SharedExport> {

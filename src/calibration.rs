@@ -19,7 +19,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 pub const BUNDLE_FORMAT: &str = "triage-bundle";
-pub const BUNDLE_VERSION: u32 = 1;
+pub const BUNDLE_VERSION: u32 = 2;
 const ALEATORIC_FILE: &str = "aleatoric.safetensors";
 const ENSEMBLE_FILE: &str = "ensemble.safetensors";
 const DATA_FILE: &str = "data.safetensors";
@@ -202,7 +202,72 @@ pub struct BundleManifest {
     pub ensemble: EnsembleTraining,
     pub config: CalibrationConfig,
     pub files: BTreeMap<String, String>,
+    /// The integrity record of every number that decides an intervention: the sha256 of each
+    /// [`DECISION_FIELDS`] entry's JSON, as written.
+    #[serde(default)]
+    pub decisions: BTreeMap<String, String>,
     pub seconds: BTreeMap<String, f64>,
+}
+
+/// The manifest's fields (JSON pointers) whose values decide the interventions: the active dims,
+/// the dims' R^2 and G, lambda, the sensor model, the multipliers, percentiles and thresholds.
+pub const DECISION_FIELDS: [&str; 13] = [
+    "/active",
+    "/dims",
+    "/reliable",
+    "/lambda",
+    "/sensor_sigma",
+    "/thresholds/q95_alea",
+    "/thresholds/m_a",
+    "/thresholds/tau_alea",
+    "/thresholds/m_e",
+    "/thresholds/q95_epis_runtime",
+    "/thresholds/tau_epis",
+    "/thresholds/q95_epis_offline",
+    "/thresholds/tau_epis_offline",
+];
+
+/// The integrity record of a manifest's JSON: each decision field's sha256 (None for a field
+/// that is missing).
+fn decision_record(v: &serde_json::Value) -> BTreeMap<String, Option<String>> {
+    DECISION_FIELDS.iter().map(|f| (f.to_string(), v.pointer(f).map(|x| tensors::sha256_hex(x.to_string().as_bytes())))).collect()
+}
+
+/// Checks a manifest's decision fields against its integrity record and its thresholds against
+/// their formula ([`crate::method::thresholds`]); the error names the first field that differs.
+fn check_decisions(dir: &Path, v: &serde_json::Value, m: &BundleManifest) -> Result<()> {
+    let rebuild = format!("rebuild the bundle with `triage calibrate --out {}`", dir.display());
+    for (field, got) in decision_record(v) {
+        let name = field.trim_start_matches('/').replace('/', ".");
+        match (got, m.decisions.get(&field)) {
+            (Some(g), Some(want)) if &g == want => {}
+            (None, _) => return Err(TriageError::Config(format!("{}/manifest.json has no `{name}`; {rebuild}", dir.display()))),
+            (_, None) => return Err(TriageError::Config(format!("{}/manifest.json has no integrity record of `{name}`; {rebuild}", dir.display()))),
+            _ => {
+                return Err(TriageError::Config(format!(
+                    "{}/manifest.json: `{name}` was edited (it no longer matches the bundle's integrity record); {rebuild}",
+                    dir.display()
+                )))
+            }
+        }
+    }
+    let t = &m.thresholds;
+    let (tau_alea, tau_epis) = crate::method::thresholds(t.q95_alea, t.q95_epis_runtime, t.q95_epis_offline, t.m_a, t.m_e, false);
+    let (_, tau_offline) = crate::method::thresholds(t.q95_alea, t.q95_epis_runtime, t.q95_epis_offline, t.m_a, t.m_e, true);
+    for (name, stored, formula) in
+        [("tau_alea", t.tau_alea, tau_alea), ("tau_epis", t.tau_epis, tau_epis), ("tau_epis_offline", t.tau_epis_offline, tau_offline)]
+    {
+        if stored != formula {
+            return Err(TriageError::Config(format!(
+                "{}/manifest.json: `thresholds.{name}` is {stored}, its percentile times its multiplier gives {formula}; {rebuild}",
+                dir.display()
+            )));
+        }
+    }
+    if m.reliable.iter().any(|&j| j >= m.active.len()) || m.lambda <= 0.0 {
+        return Err(TriageError::Config(format!("{}/manifest.json: G or lambda out of range; {rebuild}", dir.display())));
+    }
+    Ok(())
 }
 
 /// A loaded bundle: its manifest and the models as an engine spec (with the policy).
@@ -332,9 +397,9 @@ pub fn calibrate(
     let nominal = Condition::parse("nominal")?;
     run_episodes(physics, &mut rec, &nominal, episodes, cfg.envs, cfg.steps, cfg.seed, |d, t| {
         let secs = t0.elapsed().as_secs_f64();
-        eprint!("\r  {d}/{t} episodes, {:.0} transitions/s   ", (d * cfg.steps) as f64 / secs.max(1e-9));
+        crate::report::progress(&format!("  {d}/{t} episodes, {:.0} transitions/s", (d * cfg.steps) as f64 / secs.max(1e-9)));
     })?;
-    eprintln!();
+    crate::report::progress_done(&format!("  {episodes} episodes collected"));
     let mut data = rec.data;
     let n_all = data.len(od);
     if n_all > cfg.transitions {
@@ -487,8 +552,13 @@ pub fn calibrate(
         ensemble: cfg.ensemble.clone(),
         config: cfg.clone(),
         files,
+        decisions: BTreeMap::new(),
         seconds,
     };
+    // the integrity record from the JSON as it is written (and as `load_bundle` reads it)
+    let written: serde_json::Value = serde_json::from_str(&serde_json::to_string_pretty(&manifest).expect("serialisable")).expect("valid JSON");
+    let mut manifest = manifest;
+    manifest.decisions = decision_record(&written).into_iter().filter_map(|(f, h)| h.map(|h| (f, h))).collect();
     let mp = out.join("manifest.json");
     std::fs::write(&mp, serde_json::to_string_pretty(&manifest).expect("serialisable"))
         .map_err(|e| TriageError::Io { path: mp.display().to_string(), source: e })?;
@@ -509,11 +579,14 @@ pub fn load_bundle(dir: &Path, obs_dim: usize, act_dim: usize, policy_sha256: Op
     let ver = v.get("format_version").and_then(|f| f.as_u64());
     if ver != Some(BUNDLE_VERSION as u64) {
         return Err(TriageError::Config(format!(
-            "{}: bundle format version {ver:?}, this triage reads version {BUNDLE_VERSION}; recalibrate with `triage calibrate`",
+            "{}: bundle format version {}, this triage reads version {BUNDLE_VERSION}; rebuild it with `triage calibrate --out {}`",
+            dir.display(),
+            ver.map_or("missing".to_string(), |v| v.to_string()),
             dir.display()
         )));
     }
-    let manifest: BundleManifest = serde_json::from_value(v).map_err(|e| TriageError::Config(format!("{}: {e}", mp.display())))?;
+    let manifest: BundleManifest = serde_json::from_value(v.clone()).map_err(|e| TriageError::Config(format!("{}: {e}", mp.display())))?;
+    check_decisions(dir, &v, &manifest)?;
     if manifest.obs_dim != obs_dim || manifest.act_dim != act_dim {
         return Err(TriageError::Shape(format!(
             "{}: bundle for {} observations and {} actions, the task has {obs_dim} and {act_dim}",

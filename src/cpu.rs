@@ -212,6 +212,8 @@ fn mlp_forward(mlp: &Mlp, x: &[f32], n: usize, a: &mut Vec<f32>, b: &mut Vec<f32
     }
 }
 
+impl crate::backend::Instrumented for CpuBackend {}
+
 impl ScoringBackend for CpuBackend {
     fn name(&self) -> String {
         "cpu (nalgebra)".into()

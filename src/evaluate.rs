@@ -78,6 +78,9 @@ fn d_traj() -> usize {
     4
 }
 
+/// The largest experiment seed: 2^53 - 1.
+pub const MAX_SEED: u64 = (1 << 53) - 1;
+
 /// The keys of an experiment file with their defaults, as `triage evaluate --help` prints them
 /// (a test checks them against the defaults the loader applies).
 pub const EXPERIMENT_KEYS: &str = "Experiment file keys (TOML), with the defaults of those that may be left out:
@@ -124,20 +127,48 @@ impl Experiment {
 
     pub fn validate(&self) -> Result<()> {
         check_name(&self.name)?;
-        if self.methods.is_empty() || self.conditions.is_empty() || self.alphas.is_empty() {
-            return Err(TriageError::Config("methods, conditions and alphas must not be empty".into()));
+        let bad = |key: &str, value: String, range: &str| Err(TriageError::Config(format!("{key} = {value}: {range}")));
+        for (key, v) in [("episodes", self.episodes), ("envs", self.envs), ("recovery_samples", self.recovery_samples)] {
+            if v == 0 {
+                return bad(key, v.to_string(), "must be at least 1");
+            }
         }
-        if self.episodes == 0 || self.envs == 0 || self.steps < 2 {
-            return Err(TriageError::Config("episodes and envs must be positive and steps at least 2".into()));
+        if self.steps < 2 {
+            return bad("steps", self.steps.to_string(), "must be at least 2 (the epistemic score needs a previous step)");
+        }
+        // batch b resets with seed + b: every seed of the run must stay exact in the JSON reports
+        if self.seed > MAX_SEED {
+            return bad(
+                "seed",
+                self.seed.to_string(),
+                &format!("must be at most {MAX_SEED} (2^53 - 1: exact in the JSON reports and the tools that read them)"),
+            );
+        }
+        for (key, v) in [("m_a", self.m_a), ("m_e", self.m_e)] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(key, v.to_string(), "must be a finite number above 0");
+            }
+        }
+        if let Some(a) = self.alphas.iter().find(|a| !(0.0..1.0).contains(*a)) {
+            return bad("alphas", format!("{:?}", self.alphas), &format!("{a} is outside [0, 1)"));
+        }
+        for (key, len) in [("methods", self.methods.len()), ("conditions", self.conditions.len()), ("alphas", self.alphas.len())] {
+            if len == 0 {
+                return bad(key, "[]".into(), "must list at least one");
+            }
+        }
+        let twice = |names: Vec<String>| names.iter().enumerate().find(|(i, n)| names[..*i].contains(n)).map(|(_, n)| n.clone());
+        if let Some(m) = twice(self.methods.iter().map(|m| m.key().to_string()).collect()) {
+            return bad("methods", format!("{:?}", self.methods.iter().map(|m| m.key()).collect::<Vec<_>>()), &format!("{m} is listed twice"));
+        }
+        if let Some(c) = twice(self.conditions.clone()) {
+            return bad("conditions", format!("{:?}", self.conditions), &format!("{c} is listed twice"));
+        }
+        if let Some(a) = twice(self.alphas.iter().map(|a| a.to_string()).collect()) {
+            return bad("alphas", format!("{:?}", self.alphas), &format!("{a} is listed twice"));
         }
         for c in &self.conditions {
-            Condition::parse(c)?;
-        }
-        if self.alphas.iter().any(|a| !(0.0..1.0).contains(a)) {
-            return Err(TriageError::Config("alpha must be in [0, 1)".into()));
-        }
-        if !(self.m_a > 0.0 && self.m_e > 0.0) {
-            return Err(TriageError::Config("m_a and m_e must be positive".into()));
+            Condition::parse(c).map_err(|e| e.context(&format!("conditions: {c:?}")))?;
         }
         crate::method::Recovery::parse(&self.recovery, self.recovery_samples)?;
         Ok(())
@@ -290,6 +321,63 @@ pub fn run_cell(
     })
 }
 
+/// This host's name (Linux: the kernel's), or `unknown`.
+fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "unknown".into())
+}
+
+/// A results folder held by one run: the lock file `<dir>/.lock` names the holder's pid and
+/// host, and goes when the holder does (dropped, or found dead on this host by the next run).
+#[derive(Debug)]
+pub struct ResultsLock {
+    path: PathBuf,
+}
+
+impl ResultsLock {
+    /// Takes `dir`'s lock, or refuses where another live run holds it.
+    pub fn acquire(dir: &Path) -> Result<ResultsLock> {
+        std::fs::create_dir_all(dir).map_err(|e| TriageError::Io { path: dir.display().to_string(), source: e })?;
+        let path = dir.join(".lock");
+        let me = format!("pid {} host {}\n", std::process::id(), host_name());
+        for _ in 0..2 {
+            match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
+                Ok(mut f) => {
+                    use std::io::Write;
+                    f.write_all(me.as_bytes()).map_err(|e| TriageError::Io { path: path.display().to_string(), source: e })?;
+                    return Ok(ResultsLock { path });
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    let holder = std::fs::read_to_string(&path).unwrap_or_default();
+                    let mut words = holder.split_whitespace();
+                    let pid = words.nth(1).and_then(|p| p.parse::<u32>().ok());
+                    let host = words.nth(1).unwrap_or("unknown").to_string();
+                    // a holder on this host whose process is gone left the lock behind
+                    let gone = host == host_name() && pid.is_some_and(|p| !Path::new(&format!("/proc/{p}")).exists()) && Path::new("/proc/self").exists();
+                    if !gone {
+                        return Err(TriageError::Config(format!(
+                            "{} is being written by another run ({}, lock file {}); wait for it to finish, use another --results folder, \
+                             or remove the lock file if that run is gone",
+                            dir.display(),
+                            holder.trim(),
+                            path.display()
+                        )));
+                    }
+                    eprintln!("evaluate: removing the lock file {} of a run that is gone ({})", path.display(), holder.trim());
+                    let _ = std::fs::remove_file(&path);
+                }
+                Err(e) => return Err(TriageError::Io { path: path.display().to_string(), source: e }),
+            }
+        }
+        Err(TriageError::Config(format!("could not take the lock file {}; remove it if no run is writing {}", path.display(), dir.display())))
+    }
+}
+
+impl Drop for ResultsLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
 /// How [`run_experiment`] runs an experiment's cells and where it writes them.
 #[derive(Debug, Clone)]
 pub struct RunOptions {
@@ -330,6 +418,7 @@ pub fn run_experiment(
     let scoring = crate::placement::groups_label(backends);
     eprintln!("evaluate: {} on {scoring}; tau_alea {tau_alea:.4}, tau_epis {tau_epis:.5}", exp.name);
     let dir = results_dir(&opts.results, exp);
+    let _lock = ResultsLock::acquire(&dir)?;
     let cdir = dir.join("cells");
     std::fs::create_dir_all(&cdir).map_err(|e| TriageError::Io { path: cdir.display().to_string(), source: e })?;
     let keys: Vec<CellKey> = match opts.shard {
@@ -394,6 +483,7 @@ pub fn load_cells(dir: &Path, exp: &Experiment) -> Vec<Cell> {
 /// the experiment's order; a cell missing from every shard, or present twice with different
 /// numbers, is an error that names it.
 pub fn merge_shards(exp: &Experiment, roots: &[PathBuf], out: &Path) -> Result<Vec<Cell>> {
+    let _lock = ResultsLock::acquire(&results_dir(out, exp))?;
     let odir = results_dir(out, exp).join("cells");
     std::fs::create_dir_all(&odir).map_err(|e| TriageError::Io { path: odir.display().to_string(), source: e })?;
     let mut cells = Vec::new();
@@ -433,6 +523,67 @@ pub fn merge_shards(exp: &Experiment, roots: &[PathBuf], out: &Path) -> Result<V
 
 #[cfg(test)]
 mod tests {
+
+    /// A results folder another live run holds is refused, naming its pid and host; a lock left
+    /// by a run that is gone is taken over; the lock goes with its holder.
+    #[test]
+    fn a_results_folder_is_written_by_one_run_at_a_time() {
+        let dir = std::env::temp_dir().join(format!("triage-lock-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let held = ResultsLock::acquire(&dir).unwrap();
+        let err = ResultsLock::acquire(&dir).unwrap_err().to_string();
+        assert!(err.contains(&format!("pid {} host {}", std::process::id(), host_name())) && err.contains(".lock"), "{err}");
+        drop(held);
+        assert!(!dir.join(".lock").exists());
+        // a holder that is gone: a pid no process has
+        std::fs::write(dir.join(".lock"), format!("pid {} host {}\n", u32::MAX - 1, host_name())).unwrap();
+        let taken = ResultsLock::acquire(&dir).unwrap();
+        assert!(std::fs::read_to_string(dir.join(".lock")).unwrap().contains(&format!("pid {}", std::process::id())));
+        drop(taken);
+        // a holder on another host is not second-guessed
+        std::fs::write(dir.join(".lock"), "pid 1 host elsewhere\n").unwrap();
+        assert!(ResultsLock::acquire(&dir).unwrap_err().to_string().contains("pid 1 host elsewhere"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Each bad value of an experiment file is refused before any work, with its key, its value
+    /// and the accepted range.
+    #[test]
+    fn bad_values_name_their_key_value_and_range() {
+        let base = "name = \"x\"\nmethods = [\"vanilla\", \"decomposed\"]\nconditions = [\"nominal\", \"sensor\"]\n";
+        let ok: Experiment = toml::from_str(base).unwrap();
+        ok.validate().unwrap();
+        for (extra, want) in [
+            ("episodes = 0", "episodes = 0: must be at least 1"),
+            ("envs = 0", "envs = 0: must be at least 1"),
+            ("recovery_samples = 0", "recovery_samples = 0: must be at least 1"),
+            ("steps = 1", "steps = 1: must be at least 2"),
+            ("seed = 9007199254740992", "seed = 9007199254740992: must be at most 9007199254740991"),
+            ("m_a = 0.0", "m_a = 0: must be a finite number above 0"),
+            ("m_e = -1.0", "m_e = -1: must be a finite number above 0"),
+            ("alphas = [0.3, 1.0]", "alphas = [0.3, 1.0]: 1 is outside [0, 1)"),
+            ("alphas = [-0.1]", "-0.1 is outside [0, 1)"),
+            ("alphas = []", "alphas = []: must list at least one"),
+            ("alphas = [0.3, 0.3]", "0.3 is listed twice"),
+        ] {
+            let e: Experiment = toml::from_str(&format!("{base}{extra}\n")).unwrap();
+            let got = e.validate().unwrap_err().to_string();
+            assert!(got.contains(want), "{extra}: {got}");
+        }
+        for (text, want) in [
+            ("methods = []", "methods = []: must list at least one"),
+            ("methods = [\"vanilla\", \"vanilla\"]", "vanilla is listed twice"),
+            ("conditions = []", "conditions = []: must list at least one"),
+            ("conditions = [\"sensor\", \"sensor\"]", "sensor is listed twice"),
+            ("conditions = [\"mass-2\"]", "conditions: \"mass-2\""),
+        ] {
+            let key = text.split(" = ").next().unwrap();
+            let body: String = base.lines().filter(|l| !l.starts_with(key)).map(|l| format!("{l}\n")).collect();
+            let e: Experiment = toml::from_str(&format!("{body}{text}\n")).unwrap();
+            let got = e.validate().unwrap_err().to_string();
+            assert!(got.contains(want), "{text}: {got}");
+        }
+    }
 
     /// The key listing `--help` prints states the defaults the loader applies.
     #[test]
@@ -506,7 +657,10 @@ mod tests {
         assert!(bad("name='x'\nmethods=['nope']\nconditions=['nominal']").is_err());
         assert!(bad("name='x'\nmethods=['vanilla']\nconditions=['weird']").is_err());
         assert!(bad("name='x'\nmethods=['vanilla']\nconditions=['nominal']\nrecovery='magic'").is_err());
-        assert!(bad("name='x'\nmethods=['vanilla']\nconditions=['nominal']\ntypo=1").is_err());
+        let typo = bad("name='x'\nmethods=['vanilla']\nconditions=['nominal']\ntypo=1").unwrap_err();
+        assert!(typo.contains("typo") && typo.contains("recovery_samples"), "the accepted keys are listed: {typo}");
+        let escaped = bad("name='../escaped'\nmethods=['vanilla']\nconditions=['nominal']").unwrap_err();
+        assert!(escaped.contains("plain name"), "{escaped}");
         assert!(bad("name='x'\nmethods=['vanilla']\nconditions=['nominal']").is_ok());
     }
 }

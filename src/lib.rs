@@ -23,7 +23,7 @@ pub mod sensor;
 pub mod tensors;
 pub mod worker;
 
-pub use backend::{ScoringBackend, SharedStepInput, StepInput, StepOutput};
+pub use backend::{Instrumented, ScoringBackend, SharedStepInput, StepInput, StepOutput};
 pub use error::{Result, TriageError};
 
 /// Which scoring backend to use.

@@ -21,17 +21,19 @@ fn policy_run(
 ) -> Result<triage::rollout::Outcome> {
     let (episodes, envs, steps, seed) = run;
     let label = if alpha == 0.0 { c.name.clone() } else { format!("{}, dampened {alpha}", c.name) };
-    let o = triage::rollout::run_policy(w, b, c, alpha, episodes, envs, steps, seed, |d, t| eprint!("\r  {prefix}{label}: {d}/{t} episodes"))
-        .with_context(|| format!("condition {label}"))?;
-    eprintln!(
-        "\r  {prefix}{label}: success {:.1}% [{:.1}, {:.1}] over {} episodes ({} invalid), {:.0} env-steps/s",
+    let o = triage::rollout::run_policy(w, b, c, alpha, episodes, envs, steps, seed, |d, t| {
+        triage::report::progress(&format!("  {prefix}{label}: {d}/{t} episodes"))
+    })
+    .with_context(|| format!("condition {label}"))?;
+    triage::report::progress_done(&format!(
+        "  {prefix}{label}: success {:.1}% [{:.1}, {:.1}] over {} episodes ({} invalid), {:.0} env-steps/s",
         100.0 * o.success_rate,
         100.0 * o.ci95.0,
         100.0 * o.ci95.1,
         o.episodes,
         o.invalid,
         o.env_steps_per_s
-    );
+    ));
     Ok(o)
 }
 

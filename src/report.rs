@@ -47,6 +47,7 @@ fn method_table(s: &mut String, exp: &Experiment, cells: &[Cell], alpha: f32, ti
 pub fn summary(exp: &Experiment, cells: &[Cell], machine: &str) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "# {}\n", exp.name);
+    let _ = writeln!(s, "Made by `triage evaluate` from the experiment file `{}`, report written {}.\n", exp.name, utc_date());
     let _ = writeln!(
         s,
         "{} episodes per cell of {} steps on {} parallel environments, seed {}, m_a {}, m_e {}, recovery `{}` (n = {}), {} epistemic threshold. Machine: {machine}.\n",

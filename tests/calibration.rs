@@ -262,8 +262,36 @@ fn bundle_round_trip_and_refusals() {
     let mut v: serde_json::Value = serde_json::from_slice(&orig).unwrap();
     v["format_version"] = 7.into();
     std::fs::write(&mp, serde_json::to_vec(&v).unwrap()).unwrap();
-    assert!(msg(load_bundle(&dir, 36, 8, None)).contains("format version"));
+    let m = msg(load_bundle(&dir, 36, 8, None));
+    assert!(m.contains("format version 7, this triage reads version 2"), "{m}");
     std::fs::write(&mp, &orig).unwrap();
+    // every number that decides an intervention is covered: an edit of any one is refused, with
+    // the field named; a threshold edited together with its record still breaks its formula
+    for (field, edit) in [
+        ("thresholds.tau_alea", serde_json::json!(0.5)),
+        ("thresholds.q95_alea", serde_json::json!(1.0)),
+        ("thresholds.m_e", serde_json::json!(3.0)),
+        ("thresholds.tau_epis", serde_json::json!(0.01)),
+        ("thresholds.tau_epis_offline", serde_json::json!(0.01)),
+        ("reliable", serde_json::json!([0, 1])),
+        ("active", serde_json::json!([0, 1, 2])),
+        ("lambda", serde_json::json!(0.1)),
+    ] {
+        let mut v: serde_json::Value = serde_json::from_slice(&orig).unwrap();
+        *v.pointer_mut(&format!("/{}", field.replace('.', "/"))).unwrap() = edit.clone();
+        std::fs::write(&mp, serde_json::to_vec(&v).unwrap()).unwrap();
+        let m = msg(load_bundle(&dir, 36, 8, None));
+        assert!(m.contains(&format!("`{field}` was edited")) && m.contains("triage calibrate --out"), "{field}: {m}");
+        if field == "thresholds.tau_alea" {
+            let rec = triage::tensors::sha256_hex(edit.to_string().as_bytes());
+            v["decisions"]["/thresholds/tau_alea"] = rec.into();
+            std::fs::write(&mp, serde_json::to_vec(&v).unwrap()).unwrap();
+            let m = msg(load_bundle(&dir, 36, 8, None));
+            assert!(m.contains("`thresholds.tau_alea` is 0.5, its percentile times its multiplier gives"), "{m}");
+        }
+    }
+    std::fs::write(&mp, &orig).unwrap();
+    assert!(load_bundle(&dir, 36, 8, None).is_ok());
     // a truncated file
     let ep = dir.join("ensemble.safetensors");
     let bytes = std::fs::read(&ep).unwrap();

@@ -10,6 +10,7 @@ use triage::backend::{StepInput, StepOutput};
 use triage::gpu::GpuOptions;
 use triage::method::{GateRule, Gates};
 use triage::model::{Activation, Dense, Destandardize, EngineSpec, Mlp, ObservationModel, SpecShape};
+use triage::Instrumented;
 use triage::{ScoringBackend, TriageError};
 
 /// Every output of a step as bits (NaN included), for exact comparisons.

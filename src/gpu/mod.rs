@@ -595,27 +595,7 @@ impl crate::model::ObservationModel {
     }
 }
 
-impl ScoringBackend for GpuBackend {
-    fn name(&self) -> String {
-        let tiles = match self.tiles {
-            Tiles::Auto | Tiles::H100 => "",
-            Tiles::Software => ", double-buffered 128x128 vec4 tiles for wide layers, 64x64 vec4 reads for the others",
-            Tiles::Small4 => ", 64x64 tiles with vec4 workgroup reads",
-        };
-        let checks = if self.checked { ", checked shaders" } else { "" };
-        let spin = if self.spin_wait { ", spin wait" } else { "" };
-        let head = if self.split_head { ", split head" } else { "" };
-        format!("gpu ({}{tiles}{checks}{spin}{head})", self.adapter)
-    }
-
-    fn spec(&self) -> &EngineSpec {
-        &self.spec
-    }
-
-    fn capacity(&self) -> usize {
-        self.capacity
-    }
-
+impl crate::backend::Instrumented for GpuBackend {
     fn device_bytes(&self) -> u64 {
         self.buffer_bytes
     }
@@ -635,6 +615,28 @@ impl ScoringBackend for GpuBackend {
     fn round_trip(&mut self) -> Result<()> {
         let mut one = [0.0f32];
         self.run_and_read(|_| {}, &self.alea, &mut one)
+    }
+}
+
+impl ScoringBackend for GpuBackend {
+    fn name(&self) -> String {
+        let tiles = match self.tiles {
+            Tiles::Auto | Tiles::H100 => "",
+            Tiles::Software => ", double-buffered 128x128 vec4 tiles for wide layers, 64x64 vec4 reads for the others",
+            Tiles::Small4 => ", 64x64 tiles with vec4 workgroup reads",
+        };
+        let checks = if self.checked { ", checked shaders" } else { "" };
+        let spin = if self.spin_wait { ", spin wait" } else { "" };
+        let head = if self.split_head { ", split head" } else { "" };
+        format!("gpu ({}{tiles}{checks}{spin}{head})", self.adapter)
+    }
+
+    fn spec(&self) -> &EngineSpec {
+        &self.spec
+    }
+
+    fn capacity(&self) -> usize {
+        self.capacity
     }
 
     fn aleatoric(&mut self, obs: &[f32], alea: &mut [f32]) -> Result<()> {
