@@ -257,3 +257,125 @@ fn a_cell_on_two_groups_equals_the_cell_on_one() {
     }
     assert!((one.pearson_r - two.pearson_r).abs() < 1e-9);
 }
+
+/// The library runs an experiment as the binary does (`evaluate::run_experiment`): its cells
+/// equal those of `run_cell` on the same seeds, the reports are written, and the results
+/// folder's lock goes with the run.
+#[test]
+fn the_library_runs_an_experiment() {
+    let (_, b) = bundle();
+    let root = std::env::temp_dir().join(format!("triage-lib-run-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let exp: Experiment =
+        toml::from_str("name = 'lib'\nmethods = ['vanilla', 'decomposed']\nconditions = ['sensor']\nepisodes = 16\nenvs = 16\nsteps = 30\nseed = 3\n").unwrap();
+    exp.validate().unwrap();
+    let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
+    let mut bes = vec![triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), exp.envs, &Default::default()).unwrap()];
+    let mut w = triage::worker::Worker::spawn(&triage::worker::WorkerOptions::for_policy(&pol)).unwrap();
+    let opts = triage::evaluate::RunOptions { results: root.clone(), resume: false, shard: None, machine: "test".into() };
+    let run = triage::evaluate::run_experiment(&exp, &b.manifest.thresholds, &mut bes, &mut [&mut w], &opts).unwrap();
+    assert!(run.reported && run.cells == 2, "{run:?}");
+    for f in ["summary.md", "cells.csv", "metrics.json"] {
+        assert!(run.dir.join(f).exists(), "{f}");
+    }
+    assert!(!run.dir.join(".lock").exists(), "the lock outlived the run");
+    let cells = triage::evaluate::load_cells(&run.dir, &exp);
+    let direct = run_all(&exp);
+    for (x, y) in cells.iter().zip(&direct) {
+        // both through the cell files' JSON (serde_json's float parsing may differ from the
+        // value in memory in the last bit)
+        let y: triage::evaluate::Cell = serde_json::from_str(&serde_json::to_string(y).unwrap()).unwrap();
+        let (x, y) = (strip(x), strip(&y));
+        let differ: Vec<&String> = x.as_object().unwrap().keys().filter(|k| x[k.as_str()] != y[k.as_str()]).collect();
+        assert!(differ.is_empty(), "{differ:?} differ");
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// The pids of `parent`'s child processes (Linux: from /proc).
+fn children(parent: u32) -> Vec<u32> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else { continue };
+        // the fields after the command name, which is in parentheses: state, then ppid
+        let after = &stat[stat.rfind(')').map_or(0, |i| i + 1)..];
+        if after.split_whitespace().nth(1).and_then(|p| p.parse::<u32>().ok()) == Some(parent) {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+/// Faults in the middle of a cell, injected into `triage evaluate`: the worker killed (SIGKILL)
+/// stops the run within seconds with an error naming the worker, its signal and its stderr,
+/// and leaves the finished cell byte for byte; the host killed leaves no partial cell file
+/// (and its lock file behind, which the next run takes over). After either, `--resume`
+/// finishes the experiment with the numbers of an uninterrupted run.
+#[test]
+fn faults_mid_cell_lose_no_finished_cell_and_resume_gives_the_same_numbers() {
+    use std::io::BufRead;
+    let (bdir, _) = bundle();
+    let root = std::env::temp_dir().join(format!("triage-faults-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let expf = root.join("f.toml");
+    std::fs::write(&expf, "name = 'f'\nmethods = ['vanilla', 'decomposed']\nconditions = ['sensor']\nepisodes = 160\nenvs = 16\nsteps = 100\nseed = 8\n")
+        .unwrap();
+    let eval = |results: &Path, resume: bool| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_triage"));
+        c.args(["evaluate", "--backend", "cpu", "--threads", "1", "--experiment"]).arg(&expf).arg("--bundle").arg(bdir).arg("--results").arg(results);
+        if resume {
+            c.arg("--resume");
+        }
+        c
+    };
+    let whole = root.join("whole");
+    let out = eval(&whole, false).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let csv = |d: &Path| csv_without_timing(d, "f");
+
+    for kill_host in [false, true] {
+        let part = root.join(if kill_host { "host" } else { "worker" });
+        let mut child = eval(&part, false).stderr(std::process::Stdio::piped()).spawn().unwrap();
+        let mut lines = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
+        let mut log = String::new();
+        // the first cell finished (and written, right after its line)
+        for l in lines.by_ref() {
+            let l = l.unwrap();
+            log.push_str(&l);
+            log.push('\n');
+            if l.contains("cell 1/2") && l.contains("success") {
+                break;
+            }
+        }
+        let cells = part.join("f/cells");
+        let first = cells.join("vanilla__sensor__a0.30.json");
+        let t0 = std::time::Instant::now();
+        while !first.exists() && t0.elapsed().as_secs() < 10 {
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        let first_bytes = std::fs::read(&first).unwrap_or_else(|e| panic!("{}: {e}; {log}", first.display()));
+        let victim = if kill_host { child.id() } else { *children(child.id()).first().expect("the worker process") };
+        assert!(std::process::Command::new("kill").args(["-9", &victim.to_string()]).status().unwrap().success());
+        let t_kill = std::time::Instant::now();
+        let status = child.wait().unwrap();
+        let rest: Vec<String> = lines.map_while(|l| l.ok()).collect();
+        log.push_str(&rest.join("\n"));
+        assert!(!status.success(), "{log}");
+        assert!(t_kill.elapsed().as_secs() < 20, "the run took {:?} to stop", t_kill.elapsed());
+        if !kill_host {
+            assert!(log.contains("worker") && log.contains("SIGKILL"), "the error names the worker and its signal: {log}");
+            assert!(!part.join("f/.lock").exists(), "the lock outlived the run");
+        }
+        let files: Vec<String> = std::fs::read_dir(&cells).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().to_string()).collect();
+        assert_eq!(files, vec!["vanilla__sensor__a0.30.json".to_string()], "only the finished cell, no partial one");
+        assert_eq!(std::fs::read(&first).unwrap(), first_bytes, "the finished cell changed");
+        let out = eval(&part, true).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{err}");
+        assert_eq!(err.matches("finished earlier, kept").count(), 1, "{err}");
+        assert_eq!(csv(&whole), csv(&part));
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}

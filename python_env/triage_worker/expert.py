@@ -39,7 +39,6 @@ GAIN = 1.0  # fraction of the Cartesian error taken as the step toward the goal
 P_GAIN = 6.0  # action per radian of the joint step toward the goal
 VEL_DAMP = 0.3  # action per rad/s of joint velocity (damping: 0.5 x 0.3 x kp = 12 N m s/rad)
 DAMPING = 0.05
-ARM_MEMORY = 0.0  # the arm command's first-order filter over the previous (executed) action: a = m a_prev + (1 - m) u
 NULL_GAIN = 0.1  # fraction of the distance to the default pose taken each step in the Jacobian's null space
 R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # site frame: z down, fingers close along y
 
@@ -108,8 +107,7 @@ class Expert:
         null = np.eye(task.N_ARM) - Jpinv @ J
         dq = dq + NULL_GAIN * (null @ (task.Q_DEFAULT[: task.N_ARM] - qpos[:, : task.N_ARM])[:, :, None])
         a = np.empty((n, task.ACT_DIM))
-        u = P_GAIN * dq[:, :, 0] - VEL_DAMP * qvel
-        a[:, : task.N_ARM] = ARM_MEMORY * p.episode.prev_action[:, : task.N_ARM] + (1.0 - ARM_MEMORY) * u
+        a[:, : task.N_ARM] = P_GAIN * dq[:, :, 0] - VEL_DAMP * qvel
         a[:, task.N_ARM] = g
         return a.astype(np.float32)
 
