@@ -447,6 +447,29 @@ pub(crate) enum BenchCmd {
         #[command(flatten)]
         out: OutputArgs,
     },
+    /// Fuzzes the files a user hands over: random mutations of an experiment file, of a bundle's
+    /// manifest (loaded as the whole bundle, from a temporary copy) and of a safetensors file
+    /// (the shipped policy's weights); every case must be refused with an error or accepted as
+    /// valid, and a panic is a failure (non-zero exit).
+    Fuzz {
+        /// Cases per parser.
+        #[arg(long, default_value_t = 10_000)]
+        cases: usize,
+        /// Seed of the mutations.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// The experiment file to mutate.
+        #[arg(long, default_value = "experiments/table1.toml")]
+        experiment: PathBuf,
+        /// The bundle whose manifest to mutate.
+        #[arg(long, default_value_os_t = triage::calibration::default_bundle_dir())]
+        bundle: PathBuf,
+        /// The safetensors file to mutate.
+        #[arg(long, default_value_os_t = triage::policy::default_path())]
+        safetensors: PathBuf,
+        #[command(flatten)]
+        out: OutputArgs,
+    },
 }
 
 #[derive(Args, Clone)]

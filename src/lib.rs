@@ -10,6 +10,7 @@ pub mod cpu;
 pub mod epistemic;
 pub mod error;
 pub mod evaluate;
+pub mod fuzz;
 pub mod gpu;
 pub mod interop;
 pub mod method;

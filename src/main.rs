@@ -519,5 +519,37 @@ fn run() -> Result<()> {
             })();
             report_rows(&rows, bench::physics_table, out, run)
         }
+        Cmd::Bench(BenchCmd::Fuzz { cases, seed, experiment, bundle, safetensors, out }) => {
+            let read = |p: &std::path::Path| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
+            let copy = std::env::temp_dir().join(format!("triage-fuzz-bundle-{}", std::process::id()));
+            std::fs::create_dir_all(&copy).with_context(|| format!("creating {}", copy.display()))?;
+            for f in ["manifest.json", "aleatoric.safetensors", "ensemble.safetensors"] {
+                std::fs::copy(bundle.join(f), copy.join(f)).with_context(|| format!("copying {} (a bundle: `triage calibrate`)", bundle.join(f).display()))?;
+            }
+            let rows = vec![
+                triage::fuzz::run("experiment file", &read(&experiment)?, cases, seed, triage::fuzz::experiment),
+                triage::fuzz::run("bundle manifest", &read(&bundle.join("manifest.json"))?, cases, seed, |b| triage::fuzz::manifest(&copy, b)),
+                triage::fuzz::run("safetensors", &read(&safetensors)?, cases, seed, triage::fuzz::safetensors),
+            ];
+            let _ = std::fs::remove_dir_all(&copy);
+            let panics: usize = rows.iter().map(|r| r.panics.len()).sum();
+            let mut table = String::from("| parser | cases | accepted | refused | panics | cases/s |\n|---|---:|---:|---:|---:|---:|\n");
+            for r in &rows {
+                table.push_str(&format!(
+                    "| {} | {} | {} | {} | {} | {:.0} |\n",
+                    r.parser,
+                    r.cases,
+                    r.accepted,
+                    r.refused,
+                    r.panics.len(),
+                    r.cases as f64 / r.seconds.max(1e-9)
+                ));
+            }
+            report(&rows, &table, out)?;
+            if panics > 0 {
+                bail!("{panics} cases panicked (listed in the JSON with --json)");
+            }
+            Ok(())
+        }
     }
 }

@@ -292,6 +292,20 @@ fn bundle_round_trip_and_refusals() {
     }
     std::fs::write(&mp, &orig).unwrap();
     assert!(load_bundle(&dir, 36, 8, None).is_ok());
+    // mutated manifests (a property test: truncations, flipped and spliced bytes) are refused or
+    // load as a valid bundle, never a panic
+    {
+        use proptest::prelude::*;
+        let mut runner = proptest::test_runner::TestRunner::new(proptest::test_runner::Config { cases: 200, ..Default::default() });
+        runner
+            .run(&any::<u64>(), |seed| {
+                let input = triage::fuzz::mutate(&orig, &mut rand::rngs::StdRng::seed_from_u64(seed));
+                let _ = triage::fuzz::manifest(&dir, &input);
+                Ok(())
+            })
+            .unwrap();
+        std::fs::write(&mp, &orig).unwrap();
+    }
     // a truncated file
     let ep = dir.join("ensemble.safetensors");
     let bytes = std::fs::read(&ep).unwrap();
