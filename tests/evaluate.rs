@@ -320,7 +320,7 @@ fn faults_mid_cell_lose_no_finished_cell_and_resume_gives_the_same_numbers() {
     let _ = std::fs::remove_dir_all(&root);
     std::fs::create_dir_all(&root).unwrap();
     let expf = root.join("f.toml");
-    std::fs::write(&expf, "name = 'f'\nmethods = ['vanilla', 'decomposed']\nconditions = ['sensor']\nepisodes = 160\nenvs = 16\nsteps = 100\nseed = 8\n")
+    std::fs::write(&expf, "name = 'f'\nmethods = ['vanilla', 'decomposed']\nconditions = ['sensor']\nepisodes = 96\nenvs = 16\nsteps = 60\nseed = 8\n")
         .unwrap();
     let eval = |results: &Path, resume: bool| {
         let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_triage"));

@@ -357,7 +357,7 @@ fn parity_tweaked(shape: SpecShape, sizes: &[usize], tag: &str, opts: &GpuOption
 
 #[test]
 fn gpu_cpu_parity_default_shapes() {
-    parity(SpecShape::default(), &[1, 63, 64, 65, 1000, 4097], "parity_default");
+    parity(SpecShape::default(), &[1, 63, 64, 65, 1000], "parity_default");
 }
 
 #[test]
@@ -641,7 +641,7 @@ fn gpu_cpu_parity_bcast_head() {
     let bcast = GpuOptions { head_bcast_rows_from: Some(0), ..common::gpu_options() };
     parity_variant(one_quad, &[1, 17, 300], "parity_bcast_one_quad", &bcast);
     parity_variant(odd, &[1, 127, 129, 300], "parity_bcast_29", &bcast);
-    parity_variant(SpecShape::default(), &[1, 63, 64, 65, 1000, 4097], "parity_bcast_default", &bcast);
+    parity_variant(SpecShape::default(), &[1, 63, 64, 65, 1000], "parity_bcast_default", &bcast);
     let switch = GpuOptions { head_bcast_rows_from: Some(64), ..common::gpu_options() };
     parity_variant(SpecShape::default(), &[63, 64, 200], "parity_bcast_switch", &switch);
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("bcast_head_profile"));

@@ -354,17 +354,20 @@ impl Worker {
         }
     }
 
-    fn dead(&mut self, what: &str) -> TriageError {
-        // Give the process a moment to finish writing stderr and exit.
-        let mut status = None;
+    /// The worker's exit status, waiting up to a second for it to exit (None: still running).
+    fn exit_status(&mut self) -> Option<std::process::ExitStatus> {
         for _ in 0..50 {
             if let Ok(Some(s)) = self.child.try_wait() {
-                status = Some(s);
-                break;
+                return Some(s);
             }
             std::thread::sleep(Duration::from_millis(20));
         }
-        let status = status.map(|s| s.to_string()).unwrap_or_else(|| "still running".into());
+        None
+    }
+
+    fn dead(&mut self, what: &str) -> TriageError {
+        // Give the process a moment to finish writing stderr and exit.
+        let status = self.exit_status().map(|s| s.to_string()).unwrap_or_else(|| "still running".into());
         TriageError::Worker(format!("the worker died ({what}; exit status: {status}). End of its stderr:\n{}", self.stderr_tail()))
     }
 
@@ -381,8 +384,15 @@ impl Worker {
             Ok(Ok(Some(f))) => Ok(f),
             Ok(Ok(None)) => Err(self.dead("it closed its output")),
             Ok(Err(e)) => {
-                let tail = self.stderr_tail();
-                Err(TriageError::Worker(format!("{e}. End of the worker's stderr:\n{tail}")))
+                let what = match e {
+                    TriageError::Worker(m) => m,
+                    other => other.to_string(),
+                };
+                // a frame cut short is most often a worker that died while writing it
+                if self.child.try_wait().ok().flatten().is_some() || self.exit_status().is_some() {
+                    return Err(self.dead(&what));
+                }
+                Err(TriageError::Worker(format!("{what}. End of the worker's stderr:\n{}", self.stderr_tail())))
             }
             Err(RecvTimeoutError::Timeout) => Err(TriageError::Worker(format!(
                 "the worker sent nothing for {:.0} s (raise --worker-timeout for slow first compiles). End of its stderr:\n{}",
