@@ -60,6 +60,15 @@ pub fn summary(exp: &Experiment, cells: &[Cell], machine: &str) -> String {
         let title = format!("\n## Trigger rates (% of steps), alpha = {alpha}: alea > tau_alea / epis > tau_epis / recovery applied / dampening applied\n");
         method_table(&mut s, exp, cells, alpha, &title, "", rates);
     }
+    // episodes the simulator could not carry on: left out of the success rates, and said here
+    let invalid: Vec<&Cell> = cells.iter().filter(|c| c.invalid > 0).collect();
+    if !invalid.is_empty() {
+        let _ = writeln!(s, "\n## Invalid episodes: a non-finite simulator state or action (the environment stopped there; left out of the success rates)\n");
+        let _ = writeln!(s, "| method | condition | alpha | invalid of episodes |\n|---|---|---:|---:|");
+        for c in invalid {
+            let _ = writeln!(s, "| {} | {} | {} | {} of {} |", c.key.method.label(), c.key.condition, c.key.alpha, c.invalid, c.episodes);
+        }
+    }
     let _ = writeln!(s, "\n## Pearson r between sigma_alea and sigma_epis (all steps t >= 1)\n");
     let _ = writeln!(s, "| condition | r |\n|---|---:|");
     for c in &exp.conditions {
