@@ -252,11 +252,12 @@ fn check_decisions(dir: &Path, v: &serde_json::Value, m: &BundleManifest) -> Res
         }
     }
     let t = &m.thresholds;
-    let (tau_alea, tau_epis) = crate::method::thresholds(t.q95_alea, t.q95_epis_runtime, t.q95_epis_offline, t.m_a, t.m_e, false);
-    let (_, tau_offline) = crate::method::thresholds(t.q95_alea, t.q95_epis_runtime, t.q95_epis_offline, t.m_a, t.m_e, true);
-    for (name, stored, formula) in
-        [("tau_alea", t.tau_alea, tau_alea), ("tau_epis", t.tau_epis, tau_epis), ("tau_epis_offline", t.tau_epis_offline, tau_offline)]
-    {
+    let tau = crate::method::tau;
+    for (name, stored, formula) in [
+        ("tau_alea", t.tau_alea, tau(t.q95_alea, t.m_a)),
+        ("tau_epis", t.tau_epis, tau(t.q95_epis_runtime, t.m_e)),
+        ("tau_epis_offline", t.tau_epis_offline, tau(t.q95_epis_offline, t.m_e)),
+    ] {
         if stored != formula {
             return Err(TriageError::Config(format!(
                 "{}/manifest.json: `thresholds.{name}` is {stored}, its percentile times its multiplier gives {formula}; {rebuild}",
@@ -505,8 +506,9 @@ pub fn calibrate(
     seconds.insert("runtime".into(), t2.elapsed().as_secs_f64());
     let rec = ctl.record;
     let q95_epis_runtime = aleatoric::quantile(&rec.epis, 0.95)?;
-    let (tau_alea, tau_epis) = crate::method::thresholds(q95_alea, q95_epis_runtime, q95_epis_offline, cfg.m_a, cfg.m_e, false);
-    let (_, tau_epis_offline) = crate::method::thresholds(q95_alea, q95_epis_runtime, q95_epis_offline, cfg.m_a, cfg.m_e, true);
+    let tau_alea = crate::method::tau(q95_alea, cfg.m_a);
+    let tau_epis = crate::method::tau(q95_epis_runtime, cfg.m_e);
+    let tau_epis_offline = crate::method::tau(q95_epis_offline, cfg.m_e);
     let thresholds = Thresholds {
         q95_alea,
         m_a: cfg.m_a,
@@ -532,7 +534,7 @@ pub fn calibrate(
     }
     seconds.insert("total".into(), clock.elapsed().as_secs_f64());
     let req = crate::worker::python_env_dir().join("requirements.txt");
-    let manifest = BundleManifest {
+    let mut manifest = BundleManifest {
         format: BUNDLE_FORMAT.into(),
         format_version: BUNDLE_VERSION,
         triage_version: env!("CARGO_PKG_VERSION").into(),
@@ -557,7 +559,6 @@ pub fn calibrate(
     };
     // the integrity record from the JSON as it is written (and as `load_bundle` reads it)
     let written: serde_json::Value = serde_json::from_str(&serde_json::to_string_pretty(&manifest).expect("serialisable")).expect("valid JSON");
-    let mut manifest = manifest;
     manifest.decisions = decision_record(&written).into_iter().filter_map(|(f, h)| h.map(|h| (f, h))).collect();
     let mp = out.join("manifest.json");
     std::fs::write(&mp, serde_json::to_string_pretty(&manifest).expect("serialisable"))

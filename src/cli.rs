@@ -557,6 +557,5 @@ pub(crate) fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String
 
 pub(crate) fn default_machine() -> String {
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default().trim().to_string();
-    format!("{cores}-core CPU host {host}")
+    format!("{cores}-core CPU host {}", triage::evaluate::host_name())
 }

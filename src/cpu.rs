@@ -275,7 +275,7 @@ impl ScoringBackend for CpuBackend {
         self.policy_out.resize(n * ad, 0.0);
         forward_sum(std::slice::from_ref(&self.spec.policy), 1.0, &self.used, n, &mut self.policy_out, &mut self.scratch);
         out.actions[..n * ad].copy_from_slice(&self.policy_out[..n * ad]);
-        crate::method::dampen(&mut out.actions[..n * ad], &out.dampened[..n], ad, g.keep());
+        crate::method::dampen(&mut out.actions[..n * ad], out.dampened[..n].iter().copied(), ad, g.keep());
         Ok(())
     }
 }

@@ -322,7 +322,7 @@ pub fn run_cell(
 }
 
 /// This host's name (Linux: the kernel's), or `unknown`.
-fn host_name() -> String {
+pub fn host_name() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "unknown".into())
 }
 
@@ -438,7 +438,7 @@ pub fn run_experiment(
         let cell = run_cell(exp, k, &mut brefs, physics, tau_alea, tau_epis, |d, n| {
             crate::report::progress(&format!("  {what}: {d}/{n} episodes, {:.1} episodes/s", d as f64 / ts.elapsed().as_secs_f64().max(1e-9)));
         })
-        .map_err(|e| e.context(&format!("{what}")))?;
+        .map_err(|e| e.context(&what))?;
         crate::report::progress_done(&format!(
             "  {what}: success {:.1}%, alea trig {:.1}%, epis trig {:.1}%, {:.0} s",
             100.0 * cell.success_rate,

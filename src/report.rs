@@ -397,18 +397,6 @@ fn civil_date(days: i64) -> String {
     format!("{year:04}-{month:02}-{day:02}")
 }
 
-#[cfg(test)]
-mod date_tests {
-    #[test]
-    fn civil_dates_against_known_days() {
-        // day counts from the epoch, worked out by hand from the calendar
-        for (days, want) in [(0, "1970-01-01"), (59, "1970-03-01"), (10_957, "2000-01-01"), (11_016, "2000-02-29"), (20_810, "2026-12-23"), (-1, "1969-12-31")]
-        {
-            assert_eq!(super::civil_date(days), want, "{days}");
-        }
-    }
-}
-
 /// The last time a progress line went to a stderr that is not a terminal.
 static LAST_PROGRESS: std::sync::Mutex<Option<std::time::Instant>> = std::sync::Mutex::new(None);
 
@@ -438,4 +426,16 @@ pub fn progress_done(line: &str) {
         eprintln!("{line}");
     }
     *LAST_PROGRESS.lock().unwrap_or_else(|p| p.into_inner()) = None;
+}
+
+#[cfg(test)]
+mod date_tests {
+    #[test]
+    fn civil_dates_against_known_days() {
+        // day counts from the epoch, worked out by hand from the calendar
+        for (days, want) in [(0, "1970-01-01"), (59, "1970-03-01"), (10_957, "2000-01-01"), (11_016, "2000-02-29"), (20_810, "2026-12-23"), (-1, "1969-12-31")]
+        {
+            assert_eq!(super::civil_date(days), want, "{days}");
+        }
+    }
 }

@@ -116,20 +116,16 @@ impl RobustnessExperiment {
 
     /// Every point of every axis, in report order.
     pub fn points(&self) -> Vec<Point> {
-        let mut v = Vec::new();
-        let nominal_or = |k: f32, name: String| if k == 0.0 { "nominal".to_string() } else { name };
-        for &k in &self.sensor {
-            v.push(Point { axis: "sensor".into(), value: k, condition: nominal_or(k, format!("sensor{k}")), alpha: 0.0 });
-        }
-        for &a in &self.alpha {
-            v.push(Point { axis: "alpha".into(), value: a, condition: "nominal".into(), alpha: a });
-        }
-        for &k in &self.mass {
-            v.push(Point { axis: "mass".into(), value: k, condition: if k == 1.0 { "nominal".into() } else { format!("mass{k}") }, alpha: 0.0 });
-        }
-        for &k in &self.friction {
-            v.push(Point { axis: "friction".into(), value: k, condition: if k == 1.0 { "nominal".into() } else { format!("friction{k}") }, alpha: 0.0 });
-        }
+        // a severity axis: `<axis><k>`, nominal at its neutral value
+        let severity = |axis: &str, values: &[f32], neutral: f32| -> Vec<Point> {
+            let condition = |k: f32| if k == neutral { "nominal".to_string() } else { format!("{axis}{k}") };
+            values.iter().map(|&k| Point { axis: axis.into(), value: k, condition: condition(k), alpha: 0.0 }).collect()
+        };
+        let alpha = self.alpha.iter().map(|&a| Point { axis: "alpha".into(), value: a, condition: "nominal".into(), alpha: a });
+        let mut v = severity("sensor", &self.sensor, 0.0);
+        v.extend(alpha);
+        v.extend(severity("mass", &self.mass, 1.0));
+        v.extend(severity("friction", &self.friction, 1.0));
         v
     }
 

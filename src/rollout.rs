@@ -168,8 +168,8 @@ impl Controller for PolicyOnly<'_> {
         noise.corrupt(obs_phys, &mut self.raw)?;
         self.backend.policy(&self.raw, actions)?;
         if self.gates.dampen == crate::method::GateRule::Always {
-            let keep = self.gates.keep();
-            actions.iter_mut().for_each(|a| *a *= keep);
+            let ad = self.backend.spec().act_dim;
+            crate::method::dampen(actions, std::iter::repeat(true), ad, self.gates.keep());
         }
         Ok(())
     }

@@ -131,12 +131,17 @@ impl Gates {
     }
 }
 
+/// A threshold from its calibration percentile and multiplier: `tau = Q95 x m`.
+pub fn tau(q95: f32, multiplier: f32) -> f32 {
+    q95 * multiplier
+}
+
 /// The thresholds a run uses, from the calibration's 95th percentiles: `tau_alea = Q95(alea) x
 /// m_a`, and `tau_epis = Q95(epis) x m_e` over the runtime calibration rollouts (the default) or
 /// over held-out offline transitions (`offline`).
 pub fn thresholds(q95_alea: f32, q95_epis_runtime: f32, q95_epis_offline: f32, m_a: f32, m_e: f32, offline: bool) -> (f32, f32) {
     let q95_epis = if offline { q95_epis_offline } else { q95_epis_runtime };
-    (q95_alea * m_a, q95_epis * m_e)
+    (tau(q95_alea, m_a), tau(q95_epis, m_e))
 }
 
 /// The weight of the newest raw observation in the `filter` recovery.
@@ -178,10 +183,10 @@ impl Recovery {
     }
 }
 
-/// Dampens the actions of the environments whose dampening gate fired: `actions` holds
-/// `dampened.len()` rows of `act_dim`, each fired row scaled by `keep` ([`Gates::keep`]).
-pub fn dampen(actions: &mut [f32], dampened: &[bool], act_dim: usize, keep: f32) {
-    for (row, &d) in actions.chunks_exact_mut(act_dim).zip(dampened) {
+/// Dampens the actions of the environments whose dampening gate fired: `actions` holds rows of
+/// `act_dim`, and each row whose flag in `dampened` is set is scaled by `keep` ([`Gates::keep`]).
+pub fn dampen(actions: &mut [f32], dampened: impl IntoIterator<Item = bool>, act_dim: usize, keep: f32) {
+    for (row, d) in actions.chunks_exact_mut(act_dim).zip(dampened) {
         if d {
             row.iter_mut().for_each(|a| *a *= keep);
         }
@@ -215,8 +220,8 @@ mod tests {
                 (w, got) => panic!("code {} ({r:?}): want {w:?}, the kernel has {got:?}", r.code()),
             }
         }
-        let header = format!("// Rules: 0 never, 1 always, 2 alea > tau_alea, 3 epis > tau_epis, 4 either.");
-        assert!(wgsl.contains(&header), "the kernel's header lists the codes");
+        let header = "// Rules: 0 never, 1 always, 2 alea > tau_alea, 3 epis > tau_epis, 4 either.";
+        assert!(wgsl.contains(header), "the kernel's header lists the codes");
     }
 
     /// The table against its closed form: which gate fires for scores below, between and above
@@ -247,7 +252,7 @@ mod tests {
         assert_eq!(thresholds(2.0, 0.1, 0.2, 1.5, 3.0, false), (3.0, 0.1 * 3.0));
         assert_eq!(thresholds(2.0, 0.1, 0.2, 1.5, 3.0, true), (3.0, 0.2 * 3.0));
         let mut a = vec![1.0, -2.0, 3.0, 4.0];
-        dampen(&mut a, &[false, true], 2, 0.7);
+        dampen(&mut a, [false, true], 2, 0.7);
         assert_eq!(a, vec![1.0, -2.0, 3.0 * 0.7, 4.0 * 0.7]);
         let mut state = Vec::new();
         assert_eq!(Recovery::filter_step(0.3, true, &[1.0, 2.0], &mut state), &[1.0, 2.0]);
