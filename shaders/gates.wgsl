@@ -5,6 +5,9 @@
 //             and [o_used, a'] written as the next step's ensemble input, so that the host
 //             need not upload what the device already holds.
 // Rules: 0 never, 1 always, 2 alea > tau_alea, 3 epis > tau_epis, 4 either.
+// Hold flags (gate hysteresis, decided on the host from the earlier steps): where m.has_hold,
+// bit 1 keeps environment i's recovery gate on and bit 2 its dampening gate, whatever the rule;
+// bit 4 keeps the recovery gate off and bit 8 the dampening gate (on wins where both are set).
 
 // struct Misc: see common.wgsl
 
@@ -19,6 +22,7 @@
 @group(0) @binding(8) var<storage, read> act: array<f32>;
 @group(0) @binding(9) var<storage, read_write> out: array<f32>;
 @group(0) @binding(10) var<storage, read_write> ens_next: array<f32>;
+@group(0) @binding(11) var<storage, read> hold: array<u32>;
 
 fn fires(rule: u32, a: f32, e: f32) -> bool {
   let ea = m.has_prev != 0u && e > m.tau_epis;
@@ -40,9 +44,11 @@ fn select_obs(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     let i = e / m.obs_dim;
     let a = alea[i];
     let ep = epis[i];
-    let r = fires(m.recover_rule, a, ep);
+    let h = select(0u, hold[i], m.has_hold != 0u);
+    let r = (fires(m.recover_rule, a, ep) && (h & 4u) == 0u) || (h & 1u) != 0u;
     if (e % m.obs_dim == 0u) {
-      flags[i] = select(0u, 1u, r) | select(0u, 2u, fires(m.dampen_rule, a, ep));
+      let d = (fires(m.dampen_rule, a, ep) && (h & 8u) == 0u) || (h & 2u) != 0u;
+      flags[i] = select(0u, 1u, r) | select(0u, 2u, d);
     }
     used[e] = select(obs_raw[e], obs_rec[e], r);
   }

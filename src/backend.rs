@@ -24,6 +24,9 @@ pub struct StepInput<'a> {
     pub prev_is_last_step: bool,
     /// The method's gates and thresholds.
     pub gates: Gates,
+    /// Per environment, gates held on or kept off whatever their rule says (the bits
+    /// [`crate::method::HOLD_RECOVER`] and the rest: gate hysteresis); empty: none.
+    pub hold: &'a [u8],
 }
 
 /// Inputs of one fused control step whose observations are already on the device, in the
@@ -39,6 +42,8 @@ pub struct SharedStepInput<'a> {
     /// False at t = 0; at t > 0 the previous step must be this backend's last shared step.
     pub has_prev: bool,
     pub gates: Gates,
+    /// As [`StepInput::hold`].
+    pub hold: &'a [u8],
     /// The offsets were given ahead ([`ScoringBackend::stage_sensor_offsets`]); the two
     /// slices are then unused.
     pub staged: bool,
@@ -195,6 +200,9 @@ pub fn check_step(spec: &EngineSpec, input: &StepInput<'_>, capacity: usize) -> 
     check_rows("obs_recovered", input.obs_recovered, spec.obs_dim, n, capacity)?;
     check_rows("prev_obs", input.prev_obs, spec.obs_dim, n, capacity)?;
     check_rows("prev_act", input.prev_act, spec.act_dim, n, capacity)?;
+    if !input.hold.is_empty() && input.hold.len() != n {
+        return Err(TriageError::Shape(format!("hold: {} flags, expected {n}", input.hold.len())));
+    }
     Ok(n)
 }
 

@@ -75,9 +75,11 @@ impl CalData {
     }
 }
 
-/// Records nominal transitions while the policy drives.
+/// Records nominal transitions while the policy drives (with dampened stretches where a
+/// schedule is given: intervention-aware calibration).
 struct Recorder<'a> {
     backend: &'a mut dyn ScoringBackend,
+    schedule: Option<crate::method::InterventionSchedule>,
     data: CalData,
     prev_obs: Vec<f32>,
     prev_act: Vec<f32>,
@@ -98,12 +100,22 @@ impl Recorder<'_> {
 }
 
 impl Controller for Recorder<'_> {
-    fn begin(&mut self, _n: usize) {}
+    fn begin(&mut self, n: usize) {
+        if let Some(s) = self.schedule.as_mut() {
+            s.begin(n);
+        }
+    }
     fn act(&mut self, t: usize, obs: &[f32], valid: &[bool], _noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()> {
         if t > 0 {
             self.push(obs, valid);
         }
         self.backend.policy(obs, actions)?;
+        if let Some(s) = self.schedule.as_mut() {
+            let ad = self.backend.spec().act_dim;
+            for (row, &k) in actions.chunks_exact_mut(ad).zip(s.step()) {
+                row.iter_mut().for_each(|a| *a *= k);
+            }
+        }
         self.prev_obs = obs.to_vec();
         self.prev_act = actions.to_vec();
         self.prev_valid = valid.to_vec();
@@ -127,6 +139,12 @@ pub struct CalibrationConfig {
     pub heldout_fraction: f64,
     pub val_fraction: f64,
     pub ensemble: EnsembleTraining,
+    /// Intervention-aware: the data collection dampens at random onsets and durations
+    /// ([`crate::method::InterventionSchedule`], alphas 0.15 / 0.3 / 0.5), and so do the runtime
+    /// threshold's rollouts (alpha 0.3), so that the ensemble learns the plant's response to
+    /// dampened and switched actions and the threshold is the deployed controller's.
+    #[serde(default)]
+    pub interventions: bool,
 }
 
 impl Default for CalibrationConfig {
@@ -143,6 +161,7 @@ impl Default for CalibrationConfig {
             heldout_fraction: 0.1,
             val_fraction: 0.05,
             ensemble: EnsembleTraining::default(),
+            interventions: false,
         }
     }
 }
@@ -358,6 +377,7 @@ fn rate_above(v: &[f32], tau: f32) -> f64 {
 pub fn ensure_bundle(
     dir: &Path,
     policy: &Policy,
+    interventions: bool,
     kind: crate::BackendKind,
     gpu: &crate::gpu::GpuOptions,
     worker: &crate::worker::WorkerOptions,
@@ -368,10 +388,20 @@ pub fn ensure_bundle(
         let mut w = crate::worker::Worker::spawn(&opts)?;
         let python = crate::worker::resolve_python(opts.python.as_deref())?;
         let mut mk = |spec: EngineSpec, cap: usize| crate::make_backend(kind, spec, cap, gpu);
-        calibrate(&CalibrationConfig::default(), policy, &mut w, &python, &mut mk, dir).map_err(|e| e.context("calibrating the missing bundle"))?;
+        let cfg = CalibrationConfig { interventions, ..CalibrationConfig::default() };
+        calibrate(&cfg, policy, &mut w, &python, &mut mk, dir).map_err(|e| e.context("calibrating the missing bundle"))?;
         w.close()?;
     }
-    load_bundle(dir, policy.mlp.layers[0].inputs, policy.mlp.layers.last().map_or(0, |l| l.outputs), Some(&policy.sha256))
+    let b = load_bundle(dir, policy.mlp.layers[0].inputs, policy.mlp.layers.last().map_or(0, |l| l.outputs), Some(&policy.sha256))?;
+    if b.manifest.config.interventions != interventions {
+        let (want, got) = if interventions { ("intervention-aware", "without interventions") } else { ("without interventions", "intervention-aware") };
+        return Err(TriageError::Config(format!(
+            "the experiment wants a bundle calibrated {want}, and {} was calibrated {got}: name another --bundle, or set calibration = {:?} in the experiment file",
+            dir.display(),
+            if b.manifest.config.interventions { "aware" } else { "paper" }
+        )));
+    }
+    Ok(b)
 }
 
 /// Runs a whole calibration and writes the bundle to `out`.
@@ -391,10 +421,12 @@ pub fn calibrate(
 
     // 1. nominal data
     let episodes = cfg.transitions.div_ceil(cfg.steps);
-    eprintln!("calibrate: collecting {} nominal transitions ({episodes} episodes of {} steps on {} environments)", cfg.transitions, cfg.steps, cfg.envs);
+    let how = if cfg.interventions { ", dampened at random onsets and durations" } else { "" };
+    eprintln!("calibrate: collecting {} nominal transitions ({episodes} episodes of {} steps on {} environments{how})", cfg.transitions, cfg.steps, cfg.envs);
     let mut pb = make_backend(EngineSpec::policy_only(policy.mlp.clone()), cfg.envs)?;
     let t0 = std::time::Instant::now();
-    let mut rec = Recorder { backend: pb.as_mut(), data: CalData::default(), prev_obs: vec![], prev_act: vec![], prev_valid: vec![] };
+    let schedule = cfg.interventions.then(|| crate::method::InterventionSchedule::new(cfg.seed ^ 0xDA4E, &crate::method::INTERVENTION_ALPHAS));
+    let mut rec = Recorder { backend: pb.as_mut(), schedule, data: CalData::default(), prev_obs: vec![], prev_act: vec![], prev_valid: vec![] };
     let nominal = Condition::parse("nominal")?;
     run_episodes(physics, &mut rec, &nominal, episodes, cfg.envs, cfg.steps, cfg.seed, |d, t| {
         let secs = t0.elapsed().as_secs_f64();
@@ -501,7 +533,14 @@ pub fn calibrate(
     let q95_epis_offline = aleatoric::quantile(&epis_held, 0.95)?;
     eprintln!("calibrate: runtime calibration, {} nominal closed-loop steps on {} environments", cfg.runtime_steps, cfg.envs);
     let t2 = std::time::Instant::now();
-    let mut ctl = TriageController::new(b.as_mut(), Gates::vanilla(), crate::method::Recovery::Oracle { samples: 5 });
+    let mut ctl = if cfg.interventions {
+        // the gates never fire; the schedule holds the dampening gate on in its stretches
+        let mut c = TriageController::new(b.as_mut(), Gates { alpha: 0.3, ..Gates::vanilla() }, crate::method::Recovery::Oracle { samples: 5 });
+        c.schedule = Some(crate::method::InterventionSchedule::new(cfg.seed ^ 0x0E71, &[0.3]));
+        c
+    } else {
+        TriageController::new(b.as_mut(), Gates::vanilla(), crate::method::Recovery::Oracle { samples: 5 })
+    };
     run_episodes(physics, &mut ctl, &nominal, cfg.envs, cfg.envs, cfg.runtime_steps, cfg.seed.wrapping_add(1 << 20), |_, _| {})?;
     seconds.insert("runtime".into(), t2.elapsed().as_secs_f64());
     let rec = ctl.record;
@@ -685,4 +724,9 @@ pub fn describe(dir: &Path, b: &Bundle) -> String {
 /// Where `triage evaluate` looks for a bundle by default.
 pub fn default_bundle_dir() -> PathBuf {
     PathBuf::from("experiments/bundles/default")
+}
+
+/// Where `triage evaluate` finds the intervention-aware bundle (`calibration = "aware"`).
+pub fn aware_bundle_dir() -> PathBuf {
+    PathBuf::from("experiments/bundles/aware")
 }

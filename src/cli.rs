@@ -77,6 +77,12 @@ pub(crate) enum Cmd {
         /// Train on clean inputs only (no noise augmentation), for comparisons.
         #[arg(long, default_value_t = false)]
         no_augmentation: bool,
+        /// Intervention-aware calibration: the data collection dampens at random onsets and
+        /// durations (alphas 0.15, 0.3, 0.5; a stretch every 40 steps on average, 1 to 40 steps
+        /// long), and so do the runtime threshold's rollouts (alpha 0.3). Write it to
+        /// experiments/bundles/aware for experiments with `calibration = "aware"`.
+        #[arg(long, default_value_t = false)]
+        interventions: bool,
         /// Scoring backend: cpu, gpu, or auto (the GPU when a hardware adapter exists).
         #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
         backend: BackendKind,
@@ -93,9 +99,11 @@ pub(crate) enum Cmd {
         /// Experiment file.
         #[arg(long, default_value = "experiments/table1.toml")]
         experiment: PathBuf,
-        /// Calibration bundle (created with default settings if missing).
-        #[arg(long, default_value_os_t = triage::calibration::default_bundle_dir())]
-        bundle: PathBuf,
+        /// Calibration bundle, created with the defaults of `triage calibrate` if missing
+        /// [default: experiments/bundles/default; experiments/bundles/aware, intervention-aware,
+        /// for an experiment with calibration = "aware"].
+        #[arg(long)]
+        bundle: Option<PathBuf>,
         /// Policy weights; the manifest (.json) must sit beside them.
         #[arg(long, default_value_os_t = triage::policy::default_path())]
         policy: PathBuf,

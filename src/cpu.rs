@@ -263,9 +263,11 @@ impl ScoringBackend for CpuBackend {
         }
         let g = input.gates;
         self.used.resize(n * od, 0.0);
+        use crate::method::{gate_with_hold, BLOCK_DAMPEN, BLOCK_RECOVER, HOLD_DAMPEN, HOLD_RECOVER};
         for i in 0..n {
-            let r = g.recover.fires(out.alea[i], out.epis[i], g.tau_alea, g.tau_epis);
-            let d = g.dampen.fires(out.alea[i], out.epis[i], g.tau_alea, g.tau_epis);
+            let h = input.hold.get(i).copied().unwrap_or(0);
+            let r = gate_with_hold(g.recover.fires(out.alea[i], out.epis[i], g.tau_alea, g.tau_epis), h, HOLD_RECOVER, BLOCK_RECOVER);
+            let d = gate_with_hold(g.dampen.fires(out.alea[i], out.epis[i], g.tau_alea, g.tau_epis), h, HOLD_DAMPEN, BLOCK_DAMPEN);
             out.recovered[i] = r;
             out.dampened[i] = d;
             let src = if r { input.obs_recovered } else { input.obs_raw };

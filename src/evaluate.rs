@@ -45,6 +45,39 @@ pub struct Experiment {
     /// Episodes whose cube height trajectory is kept per cell.
     #[serde(default = "d_traj")]
     pub trajectories: usize,
+    /// The method's variants to compare ([`crate::method::VARIANT_PARTS`]); each is its own set
+    /// of cells.
+    #[serde(default = "d_variants")]
+    pub variants: Vec<String>,
+    /// Gate hysteresis (variants with `hysteresis`): the least steps a gate stays on ...
+    #[serde(default = "d_dwell")]
+    pub dwell: u32,
+    /// ... the steps below the threshold that turn it off ...
+    #[serde(default = "d_release")]
+    pub release: u32,
+    /// ... and the steps it then stays off.
+    #[serde(default = "d_refractory")]
+    pub refractory: u32,
+    /// The bundle: `paper` (calibrated on the policy's own nominal actions,
+    /// experiments/bundles/default) or `aware` (with interventions, experiments/bundles/aware).
+    #[serde(default = "d_calibration")]
+    pub calibration: String,
+}
+
+fn d_variants() -> Vec<String> {
+    vec!["paper".into()]
+}
+fn d_dwell() -> u32 {
+    10
+}
+fn d_release() -> u32 {
+    5
+}
+fn d_refractory() -> u32 {
+    2
+}
+fn d_calibration() -> String {
+    "paper".into()
 }
 
 fn d_episodes() -> usize {
@@ -98,6 +131,16 @@ pub const EXPERIMENT_KEYS: &str = "Experiment file keys (TOML), with the default
   recovery = \"oracle\"         oracle (n fresh sensor samples) or filter (raw observations only)
   recovery_samples = 5        n of the oracle recovery
   offline_threshold = false   the offline epistemic threshold instead of the runtime one
+  variants = [\"paper\"]        the method's variants, each its own set of cells: paper, or parts
+                              joined with '+': hysteresis (a gate stays on >= dwell steps, turns
+                              off after release steps below its threshold, then stays off for
+                              refractory steps), floor (an oracle: the epistemic threshold raised
+                              by the sensor's noise floor)
+  dwell = 10                  hysteresis: the least steps a gate stays on
+  release = 5                 hysteresis: steps below the threshold that turn a gate off
+  refractory = 2              hysteresis: steps a gate then stays off (its own switch's transient)
+  calibration = \"paper\"       the bundle: paper (the policy's nominal actions) or aware (with
+                              dampening at random onsets and durations, experiments/bundles/aware)
   trajectories = 4            episodes whose cube height trajectory each cell keeps";
 
 /// An experiment's name names its results folder: a plain name of letters, digits, `-` and
@@ -171,16 +214,36 @@ impl Experiment {
             Condition::parse(c).map_err(|e| e.context(&format!("conditions: {c:?}")))?;
         }
         crate::method::Recovery::parse(&self.recovery, self.recovery_samples)?;
+        if self.variants.is_empty() {
+            return bad("variants", "[]".into(), "must list at least one (paper is the design's form)");
+        }
+        if let Some(v) = twice(self.variants.clone()) {
+            return bad("variants", format!("{:?}", self.variants), &format!("{v} is listed twice"));
+        }
+        for v in &self.variants {
+            crate::method::Variant::parse(v, self.dwell, self.release, self.refractory).map_err(|e| e.context(&format!("variants: {v:?}")))?;
+        }
+        if !["paper", "aware"].contains(&self.calibration.as_str()) {
+            return bad("calibration", format!("{:?}", self.calibration), "must be paper or aware");
+        }
         Ok(())
     }
 
-    /// Every cell in a fixed order.
+    /// The parsed variants, in the file's order (checked by `validate`).
+    pub fn variants(&self) -> Result<Vec<crate::method::Variant>> {
+        self.variants.iter().map(|v| crate::method::Variant::parse(v, self.dwell, self.release, self.refractory)).collect()
+    }
+
+    /// Every cell in a fixed order. A variant other than the paper's form runs only the methods
+    /// whose gates read a score (Total-U, Decomposed): the others' cells would be the paper's.
     pub fn cells(&self) -> Vec<CellKey> {
         let mut v = Vec::new();
-        for &alpha in &self.alphas {
-            for c in &self.conditions {
-                for &m in &self.methods {
-                    v.push(CellKey { method: m, condition: c.clone(), alpha });
+        for variant in &self.variants {
+            for &alpha in &self.alphas {
+                for c in &self.conditions {
+                    for &m in self.methods.iter().filter(|m| variant == "paper" || m.reads_scores()) {
+                        v.push(CellKey { variant: variant.clone(), method: m, condition: c.clone(), alpha });
+                    }
                 }
             }
         }
@@ -191,14 +254,28 @@ impl Experiment {
 /// One cell's identity.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CellKey {
+    /// The method's variant (`paper`: the design's form).
+    #[serde(default = "d_variant")]
+    pub variant: String,
     pub method: Method,
     pub condition: String,
     pub alpha: f32,
 }
 
+fn d_variant() -> String {
+    "paper".into()
+}
+
 impl CellKey {
+    /// `<method>__<condition>__a<alpha>.json` for the paper's form, prefixed by
+    /// `<variant>__` for the others.
     pub fn file_name(&self) -> String {
-        format!("{}__{}__a{:.2}.json", self.method.key(), self.condition, self.alpha)
+        let base = format!("{}__{}__a{:.2}.json", self.method.key(), self.condition, self.alpha);
+        if self.variant == "paper" {
+            base
+        } else {
+            format!("{}__{base}", self.variant)
+        }
     }
 }
 
@@ -229,6 +306,21 @@ pub struct Cell {
     pub env_steps_per_s: f64,
     pub tau_alea: f32,
     pub tau_epis: f32,
+    /// Each episode's result in episode order (`1` success, `0` failure, `x` invalid); the
+    /// methods of one condition ran the same episodes, so their strings pair up
+    /// ([`crate::report::paired`]).
+    #[serde(default)]
+    pub per_episode: String,
+    /// Steps (t >= 2) right after the dampening gate switched at t - 1, and the share of them
+    /// on which epis exceeded tau_epis; the same for the other steps.
+    #[serde(default)]
+    pub after_switch_steps: usize,
+    #[serde(default)]
+    pub epis_rate_after_switch: f64,
+    #[serde(default)]
+    pub no_switch_steps: usize,
+    #[serde(default)]
+    pub epis_rate_no_switch: f64,
 }
 
 /// Histogram bins: log10 from -3 to 2 in 25 bins for both scores.
@@ -267,6 +359,21 @@ pub fn pearson(m: &[f64; 6]) -> f64 {
     cov / (vx * vy).sqrt()
 }
 
+/// The `floor` variant's epistemic threshold for a method under a condition: tau_epis with the
+/// sensor's noise floor over G taken out ([`crate::method::noise_floor`]). The previous used
+/// observation counts as recovered (1/n of the variance) where the method can recover with the
+/// oracle, as raw otherwise.
+fn floor_tau(spec: &crate::model::EngineSpec, cond: &Condition, method: Method, recovery: crate::method::Recovery, tau_epis: f32) -> f32 {
+    let sigma = cond.sensor(spec.obs_dim).sigma;
+    let g_obs: Vec<usize> = spec.reliable.iter().map(|&g| spec.obs_model.active[g]).collect();
+    let prev_share = match (method.gates(0.0, 0.0, 0.0).recover, recovery) {
+        (crate::method::GateRule::Never, _) => 1.0,
+        (_, crate::method::Recovery::Oracle { samples }) => 1.0 / samples as f32,
+        (_, crate::method::Recovery::Filter { .. }) => 1.0,
+    };
+    crate::method::floor_threshold(tau_epis, crate::method::noise_floor(&sigma, &g_obs, prev_share))
+}
+
 /// Runs one cell.
 #[allow(clippy::too_many_arguments)]
 pub fn run_cell(
@@ -279,9 +386,18 @@ pub fn run_cell(
     progress: impl FnMut(usize, usize),
 ) -> Result<Cell> {
     let cond = Condition::parse(&key.condition)?;
-    let gates = key.method.gates(tau_alea, tau_epis, key.alpha);
+    let variant = crate::method::Variant::parse(&key.variant, exp.dwell, exp.release, exp.refractory)?;
     let recovery = crate::method::Recovery::parse(&exp.recovery, exp.recovery_samples)?;
-    let mut ctls: Vec<TriageController<'_>> = backends.iter_mut().map(|b| TriageController::new(&mut **b, gates, recovery)).collect();
+    let tau_epis = if variant.floor { floor_tau(backends[0].spec(), &cond, key.method, recovery, tau_epis) } else { tau_epis };
+    let gates = key.method.gates(tau_alea, tau_epis, key.alpha);
+    let mut ctls: Vec<TriageController<'_>> = backends
+        .iter_mut()
+        .map(|b| {
+            let mut c = TriageController::new(&mut **b, gates, recovery);
+            c.hysteresis = variant.hysteresis;
+            c
+        })
+        .collect();
     ctls[0].keep_heights = exp.trajectories;
     let mut refs: Vec<&mut dyn crate::rollout::Controller> = ctls.iter_mut().map(|c| c as &mut dyn crate::rollout::Controller).collect();
     let o = run_episodes_grouped(physics, &mut refs, &cond, exp.episodes, exp.envs, exp.steps, exp.seed, progress)?;
@@ -318,6 +434,11 @@ pub fn run_cell(
         env_steps_per_s: o.env_steps_per_s,
         tau_alea,
         tau_epis,
+        per_episode: o.per_episode,
+        after_switch_steps: r.after_switch,
+        epis_rate_after_switch: r.after_switch_fired as f64 / r.after_switch.max(1) as f64,
+        no_switch_steps: r.no_switch,
+        epis_rate_no_switch: r.no_switch_fired as f64 / r.no_switch.max(1) as f64,
     })
 }
 
@@ -427,7 +548,7 @@ pub fn run_experiment(
     };
     let t0 = std::time::Instant::now();
     for (i, k) in keys.iter().enumerate() {
-        let what = format!("cell {}/{} {} / {} / alpha {}", i + 1, keys.len(), k.method.key(), k.condition, k.alpha);
+        let what = format!("cell {}/{} {} / {} / {} / alpha {}", i + 1, keys.len(), k.variant, k.method.key(), k.condition, k.alpha);
         let path = cdir.join(k.file_name());
         if opts.resume && path.exists() {
             eprintln!("  {what}: finished earlier, kept");
@@ -559,6 +680,11 @@ mod tests {
             ("recovery_samples = 0", "recovery_samples = 0: must be at least 1"),
             ("steps = 1", "steps = 1: must be at least 2"),
             ("seed = 9007199254740992", "seed = 9007199254740992: must be at most 9007199254740991"),
+            ("variants = []", "variants = []: must list at least one"),
+            ("variants = [\"paper\", \"paper\"]", "paper is listed twice"),
+            ("variants = [\"hysterisis\"]", "unknown variant part 'hysterisis'"),
+            ("variants = [\"hysteresis\"]\ndwell = 0", "dwell >= 1"),
+            ("calibration = \"aware2\"", "calibration = \"aware2\": must be paper or aware"),
             ("m_a = 0.0", "m_a = 0: must be a finite number above 0"),
             ("m_e = -1.0", "m_e = -1: must be a finite number above 0"),
             ("alphas = [0.3, 1.0]", "alphas = [0.3, 1.0]: 1 is outside [0, 1)"),
@@ -605,6 +731,11 @@ mod tests {
         assert_eq!(value("recovery_samples"), e.recovery_samples.to_string());
         assert_eq!(value("offline_threshold"), e.offline_threshold.to_string());
         assert_eq!(value("trajectories"), e.trajectories.to_string());
+        assert_eq!(value("variants"), format!("{:?}", e.variants));
+        assert_eq!(value("dwell"), e.dwell.to_string());
+        assert_eq!(value("release"), e.release.to_string());
+        assert_eq!(value("refractory"), e.refractory.to_string());
+        assert_eq!(value("calibration"), format!("{:?}", e.calibration));
     }
 
     use super::*;

@@ -276,6 +276,7 @@ fn run() -> Result<()> {
             lr,
             patience,
             no_augmentation,
+            interventions,
             backend,
             worker,
             gpu,
@@ -306,6 +307,7 @@ fn run() -> Result<()> {
                     seed,
                     augmentation: !no_augmentation,
                 },
+                interventions,
             };
             let mut w = Worker::spawn(&worker.options(PhysicsKind::Mujoco, pol.action_mode())).context("starting the worker")?;
             let python = triage::worker::resolve_python(worker.python.as_deref())?;
@@ -340,7 +342,9 @@ fn run() -> Result<()> {
             let places = place.placements()?;
             let pol = load_policy(&policy)?;
             let wopts = worker.options(physics, pol.action_mode());
-            let b = triage::calibration::ensure_bundle(&bundle, &pol, backend, &gpu.options(), &wopts)
+            let aware = exp.calibration == "aware";
+            let bundle = bundle.unwrap_or_else(|| if aware { triage::calibration::aware_bundle_dir() } else { triage::calibration::default_bundle_dir() });
+            let b = triage::calibration::ensure_bundle(&bundle, &pol, aware, backend, &gpu.options(), &wopts)
                 .with_context(|| format!("the bundle {}", bundle.display()))?;
             let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), exp.envs, &gpu.options(), &wopts)
                 .context("creating the groups' backends and workers")?;

@@ -10,8 +10,94 @@ fn pct(x: f64) -> String {
     format!("{:.1}", 100.0 * x)
 }
 
-fn find<'a>(cells: &'a [Cell], m: Method, c: &str, alpha: f32) -> Option<&'a Cell> {
-    cells.iter().find(|x| x.key.method == m && x.key.condition == c && (x.key.alpha - alpha).abs() < 1e-6)
+fn find<'a>(cells: &'a [Cell], v: &str, m: Method, c: &str, alpha: f32) -> Option<&'a Cell> {
+    cells.iter().find(|x| x.key.variant == v && x.key.method == m && x.key.condition == c && (x.key.alpha - alpha).abs() < 1e-6)
+}
+
+/// A table row's name: the method's, with the variant's where it is not the paper's form.
+fn row_label(variant: &str, m: Method) -> String {
+    if variant == "paper" {
+        m.label().to_string()
+    } else {
+        format!("{} ({variant})", m.label())
+    }
+}
+
+/// A paired comparison of two methods over the same episodes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Paired {
+    /// Episodes valid in both.
+    pub n: usize,
+    /// Success rate of the first minus the second's.
+    pub diff: f64,
+    /// Newcombe's 95% interval for a difference of paired proportions (his method 10: the
+    /// two Wilson intervals combined with the pairs' phi correlation).
+    pub ci95: (f64, f64),
+    /// McNemar's exact two-sided p-value on the discordant pairs.
+    pub p_value: f64,
+}
+
+/// The paired comparison of two per-episode strings (`1` success, `0` failure, `x` invalid:
+/// dropped with its partner); None where the strings do not pair up (other lengths or none).
+pub fn paired(first: &str, second: &str) -> Option<Paired> {
+    if first.len() != second.len() || first.is_empty() {
+        return None;
+    }
+    let (mut a, mut b, mut c, mut d) = (0usize, 0usize, 0usize, 0usize);
+    for (x, y) in first.bytes().zip(second.bytes()) {
+        match (x, y) {
+            (b'1', b'1') => a += 1,
+            (b'1', b'0') => b += 1,
+            (b'0', b'1') => c += 1,
+            (b'0', b'0') => d += 1,
+            _ => {}
+        }
+    }
+    let n = a + b + c + d;
+    if n == 0 {
+        return None;
+    }
+    let nf = n as f64;
+    let (p1, p2) = ((a + b) as f64 / nf, (a + c) as f64 / nf);
+    let (l1, u1) = crate::sensor::wilson95(a + b, n);
+    let (l2, u2) = crate::sensor::wilson95(a + c, n);
+    let den = ((a + b) as f64 * (c + d) as f64 * (a + c) as f64 * (b + d) as f64).sqrt();
+    let phi = if den > 0.0 { (a as f64 * d as f64 - b as f64 * c as f64) / den } else { 0.0 };
+    let diff = p1 - p2;
+    let lo = diff - ((p1 - l1).powi(2) - 2.0 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2).powi(2)).max(0.0).sqrt();
+    let hi = diff + ((u1 - p1).powi(2) - 2.0 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2).powi(2)).max(0.0).sqrt();
+    Some(Paired { n, diff, ci95: (lo.max(-1.0), hi.min(1.0)), p_value: mcnemar_exact(b, c) })
+}
+
+/// Two-sided exact McNemar p-value: the binomial(b + c, 1/2) tail at min(b, c), doubled.
+pub fn mcnemar_exact(b: usize, c: usize) -> f64 {
+    let m = b + c;
+    if m == 0 {
+        return 1.0;
+    }
+    let k = b.min(c);
+    // log C(m, i) - m log 2, summed from i = 0 to k
+    let mut log_c = 0.0f64;
+    let mut tail = 0.0f64;
+    for i in 0..=k {
+        if i > 0 {
+            log_c += ((m - i + 1) as f64).ln() - (i as f64).ln();
+        }
+        tail += (log_c - m as f64 * std::f64::consts::LN_2).exp();
+    }
+    (2.0 * tail).min(1.0)
+}
+
+/// The paired comparison of cell `c` against method `m`'s cell of the same condition and alpha:
+/// of the same variant, else the paper's form (Vanilla reads no score: its cells are the same
+/// in every variant).
+fn paired_with(cells: &[Cell], c: &Cell, m: Method) -> Option<Paired> {
+    let other = find(cells, &c.key.variant, m, &c.key.condition, c.key.alpha).or_else(|| find(cells, "paper", m, &c.key.condition, c.key.alpha))?;
+    paired(&c.per_episode, &other.per_episode)
+}
+
+fn signed_pp(p: &Paired) -> String {
+    format!("{:+.1} [{:+.1}, {:+.1}]", 100.0 * p.diff, 100.0 * p.ci95.0, 100.0 * p.ci95.1)
 }
 
 /// Pooled Pearson r over the cells matching `pred`.
@@ -33,13 +119,15 @@ fn method_table(s: &mut String, exp: &Experiment, cells: &[Cell], alpha: f32, ti
         let _ = write!(s, " {c} |");
     }
     let _ = writeln!(s, "\n|---|{}", "---:|".repeat(exp.conditions.len()));
-    for &m in &exp.methods {
-        let _ = write!(s, "| {} |", m.label());
-        for c in &exp.conditions {
-            let v = find(cells, m, c, alpha).map(&value).unwrap_or_else(|| absent.to_string());
-            let _ = write!(s, " {v} |");
+    for variant in &exp.variants {
+        for &m in exp.methods.iter().filter(|m| variant == "paper" || m.reads_scores()) {
+            let _ = write!(s, "| {} |", row_label(variant, m));
+            for c in &exp.conditions {
+                let v = find(cells, variant, m, c, alpha).map(&value).unwrap_or_else(|| absent.to_string());
+                let _ = write!(s, " {v} |");
+            }
+            let _ = writeln!(s);
         }
-        let _ = writeln!(s);
     }
 }
 
@@ -59,6 +147,28 @@ pub fn summary(exp: &Experiment, cells: &[Cell], machine: &str) -> String {
         let rates = |x: &Cell| format!("{} / {} / {} / {}", pct(x.alea_trigger_rate), pct(x.epis_trigger_rate), pct(x.recovery_rate), pct(x.dampening_rate));
         let title = format!("\n## Trigger rates (% of steps), alpha = {alpha}: alea > tau_alea / epis > tau_epis / recovery applied / dampening applied\n");
         method_table(&mut s, exp, cells, alpha, &title, "", rates);
+        for base in [Method::Vanilla, Method::TotalU] {
+            if !exp.methods.contains(&base) {
+                continue;
+            }
+            let title = format!(
+                "\n## Paired difference to {} (percentage points), alpha = {alpha}: the same episodes (initial states, targets, sensor noise), with 95% Newcombe intervals\n",
+                base.label()
+            );
+            let diff = |x: &Cell| paired_with(cells, x, base).map(|p| signed_pp(&p)).unwrap_or_default();
+            method_table(&mut s, exp, cells, alpha, &title, "", diff);
+        }
+        let title = format!(
+            "\n## Does the dampening gate feed itself? P(epis > tau_epis at t | the gate switched at t-1) against P(... | it did not), %, alpha = {alpha}\n"
+        );
+        let feed = |x: &Cell| {
+            if x.after_switch_steps == 0 {
+                format!("- / {}", pct(x.epis_rate_no_switch))
+            } else {
+                format!("{} / {}", pct(x.epis_rate_after_switch), pct(x.epis_rate_no_switch))
+            }
+        };
+        method_table(&mut s, exp, cells, alpha, &title, "", feed);
     }
     // episodes the simulator could not carry on: left out of the success rates, and said here
     let invalid: Vec<&Cell> = cells.iter().filter(|c| c.invalid > 0).collect();
@@ -69,12 +179,20 @@ pub fn summary(exp: &Experiment, cells: &[Cell], machine: &str) -> String {
             let _ = writeln!(s, "| {} | {} | {} | {} of {} |", c.key.method.label(), c.key.condition, c.key.alpha, c.invalid, c.episodes);
         }
     }
-    let _ = writeln!(s, "\n## Pearson r between sigma_alea and sigma_epis (all steps t >= 1)\n");
-    let _ = writeln!(s, "| condition | r |\n|---|---:|");
+    let _ = writeln!(s, "\n## Pearson r between sigma_alea and sigma_epis (all steps t >= 1), per variant\n");
+    let _ = writeln!(s, "| condition |{}\n|---|{}", exp.variants.iter().map(|v| format!(" {v} |")).collect::<String>(), "---:|".repeat(exp.variants.len()));
     for c in &exp.conditions {
-        let _ = writeln!(s, "| {c} | {:.3} |", pooled_r(cells, |x| &x.key.condition == c));
+        let _ = write!(s, "| {c} |");
+        for v in &exp.variants {
+            let _ = write!(s, " {:.3} |", pooled_r(cells, |x| &x.key.condition == c && &x.key.variant == v));
+        }
+        let _ = writeln!(s);
     }
-    let _ = writeln!(s, "| overall | {:.3} |", pooled_r(cells, |_| true));
+    let _ = write!(s, "| overall |");
+    for v in &exp.variants {
+        let _ = write!(s, " {:.3} |", pooled_r(cells, |x| &x.key.variant == v));
+    }
+    let _ = writeln!(s);
     let total: f64 = cells.iter().map(|c| c.wall_s).sum();
     let steps: f64 = cells.iter().map(|c| (c.episodes * exp.steps) as f64).sum();
     let _ = writeln!(s, "\nWall time of the cells: {:.0} s; {:.0} environment steps per second overall.", total, steps / total.max(1e-9));
@@ -86,11 +204,21 @@ pub fn summary(exp: &Experiment, cells: &[Cell], machine: &str) -> String {
 
 /// One row per cell.
 pub fn csv(cells: &[Cell]) -> String {
-    let mut s = String::from("method,condition,alpha,episodes,successes,invalid,success_rate,ci_low,ci_high,alea_trigger_rate,epis_trigger_rate,recovery_rate,dampening_rate,pearson_r,wall_s,env_steps_per_s,tau_alea,tau_epis\n");
+    let mut s = String::from("variant,method,condition,alpha,episodes,successes,invalid,success_rate,ci_low,ci_high,alea_trigger_rate,epis_trigger_rate,recovery_rate,dampening_rate,pearson_r,wall_s,env_steps_per_s,tau_alea,tau_epis,diff_vanilla,diff_vanilla_low,diff_vanilla_high,p_vanilla,diff_total_u,diff_total_u_low,diff_total_u_high,p_total_u,after_switch_steps,epis_rate_after_switch,epis_rate_no_switch\n");
     for c in cells {
+        let mut pairs = String::new();
+        for base in [Method::Vanilla, Method::TotalU] {
+            match paired_with(cells, c, base) {
+                Some(p) => {
+                    let _ = write!(pairs, ",{:.6},{:.6},{:.6},{:.6}", p.diff, p.ci95.0, p.ci95.1, p.p_value);
+                }
+                None => pairs.push_str(",,,,"),
+            }
+        }
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.2},{:.1},{:.6},{:.6}",
+            "{},{},{},{},{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.2},{:.1},{:.6},{:.6}{},{},{:.6},{:.6}",
+            c.key.variant,
             c.key.method.key(),
             c.key.condition,
             c.key.alpha,
@@ -108,7 +236,11 @@ pub fn csv(cells: &[Cell]) -> String {
             c.wall_s,
             c.env_steps_per_s,
             c.tau_alea,
-            c.tau_epis
+            c.tau_epis,
+            pairs,
+            c.after_switch_steps,
+            c.epis_rate_after_switch,
+            c.epis_rate_no_switch
         );
     }
     s
@@ -153,8 +285,8 @@ fn axes(s: &mut String, x0: f64, y0: f64, w: f64, h: f64, ymax: f64, ylabel: &st
     let _ = writeln!(s, "<text transform=\"translate(14,{}) rotate(-90)\" text-anchor=\"middle\">{ylabel}</text>", y0 - h / 2.0);
 }
 
-/// Trigger rates per condition (alea and epis, of the Decomposed method, or the first method),
-/// with binomial 95% error bars over steps.
+/// Trigger rates per condition (alea and epis, of the Decomposed method, or the first method, in
+/// the experiment's first variant), with binomial 95% error bars over steps.
 pub fn trigger_plot(exp: &Experiment, cells: &[Cell]) -> String {
     let alpha = exp.alphas[0];
     let m = if exp.methods.contains(&Method::Decomposed) { Method::Decomposed } else { exp.methods[0] };
@@ -164,7 +296,7 @@ pub fn trigger_plot(exp: &Experiment, cells: &[Cell]) -> String {
     axes(&mut s, x0, y0, pw, ph, 1.0, "share of steps");
     let slot = pw / exp.conditions.len() as f64;
     for (i, c) in exp.conditions.iter().enumerate() {
-        let Some(x) = find(cells, m, c, alpha) else { continue };
+        let Some(x) = find(cells, &exp.variants[0], m, c, alpha) else { continue };
         for (j, (rate, color, name)) in [(x.alea_trigger_rate, COLORS[0], "alea"), (x.epis_trigger_rate, COLORS[1], "epis")].into_iter().enumerate() {
             let n = x.steps_recorded.max(1);
             let (lo, hi) = crate::sensor::wilson95((rate * n as f64).round() as usize, n);
@@ -216,7 +348,7 @@ pub fn height_plot(exp: &Experiment, cells: &[Cell], condition: &str) -> String 
         y0 - ph * 0.2 / ymax
     );
     for (k, &m) in exp.methods.iter().enumerate() {
-        let Some(x) = find(cells, m, condition, alpha) else { continue };
+        let Some(x) = find(cells, &exp.variants[0], m, condition, alpha) else { continue };
         let Some(traj) = x.heights.first() else { continue };
         let pts: Vec<String> = traj
             .iter()
@@ -289,19 +421,21 @@ pub fn alpha_plot(exp: &Experiment, cells: &[Cell]) -> String {
     axes(&mut s, x0, y0, pw, ph, 1.0, "success rate");
     let amax = exp.alphas.iter().cloned().fold(0.0f32, f32::max).max(1e-3) as f64;
     let mut k = 0;
-    for &m in &exp.methods {
-        for c in &exp.conditions {
-            let pts: Vec<String> = exp
-                .alphas
-                .iter()
-                .filter_map(|&a| find(cells, m, c, a).map(|x| format!("{:.1},{:.1}", x0 + pw * a as f64 / amax, y0 - ph * x.success_rate)))
-                .collect();
-            if pts.is_empty() {
-                continue;
+    for v in &exp.variants {
+        for &m in &exp.methods {
+            for c in &exp.conditions {
+                let pts: Vec<String> = exp
+                    .alphas
+                    .iter()
+                    .filter_map(|&a| find(cells, v, m, c, a).map(|x| format!("{:.1},{:.1}", x0 + pw * a as f64 / amax, y0 - ph * x.success_rate)))
+                    .collect();
+                if pts.is_empty() {
+                    continue;
+                }
+                let _ = writeln!(s, "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"2\" points=\"{}\"/>", COLORS[k % 6], pts.join(" "));
+                legend(&mut s, w - 180.0, k, &format!("{} / {c}", row_label(v, m)));
+                k += 1;
             }
-            let _ = writeln!(s, "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"2\" points=\"{}\"/>", COLORS[k % 6], pts.join(" "));
-            legend(&mut s, w - 180.0, k, &format!("{} / {c}", m.label()));
-            k += 1;
         }
     }
     for &a in &exp.alphas {
@@ -426,6 +560,53 @@ pub fn progress_done(line: &str) {
         eprintln!("{line}");
     }
     *LAST_PROGRESS.lock().unwrap_or_else(|p| p.into_inner()) = None;
+}
+
+#[cfg(test)]
+mod paired_tests {
+    use super::{mcnemar_exact, paired};
+
+    #[test]
+    fn mcnemar_against_the_binomial_closed_form() {
+        // b = 0, c = 5: 2 x 2^-5; b = c: 1; b = 1, c = 9: 2 x (1 + 10) / 2^10
+        assert!((mcnemar_exact(0, 5) - 0.0625).abs() < 1e-12);
+        assert_eq!(mcnemar_exact(4, 4), 1.0);
+        assert!((mcnemar_exact(1, 9) - 22.0 / 1024.0).abs() < 1e-12);
+        assert!((mcnemar_exact(9, 1) - 22.0 / 1024.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn newcombe_intervals_cover_the_true_paired_difference() {
+        // paired episodes: the same latent draw u decides both methods' success (p1 = 0.80,
+        // p2 = 0.74, strongly correlated pairs); over fresh simulated experiments of 400 pairs,
+        // the 95% interval must cover p1 - p2 about 95% of the time (1500 experiments:
+        // binomial sd 0.6 points)
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(rand::random());
+        let (p1, p2, n, reps) = (0.80f64, 0.74f64, 400usize, 1500usize);
+        let mut covered = 0;
+        for _ in 0..reps {
+            let (mut x, mut y) = (String::new(), String::new());
+            for _ in 0..n {
+                let u: f64 = rng.gen();
+                // a 5% share of the pairs draws independently
+                let v: f64 = if rng.gen::<f64>() < 0.05 { rng.gen() } else { u };
+                x.push(if u < p1 { '1' } else { '0' });
+                y.push(if v < p2 { '1' } else { '0' });
+            }
+            let p = paired(&x, &y).unwrap();
+            // the true difference of this simulation's design: p1 - p2 exactly
+            if p.ci95.0 <= p1 - p2 && p1 - p2 <= p.ci95.1 {
+                covered += 1;
+            }
+        }
+        let rate = covered as f64 / reps as f64;
+        assert!((0.92..=0.985).contains(&rate), "coverage {rate}");
+        // invalid episodes drop with their partner; strings that do not pair up give nothing
+        let p = paired("1x01", "110x").unwrap();
+        assert_eq!((p.n, p.diff), (2, 0.0));
+        assert!(paired("1", "10").is_none());
+    }
 }
 
 #[cfg(test)]

@@ -177,7 +177,7 @@ impl Controller for PolicyOnly<'_> {
         let n = height.len();
         // the fused step with no gate: its policy reads o_used = o_raw, as `policy` would
         noise.offsets(None, &mut self.raw)?;
-        let input = crate::backend::SharedStepInput { n, noise_raw: &self.raw, noise_recovered: &[], has_prev: t > 0, gates: self.gates, staged: false };
+        let input = crate::backend::SharedStepInput { n, noise_raw: &self.raw, noise_recovered: &[], has_prev: t > 0, gates: self.gates, hold: &[], staged: false };
         self.backend.step_shared(&input, &mut self.out)
     }
     fn draw_ahead(&mut self, noise: &mut SensorNoise, physics_on_host_cores: bool) {
@@ -211,6 +211,10 @@ pub struct Outcome {
     /// Seconds of the batches' resets (the worker's reset and the controllers' set-up), which
     /// bare stepping benchmarks leave out of their time.
     pub reset_s: f64,
+    /// Each episode's result, in episode order: `1` success, `0` failure, `x` invalid (a
+    /// non-finite state or action). Episode e of every method of a condition starts from the
+    /// same state and sees the same sensor noise, so two methods' strings pair up.
+    pub per_episode: String,
 }
 
 /// The frozen policy's episodes under `cond`: Vanilla, or Dampen-only at `alpha` > 0 (every
@@ -237,7 +241,8 @@ pub fn run_policy(
 }
 
 /// Runs `episodes` episodes of `steps` control steps in batches of up to `envs`.
-/// Batch b resets with seed `seed + b`; environment i of it draws sensor stream `b * envs + i`.
+/// Batch b resets with seed `seed + b`; environment i of it is episode `b * envs + i`, and draws
+/// that episode's sensor streams of the condition (the same for every method: a paired design).
 #[allow(clippy::too_many_arguments)]
 pub fn run_episodes(
     physics: &mut dyn Physics,
@@ -276,6 +281,7 @@ pub fn run_episodes_grouped(
     let (mut done, mut successes, mut invalid, mut batch) = (0usize, 0usize, 0usize, 0u64);
     let (mut physics_s, mut worker_call_s, mut controller_s, mut ahead_s) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
     let mut reset_s = 0.0f64;
+    let mut per_episode: Vec<u8> = Vec::with_capacity(episodes);
     while done < episodes {
         // one round: up to one batch per group
         let tr = std::time::Instant::now();
@@ -288,9 +294,10 @@ pub fn run_episodes_grouped(
             let mass = vec![cond.mass_scale; n];
             let fric = vec![cond.friction_scale; n];
             let o = physics[g].reset(seed.wrapping_add(batch), &mass, &fric)?;
-            let noise = SensorNoise::new(cond.sensor(od), seed, batch * envs as u64, n);
+            let noise = SensorNoise::new(cond.sensor(od), crate::sensor::stream_seed(seed, &cond.name), batch * envs as u64, n);
             controllers[g].begin(n);
             live.push((g, o, noise, vec![0.0f32; n * ad]));
+            per_episode.resize(done + n, b'0');
             done += n;
             batch += 1;
         }
@@ -324,7 +331,8 @@ pub fn run_episodes_grouped(
                 }
             }
         }
-        for (g, o, _, _) in live.iter_mut() {
+        let mut first = done - live.iter().map(|(_, _, noise, _)| noise.len()).sum::<usize>();
+        for (g, o, noise, _) in live.iter_mut() {
             let tw = std::time::Instant::now();
             *o = physics[*g].recv_step()?;
             worker_call_s += tw.elapsed().as_secs_f64();
@@ -332,6 +340,14 @@ pub fn run_episodes_grouped(
             controllers[*g].end(&o.obs, &o.valid);
             successes += o.success.iter().zip(&o.valid).filter(|(s, v)| **s && **v).count();
             invalid += physics[*g].invalid_count();
+            for (i, (s, v)) in o.success.iter().zip(&o.valid).take(noise.len()).enumerate() {
+                per_episode[first + i] = match (*v, *s) {
+                    (false, _) => b'x',
+                    (true, true) => b'1',
+                    (true, false) => b'0',
+                };
+            }
+            first += noise.len();
         }
         progress(done, episodes);
     }
@@ -352,6 +368,7 @@ pub fn run_episodes_grouped(
         controller_s,
         ahead_s,
         reset_s,
+        per_episode: String::from_utf8(per_episode).expect("ascii"),
     })
 }
 
@@ -365,6 +382,13 @@ pub struct StepRecord {
     pub steps: usize,
     pub recovered: usize,
     pub dampened: usize,
+    /// Steps (t >= 2) right after the dampening gate switched (on to off or off to on at t - 1),
+    /// and of those, the steps whose epis exceeded tau_epis.
+    pub after_switch: usize,
+    pub after_switch_fired: usize,
+    /// The other steps (t >= 2), and of those, the steps whose epis exceeded tau_epis.
+    pub no_switch: usize,
+    pub no_switch_fired: usize,
 }
 
 impl StepRecord {
@@ -378,6 +402,10 @@ impl StepRecord {
             out.steps += r.steps;
             out.recovered += r.recovered;
             out.dampened += r.dampened;
+            out.after_switch += r.after_switch;
+            out.after_switch_fired += r.after_switch_fired;
+            out.no_switch += r.no_switch;
+            out.no_switch_fired += r.no_switch_fired;
         }
         out
     }
@@ -388,6 +416,11 @@ pub struct TriageController<'a> {
     pub backend: &'a mut dyn ScoringBackend,
     pub gates: crate::method::Gates,
     pub recovery: Recovery,
+    /// Gate hysteresis (None: the paper's gates, which read the step's scores only).
+    pub hysteresis: Option<crate::method::Hysteresis>,
+    /// Dampening at random onsets and durations, held on whatever the gates say (the
+    /// intervention-aware calibration's runtime rollouts; the stretches' alpha is the gates').
+    pub schedule: Option<crate::method::InterventionSchedule>,
     pub record: StepRecord,
     /// Take each step's sensor draws while the physics runs (same bits; see
     /// [`Controller::draw_ahead`]); None: only where the physics is off the host's cores.
@@ -417,6 +450,12 @@ pub struct TriageController<'a> {
     /// The next shared step's offsets are made, and on the GPU already.
     prepared: bool,
     staged: bool,
+    /// Per environment, the recovery and dampening gates' memories (hysteresis).
+    memory: Vec<[crate::method::GateMemory; 2]>,
+    /// The step's hold flags (empty without hysteresis).
+    hold: Vec<u8>,
+    /// Per environment, the dampening gate at t - 1 and t - 2.
+    damp_hist: Vec<[bool; 2]>,
 }
 
 impl<'a> TriageController<'a> {
@@ -425,6 +464,8 @@ impl<'a> TriageController<'a> {
             backend,
             gates,
             recovery,
+            hysteresis: None,
+            schedule: None,
             draw_ahead: None,
             record: StepRecord::default(),
             heights: vec![],
@@ -444,6 +485,9 @@ impl<'a> TriageController<'a> {
             on_device: None,
             prepared: false,
             staged: false,
+            memory: vec![],
+            hold: vec![],
+            damp_hist: vec![],
         }
     }
 }
@@ -470,18 +514,67 @@ impl TriageController<'_> {
         self.host_split = self.host_split.zip(self.backend.last_host_split()).map(|(a, b)| a + b);
     }
 
+    /// The hold flags of the coming step from the gates' memories (hysteresis; none without).
+    fn prepare_hold(&mut self, n: usize) {
+        self.hold.clear();
+        if let Some(h) = self.hysteresis {
+            use crate::method::{BLOCK_DAMPEN, BLOCK_RECOVER, HOLD_DAMPEN, HOLD_RECOVER};
+            self.memory.resize(n, Default::default());
+            let bit = |on: bool, b: u8| if on { b } else { 0 };
+            self.hold.extend(self.memory.iter().map(|[r, d]| {
+                bit(h.holds(r), HOLD_RECOVER) | bit(h.blocks(r), BLOCK_RECOVER) | bit(h.holds(d), HOLD_DAMPEN) | bit(h.blocks(d), BLOCK_DAMPEN)
+            }));
+        }
+        if let Some(sch) = self.schedule.as_mut() {
+            self.hold.resize(n, 0);
+            for (h, &k) in self.hold.iter_mut().zip(sch.step()) {
+                if k < 1.0 {
+                    *h |= crate::method::HOLD_DAMPEN;
+                }
+            }
+        }
+    }
+
+    /// The gates' memories after the step just taken: whether each rule fired on the step's
+    /// scores, and whether each gate was on.
+    fn update_memory(&mut self) {
+        if self.hysteresis.is_none() {
+            return;
+        }
+        let g = self.gates;
+        for (i, [r, d]) in self.memory.iter_mut().enumerate() {
+            let (a, e) = (self.out.alea[i], self.out.epis[i]);
+            crate::method::Hysteresis::update(r, g.recover.fires(a, e, g.tau_alea, g.tau_epis), self.out.recovered[i]);
+            crate::method::Hysteresis::update(d, g.dampen.fires(a, e, g.tau_alea, g.tau_epis), self.out.dampened[i]);
+        }
+    }
+
     /// Adds the last step's scores and gates of the valid environments to the record.
     fn keep_record(&mut self, t: usize, valid: &[bool]) {
         let r = &mut self.record;
+        self.damp_hist.resize(valid.len(), [false; 2]);
         for (i, _) in valid.iter().enumerate().filter(|(_, v)| **v) {
             r.alea.push(self.out.alea[i]);
             if t > 0 {
                 r.epis.push(self.out.epis[i]);
                 r.alea_at_epis.push(self.out.alea[i]);
             }
+            if t > 1 {
+                let fired = (self.out.epis[i] > self.gates.tau_epis) as usize;
+                if self.damp_hist[i][0] != self.damp_hist[i][1] {
+                    r.after_switch += 1;
+                    r.after_switch_fired += fired;
+                } else {
+                    r.no_switch += 1;
+                    r.no_switch_fired += fired;
+                }
+            }
             r.steps += 1;
             r.recovered += self.out.recovered[i] as usize;
             r.dampened += self.out.dampened[i] as usize;
+        }
+        for (h, &d) in self.damp_hist.iter_mut().zip(&self.out.dampened) {
+            *h = [d, h[0]];
         }
     }
 }
@@ -491,6 +584,11 @@ impl Controller for TriageController<'_> {
         self.on_device = None;
         self.prepared = false;
         self.staged = false;
+        self.memory = vec![Default::default(); n];
+        self.damp_hist = vec![[false; 2]; n];
+        if let Some(sch) = self.schedule.as_mut() {
+            sch.begin(n);
+        }
         if self.batches == 0 {
             self.heights = vec![Vec::new(); self.keep_heights.min(n)];
         }
@@ -519,6 +617,7 @@ impl Controller for TriageController<'_> {
             self.prev_used = self.raw.clone();
             self.prev_act = vec![0.0; n * ad];
         }
+        self.prepare_hold(n);
         let input = crate::backend::StepInput {
             obs_raw: &self.raw,
             obs_recovered: &self.rec,
@@ -528,10 +627,12 @@ impl Controller for TriageController<'_> {
             // prev_used and prev_act were set from this backend's previous step (below)
             prev_is_last_step: t > 0,
             gates: self.gates,
+            hold: &self.hold,
         };
         let t_score = std::time::Instant::now();
         self.backend.step(&input, &mut self.out)?;
         self.add_step_times(t_score);
+        self.update_memory();
         for i in 0..n {
             let src = if self.out.recovered[i] { &self.rec } else { &self.raw };
             self.prev_used[i * od..(i + 1) * od].copy_from_slice(&src[i * od..(i + 1) * od]);
@@ -556,11 +657,13 @@ impl Controller for TriageController<'_> {
             self.shared_offsets(noise)?;
             self.sensor_s += t_sensor.elapsed().as_secs_f64();
         }
+        self.prepare_hold(n);
         let (raw, rec) = &self.offsets;
-        let input = crate::backend::SharedStepInput { n, noise_raw: raw, noise_recovered: rec, has_prev: t > 0, gates: self.gates, staged };
+        let input = crate::backend::SharedStepInput { n, noise_raw: raw, noise_recovered: rec, has_prev: t > 0, gates: self.gates, hold: &self.hold, staged };
         let t_score = std::time::Instant::now();
         self.backend.step_shared(&input, &mut self.out)?;
         self.add_step_times(t_score);
+        self.update_memory();
         self.keep_record(t, valid);
         Ok(())
     }

@@ -1,5 +1,6 @@
-//! The sensor model: Gaussian noise on chosen observation dims, with its own seeded RNG per
-//! environment so that results do not depend on how environments are batched.
+//! The sensor model: Gaussian noise on chosen observation dims, with seeded RNG streams per
+//! environment so that results do not depend on how environments are batched, and so that every
+//! method of an experiment sees the same noise (common random numbers: a paired design).
 
 use crate::error::{Result, TriageError};
 use rand::SeedableRng;
@@ -83,12 +84,17 @@ impl Draw {
     }
 }
 
-/// One RNG stream per environment. Its draws depend only on the stream, never on the
-/// observation, so they can be taken ahead of time ([`SensorNoise::draw_ahead`]), while the
-/// physics of the step that will use them runs, with the same bits as drawing them on use.
+/// Two RNG streams per environment: one for the corruption, one for the recovery's samples.
+/// The corruption of step t is the t-th draw of its stream whatever the method, so every
+/// method of a condition sees the same raw observations of the same episode (the recovery
+/// draws, which only some methods take, come from the other stream). Draws depend only on the
+/// stream, never on the observation, so they can be taken ahead of time
+/// ([`SensorNoise::draw_ahead`]), while the physics of the step that will use them runs, with
+/// the same bits as drawing them on use.
 pub struct SensorNoise {
     model: SensorModel,
-    rngs: Vec<rand::rngs::StdRng>,
+    corrupt: Vec<rand::rngs::StdRng>,
+    recover: Vec<rand::rngs::StdRng>,
     /// Indices of the dims with sigma > 0.
     noisy: Vec<usize>,
     /// Draws taken ahead, oldest first: per environment, one value per noisy dim.
@@ -97,13 +103,26 @@ pub struct SensorNoise {
 }
 
 impl SensorNoise {
-    /// Streams for `n` environments; stream i depends only on (seed, first + i).
+    /// Streams for `n` environments; environment i's streams depend only on (seed, first + i):
+    /// `first + i` is the episode's index in its condition, `seed` the run's seed mixed with the
+    /// condition ([`stream_seed`]).
     pub fn new(model: SensorModel, seed: u64, first: u64, n: usize) -> Self {
-        let rngs = (0..n as u64)
-            .map(|i| rand::rngs::StdRng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (first + i).wrapping_mul(0xD1B5_4A32_D192_ED03)))
-            .collect();
+        let streams = |salt: u64| -> Vec<rand::rngs::StdRng> {
+            (0..n as u64)
+                .map(|i| rand::rngs::StdRng::seed_from_u64((seed ^ salt).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (first + i).wrapping_mul(0xD1B5_4A32_D192_ED03)))
+                .collect()
+        };
         let noisy = (0..model.sigma.len()).filter(|&j| model.sigma[j] > 0.0).collect();
-        SensorNoise { model, rngs, noisy, ahead: Default::default(), spare: vec![] }
+        SensorNoise { model, corrupt: streams(0), recover: streams(RECOVER_SALT), noisy, ahead: Default::default(), spare: vec![] }
+    }
+
+    /// Environments served.
+    pub fn len(&self) -> usize {
+        self.corrupt.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.corrupt.is_empty()
     }
 
     pub fn model(&self) -> &SensorModel {
@@ -131,9 +150,13 @@ impl SensorNoise {
     fn draw(&mut self, d: Draw) -> Vec<f32> {
         let m = self.noisy.len();
         let mut vals = self.spare.pop().unwrap_or_default();
-        vals.resize(self.rngs.len() * m, 0.0);
+        vals.resize(self.corrupt.len() * m, 0.0);
         let k = d.samples();
-        rows_in_parallel(&mut vals, m, &mut self.rngs, |row, rng| {
+        let rngs = match d {
+            Draw::Corrupt => &mut self.corrupt,
+            Draw::Recover(_) => &mut self.recover,
+        };
+        rows_in_parallel(&mut vals, m, rngs, |row, rng| {
             for v in row.iter_mut() {
                 let mut acc: f32 = StandardNormal.sample(rng);
                 for _ in 1..k {
@@ -171,8 +194,8 @@ impl SensorNoise {
             return Ok(());
         }
         let dim = self.model.sigma.len();
-        if len != self.rngs.len() * dim || out.len() != len {
-            return Err(TriageError::Shape(format!("sensor model for {} environments of {dim} dims got {len} values", self.rngs.len())));
+        if len != self.corrupt.len() * dim || out.len() != len {
+            return Err(TriageError::Shape(format!("sensor model for {} environments of {dim} dims got {len} values", self.corrupt.len())));
         }
         let vals = self.take(d)?;
         // with k = 1 the factor is exactly 1.0, so corrupt's `s * z` keeps its bits
@@ -192,7 +215,7 @@ impl SensorNoise {
     /// dims): for adding on the device, where the observation is (the same draws, and the same
     /// bits once added: one f32 addition either way).
     pub fn offsets(&mut self, recover_samples: Option<usize>, out: &mut Vec<f32>) -> Result<()> {
-        let len = self.rngs.len() * self.model.sigma.len();
+        let len = self.corrupt.len() * self.model.sigma.len();
         out.clear();
         out.resize(len, 0.0);
         self.add_draws(recover_samples.map_or(Draw::Corrupt, Draw::Recover), len, out)
@@ -207,6 +230,21 @@ impl SensorNoise {
     pub fn recover(&mut self, clean: &[f32], k: usize, out: &mut [f32]) -> Result<()> {
         self.apply(Draw::Recover(k), clean, out)
     }
+}
+
+/// Mixed into the seed of the recovery's streams, so that they never coincide with the
+/// corruption's.
+const RECOVER_SALT: u64 = 0x5245_434F_5645_5259;
+
+/// The run's seed mixed with a condition's name (FNV-1a), so that two conditions draw
+/// different noise while every method of one condition draws the same.
+pub fn stream_seed(seed: u64, condition: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in condition.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    seed ^ h
 }
 
 /// Fewer rows than this per thread are not worth a thread.
@@ -347,6 +385,29 @@ mod tests {
         let err = noise.corrupt(&steps[0], &mut raw).unwrap_err().to_string();
         assert!(err.contains("drawn ahead"), "{err}");
         assert!(noise.corrupt(&steps[0][..36], &mut raw[..36]).is_err(), "wrong row count");
+    }
+
+    #[test]
+    fn the_corruption_does_not_depend_on_the_recovery_draws() {
+        // a method that recovers (corrupt, then recover, each step) and one that does not
+        // (corrupt only) see the same raw observations at every step: the paired design
+        let m = SensorModel::lift_task(1.0);
+        let n = 64;
+        let clean: Vec<f32> = (0..n * 36).map(|i| (i % 13) as f32 * 0.02).collect();
+        let mut with = SensorNoise::new(m.clone(), stream_seed(3, "sensor"), 40, n);
+        let mut without = SensorNoise::new(m.clone(), stream_seed(3, "sensor"), 40, n);
+        let (mut a, mut b, mut rec) = (vec![0.0; n * 36], vec![0.0; n * 36], vec![0.0; n * 36]);
+        for _ in 0..4 {
+            with.corrupt(&clean, &mut a).unwrap();
+            with.recover(&clean, 5, &mut rec).unwrap();
+            without.corrupt(&clean, &mut b).unwrap();
+            assert_eq!(a, b);
+            assert_ne!(a, rec);
+        }
+        // another condition draws other noise
+        let mut other = SensorNoise::new(m, stream_seed(3, "compound"), 40, n);
+        other.corrupt(&clean, &mut b).unwrap();
+        assert_ne!(a, b);
     }
 
     #[test]

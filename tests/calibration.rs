@@ -174,6 +174,11 @@ fn ensemble_on_a_linear_system_finds_the_predictable_dims_and_augmentation_helps
 
 /// A small bundle calibrated through the real worker and trainer (2 members, 3000 transitions).
 fn small_bundle(tag: &str) -> (std::path::PathBuf, triage::policy::Policy, triage::calibration::Bundle) {
+    small_bundle_with(tag, false)
+}
+
+/// As [`small_bundle`], intervention-aware where `interventions`.
+fn small_bundle_with(tag: &str, interventions: bool) -> (std::path::PathBuf, triage::policy::Policy, triage::calibration::Bundle) {
     use triage::calibration::{calibrate, CalibrationConfig};
     let weights = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/policy/lift_policy.safetensors");
     let pol = triage::policy::load(&weights, 36, 8).unwrap();
@@ -190,6 +195,7 @@ fn small_bundle(tag: &str) -> (std::path::PathBuf, triage::policy::Policy, triag
         heldout_fraction: 0.1,
         val_fraction: 0.05,
         ensemble: EnsembleTraining { members: 2, hidden: vec![32], epochs: 10, batch: 128, lr: 3e-3, ..Default::default() },
+        interventions,
     };
     let dir = std::env::temp_dir().join(format!("triage-bundle-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -379,6 +385,7 @@ fn jax_reference_makes_the_engines_decisions() {
             has_prev: true,
             prev_is_last_step: false,
             gates,
+            hold: &[],
         };
         cpu.step(&si, &mut out).unwrap();
         let res = dir.join(format!("jax_{}.safetensors", method.key()));
@@ -429,5 +436,35 @@ fn jax_reference_makes_the_engines_decisions() {
     }
     assert!(fired_r > 0 && fired_r < n, "the inputs exercise both sides of tau_alea ({fired_r} of {n} recovered)");
     assert!(fired_d > 0 && fired_d < n, "the inputs exercise both sides of tau_epis ({fired_d} of {n} dampened)");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Intervention-aware calibration data really contain the interventions: every recorded action
+/// is the policy's action on the recorded observation times 1 (not dampened) or 1 - alpha for an
+/// alpha of the schedule (recomputed here with the CPU backend's policy), the dampened share is
+/// near the schedule's (a stretch of 20.5 steps on average after 40 idle ones: about a third),
+/// and the manifest says the bundle is intervention-aware.
+#[test]
+fn intervention_aware_calibration_data_contain_the_dampened_actions() {
+    let (dir, pol, made) = small_bundle_with("aware", true);
+    assert!(made.manifest.config.interventions);
+    let data = triage::calibration::CalData::load(&dir.join("data.safetensors"), 36, 8).unwrap();
+    let n = data.len(36);
+    let mut cpu = triage::cpu::CpuBackend::new(EngineSpec::policy_only(pol.mlp.clone()), n).unwrap();
+    let mut a = vec![0.0f32; n * 8];
+    cpu.policy(&data.obs, &mut a).unwrap();
+    let factors: Vec<f32> = std::iter::once(1.0).chain(triage::method::INTERVENTION_ALPHAS.iter().map(|x| 1.0 - x)).collect();
+    let mut counts = vec![0usize; factors.len()];
+    for i in 0..n {
+        let (got, want) = (&data.act[i * 8..(i + 1) * 8], &a[i * 8..(i + 1) * 8]);
+        let k = factors
+            .iter()
+            .position(|&f| got.iter().zip(want).all(|(g, w)| (g - f * w).abs() <= 1e-5 + 1e-5 * w.abs()))
+            .unwrap_or_else(|| panic!("transition {i}: action {got:?} is no factor of the policy's {want:?}"));
+        counts[k] += 1;
+    }
+    let dampened = (n - counts[0]) as f64 / n as f64;
+    assert!((0.2..0.5).contains(&dampened), "dampened share {dampened} ({counts:?})");
+    assert!(counts[1..].iter().all(|&c| c > 0), "every alpha occurs: {counts:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -30,6 +30,7 @@ fn bundle() -> &'static (PathBuf, Bundle) {
             heldout_fraction: 0.1,
             val_fraction: 0.05,
             ensemble: EnsembleTraining { members: 2, hidden: vec![32], epochs: 8, batch: 128, lr: 3e-3, ..Default::default() },
+            interventions: false,
         };
         let dir = std::env::temp_dir().join(format!("triage-eval-bundle-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);

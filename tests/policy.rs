@@ -106,3 +106,43 @@ fn the_manifest_names_the_action_mode() {
     assert!(mode(&w).unwrap_err().contains("relative"), "{:?}", mode(&w));
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// The trainer, end to end at a small size: behaviour cloning and one DAgger round on 256
+/// environments. Its output must pass the host's checks (manifest, checksum, shapes), the host's
+/// forward pass must give the actions JAX wrote into the fixture, and the student must lift at
+/// least 80% of the cubes of its own nominal check (the full recipe: 98-100%).
+#[test]
+fn the_trainer_writes_a_policy_that_lifts_and_the_host_accepts() {
+    let d = tmpdir("trainer");
+    let python = triage::worker::resolve_python(None).expect("the worker's Python");
+    let fixture = d.join("fixture.safetensors");
+    let out = std::process::Command::new(&python)
+        .current_dir(triage::worker::python_env_dir())
+        .args(["-m", "triage_worker.train_policy", "--out"])
+        .arg(&d)
+        .arg("--fixture")
+        .arg(&fixture)
+        .args(["--envs", "256", "--rounds", "1", "--steps-per-round", "1500", "--batch", "1024", "--eval-envs", "128", "--threads", "2"])
+        .output()
+        .expect("the trainer starts");
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "the trainer failed:\n{log}");
+    let w = d.join("lift_policy.safetensors");
+    let pol = policy::load(&w, 36, 8).expect("the host accepts the trainer's output");
+    assert_eq!(pol.action_mode(), triage::worker::ActionMode::Integral);
+
+    let bytes = tensors::read_bytes(&fixture).unwrap();
+    let st = tensors::parse(&bytes, &fixture).unwrap();
+    let obs = tensors::f32_tensor(&st, "obs", &fixture).unwrap().0;
+    let want = tensors::f32_tensor(&st, "actions", &fixture).unwrap().0;
+    let n = obs.len() / 36;
+    let mut b = common::backend(Device::Cpu, EngineSpec::policy_only(pol.mlp), n).unwrap();
+    let mut got = vec![f32::NAN; n * 8];
+    b.policy(&obs, &mut got).unwrap();
+    check_close("trained policy vs JAX", &got, &want, 1e-4, 1e-4);
+
+    let man: serde_json::Value = serde_json::from_slice(&std::fs::read(policy::manifest_path(&w)).unwrap()).unwrap();
+    let nominal = man["training_check"]["success"]["nominal"].as_f64().expect("the manifest's nominal check");
+    assert!(nominal >= 0.8, "the short run's student lifted {nominal} of its nominal episodes (want >= 0.8)\n{log}");
+    let _ = std::fs::remove_dir_all(&d);
+}

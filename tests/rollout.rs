@@ -142,3 +142,64 @@ fn device_path_loop_gives_the_host_paths_decisions_and_records() {
     assert_eq!(hh.len(), 5);
     assert!(hh.iter().all(|h| h.len() == 6));
 }
+
+/// Records what the loop hands a controller: the clean observations at t = 0, and at every step
+/// the sensor's offsets (raw minus clean), taking the recovery's draws too where `recovers`
+/// (as a method that can recover does), ahead of the step where `ahead`.
+struct NoiseProbe {
+    recovers: bool,
+    ahead: bool,
+    initial: Vec<Vec<f32>>,
+    offsets: Vec<f32>,
+}
+
+impl triage::rollout::Controller for NoiseProbe {
+    fn begin(&mut self, _n: usize) {}
+    fn act(&mut self, t: usize, obs: &[f32], _valid: &[bool], noise: &mut triage::sensor::SensorNoise, actions: &mut [f32]) -> Result<()> {
+        if t == 0 {
+            self.initial.push(obs.to_vec());
+        }
+        let mut raw = vec![0.0; obs.len()];
+        noise.corrupt(obs, &mut raw)?;
+        if self.recovers {
+            let mut rec = vec![0.0; obs.len()];
+            noise.recover(obs, 5, &mut rec)?;
+        }
+        self.offsets.extend(raw.iter().zip(obs).map(|(r, o)| r - o));
+        // actions that depend on the noise, so that the methods' states part ways
+        for (i, a) in actions.iter_mut().enumerate() {
+            *a = raw[(i / 8) * 36 + i % 8];
+        }
+        Ok(())
+    }
+    fn draw_ahead(&mut self, noise: &mut triage::sensor::SensorNoise, _on_host: bool) {
+        use triage::sensor::Draw;
+        if self.ahead {
+            noise.draw_ahead(if self.recovers { &[Draw::Corrupt, Draw::Recover(5)] } else { &[Draw::Corrupt] });
+        }
+    }
+}
+
+/// The paired design: within a condition, a method that recovers and one that does not start
+/// from the same states and see the same sensor noise at every step of every episode (the
+/// recovery's draws come from their own streams), whether the draws are taken ahead or not;
+/// another condition sees other noise.
+#[test]
+fn methods_of_a_condition_see_the_same_initial_states_and_noise() {
+    let seed = common::seed("paired_design");
+    let run = |cond: &str, recovers: bool, ahead: bool| {
+        let mut p = NoiseProbe { recovers, ahead, initial: vec![], offsets: vec![] };
+        run_episodes(&mut Toy::new(None), &mut p, &Condition::parse(cond).unwrap(), 70, 32, 5, seed, |_, _| {}).unwrap();
+        p
+    };
+    let plain = run("sensor", false, false);
+    assert!(plain.offsets.iter().any(|x| *x != 0.0));
+    for (recovers, ahead) in [(true, false), (true, true), (false, true)] {
+        let other = run("sensor", recovers, ahead);
+        assert_eq!(other.initial, plain.initial, "initial states (recovers {recovers}, ahead {ahead})");
+        assert_eq!(other.offsets, plain.offsets, "sensor noise (recovers {recovers}, ahead {ahead})");
+    }
+    let compound = run("compound", false, false);
+    assert_eq!(compound.initial, plain.initial, "the same initial states in every condition");
+    assert_ne!(compound.offsets, plain.offsets, "another condition draws other noise");
+}

@@ -116,7 +116,8 @@ fn epistemic_closed_form(device: Device) {
 }
 
 /// The fused step follows the gate table, uses the recovered observation where R fires, and
-/// dampening scales the policy's actions by exactly (1 - alpha), keeping every sign.
+/// dampening scales the policy's actions by exactly (1 - alpha), keeping every sign; a hold flag
+/// keeps its gate on, and a block flag off, whatever the rule says (hysteresis).
 fn step_gates_recovery_and_dampening(device: Device) {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("step_gates"));
     let spec = EngineSpec::random(&SpecShape { ensemble_hidden: vec![32], policy_hidden: vec![16], ..SpecShape::default() }, &mut rng);
@@ -141,13 +142,16 @@ fn step_gates_recovery_and_dampening(device: Device) {
     };
     let (ta, te) = (median(&alea), median(&epis));
     let rules = [GateRule::Never, GateRule::Always, GateRule::AleaAbove, GateRule::EpisAbove, GateRule::Either];
-    for &has_prev in &[false, true] {
+    // gates held on (hysteresis): none, or random hold flags per environment
+    let held: Vec<u8> = (0..n).map(|_| rng.gen_range(0..16u8)).collect();
+    for (&has_prev, hold) in [false, true].iter().flat_map(|h| [(h, &[][..]), (h, &held[..])]) {
         for &r in &rules {
             for &d in &rules {
                 let gates = Gates { recover: r, dampen: d, tau_alea: ta, tau_epis: te, alpha: 0.3 };
-                let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev, prev_is_last_step: false, gates };
+                let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev, prev_is_last_step: false, gates, hold };
                 let mut out = StepOutput::default();
                 b.step(&input, &mut out).unwrap();
+                let flags = |i: usize| hold.get(i).copied().unwrap_or(0);
                 for i in 0..n {
                     let e = if has_prev { epis[i] } else { f32::NAN };
                     assert_eq!(out.alea[i].to_bits(), alea[i].to_bits(), "alea differs from the stand-alone pass");
@@ -156,8 +160,10 @@ fn step_gates_recovery_and_dampening(device: Device) {
                     } else {
                         assert!(out.epis[i].is_nan(), "epis must be undefined at t = 0");
                     }
-                    assert_eq!(out.recovered[i], r.fires(alea[i], e, ta, te), "{r:?} at env {i}");
-                    assert_eq!(out.dampened[i], d.fires(alea[i], e, ta, te), "{d:?} at env {i}");
+                    // on where held (1, 2), else the rule's verdict unless kept off (4, 8)
+                    let gate = |fires: bool, on: u8, off: u8| flags(i) & on != 0 || (fires && flags(i) & off == 0);
+                    assert_eq!(out.recovered[i], gate(r.fires(alea[i], e, ta, te), 1, 4), "{r:?} at env {i}, hold {:?}", hold.get(i));
+                    assert_eq!(out.dampened[i], gate(d.fires(alea[i], e, ta, te), 2, 8), "{d:?} at env {i}, hold {:?}", hold.get(i));
                     let base = if out.recovered[i] { &a_rec } else { &a_raw };
                     let k = if out.dampened[i] { 0.7f32 } else { 1.0 };
                     for j in 0..8 {
@@ -201,7 +207,7 @@ fn scores_alone_match_the_prediction(device: Device) {
         b.epistemic(&prev, &act, &obs, &mut alone, None).unwrap();
         check_close(&format!("epis alone, {tag}"), &alone, &want, 1e-5, 1e-6);
         let gates = Gates { recover: GateRule::Never, dampen: GateRule::Never, tau_alea: 1.0, tau_epis: 1.0, alpha: 0.0 };
-        let input = StepInput { obs_raw: &obs, obs_recovered: &obs, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
+        let input = StepInput { obs_raw: &obs, obs_recovered: &obs, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
         let mut out = StepOutput::default();
         b.step(&input, &mut out).unwrap();
         check_close(&format!("the step's epis, {tag}"), &out.epis, &want, 1e-5, 1e-6);
@@ -323,7 +329,7 @@ fn parity_tweaked(shape: SpecShape, sizes: &[usize], tag: &str, opts: &GpuOption
         };
         let gates =
             Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: median(&c) * 1.003, tau_epis: median(&ce) * 1.003, alpha: 0.3 };
-        let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
+        let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
         let (mut co, mut go) = (StepOutput::default(), StepOutput::default());
         cpu.step(&input, &mut co).unwrap();
         gpu.poison();
@@ -462,7 +468,7 @@ fn gpu_loop_with_the_previous_step_kept_on_the_device() {
     let mut act = rows(&mut rng, n, ad, 1.0);
     let g0 = Gates { recover: GateRule::Never, dampen: GateRule::Never, tau_alea: 0.0, tau_epis: 0.0, alpha: 0.3 };
     cpu.step(
-        &StepInput { obs_raw: &raws[1], obs_recovered: &recs[1], prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates: g0 },
+        &StepInput { obs_raw: &raws[1], obs_recovered: &recs[1], prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates: g0, hold: &[] },
         &mut probe,
     )
     .unwrap();
@@ -478,7 +484,7 @@ fn gpu_loop_with_the_previous_step_kept_on_the_device() {
         let recover = if t == 5 { GateRule::Never } else { GateRule::AleaAbove };
         let gates = Gates { recover, dampen: GateRule::EpisAbove, tau_alea: ta, tau_epis: te, alpha: 0.3 };
         let input =
-            |reuse| StepInput { obs_raw: &raws[t], obs_recovered: &recs[t], prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: reuse, gates };
+            |reuse| StepInput { obs_raw: &raws[t], obs_recovered: &recs[t], prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: reuse, gates, hold: &[] };
         let (mut a, mut b, mut c) = (StepOutput::default(), StepOutput::default(), StepOutput::default());
         if t == 3 {
             // another call overwrites the device's copy: the promise must then be ignored
@@ -536,7 +542,7 @@ fn gpu_spin_wait_and_profile_give_the_same_bits() {
     let (od, ad) = (spec.obs_dim, spec.act_dim);
     let (raw, rec, prev, act) = (rows(&mut rng, n, od, 0.5), rows(&mut rng, n, od, 0.5), rows(&mut rng, n, od, 0.5), rows(&mut rng, n, ad, 1.0));
     let gates = Gates { recover: GateRule::Always, dampen: GateRule::Always, tau_alea: 0.0, tau_epis: 0.0, alpha: 0.3 };
-    let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
+    let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
     let (mut a, mut b) = (StepOutput::default(), StepOutput::default());
     blocking.step(&input, &mut a).unwrap();
     spinning.step(&input, &mut b).unwrap();
@@ -594,7 +600,7 @@ fn cpu_results_do_not_depend_on_the_thread_count() {
         three.policy(&raw, &mut pb).unwrap();
         assert_eq!(bits(&pa), bits(&pb), "policy N={n}");
         let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: 5.0, tau_epis: 0.1, alpha: 0.3 };
-        let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates };
+        let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
         let (mut a, mut b) = (StepOutput::default(), StepOutput::default());
         one.step(&input, &mut a).unwrap();
         three.step(&input, &mut b).unwrap();
@@ -867,9 +873,9 @@ fn gpu_shared_step_matches_the_uploaded_step() {
             shared.stage_sensor_offsets(n, &off_raw, &off_rec).unwrap();
             shared.prepare_step(n, t > 0, true);
         }
-        let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_rec, has_prev: t > 0, gates, staged };
+        let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_rec, has_prev: t > 0, gates, hold: &[], staged };
         shared.step_shared(&input, &mut a).unwrap();
-        let host = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: false, gates };
+        let host = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: false, gates, hold: &[] };
         upload.step(&host, &mut b).unwrap();
         cpu.step(&host, &mut c).unwrap();
         assert_eq!(output_bits(&a), output_bits(&b), "step {t}: shared vs uploaded");
@@ -904,7 +910,7 @@ fn gpu_shared_step_matches_the_uploaded_step() {
     // a shared step at t > 0 after another call wrote the ensemble input is refused
     let mut e = vec![0.0; n];
     shared.epistemic(&prev, &act, &prev, &mut e, None).unwrap();
-    let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_raw, has_prev: true, gates: Gates::vanilla(), staged: false };
+    let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_raw, has_prev: true, gates: Gates::vanilla(), hold: &[], staged: false };
     let err = shared.step_shared(&input, &mut StepOutput::default()).unwrap_err().to_string();
     assert!(err.contains("previous step"), "{err}");
     // offsets said to be staged and not, or staged without the recovered ones where the gate can fire

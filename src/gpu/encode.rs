@@ -42,10 +42,11 @@ impl GpuBackend {
         self.last_n = n;
     }
 
-    pub(super) fn write_misc(&self, n: usize, has_prev: bool, gates: Option<&crate::method::Gates>) {
+    pub(super) fn write_misc(&self, n: usize, has_prev: bool, gates: Option<&crate::method::Gates>, has_hold: bool) {
         let mut m = self.misc_template;
         m.n = n as u32;
         m.has_prev = has_prev as u32;
+        m.has_hold = has_hold as u32;
         if let Some(g) = gates {
             m.recover_rule = g.recover.code();
             m.dampen_rule = g.dampen.code();
@@ -54,6 +55,20 @@ impl GpuBackend {
             m.keep = g.keep();
         }
         self.queue.write_buffer(&self.misc, 0, bytemuck::bytes_of(&m));
+    }
+
+    /// Uploads a step's hold flags (one per environment, or none: false).
+    pub(super) fn upload_hold(&mut self, hold: &[u8], n: usize) -> crate::error::Result<bool> {
+        if hold.is_empty() {
+            return Ok(false);
+        }
+        if hold.len() != n {
+            return Err(crate::error::TriageError::Shape(format!("{} hold flags for a step of {n} environments", hold.len())));
+        }
+        self.hold_words.clear();
+        self.hold_words.extend(hold.iter().map(|&h| h as u32));
+        self.queue.write_buffer(&self.hold, 0, bytemuck::cast_slice(&self.hold_words));
+        Ok(true)
     }
 
     pub(super) fn pack_ens_in(&mut self, prev_obs: &[f32], prev_act: &[f32], n: usize) {
@@ -71,7 +86,7 @@ impl GpuBackend {
     /// longer holds the last step's).
     pub(super) fn stage_epistemic(&mut self, prev_obs: &[f32], prev_act: &[f32], obs: &[f32], n: usize) {
         self.set_batch(n);
-        self.write_misc(n, true, None);
+        self.write_misc(n, true, None, false);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
         self.carried = None;
         self.pack_ens_in(prev_obs, prev_act, n);

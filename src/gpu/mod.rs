@@ -173,6 +173,9 @@ pub struct GpuBackend {
     misc: wgpu::Buffer,
     obs_raw: wgpu::Buffer,
     obs_rec: wgpu::Buffer,
+    /// A step's hold flags (gate hysteresis), one word per environment.
+    hold: wgpu::Buffer,
+    hold_words: Vec<u32>,
     ens_in: wgpu::Buffer,
     used: wgpu::Buffer,
     alea: wgpu::Buffer,
@@ -367,6 +370,7 @@ impl GpuBackend {
         let alea = mk("alea", cap)?;
         let epis = mk("epis", cap)?;
         let flags = mk("flags", cap)?;
+        let hold = mk("hold", cap)?;
         let pred = mk("pred", cap * a)?;
         let out = mk("out", cap * packed_row(ad))?;
         // the largest readback (the step's packed output, or the prediction with the epistemic
@@ -501,7 +505,8 @@ impl GpuBackend {
                 EnsembleEnd { pipe, rows: SCORE_ROWS, all, scores_only: None }
             }
         };
-        let select_bind = bind(&device, &select_pipe, &[(0, &misc), (1, &alea), (2, &epis), (3, &obs_raw), (4, &obs_rec), (5, &used), (6, &flags)]);
+        let select_bind =
+            bind(&device, &select_pipe, &[(0, &misc), (1, &alea), (2, &epis), (3, &obs_raw), (4, &obs_rec), (5, &used), (6, &flags), (11, &hold)]);
         let finalize_bind =
             bind(&device, &finalize_pipe, &[(0, &misc), (1, &alea), (2, &epis), (5, &used), (7, &flags), (8, &pol_out), (9, &out), (10, &ens_in)]);
 
@@ -520,6 +525,8 @@ impl GpuBackend {
             misc,
             obs_raw,
             obs_rec,
+            hold,
+            hold_words: Vec::with_capacity(cap),
             ens_in,
             used,
             alea,
@@ -641,7 +648,7 @@ impl ScoringBackend for GpuBackend {
 
     fn aleatoric(&mut self, obs: &[f32], alea: &mut [f32]) -> Result<()> {
         let n = check_aleatoric(&self.spec, obs, alea, self.capacity)?;
-        self.write_misc(n, false, None);
+        self.write_misc(n, false, None, false);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
         self.run_and_read(|p| self.encode_mahalanobis(p, n), &self.alea, alea)
     }
@@ -685,7 +692,8 @@ impl ScoringBackend for GpuBackend {
         let n = check_step(&self.spec, input, self.capacity)?;
         let t_upload = std::time::Instant::now();
         self.set_batch(n);
-        self.write_misc(n, input.has_prev, Some(&input.gates));
+        let has_hold = self.upload_hold(input.hold, n)?;
+        self.write_misc(n, input.has_prev, Some(&input.gates), has_hold);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(input.obs_raw));
         if input.gates.recover != crate::method::GateRule::Never {
             // read only where the recovery gate fires
@@ -733,7 +741,8 @@ impl ScoringBackend for GpuBackend {
         }
         self.staged_noise = None;
         self.set_batch(n);
-        self.write_misc(n, input.has_prev, Some(&input.gates));
+        let has_hold = self.upload_hold(input.hold, n)?;
+        self.write_misc(n, input.has_prev, Some(&input.gates), has_hold);
         self.carried = None;
         let upload_s = t_upload.elapsed().as_secs_f64();
         self.run_step(n, input.has_prev, true, upload_s, out)

@@ -6,9 +6,15 @@
     collected in MuJoCo Menagerie's franka_emika_panda model);
   - drives: Isaac Lab's lift task (FRANKA_PANDA_CFG) uses implicit joint PD with stiffness 80 and
     damping 4 on all arm joints, effort limits 87 N m (joints 1-4) and 12 N m (joints 5-7), and the
-    fingers with stiffness 2e3, damping 1e2, effort 200 N, under gravity. This model uses those soft
-    drives (not Menagerie's kp 1000/750/300 position servos): with them a heavier cube really
+    fingers with stiffness 2e3, damping 1e2, effort 200 N, under gravity. This model uses the arm's
+    soft drives (not Menagerie's kp 1000/750/300 position servos): with them a heavier cube really
     changes the arm's motion, which the epistemic estimator is meant to detect;
+  - the gripper's drive: stiffness 1e3, damping 30, effort 200 N, between Isaac's 2e3/1e2 and
+    Menagerie's 350/10. The fingers are coupled by a soft equality, not a rack; at 2e3 the driven
+    finger stalls on an off-centre cube while the coupled one closes through it and shoves the cube
+    out (the scripted expert lifted 88% of cubes grasped 9 mm off centre along the pads, 65% at
+    12 mm), and at 350 the grip (7 N a finger) cannot hold a cube of 5x its mass (16%). At 1e3: 100%
+    at 9 mm, 98% at 12 mm, 98% at 10x the mass (128 episodes each, mujoco);
   - joint damping 0.1 and armature 0.1 keep the explicit PD stable at 5 ms (Isaac's joints have none);
   - solver options: timestep 5 ms, implicitfast, 5 iterations, 8 line-search iterations;
   - the cube has priority 1 so that its friction (not the max with the finger pads) governs its
@@ -123,7 +129,7 @@
     <position name="a5" joint="joint5" class="wrist" ctrlrange="-2.8973 2.8973"/>
     <position name="a6" joint="joint6" class="wrist" ctrlrange="-0.0175 3.7525"/>
     <position name="a7" joint="joint7" class="wrist" ctrlrange="-2.8973 2.8973"/>
-    <position name="gripper" joint="finger_joint1" kp="2000" kv="100" forcerange="-200 200" ctrlrange="0 0.04"/>
+    <position name="gripper" joint="finger_joint1" kp="1000" kv="30" forcerange="-200 200" ctrlrange="0 0.04"/>
   </actuator>
 
   <keyframe>
