@@ -145,7 +145,16 @@ impl BenchInputs {
     /// A whole step on these inputs, with fixed gates (both scores against a threshold).
     fn step(&self) -> StepInput<'_> {
         let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: 6.0, tau_epis: 0.5, alpha: 0.3 };
-        StepInput { obs_raw: &self.obs, obs_recovered: &self.rec, prev_obs: &self.prev, prev_act: &self.act, has_prev: true, prev_is_last_step: false, gates, hold: &[] }
+        StepInput {
+            obs_raw: &self.obs,
+            obs_recovered: &self.rec,
+            prev_obs: &self.prev,
+            prev_act: &self.act,
+            has_prev: true,
+            prev_is_last_step: false,
+            gates,
+            hold: &[],
+        }
     }
 }
 

@@ -177,7 +177,8 @@ impl Controller for PolicyOnly<'_> {
         let n = height.len();
         // the fused step with no gate: its policy reads o_used = o_raw, as `policy` would
         noise.offsets(None, &mut self.raw)?;
-        let input = crate::backend::SharedStepInput { n, noise_raw: &self.raw, noise_recovered: &[], has_prev: t > 0, gates: self.gates, hold: &[], staged: false };
+        let input =
+            crate::backend::SharedStepInput { n, noise_raw: &self.raw, noise_recovered: &[], has_prev: t > 0, gates: self.gates, hold: &[], staged: false };
         self.backend.step_shared(&input, &mut self.out)
     }
     fn draw_ahead(&mut self, noise: &mut SensorNoise, physics_on_host_cores: bool) {
@@ -521,9 +522,11 @@ impl TriageController<'_> {
             use crate::method::{BLOCK_DAMPEN, BLOCK_RECOVER, HOLD_DAMPEN, HOLD_RECOVER};
             self.memory.resize(n, Default::default());
             let bit = |on: bool, b: u8| if on { b } else { 0 };
-            self.hold.extend(self.memory.iter().map(|[r, d]| {
-                bit(h.holds(r), HOLD_RECOVER) | bit(h.blocks(r), BLOCK_RECOVER) | bit(h.holds(d), HOLD_DAMPEN) | bit(h.blocks(d), BLOCK_DAMPEN)
-            }));
+            self.hold.extend(
+                self.memory.iter().map(|[r, d]| {
+                    bit(h.holds(r), HOLD_RECOVER) | bit(h.blocks(r), BLOCK_RECOVER) | bit(h.holds(d), HOLD_DAMPEN) | bit(h.blocks(d), BLOCK_DAMPEN)
+                }),
+            );
         }
         if let Some(sch) = self.schedule.as_mut() {
             self.hold.resize(n, 0);

@@ -207,7 +207,8 @@ fn scores_alone_match_the_prediction(device: Device) {
         b.epistemic(&prev, &act, &obs, &mut alone, None).unwrap();
         check_close(&format!("epis alone, {tag}"), &alone, &want, 1e-5, 1e-6);
         let gates = Gates { recover: GateRule::Never, dampen: GateRule::Never, tau_alea: 1.0, tau_epis: 1.0, alpha: 0.0 };
-        let input = StepInput { obs_raw: &obs, obs_recovered: &obs, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
+        let input =
+            StepInput { obs_raw: &obs, obs_recovered: &obs, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
         let mut out = StepOutput::default();
         b.step(&input, &mut out).unwrap();
         check_close(&format!("the step's epis, {tag}"), &out.epis, &want, 1e-5, 1e-6);
@@ -329,7 +330,8 @@ fn parity_tweaked(shape: SpecShape, sizes: &[usize], tag: &str, opts: &GpuOption
         };
         let gates =
             Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: median(&c) * 1.003, tau_epis: median(&ce) * 1.003, alpha: 0.3 };
-        let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
+        let input =
+            StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
         let (mut co, mut go) = (StepOutput::default(), StepOutput::default());
         cpu.step(&input, &mut co).unwrap();
         gpu.poison();
@@ -468,7 +470,16 @@ fn gpu_loop_with_the_previous_step_kept_on_the_device() {
     let mut act = rows(&mut rng, n, ad, 1.0);
     let g0 = Gates { recover: GateRule::Never, dampen: GateRule::Never, tau_alea: 0.0, tau_epis: 0.0, alpha: 0.3 };
     cpu.step(
-        &StepInput { obs_raw: &raws[1], obs_recovered: &recs[1], prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates: g0, hold: &[] },
+        &StepInput {
+            obs_raw: &raws[1],
+            obs_recovered: &recs[1],
+            prev_obs: &prev,
+            prev_act: &act,
+            has_prev: true,
+            prev_is_last_step: false,
+            gates: g0,
+            hold: &[],
+        },
         &mut probe,
     )
     .unwrap();
@@ -483,8 +494,16 @@ fn gpu_loop_with_the_previous_step_kept_on_the_device() {
     for t in 0..8 {
         let recover = if t == 5 { GateRule::Never } else { GateRule::AleaAbove };
         let gates = Gates { recover, dampen: GateRule::EpisAbove, tau_alea: ta, tau_epis: te, alpha: 0.3 };
-        let input =
-            |reuse| StepInput { obs_raw: &raws[t], obs_recovered: &recs[t], prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: reuse, gates, hold: &[] };
+        let input = |reuse| StepInput {
+            obs_raw: &raws[t],
+            obs_recovered: &recs[t],
+            prev_obs: &prev,
+            prev_act: &act,
+            has_prev: t > 0,
+            prev_is_last_step: reuse,
+            gates,
+            hold: &[],
+        };
         let (mut a, mut b, mut c) = (StepOutput::default(), StepOutput::default(), StepOutput::default());
         if t == 3 {
             // another call overwrites the device's copy: the promise must then be ignored
@@ -600,7 +619,8 @@ fn cpu_results_do_not_depend_on_the_thread_count() {
         three.policy(&raw, &mut pb).unwrap();
         assert_eq!(bits(&pa), bits(&pb), "policy N={n}");
         let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: 5.0, tau_epis: 0.1, alpha: 0.3 };
-        let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
+        let input =
+            StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
         let (mut a, mut b) = (StepOutput::default(), StepOutput::default());
         one.step(&input, &mut a).unwrap();
         three.step(&input, &mut b).unwrap();
@@ -875,7 +895,8 @@ fn gpu_shared_step_matches_the_uploaded_step() {
         }
         let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_rec, has_prev: t > 0, gates, hold: &[], staged };
         shared.step_shared(&input, &mut a).unwrap();
-        let host = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: false, gates, hold: &[] };
+        let host =
+            StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: false, gates, hold: &[] };
         upload.step(&host, &mut b).unwrap();
         cpu.step(&host, &mut c).unwrap();
         assert_eq!(output_bits(&a), output_bits(&b), "step {t}: shared vs uploaded");
@@ -910,7 +931,8 @@ fn gpu_shared_step_matches_the_uploaded_step() {
     // a shared step at t > 0 after another call wrote the ensemble input is refused
     let mut e = vec![0.0; n];
     shared.epistemic(&prev, &act, &prev, &mut e, None).unwrap();
-    let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_raw, has_prev: true, gates: Gates::vanilla(), hold: &[], staged: false };
+    let input =
+        triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_raw, has_prev: true, gates: Gates::vanilla(), hold: &[], staged: false };
     let err = shared.step_shared(&input, &mut StepOutput::default()).unwrap_err().to_string();
     assert!(err.contains("previous step"), "{err}");
     // offsets said to be staged and not, or staged without the recovered ones where the gate can fire

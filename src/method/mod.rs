@@ -243,7 +243,9 @@ impl Variant {
                 "hysteresis" => v.hysteresis = Some(Hysteresis::new(dwell, release, refractory)?),
                 "floor" => v.floor = true,
                 "paper" => return Err(TriageError::Config(format!("variant '{name}': 'paper' stands alone (it is the form without any part)"))),
-                other => return Err(TriageError::Config(format!("unknown variant part '{other}' in '{name}': join any of {} with '+', or use paper", listed()))),
+                other => {
+                    return Err(TriageError::Config(format!("unknown variant part '{other}' in '{name}': join any of {} with '+', or use paper", listed())))
+                }
             }
         }
         Ok(v)
@@ -305,7 +307,13 @@ impl Hysteresis {
         *m = if on {
             GateMemory { on: true, on_for: if m.on { m.on_for + 1 } else { 1 }, below: if fires { 0 } else { m.below + 1 }, off_for: 0 }
         } else {
-            let off_for = if m.on { 1 } else if m.off_for == 0 { 0 } else { m.off_for.saturating_add(1) };
+            let off_for = if m.on {
+                1
+            } else if m.off_for == 0 {
+                0
+            } else {
+                m.off_for.saturating_add(1)
+            };
             GateMemory { off_for, ..GateMemory::default() }
         };
     }
