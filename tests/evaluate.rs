@@ -65,13 +65,16 @@ fn strip(c: &triage::evaluate::Cell) -> serde_json::Value {
 }
 
 /// cells.csv of a results root without the timing columns (wall_s, env_steps_per_s).
+/// cells.csv without its timing columns (wall_s, env_steps_per_s), found by the header's names.
 fn csv_without_timing(d: &Path, name: &str) -> Vec<String> {
-    std::fs::read_to_string(d.join(name).join("cells.csv"))
-        .unwrap()
-        .lines()
+    let text = std::fs::read_to_string(d.join(name).join("cells.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let keep: Vec<usize> = (0..header.len()).filter(|&i| !["wall_s", "env_steps_per_s"].contains(&header[i])).collect();
+    assert_eq!(keep.len() + 2, header.len(), "cells.csv has both timing columns: {header:?}");
+    text.lines()
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            [&f[..14], &f[16..]].concat().join(",")
+            keep.iter().map(|&i| f[i]).collect::<Vec<_>>().join(",")
         })
         .collect()
 }
