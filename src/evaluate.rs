@@ -229,11 +229,6 @@ impl Experiment {
         Ok(())
     }
 
-    /// The parsed variants, in the file's order (checked by `validate`).
-    pub fn variants(&self) -> Result<Vec<crate::method::Variant>> {
-        self.variants.iter().map(|v| crate::method::Variant::parse(v, self.dwell, self.release, self.refractory)).collect()
-    }
-
     /// Every cell in a fixed order. A variant other than the paper's form runs only the methods
     /// whose gates read a score (Total-U, Decomposed): the others' cells would be the paper's.
     pub fn cells(&self) -> Vec<CellKey> {
@@ -241,7 +236,7 @@ impl Experiment {
         for variant in &self.variants {
             for &alpha in &self.alphas {
                 for c in &self.conditions {
-                    for &m in self.methods.iter().filter(|m| variant == "paper" || m.reads_scores()) {
+                    for &m in self.methods.iter().filter(|m| m.runs_in(variant)) {
                         v.push(CellKey { variant: variant.clone(), method: m, condition: c.clone(), alpha });
                     }
                 }

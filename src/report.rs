@@ -120,7 +120,7 @@ fn method_table(s: &mut String, exp: &Experiment, cells: &[Cell], alpha: f32, ti
     }
     let _ = writeln!(s, "\n|---|{}", "---:|".repeat(exp.conditions.len()));
     for variant in &exp.variants {
-        for &m in exp.methods.iter().filter(|m| variant == "paper" || m.reads_scores()) {
+        for &m in exp.methods.iter().filter(|m| m.runs_in(variant)) {
             let _ = write!(s, "| {} |", row_label(variant, m));
             for c in &exp.conditions {
                 let v = find(cells, variant, m, c, alpha).map(&value).unwrap_or_else(|| absent.to_string());

@@ -44,6 +44,12 @@ impl Method {
         ![GateRule::Never, GateRule::Always].contains(&g.recover) || ![GateRule::Never, GateRule::Always].contains(&g.dampen)
     }
 
+    /// Whether the method has cells of its own in `variant`: every method in the paper's form,
+    /// only those reading a score in the others (their cells would be the paper's).
+    pub fn runs_in(self, variant: &str) -> bool {
+        variant == "paper" || self.reads_scores()
+    }
+
     /// The name reports print.
     pub fn label(self) -> &'static str {
         match self {
