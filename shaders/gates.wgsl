@@ -5,9 +5,11 @@
 //             and [o_used, a'] written as the next step's ensemble input, so that the host
 //             need not upload what the device already holds.
 // Rules: 0 never, 1 always, 2 alea > tau_alea, 3 epis > tau_epis, 4 either.
-// Hold flags (gate hysteresis, decided on the host from the earlier steps): where m.has_hold,
-// bit 1 keeps environment i's recovery gate on and bit 2 its dampening gate, whatever the rule;
-// bit 4 keeps the recovery gate off and bit 8 the dampening gate (on wins where both are set).
+// Per-row gates (where m.has_rows; else m's for every row): environment i's recovery rule in
+// bits 0-3 of rows[i].rules, its dampening rule in bits 4-7, its keep factor and thresholds;
+// and its hold flags in bits 8-15 (gate hysteresis, decided on the host from the earlier
+// steps): 1 keeps the recovery gate on and 2 the dampening gate, whatever the rule; 4 keeps the
+// recovery gate off and 8 the dampening gate (on wins where both are set).
 
 // struct Misc: see common.wgsl
 
@@ -22,15 +24,26 @@
 @group(0) @binding(8) var<storage, read> act: array<f32>;
 @group(0) @binding(9) var<storage, read_write> out: array<f32>;
 @group(0) @binding(10) var<storage, read_write> ens_next: array<f32>;
-@group(0) @binding(11) var<storage, read> hold: array<u32>;
+@group(0) @binding(11) var<storage, read> rows: array<RowGates>;
 
-fn fires(rule: u32, a: f32, e: f32) -> bool {
-  let ea = m.has_prev != 0u && e > m.tau_epis;
+struct RowGates {
+  rules: u32, keep: f32, tau_alea: f32, tau_epis: f32,
+}
+
+fn row_gates(i: u32) -> RowGates {
+  if (m.has_rows != 0u) {
+    return rows[i];
+  }
+  return RowGates(m.recover_rule | (m.dampen_rule << 4u), m.keep, m.tau_alea, m.tau_epis);
+}
+
+fn fires(rule: u32, a: f32, e: f32, g: RowGates) -> bool {
+  let ea = m.has_prev != 0u && e > g.tau_epis;
   switch rule {
     case 1u: { return true; }
-    case 2u: { return a > m.tau_alea; }
+    case 2u: { return a > g.tau_alea; }
     case 3u: { return ea; }
-    case 4u: { return a > m.tau_alea || ea; }
+    case 4u: { return a > g.tau_alea || ea; }
     default: { return false; }
   }
 }
@@ -44,10 +57,11 @@ fn select_obs(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     let i = e / m.obs_dim;
     let a = alea[i];
     let ep = epis[i];
-    let h = select(0u, hold[i], m.has_hold != 0u);
-    let r = (fires(m.recover_rule, a, ep) && (h & 4u) == 0u) || (h & 1u) != 0u;
+    let g = row_gates(i);
+    let h = g.rules >> 8u;
+    let r = (fires(g.rules & 15u, a, ep, g) && (h & 4u) == 0u) || (h & 1u) != 0u;
     if (e % m.obs_dim == 0u) {
-      let d = (fires(m.dampen_rule, a, ep) && (h & 8u) == 0u) || (h & 2u) != 0u;
+      let d = (fires((g.rules >> 4u) & 15u, a, ep, g) && (h & 8u) == 0u) || (h & 2u) != 0u;
       flags[i] = select(0u, 1u, r) | select(0u, 2u, d);
     }
     used[e] = select(obs_raw[e], obs_rec[e], r);
@@ -66,7 +80,7 @@ fn finalize(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
       ens_next[e] = used[i * m.obs_dim + j];
     } else {
       let f = flags_in[i];
-      let a = act[i * m.act_dim + j - m.obs_dim] * select(1.0, m.keep, (f & 2u) != 0u);
+      let a = act[i * m.act_dim + j - m.obs_dim] * select(1.0, row_gates(i).keep, (f & 2u) != 0u);
       out[o + 3u + j - m.obs_dim] = a;
       ens_next[e] = a;
     }

@@ -1,7 +1,7 @@
 //! The scoring-backend seam: one trait, a CPU (nalgebra) and a GPU (wgpu/WGSL) implementation.
 
 use crate::error::{Result, TriageError};
-use crate::method::Gates;
+use crate::method::{Gates, RowGates};
 use crate::model::EngineSpec;
 
 /// Inputs of one fused control step for a batch of `n` environments (row-major arrays).
@@ -22,11 +22,12 @@ pub struct StepInput<'a> {
     /// on its device may use its copy instead of uploading them again. It must give the same
     /// results either way, and ignores the promise when its copy is not from that call.
     pub prev_is_last_step: bool,
-    /// The method's gates and thresholds.
+    /// The method's gates and thresholds, for every environment where `rows` is empty.
     pub gates: Gates,
-    /// Per environment, gates held on or kept off whatever their rule says (the bits
-    /// [`crate::method::HOLD_RECOVER`] and the rest: gate hysteresis); empty: none.
-    pub hold: &'a [u8],
+    /// Per environment, its gates and thresholds, with the gates it holds on or keeps off
+    /// whatever their rule says (the bits [`crate::method::HOLD_RECOVER`] and the rest: gate
+    /// hysteresis); a population's environments run several cells. Empty: `gates` everywhere.
+    pub rows: &'a [RowGates],
 }
 
 /// Inputs of one fused control step whose observations are already on the device, in the
@@ -42,8 +43,8 @@ pub struct SharedStepInput<'a> {
     /// False at t = 0; at t > 0 the previous step must be this backend's last shared step.
     pub has_prev: bool,
     pub gates: Gates,
-    /// As [`StepInput::hold`].
-    pub hold: &'a [u8],
+    /// As [`StepInput::rows`].
+    pub rows: &'a [RowGates],
     /// The offsets were given ahead ([`ScoringBackend::stage_sensor_offsets`]); the two
     /// slices are then unused.
     pub staged: bool,
@@ -200,10 +201,25 @@ pub fn check_step(spec: &EngineSpec, input: &StepInput<'_>, capacity: usize) -> 
     check_rows("obs_recovered", input.obs_recovered, spec.obs_dim, n, capacity)?;
     check_rows("prev_obs", input.prev_obs, spec.obs_dim, n, capacity)?;
     check_rows("prev_act", input.prev_act, spec.act_dim, n, capacity)?;
-    if !input.hold.is_empty() && input.hold.len() != n {
-        return Err(TriageError::Shape(format!("hold: {} flags, expected {n}", input.hold.len())));
+    if !input.rows.is_empty() && input.rows.len() != n {
+        return Err(TriageError::Shape(format!("rows: {} rows of gates, expected {n}", input.rows.len())));
     }
     Ok(n)
+}
+
+/// Whether a step's recovery gate can fire in any environment (its recovered observations are
+/// read).
+pub fn may_recover(gates: &Gates, rows: &[RowGates]) -> bool {
+    if rows.is_empty() {
+        gates.recover != crate::method::GateRule::Never
+    } else {
+        rows.iter().any(RowGates::may_recover)
+    }
+}
+
+/// Environment i's gates of a step: `rows[i]`, or `gates` where `rows` is empty.
+pub fn row_gates(gates: &Gates, rows: &[RowGates], i: usize) -> RowGates {
+    rows.get(i).copied().unwrap_or_else(|| RowGates::new(gates, 0))
 }
 
 /// Validates the arrays of an epistemic call and returns the batch size.

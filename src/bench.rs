@@ -153,7 +153,7 @@ impl BenchInputs {
             has_prev: true,
             prev_is_last_step: false,
             gates,
-            hold: &[],
+            rows: &[],
         }
     }
 }
@@ -337,13 +337,14 @@ pub fn bench_physics_at(physics: &mut dyn crate::worker::Physics, n: usize, step
     let ones = vec![1.0f32; n];
     let mut actions = vec![0.0f32; n * ad];
     let t0 = Instant::now();
-    physics.reset(seed, &ones, &ones)?;
+    let episodes: Vec<u64> = (0..n as u64).collect();
+    physics.reset(seed, &episodes, &ones, &ones)?;
     for _ in 0..warmup_steps {
         actions.iter_mut().for_each(|a| *a = rng.gen_range(-1.0..1.0));
         physics.step(&actions)?;
     }
     let warmup_s = t0.elapsed().as_secs_f64();
-    physics.reset(seed + 1, &ones, &ones)?;
+    physics.reset(seed + 1, &episodes, &ones, &ones)?;
     let mut physics_s = 0.0;
     let t1 = Instant::now();
     let mut last = None;
@@ -496,7 +497,7 @@ pub fn bench_pipeline_at(
     let o = run_episodes_grouped(physics, &mut refs, &cond, n, per_group, steps, seed, |_, _| {})?;
     drop(refs);
     let sensor_s: f64 = ctls.iter().map(|c| c.sensor_s).sum();
-    let record = crate::rollout::StepRecord::merge(ctls.iter().map(|c| c.record.clone()));
+    let record = o.record.clone().unwrap_or_default();
     let score_s: f64 = ctls.iter().map(|c| c.score_s).sum();
     let device_s: Option<f64> = ctls.iter().map(|c| c.device_s).sum();
     let split: Option<crate::backend::HostSplit> = ctls.iter().map(|c| c.host_split).sum();

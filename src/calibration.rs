@@ -100,9 +100,9 @@ impl Recorder<'_> {
 }
 
 impl Controller for Recorder<'_> {
-    fn begin(&mut self, n: usize) {
+    fn begin(&mut self, _cells: &[crate::rollout::PopCell], slots: &[crate::rollout::Slot]) {
         if let Some(s) = self.schedule.as_mut() {
-            s.begin(n);
+            s.begin(slots.len());
         }
     }
     fn act(&mut self, t: usize, obs: &[f32], valid: &[bool], _noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()> {
@@ -541,9 +541,9 @@ pub fn calibrate(
     } else {
         TriageController::new(b.as_mut(), Gates::vanilla(), crate::method::Recovery::Oracle { samples: 5 })
     };
-    run_episodes(physics, &mut ctl, &nominal, cfg.envs, cfg.envs, cfg.runtime_steps, cfg.seed.wrapping_add(1 << 20), |_, _| {})?;
+    let o = run_episodes(physics, &mut ctl, &nominal, cfg.envs, cfg.envs, cfg.runtime_steps, cfg.seed.wrapping_add(1 << 20), |_, _| {})?;
     seconds.insert("runtime".into(), t2.elapsed().as_secs_f64());
-    let rec = ctl.record;
+    let rec = o.record.unwrap_or_default();
     let q95_epis_runtime = aleatoric::quantile(&rec.epis, 0.95)?;
     let tau_alea = crate::method::tau(q95_alea, cfg.m_a);
     let tau_epis = crate::method::tau(q95_epis_runtime, cfg.m_e);

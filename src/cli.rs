@@ -121,7 +121,10 @@ pub(crate) enum Cmd {
         /// Override the experiment's episodes per cell.
         #[arg(long)]
         episodes: Option<usize>,
-        /// Override the experiment's parallel environments.
+        /// Environments stepped at once per group: the population that the cells' episodes
+        /// fill, each environment with its cell's method, alpha and condition (default: the
+        /// experiment's `envs`, else every episode still to run, at most 32768). An episode's
+        /// numbers do not depend on it.
         #[arg(long)]
         envs: Option<usize>,
         /// Override the experiment's steps per episode.
@@ -133,7 +136,10 @@ pub(crate) enum Cmd {
         /// Scoring backend: cpu, gpu, or auto (the GPU when a hardware adapter exists).
         #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
         backend: BackendKind,
-        /// Physics backend of the workers: mujoco (CPU) or mjx (JAX, for a GPU).
+        /// Physics backend of the workers: mujoco (CPU), or MJX for a GPU: mjx (Warp's
+        /// implementation where warp-lang and a CUDA GPU are found, else JAX's), mjx-jax or
+        /// mjx-warp. MJX keeps its compiled programs in ~/.cache/triage/{xla,warp}
+        /// ($XDG_CACHE_HOME/triage), so a second run skips the compile.
         #[arg(long, value_enum, default_value_t = PhysicsKind::Mujoco)]
         physics: PhysicsKind,
         #[command(flatten)]
@@ -207,7 +213,8 @@ pub(crate) enum Cmd {
         /// Scoring backend running the policy: cpu, gpu, or auto.
         #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
         backend: BackendKind,
-        /// Physics backend of the worker: mujoco (CPU) or mjx (JAX, for a GPU).
+        /// Physics backend of the worker: mujoco (CPU), mjx (for a GPU: Warp's implementation
+        /// where it runs, else JAX's), mjx-jax or mjx-warp.
         #[arg(long, value_enum, default_value_t = PhysicsKind::Mujoco)]
         physics: PhysicsKind,
         #[command(flatten)]
@@ -379,7 +386,8 @@ pub(crate) enum BenchCmd {
         /// Scoring backend: cpu, gpu, or auto (the GPU when a hardware adapter exists).
         #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
         backend: BackendKind,
-        /// Physics backend of the worker: mujoco (CPU) or mjx (JAX, for a GPU).
+        /// Physics backend of the worker: mujoco (CPU), mjx (for a GPU: Warp's implementation
+        /// where it runs, else JAX's), mjx-jax or mjx-warp.
         #[arg(long, value_enum, default_value_t = PhysicsKind::Mujoco)]
         physics: PhysicsKind,
         /// Seed of resets, sensor noise and actions.
@@ -435,7 +443,7 @@ pub(crate) enum BenchCmd {
     /// Environment steps per second of the physics worker: full episodes of random actions
     /// (a moving arm), through the binary protocol, for each physics backend and batch size.
     Physics {
-        /// Physics backends: mujoco (CPU thread pool) and/or mjx (JAX; meant for a GPU).
+        /// Physics backends: mujoco (CPU thread pool), mjx, mjx-jax, mjx-warp (for a GPU).
         #[arg(long, value_delimiter = ',', default_value = "mujoco")]
         physics: Vec<PhysicsKind>,
         /// Batch sizes (environments).

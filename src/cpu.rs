@@ -1,12 +1,11 @@
 //! The CPU scoring backend (nalgebra): the reference every other backend is checked against.
 //!
 //! The Mahalanobis distance is computed in f64 by forward substitution with the Cholesky factor;
-//! the MLPs in f32 through nalgebra's matrix products.
+//! the MLPs in f32 through matrixmultiply's products (the kernel nalgebra uses).
 
 use crate::backend::{check_aleatoric, check_epistemic, check_policy, check_step, ScoringBackend, StepInput, StepOutput};
 use crate::error::Result;
 use crate::model::{Dense, EngineSpec, Mlp};
-use nalgebra::{DMatrixView, DMatrixViewMut};
 
 /// Rows of one pass through a whole MLP (so that a pass's intermediates stay in the caches).
 const PASS_ROWS: usize = 2048;
@@ -145,12 +144,16 @@ impl CpuBackend {
 
 /// One dense layer through nalgebra: `y = act(x W + b)`, `x` row-major `n x inputs`.
 fn dense_forward(layer: &Dense, x: &[f32], n: usize, y: &mut Vec<f32>) {
-    y.resize(n * layer.outputs, 0.0);
-    // A row-major (rows x cols) slice is a column-major (cols x rows) matrix: y^T = W^T x^T.
-    let xt = DMatrixView::from_slice(&x[..n * layer.inputs], layer.inputs, n);
-    let wt = DMatrixView::from_slice(&layer.weight, layer.outputs, layer.inputs);
-    let mut yt = DMatrixViewMut::from_slice(&mut y[..], layer.outputs, n);
-    yt.gemm(1.0, &wt, &xt, 0.0);
+    let (k, m) = (layer.inputs, layer.outputs);
+    y.resize(n * m, 0.0);
+    assert!(x.len() >= n * k && layer.weight.len() == k * m, "dense layer shapes");
+    // y (n x m) = x (n x k) W (k x m), all row-major; every batch size takes the same kernel,
+    // so each row's bits do not depend on its batch
+    // SAFETY: the three slices hold the n x k, k x m and n x m row-major matrices (checked
+    // above and by the resize), with the strides given.
+    unsafe {
+        matrixmultiply::sgemm(n, k, m, 1.0, x.as_ptr(), k as isize, 1, layer.weight.as_ptr(), m as isize, 1, 0.0, y.as_mut_ptr(), m as isize, 1);
+    }
     for row in y.chunks_exact_mut(layer.outputs) {
         for (v, b) in row.iter_mut().zip(&layer.bias) {
             *v = layer.activation.apply(*v + b);
@@ -261,13 +264,10 @@ impl ScoringBackend for CpuBackend {
         } else {
             out.epis.fill(f32::NAN);
         }
-        let g = input.gates;
         self.used.resize(n * od, 0.0);
-        use crate::method::{gate_with_hold, BLOCK_DAMPEN, BLOCK_RECOVER, HOLD_DAMPEN, HOLD_RECOVER};
+        let row = |i: usize| crate::backend::row_gates(&input.gates, input.rows, i);
         for i in 0..n {
-            let h = input.hold.get(i).copied().unwrap_or(0);
-            let r = gate_with_hold(g.recover.fires(out.alea[i], out.epis[i], g.tau_alea, g.tau_epis), h, HOLD_RECOVER, BLOCK_RECOVER);
-            let d = gate_with_hold(g.dampen.fires(out.alea[i], out.epis[i], g.tau_alea, g.tau_epis), h, HOLD_DAMPEN, BLOCK_DAMPEN);
+            let (r, d) = row(i).fire(out.alea[i], out.epis[i]);
             out.recovered[i] = r;
             out.dampened[i] = d;
             let src = if r { input.obs_recovered } else { input.obs_raw };
@@ -277,7 +277,42 @@ impl ScoringBackend for CpuBackend {
         self.policy_out.resize(n * ad, 0.0);
         forward_sum(std::slice::from_ref(&self.spec.policy), 1.0, &self.used, n, &mut self.policy_out, &mut self.scratch);
         out.actions[..n * ad].copy_from_slice(&self.policy_out[..n * ad]);
-        crate::method::dampen(&mut out.actions[..n * ad], out.dampened[..n].iter().copied(), ad, g.keep());
+        crate::method::dampen(&mut out.actions[..n * ad], out.dampened[..n].iter().enumerate().map(|(i, &d)| (d, row(i).keep)), ad);
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::SpecShape;
+    use rand::{Rng, SeedableRng};
+
+    /// A row's scores and actions do not depend on the batch it is in (its size, its other
+    /// rows): what lets a population of cells give each cell's own numbers.
+    #[test]
+    fn a_rows_numbers_do_not_depend_on_its_batch() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(rand::random());
+        let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+        let mut b = CpuBackend::with_threads(spec, 700, 2).unwrap();
+        let big = 700;
+        let x: Vec<f32> = (0..big * 36).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+        let a: Vec<f32> = (0..big * 8).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+        let y: Vec<f32> = x.iter().map(|v| v + rng.gen_range(-0.05f32..0.05)).collect();
+        let run = |b: &mut CpuBackend, lo: usize, hi: usize| {
+            let n = hi - lo;
+            let (mut act, mut alea, mut epis) = (vec![0.0; n * 8], vec![0.0; n], vec![0.0; n]);
+            b.policy(&x[lo * 36..hi * 36], &mut act).unwrap();
+            b.scores(&x[lo * 36..hi * 36], &a[lo * 8..hi * 8], &y[lo * 36..hi * 36], &mut alea, &mut epis).unwrap();
+            let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            (bits(&act), bits(&alea), bits(&epis))
+        };
+        let all = run(&mut b, 0, big);
+        for (lo, hi) in [(0, 1), (3, 7), (10, 74), (600, 700), (5, 650)] {
+            let part = run(&mut b, lo, hi);
+            assert_eq!(part.0, all.0[lo * 8..hi * 8], "actions of rows {lo}..{hi}");
+            assert_eq!(part.1, all.1[lo..hi], "alea of rows {lo}..{hi}");
+            assert_eq!(part.2, all.2[lo..hi], "epis of rows {lo}..{hi}");
+        }
     }
 }

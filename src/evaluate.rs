@@ -3,7 +3,7 @@
 
 use crate::error::{Result, TriageError};
 use crate::method::Method;
-use crate::rollout::{run_episodes_grouped, Condition, TriageController};
+use crate::rollout::{Condition, TriageController};
 use crate::sensor::wilson95;
 use crate::worker::Physics;
 use crate::ScoringBackend;
@@ -20,8 +20,10 @@ pub struct Experiment {
     pub conditions: Vec<String>,
     #[serde(default = "d_episodes")]
     pub episodes: usize,
-    #[serde(default = "d_envs")]
-    pub envs: usize,
+    /// Environments stepped at once (per group): the population. None: every episode of the
+    /// cells to run, at most [`MAX_POPULATION`].
+    #[serde(default)]
+    pub envs: Option<usize>,
     #[serde(default = "d_steps")]
     pub steps: usize,
     #[serde(default = "d_seed")]
@@ -83,9 +85,6 @@ fn d_calibration() -> String {
 fn d_episodes() -> usize {
     1000
 }
-fn d_envs() -> usize {
-    500
-}
 fn d_steps() -> usize {
     250
 }
@@ -111,6 +110,10 @@ fn d_traj() -> usize {
     4
 }
 
+/// The most environments an experiment steps at once by default (its `envs` left out): the
+/// population's memory, host and GPU, stays within a workstation's (`--envs` sets another).
+pub const MAX_POPULATION: usize = 32768;
+
 /// The largest experiment seed: 2^53 - 1.
 pub const MAX_SEED: u64 = (1 << 53) - 1;
 
@@ -122,7 +125,9 @@ pub const EXPERIMENT_KEYS: &str = "Experiment file keys (TOML), with the default
   conditions = [...]          nominal, sensor<k>, sensor-arm<k>, sensor-fingers<k>, sensor-cube<k>,
                               mass<k>, friction<k>, A+B, compound (required)
   episodes = 1000             episodes per cell
-  envs = 500                  parallel environments
+  envs = all                  environments stepped at once (the cells' episodes as one population):
+                              all the episodes still to run, at most 32768; an episode's numbers
+                              do not depend on it
   steps = 250                 control steps per episode
   seed = 1                    seed of resets and sensor noise
   alphas = [0.3]              dampening factors, each its own set of cells
@@ -171,7 +176,7 @@ impl Experiment {
     pub fn validate(&self) -> Result<()> {
         check_name(&self.name)?;
         let bad = |key: &str, value: String, range: &str| Err(TriageError::Config(format!("{key} = {value}: {range}")));
-        for (key, v) in [("episodes", self.episodes), ("envs", self.envs), ("recovery_samples", self.recovery_samples)] {
+        for (key, v) in [("episodes", self.episodes), ("envs", self.envs.unwrap_or(1)), ("recovery_samples", self.recovery_samples)] {
             if v == 0 {
                 return bad(key, v.to_string(), "must be at least 1");
             }
@@ -325,6 +330,7 @@ pub fn hist_bin(v: f32) -> usize {
     (((l + 3.0) / 5.0 * HIST_BINS as f64).floor().max(0.0) as usize).min(HIST_BINS - 1)
 }
 
+#[cfg(test)]
 fn moments(x: &[f32], y: &[f32]) -> [f64; 6] {
     let mut m = [0.0; 6];
     for (a, b) in x.iter().zip(y) {
@@ -369,8 +375,95 @@ fn floor_tau(spec: &crate::model::EngineSpec, cond: &Condition, method: Method, 
     crate::method::floor_threshold(tau_epis, crate::method::noise_floor(&sigma, &g_obs, prev_share))
 }
 
-/// Runs one cell.
+/// A cell as a population runs it: its condition and episodes, its gates with their
+/// thresholds (the floor variant's own tau_epis) and hysteresis.
+fn pop_cell(exp: &Experiment, key: &CellKey, spec: &crate::model::EngineSpec, tau_alea: f32, tau_epis: f32) -> Result<crate::rollout::PopCell> {
+    let cond = Condition::parse(&key.condition)?;
+    let variant = crate::method::Variant::parse(&key.variant, exp.dwell, exp.release, exp.refractory)?;
+    let recovery = crate::method::Recovery::parse(&exp.recovery, exp.recovery_samples)?;
+    let tau_epis = if variant.floor { floor_tau(spec, &cond, key.method, recovery, tau_epis) } else { tau_epis };
+    let gates = key.method.gates(tau_alea, tau_epis, key.alpha);
+    Ok(crate::rollout::PopCell { condition: cond, episodes: exp.episodes, gates: Some((gates, variant.hysteresis)), trajectories: exp.trajectories })
+}
+
+impl Cell {
+    /// A finished cell from its outcome (with the controllers' record) and its gates' thresholds.
+    fn from_outcome(key: &CellKey, o: crate::rollout::Outcome, tau_alea: f32, tau_epis: f32) -> Cell {
+        let r = o.record.unwrap_or_default();
+        let mo = r.moments();
+        let mut hist = vec![vec![0u32; HIST_BINS]; HIST_BINS];
+        for (a, e) in r.alea_at_epis.iter().zip(&r.epis) {
+            if a.is_finite() && e.is_finite() {
+                hist[hist_bin(*e)][hist_bin(*a)] += 1;
+            }
+        }
+        let steps = r.steps.max(1) as f64;
+        Cell {
+            key: key.clone(),
+            episodes: o.episodes,
+            successes: o.successes,
+            invalid: o.invalid,
+            success_rate: o.success_rate,
+            ci95: wilson95(o.successes, o.episodes - o.invalid),
+            alea_trigger_rate: r.alea_fired as f64 / r.alea.len().max(1) as f64,
+            epis_trigger_rate: r.epis_fired as f64 / r.epis.len().max(1) as f64,
+            recovery_rate: r.recovered as f64 / steps,
+            dampening_rate: r.dampened as f64 / steps,
+            pearson_r: pearson(&mo),
+            steps_recorded: r.steps,
+            moments: mo,
+            hist2d: hist,
+            heights: o.heights,
+            wall_s: o.wall_s,
+            env_steps_per_s: o.env_steps_per_s,
+            tau_alea,
+            tau_epis,
+            per_episode: o.per_episode,
+            after_switch_steps: r.after_switch,
+            epis_rate_after_switch: r.after_switch_fired as f64 / r.after_switch.max(1) as f64,
+            no_switch_steps: r.no_switch,
+            epis_rate_no_switch: r.no_switch_fired as f64 / r.no_switch.max(1) as f64,
+        }
+    }
+}
+
+/// Runs cells of an experiment as one population, `envs` environments at a time in each group
+/// (each environment carries its cell's method, alpha, condition and episode), and gives each
+/// cell to `on_cell` as its last episode ends. Every episode's numbers are those of a run of its
+/// cell alone, whatever `envs` and the other cells.
 #[allow(clippy::too_many_arguments)]
+pub fn run_cells(
+    exp: &Experiment,
+    keys: &[CellKey],
+    backends: &mut [&mut dyn ScoringBackend],
+    physics: &mut [&mut dyn Physics],
+    tau_alea: f32,
+    tau_epis: f32,
+    envs: usize,
+    mut on_cell: impl FnMut(usize, Cell) -> Result<()>,
+    progress: impl FnMut(usize, usize),
+) -> Result<()> {
+    let spec = backends.first().ok_or_else(|| TriageError::Config("no scoring backend".into()))?.spec().clone();
+    let cells: Vec<crate::rollout::PopCell> = keys.iter().map(|k| pop_cell(exp, k, &spec, tau_alea, tau_epis)).collect::<Result<_>>()?;
+    let recovery = crate::method::Recovery::parse(&exp.recovery, exp.recovery_samples)?;
+    let mut ctls: Vec<TriageController<'_>> = backends.iter_mut().map(|b| TriageController::new(&mut **b, crate::method::Gates::vanilla(), recovery)).collect();
+    let mut refs: Vec<&mut dyn crate::rollout::Controller> = ctls.iter_mut().map(|c| c as &mut dyn crate::rollout::Controller).collect();
+    crate::rollout::run_population(
+        physics,
+        &mut refs,
+        &cells,
+        envs,
+        exp.steps,
+        exp.seed,
+        |c, o| {
+            let tau_e = cells[c].gates.map_or(tau_epis, |(g, _)| g.tau_epis);
+            on_cell(c, Cell::from_outcome(&keys[c], o, tau_alea, tau_e))
+        },
+        progress,
+    )
+}
+
+/// Runs one cell, `exp.envs` environments at a time (all its episodes where unset).
 pub fn run_cell(
     exp: &Experiment,
     key: &CellKey,
@@ -380,61 +473,41 @@ pub fn run_cell(
     tau_epis: f32,
     progress: impl FnMut(usize, usize),
 ) -> Result<Cell> {
-    let cond = Condition::parse(&key.condition)?;
-    let variant = crate::method::Variant::parse(&key.variant, exp.dwell, exp.release, exp.refractory)?;
-    let recovery = crate::method::Recovery::parse(&exp.recovery, exp.recovery_samples)?;
-    let tau_epis = if variant.floor { floor_tau(backends[0].spec(), &cond, key.method, recovery, tau_epis) } else { tau_epis };
-    let gates = key.method.gates(tau_alea, tau_epis, key.alpha);
-    let mut ctls: Vec<TriageController<'_>> = backends
-        .iter_mut()
-        .map(|b| {
-            let mut c = TriageController::new(&mut **b, gates, recovery);
-            c.hysteresis = variant.hysteresis;
-            c
-        })
-        .collect();
-    ctls[0].keep_heights = exp.trajectories;
-    let mut refs: Vec<&mut dyn crate::rollout::Controller> = ctls.iter_mut().map(|c| c as &mut dyn crate::rollout::Controller).collect();
-    let o = run_episodes_grouped(physics, &mut refs, &cond, exp.episodes, exp.envs, exp.steps, exp.seed, progress)?;
-    drop(refs);
-    // group 0 ran batch 0, whose first environments' heights are kept
-    let heights = std::mem::take(&mut ctls[0].heights);
-    let r = crate::rollout::StepRecord::merge(ctls.into_iter().map(|c| c.record));
-    let mo = moments(&r.alea_at_epis, &r.epis);
-    let mut hist = vec![vec![0u32; HIST_BINS]; HIST_BINS];
-    for (a, e) in r.alea_at_epis.iter().zip(&r.epis) {
-        if a.is_finite() && e.is_finite() {
-            hist[hist_bin(*e)][hist_bin(*a)] += 1;
-        }
-    }
-    let rate = |v: &[f32], tau: f32| v.iter().filter(|x| **x > tau).count() as f64 / v.len().max(1) as f64;
-    let steps = r.steps.max(1) as f64;
-    Ok(Cell {
-        key: key.clone(),
-        episodes: o.episodes,
-        successes: o.successes,
-        invalid: o.invalid,
-        success_rate: o.success_rate,
-        ci95: wilson95(o.successes, o.episodes - o.invalid),
-        alea_trigger_rate: rate(&r.alea, tau_alea),
-        epis_trigger_rate: rate(&r.epis, tau_epis),
-        recovery_rate: r.recovered as f64 / steps,
-        dampening_rate: r.dampened as f64 / steps,
-        pearson_r: pearson(&mo),
-        steps_recorded: r.steps,
-        moments: mo,
-        hist2d: hist,
-        heights,
-        wall_s: o.wall_s,
-        env_steps_per_s: o.env_steps_per_s,
+    let mut out = None;
+    let envs = exp.envs.unwrap_or(exp.episodes);
+    run_cells(
+        exp,
+        std::slice::from_ref(key),
+        backends,
+        physics,
         tau_alea,
         tau_epis,
-        per_episode: o.per_episode,
-        after_switch_steps: r.after_switch,
-        epis_rate_after_switch: r.after_switch_fired as f64 / r.after_switch.max(1) as f64,
-        no_switch_steps: r.no_switch,
-        epis_rate_no_switch: r.no_switch_fired as f64 / r.no_switch.max(1) as f64,
-    })
+        envs,
+        |_, c| {
+            out = Some(c);
+            Ok(())
+        },
+        progress,
+    )?;
+    out.ok_or_else(|| TriageError::Config("the run ended before its cell".into()))
+}
+
+/// The population an experiment steps at once for `cells` cells still to run (per group of
+/// `groups`): its `envs`, or every episode of them up to [`MAX_POPULATION`].
+pub fn population(exp: &Experiment, cells: usize, groups: usize) -> usize {
+    exp.envs.unwrap_or_else(|| (cells * exp.episodes).div_ceil(groups.max(1)).clamp(1, MAX_POPULATION))
+}
+
+/// The cells a run of `exp` runs: this shard's, less those finished earlier with `resume`.
+pub fn cells_to_run(exp: &Experiment, results: &Path, resume: bool, shard: Option<(usize, usize)>) -> Vec<CellKey> {
+    let cdir = results_dir(results, exp).join("cells");
+    exp.cells()
+        .into_iter()
+        .enumerate()
+        .filter(|(k, _)| shard.is_none_or(|(i, n)| k % n == i))
+        .map(|(_, c)| c)
+        .filter(|k| !(resume && cdir.join(k.file_name()).exists()))
+        .collect()
 }
 
 /// This host's name (Linux: the kernel's), or `unknown`.
@@ -537,33 +610,51 @@ pub fn run_experiment(
     let _lock = ResultsLock::acquire(&dir)?;
     let cdir = dir.join("cells");
     std::fs::create_dir_all(&cdir).map_err(|e| TriageError::Io { path: cdir.display().to_string(), source: e })?;
-    let keys: Vec<CellKey> = match opts.shard {
-        Some((i, n)) => exp.cells().into_iter().enumerate().filter(|(k, _)| k % n == i).map(|(_, c)| c).collect(),
-        None => exp.cells(),
+    let all = match opts.shard {
+        Some((i, n)) => exp.cells().into_iter().enumerate().filter(|(k, _)| k % n == i).count(),
+        None => exp.cells().len(),
     };
+    let keys = cells_to_run(exp, &opts.results, opts.resume, opts.shard);
+    if keys.len() < all {
+        eprintln!("  {} of {all} cells finished earlier, kept", all - keys.len());
+    }
     let t0 = std::time::Instant::now();
-    for (i, k) in keys.iter().enumerate() {
-        let what = format!("cell {}/{} {} / {} / {} / alpha {}", i + 1, keys.len(), k.variant, k.method.key(), k.condition, k.alpha);
-        let path = cdir.join(k.file_name());
-        if opts.resume && path.exists() {
-            eprintln!("  {what}: finished earlier, kept");
-            continue;
-        }
-        let ts = std::time::Instant::now();
+    if !keys.is_empty() {
+        let envs = backends.iter().map(|b| b.capacity()).min().unwrap_or(1).min(population(exp, keys.len(), backends.len()));
+        let total = keys.len() * exp.episodes;
+        eprintln!("  {} cells, {total} episodes as one population of {envs} environments per group ({} groups)", keys.len(), backends.len());
         let mut brefs: Vec<&mut dyn ScoringBackend> = backends.iter_mut().map(|b| b.as_mut() as &mut dyn ScoringBackend).collect();
-        let cell = run_cell(exp, k, &mut brefs, physics, tau_alea, tau_epis, |d, n| {
-            crate::report::progress(&format!("  {what}: {d}/{n} episodes, {:.1} episodes/s", d as f64 / ts.elapsed().as_secs_f64().max(1e-9)));
-        })
-        .map_err(|e| e.context(&what))?;
-        crate::report::progress_done(&format!(
-            "  {what}: success {:.1}%, alea trig {:.1}%, epis trig {:.1}%, {:.0} s",
-            100.0 * cell.success_rate,
-            100.0 * cell.alea_trigger_rate,
-            100.0 * cell.epis_trigger_rate,
-            cell.wall_s
-        ));
-        let json = serde_json::to_string(&cell).map_err(|e| TriageError::Config(format!("cell {}: {e}", k.file_name())))?;
-        write_atomic(&path, json.as_bytes())?;
+        let mut written = 0usize;
+        run_cells(
+            exp,
+            &keys,
+            &mut brefs,
+            physics,
+            tau_alea,
+            tau_epis,
+            envs,
+            |c, cell| {
+                let k = &keys[c];
+                written += 1;
+                crate::report::progress_done(&format!(
+                    "  cell {written}/{} {} / {} / {} / alpha {}: success {:.1}%, alea trig {:.1}%, epis trig {:.1}%",
+                    keys.len(),
+                    k.variant,
+                    k.method.key(),
+                    k.condition,
+                    k.alpha,
+                    100.0 * cell.success_rate,
+                    100.0 * cell.alea_trigger_rate,
+                    100.0 * cell.epis_trigger_rate,
+                ));
+                let json = serde_json::to_string(&cell).map_err(|e| TriageError::Config(format!("cell {}: {e}", k.file_name())))?;
+                write_atomic(&cdir.join(k.file_name()), json.as_bytes())
+            },
+            |d, n| {
+                let secs = t0.elapsed().as_secs_f64().max(1e-9);
+                crate::report::progress(&format!("  {d}/{n} episodes, {:.0} env-steps/s", (d * exp.steps) as f64 / secs));
+            },
+        )?;
     }
     let wall_s = t0.elapsed().as_secs_f64();
     if opts.shard.is_some() {
@@ -716,7 +807,8 @@ mod tests {
             line.split_once(" = ").unwrap().1.split_whitespace().next().unwrap().to_string()
         };
         assert_eq!(value("episodes"), e.episodes.to_string());
-        assert_eq!(value("envs"), e.envs.to_string());
+        assert_eq!((value("envs").as_str(), e.envs), ("all", None));
+        assert!(EXPERIMENT_KEYS.contains(&format!("at most {MAX_POPULATION}")));
         assert_eq!(value("steps"), e.steps.to_string());
         assert_eq!(value("seed"), e.seed.to_string());
         assert_eq!(value("alphas"), format!("{:?}", e.alphas));

@@ -333,20 +333,22 @@ fn run() -> Result<()> {
                 exp.episodes = e;
             }
             if let Some(e) = envs {
-                exp.envs = e;
+                exp.envs = Some(e);
             }
             if let Some(e) = steps {
                 exp.steps = e;
             }
             exp.validate()?;
             let places = place.placements()?;
+            let to_run = triage::evaluate::cells_to_run(&exp, &results, resume, shard).len();
+            let population = triage::evaluate::population(&exp, to_run, places.len());
             let pol = load_policy(&policy)?;
             let wopts = worker.options(physics, pol.action_mode());
             let aware = exp.calibration == "aware";
             let bundle = bundle.unwrap_or_else(|| if aware { triage::calibration::aware_bundle_dir() } else { triage::calibration::default_bundle_dir() });
             let b = triage::calibration::ensure_bundle(&bundle, &pol, aware, backend, &gpu.options(), &wopts)
                 .with_context(|| format!("the bundle {}", bundle.display()))?;
-            let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), exp.envs, &gpu.options(), &wopts)
+            let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), population, &gpu.options(), &wopts)
                 .context("creating the groups' backends and workers")?;
             eprintln!("evaluate: {} physics", physics.as_str());
             let opts = triage::evaluate::RunOptions { results, resume, shard, machine };

@@ -138,8 +138,15 @@ pub fn summary(exp: &Experiment, cells: &[Cell], machine: &str) -> String {
     let _ = writeln!(s, "Made by `triage evaluate` from the experiment file `{}`, report written {}.\n", exp.name, utc_date());
     let _ = writeln!(
         s,
-        "{} episodes per cell of {} steps on {} parallel environments, seed {}, m_a {}, m_e {}, recovery `{}` (n = {}), {} epistemic threshold. Machine: {machine}.\n",
-        exp.episodes, exp.steps, exp.envs, exp.seed, exp.m_a, exp.m_e, exp.recovery, exp.recovery_samples, if exp.offline_threshold { "offline" } else { "runtime" }
+        "{} episodes per cell of {} steps, seed {}, m_a {}, m_e {}, recovery `{}` (n = {}), {} epistemic threshold. Machine: {machine}.\n",
+        exp.episodes,
+        exp.steps,
+        exp.seed,
+        exp.m_a,
+        exp.m_e,
+        exp.recovery,
+        exp.recovery_samples,
+        if exp.offline_threshold { "offline" } else { "runtime" }
     );
     for &alpha in &exp.alphas {
         let success = |x: &Cell| format!("{} [{}, {}]", pct(x.success_rate), pct(x.ci95.0), pct(x.ci95.1));

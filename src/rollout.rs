@@ -3,7 +3,7 @@
 
 use crate::error::{Result, TriageError};
 use crate::method::Recovery;
-use crate::sensor::{wilson95, Draw, SensorGroups, SensorModel, SensorNoise};
+use crate::sensor::{wilson95, Draw, NoiseRow, SensorGroups, SensorModel, SensorNoise};
 use crate::worker::Physics;
 use crate::ScoringBackend;
 use serde::{Deserialize, Serialize};
@@ -109,20 +109,42 @@ impl Condition {
     }
 }
 
+/// What a population's cell runs: its condition, its episodes, and (None: the controller's own)
+/// its gates and their hysteresis.
+#[derive(Debug, Clone)]
+pub struct PopCell {
+    pub condition: Condition,
+    pub episodes: usize,
+    pub gates: Option<(crate::method::Gates, Option<crate::method::Hysteresis>)>,
+    /// Episodes whose cube height per step is kept (the first ones).
+    pub trajectories: usize,
+}
+
+/// One environment of a round: its cell and its episode's index in that cell.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Slot {
+    pub cell: usize,
+    pub episode: u64,
+}
+
 /// Chooses the actions of one control step for the whole batch.
 pub trait Controller {
-    /// A new batch of episodes starts.
-    fn begin(&mut self, n: usize);
+    /// A new batch of episodes starts: environment i runs `slots[i]`, of `cells[slots[i].cell]`.
+    fn begin(&mut self, cells: &[PopCell], slots: &[Slot]);
     /// `obs_phys` is the clean observation; `noise` the sensor model's per-environment streams;
     /// `valid` marks environments whose state is still finite.
     fn act(&mut self, t: usize, obs_phys: &[f32], valid: &[bool], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()>;
     /// As `act`, with the clean observation in the buffer the scoring backend shares with the
-    /// physics (the `device` transport), and the actions left there for it; `height`: the cube's.
-    fn act_shared(&mut self, _t: usize, _height: &[f32], _valid: &[bool], _noise: &mut SensorNoise) -> Result<()> {
+    /// physics (the `device` transport), and the actions left there for it.
+    fn act_shared(&mut self, _t: usize, _valid: &[bool], _noise: &mut SensorNoise) -> Result<()> {
         Err(TriageError::Config("this controller needs the observations on the host: use --transport shm".into()))
     }
-    /// The batch's last observation, after its last step.
+    /// The batch's episodes have ended, at this last observation.
     fn end(&mut self, _obs_phys: &[f32], _valid: &[bool]) {}
+    /// The steps recorded for a cell so far, taken (None: this controller records none).
+    fn take_record(&mut self, _cell: usize) -> Option<StepRecord> {
+        None
+    }
     /// Called while the physics of the next step runs: take that step's sensor draws now
     /// ([`SensorNoise::draw_ahead`]), so that `act` only adds them, and have the backend encode
     /// that step's work ([`ScoringBackend::prepare_step`]). Same bits either way.
@@ -162,23 +184,23 @@ impl<'a> PolicyOnly<'a> {
 }
 
 impl Controller for PolicyOnly<'_> {
-    fn begin(&mut self, _n: usize) {}
+    fn begin(&mut self, _cells: &[PopCell], _slots: &[Slot]) {}
     fn act(&mut self, _t: usize, obs_phys: &[f32], _valid: &[bool], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()> {
         self.raw.resize(obs_phys.len(), 0.0);
         noise.corrupt(obs_phys, &mut self.raw)?;
         self.backend.policy(&self.raw, actions)?;
         if self.gates.dampen == crate::method::GateRule::Always {
             let ad = self.backend.spec().act_dim;
-            crate::method::dampen(actions, std::iter::repeat(true), ad, self.gates.keep());
+            crate::method::dampen(actions, std::iter::repeat((true, self.gates.keep())), ad);
         }
         Ok(())
     }
-    fn act_shared(&mut self, t: usize, height: &[f32], _valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
-        let n = height.len();
+    fn act_shared(&mut self, t: usize, valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
+        let n = valid.len();
         // the fused step with no gate: its policy reads o_used = o_raw, as `policy` would
         noise.offsets(None, &mut self.raw)?;
         let input =
-            crate::backend::SharedStepInput { n, noise_raw: &self.raw, noise_recovered: &[], has_prev: t > 0, gates: self.gates, hold: &[], staged: false };
+            crate::backend::SharedStepInput { n, noise_raw: &self.raw, noise_recovered: &[], has_prev: t > 0, gates: self.gates, rows: &[], staged: false };
         self.backend.step_shared(&input, &mut self.out)
     }
     fn draw_ahead(&mut self, noise: &mut SensorNoise, physics_on_host_cores: bool) {
@@ -188,7 +210,7 @@ impl Controller for PolicyOnly<'_> {
     }
 }
 
-/// Outcome of a set of episodes.
+/// Outcome of a set of episodes (one cell's).
 #[derive(Debug, Clone, Serialize)]
 pub struct Outcome {
     pub condition: String,
@@ -199,6 +221,8 @@ pub struct Outcome {
     pub invalid: usize,
     pub success_rate: f64,
     pub ci95: (f64, f64),
+    /// Seconds from the cell's first reset to its last step; in a population the cells of a
+    /// round share its time, each in proportion to its environments.
     pub wall_s: f64,
     pub env_steps_per_s: f64,
     /// Seconds the worker reported inside physics (stepping and observation assembly).
@@ -216,6 +240,12 @@ pub struct Outcome {
     /// non-finite state or action). Episode e of every method of a condition starts from the
     /// same state and sees the same sensor noise, so two methods' strings pair up.
     pub per_episode: String,
+    /// The cube's height per step of the first episodes (the cell's `trajectories`).
+    #[serde(skip)]
+    pub heights: Vec<Vec<f32>>,
+    /// The controllers' record of the cell's steps (None where they record none).
+    #[serde(skip)]
+    pub record: Option<StepRecord>,
 }
 
 /// The frozen policy's episodes under `cond`: Vanilla, or Dampen-only at `alpha` > 0 (every
@@ -241,9 +271,9 @@ pub fn run_policy(
     Ok(o)
 }
 
-/// Runs `episodes` episodes of `steps` control steps in batches of up to `envs`.
-/// Batch b resets with seed `seed + b`; environment i of it is episode `b * envs + i`, and draws
-/// that episode's sensor streams of the condition (the same for every method: a paired design).
+/// Runs `episodes` episodes of `steps` control steps under `cond`, in batches of up to `envs`.
+/// Episode e starts from the state the worker draws for (seed, e), and draws that episode's
+/// sensor streams of the condition (the same for every method: a paired design).
 #[allow(clippy::too_many_arguments)]
 pub fn run_episodes(
     physics: &mut dyn Physics,
@@ -258,10 +288,8 @@ pub fn run_episodes(
     run_episodes_grouped(&mut [physics], &mut [controller], cond, episodes, envs, steps, seed, progress)
 }
 
-/// As [`run_episodes`], with G groups of environments in flight at once, each with its own
-/// worker and controller: while one group's worker steps its physics, the host runs the
-/// controllers of the others. Batch b (same seeds and sensor streams as in `run_episodes`)
-/// goes to group b mod G, so the results equal `run_episodes` with the same `envs`.
+/// As [`run_episodes`], with G groups of environments in flight at once (see
+/// [`run_population`]).
 #[allow(clippy::too_many_arguments)]
 pub fn run_episodes_grouped(
     physics: &mut [&mut dyn Physics],
@@ -271,49 +299,116 @@ pub fn run_episodes_grouped(
     envs: usize,
     steps: usize,
     seed: u64,
-    mut progress: impl FnMut(usize, usize),
+    progress: impl FnMut(usize, usize),
 ) -> Result<Outcome> {
+    let cells = [PopCell { condition: cond.clone(), episodes, gates: None, trajectories: 0 }];
+    let mut out = None;
+    run_population(
+        physics,
+        controllers,
+        &cells,
+        envs,
+        steps,
+        seed,
+        |_, o| {
+            out = Some(o);
+            Ok(())
+        },
+        progress,
+    )?;
+    out.ok_or_else(|| TriageError::Config("the run ended before its cell".into()))
+}
+
+/// A cell's results while its episodes run.
+#[derive(Default)]
+struct CellTally {
+    done: usize,
+    per_episode: Vec<u8>,
+    heights: Vec<(u64, Vec<f32>)>,
+    started: Option<std::time::Instant>,
+    wall_s: f64,
+    physics_s: f64,
+    worker_call_s: f64,
+    controller_s: f64,
+    ahead_s: f64,
+    reset_s: f64,
+}
+
+/// Runs the episodes of several cells as one population: the cells' episodes in order (cell
+/// by cell, episode by episode), up to `envs` at a time in each of G groups (a worker and a
+/// controller each: while one group's worker steps its physics, the host runs the controllers
+/// of the others). Each environment carries its cell's condition (sensor model, mass and
+/// friction), gates and episode index, so an episode's numbers do not depend on which others
+/// share its batch. `on_cell` gets each cell as its last episode ends; `progress` the episodes
+/// done of all.
+#[allow(clippy::too_many_arguments)]
+pub fn run_population(
+    physics: &mut [&mut dyn Physics],
+    controllers: &mut [&mut dyn Controller],
+    cells: &[PopCell],
+    envs: usize,
+    steps: usize,
+    seed: u64,
+    mut on_cell: impl FnMut(usize, Outcome) -> Result<()>,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<()> {
     let groups = physics.len();
-    if envs == 0 || episodes == 0 || groups == 0 || controllers.len() != groups {
+    let total: usize = cells.iter().map(|c| c.episodes).sum();
+    if envs == 0 || groups == 0 || controllers.len() != groups || cells.is_empty() || cells.iter().any(|c| c.episodes == 0) {
         return Err(TriageError::Config("episodes, environments and groups must be positive, one controller per group".into()));
     }
-    let (od, ad) = (physics[0].info().obs_dim, physics[0].info().act_dim);
-    let t0 = std::time::Instant::now();
-    let (mut done, mut successes, mut invalid, mut batch) = (0usize, 0usize, 0usize, 0u64);
-    let (mut physics_s, mut worker_call_s, mut controller_s, mut ahead_s) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
-    let mut reset_s = 0.0f64;
-    let mut per_episode: Vec<u8> = Vec::with_capacity(episodes);
-    while done < episodes {
+    let od = physics[0].info().obs_dim;
+    let ad = physics[0].info().act_dim;
+    let models: Vec<SensorModel> = cells.iter().map(|c| c.condition.sensor(od)).collect();
+    let streams: Vec<u64> = cells.iter().map(|c| crate::sensor::stream_seed(seed, &c.condition.name)).collect();
+    let slots: Vec<Slot> = cells.iter().enumerate().flat_map(|(c, cell)| (0..cell.episodes as u64).map(move |e| Slot { cell: c, episode: e })).collect();
+    let mut tally: Vec<CellTally> = cells.iter().map(|c| CellTally { per_episode: vec![b'0'; c.episodes], ..Default::default() }).collect();
+    let mut next = 0usize;
+    while next < slots.len() {
         // one round: up to one batch per group
         let tr = std::time::Instant::now();
         let mut live = Vec::new();
         for g in 0..groups {
-            let n = envs.min(episodes - done);
-            if n == 0 {
+            let batch = &slots[next..(next + envs).min(slots.len())];
+            if batch.is_empty() {
                 break;
             }
-            let mass = vec![cond.mass_scale; n];
-            let fric = vec![cond.friction_scale; n];
-            let o = physics[g].reset(seed.wrapping_add(batch), &mass, &fric)?;
-            let noise = SensorNoise::new(cond.sensor(od), crate::sensor::stream_seed(seed, &cond.name), batch * envs as u64, n);
-            controllers[g].begin(n);
-            live.push((g, o, noise, vec![0.0f32; n * ad]));
-            per_episode.resize(done + n, b'0');
-            done += n;
-            batch += 1;
+            next += batch.len();
+            let mass: Vec<f32> = batch.iter().map(|s| cells[s.cell].condition.mass_scale).collect();
+            let fric: Vec<f32> = batch.iter().map(|s| cells[s.cell].condition.friction_scale).collect();
+            let episodes: Vec<u64> = batch.iter().map(|s| s.episode).collect();
+            let o = physics[g].reset(seed, &episodes, &mass, &fric)?;
+            let rows: Vec<NoiseRow> = batch.iter().map(|s| NoiseRow { model: s.cell, seed: streams[s.cell], episode: s.episode }).collect();
+            let noise = SensorNoise::rows(models.clone(), &rows)?;
+            controllers[g].begin(cells, batch);
+            for s in batch {
+                tally[s.cell].started.get_or_insert(tr);
+            }
+            let kept: Vec<(usize, Vec<f32>)> = batch
+                .iter()
+                .enumerate()
+                .filter(|(_, s)| (s.episode as usize) < cells[s.cell].trajectories)
+                .map(|(i, _)| (i, Vec::with_capacity(steps)))
+                .collect();
+            live.push((g, batch, o, noise, vec![0.0f32; batch.len() * ad], kept));
         }
-        reset_s += tr.elapsed().as_secs_f64();
+        let round_n = live.iter().map(|l| l.1.len()).sum::<usize>() as f64;
+        let (mut physics_s, mut worker_call_s, mut controller_s, mut ahead_s) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        let reset_s = tr.elapsed().as_secs_f64();
         for t in 0..steps {
-            for (g, o, noise, actions) in live.iter_mut() {
+            for (g, _, o, noise, actions, kept) in live.iter_mut() {
                 if t > 0 {
                     let tw = std::time::Instant::now();
                     *o = physics[*g].recv_step()?;
                     worker_call_s += tw.elapsed().as_secs_f64();
                     physics_s += o.physics_seconds as f64;
                 }
+                for (i, h) in kept.iter_mut() {
+                    h.push(o.height[*i]);
+                }
                 let tc = std::time::Instant::now();
                 if o.on_device {
-                    controllers[*g].act_shared(t, &o.height, &o.valid, noise)?;
+                    controllers[*g].act_shared(t, &o.valid, noise)?;
                 } else {
                     controllers[*g].act(t, &o.obs, &o.valid, noise, actions)?;
                 }
@@ -332,45 +427,76 @@ pub fn run_episodes_grouped(
                 }
             }
         }
-        let mut first = done - live.iter().map(|(_, _, noise, _)| noise.len()).sum::<usize>();
-        for (g, o, noise, _) in live.iter_mut() {
+        for (g, batch, o, _, _, kept) in live.iter_mut() {
             let tw = std::time::Instant::now();
             *o = physics[*g].recv_step()?;
             worker_call_s += tw.elapsed().as_secs_f64();
             physics_s += o.physics_seconds as f64;
             controllers[*g].end(&o.obs, &o.valid);
-            successes += o.success.iter().zip(&o.valid).filter(|(s, v)| **s && **v).count();
-            invalid += physics[*g].invalid_count();
-            for (i, (s, v)) in o.success.iter().zip(&o.valid).take(noise.len()).enumerate() {
-                per_episode[first + i] = match (*v, *s) {
+            for (i, s) in batch.iter().enumerate() {
+                tally[s.cell].per_episode[s.episode as usize] = match (o.valid[i], o.success[i]) {
                     (false, _) => b'x',
                     (true, true) => b'1',
                     (true, false) => b'0',
                 };
+                tally[s.cell].done += 1;
             }
-            first += noise.len();
+            for (i, h) in kept.drain(..) {
+                tally[batch[i].cell].heights.push((batch[i].episode, h));
+            }
         }
-        progress(done, episodes);
+        // the round's time, shared among its cells by their environments
+        let round_s = tr.elapsed().as_secs_f64();
+        for (_, batch, ..) in &live {
+            for s in batch.iter() {
+                let k = &mut tally[s.cell];
+                let share = 1.0 / round_n;
+                k.wall_s += round_s * share;
+                k.physics_s += physics_s * share;
+                k.worker_call_s += worker_call_s * share;
+                k.controller_s += controller_s * share;
+                k.ahead_s += ahead_s * share;
+                k.reset_s += reset_s * share;
+            }
+        }
+        progress(next, total);
+        let finished: Vec<usize> = (0..cells.len()).filter(|&c| tally[c].done == cells[c].episodes && tally[c].started.is_some()).collect();
+        for c in finished {
+            let mut k = std::mem::take(&mut tally[c]);
+            k.started = None;
+            k.done = usize::MAX; // reported
+            let records: Vec<StepRecord> = controllers.iter_mut().filter_map(|ctl| ctl.take_record(c)).collect();
+            let record = (!records.is_empty()).then(|| StepRecord::merge(records));
+            let invalid = k.per_episode.iter().filter(|&&b| b == b'x').count();
+            let successes = k.per_episode.iter().filter(|&&b| b == b'1').count();
+            let episodes = cells[c].episodes;
+            let valid = episodes - invalid;
+            k.heights.sort_by_key(|(e, _)| *e);
+            on_cell(
+                c,
+                Outcome {
+                    condition: cells[c].condition.name.clone(),
+                    alpha: 0.0,
+                    episodes,
+                    successes,
+                    invalid,
+                    success_rate: successes as f64 / valid.max(1) as f64,
+                    ci95: wilson95(successes, valid),
+                    wall_s: k.wall_s,
+                    env_steps_per_s: (episodes * steps) as f64 / k.wall_s.max(1e-12),
+                    physics_s: k.physics_s,
+                    worker_call_s: k.worker_call_s,
+                    controller_s: k.controller_s,
+                    ahead_s: k.ahead_s,
+                    reset_s: k.reset_s,
+                    per_episode: String::from_utf8(k.per_episode).expect("ascii"),
+                    heights: k.heights.into_iter().map(|(_, h)| h).collect(),
+                    record,
+                },
+            )?;
+        }
     }
-    let wall_s = t0.elapsed().as_secs_f64();
-    let valid = episodes - invalid;
-    Ok(Outcome {
-        condition: cond.name.clone(),
-        alpha: 0.0,
-        episodes,
-        successes,
-        invalid,
-        success_rate: successes as f64 / valid.max(1) as f64,
-        ci95: wilson95(successes, valid),
-        wall_s,
-        env_steps_per_s: (episodes * steps) as f64 / wall_s,
-        physics_s,
-        worker_call_s,
-        controller_s,
-        ahead_s,
-        reset_s,
-        per_episode: String::from_utf8(per_episode).expect("ascii"),
-    })
+    Ok(())
 }
 
 /// Scores recorded per step: alea, epis (t >= 1), and the gates, over valid environments.
@@ -380,6 +506,10 @@ pub struct StepRecord {
     /// Paired with `alea_at_epis`: epis where defined (t >= 1).
     pub epis: Vec<f32>,
     pub alea_at_epis: Vec<f32>,
+    /// Steps on which alea exceeded tau_alea, and (t >= 1) epis tau_epis: each environment's
+    /// own thresholds.
+    pub alea_fired: usize,
+    pub epis_fired: usize,
     pub steps: usize,
     pub recovered: usize,
     pub dampened: usize,
@@ -390,6 +520,10 @@ pub struct StepRecord {
     /// The other steps (t >= 2), and of those, the steps whose epis exceeded tau_epis.
     pub no_switch: usize,
     pub no_switch_fired: usize,
+    /// Per episode (its index), the sums n, alea, epis, alea^2, epis^2, alea x epis over its
+    /// steps with both scores finite (t >= 1), in step order: summed in episode order they give
+    /// the cell's moments whatever the batching ([`StepRecord::moments`]).
+    pub episode_moments: Vec<(u64, [f64; 6])>,
 }
 
 impl StepRecord {
@@ -400,6 +534,8 @@ impl StepRecord {
             out.alea.extend(r.alea);
             out.epis.extend(r.epis);
             out.alea_at_epis.extend(r.alea_at_epis);
+            out.alea_fired += r.alea_fired;
+            out.epis_fired += r.epis_fired;
             out.steps += r.steps;
             out.recovered += r.recovered;
             out.dampened += r.dampened;
@@ -407,28 +543,44 @@ impl StepRecord {
             out.after_switch_fired += r.after_switch_fired;
             out.no_switch += r.no_switch;
             out.no_switch_fired += r.no_switch_fired;
+            out.episode_moments.extend(r.episode_moments);
         }
         out
     }
+
+    /// The moments of (alea, epis) over every recorded step, summed episode by episode in
+    /// episode order.
+    pub fn moments(&self) -> [f64; 6] {
+        let mut by_episode = self.episode_moments.clone();
+        by_episode.sort_by_key(|(e, _)| *e);
+        let mut m = [0.0; 6];
+        for (_, em) in by_episode {
+            for k in 0..6 {
+                m[k] += em[k];
+            }
+        }
+        m
+    }
 }
 
-/// The TRIAGE loop (DESIGN.md's order of operations) on a scoring backend with a method's gates.
+/// The TRIAGE loop (DESIGN.md's order of operations) on a scoring backend with a method's gates
+/// (each environment its cell's, in a population).
 pub struct TriageController<'a> {
     pub backend: &'a mut dyn ScoringBackend,
+    /// The gates of the cells that bring none (a run of one method).
     pub gates: crate::method::Gates,
     pub recovery: Recovery,
-    /// Gate hysteresis (None: the paper's gates, which read the step's scores only).
+    /// Gate hysteresis (None: the paper's gates, which read the step's scores only), for the
+    /// cells that bring no gates.
     pub hysteresis: Option<crate::method::Hysteresis>,
     /// Dampening at random onsets and durations, held on whatever the gates say (the
     /// intervention-aware calibration's runtime rollouts; the stretches' alpha is the gates').
     pub schedule: Option<crate::method::InterventionSchedule>,
-    pub record: StepRecord,
+    /// Per cell, its steps so far (taken by the loop as the cell ends).
+    pub records: Vec<StepRecord>,
     /// Take each step's sensor draws while the physics runs (same bits; see
     /// [`Controller::draw_ahead`]); None: only where the physics is off the host's cores.
     pub draw_ahead: Option<bool>,
-    /// Cube heights (obs dim 20) per step of the first `keep_heights` environments of the first batch.
-    pub heights: Vec<Vec<f32>>,
-    pub keep_heights: usize,
     /// Seconds spent in the sensor model (corruption and recovery) and in the backend's step.
     pub sensor_s: f64,
     pub score_s: f64,
@@ -436,7 +588,6 @@ pub struct TriageController<'a> {
     pub device_s: Option<f64>,
     /// Of `score_s`, the host's stages (GPU backend: uploads, submission, wait, readback).
     pub host_split: Option<crate::backend::HostSplit>,
-    batches: usize,
     filter: Vec<f32>,
     raw: Vec<f32>,
     rec: Vec<f32>,
@@ -451,12 +602,23 @@ pub struct TriageController<'a> {
     /// The next shared step's offsets are made, and on the GPU already.
     prepared: bool,
     staged: bool,
+    /// The batch: per environment its cell and episode, its gates (without hold flags) and
+    /// their hysteresis.
+    slots: Vec<Slot>,
+    row_gates: Vec<crate::method::RowGates>,
+    row_hysteresis: Vec<Option<crate::method::Hysteresis>>,
+    /// Every environment has `gates` and no hysteresis: the backend is given no rows.
+    uniform: bool,
+    /// Some environment's recovery gate can fire.
+    may_recover: bool,
     /// Per environment, the recovery and dampening gates' memories (hysteresis).
     memory: Vec<[crate::method::GateMemory; 2]>,
-    /// The step's hold flags (empty without hysteresis).
-    hold: Vec<u8>,
+    /// The step's gates per environment, with their hold flags (empty: uniform).
+    rows: Vec<crate::method::RowGates>,
     /// Per environment, the dampening gate at t - 1 and t - 2.
     damp_hist: Vec<[bool; 2]>,
+    /// Per environment, the moments of its episode so far.
+    moments: Vec<[f64; 6]>,
 }
 
 impl<'a> TriageController<'a> {
@@ -468,14 +630,11 @@ impl<'a> TriageController<'a> {
             hysteresis: None,
             schedule: None,
             draw_ahead: None,
-            record: StepRecord::default(),
-            heights: vec![],
-            keep_heights: 0,
+            records: vec![],
             sensor_s: 0.0,
             score_s: 0.0,
             device_s: Some(0.0),
             host_split: Some(Default::default()),
-            batches: 0,
             filter: vec![],
             raw: vec![],
             rec: vec![],
@@ -486,10 +645,21 @@ impl<'a> TriageController<'a> {
             on_device: None,
             prepared: false,
             staged: false,
+            slots: vec![],
+            row_gates: vec![],
+            row_hysteresis: vec![],
+            uniform: true,
+            may_recover: false,
             memory: vec![],
-            hold: vec![],
+            rows: vec![],
             damp_hist: vec![],
+            moments: vec![],
         }
+    }
+
+    /// The record of a run of one cell (empty before any).
+    pub fn record(&self) -> StepRecord {
+        self.records.first().cloned().unwrap_or_default()
     }
 }
 
@@ -499,7 +669,7 @@ impl TriageController<'_> {
         let (raw, rec) = &mut self.offsets;
         noise.offsets(None, raw)?;
         match self.recovery {
-            _ if self.gates.recover == crate::method::GateRule::Never => rec.clear(),
+            _ if !self.may_recover => rec.clear(),
             Recovery::Oracle { samples } => noise.offsets(Some(samples), rec)?,
             Recovery::Filter { .. } => {
                 return Err(TriageError::Config("the filter recovery needs the raw observations on the host: use --recovery oracle or --transport shm".into()))
@@ -515,24 +685,30 @@ impl TriageController<'_> {
         self.host_split = self.host_split.zip(self.backend.last_host_split()).map(|(a, b)| a + b);
     }
 
-    /// The hold flags of the coming step from the gates' memories (hysteresis; none without).
-    fn prepare_hold(&mut self, n: usize) {
-        self.hold.clear();
-        if let Some(h) = self.hysteresis {
-            use crate::method::{BLOCK_DAMPEN, BLOCK_RECOVER, HOLD_DAMPEN, HOLD_RECOVER};
-            self.memory.resize(n, Default::default());
-            let bit = |on: bool, b: u8| if on { b } else { 0 };
-            self.hold.extend(
-                self.memory.iter().map(|[r, d]| {
-                    bit(h.holds(r), HOLD_RECOVER) | bit(h.blocks(r), BLOCK_RECOVER) | bit(h.holds(d), HOLD_DAMPEN) | bit(h.blocks(d), BLOCK_DAMPEN)
-                }),
-            );
+    /// The coming step's gates per environment, with the hold flags from the gates' memories
+    /// (hysteresis) and the schedule; none where every environment has `gates` unheld.
+    fn prepare_rows(&mut self) {
+        self.rows.clear();
+        let n = self.slots.len();
+        if self.uniform && self.schedule.is_none() {
+            return;
         }
+        use crate::method::{BLOCK_DAMPEN, BLOCK_RECOVER, HOLD_DAMPEN, HOLD_RECOVER};
+        let bit = |on: bool, b: u8| if on { b } else { 0 };
+        self.rows.extend((0..n).map(|i| {
+            let hold = match self.row_hysteresis[i] {
+                Some(h) => {
+                    let [r, d] = &self.memory[i];
+                    bit(h.holds(r), HOLD_RECOVER) | bit(h.blocks(r), BLOCK_RECOVER) | bit(h.holds(d), HOLD_DAMPEN) | bit(h.blocks(d), BLOCK_DAMPEN)
+                }
+                None => 0,
+            };
+            self.row_gates[i].with_hold(hold)
+        }));
         if let Some(sch) = self.schedule.as_mut() {
-            self.hold.resize(n, 0);
-            for (h, &k) in self.hold.iter_mut().zip(sch.step()) {
+            for (r, &k) in self.rows.iter_mut().zip(sch.step()) {
                 if k < 1.0 {
-                    *h |= crate::method::HOLD_DAMPEN;
+                    *r = r.with_hold(r.hold() | HOLD_DAMPEN);
                 }
             }
         }
@@ -541,29 +717,39 @@ impl TriageController<'_> {
     /// The gates' memories after the step just taken: whether each rule fired on the step's
     /// scores, and whether each gate was on.
     fn update_memory(&mut self) {
-        if self.hysteresis.is_none() {
-            return;
-        }
-        let g = self.gates;
         for (i, [r, d]) in self.memory.iter_mut().enumerate() {
+            if self.row_hysteresis[i].is_none() {
+                continue;
+            }
+            let g = self.row_gates[i];
             let (a, e) = (self.out.alea[i], self.out.epis[i]);
-            crate::method::Hysteresis::update(r, g.recover.fires(a, e, g.tau_alea, g.tau_epis), self.out.recovered[i]);
-            crate::method::Hysteresis::update(d, g.dampen.fires(a, e, g.tau_alea, g.tau_epis), self.out.dampened[i]);
+            crate::method::Hysteresis::update(r, g.recover_rule().fires(a, e, g.tau_alea, g.tau_epis), self.out.recovered[i]);
+            crate::method::Hysteresis::update(d, g.dampen_rule().fires(a, e, g.tau_alea, g.tau_epis), self.out.dampened[i]);
         }
     }
 
-    /// Adds the last step's scores and gates of the valid environments to the record.
+    /// Adds the last step's scores and gates of the valid environments to their cells' records.
     fn keep_record(&mut self, t: usize, valid: &[bool]) {
-        let r = &mut self.record;
-        self.damp_hist.resize(valid.len(), [false; 2]);
         for (i, _) in valid.iter().enumerate().filter(|(_, v)| **v) {
-            r.alea.push(self.out.alea[i]);
+            let g = &self.row_gates[i];
+            let r = &mut self.records[self.slots[i].cell];
+            let (a, e) = (self.out.alea[i], self.out.epis[i]);
+            r.alea.push(a);
+            r.alea_fired += (a > g.tau_alea) as usize;
             if t > 0 {
-                r.epis.push(self.out.epis[i]);
-                r.alea_at_epis.push(self.out.alea[i]);
+                r.epis.push(e);
+                r.alea_at_epis.push(a);
+                r.epis_fired += (e > g.tau_epis) as usize;
+                if a.is_finite() && e.is_finite() {
+                    let (x, y) = (a as f64, e as f64);
+                    let m = &mut self.moments[i];
+                    for (k, v) in [1.0, x, y, x * x, y * y, x * y].into_iter().enumerate() {
+                        m[k] += v;
+                    }
+                }
             }
             if t > 1 {
-                let fired = (self.out.epis[i] > self.gates.tau_epis) as usize;
+                let fired = (e > g.tau_epis) as usize;
                 if self.damp_hist[i][0] != self.damp_hist[i][1] {
                     r.after_switch += 1;
                     r.after_switch_fired += fired;
@@ -583,44 +769,60 @@ impl TriageController<'_> {
 }
 
 impl Controller for TriageController<'_> {
-    fn begin(&mut self, n: usize) {
+    fn begin(&mut self, cells: &[PopCell], slots: &[Slot]) {
+        let n = slots.len();
         self.on_device = None;
         self.prepared = false;
         self.staged = false;
+        self.slots = slots.to_vec();
+        let own = (self.gates, self.hysteresis);
+        let plan = |s: &Slot| cells[s.cell].gates.unwrap_or(own);
+        self.row_gates = slots.iter().map(|s| crate::method::RowGates::new(&plan(s).0, 0)).collect();
+        self.row_hysteresis = slots.iter().map(|s| plan(s).1).collect();
+        self.uniform = slots.iter().all(|s| plan(s).0 == self.gates && plan(s).1.is_none());
+        self.may_recover = self.row_gates.iter().any(|g| g.may_recover());
         self.memory = vec![Default::default(); n];
         self.damp_hist = vec![[false; 2]; n];
+        self.moments = vec![[0.0; 6]; n];
+        if self.records.len() < cells.len() {
+            self.records.resize(cells.len(), StepRecord::default());
+        }
         if let Some(sch) = self.schedule.as_mut() {
             sch.begin(n);
         }
-        if self.batches == 0 {
-            self.heights = vec![Vec::new(); self.keep_heights.min(n)];
+    }
+
+    fn end(&mut self, _obs_phys: &[f32], _valid: &[bool]) {
+        for (s, m) in self.slots.iter().zip(&self.moments) {
+            self.records[s.cell].episode_moments.push((s.episode, *m));
         }
-        self.batches += 1;
+    }
+
+    fn take_record(&mut self, cell: usize) -> Option<StepRecord> {
+        self.records.get_mut(cell).map(std::mem::take)
     }
 
     fn act(&mut self, t: usize, obs_phys: &[f32], valid: &[bool], noise: &mut SensorNoise, actions: &mut [f32]) -> Result<()> {
-        let (od, ad) = (self.backend.spec().obs_dim, self.backend.spec().act_dim);
+        let od = self.backend.spec().obs_dim;
         let n = obs_phys.len() / od;
+        if n != self.slots.len() {
+            return Err(TriageError::Shape(format!("a step of {n} environments in a batch of {} (begin first)", self.slots.len())));
+        }
         self.raw.resize(obs_phys.len(), 0.0);
         self.rec.resize(obs_phys.len(), 0.0);
         let t_sensor = std::time::Instant::now();
         noise.corrupt(obs_phys, &mut self.raw)?;
         match self.recovery {
-            _ if self.gates.recover == crate::method::GateRule::Never => self.rec.copy_from_slice(&self.raw),
+            _ if !self.may_recover => self.rec.copy_from_slice(&self.raw),
             Recovery::Oracle { samples } => noise.recover(obs_phys, samples, &mut self.rec)?,
             Recovery::Filter { weight } => self.rec.copy_from_slice(Recovery::filter_step(weight, t == 0, &self.raw, &mut self.filter)),
         }
         self.sensor_s += t_sensor.elapsed().as_secs_f64();
-        if self.batches == 1 {
-            for (i, h) in self.heights.iter_mut().enumerate() {
-                h.push(obs_phys[i * od + 20]);
-            }
-        }
         if t == 0 {
             self.prev_used = self.raw.clone();
-            self.prev_act = vec![0.0; n * ad];
+            self.prev_act = vec![0.0; n * self.backend.spec().act_dim];
         }
-        self.prepare_hold(n);
+        self.prepare_rows();
         let input = crate::backend::StepInput {
             obs_raw: &self.raw,
             obs_recovered: &self.rec,
@@ -630,7 +832,7 @@ impl Controller for TriageController<'_> {
             // prev_used and prev_act were set from this backend's previous step (below)
             prev_is_last_step: t > 0,
             gates: self.gates,
-            hold: &self.hold,
+            rows: &self.rows,
         };
         let t_score = std::time::Instant::now();
         self.backend.step(&input, &mut self.out)?;
@@ -646,23 +848,21 @@ impl Controller for TriageController<'_> {
         Ok(())
     }
 
-    fn act_shared(&mut self, t: usize, height: &[f32], valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
-        let n = height.len();
-        self.on_device = Some(n);
-        if self.batches == 1 {
-            for (h, &z) in self.heights.iter_mut().zip(height) {
-                h.push(z);
-            }
+    fn act_shared(&mut self, t: usize, valid: &[bool], noise: &mut SensorNoise) -> Result<()> {
+        let n = valid.len();
+        if n != self.slots.len() {
+            return Err(TriageError::Shape(format!("a step of {n} environments in a batch of {} (begin first)", self.slots.len())));
         }
+        self.on_device = Some(n);
         let staged = std::mem::take(&mut self.staged);
         if !std::mem::take(&mut self.prepared) {
             let t_sensor = std::time::Instant::now();
             self.shared_offsets(noise)?;
             self.sensor_s += t_sensor.elapsed().as_secs_f64();
         }
-        self.prepare_hold(n);
+        self.prepare_rows();
         let (raw, rec) = &self.offsets;
-        let input = crate::backend::SharedStepInput { n, noise_raw: raw, noise_recovered: rec, has_prev: t > 0, gates: self.gates, hold: &self.hold, staged };
+        let input = crate::backend::SharedStepInput { n, noise_raw: raw, noise_recovered: rec, has_prev: t > 0, gates: self.gates, rows: &self.rows, staged };
         let t_score = std::time::Instant::now();
         self.backend.step_shared(&input, &mut self.out)?;
         self.add_step_times(t_score);
@@ -673,7 +873,7 @@ impl Controller for TriageController<'_> {
 
     fn draw_ahead(&mut self, noise: &mut SensorNoise, physics_on_host_cores: bool) {
         // the next step's work encoded now, off the loop's path (the GPU's; nothing on the CPU)
-        let n = self.on_device.unwrap_or(self.raw.len() / self.backend.spec().obs_dim.max(1));
+        let n = self.slots.len();
         self.backend.prepare_step(n, true, self.on_device.is_some());
         if !draws_ahead(self.draw_ahead, physics_on_host_cores) {
             return;
@@ -687,7 +887,7 @@ impl Controller for TriageController<'_> {
             return;
         }
         match self.recovery {
-            Recovery::Oracle { samples } if self.gates.recover != crate::method::GateRule::Never => noise.draw_ahead(&[Draw::Corrupt, Draw::Recover(samples)]),
+            Recovery::Oracle { samples } if self.may_recover => noise.draw_ahead(&[Draw::Corrupt, Draw::Recover(samples)]),
             _ => noise.draw_ahead(&[Draw::Corrupt]),
         }
     }

@@ -90,30 +90,69 @@ impl Draw {
 /// draws, which only some methods take, come from the other stream). Draws depend only on the
 /// stream, never on the observation, so they can be taken ahead of time
 /// ([`SensorNoise::draw_ahead`]), while the physics of the step that will use them runs, with
-/// the same bits as drawing them on use.
+/// the same bits as drawing them on use. Each environment has its own model (a population's
+/// environments run several conditions), and draws one value per noisy dim of it.
 pub struct SensorNoise {
-    model: SensorModel,
+    /// The models of the environments, each with its noisy dims (sigma > 0).
+    models: Vec<(SensorModel, Vec<usize>)>,
+    /// Per environment, the index of its model.
+    row_model: Vec<u32>,
     corrupt: Vec<rand::rngs::StdRng>,
     recover: Vec<rand::rngs::StdRng>,
-    /// Indices of the dims with sigma > 0.
-    noisy: Vec<usize>,
-    /// Draws taken ahead, oldest first: per environment, one value per noisy dim.
+    /// Values per environment in a draw: the most noisy dims of any model.
+    width: usize,
+    /// Draws taken ahead, oldest first: per environment, `width` values (its noisy dims first).
     ahead: std::collections::VecDeque<(Draw, Vec<f32>)>,
     spare: Vec<Vec<f32>>,
 }
 
+/// One environment of a [`SensorNoise`]: its model, its stream seed ([`stream_seed`]) and its
+/// episode's index.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct NoiseRow {
+    pub model: usize,
+    pub seed: u64,
+    pub episode: u64,
+}
+
+/// An environment's stream: a function of (seed, episode) and the stream's salt only.
+fn stream(seed: u64, salt: u64, episode: u64) -> rand::rngs::StdRng {
+    rand::rngs::StdRng::seed_from_u64((seed ^ salt).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ episode.wrapping_mul(0xD1B5_4A32_D192_ED03))
+}
+
 impl SensorNoise {
-    /// Streams for `n` environments; environment i's streams depend only on (seed, first + i):
-    /// `first + i` is the episode's index in its condition, `seed` the run's seed mixed with the
-    /// condition ([`stream_seed`]).
+    /// Streams for `n` environments of one model; environment i's streams depend only on
+    /// (seed, first + i): `first + i` is the episode's index in its condition, `seed` the run's
+    /// seed mixed with the condition ([`stream_seed`]).
     pub fn new(model: SensorModel, seed: u64, first: u64, n: usize) -> Self {
-        let streams = |salt: u64| -> Vec<rand::rngs::StdRng> {
-            (0..n as u64)
-                .map(|i| rand::rngs::StdRng::seed_from_u64((seed ^ salt).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (first + i).wrapping_mul(0xD1B5_4A32_D192_ED03)))
-                .collect()
-        };
-        let noisy = (0..model.sigma.len()).filter(|&j| model.sigma[j] > 0.0).collect();
-        SensorNoise { model, corrupt: streams(0), recover: streams(RECOVER_SALT), noisy, ahead: Default::default(), spare: vec![] }
+        let rows: Vec<NoiseRow> = (0..n as u64).map(|i| NoiseRow { model: 0, seed, episode: first + i }).collect();
+        Self::rows(vec![model], &rows).expect("one model, every row on it")
+    }
+
+    /// Streams for environments of several models (a population): row i draws as
+    /// `SensorNoise::new(models[rows[i].model], rows[i].seed, rows[i].episode, 1)` would.
+    pub fn rows(models: Vec<SensorModel>, rows: &[NoiseRow]) -> Result<Self> {
+        let dims: Vec<usize> = models.iter().map(|m| m.sigma.len()).collect();
+        if dims.windows(2).any(|w| w[0] != w[1]) || rows.iter().any(|r| r.model >= models.len()) {
+            return Err(TriageError::Shape(format!("sensor models of {dims:?} dims for rows of models up to {}", models.len())));
+        }
+        let models: Vec<(SensorModel, Vec<usize>)> = models
+            .into_iter()
+            .map(|m| {
+                let noisy = (0..m.sigma.len()).filter(|&j| m.sigma[j] > 0.0).collect();
+                (m, noisy)
+            })
+            .collect();
+        let width = models.iter().map(|(_, n)| n.len()).max().unwrap_or(0);
+        Ok(SensorNoise {
+            models,
+            row_model: rows.iter().map(|r| r.model as u32).collect(),
+            corrupt: rows.iter().map(|r| stream(r.seed, 0, r.episode)).collect(),
+            recover: rows.iter().map(|r| stream(r.seed, RECOVER_SALT, r.episode)).collect(),
+            width,
+            ahead: Default::default(),
+            spare: vec![],
+        })
     }
 
     /// Environments served.
@@ -125,8 +164,13 @@ impl SensorNoise {
         self.corrupt.is_empty()
     }
 
-    pub fn model(&self) -> &SensorModel {
-        &self.model
+    /// The model of environment i.
+    pub fn model(&self, i: usize) -> &SensorModel {
+        &self.models[self.row_model[i] as usize].0
+    }
+
+    fn dim(&self) -> usize {
+        self.models.first().map_or(0, |(m, _)| m.sigma.len())
     }
 
     /// Takes the draws of the next uses, in order, from every stream now, on every core; the
@@ -134,7 +178,7 @@ impl SensorNoise {
     /// call that does not match the plan is an error (the streams have moved on).
     pub fn draw_ahead(&mut self, plan: &[Draw]) {
         for &d in plan {
-            if d == Draw::Recover(0) || self.noisy.is_empty() {
+            if d == Draw::Recover(0) || self.width == 0 {
                 continue;
             }
             let vals = self.draw(d);
@@ -148,7 +192,7 @@ impl SensorNoise {
     }
 
     fn draw(&mut self, d: Draw) -> Vec<f32> {
-        let m = self.noisy.len();
+        let m = self.width;
         let mut vals = self.spare.pop().unwrap_or_default();
         vals.resize(self.corrupt.len() * m, 0.0);
         let k = d.samples();
@@ -156,8 +200,10 @@ impl SensorNoise {
             Draw::Corrupt => &mut self.corrupt,
             Draw::Recover(_) => &mut self.recover,
         };
-        rows_in_parallel(&mut vals, m, rngs, |row, rng| {
-            for v in row.iter_mut() {
+        let (models, row_model) = (&self.models, &self.row_model);
+        rows_in_parallel(&mut vals, m, rngs, |i, row, rng| {
+            let count = models[row_model[i] as usize].1.len();
+            for v in row[..count].iter_mut() {
                 let mut acc: f32 = StandardNormal.sample(rng);
                 for _ in 1..k {
                     let z: f32 = StandardNormal.sample(rng);
@@ -190,20 +236,21 @@ impl SensorNoise {
     /// for every stream (`len` values): what `apply` adds to the clean observation.
     fn add_draws(&mut self, d: Draw, len: usize, out: &mut [f32]) -> Result<()> {
         let k = d.samples();
-        if self.noisy.is_empty() || k == 0 {
-            return Ok(());
-        }
-        let dim = self.model.sigma.len();
+        let dim = self.dim();
         if len != self.corrupt.len() * dim || out.len() != len {
             return Err(TriageError::Shape(format!("sensor model for {} environments of {dim} dims got {len} values", self.corrupt.len())));
+        }
+        if self.width == 0 || k == 0 {
+            return Ok(());
         }
         let vals = self.take(d)?;
         // with k = 1 the factor is exactly 1.0, so corrupt's `s * z` keeps its bits
         let inv = 1.0 / k as f32;
-        let m = self.noisy.len();
-        for (row, z) in out.chunks_exact_mut(dim).zip(vals.chunks_exact(m)) {
-            for (&j, &acc) in self.noisy.iter().zip(z) {
-                row[j] += self.model.sigma[j] * acc * inv;
+        let m = self.width;
+        for (i, (row, z)) in out.chunks_exact_mut(dim).zip(vals.chunks_exact(m)).enumerate() {
+            let (model, noisy) = &self.models[self.row_model[i] as usize];
+            for (&j, &acc) in noisy.iter().zip(z) {
+                row[j] += model.sigma[j] * acc * inv;
             }
         }
         self.spare.push(vals);
@@ -215,7 +262,7 @@ impl SensorNoise {
     /// dims): for adding on the device, where the observation is (the same draws, and the same
     /// bits once added: one f32 addition either way).
     pub fn offsets(&mut self, recover_samples: Option<usize>, out: &mut Vec<f32>) -> Result<()> {
-        let len = self.corrupt.len() * self.model.sigma.len();
+        let len = self.corrupt.len() * self.dim();
         out.clear();
         out.resize(len, 0.0);
         self.add_draws(recover_samples.map_or(Draw::Corrupt, Draw::Recover), len, out)
@@ -250,30 +297,30 @@ pub fn stream_seed(seed: u64, condition: &str) -> u64 {
 /// Fewer rows than this per thread are not worth a thread.
 const MIN_ROWS_PER_THREAD: usize = 512;
 
-/// Runs `f` on each row of `out` (rows of `d`) with that row's environment stream, in row
-/// blocks on every core the process may use. Each row only touches its own stream, so the
-/// result is the same bits whatever the number of threads.
+/// Runs `f(i, row, stream)` on each row i of `out` (rows of `d`) with that row's environment
+/// stream, in row blocks on every core the process may use. Each row only touches its own
+/// stream, so the result is the same bits whatever the number of threads.
 fn rows_in_parallel<F>(out: &mut [f32], d: usize, rngs: &mut [rand::rngs::StdRng], f: F)
 where
-    F: Fn(&mut [f32], &mut rand::rngs::StdRng) + Sync,
+    F: Fn(usize, &mut [f32], &mut rand::rngs::StdRng) + Sync,
 {
     let n = rngs.len().min(out.len() / d.max(1));
     let cores = std::thread::available_parallelism().map(|c| c.get()).unwrap_or(1);
     let threads = cores.min(n.div_ceil(MIN_ROWS_PER_THREAD)).max(1);
-    let run = |rows: &mut [f32], streams: &mut [rand::rngs::StdRng]| {
-        for (row, rng) in rows.chunks_exact_mut(d).zip(streams.iter_mut()) {
-            f(row, rng);
+    let run = |first: usize, rows: &mut [f32], streams: &mut [rand::rngs::StdRng]| {
+        for (k, (row, rng)) in rows.chunks_exact_mut(d).zip(streams.iter_mut()).enumerate() {
+            f(first + k, row, rng);
         }
     };
     if threads == 1 {
-        run(&mut out[..n * d], &mut rngs[..n]);
+        run(0, &mut out[..n * d], &mut rngs[..n]);
         return;
     }
     let block = n.div_ceil(threads);
     std::thread::scope(|sc| {
-        for (rows, streams) in out[..n * d].chunks_mut(block * d).zip(rngs[..n].chunks_mut(block)) {
+        for (b, (rows, streams)) in out[..n * d].chunks_mut(block * d).zip(rngs[..n].chunks_mut(block)).enumerate() {
             let run = &run;
-            sc.spawn(move || run(rows, streams));
+            sc.spawn(move || run(b * block, rows, streams));
         }
     });
 }
@@ -408,6 +455,37 @@ mod tests {
         let mut other = SensorNoise::new(m, stream_seed(3, "compound"), 40, n);
         other.corrupt(&clean, &mut b).unwrap();
         assert_ne!(a, b);
+    }
+
+    /// A population's rows of several models draw, row by row, what a one-model stream of
+    /// their own would.
+    #[test]
+    fn rows_of_several_models_draw_as_their_own_streams() {
+        use rand::Rng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(rand::random());
+        let models =
+            vec![SensorModel::lift_task(1.0), SensorModel::clean(36), SensorModel::lift_task_groups(SensorGroups { arm: 0.0, fingers: 0.0, cube: 2.0 })];
+        let n = 1200;
+        let rows: Vec<NoiseRow> = (0..n).map(|_| NoiseRow { model: rng.gen_range(0..3), seed: rng.gen_range(0..4), episode: rng.gen_range(0..5000) }).collect();
+        let clean: Vec<f32> = (0..n * 36).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+        let mut all = SensorNoise::rows(models.clone(), &rows).unwrap();
+        let (mut raw, mut rec) = (vec![0.0; n * 36], vec![0.0; n * 36]);
+        for _ in 0..2 {
+            all.draw_ahead(&[Draw::Corrupt]);
+            all.corrupt(&clean, &mut raw).unwrap();
+            all.recover(&clean, 3, &mut rec).unwrap();
+        }
+        for (i, r) in rows.iter().enumerate().step_by(37) {
+            let mut one = SensorNoise::new(models[r.model].clone(), r.seed, r.episode, 1);
+            let (mut r1, mut c1) = (vec![0.0; 36], vec![0.0; 36]);
+            for _ in 0..2 {
+                one.corrupt(&clean[i * 36..(i + 1) * 36], &mut r1).unwrap();
+                one.recover(&clean[i * 36..(i + 1) * 36], 3, &mut c1).unwrap();
+            }
+            assert_eq!(&raw[i * 36..(i + 1) * 36], &r1[..], "row {i}");
+            assert_eq!(&rec[i * 36..(i + 1) * 36], &c1[..], "row {i}");
+        }
+        assert!(SensorNoise::rows(models, &[NoiseRow { model: 3, seed: 0, episode: 0 }]).is_err());
     }
 
     #[test]

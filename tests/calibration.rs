@@ -385,7 +385,7 @@ fn jax_reference_makes_the_engines_decisions() {
             has_prev: true,
             prev_is_last_step: false,
             gates,
-            hold: &[],
+            rows: &[],
         };
         cpu.step(&si, &mut out).unwrap();
         let res = dir.join(format!("jax_{}.safetensors", method.key()));

@@ -51,7 +51,7 @@ fn small_experiment(name: &str) -> Experiment {
 fn run_all(exp: &Experiment) -> Vec<triage::evaluate::Cell> {
     let (_, b) = bundle();
     let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
-    let mut be = triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), exp.envs, &Default::default()).unwrap();
+    let mut be = triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), exp.envs.unwrap(), &Default::default()).unwrap();
     let mut w = triage::worker::Worker::spawn(&triage::worker::WorkerOptions::for_policy(&pol)).unwrap();
     let t = &b.manifest.thresholds;
     exp.cells().iter().map(|k| run_cell(exp, k, &mut [be.as_mut()], &mut [&mut w], t.tau_alea, t.tau_epis, |_, _| {}).unwrap()).collect()
@@ -143,7 +143,7 @@ fn resume_after_an_interruption_gives_the_same_results() {
         std::fs::remove_file(f).unwrap();
     }
     let log = run(&part, true);
-    assert_eq!(log.matches("finished earlier, kept").count(), 2, "{log}");
+    assert!(log.contains("2 of 4 cells finished earlier, kept") && log.contains("2 cells, 32 episodes"), "{log}");
     let csv = |d: &Path| csv_without_timing(d, "small");
     assert_eq!(csv(&whole), csv(&part));
     for f in ["summary.md", "metrics.json", "trigger_rates.svg", "heights.svg", "alea_epis_hist.svg"] {
@@ -224,22 +224,24 @@ fn grouped_loop_with_two_workers_and_draws_ahead_equals_the_plain_loop() {
     (c0.draw_ahead, c1.draw_ahead) = (Some(true), Some(true));
     let g = run_episodes_grouped(&mut [&mut w0, &mut w1], &mut [&mut c0, &mut c1], &cond, 36, 12, 25, 21, |_, _| {}).unwrap();
     assert_eq!((p.successes, p.invalid, p.episodes), (g.successes, g.invalid, g.episodes));
-    // the per-step records: plain holds batches 0, 1, 2 in order; group 0 holds 0 and 2, group 1 holds 1
-    let per_batch = 12 * 25;
-    let (ra, r0, r1) = (&plain.record, &c0.record, &c1.record);
-    assert_eq!(ra.alea.len(), 3 * per_batch);
-    assert_eq!(&ra.alea[..per_batch], &r0.alea[..per_batch]);
-    assert_eq!(&ra.alea[per_batch..2 * per_batch], &r1.alea[..]);
-    assert_eq!(&ra.alea[2 * per_batch..], &r0.alea[per_batch..]);
-    let pe = 12 * 24;
-    assert_eq!(&ra.epis[..pe], &r0.epis[..pe]);
-    assert_eq!(&ra.epis[pe..2 * pe], &r1.epis[..]);
-    assert_eq!((ra.recovered, ra.dampened), (r0.recovered + r1.recovered, r0.dampened + r1.dampened));
+    // the per-step records: the same steps (group 0 ran batches 0 and 2, group 1 batch 1),
+    // and the same moments to the bit (summed episode by episode)
+    let (ra, rg) = (p.record.unwrap(), g.record.unwrap());
+    let sorted = |v: &[f32]| {
+        let mut b: Vec<u32> = v.iter().map(|x| x.to_bits()).collect();
+        b.sort();
+        b
+    };
+    assert_eq!(ra.alea.len(), 36 * 25);
+    assert_eq!(sorted(&ra.alea), sorted(&rg.alea));
+    assert_eq!(sorted(&ra.epis), sorted(&rg.epis));
+    assert_eq!((ra.recovered, ra.dampened), (rg.recovered, rg.dampened));
+    assert_eq!(ra.moments(), rg.moments());
+    assert_eq!(p.per_episode, g.per_episode);
 }
 
 /// A cell run on two groups (two workers and two backends, as `--groups 2` or two GPUs) gives
-/// the one-group cell: the same episodes, gates and histograms; only the order in which the
-/// groups' score moments are summed differs.
+/// the one-group cell: the same episodes, gates, histograms and moments.
 #[test]
 fn a_cell_on_two_groups_equals_the_cell_on_one() {
     let (_, b) = bundle();
@@ -247,7 +249,7 @@ fn a_cell_on_two_groups_equals_the_cell_on_one() {
     let t = &b.manifest.thresholds;
     let exp = small_experiment("two_groups");
     let key = exp.cells().into_iter().find(|k| k.method == Method::Decomposed && k.condition == "compound").unwrap();
-    let mk = || triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), exp.envs, &Default::default()).unwrap();
+    let mk = || triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), exp.envs.unwrap(), &Default::default()).unwrap();
     let opts = triage::worker::WorkerOptions { threads: 1, ..triage::worker::WorkerOptions::for_policy(&pol) };
     let mut be = mk();
     let mut w = triage::worker::Worker::spawn(&opts).unwrap();
@@ -261,11 +263,8 @@ fn a_cell_on_two_groups_equals_the_cell_on_one() {
     assert_eq!((one.recovery_rate, one.dampening_rate), (two.recovery_rate, two.dampening_rate));
     assert_eq!(one.hist2d, two.hist2d);
     assert_eq!(one.heights, two.heights);
-    assert_eq!(one.moments[0], two.moments[0]);
-    for i in 1..6 {
-        assert!((one.moments[i] - two.moments[i]).abs() <= 1e-9 * one.moments[i].abs().max(1.0), "moment {i}");
-    }
-    assert!((one.pearson_r - two.pearson_r).abs() < 1e-9);
+    assert_eq!(one.moments, two.moments);
+    assert_eq!(one.pearson_r.to_bits(), two.pearson_r.to_bits());
 }
 
 /// The library runs an experiment as the binary does (`evaluate::run_experiment`): its cells
@@ -280,7 +279,7 @@ fn the_library_runs_an_experiment() {
         toml::from_str("name = 'lib'\nmethods = ['vanilla', 'decomposed']\nconditions = ['sensor']\nepisodes = 16\nenvs = 16\nsteps = 30\nseed = 3\n").unwrap();
     exp.validate().unwrap();
     let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
-    let mut bes = vec![triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), exp.envs, &Default::default()).unwrap()];
+    let mut bes = vec![triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), exp.envs.unwrap(), &Default::default()).unwrap()];
     let mut w = triage::worker::Worker::spawn(&triage::worker::WorkerOptions::for_policy(&pol)).unwrap();
     let opts = triage::evaluate::RunOptions { results: root.clone(), resume: false, shard: None, machine: "test".into() };
     let run = triage::evaluate::run_experiment(&exp, &b.manifest.thresholds, &mut bes, &mut [&mut w], &opts).unwrap();
@@ -384,8 +383,68 @@ fn faults_mid_cell_lose_no_finished_cell_and_resume_gives_the_same_numbers() {
         let out = eval(&part, true).output().unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(out.status.success(), "{err}");
-        assert_eq!(err.matches("finished earlier, kept").count(), 1, "{err}");
+        assert!(err.contains("1 of 2 cells finished earlier, kept"), "{err}");
         assert_eq!(csv(&whole), csv(&part));
     }
     let _ = std::fs::remove_dir_all(&root);
+}
+
+/// An experiment's cells run as one population (each environment with its cell's method,
+/// alpha, condition, variant and episode; rounds that mix cells and split them) equal the cells
+/// run one by one, a few environments at a time, to the bit: CPU backend, mujoco physics, every
+/// method, sensor noise with a mass shift, a friction shift, two alphas, and the hysteresis and
+/// floor variants.
+#[test]
+fn a_population_of_cells_equals_the_cells_run_one_by_one() {
+    use triage::evaluate::run_cells;
+    let (_, b) = bundle();
+    let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
+    let t = &b.manifest.thresholds;
+    let seed: u32 = rand::random();
+    let exp: Experiment = toml::from_str(&format!(
+        "name = 'pop'\nmethods = ['vanilla', 'recovery_only', 'dampen_only', 'total_u', 'decomposed']\n\
+         conditions = ['nominal', 'sensor0.5+mass3', 'friction0.5']\nalphas = [0.3, 0.5]\nvariants = ['paper', 'hysteresis+floor']\n\
+         dwell = 3\nrelease = 2\nepisodes = 10\nsteps = 30\nseed = {seed}\ntrajectories = 2\n"
+    ))
+    .unwrap();
+    exp.validate().unwrap();
+    let keys = exp.cells();
+    assert_eq!(keys.len(), 42);
+    let opts = triage::worker::WorkerOptions { threads: 1, ..triage::worker::WorkerOptions::for_policy(&pol) };
+    let mut be = triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), 64, &Default::default()).unwrap();
+    let mut w = triage::worker::Worker::spawn(&opts).unwrap();
+    let alone: Vec<triage::evaluate::Cell> = keys
+        .iter()
+        .map(|k| {
+            let e = Experiment { envs: Some(4), ..exp.clone() };
+            run_cell(&e, k, &mut [be.as_mut()], &mut [&mut w], t.tau_alea, t.tau_epis, |_, _| {}).unwrap()
+        })
+        .collect();
+    let mut pop: Vec<Option<triage::evaluate::Cell>> = vec![None; keys.len()];
+    let mut order = vec![];
+    run_cells(
+        &exp,
+        &keys,
+        &mut [be.as_mut()],
+        &mut [&mut w],
+        t.tau_alea,
+        t.tau_epis,
+        64,
+        |c, cell| {
+            order.push(c);
+            pop[c] = Some(cell);
+            Ok(())
+        },
+        |_, _| {},
+    )
+    .unwrap();
+    assert_eq!(order, (0..keys.len()).collect::<Vec<_>>(), "cells end in order");
+    for (a, p) in alone.iter().zip(&pop) {
+        assert_eq!(strip(a), strip(p.as_ref().unwrap()), "cell {:?} (seed {seed})", a.key);
+    }
+    // the cells are not one another's copies: the shifts, methods and alphas change them (some
+    // coincide by design: Vanilla's cells at either alpha, Recovery-only's under a clean sensor)
+    let distinct: std::collections::HashSet<String> = alone.iter().map(|c| format!("{}{:?}", c.per_episode, c.moments)).collect();
+    assert!(distinct.len() > 20, "{} distinct cells of 42", distinct.len());
+    assert!(alone.iter().any(|c| c.dampening_rate > 0.0 && c.dampening_rate < 1.0 && c.recovery_rate > 0.0));
 }

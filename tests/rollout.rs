@@ -64,10 +64,16 @@ impl Physics for Toy {
     fn info(&self) -> &Handshake {
         &self.hello
     }
-    fn reset(&mut self, seed: u64, mass_scale: &[f32], _friction_scale: &[f32]) -> Result<Observation> {
+    fn reset(&mut self, seed: u64, episodes: &[u64], mass_scale: &[f32], _friction_scale: &[f32]) -> Result<Observation> {
         self.n = mass_scale.len();
-        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-        self.state = (0..self.n * 36).map(|_| rng.gen_range(-0.5..0.5)).collect();
+        // each episode's own start, as the worker's
+        self.state = episodes
+            .iter()
+            .flat_map(|&e| {
+                let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ e.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+                (0..36).map(move |_| rng.gen_range(-0.5..0.5))
+            })
+            .collect();
         self.observe(0)
     }
     fn send_step(&mut self, actions: &[f32]) -> Result<()> {
@@ -102,27 +108,36 @@ fn device_path_loop_gives_the_host_paths_decisions_and_records() {
     let seed = rng.gen();
     // thresholds inside the scores' range, so that both gates fire and not everywhere
     let mut probe = TriageController::new(&mut host_be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
-    run_episodes(&mut Toy::new(None), &mut probe, &cond, n, n, 3, seed, |_, _| {}).unwrap();
+    let probed = run_episodes(&mut Toy::new(None), &mut probe, &cond, n, n, 3, seed, |_, _| {}).unwrap().record.unwrap();
     let median = |v: &[f32]| {
         let mut s = v.to_vec();
         s.sort_by(f32::total_cmp);
         s[s.len() / 2]
     };
-    let gates = Gates {
-        recover: GateRule::AleaAbove,
-        dampen: GateRule::EpisAbove,
-        tau_alea: median(&probe.record.alea),
-        tau_epis: median(&probe.record.epis),
-        alpha: 0.3,
-    };
+    let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: median(&probed.alea), tau_epis: median(&probed.epis), alpha: 0.3 };
     drop(probe);
     let run = |be: &mut dyn triage::ScoringBackend, tap: Option<SharedTap>| {
         let mut ctl = TriageController::new(be, gates, Recovery::Oracle { samples: 3 });
-        ctl.keep_heights = 5;
         // draws ahead on both paths (the device path then stages the offsets on the GPU)
         ctl.draw_ahead = Some(true);
-        let o = run_episodes(&mut Toy::new(tap), &mut ctl, &cond, 2 * n, n, 6, seed, |_, _| {}).unwrap();
-        (o.successes, ctl.record.clone(), ctl.heights.clone())
+        let cells = [triage::rollout::PopCell { condition: cond.clone(), episodes: 2 * n, gates: None, trajectories: 5 }];
+        let mut out = None;
+        triage::rollout::run_population(
+            &mut [&mut Toy::new(tap)],
+            &mut [&mut ctl],
+            &cells,
+            n,
+            6,
+            seed,
+            |_, o| {
+                out = Some(o);
+                Ok(())
+            },
+            |_, _| {},
+        )
+        .unwrap();
+        let o = out.unwrap();
+        (o.successes, o.record.unwrap(), o.heights)
     };
     let (hs, hr, hh) = run(&mut host_be, None);
     let (ds, dr, dh) = run(&mut dev_be, Some(tap));
@@ -154,7 +169,7 @@ struct NoiseProbe {
 }
 
 impl triage::rollout::Controller for NoiseProbe {
-    fn begin(&mut self, _n: usize) {}
+    fn begin(&mut self, _cells: &[triage::rollout::PopCell], _slots: &[triage::rollout::Slot]) {}
     fn act(&mut self, t: usize, obs: &[f32], _valid: &[bool], noise: &mut triage::sensor::SensorNoise, actions: &mut [f32]) -> Result<()> {
         if t == 0 {
             self.initial.push(obs.to_vec());
@@ -202,4 +217,80 @@ fn methods_of_a_condition_see_the_same_initial_states_and_noise() {
     let compound = run("compound", false, false);
     assert_eq!(compound.initial, plain.initial, "the same initial states in every condition");
     assert_ne!(compound.offsets, plain.offsets, "another condition draws other noise");
+}
+
+/// A population of cells (each environment its cell's gates, alpha, sensor model and
+/// hysteresis, in rounds that mix and split the cells) makes the decisions of each cell run
+/// alone, on the CPU backend (to the bit) and on the GPU (the same gates and outcomes), with
+/// the toy physics.
+#[test]
+fn a_population_makes_each_cells_decisions() {
+    use triage::method::{Hysteresis, Method};
+    use triage::rollout::{run_population, PopCell};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("population_decisions"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let seed: u64 = rng.gen();
+    // thresholds at the scores' medians under the compound condition
+    let Some(mut probe_be) = common::gpu(spec.clone(), 64) else { return };
+    let cond = Condition::parse("compound").unwrap();
+    let mut probe = TriageController::new(&mut probe_be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
+    let probed = run_episodes(&mut Toy::new(None), &mut probe, &cond, 64, 64, 3, seed, |_, _| {}).unwrap().record.unwrap();
+    let median = |v: &[f32]| {
+        let mut s = v.to_vec();
+        s.sort_by(f32::total_cmp);
+        s[s.len() / 2]
+    };
+    let (ta, te) = (median(&probed.alea), median(&probed.epis));
+    let hyst = Some(Hysteresis::new(3, 2, 1).unwrap());
+    let mut cells = vec![];
+    for c in ["sensor-cube2", "compound"] {
+        for m in Method::ALL {
+            for (alpha, h) in [(0.3, None), (0.5, hyst)] {
+                cells.push(PopCell { condition: Condition::parse(c).unwrap(), episodes: 5, gates: Some((m.gates(ta, te, alpha), h)), trajectories: 1 });
+            }
+        }
+    }
+    let run = |be: &mut dyn triage::ScoringBackend, cells: &[PopCell], envs: usize| {
+        let mut ctl = TriageController::new(be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
+        let mut out = vec![None; cells.len()];
+        run_population(
+            &mut [&mut Toy::new(None)],
+            &mut [&mut ctl],
+            cells,
+            envs,
+            6,
+            seed,
+            |c, o| {
+                out[c] = Some(o);
+                Ok(())
+            },
+            |_, _| {},
+        )
+        .unwrap();
+        out.into_iter().map(|o| o.unwrap()).collect::<Vec<_>>()
+    };
+    let decisions = |o: &triage::rollout::Outcome| {
+        let r = o.record.as_ref().unwrap();
+        (o.per_episode.clone(), r.steps, r.recovered, r.dampened, r.alea_fired, r.epis_fired, o.heights.clone())
+    };
+    for device in [common::Device::Cpu, common::Device::Gpu] {
+        let Some(mut be) = common::backend(device, spec.clone(), 128) else { return };
+        let together = run(be.as_mut(), &cells, 40);
+        for (k, cell) in cells.iter().enumerate() {
+            let alone = run(be.as_mut(), std::slice::from_ref(cell), 3).remove(0);
+            assert_eq!(decisions(&alone), decisions(&together[k]), "{device:?}: cell {k} ({}, {:?})", cell.condition.name, cell.gates);
+            if device == common::Device::Cpu {
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                let (a, t) = (alone.record.as_ref().unwrap(), together[k].record.as_ref().unwrap());
+                assert_eq!(a.moments(), t.moments(), "cell {k}");
+                let sorted = |mut b: Vec<u32>| {
+                    b.sort();
+                    b
+                };
+                assert_eq!(sorted(bits(&a.epis)), sorted(bits(&t.epis)), "cell {k}");
+            }
+        }
+        let fired = together.iter().filter(|o| o.record.as_ref().unwrap().dampened > 0).count();
+        assert!(fired > 5 && fired < together.len(), "{device:?}: dampening fired in {fired} of {} cells", together.len());
+    }
 }

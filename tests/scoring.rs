@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use triage::backend::{StepInput, StepOutput};
 use triage::gpu::GpuOptions;
-use triage::method::{GateRule, Gates};
+use triage::method::{GateRule, Gates, RowGates};
 use triage::model::{Activation, Dense, Destandardize, EngineSpec, Mlp, ObservationModel, SpecShape};
 use triage::Instrumented;
 use triage::{ScoringBackend, TriageError};
@@ -117,7 +117,11 @@ fn epistemic_closed_form(device: Device) {
 
 /// The fused step follows the gate table, uses the recovered observation where R fires, and
 /// dampening scales the policy's actions by exactly (1 - alpha), keeping every sign; a hold flag
-/// keeps its gate on, and a block flag off, whatever the rule says (hysteresis).
+/// keeps its gate on, and a block flag off, whatever the rule says (hysteresis); and each row
+/// may bring its own rules, alpha and thresholds (a population of cells).
+/// A step's per-row gates, and what each row's gates and hold flags are.
+type Plan<'a> = (&'a [RowGates], Box<dyn Fn(usize) -> (Gates, u8) + 'a>);
+
 fn step_gates_recovery_and_dampening(device: Device) {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("step_gates"));
     let spec = EngineSpec::random(&SpecShape { ensemble_hidden: vec![32], policy_hidden: vec![16], ..SpecShape::default() }, &mut rng);
@@ -142,33 +146,55 @@ fn step_gates_recovery_and_dampening(device: Device) {
     };
     let (ta, te) = (median(&alea), median(&epis));
     let rules = [GateRule::Never, GateRule::Always, GateRule::AleaAbove, GateRule::EpisAbove, GateRule::Either];
-    // gates held on (hysteresis): none, or random hold flags per environment
+    // per row: none (the method's gates everywhere), the method's gates with random hold
+    // flags (hysteresis), or each environment its own rules, alpha, thresholds and flags (a
+    // population of cells)
     let held: Vec<u8> = (0..n).map(|_| rng.gen_range(0..16u8)).collect();
-    for (&has_prev, hold) in [false, true].iter().flat_map(|h| [(h, &[][..]), (h, &held[..])]) {
+    let own: Vec<(Gates, u8)> = (0..n)
+        .map(|_| {
+            let g = Gates {
+                recover: rules[rng.gen_range(0..5)],
+                dampen: rules[rng.gen_range(0..5)],
+                tau_alea: ta * rng.gen_range(0.5f32..1.5),
+                tau_epis: te * rng.gen_range(0.5f32..1.5),
+                alpha: [0.15f32, 0.3, 0.5][rng.gen_range(0..3)],
+            };
+            (g, if rng.gen_bool(0.3) { rng.gen_range(0..16u8) } else { 0 })
+        })
+        .collect();
+    for has_prev in [false, true] {
         for &r in &rules {
             for &d in &rules {
                 let gates = Gates { recover: r, dampen: d, tau_alea: ta, tau_epis: te, alpha: 0.3 };
-                let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev, prev_is_last_step: false, gates, hold };
-                let mut out = StepOutput::default();
-                b.step(&input, &mut out).unwrap();
-                let flags = |i: usize| hold.get(i).copied().unwrap_or(0);
-                for i in 0..n {
-                    let e = if has_prev { epis[i] } else { f32::NAN };
-                    assert_eq!(out.alea[i].to_bits(), alea[i].to_bits(), "alea differs from the stand-alone pass");
-                    if has_prev {
-                        assert_eq!(out.epis[i].to_bits(), epis[i].to_bits());
-                    } else {
-                        assert!(out.epis[i].is_nan(), "epis must be undefined at t = 0");
-                    }
-                    // on where held (1, 2), else the rule's verdict unless kept off (4, 8)
-                    let gate = |fires: bool, on: u8, off: u8| flags(i) & on != 0 || (fires && flags(i) & off == 0);
-                    assert_eq!(out.recovered[i], gate(r.fires(alea[i], e, ta, te), 1, 4), "{r:?} at env {i}, hold {:?}", hold.get(i));
-                    assert_eq!(out.dampened[i], gate(d.fires(alea[i], e, ta, te), 2, 8), "{d:?} at env {i}, hold {:?}", hold.get(i));
-                    let base = if out.recovered[i] { &a_rec } else { &a_raw };
-                    let k = if out.dampened[i] { 0.7f32 } else { 1.0 };
-                    for j in 0..8 {
-                        let want = base[i * 8 + j] * k;
-                        assert_eq!(out.actions[i * 8 + j].to_bits(), want.to_bits(), "action {j} of env {i} ({r:?}/{d:?})");
+                let held_rows: Vec<RowGates> = held.iter().map(|&h| RowGates::new(&gates, h)).collect();
+                let own_rows: Vec<RowGates> = own.iter().map(|(g, h)| RowGates::new(g, *h)).collect();
+                let plans: [(&[RowGates], Box<dyn Fn(usize) -> (Gates, u8)>); 3] =
+                    [(&[], Box::new(|_| (gates, 0))), (&held_rows, Box::new(|i| (gates, held[i]))), (&own_rows, Box::new(|i| own[i]))];
+                for (rows, plan) in plans {
+                    let input =
+                        StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev, prev_is_last_step: false, gates, rows };
+                    let mut out = StepOutput::default();
+                    b.step(&input, &mut out).unwrap();
+                    for i in 0..n {
+                        let (g, flags) = plan(i);
+                        let e = if has_prev { epis[i] } else { f32::NAN };
+                        assert_eq!(out.alea[i].to_bits(), alea[i].to_bits(), "alea differs from the stand-alone pass");
+                        if has_prev {
+                            assert_eq!(out.epis[i].to_bits(), epis[i].to_bits());
+                        } else {
+                            assert!(out.epis[i].is_nan(), "epis must be undefined at t = 0");
+                        }
+                        // on where held (1, 2), else the rule's verdict unless kept off (4, 8)
+                        let gate = |fires: bool, on: u8, off: u8| flags & on != 0 || (fires && flags & off == 0);
+                        let (ta, te) = (g.tau_alea, g.tau_epis);
+                        assert_eq!(out.recovered[i], gate(g.recover.fires(alea[i], e, ta, te), 1, 4), "{g:?} at env {i}, hold {flags}");
+                        assert_eq!(out.dampened[i], gate(g.dampen.fires(alea[i], e, ta, te), 2, 8), "{g:?} at env {i}, hold {flags}");
+                        let base = if out.recovered[i] { &a_rec } else { &a_raw };
+                        let k = if out.dampened[i] { 1.0 - g.alpha } else { 1.0 };
+                        for j in 0..8 {
+                            let want = base[i * 8 + j] * k;
+                            assert_eq!(out.actions[i * 8 + j].to_bits(), want.to_bits(), "action {j} of env {i} ({g:?})");
+                        }
                     }
                 }
             }
@@ -208,7 +234,7 @@ fn scores_alone_match_the_prediction(device: Device) {
         check_close(&format!("epis alone, {tag}"), &alone, &want, 1e-5, 1e-6);
         let gates = Gates { recover: GateRule::Never, dampen: GateRule::Never, tau_alea: 1.0, tau_epis: 1.0, alpha: 0.0 };
         let input =
-            StepInput { obs_raw: &obs, obs_recovered: &obs, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
+            StepInput { obs_raw: &obs, obs_recovered: &obs, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, rows: &[] };
         let mut out = StepOutput::default();
         b.step(&input, &mut out).unwrap();
         check_close(&format!("the step's epis, {tag}"), &out.epis, &want, 1e-5, 1e-6);
@@ -331,7 +357,7 @@ fn parity_tweaked(shape: SpecShape, sizes: &[usize], tag: &str, opts: &GpuOption
         let gates =
             Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: median(&c) * 1.003, tau_epis: median(&ce) * 1.003, alpha: 0.3 };
         let input =
-            StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
+            StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, rows: &[] };
         let (mut co, mut go) = (StepOutput::default(), StepOutput::default());
         cpu.step(&input, &mut co).unwrap();
         gpu.poison();
@@ -478,7 +504,7 @@ fn gpu_loop_with_the_previous_step_kept_on_the_device() {
             has_prev: true,
             prev_is_last_step: false,
             gates: g0,
-            hold: &[],
+            rows: &[],
         },
         &mut probe,
     )
@@ -502,7 +528,7 @@ fn gpu_loop_with_the_previous_step_kept_on_the_device() {
             has_prev: t > 0,
             prev_is_last_step: reuse,
             gates,
-            hold: &[],
+            rows: &[],
         };
         let (mut a, mut b, mut c) = (StepOutput::default(), StepOutput::default(), StepOutput::default());
         if t == 3 {
@@ -561,7 +587,7 @@ fn gpu_spin_wait_and_profile_give_the_same_bits() {
     let (od, ad) = (spec.obs_dim, spec.act_dim);
     let (raw, rec, prev, act) = (rows(&mut rng, n, od, 0.5), rows(&mut rng, n, od, 0.5), rows(&mut rng, n, od, 0.5), rows(&mut rng, n, ad, 1.0));
     let gates = Gates { recover: GateRule::Always, dampen: GateRule::Always, tau_alea: 0.0, tau_epis: 0.0, alpha: 0.3 };
-    let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
+    let input = StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, rows: &[] };
     let (mut a, mut b) = (StepOutput::default(), StepOutput::default());
     blocking.step(&input, &mut a).unwrap();
     spinning.step(&input, &mut b).unwrap();
@@ -620,7 +646,7 @@ fn cpu_results_do_not_depend_on_the_thread_count() {
         assert_eq!(bits(&pa), bits(&pb), "policy N={n}");
         let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: 5.0, tau_epis: 0.1, alpha: 0.3 };
         let input =
-            StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, hold: &[] };
+            StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: true, prev_is_last_step: false, gates, rows: &[] };
         let (mut a, mut b) = (StepOutput::default(), StepOutput::default());
         one.step(&input, &mut a).unwrap();
         three.step(&input, &mut b).unwrap();
@@ -893,10 +919,10 @@ fn gpu_shared_step_matches_the_uploaded_step() {
             shared.stage_sensor_offsets(n, &off_raw, &off_rec).unwrap();
             shared.prepare_step(n, t > 0, true);
         }
-        let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_rec, has_prev: t > 0, gates, hold: &[], staged };
+        let input = triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_rec, has_prev: t > 0, gates, rows: &[], staged };
         shared.step_shared(&input, &mut a).unwrap();
         let host =
-            StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: false, gates, hold: &[] };
+            StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev: t > 0, prev_is_last_step: false, gates, rows: &[] };
         upload.step(&host, &mut b).unwrap();
         cpu.step(&host, &mut c).unwrap();
         assert_eq!(output_bits(&a), output_bits(&b), "step {t}: shared vs uploaded");
@@ -932,7 +958,7 @@ fn gpu_shared_step_matches_the_uploaded_step() {
     let mut e = vec![0.0; n];
     shared.epistemic(&prev, &act, &prev, &mut e, None).unwrap();
     let input =
-        triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_raw, has_prev: true, gates: Gates::vanilla(), hold: &[], staged: false };
+        triage::SharedStepInput { n, noise_raw: &off_raw, noise_recovered: &off_raw, has_prev: true, gates: Gates::vanilla(), rows: &[], staged: false };
     let err = shared.step_shared(&input, &mut StepOutput::default()).unwrap_err().to_string();
     assert!(err.contains("previous step"), "{err}");
     // offsets said to be staged and not, or staged without the recovered ones where the gate can fire

@@ -138,3 +138,66 @@ def test_step_called_with_the_model_as_constants_and_the_state_donated_matches_t
         np.testing.assert_allclose(oc, op, rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(hc, hp, rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(sc, sp)
+
+
+def _warp_or_skip():
+    from triage_worker import backends
+
+    if not backends.warp_available():
+        pytest.skip("MJX's Warp implementation needs warp-lang and a CUDA GPU")
+
+
+def test_warp_jax_and_mujoco_agree_over_a_short_horizon():
+    """MJX's two implementations and MuJoCo's C engine from the same states under the same
+    moving-arm actions, 10 control steps (the gripper open, the cube not yet touched): arm joints
+    within 1e-3 rad and the resting cube within 1e-4 m of each other (float32 against float64
+    arithmetic of the same equations; a contact would let them part faster)."""
+    from triage_worker import compare
+
+    _warp_or_skip()
+    n, steps = 32, 10
+    actions = compare.actions_for(n, steps, 4)
+    actions[:, :, 7] = 1.0
+    ones = np.ones(n)
+    runs = {b: compare.trajectory(b, n, steps, 4, actions, ones, ones)[0] for b in ("mujoco", "mjx-jax", "mjx-warp")}
+    assert np.abs(runs["mujoco"][-1] - runs["mujoco"][0]).max() > 1e-2, "the arm moved"
+    for a, b in [("mujoco", "mjx-jax"), ("mujoco", "mjx-warp"), ("mjx-jax", "mjx-warp")]:
+        d = compare.differences(runs[a], runs[b])
+        assert d["non_finite_envs"] == 0
+        assert d["max_abs_arm_joint_rad"] < 1e-3 and d["max_abs_cube_pos_m"] < 1e-4, (a, b, d)
+
+
+def test_warp_takes_per_environment_mass_and_friction():
+    """Per-environment cube masses and frictions on the Warp path as on the JAX one. An upward
+    force of 1.5 times the nominal cube's weight lifts the cubes of mass x1 and x1.2 and leaves
+    those of x2 and x5 on the floor; a cube sliding at 0.5 m/s stops sooner on friction x2 than on
+    x0.3. Each environment's cube position agrees between the paths within 1e-4 m."""
+    from triage_worker import backends, task
+
+    _warp_or_skip()
+    n = 8
+    mass = np.array([1.0, 1.2, 2.0, 5.0, 1.0, 1.0, 1.0, 1.0])
+    fric = np.array([1.0, 1.0, 1.0, 1.0, 0.3, 2.0, 0.3, 2.0])
+    lifted, slid = np.arange(4), np.arange(4, 8)
+    pos = {}
+    for b in ("mjx-jax", "mjx-warp"):
+        ph = backends.make(b)
+        ph.reset(n, 2, mass, fric, np.zeros(n, dtype=np.uint64))
+        body = ph.model.body("cube").id
+        weight = ph.model.body_mass[body] * 9.81
+        xfrc = np.zeros((n, ph.model.nbody, 6))
+        xfrc[lifted, body, 2] = 1.5 * weight
+        qvel = np.asarray(ph.d.qvel).copy()
+        # the cube's free joint: its linear velocity is the first 3 of its 6 dofs
+        dof = ph.model.jnt_dofadr[ph.model.body_jntadr[body]]
+        qvel[slid, dof] = 0.5
+        ph.d = ph.d.replace(xfrc_applied=ph.jnp.asarray(xfrc, ph.d.qpos.dtype), qvel=ph.jnp.asarray(qvel, ph.d.qpos.dtype))
+        for _ in range(10):
+            ph.step(np.zeros((n, task.ACT_DIM), np.float32))
+        pos[b] = np.asarray(ph.d.qpos, np.float64)[:, task.CUBE_QPOS : task.CUBE_QPOS + 3]
+    jax_p, warp_p = pos["mjx-jax"], pos["mjx-warp"]
+    assert np.abs(jax_p - warp_p).max() < 1e-4, (jax_p, warp_p)
+    z = warp_p[lifted, 2]
+    assert z[0] > z[2] + 0.01 and z[1] > z[2] + 0.01 and abs(z[2] - z[3]) < 1e-3, z
+    x0 = warp_p[slid, 0]
+    assert x0[0] > x0[1] + 0.005 and x0[2] > x0[3] + 0.005, x0

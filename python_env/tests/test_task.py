@@ -152,7 +152,7 @@ def test_protocol_frames():
     with pytest.raises(protocol.ProtocolError):
         protocol.read_frame(io.BytesIO(struct.pack("<I", 10) + b"abc"))
     with pytest.raises(protocol.ProtocolError):
-        protocol.parse_reset(struct.pack("<IQ", 3, 1) + np.ones(5, "<f4").tobytes())
+        protocol.parse_reset(struct.pack("<IQ", 3, 1) + np.zeros(3, "<u8").tobytes() + np.ones(5, "<f4").tobytes())
 
 
 def test_shared_file_frames(tmp_path):
@@ -232,3 +232,20 @@ def test_mjx_reset_over_device_memory_is_refused_before_allocating(monkeypatch):
         ph.step(np.zeros((n, task.ACT_DIM)))
     backends.check_device_memory(300, per, "x", stats)  # exactly fits
     backends.check_device_memory(10**9, per, "x", None)  # no figures (the CPU): not checked
+
+
+def test_an_episode_starts_where_its_block_of_the_reset_stream_says():
+    # episode e: draw e mod RESET_BLOCK of the stream seeded seed + e div RESET_BLOCK, whatever
+    # the other episodes of the batch (the reference: each block drawn whole)
+    rng = np.random.default_rng()
+    seed = int(rng.integers(0, 1 << 40))
+    b = task.RESET_BLOCK
+    episodes = rng.permutation(3 * b)[: b + 7]
+    cube, target = task.sample_reset(len(episodes), seed, episodes)
+    blocks = [task.sample_reset(b, seed + k) for k in range(3)]
+    for row, e in enumerate(episodes):
+        c, t = blocks[e // b]
+        assert np.array_equal(cube[row], c[e % b]) and np.array_equal(target[row], t[e % b])
+    # a whole block is the stream's first RESET_BLOCK draws
+    whole, _ = task.sample_reset(b, seed, np.arange(b, 2 * b))
+    assert np.array_equal(whole, blocks[1][0])

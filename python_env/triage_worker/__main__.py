@@ -34,8 +34,8 @@ def attach_device(phys, args):
     """Maps the host's two buffers into CUDA on the same card and steps on them."""
     from . import cuda_interop
 
-    if args.backend != "mjx":
-        raise ValueError("the device transport needs the mjx backend")
+    if not args.backend.startswith("mjx"):
+        raise ValueError("the device transport needs an mjx backend")
     if args.device_capacity < 1:
         raise ValueError("--device-capacity must be at least 1")
     obs, act = cuda_interop.parse_buffers(args.device_buffers)
@@ -74,9 +74,9 @@ def main(argv=None):
             protocol.error(out, f"could not map the host's GPU buffers (device transport): {e}")
             return 2
         transport = "device"
-    info = task.handshake(args.backend, args.threads or os.cpu_count(), transport, args.action_mode)
+    info = task.handshake(phys.name, args.threads or os.cpu_count(), transport, args.action_mode)
     protocol.hello(out, info)
-    print(f"triage_worker: ready, backend {args.backend}, pid {os.getpid()}", file=sys.stderr, flush=True)
+    print(f"triage_worker: ready, backend {phys.name}, pid {os.getpid()}", file=sys.stderr, flush=True)
     while True:
         try:
             frame = protocol.read_frame(inp)
@@ -88,10 +88,10 @@ def main(argv=None):
         kind, payload = frame
         try:
             if kind == protocol.RESET:
-                n, seed, mass, fric = protocol.parse_reset(payload)
+                n, seed, episodes, mass, fric = protocol.parse_reset(payload)
                 if shared is not None:
                     shared.remap()
-                (obs, height, success), dt = backends.timed(phys.reset, n, seed, mass, fric)
+                (obs, height, success), dt = backends.timed(phys.reset, n, seed, mass, fric, episodes)
                 protocol.obs_frame(out, 0, dt, obs, height, success, shared)
             elif kind in (protocol.STEP, protocol.STEP_SHM):
                 if kind == protocol.STEP:

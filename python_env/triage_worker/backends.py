@@ -1,4 +1,5 @@
-"""Two physics backends behind one interface: MuJoCo's C engine (mujoco.batch) and MJX (JAX).
+"""Physics backends behind one interface: MuJoCo's C engine (mujoco.batch), and MJX in either of
+its implementations (JAX's, or MuJoCo Warp inside MJX).
 
 Both keep the episode's bookkeeping (target command, previous action, highest cube height) in
 `Episode` and assemble observations with `task.assemble_obs`.
@@ -139,7 +140,7 @@ class MujocoBackend:
     def threads(self):
         return self.batch.nthread if self.batch is not None else self.nthread
 
-    def reset(self, n, seed, mass_scale, friction_scale):
+    def reset(self, n, seed, mass_scale, friction_scale, episodes=None):
         mass_scale, friction_scale = _check_scales(n, mass_scale, friction_scale)
         if self.batch is None or self.batch.nsim != n:
             # the old batch and its views go before the new one is made
@@ -159,7 +160,7 @@ class MujocoBackend:
         fr[:, 0] *= friction_scale
         b.geom("cube").friction = fr
         b.set_const()
-        cube, target = task.sample_reset(n, seed)
+        cube, target = task.sample_reset(n, seed, episodes)
         self.qpos[:] = task.initial_qpos(self.model.qpos0, cube)
         self.qvel[:] = 0.0
         self.ctrl[:] = self.ctrl0
@@ -220,20 +221,68 @@ def _observed_steps(jnp, stepped):
     return step_and_observe, step_shared
 
 
+# MJX's Warp implementation allocates contacts and constraint rows up front: at most this many
+# contacts per environment (the cube on the floor and between the pads: 8 + 2 x 8), pooled over
+# the batch, and per environment 4 rows a contact (pyramidal friction cone, condim 3) and one per
+# joint limit.
+WARP_CONTACTS_PER_ENV = 32
+WARP_ROWS_PER_ENV = 4 * WARP_CONTACTS_PER_ENV + 16
+
+
+def warp_available():
+    """Whether MJX's Warp implementation can run here: warp-lang installed and a CUDA GPU."""
+    try:
+        import warp  # noqa: F401
+        import jax
+
+        return any(d.platform == "gpu" for d in jax.devices())
+    except Exception:  # noqa: BLE001 - not installed, or no CUDA device
+        return False
+
+
+def cache_dir(kind):
+    """The persistent compilation cache of `kind` (xla, warp): $XDG_CACHE_HOME/triage/<kind>,
+    ~/.cache/triage/<kind> by default."""
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = os.path.join(root, "triage", kind)
+    os.makedirs(path, exist_ok=True)
+    return path
+
+
+def use_compilation_caches(jax):
+    """XLA's compiled programs and Warp's kernels kept across runs, under the user's cache
+    folder, so that a second run skips the compile."""
+    jax.config.update("jax_compilation_cache_dir", cache_dir("xla"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    try:
+        import warp
+
+        warp.config.kernel_cache_dir = cache_dir("warp")
+    except ImportError:
+        pass
+
+
 class MjxBackend:
     """MJX: one jit-compiled, vmapped control step (a loop of 4 substeps) with per-environment masses
-    and frictions as batched model fields."""
+    and frictions as batched model fields, on JAX's implementation or on Warp's (`impl`:
+    `jax`, `warp`, or `auto`, Warp's where warp-lang and a CUDA GPU are found)."""
 
-    name = "mjx"
-
-    def __init__(self, nthread=0, action_mode=task.DEFAULT_ACTION_MODE):
+    def __init__(self, nthread=0, action_mode=task.DEFAULT_ACTION_MODE, impl="auto"):
         import jax
         import jax.numpy as jnp
+
+        use_compilation_caches(jax)
         from mujoco import mjx
 
+        if impl == "auto":
+            impl = "warp" if warp_available() else "jax"
+        if impl not in ("jax", "warp"):
+            raise ValueError(f"unknown MJX implementation '{impl}': use jax or warp")
+        self.impl = impl
+        self.name = f"mjx-{impl}"
         self.jax, self.jnp, self.mjx = jax, jnp, mjx
         self.model = mujoco.MjModel.from_xml_path(task.MODEL_PATH)
-        self.mx = mjx.put_model(self.model)
+        self.mx = mjx.put_model(self.model, impl=impl)
         self.cube_body = self.model.body("cube").id
         self.cube_geom = self.model.geom("cube").id
         self.episode = None
@@ -242,6 +291,7 @@ class MjxBackend:
         self.action_mode = mode = task.check_action_mode(action_mode)
         ctrl0 = task.reset_ctrl(self.model, mode)
         self._per_env = None
+        self._inits = {}
 
         def control_step(m, d, actions):
             ctrl, base = task.action_to_ctrl(jnp, actions, d.userdata, mode)
@@ -266,11 +316,27 @@ class MjxBackend:
 
         self.shared = None
 
-        def init(m, qpos):
-            d = mjx.make_data(m).replace(qpos=qpos, ctrl=jnp.asarray(ctrl0, dtype=qpos.dtype), userdata=jnp.asarray(ctrl0[: task.N_ARM], dtype=qpos.dtype))
-            return mjx.forward(m, d)
+        def init_for(n):
+            # Warp's contact pool is sized for the batch: one program per batch size
+            if impl == "warp":
+                def blank(_m):
+                    return mjx.make_data(self.model, impl="warp", naconmax=WARP_CONTACTS_PER_ENV * n, njmax=WARP_ROWS_PER_ENV)
+            else:
+                blank = mjx.make_data
 
-        self._init = jax.jit(jax.vmap(init, in_axes=(self._axes(), 0)))
+            def init(m, qpos):
+                d = blank(m).replace(qpos=qpos, ctrl=jnp.asarray(ctrl0, dtype=qpos.dtype), userdata=jnp.asarray(ctrl0[: task.N_ARM], dtype=qpos.dtype))
+                return mjx.forward(m, d)
+
+            return jax.jit(jax.vmap(init, in_axes=(self._axes(), 0)))
+
+        self._init_for = init_for
+
+    def _init(self, mb, qpos):
+        n = qpos.shape[0]
+        if n not in self._inits:
+            self._inits[n] = self._init_for(n)
+        return self._inits[n](mb, qpos)
 
     def threads(self):
         return self.nthread
@@ -308,7 +374,10 @@ class MjxBackend:
         observation; XLA's scratch for the step comes on top. Traced from shapes once."""
         if self._per_env is None:
             jax = self.jax
-            data = jax.eval_shape(self.mjx.make_data, self.mx)
+            if self.impl == "warp":
+                data = jax.eval_shape(lambda: self.mjx.make_data(self.model, impl="warp", naconmax=WARP_CONTACTS_PER_ENV, njmax=WARP_ROWS_PER_ENV))
+            else:
+                data = jax.eval_shape(self.mjx.make_data, self.mx)
             data_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(data))
             m = self.model
             fields = 8 * (m.body_mass.size + m.body_inertia.size + m.geom_friction.size)
@@ -319,7 +388,7 @@ class MjxBackend:
         axes = self.jax.tree_util.tree_map(lambda _: None, self.mx)
         return axes.tree_replace({"body_mass": 0, "body_inertia": 0, "geom_friction": 0})
 
-    def reset(self, n, seed, mass_scale, friction_scale):
+    def reset(self, n, seed, mass_scale, friction_scale, episodes=None):
         jnp = self.jnp
         mass_scale, friction_scale = _check_scales(n, mass_scale, friction_scale)
         # the old batch goes before the new one is made
@@ -338,7 +407,7 @@ class MjxBackend:
         gf[:, self.cube_geom, 0] *= friction_scale
         self.fields = {"body_mass": jnp.asarray(bm), "body_inertia": jnp.asarray(bi), "geom_friction": jnp.asarray(gf)}
         self.mb = self.mx.tree_replace(self.fields)
-        cube, target = task.sample_reset(n, seed)
+        cube, target = task.sample_reset(n, seed, episodes)
         self.d = self._init(self.mb, jnp.asarray(task.initial_qpos(self.model.qpos0, cube)))
         self.n = n
         self.episode = Episode(n, target)
@@ -397,10 +466,17 @@ class MjxBackend:
         return ep.observed(packed[:, :task.OBS_DIM], packed[:, task.OBS_DIM])
 
 
-BACKENDS = {"mujoco": MujocoBackend, "mjx": MjxBackend}
+BACKENDS = {
+    "mujoco": MujocoBackend,
+    "mjx": MjxBackend,
+    "mjx-jax": lambda nthread, mode: MjxBackend(nthread, mode, impl="jax"),
+    "mjx-warp": lambda nthread, mode: MjxBackend(nthread, mode, impl="warp"),
+}
 
 
 def make(name, nthread=0, action_mode=task.DEFAULT_ACTION_MODE):
+    """A physics backend by name: mujoco, mjx (Warp's implementation where warp-lang and a CUDA
+    GPU are found, else JAX's), mjx-jax or mjx-warp."""
     if name not in BACKENDS:
         raise ValueError(f"unknown physics backend '{name}': use one of {', '.join(BACKENDS)}")
     return BACKENDS[name](nthread, action_mode)

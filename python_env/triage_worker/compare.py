@@ -1,6 +1,7 @@
-"""MJX against MuJoCo: the same initial states and action sequences, joint and cube positions.
+"""Physics backends against each other: the same initial states and action sequences, joint
+and cube positions after each control step, each backend against the first.
 
-python -m triage_worker.compare --n 64 --steps 50 --out compare.json
+python -m triage_worker.compare --backends mujoco,mjx-jax,mjx-warp --n 64 --steps 50 --out compare.json
 """
 
 import argparse
@@ -12,10 +13,13 @@ import numpy as np
 from . import backends, task
 
 
-def run(name, n, steps, seed, actions, mass, fric):
+def trajectory(name, n, steps, seed, actions, mass, fric):
+    """Positions (steps x n x the arm, fingers and cube's position) of backend `name` under
+    `actions` from the reset of (seed, episodes 0..n), and the seconds it took (with MJX's
+    compile)."""
     phys = backends.make(name)
     t = time.perf_counter()
-    phys.reset(n, seed, mass, fric)
+    phys.reset(n, seed, mass, fric, np.arange(n, dtype=np.uint64))
     qs = []
     for k in range(steps):
         phys.step(actions[k])
@@ -24,37 +28,51 @@ def run(name, n, steps, seed, actions, mass, fric):
     return np.stack(qs), time.perf_counter() - t
 
 
+def actions_for(n, steps, seed):
+    """A smooth random action sequence (a moving arm), the gripper closing half way through."""
+    rng = np.random.default_rng(seed)
+    actions = np.cumsum(rng.normal(0, 0.1, (steps, n, task.ACT_DIM)), axis=0).clip(-1, 1).astype(np.float32)
+    actions[: steps // 2, :, 7] = 1.0
+    actions[steps // 2 :, :, 7] = -1.0
+    return actions
+
+
+def differences(ref, other):
+    """The largest differences of `other` from `ref` per part, over all steps and per step."""
+    err = np.abs(ref - other)
+    joint = err[:, :, : task.N_ARM].max(axis=(1, 2))
+    cube = err[:, :, task.CUBE_QPOS :].max(axis=(1, 2))
+    steps = ref.shape[0]
+    return {
+        "max_abs_arm_joint_rad": float(joint.max()),
+        "max_abs_finger_m": float(err[:, :, task.N_ARM : task.N_JOINTS].max()),
+        "max_abs_cube_pos_m": float(cube.max()),
+        "arm_joint_err_at_steps": {str(k + 1): float(joint[k]) for k in (0, 9, 24, steps - 1) if k < steps},
+        "cube_err_at_steps": {str(k + 1): float(cube[k]) for k in (0, 9, 24, steps - 1) if k < steps},
+        "non_finite_envs": int((~np.isfinite(other).all(axis=(0, 2))).sum()),
+    }
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--backends", default="mujoco,mjx-jax", help="comma list; each is compared with the first")
     ap.add_argument("--n", type=int, default=64)
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--out", default="compare.json")
     a = ap.parse_args(argv)
-    rng = np.random.default_rng(a.seed)
-    # A smooth random action sequence (a moving arm), gripper closing half way through.
-    actions = np.cumsum(rng.normal(0, 0.1, (a.steps, a.n, task.ACT_DIM)), axis=0).clip(-1, 1).astype(np.float32)
-    actions[: a.steps // 2, :, 7] = 1.0
-    actions[a.steps // 2 :, :, 7] = -1.0
-    mass = np.ones(a.n)
-    fric = np.ones(a.n)
-    qm, tm = run("mujoco", a.n, a.steps, a.seed, actions, mass, fric)
-    qx, tx = run("mjx", a.n, a.steps, a.seed, actions, mass, fric)
-    err = np.abs(qm - qx)
-    per_step_joint = err[:, :, : task.N_ARM].max(axis=(1, 2))
-    per_step_cube = err[:, :, task.CUBE_QPOS :].max(axis=(1, 2))
+    names = a.backends.split(",")
+    actions = actions_for(a.n, a.steps, a.seed)
+    ones = np.ones(a.n)
+    runs = {name: trajectory(name, a.n, a.steps, a.seed, actions, ones, ones) for name in names}
+    ref = runs[names[0]][0]
     res = {
         "n": a.n,
         "steps": a.steps,
         "seed": a.seed,
-        "max_abs_arm_joint_rad": float(per_step_joint.max()),
-        "max_abs_finger_m": float(err[:, :, task.N_ARM : task.N_JOINTS].max()),
-        "max_abs_cube_pos_m": float(per_step_cube.max()),
-        "arm_joint_err_at_steps": {str(k + 1): float(per_step_joint[k]) for k in (0, 9, 24, a.steps - 1) if k < a.steps},
-        "cube_err_at_steps": {str(k + 1): float(per_step_cube[k]) for k in (0, 9, 24, a.steps - 1) if k < a.steps},
-        "median_abs_arm_joint_rad_final": float(np.median(err[-1, :, : task.N_ARM])),
-        "mujoco_seconds": tm,
-        "mjx_seconds_incl_compile": tx,
+        "reference": names[0],
+        "seconds_incl_compile": {name: r[1] for name, r in runs.items()},
+        "against_reference": {name: differences(ref, runs[name][0]) for name in names[1:]},
     }
     with open(a.out, "w") as f:
         json.dump(res, f, indent=2)

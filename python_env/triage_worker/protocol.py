@@ -3,7 +3,8 @@
 A frame is `u32 length (little-endian) | u8 kind | payload`, the length counting the kind byte
 and the payload. Arrays travel as raw little-endian float32. Kinds:
 
-host -> worker: RESET (u32 n, u64 seed, f32[n] mass scale, f32[n] friction scale),
+host -> worker: RESET (u32 n, u64 seed, u64[n] episode index, f32[n] mass scale,
+                       f32[n] friction scale),
                 STEP (u32 n, f32[n*act] actions), CLOSE,
                 STEP_SHM (u32 n; the actions are in the shared file),
                 STEP_DEV (u32 n; the actions are in the host's GPU buffer).
@@ -83,14 +84,16 @@ def error(stream, message):
 
 
 def parse_reset(payload):
+    """(n, seed, episode indices, mass scales, friction scales) of a RESET frame."""
     if len(payload) < 12:
         raise ProtocolError("RESET payload shorter than its header")
     n, seed = struct.unpack_from("<IQ", payload)
-    want = 12 + 8 * n
+    want = 12 + 16 * n
     if len(payload) != want:
         raise ProtocolError(f"RESET for {n} environments needs {want} bytes, got {len(payload)}")
-    scales = np.frombuffer(payload, dtype="<f4", offset=12)
-    return n, seed, scales[:n].astype(np.float64), scales[n:].astype(np.float64)
+    episodes = np.frombuffer(payload, dtype="<u8", count=n, offset=12)
+    scales = np.frombuffer(payload, dtype="<f4", offset=12 + 8 * n)
+    return n, seed, episodes, scales[:n].astype(np.float64), scales[n:].astype(np.float64)
 
 
 def parse_step(payload, act_dim):

@@ -105,8 +105,14 @@ def action_to_ctrl(xp, actions, base, mode):
     return xp.concatenate([arm, grip], axis=-1), base
 
 
-def sample_reset(n, seed):
-    """Initial cube positions (N x 3) and target commands (N x 7) from a seed."""
+# Episode e of a run starts from draw e mod RESET_BLOCK of the reset stream seeded
+# seed + e div RESET_BLOCK, so an episode's start does not depend on how many environments run
+# at once or which other episodes share its batch.
+RESET_BLOCK = 500
+
+
+def _sample_block(n, seed):
+    """The first n draws of the reset stream seeded `seed`: cube positions and target commands."""
     rng = np.random.default_rng(seed)
     cube = np.tile(CUBE_REST, (n, 1))
     cube[:, 0] += rng.uniform(*CUBE_XY_RANGE[0], size=n)
@@ -115,6 +121,23 @@ def sample_reset(n, seed):
     for j, (lo, hi) in enumerate(TARGET_RANGE):
         target[:, j] = rng.uniform(lo, hi, size=n)
     target[:, 3] = 1.0  # orientation quaternion (1, 0, 0, 0)
+    return cube, target
+
+
+def sample_reset(n, seed, episodes=None):
+    """Initial cube positions (N x 3) and target commands (N x 7): of the given episodes (the
+    host's runs), or without them the first n draws of the stream seeded `seed`."""
+    if episodes is None:
+        return _sample_block(n, seed)
+    episodes = np.asarray(episodes, dtype=np.uint64).reshape(-1)
+    cube = np.zeros((episodes.size, 3))
+    target = np.zeros((episodes.size, 7))
+    blocks = episodes // RESET_BLOCK
+    for b in np.unique(blocks):
+        rows = np.nonzero(blocks == b)[0]
+        c, t = _sample_block(RESET_BLOCK, (seed + int(b)) % (1 << 64))
+        at = (episodes[rows] % RESET_BLOCK).astype(np.int64)
+        cube[rows], target[rows] = c[at], t[at]
     return cube, target
 
 

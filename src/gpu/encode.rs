@@ -42,11 +42,11 @@ impl GpuBackend {
         self.last_n = n;
     }
 
-    pub(super) fn write_misc(&self, n: usize, has_prev: bool, gates: Option<&crate::method::Gates>, has_hold: bool) {
+    pub(super) fn write_misc(&self, n: usize, has_prev: bool, gates: Option<&crate::method::Gates>, has_rows: bool) {
         let mut m = self.misc_template;
         m.n = n as u32;
         m.has_prev = has_prev as u32;
-        m.has_hold = has_hold as u32;
+        m.has_rows = has_rows as u32;
         if let Some(g) = gates {
             m.recover_rule = g.recover.code();
             m.dampen_rule = g.dampen.code();
@@ -57,17 +57,15 @@ impl GpuBackend {
         self.queue.write_buffer(&self.misc, 0, bytemuck::bytes_of(&m));
     }
 
-    /// Uploads a step's hold flags (one per environment, or none: false).
-    pub(super) fn upload_hold(&mut self, hold: &[u8], n: usize) -> crate::error::Result<bool> {
-        if hold.is_empty() {
+    /// Uploads a step's per-row gates (one per environment, or none: false).
+    pub(super) fn upload_rows(&mut self, rows: &[crate::method::RowGates], n: usize) -> crate::error::Result<bool> {
+        if rows.is_empty() {
             return Ok(false);
         }
-        if hold.len() != n {
-            return Err(crate::error::TriageError::Shape(format!("{} hold flags for a step of {n} environments", hold.len())));
+        if rows.len() != n {
+            return Err(crate::error::TriageError::Shape(format!("{} rows of gates for a step of {n} environments", rows.len())));
         }
-        self.hold_words.clear();
-        self.hold_words.extend(hold.iter().map(|&h| h as u32));
-        self.queue.write_buffer(&self.hold, 0, bytemuck::cast_slice(&self.hold_words));
+        self.queue.write_buffer(&self.rows, 0, bytemuck::cast_slice(rows));
         Ok(true)
     }
 

@@ -173,9 +173,8 @@ pub struct GpuBackend {
     misc: wgpu::Buffer,
     obs_raw: wgpu::Buffer,
     obs_rec: wgpu::Buffer,
-    /// A step's hold flags (gate hysteresis), one word per environment.
-    hold: wgpu::Buffer,
-    hold_words: Vec<u32>,
+    /// A step's per-row gates ([`crate::method::RowGates`]), four words per environment.
+    rows: wgpu::Buffer,
     ens_in: wgpu::Buffer,
     used: wgpu::Buffer,
     alea: wgpu::Buffer,
@@ -370,7 +369,7 @@ impl GpuBackend {
         let alea = mk("alea", cap)?;
         let epis = mk("epis", cap)?;
         let flags = mk("flags", cap)?;
-        let hold = mk("hold", cap)?;
+        let rows = mk("rows", 4 * cap)?;
         let pred = mk("pred", cap * a)?;
         let out = mk("out", cap * packed_row(ad))?;
         // the largest readback (the step's packed output, or the prediction with the epistemic
@@ -506,9 +505,9 @@ impl GpuBackend {
             }
         };
         let select_bind =
-            bind(&device, &select_pipe, &[(0, &misc), (1, &alea), (2, &epis), (3, &obs_raw), (4, &obs_rec), (5, &used), (6, &flags), (11, &hold)]);
+            bind(&device, &select_pipe, &[(0, &misc), (1, &alea), (2, &epis), (3, &obs_raw), (4, &obs_rec), (5, &used), (6, &flags), (11, &rows)]);
         let finalize_bind =
-            bind(&device, &finalize_pipe, &[(0, &misc), (1, &alea), (2, &epis), (5, &used), (7, &flags), (8, &pol_out), (9, &out), (10, &ens_in)]);
+            bind(&device, &finalize_pipe, &[(0, &misc), (1, &alea), (2, &epis), (5, &used), (7, &flags), (8, &pol_out), (9, &out), (10, &ens_in), (11, &rows)]);
 
         Ok(GpuBackend {
             spec,
@@ -525,8 +524,7 @@ impl GpuBackend {
             misc,
             obs_raw,
             obs_rec,
-            hold,
-            hold_words: Vec::with_capacity(cap),
+            rows,
             ens_in,
             used,
             alea,
@@ -692,10 +690,10 @@ impl ScoringBackend for GpuBackend {
         let n = check_step(&self.spec, input, self.capacity)?;
         let t_upload = std::time::Instant::now();
         self.set_batch(n);
-        let has_hold = self.upload_hold(input.hold, n)?;
-        self.write_misc(n, input.has_prev, Some(&input.gates), has_hold);
+        let has_rows = self.upload_rows(input.rows, n)?;
+        self.write_misc(n, input.has_prev, Some(&input.gates), has_rows);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(input.obs_raw));
-        if input.gates.recover != crate::method::GateRule::Never {
+        if crate::backend::may_recover(&input.gates, input.rows) {
             // read only where the recovery gate fires
             self.queue.write_buffer(&self.obs_rec, 0, bytemuck::cast_slice(input.obs_recovered));
         }
@@ -733,7 +731,7 @@ impl ScoringBackend for GpuBackend {
         }
         match self.staged_noise {
             Some((m, _)) if m != n => return Err(TriageError::Config(format!("the staged sensor offsets are for {m} environments, this shared step has {n}"))),
-            Some((_, false)) if input.gates.recover != crate::method::GateRule::Never => {
+            Some((_, false)) if crate::backend::may_recover(&input.gates, input.rows) => {
                 return Err(TriageError::Config("the recovery gate can fire, and no recovered sensor offsets were given".into()))
             }
             Some(_) => {}
@@ -741,8 +739,8 @@ impl ScoringBackend for GpuBackend {
         }
         self.staged_noise = None;
         self.set_batch(n);
-        let has_hold = self.upload_hold(input.hold, n)?;
-        self.write_misc(n, input.has_prev, Some(&input.gates), has_hold);
+        let has_rows = self.upload_rows(input.rows, n)?;
+        self.write_misc(n, input.has_prev, Some(&input.gates), has_rows);
         self.carried = None;
         let upload_s = t_upload.elapsed().as_secs_f64();
         self.run_step(n, input.has_prev, true, upload_s, out)

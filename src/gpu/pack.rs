@@ -59,8 +59,8 @@ pub(super) struct MiscParams {
     pub tau_epis: f32,
     pub keep: f32,
     pub out_stride: u32,
-    /// 1 where the step's hold flags were uploaded (gate hysteresis).
-    pub has_hold: u32,
+    /// 1 where the step's per-row gates were uploaded (a population, or gate hysteresis).
+    pub has_rows: u32,
     pub _pad1: u32,
 }
 

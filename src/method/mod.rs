@@ -103,6 +103,11 @@ impl GateRule {
         }
     }
 
+    /// The rule of a kernel code ([`code`](Self::code)); None for any other number.
+    pub fn from_code(code: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|r| r.code() == code)
+    }
+
     /// Whether the gate fires. `epis` is NaN where it is undefined (t = 0), and NaN never
     /// exceeds a threshold.
     #[inline]
@@ -198,9 +203,10 @@ impl Recovery {
 }
 
 /// Dampens the actions of the environments whose dampening gate fired: `actions` holds rows of
-/// `act_dim`, and each row whose flag in `dampened` is set is scaled by `keep` ([`Gates::keep`]).
-pub fn dampen(actions: &mut [f32], dampened: impl IntoIterator<Item = bool>, act_dim: usize, keep: f32) {
-    for (row, d) in actions.chunks_exact_mut(act_dim).zip(dampened) {
+/// `act_dim`, and each row whose flag in `dampened` is set is scaled by its `keep`
+/// ([`Gates::keep`]).
+pub fn dampen(actions: &mut [f32], dampened: impl IntoIterator<Item = (bool, f32)>, act_dim: usize) {
+    for (row, (d, keep)) in actions.chunks_exact_mut(act_dim).zip(dampened) {
         if d {
             row.iter_mut().for_each(|a| *a *= keep);
         }
@@ -332,6 +338,62 @@ pub const HOLD_RECOVER: u8 = 1;
 pub const HOLD_DAMPEN: u8 = 2;
 pub const BLOCK_RECOVER: u8 = 4;
 pub const BLOCK_DAMPEN: u8 = 8;
+
+/// One environment's gates as the backends read them per row (a population's environments run
+/// several cells): both rules' codes and the step's hold flags in one word (recovery in bits
+/// 0-3, dampening in 4-7, the hold flags in 8-15), the keep factor and both thresholds. The
+/// layout of `RowGates` in gates.wgsl.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RowGates {
+    pub rules: u32,
+    pub keep: f32,
+    pub tau_alea: f32,
+    pub tau_epis: f32,
+}
+
+impl RowGates {
+    /// `gates` with the step's hold flags.
+    pub fn new(gates: &Gates, hold: u8) -> Self {
+        RowGates {
+            rules: gates.recover.code() | gates.dampen.code() << 4 | (hold as u32) << 8,
+            keep: gates.keep(),
+            tau_alea: gates.tau_alea,
+            tau_epis: gates.tau_epis,
+        }
+    }
+
+    /// The row with other hold flags.
+    pub fn with_hold(self, hold: u8) -> Self {
+        RowGates { rules: (self.rules & 0xff) | (hold as u32) << 8, ..self }
+    }
+
+    pub fn recover_rule(&self) -> GateRule {
+        GateRule::from_code(self.rules & 0xf).unwrap_or(GateRule::Never)
+    }
+
+    pub fn dampen_rule(&self) -> GateRule {
+        GateRule::from_code((self.rules >> 4) & 0xf).unwrap_or(GateRule::Never)
+    }
+
+    pub fn hold(&self) -> u8 {
+        (self.rules >> 8) as u8
+    }
+
+    /// Whether the recovery gate can fire at all.
+    pub fn may_recover(&self) -> bool {
+        self.recover_rule() != GateRule::Never || self.hold() & HOLD_RECOVER != 0
+    }
+
+    /// The recovery and dampening gates at a step with scores `alea` and `epis` (NaN at t = 0).
+    #[inline]
+    pub fn fire(&self, alea: f32, epis: f32) -> (bool, bool) {
+        let h = self.hold();
+        let r = gate_with_hold(self.recover_rule().fires(alea, epis, self.tau_alea, self.tau_epis), h, HOLD_RECOVER, BLOCK_RECOVER);
+        let d = gate_with_hold(self.dampen_rule().fires(alea, epis, self.tau_alea, self.tau_epis), h, HOLD_DAMPEN, BLOCK_DAMPEN);
+        (r, d)
+    }
+}
 
 /// A gate's state at a step from its rule's verdict and its hold flags (`on`, `off`: the
 /// gate's HOLD and BLOCK bits).
@@ -525,9 +587,9 @@ mod tests {
         let want = |r: GateRule| match r {
             GateRule::Never => None,
             GateRule::Always => Some("return true;"),
-            GateRule::AleaAbove => Some("return a > m.tau_alea;"),
+            GateRule::AleaAbove => Some("return a > g.tau_alea;"),
             GateRule::EpisAbove => Some("return ea;"),
-            GateRule::Either => Some("return a > m.tau_alea || ea;"),
+            GateRule::Either => Some("return a > g.tau_alea || ea;"),
         };
         for r in GateRule::ALL {
             match (want(r), case(r.code())) {
@@ -568,7 +630,7 @@ mod tests {
         assert_eq!(thresholds(2.0, 0.1, 0.2, 1.5, 3.0, false), (3.0, 0.1 * 3.0));
         assert_eq!(thresholds(2.0, 0.1, 0.2, 1.5, 3.0, true), (3.0, 0.2 * 3.0));
         let mut a = vec![1.0, -2.0, 3.0, 4.0];
-        dampen(&mut a, [false, true], 2, 0.7);
+        dampen(&mut a, [(false, 0.7), (true, 0.7)], 2);
         assert_eq!(a, vec![1.0, -2.0, 3.0 * 0.7, 4.0 * 0.7]);
         let mut state = Vec::new();
         assert_eq!(Recovery::filter_step(0.3, true, &[1.0, 2.0], &mut state), &[1.0, 2.0]);

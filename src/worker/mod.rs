@@ -85,8 +85,10 @@ pub struct Observation {
 pub trait Physics {
     /// The worker's handshake (dims, layout, backend).
     fn info(&self) -> &Handshake;
-    /// Starts a new episode for `mass_scale.len()` environments.
-    fn reset(&mut self, seed: u64, mass_scale: &[f32], friction_scale: &[f32]) -> Result<Observation>;
+    /// Starts new episodes, one per environment: environment i runs episode `episodes[i]` of
+    /// the run seeded `seed` (its initial state depends on those two only: the worker's
+    /// `task.sample_reset`), with its cube's mass and friction scaled.
+    fn reset(&mut self, seed: u64, episodes: &[u64], mass_scale: &[f32], friction_scale: &[f32]) -> Result<Observation>;
     /// Applies one action per environment (`n x act_dim`) for one control step.
     fn step(&mut self, actions: &[f32]) -> Result<Observation> {
         self.send_step(actions)?;
@@ -175,7 +177,7 @@ impl Worker {
     /// Starts an MJX worker on the device transport: it maps `export`'s buffers (the scoring
     /// backend's, on the same card) and steps on them.
     pub fn spawn_shared(opts: &WorkerOptions, export: crate::interop::SharedExport) -> Result<Self> {
-        if opts.physics != PhysicsKind::Mjx {
+        if !opts.physics.is_mjx() {
             return Err(TriageError::Config("the device transport needs --physics mjx (MuJoCo's C engine steps in host memory): use --transport shm".into()));
         }
         Self::spawn_with(opts, Some(export))
@@ -518,16 +520,21 @@ impl Physics for Worker {
         &self.hello
     }
 
-    fn reset(&mut self, seed: u64, mass_scale: &[f32], friction_scale: &[f32]) -> Result<Observation> {
+    fn reset(&mut self, seed: u64, episodes: &[u64], mass_scale: &[f32], friction_scale: &[f32]) -> Result<Observation> {
         let n = mass_scale.len();
-        if n == 0 || friction_scale.len() != n {
-            return Err(TriageError::Shape(format!("reset: {} mass scales and {} friction scales", n, friction_scale.len())));
+        if n == 0 || friction_scale.len() != n || episodes.len() != n {
+            return Err(TriageError::Shape(format!(
+                "reset: {} episode indices, {} mass scales and {} friction scales",
+                episodes.len(),
+                n,
+                friction_scale.len()
+            )));
         }
         if mass_scale.iter().chain(friction_scale).any(|v| !(v.is_finite() && *v > 0.0)) {
             return Err(TriageError::Config("mass and friction scales must be finite and positive".into()));
         }
-        // the RESET frame: count and seed, then two scales per environment
-        let (reset_fixed, reset_per_env) = (12, 8);
+        // the RESET frame: count and seed, then an episode index and two scales per environment
+        let (reset_fixed, reset_per_env) = (12, 16);
         // an environment's arrays (actions, observation, height, success)
         let arrays_per_env = 4 * (self.hello.act_dim + self.hello.obs_dim + 2);
         let bytes = n * arrays_per_env;
@@ -546,6 +553,9 @@ impl Physics for Worker {
         let mut p = Vec::with_capacity(reset_fixed + reset_per_env * n);
         p.extend_from_slice(&(n as u32).to_le_bytes());
         p.extend_from_slice(&seed.to_le_bytes());
+        for e in episodes {
+            p.extend_from_slice(&e.to_le_bytes());
+        }
         p.extend_from_slice(bytemuck::cast_slice(mass_scale));
         p.extend_from_slice(bytemuck::cast_slice(friction_scale));
         if let Some(f) = self.shared.as_mut() {

@@ -30,12 +30,17 @@ pub(super) const MAX_FRAME: usize = 1 << 30;
 
 /// Which physics engine the worker runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "kebab-case")]
 pub enum PhysicsKind {
     /// MuJoCo's C engine through mujoco.batch on a thread pool (CPU).
     Mujoco,
-    /// MuJoCo MJX (JAX), jit of vmap over environments (meant for a GPU).
+    /// MuJoCo MJX, jit of vmap over environments (for a GPU): Warp's implementation where
+    /// warp-lang and a CUDA GPU are found, else JAX's.
     Mjx,
+    /// MJX's JAX implementation.
+    MjxJax,
+    /// MJX's Warp implementation (MuJoCo Warp; warp-lang and a CUDA GPU).
+    MjxWarp,
 }
 
 impl PhysicsKind {
@@ -43,7 +48,14 @@ impl PhysicsKind {
         match self {
             PhysicsKind::Mujoco => "mujoco",
             PhysicsKind::Mjx => "mjx",
+            PhysicsKind::MjxJax => "mjx-jax",
+            PhysicsKind::MjxWarp => "mjx-warp",
         }
+    }
+
+    /// Any of MJX's (on the GPU, its state in device memory).
+    pub fn is_mjx(self) -> bool {
+        self != PhysicsKind::Mujoco
     }
 }
 
