@@ -442,7 +442,7 @@ pub fn run_cells(
     envs: usize,
     mut on_cell: impl FnMut(usize, Cell) -> Result<()>,
     progress: impl FnMut(usize, usize),
-) -> Result<()> {
+) -> Result<crate::rollout::PopulationTimes> {
     let spec = backends.first().ok_or_else(|| TriageError::Config("no scoring backend".into()))?.spec().clone();
     let cells: Vec<crate::rollout::PopCell> = keys.iter().map(|k| pop_cell(exp, k, &spec, tau_alea, tau_epis)).collect::<Result<_>>()?;
     let recovery = crate::method::Recovery::parse(&exp.recovery, exp.recovery_samples)?;
@@ -588,6 +588,8 @@ pub struct RunSummary {
     pub cells: usize,
     pub wall_s: f64,
     pub reported: bool,
+    /// Where the population's time went (None where every cell was finished earlier).
+    pub times: Option<crate::rollout::PopulationTimes>,
 }
 
 /// Runs an experiment: its cells (this shard's, those not finished earlier with `resume`), each
@@ -619,13 +621,14 @@ pub fn run_experiment(
         eprintln!("  {} of {all} cells finished earlier, kept", all - keys.len());
     }
     let t0 = std::time::Instant::now();
+    let mut times = None;
     if !keys.is_empty() {
         let envs = backends.iter().map(|b| b.capacity()).min().unwrap_or(1).min(population(exp, keys.len(), backends.len()));
         let total = keys.len() * exp.episodes;
         eprintln!("  {} cells, {total} episodes as one population of {envs} environments per group ({} groups)", keys.len(), backends.len());
         let mut brefs: Vec<&mut dyn ScoringBackend> = backends.iter_mut().map(|b| b.as_mut() as &mut dyn ScoringBackend).collect();
         let mut written = 0usize;
-        run_cells(
+        let t = run_cells(
             exp,
             &keys,
             &mut brefs,
@@ -655,14 +658,42 @@ pub fn run_experiment(
                 crate::report::progress(&format!("  {d}/{n} episodes, {:.0} env-steps/s", (d * exp.steps) as f64 / secs));
             },
         )?;
+        eprintln!(
+            "  {total} episodes in {:.1} s: start-up (the first reset and step, MJX's compile) {:.1} s, later resets {:.1} s, stepping {:.1} s at {:.0} env-steps/s",
+            t.wall_s,
+            t.startup_s,
+            t.reset_s,
+            t.stepping_s,
+            t.stepping_rate()
+        );
+        let timing = serde_json::json!({
+            "what": "the wall time of the run that made this folder's cells (`triage evaluate`), split by stage",
+            "date": crate::report::utc_date(),
+            "machine": opts.machine,
+            "scoring": scoring,
+            "physics": physics.first().map(|p| p.info().backend.clone()),
+            "groups": backends.len(),
+            "population_per_group": envs,
+            "cells": keys.len(),
+            "episodes": total,
+            "env_steps": total * exp.steps,
+            "wall_s": t.wall_s,
+            "startup_s": t.startup_s,
+            "later_resets_s": t.reset_s,
+            "stepping_s": t.stepping_s,
+            "stepping_env_steps_per_s": t.stepping_rate(),
+            "env_steps_per_s": (total * exp.steps) as f64 / t.wall_s.max(1e-12),
+        });
+        write_atomic(&dir.join("timing.json"), serde_json::to_string_pretty(&timing).unwrap_or_default().as_bytes())?;
+        times = Some(t);
     }
     let wall_s = t0.elapsed().as_secs_f64();
     if opts.shard.is_some() {
-        return Ok(RunSummary { dir, cells: keys.len(), wall_s, reported: false });
+        return Ok(RunSummary { dir, cells: keys.len(), wall_s, reported: false, times });
     }
     let cells = load_cells(&dir, exp);
     crate::report::write_all(&dir, exp, &cells, &format!("{}, scoring on {scoring}", opts.machine))?;
-    Ok(RunSummary { dir, cells: cells.len(), wall_s, reported: true })
+    Ok(RunSummary { dir, cells: cells.len(), wall_s, reported: true, times })
 }
 
 /// Writes `value` as JSON to `path` atomically (temp file, then rename).

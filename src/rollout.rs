@@ -334,6 +334,26 @@ struct CellTally {
     reset_s: f64,
 }
 
+/// Where a population run's time went.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct PopulationTimes {
+    pub wall_s: f64,
+    /// The first round's reset and first control step (MJX compiles its programs there).
+    pub startup_s: f64,
+    /// The later rounds' resets.
+    pub reset_s: f64,
+    /// The rest: stepping (physics, scoring, policy and bookkeeping), and the env-steps in it.
+    pub stepping_s: f64,
+    pub stepping_env_steps: usize,
+}
+
+impl PopulationTimes {
+    /// Env-steps per second of the stepping (startup and resets left out).
+    pub fn stepping_rate(&self) -> f64 {
+        self.stepping_env_steps as f64 / self.stepping_s.max(1e-12)
+    }
+}
+
 /// Runs the episodes of several cells as one population: the cells' episodes in order (cell
 /// by cell, episode by episode), up to `envs` at a time in each of G groups (a worker and a
 /// controller each: while one group's worker steps its physics, the host runs the controllers
@@ -351,7 +371,9 @@ pub fn run_population(
     seed: u64,
     mut on_cell: impl FnMut(usize, Outcome) -> Result<()>,
     mut progress: impl FnMut(usize, usize),
-) -> Result<()> {
+) -> Result<PopulationTimes> {
+    let t_run = std::time::Instant::now();
+    let mut times = PopulationTimes::default();
     let groups = physics.len();
     let total: usize = cells.iter().map(|c| c.episodes).sum();
     if envs == 0 || groups == 0 || controllers.len() != groups || cells.is_empty() || cells.iter().any(|c| c.episodes == 0) {
@@ -395,13 +417,27 @@ pub fn run_population(
         let round_n = live.iter().map(|l| l.1.len()).sum::<usize>() as f64;
         let (mut physics_s, mut worker_call_s, mut controller_s, mut ahead_s) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
         let reset_s = tr.elapsed().as_secs_f64();
+        let first_round = next == live.iter().map(|l| l.1.len()).sum::<usize>();
+        if !first_round {
+            times.reset_s += reset_s;
+        }
+        let before = next - round_n as usize;
         for t in 0..steps {
-            for (g, _, o, noise, actions, kept) in live.iter_mut() {
+            if t > 0 && t % 10 == 0 {
+                // the round's episodes counted by the share of their steps taken
+                progress(before + (round_n as usize * t) / steps, total);
+            }
+            for (k, (g, _, o, noise, actions, kept)) in live.iter_mut().enumerate() {
                 if t > 0 {
                     let tw = std::time::Instant::now();
                     *o = physics[*g].recv_step()?;
                     worker_call_s += tw.elapsed().as_secs_f64();
                     physics_s += o.physics_seconds as f64;
+                    if t == 1 && k == 0 && first_round {
+                        times.startup_s = tr.elapsed().as_secs_f64();
+                    } else {
+                        times.stepping_env_steps += o.n;
+                    }
                 }
                 for (i, h) in kept.iter_mut() {
                     h.push(o.height[*i]);
@@ -432,6 +468,7 @@ pub fn run_population(
             *o = physics[*g].recv_step()?;
             worker_call_s += tw.elapsed().as_secs_f64();
             physics_s += o.physics_seconds as f64;
+            times.stepping_env_steps += o.n;
             controllers[*g].end(&o.obs, &o.valid);
             for (i, s) in batch.iter().enumerate() {
                 tally[s.cell].per_episode[s.episode as usize] = match (o.valid[i], o.success[i]) {
@@ -496,7 +533,13 @@ pub fn run_population(
             )?;
         }
     }
-    Ok(())
+    times.wall_s = t_run.elapsed().as_secs_f64();
+    if times.startup_s == 0.0 {
+        // episodes of one step: no step after the first
+        times.startup_s = times.wall_s - times.reset_s;
+    }
+    times.stepping_s = (times.wall_s - times.startup_s - times.reset_s).max(0.0);
+    Ok(times)
 }
 
 /// Scores recorded per step: alea, epis (t >= 1), and the gates, over valid environments.

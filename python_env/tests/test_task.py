@@ -249,3 +249,15 @@ def test_an_episode_starts_where_its_block_of_the_reset_stream_says():
     # a whole block is the stream's first RESET_BLOCK draws
     whole, _ = task.sample_reset(b, seed, np.arange(b, 2 * b))
     assert np.array_equal(whole, blocks[1][0])
+
+
+def test_the_solver_budget_can_be_raised_and_bad_values_are_refused(monkeypatch):
+    m = task.load_model()
+    assert (m.opt.iterations, m.opt.ls_iterations) == (5, 8)
+    monkeypatch.setenv("TRIAGE_SOLVER_ITERATIONS", "20,16")
+    m = task.load_model()
+    assert (m.opt.iterations, m.opt.ls_iterations) == (20, 16)
+    for bad in ["20", "a,b", "0,8"]:
+        monkeypatch.setenv("TRIAGE_SOLVER_ITERATIONS", bad)
+        with pytest.raises(ValueError, match="TRIAGE_SOLVER_ITERATIONS"):
+            task.load_model()

@@ -108,7 +108,7 @@ class MujocoBackend:
     name = "mujoco"
 
     def __init__(self, nthread=0, action_mode=task.DEFAULT_ACTION_MODE):
-        self.model = mujoco.MjModel.from_xml_path(task.MODEL_PATH)
+        self.model = task.load_model()
         self.nthread = nthread
         self.action_mode = task.check_action_mode(action_mode)
         self.ctrl0 = task.reset_ctrl(self.model, self.action_mode)
@@ -281,7 +281,7 @@ class MjxBackend:
         self.impl = impl
         self.name = f"mjx-{impl}"
         self.jax, self.jnp, self.mjx = jax, jnp, mjx
-        self.model = mujoco.MjModel.from_xml_path(task.MODEL_PATH)
+        self.model = task.load_model()
         self.mx = mjx.put_model(self.model, impl=impl)
         self.cube_body = self.model.body("cube").id
         self.cube_geom = self.model.geom("cube").id

@@ -10,6 +10,25 @@ import numpy as np
 
 MODEL_PATH = os.path.join(os.path.dirname(__file__), "model", "panda_lift.xml")
 
+
+def load_model():
+    """The task's MuJoCo model. `TRIAGE_SOLVER_ITERATIONS=I,L` overrides the model's solver
+    iterations and line-search iterations (5 and 8): to measure whether the solver's budget
+    changes an outcome (docs/performance.md)."""
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_path(MODEL_PATH)
+    override = os.environ.get("TRIAGE_SOLVER_ITERATIONS")
+    if override:
+        try:
+            it, ls = (int(v) for v in override.split(","))
+        except ValueError:
+            raise ValueError(f"TRIAGE_SOLVER_ITERATIONS={override!r}: give two positive integers, iterations and line-search iterations, e.g. 20,20") from None
+        if it < 1 or ls < 1:
+            raise ValueError(f"TRIAGE_SOLVER_ITERATIONS={override!r}: both counts must be at least 1")
+        m.opt.iterations, m.opt.ls_iterations = it, ls
+    return m
+
 OBS_DIM = 36
 ACT_DIM = 8
 N_ARM = 7
