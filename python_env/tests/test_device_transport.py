@@ -54,5 +54,5 @@ def test_the_worker_refuses_the_device_transport_on_mujoco():
     assert frame is not None, p.stderr[-1000:]
     kind, payload = frame
     assert kind == protocol.ERROR, (kind, payload, p.stderr[-500:])
-    assert b"needs the mjx backend" in payload
+    assert b"needs an mjx backend" in payload
     assert p.returncode == 2
