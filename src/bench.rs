@@ -334,17 +334,17 @@ pub struct PhysicsRow {
 pub fn bench_physics_at(physics: &mut dyn crate::worker::Physics, n: usize, steps: usize, warmup_steps: usize, seed: u64) -> Result<PhysicsRow> {
     let ad = physics.info().act_dim;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let ones = vec![1.0f32; n];
     let mut actions = vec![0.0f32; n * ad];
     let t0 = Instant::now();
     let episodes: Vec<u64> = (0..n as u64).collect();
-    physics.reset(seed, &episodes, &ones, &ones)?;
+    let params = vec![crate::perturb::EnvParams::default(); n];
+    physics.reset(seed, &episodes, &params)?;
     for _ in 0..warmup_steps {
         actions.iter_mut().for_each(|a| *a = rng.gen_range(-1.0..1.0));
         physics.step(&actions)?;
     }
     let warmup_s = t0.elapsed().as_secs_f64();
-    physics.reset(seed + 1, &episodes, &ones, &ones)?;
+    physics.reset(seed + 1, &episodes, &params)?;
     let mut physics_s = 0.0;
     let t1 = Instant::now();
     let mut last = None;

@@ -94,7 +94,7 @@ pub(crate) enum Cmd {
     /// Run an experiment: methods x conditions (x alphas) cells of episodes, each written
     /// atomically under the results folder, then summary.md, cells.csv, metrics.json and plots.
     /// Calibrates first when the bundle does not exist.
-    #[command(after_long_help = triage::evaluate::EXPERIMENT_KEYS)]
+    #[command(after_long_help = triage::evaluate::help())]
     Evaluate {
         /// Experiment file.
         #[arg(long, default_value = "experiments/table1.toml")]
@@ -224,14 +224,15 @@ pub(crate) enum Cmd {
     },
     /// Run the frozen policy with no intervention over episodes under named conditions and
     /// report its success rate with a 95% Wilson interval.
+    #[command(after_long_help = triage::perturb::help())]
     Rollout {
         /// Policy weights (its manifest `.json` must sit beside them).
         #[arg(long, default_value_os_t = triage::policy::default_path())]
         policy: PathBuf,
-        /// Conditions: nominal; sensor<k> (noise at k x the task's sigmas; sensor = sensor1),
-        /// sensor-arm<k>, sensor-fingers<k>, sensor-cube<k> (one group of entries); mass<k>
-        /// (cube mass x k; mass = mass2), friction<k>; A+B, two of them from different groups
-        /// (sensor0.45+mass5); compound (sensor+mass2), compound-<shift> (sensor+<shift>).
+        /// Conditions: nominal, a perturbation with its severity (listed below: sensor<k>,
+        /// occlusion<p>, dropout<p>, blur<k>, bias<b>, saltpepper<p>, mass<k>, friction<k>,
+        /// gravity<k>, gain<k>, latency<k>, ood<s>, ...), two joined by '+' (sensor0.45+mass5),
+        /// compound (sensor+mass2).
         #[arg(long, value_delimiter = ',', default_value = "nominal,sensor,mass2")]
         conditions: Vec<String>,
         /// Dampening factors: each condition also runs Dampen-only at each alpha > 0 (every

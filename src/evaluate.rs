@@ -41,6 +41,9 @@ pub struct Experiment {
     pub recovery: String,
     #[serde(default = "d_samples")]
     pub recovery_samples: usize,
+    /// The `filter` recovery's weight on the newest reading.
+    #[serde(default = "d_filter_weight")]
+    pub filter_weight: f32,
     /// Use the offline epistemic threshold instead of the runtime one.
     #[serde(default)]
     pub offline_threshold: bool,
@@ -106,6 +109,9 @@ fn d_recovery() -> String {
 fn d_samples() -> usize {
     5
 }
+fn d_filter_weight() -> f32 {
+    0.3
+}
 fn d_traj() -> usize {
     4
 }
@@ -122,8 +128,10 @@ pub const MAX_SEED: u64 = (1 << 53) - 1;
 pub const EXPERIMENT_KEYS: &str = "Experiment file keys (TOML), with the defaults of those that may be left out:
   name = \"table1\"             results folder name: letters, digits, '-' and '_' (required)
   methods = [...]             vanilla, recovery_only, dampen_only, total_u, decomposed (required)
-  conditions = [...]          nominal, sensor<k>, sensor-arm<k>, sensor-fingers<k>, sensor-cube<k>,
-                              mass<k>, friction<k>, A+B, compound (required)
+  conditions = [...]          nominal, or perturbations with a severity (the list below): sensor<k>,
+                              sensor-arm<k>, sensor-fingers<k>, sensor-cube<k>, occlusion<p>,
+                              dropout<p>, blur<k>, bias<b>, saltpepper<p>, mass<k>, friction<k>,
+                              gravity<k>, gain<k>, latency<k>, ood<s>; A+B; compound (required)
   episodes = 1000             episodes per cell
   envs = all                  environments stepped at once (the cells' episodes as one population):
                               all the episodes still to run, at most 32768; an episode's numbers
@@ -135,6 +143,9 @@ pub const EXPERIMENT_KEYS: &str = "Experiment file keys (TOML), with the default
   m_e = 1.5                   epistemic threshold multiplier
   recovery = \"oracle\"         oracle (n fresh sensor samples) or filter (raw observations only)
   recovery_samples = 5        n of the oracle recovery
+  filter_weight = 0.3         the filter recovery's weight on the newest reading (it holds a sensed
+                              entry's last valid value through a zero, a repeated or an end-of-range
+                              reading)
   offline_threshold = false   the offline epistemic threshold instead of the runtime one
   variants = [\"paper\"]        the method's variants, each its own set of cells: paper, or parts
                               joined with '+': hysteresis (a gate stays on >= dwell steps, turns
@@ -147,6 +158,11 @@ pub const EXPERIMENT_KEYS: &str = "Experiment file keys (TOML), with the default
   calibration = \"paper\"       the bundle: paper (the policy's nominal actions) or aware (with
                               dampening at random onsets and durations, experiments/bundles/aware)
   trajectories = 4            episodes whose cube height trajectory each cell keeps";
+
+/// `triage evaluate --help`'s epilogue: the experiment keys and the perturbations.
+pub fn help() -> String {
+    format!("{EXPERIMENT_KEYS}\n\n{}", crate::perturb::help())
+}
 
 /// An experiment's name names its results folder: a plain name of letters, digits, `-` and
 /// `_`, so that the results stay under the results root.
@@ -218,7 +234,7 @@ impl Experiment {
         for c in &self.conditions {
             Condition::parse(c).map_err(|e| e.context(&format!("conditions: {c:?}")))?;
         }
-        crate::method::Recovery::parse(&self.recovery, self.recovery_samples)?;
+        crate::method::Recovery::parse(&self.recovery, self.recovery_samples, self.filter_weight)?;
         if self.variants.is_empty() {
             return bad("variants", "[]".into(), "must list at least one (paper is the design's form)");
         }
@@ -321,6 +337,12 @@ pub struct Cell {
     pub no_switch_steps: usize,
     #[serde(default)]
     pub epis_rate_no_switch: f64,
+    /// RMS error against the clean observation over the sensed entries of the raw reading and
+    /// of the recovered one (cells whose recovery can fire, on the host's observations).
+    #[serde(default)]
+    pub raw_rms_error: Option<f64>,
+    #[serde(default)]
+    pub recovered_rms_error: Option<f64>,
 }
 
 /// Histogram bins: log10 from -3 to 2 in 25 bins for both scores.
@@ -380,7 +402,7 @@ fn floor_tau(spec: &crate::model::EngineSpec, cond: &Condition, method: Method, 
 fn pop_cell(exp: &Experiment, key: &CellKey, spec: &crate::model::EngineSpec, tau_alea: f32, tau_epis: f32) -> Result<crate::rollout::PopCell> {
     let cond = Condition::parse(&key.condition)?;
     let variant = crate::method::Variant::parse(&key.variant, exp.dwell, exp.release, exp.refractory)?;
-    let recovery = crate::method::Recovery::parse(&exp.recovery, exp.recovery_samples)?;
+    let recovery = crate::method::Recovery::parse(&exp.recovery, exp.recovery_samples, exp.filter_weight)?;
     let tau_epis = if variant.floor { floor_tau(spec, &cond, key.method, recovery, tau_epis) } else { tau_epis };
     let gates = key.method.gates(tau_alea, tau_epis, key.alpha);
     Ok(crate::rollout::PopCell { condition: cond, episodes: exp.episodes, gates: Some((gates, variant.hysteresis)), trajectories: exp.trajectories })
@@ -398,6 +420,7 @@ impl Cell {
             }
         }
         let steps = r.steps.max(1) as f64;
+        let errors = r.recovery_errors();
         Cell {
             key: key.clone(),
             episodes: o.episodes,
@@ -423,6 +446,8 @@ impl Cell {
             epis_rate_after_switch: r.after_switch_fired as f64 / r.after_switch.max(1) as f64,
             no_switch_steps: r.no_switch,
             epis_rate_no_switch: r.no_switch_fired as f64 / r.no_switch.max(1) as f64,
+            raw_rms_error: errors.map(|e| e.0),
+            recovered_rms_error: errors.map(|e| e.1),
         }
     }
 }
@@ -445,7 +470,7 @@ pub fn run_cells(
 ) -> Result<crate::rollout::PopulationTimes> {
     let spec = backends.first().ok_or_else(|| TriageError::Config("no scoring backend".into()))?.spec().clone();
     let cells: Vec<crate::rollout::PopCell> = keys.iter().map(|k| pop_cell(exp, k, &spec, tau_alea, tau_epis)).collect::<Result<_>>()?;
-    let recovery = crate::method::Recovery::parse(&exp.recovery, exp.recovery_samples)?;
+    let recovery = crate::method::Recovery::parse(&exp.recovery, exp.recovery_samples, exp.filter_weight)?;
     let mut ctls: Vec<TriageController<'_>> = backends.iter_mut().map(|b| TriageController::new(&mut **b, crate::method::Gates::vanilla(), recovery)).collect();
     let mut refs: Vec<&mut dyn crate::rollout::Controller> = ctls.iter_mut().map(|c| c as &mut dyn crate::rollout::Controller).collect();
     crate::rollout::run_population(
@@ -847,6 +872,7 @@ mod tests {
         assert_eq!(value("m_e").parse::<f32>().unwrap(), e.m_e);
         assert_eq!(value("recovery"), format!("{:?}", e.recovery));
         assert_eq!(value("recovery_samples"), e.recovery_samples.to_string());
+        assert_eq!(value("filter_weight").parse::<f32>().unwrap(), e.filter_weight);
         assert_eq!(value("offline_threshold"), e.offline_threshold.to_string());
         assert_eq!(value("trajectories"), e.trajectories.to_string());
         assert_eq!(value("variants"), format!("{:?}", e.variants));

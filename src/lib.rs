@@ -15,12 +15,14 @@ pub mod gpu;
 pub mod interop;
 pub mod method;
 pub mod model;
+pub mod perturb;
 pub mod placement;
 pub mod policy;
 pub mod report;
 pub mod robustness;
 pub mod rollout;
 pub mod sensor;
+pub mod suite;
 pub mod tensors;
 pub mod worker;
 

@@ -206,6 +206,7 @@ pub fn summary(exp: &Experiment, cells: &[Cell], machine: &str) -> String {
     if let Some(c) = cells.first() {
         let _ = writeln!(s, "Thresholds: tau_alea = {:.4}, tau_epis = {:.5}.", c.tau_alea, c.tau_epis);
     }
+    s.push_str(&crate::suite::summary(exp, cells));
     s
 }
 
@@ -477,6 +478,9 @@ pub fn write_all(dir: &Path, exp: &Experiment, cells: &[Cell], machine: &str) ->
     if exp.alphas.len() > 1 {
         write(&dir.join("success_vs_alpha.svg"), &alpha_plot(exp, cells))?;
     }
+    for (name, svg) in crate::suite::plots(exp, cells) {
+        write(&dir.join(name), &svg)?;
+    }
     Ok(())
 }
 
@@ -487,7 +491,7 @@ pub struct Curve {
 }
 
 /// Success rate (0..1) against a severity, one polyline per curve, each point with its
-/// interval as an error bar; x ticks at every point's x.
+/// interval as an error bar and the intervals as a band; x ticks at every point's x.
 pub fn curve_plot(title: &str, xlabel: &str, curves: &[Curve]) -> String {
     let (w, h) = (640.0, 360.0);
     let mut s = svg_open(w, h, title);
@@ -499,6 +503,15 @@ pub fn curve_plot(title: &str, xlabel: &str, curves: &[Curve]) -> String {
     let px = |x: f64| x0 + pw * (x - xmin) / span;
     for (k, c) in curves.iter().enumerate() {
         let colour = COLORS[k % 6];
+        // the 95% band: the intervals' low ends forward, their high ends back
+        let band: Vec<String> = c
+            .points
+            .iter()
+            .map(|p| (p.0, p.2))
+            .chain(c.points.iter().rev().map(|p| (p.0, p.3)))
+            .map(|(x, y)| format!("{:.1},{:.1}", px(x), y0 - ph * y))
+            .collect();
+        let _ = writeln!(s, "<polygon fill=\"{colour}\" fill-opacity=\"0.15\" stroke=\"none\" points=\"{}\"/>", band.join(" "));
         let pts: Vec<String> = c.points.iter().map(|p| format!("{:.1},{:.1}", px(p.0), y0 - ph * p.1)).collect();
         let _ = writeln!(s, "<polyline fill=\"none\" stroke=\"{colour}\" stroke-width=\"2\" points=\"{}\"/>", pts.join(" "));
         for p in &c.points {

@@ -3,111 +3,12 @@
 
 use crate::error::{Result, TriageError};
 use crate::method::Recovery;
-use crate::sensor::{wilson95, Draw, NoiseRow, SensorGroups, SensorModel, SensorNoise};
+use crate::sensor::{wilson95, Draw, NoiseRow, SensorModel, SensorNoise};
 use crate::worker::Physics;
 use crate::ScoringBackend;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-/// A perturbation condition: sensor noise and dynamics shift.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Condition {
-    pub name: String,
-    /// Multipliers of the task's sensor sigmas per group (0 = clean).
-    pub sensor: SensorGroups,
-    pub mass_scale: f32,
-    pub friction_scale: f32,
-}
-
-/// The condition names `Condition::parse` accepts, for error messages and `--help`.
-pub const CONDITION_FORMS: &str = "nominal; sensor<k> (noise at k x the task's sigmas; sensor = sensor1), \
-sensor-arm<k>, sensor-fingers<k>, sensor-cube<k> (one group of entries); mass<k> (cube mass x k; mass = mass2), \
-friction<k> (cube friction x k); A+B, two of them from different groups (e.g. sensor0.45+mass5, mass2+friction0.5); \
-compound (sensor+mass2) and compound-<shift> (sensor+<shift>)";
-
-/// One part of a condition's name.
-enum Part {
-    Sensor(SensorGroups),
-    Mass(f32),
-    Friction(f32),
-}
-
-/// A severity after a prefix: empty gives `default`; else a finite number at least 0.
-fn severity(v: &str, default: Option<f32>) -> Option<f32> {
-    if v.is_empty() {
-        return default;
-    }
-    v.parse::<f32>().ok().filter(|k| k.is_finite() && *k >= 0.0)
-}
-
-fn part(s: &str) -> Option<Part> {
-    let groups: [(&str, fn(f32) -> SensorGroups); 4] = [
-        ("sensor-arm", |k| SensorGroups { arm: k, fingers: 0.0, cube: 0.0 }),
-        ("sensor-fingers", |k| SensorGroups { arm: 0.0, fingers: k, cube: 0.0 }),
-        ("sensor-cube", |k| SensorGroups { arm: 0.0, fingers: 0.0, cube: k }),
-        ("sensor", SensorGroups::all),
-    ];
-    for (prefix, make) in groups {
-        if let Some(v) = s.strip_prefix(prefix) {
-            return severity(v, Some(1.0)).map(|k| Part::Sensor(make(k)));
-        }
-    }
-    if let Some(v) = s.strip_prefix("mass") {
-        return severity(v, Some(2.0)).filter(|k| *k > 0.0).map(Part::Mass);
-    }
-    if let Some(v) = s.strip_prefix("friction") {
-        return severity(v, None).filter(|k| *k > 0.0).map(Part::Friction);
-    }
-    None
-}
-
-impl Condition {
-    /// A condition from its name (see [`CONDITION_FORMS`]).
-    pub fn parse(name: &str) -> Result<Self> {
-        let bad = |why: &str| TriageError::Config(format!("condition '{name}' {why}: the accepted forms are {CONDITION_FORMS}"));
-        let spelled = match name {
-            "compound" => "sensor+mass2".to_string(),
-            n if n.starts_with("compound-") => format!("sensor+{}", &n["compound-".len()..]),
-            n => n.to_string(),
-        };
-        let mut c = Condition { name: name.to_string(), sensor: SensorGroups::all(0.0), mass_scale: 1.0, friction_scale: 1.0 };
-        if spelled == "nominal" {
-            return Ok(c);
-        }
-        let parts: Vec<&str> = spelled.split('+').collect();
-        if parts.len() > 2 {
-            return Err(bad("combines more than two perturbations"));
-        }
-        let (mut sensor, mut mass, mut friction) = (false, false, false);
-        for p in parts {
-            let seen = match part(p).ok_or_else(|| bad(&format!("has an unknown or malformed part '{p}'")))? {
-                Part::Sensor(g) => {
-                    c.sensor = g;
-                    &mut sensor
-                }
-                Part::Mass(k) => {
-                    c.mass_scale = k;
-                    &mut mass
-                }
-                Part::Friction(k) => {
-                    c.friction_scale = k;
-                    &mut friction
-                }
-            };
-            if std::mem::replace(seen, true) {
-                return Err(bad("combines two perturbations of one group"));
-            }
-        }
-        Ok(c)
-    }
-
-    pub fn sensor(&self, obs_dim: usize) -> SensorModel {
-        if self.sensor.is_clean() {
-            SensorModel::clean(obs_dim)
-        } else {
-            SensorModel::lift_task_groups(self.sensor)
-        }
-    }
-}
+pub use crate::perturb::{Condition, EnvParams};
 
 /// What a population's cell runs: its condition, its episodes, and (None: the controller's own)
 /// its gates and their hysteresis.
@@ -319,6 +220,27 @@ pub fn run_episodes_grouped(
     out.ok_or_else(|| TriageError::Config("the run ended before its cell".into()))
 }
 
+/// An environment's action latency: the actions chosen, applied `steps` control steps later
+/// (zero actions before the first arrives).
+struct Delay {
+    row: usize,
+    steps: usize,
+    queue: std::collections::VecDeque<Vec<f32>>,
+}
+
+impl Delay {
+    /// Takes the action just chosen and leaves in its place the one to apply now.
+    fn apply(&mut self, action: &mut [f32]) {
+        self.queue.push_back(action.to_vec());
+        if self.queue.len() > self.steps {
+            let due = self.queue.pop_front().expect("longer than steps");
+            action.copy_from_slice(&due);
+        } else {
+            action.fill(0.0);
+        }
+    }
+}
+
 /// A cell's results while its episodes run.
 #[derive(Default)]
 struct CellTally {
@@ -396,10 +318,9 @@ pub fn run_population(
                 break;
             }
             next += batch.len();
-            let mass: Vec<f32> = batch.iter().map(|s| cells[s.cell].condition.mass_scale).collect();
-            let fric: Vec<f32> = batch.iter().map(|s| cells[s.cell].condition.friction_scale).collect();
+            let params: Vec<EnvParams> = batch.iter().map(|s| cells[s.cell].condition.env_params()).collect();
             let episodes: Vec<u64> = batch.iter().map(|s| s.episode).collect();
-            let o = physics[g].reset(seed, &episodes, &mass, &fric)?;
+            let o = physics[g].reset(seed, &episodes, &params)?;
             let rows: Vec<NoiseRow> = batch.iter().map(|s| NoiseRow { model: s.cell, seed: streams[s.cell], episode: s.episode }).collect();
             let noise = SensorNoise::rows(models.clone(), &rows)?;
             controllers[g].begin(cells, batch);
@@ -412,7 +333,16 @@ pub fn run_population(
                 .filter(|(_, s)| (s.episode as usize) < cells[s.cell].trajectories)
                 .map(|(i, _)| (i, Vec::with_capacity(steps)))
                 .collect();
-            live.push((g, batch, o, noise, vec![0.0f32; batch.len() * ad], kept));
+            let delays: Vec<Delay> = batch
+                .iter()
+                .enumerate()
+                .filter(|(_, s)| cells[s.cell].condition.latency > 0)
+                .map(|(i, s)| Delay { row: i, steps: cells[s.cell].condition.latency as usize, queue: Default::default() })
+                .collect();
+            if o.on_device && !delays.is_empty() {
+                return Err(TriageError::Config("an action latency needs the actions on the host: use --transport shm".into()));
+            }
+            live.push((g, batch, o, noise, vec![0.0f32; batch.len() * ad], kept, delays));
         }
         let round_n = live.iter().map(|l| l.1.len()).sum::<usize>() as f64;
         let (mut physics_s, mut worker_call_s, mut controller_s, mut ahead_s) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
@@ -427,7 +357,7 @@ pub fn run_population(
                 // the round's episodes counted by the share of their steps taken
                 progress(before + (round_n as usize * t) / steps, total);
             }
-            for (k, (g, _, o, noise, actions, kept)) in live.iter_mut().enumerate() {
+            for (k, (g, _, o, noise, actions, kept, delays)) in live.iter_mut().enumerate() {
                 if t > 0 {
                     let tw = std::time::Instant::now();
                     *o = physics[*g].recv_step()?;
@@ -453,6 +383,9 @@ pub fn run_population(
                 if o.on_device {
                     physics[*g].send_step_shared()?;
                 } else {
+                    for d in delays.iter_mut() {
+                        d.apply(&mut actions[d.row * ad..(d.row + 1) * ad]);
+                    }
                     physics[*g].send_step(actions)?;
                 }
                 let ta = std::time::Instant::now();
@@ -463,7 +396,7 @@ pub fn run_population(
                 }
             }
         }
-        for (g, batch, o, _, _, kept) in live.iter_mut() {
+        for (g, batch, o, _, _, kept, _) in live.iter_mut() {
             let tw = std::time::Instant::now();
             *o = physics[*g].recv_step()?;
             worker_call_s += tw.elapsed().as_secs_f64();
@@ -567,6 +500,10 @@ pub struct StepRecord {
     /// steps with both scores finite (t >= 1), in step order: summed in episode order they give
     /// the cell's moments whatever the batching ([`StepRecord::moments`]).
     pub episode_moments: Vec<(u64, [f64; 6])>,
+    /// Per episode (its index), over its steps and sensed entries: the count, and the sums of
+    /// squared errors against the clean observation of the raw reading and of the recovered one
+    /// (steps of environments whose recovery can fire; the host's observations only).
+    pub episode_errors: Vec<(u64, [f64; 3])>,
 }
 
 impl StepRecord {
@@ -587,8 +524,24 @@ impl StepRecord {
             out.no_switch += r.no_switch;
             out.no_switch_fired += r.no_switch_fired;
             out.episode_moments.extend(r.episode_moments);
+            out.episode_errors.extend(r.episode_errors);
         }
         out
+    }
+
+    /// The RMS errors against the clean observation of the raw and of the recovered readings,
+    /// over every recorded sensed entry (summed episode by episode in episode order); None where
+    /// none was recorded.
+    pub fn recovery_errors(&self) -> Option<(f64, f64)> {
+        let mut by_episode = self.episode_errors.clone();
+        by_episode.sort_by_key(|(e, _)| *e);
+        let mut m = [0.0; 3];
+        for (_, em) in by_episode {
+            for k in 0..3 {
+                m[k] += em[k];
+            }
+        }
+        (m[0] > 0.0).then(|| ((m[1] / m[0]).sqrt(), (m[2] / m[0]).sqrt()))
     }
 
     /// The moments of (alea, epis) over every recorded step, summed episode by episode in
@@ -631,7 +584,7 @@ pub struct TriageController<'a> {
     pub device_s: Option<f64>,
     /// Of `score_s`, the host's stages (GPU backend: uploads, submission, wait, readback).
     pub host_split: Option<crate::backend::HostSplit>,
-    filter: Vec<f32>,
+    filter: crate::method::FilterState,
     raw: Vec<f32>,
     rec: Vec<f32>,
     prev_used: Vec<f32>,
@@ -662,6 +615,8 @@ pub struct TriageController<'a> {
     damp_hist: Vec<[bool; 2]>,
     /// Per environment, the moments of its episode so far.
     moments: Vec<[f64; 6]>,
+    /// Per environment, its episode's recovery errors so far ([`StepRecord::episode_errors`]).
+    errors: Vec<[f64; 3]>,
 }
 
 impl<'a> TriageController<'a> {
@@ -678,7 +633,7 @@ impl<'a> TriageController<'a> {
             score_s: 0.0,
             device_s: Some(0.0),
             host_split: Some(Default::default()),
-            filter: vec![],
+            filter: Default::default(),
             raw: vec![],
             rec: vec![],
             prev_used: vec![],
@@ -697,6 +652,7 @@ impl<'a> TriageController<'a> {
             rows: vec![],
             damp_hist: vec![],
             moments: vec![],
+            errors: vec![],
         }
     }
 
@@ -827,6 +783,7 @@ impl Controller for TriageController<'_> {
         self.memory = vec![Default::default(); n];
         self.damp_hist = vec![[false; 2]; n];
         self.moments = vec![[0.0; 6]; n];
+        self.errors = vec![[0.0; 3]; n];
         if self.records.len() < cells.len() {
             self.records.resize(cells.len(), StepRecord::default());
         }
@@ -836,8 +793,11 @@ impl Controller for TriageController<'_> {
     }
 
     fn end(&mut self, _obs_phys: &[f32], _valid: &[bool]) {
-        for (s, m) in self.slots.iter().zip(&self.moments) {
+        for ((s, m), e) in self.slots.iter().zip(&self.moments).zip(&self.errors) {
             self.records[s.cell].episode_moments.push((s.episode, *m));
+            if e[0] > 0.0 {
+                self.records[s.cell].episode_errors.push((s.episode, *e));
+            }
         }
     }
 
@@ -858,9 +818,20 @@ impl Controller for TriageController<'_> {
         match self.recovery {
             _ if !self.may_recover => self.rec.copy_from_slice(&self.raw),
             Recovery::Oracle { samples } => noise.recover(obs_phys, samples, &mut self.rec)?,
-            Recovery::Filter { weight } => self.rec.copy_from_slice(Recovery::filter_step(weight, t == 0, &self.raw, &mut self.filter)),
+            Recovery::Filter { weight } => self.rec.copy_from_slice(Recovery::filter_step(weight, t == 0, &self.raw, od, &mut self.filter)),
         }
         self.sensor_s += t_sensor.elapsed().as_secs_f64();
+        for (i, e) in self.errors.iter_mut().enumerate() {
+            if !valid[i] || !self.row_gates[i].may_recover() {
+                continue;
+            }
+            for j in crate::sensor::SENSED {
+                let (c, r, v) = (obs_phys[i * od + j] as f64, self.raw[i * od + j] as f64, self.rec[i * od + j] as f64);
+                e[0] += 1.0;
+                e[1] += (r - c) * (r - c);
+                e[2] += (v - c) * (v - c);
+            }
+        }
         if t == 0 {
             self.prev_used = self.raw.clone();
             self.prev_act = vec![0.0; n * self.backend.spec().act_dim];
@@ -940,86 +911,24 @@ impl Controller for TriageController<'_> {
 mod tests {
     use super::*;
 
+    /// A latency of k applies the action chosen k steps earlier (zeros before the first).
+    #[test]
+    fn a_latency_of_k_returns_the_action_from_k_steps_earlier() {
+        for k in 1..4usize {
+            let mut d = Delay { row: 0, steps: k, queue: Default::default() };
+            for t in 0..10usize {
+                let mut a = [t as f32 + 1.0, -(t as f32) - 1.0];
+                d.apply(&mut a);
+                let want = if t >= k { [(t - k) as f32 + 1.0, -((t - k) as f32) - 1.0] } else { [0.0, 0.0] };
+                assert_eq!(a, want, "latency {k}, step {t}");
+            }
+        }
+    }
+
     #[test]
     fn draws_ahead_by_default_only_off_the_host_cores() {
         assert!(draws_ahead(None, false), "mjx: the host is idle while the GPU steps");
         assert!(!draws_ahead(None, true), "mujoco: the draws would take its cores");
         assert!(draws_ahead(Some(true), true) && !draws_ahead(Some(false), false), "a setting wins");
-    }
-
-    /// The task's sigmas written out per dim: the reference the parsed conditions are checked against.
-    fn task_sigma(dim: usize) -> f32 {
-        match dim {
-            0..=8 | 18..=20 => 0.05,
-            9..=17 => 0.1,
-            _ => 0.0,
-        }
-    }
-
-    #[test]
-    fn sensor_severities_scale_the_task_sigmas_per_group() {
-        use rand::{Rng, SeedableRng};
-        let mut rng = rand::rngs::StdRng::seed_from_u64(rand::random());
-        for _ in 0..20 {
-            let k: f32 = (rng.gen_range(0.0f32..3.0) * 100.0).round() / 100.0;
-            let groups: [(&str, fn(usize) -> bool); 4] = [
-                ("sensor", |_| true),
-                ("sensor-arm", |j| j < 7 || (9..16).contains(&j)),
-                ("sensor-fingers", |j| (7..9).contains(&j) || (16..18).contains(&j)),
-                ("sensor-cube", |j| (18..21).contains(&j)),
-            ];
-            for (prefix, member) in groups {
-                let c = Condition::parse(&format!("{prefix}{k}")).unwrap();
-                let sigma = c.sensor(36).sigma;
-                for (j, s) in sigma.iter().enumerate() {
-                    let want = if member(j) { k * task_sigma(j) } else { 0.0 };
-                    assert!((s - want).abs() <= 1e-6 * want.max(1.0), "{prefix}{k} dim {j}: {s} against {want}");
-                }
-                assert_eq!((c.mass_scale, c.friction_scale), (1.0, 1.0));
-            }
-        }
-        assert_eq!(Condition::parse("sensor").unwrap().sensor(36), SensorModel::lift_task(1.0));
-        assert!(Condition::parse("sensor0").unwrap().sensor(36).is_clean());
-    }
-
-    #[test]
-    fn dynamics_and_compound_forms() {
-        let c = |n: &str| {
-            let c = Condition::parse(n).unwrap();
-            (c.sensor.arm, c.sensor.cube, c.mass_scale, c.friction_scale)
-        };
-        assert_eq!(c("nominal"), (0.0, 0.0, 1.0, 1.0));
-        assert_eq!(c("mass"), (0.0, 0.0, 2.0, 1.0));
-        assert_eq!(c("mass5"), (0.0, 0.0, 5.0, 1.0));
-        assert_eq!(c("friction0.2"), (0.0, 0.0, 1.0, 0.2));
-        assert_eq!(c("compound"), (1.0, 1.0, 2.0, 1.0));
-        assert_eq!(c("compound-friction0.5"), (1.0, 1.0, 1.0, 0.5));
-        assert_eq!(c("sensor0.45+mass10"), (0.45, 0.45, 10.0, 1.0));
-        assert_eq!(c("mass5+sensor-cube2"), (0.0, 2.0, 5.0, 1.0));
-        assert_eq!(c("mass2+friction0.5"), (0.0, 0.0, 2.0, 0.5));
-        assert_eq!(Condition::parse("sensor0.45+mass10").unwrap().name, "sensor0.45+mass10");
-    }
-
-    #[test]
-    fn malformed_conditions_are_refused_with_the_accepted_forms() {
-        for bad in [
-            "",
-            "sensors",
-            "massive",
-            "friction",
-            "mass0",
-            "friction-1",
-            "sensor-2",
-            "sensornan",
-            "sensor+sensor-cube",
-            "mass2+mass5",
-            "sensor+mass2+friction0.5",
-            "compound-sensor",
-            "nominal+mass2",
-            "+mass2",
-        ] {
-            let e = Condition::parse(bad).unwrap_err().to_string();
-            assert!(e.contains(&format!("'{bad}'")) && e.contains("sensor<k>") && e.contains("friction<k>"), "{bad}: {e}");
-        }
     }
 }

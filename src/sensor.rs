@@ -1,6 +1,8 @@
-//! The sensor model: Gaussian noise on chosen observation dims, with seeded RNG streams per
-//! environment so that results do not depend on how environments are batched, and so that every
-//! method of an experiment sees the same noise (common random numbers: a paired design).
+//! The sensor model: Gaussian noise on chosen observation dims, and the other corruptions of the
+//! perturbation suite (occlusion, dropout, blur, bias, salt-and-pepper: `crate::perturb`), with
+//! seeded RNG streams per environment so that results do not depend on how environments are
+//! batched, and so that every method of an experiment sees the same noise (common random
+//! numbers: a paired design).
 
 use crate::error::{Result, TriageError};
 use rand::SeedableRng;
@@ -29,11 +31,80 @@ impl SensorGroups {
     }
 }
 
-/// Per-dimension noise standard deviations of the sensor model.
+/// The sensor's corruptions besides Gaussian noise (`crate::perturb` defines each); zero: none.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Corruption {
+    /// Share of steps each group of entries is occluded (reads its last value before).
+    pub occlusion: f32,
+    /// Probability an entry reads zero at a step.
+    pub dropout: f32,
+    /// Steps of the moving average (0 or 1: none).
+    pub blur: u32,
+    /// The sd of each entry's per-episode offset, in task sigmas.
+    pub bias: f32,
+    /// Probability an entry reads an end of its range at a step.
+    pub saltpepper: f32,
+}
+
+impl Corruption {
+    pub fn is_none(&self) -> bool {
+        self.occlusion == 0.0 && self.dropout == 0.0 && self.blur <= 1 && self.bias == 0.0 && self.saltpepper == 0.0
+    }
+}
+
+/// The task's sensed entries (the 36-dim layout): the 9 joint positions, the 9 joint
+/// velocities and the cube's position; the target command and the previous action are the
+/// controller's own.
+pub const SENSED: std::ops::Range<usize> = 0..21;
+
+/// The group of a sensed entry for occlusion: 0 the arm's joints (positions and velocities),
+/// 1 the fingers', 2 the cube's position.
+pub fn sensor_group(dim: usize) -> Option<usize> {
+    match dim {
+        0..=6 | 9..=15 => Some(0),
+        7..=8 | 16..=17 => Some(1),
+        18..=20 => Some(2),
+        _ => None,
+    }
+}
+
+/// The Panda's joint limits (rad; the fingers' travel in m) and the default pose the
+/// observation's joint positions are measured from (the worker's `Q_DEFAULT`).
+const JOINT_LIMITS: [(f32, f32); 9] = [
+    (-2.8973, 2.8973),
+    (-1.7628, 1.7628),
+    (-2.8973, 2.8973),
+    (-3.0718, -0.0698),
+    (-2.8973, 2.8973),
+    (-0.0175, 3.7525),
+    (-2.8973, 2.8973),
+    (0.0, 0.04),
+    (0.0, 0.04),
+];
+const Q_DEFAULT: [f32; 9] = [0.0, -0.569, 0.0, -2.810, 0.0, 3.037, 0.741, 0.04, 0.04];
+/// The Panda's joint velocity limits (rad/s; the fingers' m/s).
+const VELOCITY_LIMITS: [f32; 9] = [2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61, 0.05, 0.05];
+/// The cube tracker's volume in the base frame (m): x, y, z.
+const TRACKED: [(f32, f32); 3] = [(0.2, 0.8), (-0.5, 0.5), (0.0, 0.6)];
+
+/// A sensed entry's measurement range (salt-and-pepper's two ends): the joint encoders' travel
+/// less the default pose, the velocity sensors' limits, the cube tracker's volume.
+pub fn measurement_range(dim: usize) -> (f32, f32) {
+    match dim {
+        0..=8 => (JOINT_LIMITS[dim].0 - Q_DEFAULT[dim], JOINT_LIMITS[dim].1 - Q_DEFAULT[dim]),
+        9..=17 => (-VELOCITY_LIMITS[dim - 9], VELOCITY_LIMITS[dim - 9]),
+        18..=20 => TRACKED[dim - 18],
+        _ => (0.0, 0.0),
+    }
+}
+
+/// Per-dimension noise standard deviations of the sensor model, and its other corruptions.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SensorModel {
     /// sigma per observation dim (0 = clean).
     pub sigma: Vec<f32>,
+    #[serde(default)]
+    pub corruption: Corruption,
 }
 
 impl SensorModel {
@@ -52,16 +123,16 @@ impl SensorModel {
         set(9..16, 0.1 * g.arm); // arm joint velocities
         set(16..18, 0.1 * g.fingers); // finger velocities
         set(18..21, 0.05 * g.cube); // cube position
-        SensorModel { sigma }
+        SensorModel { sigma, corruption: Corruption::default() }
     }
 
     /// No noise at all.
     pub fn clean(dim: usize) -> Self {
-        SensorModel { sigma: vec![0.0; dim] }
+        SensorModel { sigma: vec![0.0; dim], corruption: Corruption::default() }
     }
 
     pub fn is_clean(&self) -> bool {
-        self.sigma.iter().all(|s| *s == 0.0)
+        self.sigma.iter().all(|s| *s == 0.0) && self.corruption.is_none()
     }
 }
 
@@ -104,7 +175,27 @@ pub struct SensorNoise {
     /// Draws taken ahead, oldest first: per environment, `width` values (its noisy dims first).
     ahead: std::collections::VecDeque<(Draw, Vec<f32>)>,
     spare: Vec<Vec<f32>>,
+    /// Per environment, its corruptions' state (empty where no model has any).
+    state: Vec<RowState>,
+    /// The true values of the step, blurred where a model blurs.
+    blurred: Vec<f32>,
 }
+
+/// One environment's corruptions in flight: their own event stream (the uniforms that decide
+/// occlusions, dropouts and salt-and-pepper readings, a fixed number a step), its episode's
+/// bias, the blur's last true values, which groups are occluded and what they last read.
+#[derive(Debug, Clone, Default)]
+struct RowState {
+    events: Option<rand::rngs::StdRng>,
+    bias: Vec<f32>,
+    history: std::collections::VecDeque<Vec<f32>>,
+    occluded: [bool; 3],
+    stale: Vec<f32>,
+    steps: usize,
+}
+
+/// An occlusion goes on for another step with this probability: stretches of 5 steps on average.
+pub const OCCLUSION_STAYS: f32 = 0.8;
 
 /// One environment of a [`SensorNoise`]: its model, its stream seed ([`stream_seed`]) and its
 /// episode's index.
@@ -144,6 +235,31 @@ impl SensorNoise {
             })
             .collect();
         let width = models.iter().map(|(_, n)| n.len()).max().unwrap_or(0);
+        let task = SensorModel::lift_task(1.0).sigma;
+        let state = if models.iter().all(|(m, _)| m.corruption.is_none()) {
+            vec![]
+        } else {
+            rows.iter()
+                .map(|r| {
+                    let c = models[r.model].0.corruption;
+                    if c.is_none() {
+                        return RowState::default();
+                    }
+                    let mut bias_rng = stream(r.seed, BIAS_SALT, r.episode);
+                    let bias = if c.bias > 0.0 {
+                        SENSED
+                            .map(|j| {
+                                let z: f32 = StandardNormal.sample(&mut bias_rng);
+                                c.bias * task[j] * z
+                            })
+                            .collect()
+                    } else {
+                        vec![]
+                    };
+                    RowState { events: Some(stream(r.seed, EVENT_SALT, r.episode)), bias, stale: vec![0.0; SENSED.len()], ..Default::default() }
+                })
+                .collect()
+        };
         Ok(SensorNoise {
             models,
             row_model: rows.iter().map(|r| r.model as u32).collect(),
@@ -152,7 +268,15 @@ impl SensorNoise {
             width,
             ahead: Default::default(),
             spare: vec![],
+            state,
+            blurred: vec![],
         })
+    }
+
+    /// Whether some environment's sensor does more than add Gaussian noise (its observation
+    /// then needs the host: the device transport adds offsets only).
+    pub fn corrupts(&self) -> bool {
+        !self.state.is_empty()
     }
 
     /// Environments served.
@@ -262,15 +386,96 @@ impl SensorNoise {
     /// dims): for adding on the device, where the observation is (the same draws, and the same
     /// bits once added: one f32 addition either way).
     pub fn offsets(&mut self, recover_samples: Option<usize>, out: &mut Vec<f32>) -> Result<()> {
+        if self.corrupts() {
+            return Err(TriageError::Config("occlusion, dropout, blur, bias and salt-and-pepper need the observation on the host: use --transport shm".into()));
+        }
         let len = self.corrupt.len() * self.dim();
         out.clear();
         out.resize(len, 0.0);
         self.add_draws(recover_samples.map_or(Draw::Corrupt, Draw::Recover), len, out)
     }
 
-    /// `out = clean + eps`, row by row.
+    /// The sensor's reading of `clean`, row by row: blurred, plus the Gaussian noise, plus the
+    /// episode's bias, then occluded groups, dropped entries and salt-and-pepper readings (each
+    /// as its model has it; `crate::perturb` defines them).
     pub fn corrupt(&mut self, clean: &[f32], out: &mut [f32]) -> Result<()> {
-        self.apply(Draw::Corrupt, clean, out)
+        if !self.corrupts() {
+            return self.apply(Draw::Corrupt, clean, out);
+        }
+        let dim = self.dim();
+        if clean.len() != self.corrupt.len() * dim {
+            return Err(TriageError::Shape(format!("sensor model for {} environments of {dim} dims got {} values", self.corrupt.len(), clean.len())));
+        }
+        // the blur: the mean of each sensed entry's last k true values
+        let mut blurred = std::mem::take(&mut self.blurred);
+        blurred.clear();
+        blurred.extend_from_slice(clean);
+        for (i, st) in self.state.iter_mut().enumerate() {
+            let k = self.models[self.row_model[i] as usize].0.corruption.blur as usize;
+            if k <= 1 {
+                continue;
+            }
+            let row = &mut blurred[i * dim..(i + 1) * dim];
+            if st.history.len() == k {
+                st.history.pop_front();
+            }
+            st.history.push_back(row[SENSED].to_vec());
+            let n = st.history.len() as f32;
+            for (j, v) in row[SENSED].iter_mut().enumerate() {
+                *v = st.history.iter().map(|h| h[j]).sum::<f32>() / n;
+            }
+        }
+        let res = self.apply(Draw::Corrupt, &blurred, out);
+        self.blurred = blurred;
+        res?;
+        for (i, st) in self.state.iter_mut().enumerate() {
+            let Some(events) = st.events.as_mut() else { continue };
+            let c = self.models[self.row_model[i] as usize].0.corruption;
+            let row = &mut out[i * dim..(i + 1) * dim];
+            for (v, b) in row[SENSED].iter_mut().zip(&st.bias) {
+                *v += b;
+            }
+            if c.occlusion > 0.0 {
+                let start = c.occlusion * (1.0 - OCCLUSION_STAYS) / (1.0 - c.occlusion);
+                for g in 0..3 {
+                    let u: f32 = rand::Rng::gen(events);
+                    st.occluded[g] = if st.steps == 0 {
+                        u < c.occlusion
+                    } else if st.occluded[g] {
+                        u < OCCLUSION_STAYS
+                    } else {
+                        u < start
+                    };
+                }
+                for j in SENSED {
+                    let g = sensor_group(j).expect("a sensed entry has a group");
+                    if st.occluded[g] {
+                        row[j] = st.stale[j];
+                    } else {
+                        st.stale[j] = row[j];
+                    }
+                }
+            }
+            if c.dropout > 0.0 {
+                for v in row[SENSED].iter_mut() {
+                    let u: f32 = rand::Rng::gen(events);
+                    if u < c.dropout {
+                        *v = 0.0;
+                    }
+                }
+            }
+            if c.saltpepper > 0.0 {
+                for j in SENSED {
+                    let (u, end): (f32, f32) = (rand::Rng::gen(events), rand::Rng::gen(events));
+                    if u < c.saltpepper {
+                        let (lo, hi) = measurement_range(j);
+                        row[j] = if end < 0.5 { lo } else { hi };
+                    }
+                }
+            }
+            st.steps += 1;
+        }
+        Ok(())
     }
 
     /// Oracle recovery: the mean of `k` fresh sensor samples of the clean observation.
@@ -282,6 +487,9 @@ impl SensorNoise {
 /// Mixed into the seed of the recovery's streams, so that they never coincide with the
 /// corruption's.
 const RECOVER_SALT: u64 = 0x5245_434F_5645_5259;
+/// Mixed into the seeds of the corruptions' event streams and of the episodes' biases.
+const EVENT_SALT: u64 = 0x4556_454E_5453_2121;
+const BIAS_SALT: u64 = 0x4249_4153_4249_4153;
 
 /// The run's seed mixed with a condition's name (FNV-1a), so that two conditions draw
 /// different noise while every method of one condition draws the same.
@@ -486,6 +694,137 @@ mod tests {
             assert_eq!(&rec[i * 36..(i + 1) * 36], &c1[..], "row {i}");
         }
         assert!(SensorNoise::rows(models, &[NoiseRow { model: 3, seed: 0, episode: 0 }]).is_err());
+    }
+
+    /// A model with only `c` of the corruptions, and the clean observations of `n` rows over
+    /// `steps` steps: smooth and never zero, so that a corrupted reading can be told from them.
+    fn corrupted(c: Corruption, n: usize, steps: usize) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+        let model = SensorModel { corruption: c, ..SensorModel::clean(36) };
+        let mut noise = SensorNoise::new(model, rand::random(), 0, n);
+        let mut cleans = vec![];
+        let mut raws = vec![];
+        for t in 0..steps {
+            let clean: Vec<f32> = (0..n * 36).map(|i| 0.1 + 0.01 * ((i % 36) as f32) + 0.001 * (t as f32) + 1e-4 * ((i / 36) as f32)).collect();
+            let mut raw = vec![0.0; n * 36];
+            noise.corrupt(&clean, &mut raw).unwrap();
+            cleans.push(clean);
+            raws.push(raw);
+        }
+        (cleans, raws)
+    }
+
+    /// Whether k of n lies in the 99.9% normal interval of a binomial(n, p).
+    fn within_binomial(k: usize, n: usize, p: f64) -> bool {
+        let (mean, sd) = (n as f64 * p, (n as f64 * p * (1.0 - p)).sqrt());
+        (k as f64 - mean).abs() <= 3.3 * sd
+    }
+
+    #[test]
+    fn occlusion_covers_its_share_of_steps_in_stretches_and_reads_the_stale_value() {
+        let (n, p) = (3000, 0.3);
+        let (cleans, raws) = corrupted(Corruption { occlusion: p as f32, ..Default::default() }, n, 40);
+        // an occluded group reads what it read at its last visible step (zero before any);
+        // occlusion is told by a reading that is not the step's clean value
+        let occluded = |t: usize, i: usize, g: usize| {
+            let j = [0, 7, 18][g];
+            raws[t][i * 36 + j] != cleans[t][i * 36 + j]
+        };
+        // at any one step each group of each environment is occluded with probability p
+        for t in [0, 20, 39] {
+            let k = (0..n).map(|i| (0..3).filter(|&g| occluded(t, i, g)).count()).sum::<usize>();
+            assert!(within_binomial(k, 3 * n, p), "step {t}: {k} of {}", 3 * n);
+        }
+        // stretches last 1 / (1 - 0.8) = 5 steps on average; the entries outside the groups are clean
+        let (mut stretches, mut steps) = (0usize, 0usize);
+        for i in 0..n {
+            for t in 1..40 {
+                if occluded(t, i, 0) {
+                    steps += 1;
+                    if !occluded(t - 1, i, 0) {
+                        stretches += 1;
+                    }
+                }
+            }
+            assert_eq!(raws[39][i * 36 + 30], cleans[39][i * 36 + 30]);
+        }
+        let mean = steps as f64 / stretches as f64;
+        assert!((mean - 5.0).abs() < 0.5, "mean stretch {mean}");
+        for i in 0..n {
+            for t in 1..40 {
+                if occluded(t, i, 2) && occluded(t - 1, i, 2) {
+                    assert_eq!(raws[t][i * 36 + 19], raws[t - 1][i * 36 + 19], "a stretch reads one stale value");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn dropout_and_salt_and_pepper_hit_entries_at_their_rates() {
+        let (n, p) = (2000, 0.1);
+        let (cleans, raws) = corrupted(Corruption { dropout: p as f32, ..Default::default() }, n, 3);
+        let zeros = raws[2].iter().enumerate().filter(|(i, v)| SENSED.contains(&(i % 36)) && **v == 0.0).count();
+        assert!(within_binomial(zeros, n * 21, p), "{zeros} zeros of {}", n * 21);
+        assert!(raws[2].iter().zip(&cleans[2]).all(|(r, c)| *r == 0.0 || r == c));
+        let (cleans, raws) = corrupted(Corruption { saltpepper: p as f32, ..Default::default() }, n, 3);
+        let (mut lo, mut hi) = (0, 0);
+        for (i, (r, c)) in raws[1].iter().zip(&cleans[1]).enumerate() {
+            if r != c {
+                let (a, b) = measurement_range(i % 36);
+                assert!(*r == a || *r == b, "entry {i}: {r}");
+                if *r == a {
+                    lo += 1;
+                } else {
+                    hi += 1;
+                }
+            }
+        }
+        assert!(within_binomial(lo + hi, n * 21, p) && within_binomial(lo, lo + hi, 0.5), "{lo} low, {hi} high");
+    }
+
+    #[test]
+    fn the_bias_is_constant_within_an_episode_with_its_sd() {
+        let (n, b) = (4000, 2.0);
+        let (cleans, raws) = corrupted(Corruption { bias: b, ..Default::default() }, n, 5);
+        let task = SensorModel::lift_task(1.0).sigma;
+        let offset = |t: usize, i: usize, j: usize| raws[t][i * 36 + j] - cleans[t][i * 36 + j];
+        for i in 0..n {
+            for t in 1..5 {
+                assert!((offset(t, i, 3) - offset(0, i, 3)).abs() < 1e-6);
+            }
+        }
+        for j in [0usize, 12, 19] {
+            let var = (0..n).map(|i| (offset(0, i, j) as f64).powi(2)).sum::<f64>() / n as f64;
+            let want = (b as f64 * task[j] as f64).powi(2);
+            // relative sd of a variance estimate of n normals: sqrt(2 / n), about 2.2%
+            assert!((var / want - 1.0).abs() < 0.1, "dim {j}: {var} against {want}");
+        }
+    }
+
+    #[test]
+    fn blur_reads_the_mean_of_the_last_k_true_values() {
+        let (n, k) = (5, 4);
+        let (cleans, raws) = corrupted(Corruption { blur: k, ..Default::default() }, n, 9);
+        for t in 0..9usize {
+            let from = (t + 1).saturating_sub(k as usize);
+            for i in 0..n {
+                for j in [0usize, 10, 20, 30] {
+                    let want = if SENSED.contains(&j) {
+                        (from..=t).map(|s| cleans[s][i * 36 + j] as f64).sum::<f64>() / (t + 1 - from) as f64
+                    } else {
+                        cleans[t][i * 36 + j] as f64
+                    };
+                    assert!((raws[t][i * 36 + j] as f64 - want).abs() < 1e-6, "step {t} env {i} dim {j}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn corruptions_are_refused_on_the_device_path() {
+        let model = SensorModel { corruption: Corruption { dropout: 0.1, ..Default::default() }, ..SensorModel::lift_task(1.0) };
+        let mut noise = SensorNoise::new(model, 1, 0, 4);
+        let err = noise.offsets(None, &mut vec![]).unwrap_err().to_string();
+        assert!(err.contains("--transport shm"), "{err}");
     }
 
     #[test]

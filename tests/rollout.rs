@@ -64,8 +64,8 @@ impl Physics for Toy {
     fn info(&self) -> &Handshake {
         &self.hello
     }
-    fn reset(&mut self, seed: u64, episodes: &[u64], mass_scale: &[f32], _friction_scale: &[f32]) -> Result<Observation> {
-        self.n = mass_scale.len();
+    fn reset(&mut self, seed: u64, episodes: &[u64], params: &[triage::perturb::EnvParams]) -> Result<Observation> {
+        self.n = params.len();
         // each episode's own start, as the worker's
         self.state = episodes
             .iter()

@@ -170,7 +170,9 @@ fn step_gates_recovery_and_dampening(device: Device) {
                 let own_rows: Vec<RowGates> = own.iter().map(|(g, h)| RowGates::new(g, *h)).collect();
                 let plans: [(&[RowGates], Box<dyn Fn(usize) -> (Gates, u8)>); 3] =
                     [(&[], Box::new(|_| (gates, 0))), (&held_rows, Box::new(|i| (gates, held[i]))), (&own_rows, Box::new(|i| own[i]))];
-                for (rows, plan) in plans {
+                // each row's own gates ignore the method's: once per has_prev
+                let first = r == GateRule::Never && d == GateRule::Never;
+                for (rows, plan) in plans.into_iter().take(if first { 3 } else { 2 }) {
                     let input =
                         StepInput { obs_raw: &raw, obs_recovered: &rec, prev_obs: &prev, prev_act: &act, has_prev, prev_is_last_step: false, gates, rows };
                     let mut out = StepOutput::default();
@@ -888,7 +890,7 @@ fn gpu_shared_step_matches_the_uploaded_step() {
     shared.share_locally().unwrap();
     assert_eq!(shared.memory().1, bytes, "the shared buffers' bytes were counted twice");
     let tap = shared.shared_tap().expect("made");
-    let model = SensorModel { sigma: (0..od).map(|j| if j % 3 == 2 { 0.0 } else { rng.gen_range(0.01..0.2) }).collect() };
+    let model = SensorModel { sigma: (0..od).map(|j| if j % 3 == 2 { 0.0 } else { rng.gen_range(0.01..0.2) }).collect(), corruption: Default::default() };
     let (mut noise_dev, mut noise_host) = (SensorNoise::new(model.clone(), 9, 40, n), SensorNoise::new(model, 9, 40, n));
     let (mut prev, mut act) = (vec![0.0; n * od], vec![0.0; n * ad]);
     let (mut off_raw, mut off_rec) = (Vec::new(), Vec::new());

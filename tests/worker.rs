@@ -7,13 +7,18 @@ fn episodes(n: usize) -> Vec<u64> {
     (0..n as u64).collect()
 }
 
+/// Per environment, these mass and friction scales, the rest nominal.
+fn params(mass: &[f32], friction: &[f32]) -> Vec<triage::perturb::EnvParams> {
+    mass.iter().zip(friction).map(|(&mass, &friction)| triage::perturb::EnvParams { mass, friction, ..Default::default() }).collect()
+}
+
 fn spawn() -> Worker {
     Worker::spawn(&WorkerOptions { physics: PhysicsKind::Mujoco, threads: 2, ..Default::default() }).expect("worker starts")
 }
 
 fn episode(w: &mut Worker, seed: u64, n: usize, steps: usize) -> Vec<Vec<f32>> {
     let ones = vec![1.0f32; n];
-    let o = w.reset(seed, &episodes(ones.len()), &ones, &ones).unwrap();
+    let o = w.reset(seed, &episodes(ones.len()), &params(&ones, &ones)).unwrap();
     let mut all = vec![o.obs];
     for t in 0..steps {
         // A deterministic moving-arm action sequence.
@@ -56,7 +61,7 @@ fn sixteen_envs_sixty_steps_sane_and_reproducible() {
 fn malformed_and_truncated_frames_are_errors() {
     let mut w = spawn();
     let ones = vec![1.0f32; 4];
-    w.reset(1, &episodes(ones.len()), &ones, &ones).unwrap();
+    w.reset(1, &episodes(ones.len()), &params(&ones, &ones)).unwrap();
     // a STEP whose payload is too short: the worker answers with an error frame and goes on
     w.send_raw(&encode_frame(STEP, &[4, 0, 0, 0, 1, 2])).unwrap();
     let msg = w.recv_reply().unwrap_err().to_string();
@@ -85,7 +90,7 @@ fn malformed_and_truncated_frames_are_errors() {
 fn killed_worker_gives_an_error_quoting_its_stderr() {
     let mut w = spawn();
     let ones = vec![1.0f32; 8];
-    w.reset(3, &episodes(ones.len()), &ones, &ones).unwrap();
+    w.reset(3, &episodes(ones.len()), &params(&ones, &ones)).unwrap();
     w.step(&[0.1; 64]).unwrap();
     let pid = w.pid();
     std::process::Command::new("kill").arg("-9").arg(pid.to_string()).status().unwrap();
@@ -99,7 +104,7 @@ fn killed_worker_gives_an_error_quoting_its_stderr() {
 fn non_finite_action_marks_only_that_environment_invalid() {
     let mut w = spawn();
     let ones = vec![1.0f32; 4];
-    w.reset(9, &episodes(ones.len()), &ones, &ones).unwrap();
+    w.reset(9, &episodes(ones.len()), &params(&ones, &ones)).unwrap();
     let mut a = vec![0.2f32; 32];
     a[8 * 2 + 3] = f32::NAN;
     let o = w.step(&a).unwrap();
@@ -109,7 +114,7 @@ fn non_finite_action_marks_only_that_environment_invalid() {
     let o = w.step(&[0.2f32; 32]).unwrap();
     assert_eq!(o.valid, vec![true, true, false, true], "invalid for the rest of the episode");
     assert_eq!(w.invalid_count(), 1);
-    let o = w.reset(9, &episodes(ones.len()), &ones, &ones).unwrap();
+    let o = w.reset(9, &episodes(ones.len()), &params(&ones, &ones)).unwrap();
     assert!(o.valid.iter().all(|v| *v));
 }
 
@@ -129,7 +134,7 @@ fn shm_and_pipe_transports_give_the_same_episodes() {
     }
     // success flags and heights cross too
     let ones = vec![1.0f32; 6];
-    let (op, os) = (p.reset(9, &episodes(ones.len()), &ones, &ones).unwrap(), s.reset(9, &episodes(ones.len()), &ones, &ones).unwrap());
+    let (op, os) = (p.reset(9, &episodes(ones.len()), &params(&ones, &ones)).unwrap(), s.reset(9, &episodes(ones.len()), &params(&ones, &ones)).unwrap());
     assert_eq!((op.height, op.success), (os.height, os.success));
     let path = s.shared_path().expect("shm worker has a file").to_path_buf();
     assert!(path.exists());
@@ -165,13 +170,13 @@ fn frames_over_the_protocol_limit_are_refused_with_a_reason() {
         .expect("worker starts");
     let n = 6_000_000;
     let ones = vec![1.0f32; n];
-    let msg = w.reset(1, &episodes(ones.len()), &ones, &ones).unwrap_err().to_string();
+    let msg = w.reset(1, &episodes(ones.len()), &params(&ones, &ones)).unwrap_err().to_string();
     assert!(msg.contains("6000000 environments in one worker") && msg.contains("over the worker protocol's 1024 MiB"), "{msg}");
     let most: usize = msg.split("use at most ").nth(1).and_then(|t| t.split(' ').next()).and_then(|t| t.parse().ok()).expect("a count");
     assert!(most > 1_000_000 && most < n, "{msg}");
     // the worker is untouched and still answers
     let small = vec![1.0f32; 4];
-    assert_eq!(w.reset(1, &episodes(small.len()), &small, &small).unwrap().step, 0);
+    assert_eq!(w.reset(1, &episodes(small.len()), &params(&small, &small)).unwrap().step, 0);
     // a header the worker refuses, then more bytes than the pipe holds: the host's write fails
     // once the worker has stopped reading, and the error is the worker's own reason
     let mut f = vec![0xF0u8, 0xFF, 0xFF, 0xFF];
@@ -256,7 +261,7 @@ fn action_modes_set_the_joint_targets_as_their_forms_say() {
         let mut w = Worker::spawn(&WorkerOptions { physics: PhysicsKind::Mujoco, threads: 2, action_mode: mode, ..Default::default() }).expect("worker starts");
         assert_eq!(w.info().action_mode, mode, "the handshake names the mode applied");
         let ones = vec![1.0f32; n];
-        w.reset(5, &episodes(ones.len()), &ones, &ones).unwrap();
+        w.reset(5, &episodes(ones.len()), &params(&ones, &ones)).unwrap();
         let mut a = vec![0.0f32; n * 8];
         let mut last = Vec::new();
         for t in 0..push + settle {

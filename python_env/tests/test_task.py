@@ -76,6 +76,59 @@ def test_free_fall_is_mass_independent(phys):
     assert abs(h[0] - h[1]) < 1e-3 and h[0] < 0.13
 
 
+def test_gravity_scale_multiplies_a_free_falling_cubes_acceleration(phys):
+    # a cube dropped from rest falls z0 - z = g_eff dt^2 n(n + 1) / 2 after n substeps of the
+    # semi-implicit integrator: proportional to the gravity it feels, so x2 gravity, x2 the drop
+    n = 3
+    phys.reset(n, 1, np.array([1.0, 1.0, 4.0]), np.ones(n), gravity=np.array([1.0, 2.0, 2.0]))
+    phys.set_cube([0, 1, 2], np.array([[0.5, 0.0, 0.3]] * n))
+    phys.step(np.zeros((n, 8), dtype=np.float32))
+    drop = 0.3 - phys.qpos[:, task.CUBE_QPOS + 2]
+    assert drop[0] > 1e-3
+    assert abs(drop[1] / drop[0] - 2.0) < 1e-6 and abs(drop[2] / drop[0] - 2.0) < 1e-6, drop
+    # nominal gravity: the drop of free fall at 9.81 m/s^2 over one control step
+    dt, k = phys.model.opt.timestep, task.SUBSTEPS
+    assert abs(drop[0] - 9.81 * dt * dt * k * (k + 1) / 2) < 1e-6, drop[0]
+
+
+def test_actuator_gain_scales_the_arms_servos(phys):
+    n = 3
+    gain = np.array([0.5, 1.0, 2.0])
+    phys.reset(n, 1, np.ones(n), np.ones(n), gain=gain)
+    kp = phys.model.actuator_gainprm[:7, 0]
+    assert np.allclose(phys.model_field("actuator_gainprm")[:, :7, 0], kp[None, :] * gain[:, None])
+    assert np.allclose(phys.model_field("actuator_biasprm")[:, :7, 1:3], phys.model.actuator_biasprm[None, :7, 1:3] * gain[:, None, None])
+    # the gripper is left alone
+    assert np.allclose(phys.model_field("actuator_gainprm")[:, 7, 0], phys.model.actuator_gainprm[7, 0])
+    # a stiffer servo follows the same command faster
+    a = np.zeros((n, 8), dtype=np.float32)
+    a[:, 0] = 1.0
+    for _ in range(3):
+        obs, _, _ = phys.step(a)
+    q = obs[:, 0]
+    assert q[0] < q[1] < q[2], q
+
+
+def test_starts_beyond_the_training_range():
+    rng = np.random.default_rng()
+    n = 2000
+    cube, _ = task.sample_reset(n, int(rng.integers(0, 1 << 30)), np.arange(n))
+    for s in [1.5, 2.0, 3.0]:
+        far = task.beyond_training_range(cube, np.full(n, s))
+        for j, (lo, hi) in enumerate(task.CUBE_XY_RANGE):
+            off = far[:, j] - task.CUBE_REST[j]
+            assert np.all((off < lo) | (off > hi)), "every cube is beyond the training range on each axis"
+            assert np.all(np.abs(off) <= s * max(-lo, hi) + 1e-12)
+            # the same side as its training start
+            assert np.all(np.sign(off) == np.sign(cube[:, j] - task.CUBE_REST[j]))
+        assert np.array_equal(far[:, 2], cube[:, 2])
+    assert np.array_equal(task.beyond_training_range(cube, np.ones(n)), cube)
+    # through the reset: a scale per environment
+    c2, _ = task.sample_reset(4, 3, np.arange(4), np.array([1.0, 2.0, 1.0, 2.0]))
+    c1, _ = task.sample_reset(4, 3, np.arange(4))
+    assert np.array_equal(c2[[0, 2]], c1[[0, 2]]) and not np.array_equal(c2[[1, 3]], c1[[1, 3]])
+
+
 def test_success_detection(phys):
     n = 4
     phys.reset(n, 2, np.ones(n), np.ones(n))
@@ -152,7 +205,12 @@ def test_protocol_frames():
     with pytest.raises(protocol.ProtocolError):
         protocol.read_frame(io.BytesIO(struct.pack("<I", 10) + b"abc"))
     with pytest.raises(protocol.ProtocolError):
-        protocol.parse_reset(struct.pack("<IQ", 3, 1) + np.zeros(3, "<u8").tobytes() + np.ones(5, "<f4").tobytes())
+        protocol.parse_reset(struct.pack("<IQ", 3, 1) + np.zeros(3, "<u8").tobytes() + np.ones(14, "<f4").tobytes())
+    params = np.arange(15, dtype="<f4") + 1
+    n, seed, episodes, p = protocol.parse_reset(struct.pack("<IQ", 3, 7) + np.array([4, 5, 6], "<u8").tobytes() + params.tobytes())
+    assert (n, seed, list(episodes)) == (3, 7, [4, 5, 6])
+    # per environment, in order: mass, friction, gravity, gain, init
+    assert list(p["mass"]) == [1, 6, 11] and list(p["init"]) == [5, 10, 15]
 
 
 def test_shared_file_frames(tmp_path):

@@ -88,10 +88,12 @@ def main(argv=None):
         kind, payload = frame
         try:
             if kind == protocol.RESET:
-                n, seed, episodes, mass, fric = protocol.parse_reset(payload)
+                n, seed, episodes, p = protocol.parse_reset(payload)
                 if shared is not None:
                     shared.remap()
-                (obs, height, success), dt = backends.timed(phys.reset, n, seed, mass, fric, episodes)
+                (obs, height, success), dt = backends.timed(
+                    lambda: phys.reset(n, seed, p["mass"], p["friction"], episodes, gravity=p["gravity"], gain=p["gain"], init=p["init"])
+                )
                 protocol.obs_frame(out, 0, dt, obs, height, success, shared)
             elif kind in (protocol.STEP, protocol.STEP_SHM):
                 if kind == protocol.STEP:

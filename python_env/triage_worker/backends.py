@@ -92,14 +92,31 @@ def check_device_memory(n, bytes_per_env, what, stats):
     _refuse_past(n, bytes_per_env, available, what, "GPU memory (JAX's pool)")
 
 
-def _check_scales(n, mass_scale, friction_scale):
-    mass_scale = np.asarray(mass_scale, dtype=np.float64).reshape(-1)
-    friction_scale = np.asarray(friction_scale, dtype=np.float64).reshape(-1)
-    if mass_scale.shape != (n,) or friction_scale.shape != (n,):
-        raise ValueError(f"expected {n} mass and friction scales, got {mass_scale.shape} and {friction_scale.shape}")
-    if not (np.all(np.isfinite(mass_scale)) and np.all(mass_scale > 0) and np.all(np.isfinite(friction_scale)) and np.all(friction_scale > 0)):
-        raise ValueError("mass and friction scales must be finite and positive")
-    return mass_scale, friction_scale
+def _check_scales(n, mass_scale, friction_scale, gravity=None, gain=None, init=None):
+    """The reset's per-environment scales as float64 arrays of n (gravity, gain and init 1
+    where not given); each must be finite and positive."""
+    out = []
+    for name, v in [("mass", mass_scale), ("friction", friction_scale), ("gravity", gravity), ("gain", gain), ("init", init)]:
+        v = np.ones(n) if v is None else np.asarray(v, dtype=np.float64).reshape(-1)
+        if v.shape != (n,):
+            raise ValueError(f"expected {n} {name} scales, got {v.shape}")
+        if not (np.all(np.isfinite(v)) and np.all(v > 0)):
+            raise ValueError(f"{name} scales must be finite and positive")
+        out.append(v)
+    return out
+
+
+def gravity_forces(model, body_mass, gravity):
+    """The forces that make gravity `gravity` times the model's on every body: (k - 1) m g on
+    each body's centre of mass (MuJoCo's xfrc_applied), for N environments with their own body
+    masses (N x nbody) and scales (N); N x nbody x 6."""
+    f = np.zeros((body_mass.shape[0], model.nbody, 6))
+    f[:, :, :3] = (gravity[:, None, None] - 1.0) * body_mass[:, :, None] * np.asarray(model.opt.gravity)[None, None, :]
+    return f
+
+
+# the arm's seven position actuators: their gain (kp) and bias (-kp, -kv) scaled by `gain`
+ARM_ACTUATORS = slice(0, task.N_ARM)
 
 
 class MujocoBackend:
@@ -140,8 +157,8 @@ class MujocoBackend:
     def threads(self):
         return self.batch.nthread if self.batch is not None else self.nthread
 
-    def reset(self, n, seed, mass_scale, friction_scale, episodes=None):
-        mass_scale, friction_scale = _check_scales(n, mass_scale, friction_scale)
+    def reset(self, n, seed, mass_scale, friction_scale, episodes=None, gravity=None, gain=None, init=None):
+        mass_scale, friction_scale, gravity, gain, init = _check_scales(n, mass_scale, friction_scale, gravity, gain, init)
         if self.batch is None or self.batch.nsim != n:
             # the old batch and its views go before the new one is made
             self.batch = self.qpos = self.qvel = self.ctrl = self.base = self.episode = None
@@ -151,6 +168,7 @@ class MujocoBackend:
             self.qvel = self.batch.bind("qvel")
             self.ctrl = self.batch.bind("ctrl")
             self.base = self.batch.bind("userdata")
+            self.xfrc = self.batch.bind("xfrc_applied")
         b = self.batch
         b.reset(keyframe=-1, stage=mujoco.mjtStage.mjSTAGE_NONE)
         body = b.body("cube")
@@ -159,10 +177,17 @@ class MujocoBackend:
         fr = np.tile(self.model.geom_friction[self.cube_geom], (n, 1))
         fr[:, 0] *= friction_scale
         b.geom("cube").friction = fr
+        for a in range(self.model.nu)[ARM_ACTUATORS]:
+            act = b.actuator(self.model.actuator(a).name)
+            act.gainprm = self.model.actuator_gainprm[a][None, :] * np.where(np.arange(10) == 0, gain[:, None], 1.0)
+            act.biasprm = self.model.actuator_biasprm[a][None, :] * np.where((np.arange(10) == 1) | (np.arange(10) == 2), gain[:, None], 1.0)
         b.set_const()
-        cube, target = task.sample_reset(n, seed, episodes)
+        cube, target = task.sample_reset(n, seed, episodes, init)
         self.qpos[:] = task.initial_qpos(self.model.qpos0, cube)
         self.qvel[:] = 0.0
+        bm = np.tile(self.model.body_mass, (n, 1))
+        bm[:, self.cube_body] *= mass_scale
+        self.xfrc[:] = gravity_forces(self.model, bm, gravity)
         self.ctrl[:] = self.ctrl0
         self.base[:] = self.ctrl0[: task.N_ARM]
         b.forward()
@@ -324,19 +349,19 @@ class MjxBackend:
             else:
                 blank = mjx.make_data
 
-            def init(m, qpos):
-                d = blank(m).replace(qpos=qpos, ctrl=jnp.asarray(ctrl0, dtype=qpos.dtype), userdata=jnp.asarray(ctrl0[: task.N_ARM], dtype=qpos.dtype))
+            def init(m, qpos, xfrc):
+                d = blank(m).replace(qpos=qpos, ctrl=jnp.asarray(ctrl0, dtype=qpos.dtype), userdata=jnp.asarray(ctrl0[: task.N_ARM], dtype=qpos.dtype), xfrc_applied=xfrc)
                 return mjx.forward(m, d)
 
-            return jax.jit(jax.vmap(init, in_axes=(self._axes(), 0)))
+            return jax.jit(jax.vmap(init, in_axes=(self._axes(), 0, 0)))
 
         self._init_for = init_for
 
-    def _init(self, mb, qpos):
+    def _init(self, mb, qpos, xfrc):
         n = qpos.shape[0]
         if n not in self._inits:
             self._inits[n] = self._init_for(n)
-        return self._inits[n](mb, qpos)
+        return self._inits[n](mb, qpos, xfrc)
 
     def threads(self):
         return self.nthread
@@ -380,17 +405,17 @@ class MjxBackend:
                 data = jax.eval_shape(self.mjx.make_data, self.mx)
             data_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(data))
             m = self.model
-            fields = 8 * (m.body_mass.size + m.body_inertia.size + m.geom_friction.size)
+            fields = 8 * (m.body_mass.size + m.body_inertia.size + m.geom_friction.size + m.actuator_gainprm.size + m.actuator_biasprm.size)
             self._per_env = 2 * data_bytes + fields + 4 * (task.OBS_DIM + 1)
         return self._per_env
 
     def _axes(self):
         axes = self.jax.tree_util.tree_map(lambda _: None, self.mx)
-        return axes.tree_replace({"body_mass": 0, "body_inertia": 0, "geom_friction": 0})
+        return axes.tree_replace({"body_mass": 0, "body_inertia": 0, "geom_friction": 0, "actuator_gainprm": 0, "actuator_biasprm": 0})
 
-    def reset(self, n, seed, mass_scale, friction_scale, episodes=None):
+    def reset(self, n, seed, mass_scale, friction_scale, episodes=None, gravity=None, gain=None, init=None):
         jnp = self.jnp
-        mass_scale, friction_scale = _check_scales(n, mass_scale, friction_scale)
+        mass_scale, friction_scale, gravity, gain, init = _check_scales(n, mass_scale, friction_scale, gravity, gain, init)
         # the old batch goes before the new one is made
         self.d = self.mb = self.fields = self.episode = None
         stats = _device_memory_stats(self.jax)
@@ -405,10 +430,21 @@ class MjxBackend:
         bi[:, self.cube_body] *= mass_scale[:, None]
         gf = np.tile(self.model.geom_friction, (n, 1, 1))
         gf[:, self.cube_geom, 0] *= friction_scale
-        self.fields = {"body_mass": jnp.asarray(bm), "body_inertia": jnp.asarray(bi), "geom_friction": jnp.asarray(gf)}
+        gp = np.tile(self.model.actuator_gainprm, (n, 1, 1))
+        gp[:, ARM_ACTUATORS, 0] *= gain[:, None]
+        bp = np.tile(self.model.actuator_biasprm, (n, 1, 1))
+        bp[:, ARM_ACTUATORS, 1:3] *= gain[:, None, None]
+        self.fields = {
+            "body_mass": jnp.asarray(bm),
+            "body_inertia": jnp.asarray(bi),
+            "geom_friction": jnp.asarray(gf),
+            "actuator_gainprm": jnp.asarray(gp),
+            "actuator_biasprm": jnp.asarray(bp),
+        }
         self.mb = self.mx.tree_replace(self.fields)
-        cube, target = task.sample_reset(n, seed, episodes)
-        self.d = self._init(self.mb, jnp.asarray(task.initial_qpos(self.model.qpos0, cube)))
+        cube, target = task.sample_reset(n, seed, episodes, init)
+        qpos = jnp.asarray(task.initial_qpos(self.model.qpos0, cube))
+        self.d = self._init(self.mb, qpos, jnp.asarray(gravity_forces(self.model, bm, gravity), dtype=qpos.dtype))
         self.n = n
         self.episode = Episode(n, target)
         self.target = jnp.asarray(target, dtype=self.d.qpos.dtype)

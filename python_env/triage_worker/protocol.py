@@ -3,8 +3,9 @@
 A frame is `u32 length (little-endian) | u8 kind | payload`, the length counting the kind byte
 and the payload. Arrays travel as raw little-endian float32. Kinds:
 
-host -> worker: RESET (u32 n, u64 seed, u64[n] episode index, f32[n] mass scale,
-                       f32[n] friction scale),
+host -> worker: RESET (u32 n, u64 seed, u64[n] episode index, then per environment f32[5]:
+                       the cube's mass and friction scales, the gravity scale, the arm's
+                       actuator gain scale, the start's range scale),
                 STEP (u32 n, f32[n*act] actions), CLOSE,
                 STEP_SHM (u32 n; the actions are in the shared file),
                 STEP_DEV (u32 n; the actions are in the host's GPU buffer).
@@ -83,17 +84,23 @@ def error(stream, message):
     write_frame(stream, ERROR, message.encode("utf-8", "replace"))
 
 
+# the per-environment parameters of a RESET frame, in order
+RESET_PARAMS = ("mass", "friction", "gravity", "gain", "init")
+
+
 def parse_reset(payload):
-    """(n, seed, episode indices, mass scales, friction scales) of a RESET frame."""
+    """(n, seed, episode indices, parameters) of a RESET frame; the parameters a dict of
+    RESET_PARAMS to float64 arrays of n."""
     if len(payload) < 12:
         raise ProtocolError("RESET payload shorter than its header")
     n, seed = struct.unpack_from("<IQ", payload)
-    want = 12 + 16 * n
+    k = len(RESET_PARAMS)
+    want = 12 + 8 * n + 4 * k * n
     if len(payload) != want:
         raise ProtocolError(f"RESET for {n} environments needs {want} bytes, got {len(payload)}")
     episodes = np.frombuffer(payload, dtype="<u8", count=n, offset=12)
-    scales = np.frombuffer(payload, dtype="<f4", offset=12 + 8 * n)
-    return n, seed, episodes, scales[:n].astype(np.float64), scales[n:].astype(np.float64)
+    params = np.frombuffer(payload, dtype="<f4", offset=12 + 8 * n).reshape(n, k).astype(np.float64)
+    return n, seed, episodes, {name: params[:, i] for i, name in enumerate(RESET_PARAMS)}
 
 
 def parse_step(payload, act_dim):

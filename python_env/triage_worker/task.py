@@ -143,9 +143,29 @@ def _sample_block(n, seed):
     return cube, target
 
 
-def sample_reset(n, seed, episodes=None):
+def beyond_training_range(cube, scale):
+    """Out-of-distribution starts: each cube's offset from the rest position along x and y,
+    a fraction u in [-1, 1] of the training range's half-width, moved out to (1 + |u| (s - 1))
+    half-widths on its side, so that scale s > 1 puts every cube beyond the training range on
+    both axes, up to s half-widths (s = 1: the training start). `cube`: N x 3, `scale`: N."""
+    cube = np.array(cube, dtype=np.float64)
+    scale = np.asarray(scale, dtype=np.float64).reshape(-1)
+    for j, (lo, hi) in enumerate(CUBE_XY_RANGE):
+        half, mid = (hi - lo) / 2.0, (hi + lo) / 2.0
+        u = (cube[:, j] - CUBE_REST[j] - mid) / half
+        far = scale > 1.0
+        cube[far, j] = CUBE_REST[j] + mid + np.sign(u[far]) * half * (1.0 + np.abs(u[far]) * (scale[far] - 1.0))
+    return cube
+
+
+def sample_reset(n, seed, episodes=None, init_scale=None):
     """Initial cube positions (N x 3) and target commands (N x 7): of the given episodes (the
-    host's runs), or without them the first n draws of the stream seeded `seed`."""
+    host's runs), or without them the first n draws of the stream seeded `seed`; `init_scale`
+    (N, 1 = the training range) moves the cubes beyond the training range
+    (`beyond_training_range`)."""
+    if init_scale is not None:
+        cube, target = sample_reset(n, seed, episodes)
+        return beyond_training_range(cube, init_scale), target
     if episodes is None:
         return _sample_block(n, seed)
     episodes = np.asarray(episodes, dtype=np.uint64).reshape(-1)

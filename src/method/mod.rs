@@ -163,9 +163,6 @@ pub fn thresholds(q95_alea: f32, q95_epis_runtime: f32, q95_epis_offline: f32, m
     (tau(q95_alea, m_a), tau(q95_epis, m_e))
 }
 
-/// The weight of the newest raw observation in the `filter` recovery.
-pub const FILTER_WEIGHT: f32 = 0.3;
-
 /// How the recovered observation is built.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -173,32 +170,53 @@ pub enum Recovery {
     /// The mean of n fresh sensor samples of the clean observation (needs the simulator's state).
     Oracle { samples: usize },
     /// A per-environment exponential filter of raw observations with this weight on the newest
-    /// one (uses raw observations only).
+    /// one, that holds a sensed entry's last valid value through a reading it can tell is not
+    /// one (exactly zero, a repeat of the last reading to the bit, an end of the entry's
+    /// measurement range): uses raw observations only.
     Filter { weight: f32 },
 }
 
+/// The `filter` recovery's state for a batch: per value, the filtered value and the last raw
+/// reading.
+#[derive(Debug, Clone, Default)]
+pub struct FilterState {
+    value: Vec<f32>,
+    last: Vec<f32>,
+}
+
 impl Recovery {
-    /// `oracle` (n = samples) or `filter` (weight [`FILTER_WEIGHT`]).
-    pub fn parse(name: &str, samples: usize) -> Result<Self> {
+    /// `oracle` (n = samples) or `filter` (the newest reading's weight in (0, 1]).
+    pub fn parse(name: &str, samples: usize, weight: f32) -> Result<Self> {
         match name {
             "oracle" => Ok(Recovery::Oracle { samples }),
-            "filter" => Ok(Recovery::Filter { weight: FILTER_WEIGHT }),
+            "filter" if weight > 0.0 && weight <= 1.0 => Ok(Recovery::Filter { weight }),
+            "filter" => Err(TriageError::Config(format!("filter_weight = {weight}: the newest reading's weight must be in (0, 1]"))),
             other => Err(TriageError::Config(format!("unknown recovery mode '{other}': use oracle or filter"))),
         }
     }
 
-    /// Advances the filter state `state` by the raw observation `raw` (the first step, or a
-    /// state of another size, starts from `raw`) and returns the recovered observation.
-    pub fn filter_step<'s>(weight: f32, first: bool, raw: &[f32], state: &'s mut Vec<f32>) -> &'s [f32] {
-        if first || state.len() != raw.len() {
-            state.clear();
-            state.extend_from_slice(raw);
+    /// Advances the filter state by the raw observations `raw` (rows of `dim`; the first step,
+    /// or a state of another size, starts from `raw`) and returns the recovered observations.
+    /// A sensed entry whose reading is not a valid one keeps its filtered value.
+    pub fn filter_step<'s>(weight: f32, first: bool, raw: &[f32], dim: usize, state: &'s mut FilterState) -> &'s [f32] {
+        if first || state.value.len() != raw.len() {
+            state.value.clear();
+            state.value.extend_from_slice(raw);
         } else {
-            for (f, r) in state.iter_mut().zip(raw) {
-                *f = (1.0 - weight) * *f + weight * r;
+            for (i, ((f, &r), last)) in state.value.iter_mut().zip(raw).zip(&state.last).enumerate() {
+                let j = i % dim;
+                let invalid = crate::sensor::SENSED.contains(&j) && {
+                    let (lo, hi) = crate::sensor::measurement_range(j);
+                    r == 0.0 || r.to_bits() == last.to_bits() || r == lo || r == hi
+                };
+                if !invalid {
+                    *f = (1.0 - weight) * *f + weight * r;
+                }
             }
         }
-        state
+        state.last.clear();
+        state.last.extend_from_slice(raw);
+        &state.value
     }
 }
 
@@ -632,11 +650,28 @@ mod tests {
         let mut a = vec![1.0, -2.0, 3.0, 4.0];
         dampen(&mut a, [(false, 0.7), (true, 0.7)], 2);
         assert_eq!(a, vec![1.0, -2.0, 3.0 * 0.7, 4.0 * 0.7]);
-        let mut state = Vec::new();
-        assert_eq!(Recovery::filter_step(0.3, true, &[1.0, 2.0], &mut state), &[1.0, 2.0]);
-        let got = Recovery::filter_step(0.3, false, &[2.0, 0.0], &mut state).to_vec();
-        assert!((got[0] - 1.3).abs() < 1e-6 && (got[1] - 1.4).abs() < 1e-6, "{got:?}");
-        assert_eq!(Recovery::parse("filter", 5).unwrap(), Recovery::Filter { weight: FILTER_WEIGHT });
-        assert!(Recovery::parse("mean", 5).is_err());
+        // rows of 36: a sensed entry (0), and an entry past the sensed ones (30)
+        let mut state = FilterState::default();
+        let row = |a: f32, b: f32| {
+            let mut r = vec![0.5f32; 36];
+            (r[0], r[30]) = (a, b);
+            r
+        };
+        let pick = |v: &[f32]| (v[0], v[30]);
+        assert_eq!(pick(Recovery::filter_step(0.3, true, &row(1.0, 2.0), 36, &mut state)), (1.0, 2.0));
+        let got = pick(Recovery::filter_step(0.3, false, &row(2.0, 0.0), 36, &mut state));
+        assert!((got.0 - 1.3).abs() < 1e-6 && (got.1 - 1.4).abs() < 1e-6, "{got:?}");
+        // hold the last valid value: a zero, a repeat of the last reading, a range end
+        let (lo, _) = crate::sensor::measurement_range(0);
+        for bad in [0.0, 2.0, lo] {
+            let mut st = state.clone();
+            let held = pick(Recovery::filter_step(0.3, false, &row(bad, 1.0), 36, &mut st));
+            assert!((held.0 - 1.3).abs() < 1e-6, "{bad}: {held:?}");
+            // an unsensed entry is filtered whatever it reads
+            assert!((held.1 - (0.7 * 1.4 + 0.3)).abs() < 1e-6);
+        }
+        assert_eq!(Recovery::parse("filter", 5, 0.3).unwrap(), Recovery::Filter { weight: 0.3 });
+        assert!(Recovery::parse("filter", 5, 0.0).is_err() && Recovery::parse("filter", 5, 1.5).is_err());
+        assert!(Recovery::parse("mean", 5, 0.3).is_err());
     }
 }

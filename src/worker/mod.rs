@@ -87,8 +87,8 @@ pub trait Physics {
     fn info(&self) -> &Handshake;
     /// Starts new episodes, one per environment: environment i runs episode `episodes[i]` of
     /// the run seeded `seed` (its initial state depends on those two only: the worker's
-    /// `task.sample_reset`), with its cube's mass and friction scaled.
-    fn reset(&mut self, seed: u64, episodes: &[u64], mass_scale: &[f32], friction_scale: &[f32]) -> Result<Observation>;
+    /// `task.sample_reset`), with its own dynamics, drive and start (`params[i]`).
+    fn reset(&mut self, seed: u64, episodes: &[u64], params: &[crate::perturb::EnvParams]) -> Result<Observation>;
     /// Applies one action per environment (`n x act_dim`) for one control step.
     fn step(&mut self, actions: &[f32]) -> Result<Observation> {
         self.send_step(actions)?;
@@ -520,21 +520,17 @@ impl Physics for Worker {
         &self.hello
     }
 
-    fn reset(&mut self, seed: u64, episodes: &[u64], mass_scale: &[f32], friction_scale: &[f32]) -> Result<Observation> {
-        let n = mass_scale.len();
-        if n == 0 || friction_scale.len() != n || episodes.len() != n {
-            return Err(TriageError::Shape(format!(
-                "reset: {} episode indices, {} mass scales and {} friction scales",
-                episodes.len(),
-                n,
-                friction_scale.len()
-            )));
+    fn reset(&mut self, seed: u64, episodes: &[u64], params: &[crate::perturb::EnvParams]) -> Result<Observation> {
+        let n = params.len();
+        if n == 0 || episodes.len() != n {
+            return Err(TriageError::Shape(format!("reset: {} episode indices and {n} environments' parameters", episodes.len())));
         }
-        if mass_scale.iter().chain(friction_scale).any(|v| !(v.is_finite() && *v > 0.0)) {
-            return Err(TriageError::Config("mass and friction scales must be finite and positive".into()));
+        let scales = |p: &crate::perturb::EnvParams| [p.mass, p.friction, p.gravity, p.gain, p.init];
+        if params.iter().flat_map(scales).any(|v| !(v.is_finite() && v > 0.0)) {
+            return Err(TriageError::Config("mass, friction, gravity, gain and start scales must be finite and positive".into()));
         }
-        // the RESET frame: count and seed, then an episode index and two scales per environment
-        let (reset_fixed, reset_per_env) = (12, 16);
+        // the RESET frame: count and seed, then an episode index and five scales per environment
+        let (reset_fixed, reset_per_env) = (12, 28);
         // an environment's arrays (actions, observation, height, success)
         let arrays_per_env = 4 * (self.hello.act_dim + self.hello.obs_dim + 2);
         let bytes = n * arrays_per_env;
@@ -556,8 +552,9 @@ impl Physics for Worker {
         for e in episodes {
             p.extend_from_slice(&e.to_le_bytes());
         }
-        p.extend_from_slice(bytemuck::cast_slice(mass_scale));
-        p.extend_from_slice(bytemuck::cast_slice(friction_scale));
+        for v in params.iter().flat_map(scales) {
+            p.extend_from_slice(&v.to_le_bytes());
+        }
         if let Some(f) = self.shared.as_mut() {
             f.ensure(bytes)?;
         }
