@@ -392,8 +392,8 @@ fn faults_mid_cell_lose_no_finished_cell_and_resume_gives_the_same_numbers() {
 /// An experiment's cells run as one population (each environment with its cell's method,
 /// alpha, condition, variant and episode; rounds that mix cells and split them) equal the cells
 /// run one by one, a few environments at a time, to the bit: CPU backend, mujoco physics, every
-/// method, sensor noise with a mass shift, a friction shift, two alphas, and the hysteresis and
-/// floor variants.
+/// method, sensor noise with a mass shift, a friction shift, occlusion with gravity, latency,
+/// blur with an actuator gain, two alphas, and the hysteresis and floor variants.
 #[test]
 fn a_population_of_cells_equals_the_cells_run_one_by_one() {
     use triage::evaluate::run_cells;
@@ -403,13 +403,13 @@ fn a_population_of_cells_equals_the_cells_run_one_by_one() {
     let seed: u32 = rand::random();
     let exp: Experiment = toml::from_str(&format!(
         "name = 'pop'\nmethods = ['vanilla', 'recovery_only', 'dampen_only', 'total_u', 'decomposed']\n\
-         conditions = ['nominal', 'sensor0.5+mass3', 'friction0.5']\nalphas = [0.3, 0.5]\nvariants = ['paper', 'hysteresis+floor']\n\
+         conditions = ['nominal', 'sensor0.5+mass3', 'friction0.5', 'occlusion0.3+gravity1.5', 'latency2', 'blur3+gain0.7']\nalphas = [0.3, 0.5]\nvariants = ['paper', 'hysteresis+floor']\n\
          dwell = 3\nrelease = 2\nepisodes = 10\nsteps = 30\nseed = {seed}\ntrajectories = 2\n"
     ))
     .unwrap();
     exp.validate().unwrap();
     let keys = exp.cells();
-    assert_eq!(keys.len(), 42);
+    assert_eq!(keys.len(), 84);
     let opts = triage::worker::WorkerOptions { threads: 1, ..triage::worker::WorkerOptions::for_policy(&pol) };
     let mut be = triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), 64, &Default::default()).unwrap();
     let mut w = triage::worker::Worker::spawn(&opts).unwrap();
@@ -445,6 +445,6 @@ fn a_population_of_cells_equals_the_cells_run_one_by_one() {
     // the cells are not one another's copies: the shifts, methods and alphas change them (some
     // coincide by design: Vanilla's cells at either alpha, Recovery-only's under a clean sensor)
     let distinct: std::collections::HashSet<String> = alone.iter().map(|c| format!("{}{:?}", c.per_episode, c.moments)).collect();
-    assert!(distinct.len() > 20, "{} distinct cells of 42", distinct.len());
+    assert!(distinct.len() > 40, "{} distinct cells of 84", distinct.len());
     assert!(alone.iter().any(|c| c.dampening_rate > 0.0 && c.dampening_rate < 1.0 && c.recovery_rate > 0.0));
 }

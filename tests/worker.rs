@@ -282,3 +282,40 @@ fn action_modes_set_the_joint_targets_as_their_forms_say() {
         w.close().unwrap();
     }
 }
+
+/// The reset's per-environment parameters reach the worker in their places: a start beyond the
+/// training range moves only its own environment's cube out, its episode's start otherwise the
+/// same; a heavier gravity and a softer arm change their environments' steps and no other's;
+/// a scale that is not positive is refused before the frame is sent.
+#[test]
+fn each_environments_reset_parameters_reach_its_own_simulation() {
+    use triage::perturb::EnvParams;
+    let mut w = spawn();
+    let n = 4;
+    let nominal = vec![EnvParams::default(); n];
+    let o0 = w.reset(3, &episodes(n), &nominal).unwrap();
+    let a: Vec<f32> = (0..n * 8).map(|i| if i % 8 == 0 { 1.0 } else { 0.0 }).collect();
+    let s0 = w.step(&a).unwrap();
+    let mut p = nominal.clone();
+    p[1].init = 2.0;
+    p[2].gravity = 2.0;
+    p[3].gain = 0.5;
+    let o1 = w.reset(3, &episodes(n), &p).unwrap();
+    let s1 = w.step(&a).unwrap();
+    let row = |v: &[f32], i: usize| v[i * 36..(i + 1) * 36].to_vec();
+    // the start: only environment 1's cube moved, and beyond the training range (x within 0.1
+    // of 0.5, y within 0.25 of 0)
+    for i in [0, 2, 3] {
+        assert_eq!(row(&o1.obs, i), row(&o0.obs, i), "env {i}'s start");
+    }
+    let (x, y) = (o1.obs[36 + 18], o1.obs[36 + 19]);
+    assert!((x - 0.5).abs() > 0.1 && y.abs() > 0.25, "env 1's cube at {x}, {y}");
+    // the step: environment 0 is untouched; 3's softer servo moves joint 1 less
+    assert_eq!(row(&s1.obs, 0), row(&s0.obs, 0));
+    assert!(s1.obs[3 * 36 + 9].abs() < s0.obs[3 * 36 + 9].abs(), "a softer arm");
+    assert_ne!(row(&s1.obs, 2), row(&s0.obs, 2), "heavier gravity");
+    let mut bad = nominal.clone();
+    bad[2].gravity = 0.0;
+    let e = w.reset(3, &episodes(n), &bad).unwrap_err().to_string();
+    assert!(e.contains("gravity"), "{e}");
+}

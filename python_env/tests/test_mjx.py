@@ -161,10 +161,11 @@ def test_warp_jax_and_mujoco_agree_over_a_short_horizon():
     ones = np.ones(n)
     runs = {b: compare.trajectory(b, n, steps, 4, actions, ones, ones)[0] for b in ("mujoco", "mjx-jax", "mjx-warp")}
     assert np.abs(runs["mujoco"][-1] - runs["mujoco"][0]).max() > 1e-2, "the arm moved"
-    for a, b in [("mujoco", "mjx-jax"), ("mujoco", "mjx-warp"), ("mjx-jax", "mjx-warp")]:
-        d = compare.differences(runs[a], runs[b])
-        assert d["non_finite_envs"] == 0
-        assert d["max_abs_arm_joint_rad"] < 1e-3 and d["max_abs_cube_pos_m"] < 1e-4, (a, b, d)
+    # every pair measured before any is judged, so that a failure reports them all
+    diffs = {(a, b): compare.differences(runs[a], runs[b]) for a, b in [("mujoco", "mjx-jax"), ("mujoco", "mjx-warp"), ("mjx-jax", "mjx-warp")]}
+    far = {k: (d["max_abs_arm_joint_rad"], d["max_abs_cube_pos_m"]) for k, d in diffs.items() if d["max_abs_arm_joint_rad"] >= 1e-3 or d["max_abs_cube_pos_m"] >= 1e-4}
+    assert all(d["non_finite_envs"] == 0 for d in diffs.values())
+    assert not far, far
 
 
 def test_warp_takes_per_environment_mass_and_friction():
@@ -201,3 +202,22 @@ def test_warp_takes_per_environment_mass_and_friction():
     assert z[0] > z[2] + 0.01 and z[1] > z[2] + 0.01 and abs(z[2] - z[3]) < 1e-3, z
     x0 = warp_p[slid, 0]
     assert x0[0] > x0[1] + 0.005 and x0[2] > x0[3] + 0.005, x0
+
+
+@pytest.mark.parametrize("name", ["mjx-jax", "mjx-warp"])
+def test_gravity_scale_doubles_a_free_falling_cubes_acceleration(name):
+    """As on MuJoCo (test_task.py): a cube dropped from rest falls twice as far in one control
+    step at gravity x2 (float32 state: within 1e-3 of the ratio)."""
+    from triage_worker import backends, task
+
+    if name == "mjx-warp":
+        _warp_or_skip()
+    ph = backends.make(name)
+    n = 2
+    ph.reset(n, 1, np.ones(n), np.ones(n), gravity=np.array([1.0, 2.0]))
+    q = np.asarray(ph.d.qpos).copy()
+    q[:, task.CUBE_QPOS + 2] = 0.3
+    ph.d = ph.d.replace(qpos=ph.jnp.asarray(q, ph.d.qpos.dtype))
+    ph.step(np.zeros((n, task.ACT_DIM), np.float32))
+    drop = 0.3 - np.asarray(ph.d.qpos, np.float64)[:, task.CUBE_QPOS + 2]
+    assert drop[0] > 1e-3 and abs(drop[1] / drop[0] - 2.0) < 1e-3, drop

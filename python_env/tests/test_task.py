@@ -1,6 +1,7 @@
 """The lift-cube task on the mujoco backend: layout, resets, dynamics shifts, success, episodes."""
 
 import io
+import os
 import struct
 
 import numpy as np
@@ -319,3 +320,25 @@ def test_the_solver_budget_can_be_raised_and_bad_values_are_refused(monkeypatch)
         monkeypatch.setenv("TRIAGE_SOLVER_ITERATIONS", bad)
         with pytest.raises(ValueError, match="TRIAGE_SOLVER_ITERATIONS"):
             task.load_model()
+
+
+def test_what_native_code_prints_to_stdout_stays_off_the_frames():
+    # the worker's frames go to a copy of descriptor 1, and descriptor 1 to stderr: a write to
+    # fd 1 (as Warp's kernels print their warnings) must not land in the channel
+    import subprocess
+    import sys
+
+    code = (
+        "import os, sys\n"
+        "from triage_worker import __main__ as w\n"
+        "real = w.protocol.hello\n"
+        "def hello(stream, info):\n"
+        "    os.write(1, b'linesearch iterations limit reached\\n')\n"
+        "    real(stream, info)\n"
+        "w.protocol.hello = hello\n"
+        "sys.exit(w.main(['--backend', 'mujoco']))\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], input=b"", capture_output=True, timeout=120, cwd=os.path.dirname(os.path.dirname(os.path.abspath(task.__file__))))
+    frame = protocol.read_frame(io.BytesIO(p.stdout))
+    assert frame is not None and frame[0] == protocol.HELLO, (p.stdout[:80], p.stderr[-300:])
+    assert b"linesearch" in p.stderr

@@ -56,9 +56,14 @@ def main(argv=None):
     ap.add_argument("--device-capacity", type=int, default=0, help="environments the device transport's buffers hold")
     ap.add_argument("--device-uuid", default=None, help="the card's UUID as the host's Vulkan adapter gives it (32 hex digits)")
     args = ap.parse_args(argv)
-    out = sys.stdout.buffer
+    # nothing but frames on the channel: the frames go to a copy of the stdout descriptor, and
+    # descriptor 1 itself to stderr, so that what native code prints there (Warp's kernels
+    # print their solver warnings to it) cannot land between two frames
+    sys.stdout.flush()
+    out = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
     inp = sys.stdin.buffer
-    sys.stdout = sys.stderr  # nothing but frames on the channel
+    sys.stdout = sys.stderr
     grow_pipes(out, inp)
     try:
         phys = backends.make(args.backend, args.threads, args.action_mode)
