@@ -17,8 +17,19 @@ pub fn neutral(f: &Family) -> f32 {
     }
 }
 
+/// How far a severity takes a family from nominal: |ln k| for the families that scale a
+/// quantity (neutral 1: friction 0.1 is further than 0.5, gain 0.5 and 2 are as far), k for
+/// the others.
+fn deviation(f: &Family, k: f32) -> f32 {
+    if neutral(f) == 1.0 && f.name != "blur" {
+        k.ln().abs()
+    } else {
+        k
+    }
+}
+
 /// The families of the experiment's single-perturbation conditions, in the registry's order,
-/// each with its (severity, condition name) sorted by severity.
+/// each with its (severity, condition name) from the mildest to the most severe.
 pub fn families(exp: &Experiment) -> Vec<(&'static Family, Vec<(f32, String)>)> {
     let mut out: Vec<(&'static Family, Vec<(f32, String)>)> = Vec::new();
     for f in &crate::perturb::FAMILIES {
@@ -31,7 +42,7 @@ pub fn families(exp: &Experiment) -> Vec<(&'static Family, Vec<(f32, String)>)> 
         if pts.is_empty() {
             continue;
         }
-        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        pts.sort_by(|a, b| deviation(f, a.0).total_cmp(&deviation(f, b.0)).then(a.0.total_cmp(&b.0)));
         out.push((f, pts));
     }
     out
@@ -121,7 +132,7 @@ pub fn summary(exp: &Experiment, cells: &[Cell]) -> String {
     // areas under the severity curves
     let _ = writeln!(
         s,
-        "### Area under the severity curve\n\nPer episode, the trapezoids over the family's points (nominal first) at equal spacing, over their span: a mean success in %. Paired differences over the same episodes, with 95% normal intervals.\n"
+        "### Area under the severity curve\n\nPer episode, the trapezoids over the family's points from nominal to the most severe (for the families that scale a quantity, by |ln k|) at equal spacing, over their span: a mean success in %. Paired differences over the same episodes, with 95% normal intervals.\n"
     );
     let _ = writeln!(s, "| family | method | area | - Vanilla | - Total-U |");
     let _ = writeln!(s, "|---|---|---:|---:|---:|");
@@ -235,11 +246,16 @@ mod tests {
 
     #[test]
     fn families_sort_their_severities_and_skip_compounds() {
-        let exp: Experiment =
-            toml::from_str("name = 'x'\nmethods = ['vanilla']\nconditions = ['nominal', 'occlusion0.5', 'occlusion0.1', 'mass2', 'sensor+mass2']\n").unwrap();
+        let exp: Experiment = toml::from_str(
+            "name = 'x'\nmethods = ['vanilla']\nconditions = ['nominal', 'occlusion0.5', 'occlusion0.1', 'mass2', 'sensor+mass2', 'friction0.1', 'friction0.5', 'gain2', 'gain0.75', 'gain0.5']\n",
+        )
+        .unwrap();
         let f = families(&exp);
         let names: Vec<&str> = f.iter().map(|(f, _)| f.name).collect();
-        assert_eq!(names, ["occlusion", "mass"]);
-        assert_eq!(f[0].1.iter().map(|(k, _)| *k).collect::<Vec<_>>(), vec![0.1, 0.5]);
+        assert_eq!(names, ["occlusion", "mass", "friction", "gain"]);
+        let ks = |i: usize| f[i].1.iter().map(|(k, _)| *k).collect::<Vec<_>>();
+        assert_eq!(ks(0), vec![0.1, 0.5]);
+        assert_eq!(ks(2), vec![0.5, 0.1], "friction: further from 1 is more severe");
+        assert_eq!(ks(3), vec![0.75, 0.5, 2.0]);
     }
 }
