@@ -4,7 +4,6 @@
 use crate::error::{Result, TriageError};
 use crate::method::Method;
 use crate::rollout::{Condition, TriageController};
-use crate::sensor::wilson95;
 use crate::worker::Physics;
 use crate::ScoringBackend;
 use serde::{Deserialize, Serialize};
@@ -427,7 +426,7 @@ impl Cell {
             successes: o.successes,
             invalid: o.invalid,
             success_rate: o.success_rate,
-            ci95: wilson95(o.successes, o.episodes - o.invalid),
+            ci95: o.ci95,
             alea_trigger_rate: r.alea_fired as f64 / r.alea.len().max(1) as f64,
             epis_trigger_rate: r.epis_fired as f64 / r.epis.len().max(1) as f64,
             recovery_rate: r.recovered as f64 / steps,
@@ -637,10 +636,7 @@ pub fn run_experiment(
     let _lock = ResultsLock::acquire(&dir)?;
     let cdir = dir.join("cells");
     std::fs::create_dir_all(&cdir).map_err(|e| TriageError::Io { path: cdir.display().to_string(), source: e })?;
-    let all = match opts.shard {
-        Some((i, n)) => exp.cells().into_iter().enumerate().filter(|(k, _)| k % n == i).count(),
-        None => exp.cells().len(),
-    };
+    let all = cells_to_run(exp, &opts.results, false, opts.shard).len();
     let keys = cells_to_run(exp, &opts.results, opts.resume, opts.shard);
     if keys.len() < all {
         eprintln!("  {} of {all} cells finished earlier, kept", all - keys.len());

@@ -46,6 +46,10 @@ pub struct Family {
     /// The severities it accepts, in words, and the check.
     pub accepts: &'static str,
     valid: fn(f32) -> bool,
+    /// The severity that perturbs nothing (the nominal condition's place on its axis).
+    pub neutral: f32,
+    /// Whether the severity multiplies a quantity (so that k and 1/k are as far from nominal).
+    pub multiplies: bool,
 }
 
 fn non_negative(k: f32) -> bool {
@@ -78,9 +82,9 @@ pub const MAX_OCCLUSION: f32 = 5.0 / 6.0;
 /// forms (`sensor-arm`, `sensor-fingers`, `sensor-cube`) come before `sensor`, whose prefix they
 /// share.
 pub const FAMILIES: [Family; 15] = [
-    Family { name: "sensor-arm", group: Group::Sensor, parameter: "k x the task's sigmas", default: Some(1.0), definition: "Gaussian noise on the arm joints' positions and velocities only", accepts: "k >= 0", valid: non_negative },
-    Family { name: "sensor-fingers", group: Group::Sensor, parameter: "k x the task's sigmas", default: Some(1.0), definition: "Gaussian noise on the fingers' positions and velocities only", accepts: "k >= 0", valid: non_negative },
-    Family { name: "sensor-cube", group: Group::Sensor, parameter: "k x the task's sigmas", default: Some(1.0), definition: "Gaussian noise on the cube's position only", accepts: "k >= 0", valid: non_negative },
+    Family { name: "sensor-arm", group: Group::Sensor, parameter: "k x the task's sigmas", default: Some(1.0), definition: "Gaussian noise on the arm joints' positions and velocities only", accepts: "k >= 0", valid: non_negative, neutral: 0.0, multiplies: false },
+    Family { name: "sensor-fingers", group: Group::Sensor, parameter: "k x the task's sigmas", default: Some(1.0), definition: "Gaussian noise on the fingers' positions and velocities only", accepts: "k >= 0", valid: non_negative, neutral: 0.0, multiplies: false },
+    Family { name: "sensor-cube", group: Group::Sensor, parameter: "k x the task's sigmas", default: Some(1.0), definition: "Gaussian noise on the cube's position only", accepts: "k >= 0", valid: non_negative, neutral: 0.0, multiplies: false },
     Family {
         name: "sensor",
         group: Group::Sensor,
@@ -89,6 +93,8 @@ pub const FAMILIES: [Family; 15] = [
         definition: "Gaussian noise on every sensed entry: 0.05 on joint and cube positions, 0.1 on joint velocities, times k",
         accepts: "k >= 0",
         valid: non_negative,
+        neutral: 0.0,
+        multiplies: false,
     },
     Family {
         name: "occlusion",
@@ -98,6 +104,8 @@ pub const FAMILIES: [Family; 15] = [
         definition: "each group of entries (arm, fingers, cube) is occluded for stretches of 5 steps on average, a share p of the steps, and reads its last value before the stretch (zero before any)",
         accepts: "0 <= p <= 5/6",
         valid: occlusion_share,
+        neutral: 0.0,
+        multiplies: false,
     },
     Family {
         name: "dropout",
@@ -107,6 +115,8 @@ pub const FAMILIES: [Family; 15] = [
         definition: "each sensed entry reads zero with probability p at each step",
         accepts: "0 <= p < 1",
         valid: probability,
+        neutral: 0.0,
+        multiplies: false,
     },
     Family {
         name: "blur",
@@ -116,6 +126,8 @@ pub const FAMILIES: [Family; 15] = [
         definition: "each sensed entry reads the mean of its last k true values (a moving average)",
         accepts: "a whole k from 1 to 64",
         valid: whole_steps,
+        neutral: 1.0,
+        multiplies: false,
     },
     Family {
         name: "bias",
@@ -125,6 +137,8 @@ pub const FAMILIES: [Family; 15] = [
         definition: "each sensed entry is offset by a constant drawn per episode, normal with sd b x its task sigma",
         accepts: "b >= 0",
         valid: non_negative,
+        neutral: 0.0,
+        multiplies: false,
     },
     Family {
         name: "saltpepper",
@@ -134,9 +148,11 @@ pub const FAMILIES: [Family; 15] = [
         definition: "each sensed entry reads one end of its measurement range (either, evenly) with probability p at each step",
         accepts: "0 <= p < 1",
         valid: probability,
+        neutral: 0.0,
+        multiplies: false,
     },
-    Family { name: "mass", group: Group::Dynamics, parameter: "x k", default: Some(2.0), definition: "the cube's mass and inertia times k", accepts: "k > 0", valid: positive },
-    Family { name: "friction", group: Group::Dynamics, parameter: "x k", default: None, definition: "the cube's sliding friction times k", accepts: "k > 0", valid: positive },
+    Family { name: "mass", group: Group::Dynamics, parameter: "x k", default: Some(2.0), definition: "the cube's mass and inertia times k", accepts: "k > 0", valid: positive, neutral: 1.0, multiplies: true },
+    Family { name: "friction", group: Group::Dynamics, parameter: "x k", default: None, definition: "the cube's sliding friction times k", accepts: "k > 0", valid: positive, neutral: 1.0, multiplies: true },
     Family {
         name: "gravity",
         group: Group::Dynamics,
@@ -145,6 +161,8 @@ pub const FAMILIES: [Family; 15] = [
         definition: "gravity times k on every body (a force (k - 1) m g at each body's centre of mass)",
         accepts: "k > 0",
         valid: positive,
+        neutral: 1.0,
+        multiplies: true,
     },
     Family {
         name: "gain",
@@ -154,6 +172,8 @@ pub const FAMILIES: [Family; 15] = [
         definition: "the arm's seven position servos' stiffness and damping times k (the gripper's untouched)",
         accepts: "k > 0",
         valid: positive,
+        neutral: 1.0,
+        multiplies: true,
     },
     Family {
         name: "latency",
@@ -163,6 +183,8 @@ pub const FAMILIES: [Family; 15] = [
         definition: "the action applied at step t is the one chosen at t - k (zero before the first)",
         accepts: "a whole k from 0 to 16",
         valid: latency_steps,
+        neutral: 0.0,
+        multiplies: false,
     },
     Family {
         name: "ood",
@@ -172,6 +194,8 @@ pub const FAMILIES: [Family; 15] = [
         definition: "the cube starts beyond the training range on both axes, out to s half-widths from the rest position",
         accepts: "s >= 1",
         valid: at_least_one,
+        neutral: 1.0,
+        multiplies: true,
     },
 ];
 

@@ -6,11 +6,11 @@ use crate::method::Method;
 use std::fmt::Write;
 use std::path::Path;
 
-fn pct(x: f64) -> String {
+pub(crate) fn pct(x: f64) -> String {
     format!("{:.1}", 100.0 * x)
 }
 
-fn find<'a>(cells: &'a [Cell], v: &str, m: Method, c: &str, alpha: f32) -> Option<&'a Cell> {
+pub(crate) fn find<'a>(cells: &'a [Cell], v: &str, m: Method, c: &str, alpha: f32) -> Option<&'a Cell> {
     cells.iter().find(|x| x.key.variant == v && x.key.method == m && x.key.condition == c && (x.key.alpha - alpha).abs() < 1e-6)
 }
 

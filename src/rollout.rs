@@ -247,7 +247,6 @@ struct CellTally {
     done: usize,
     per_episode: Vec<u8>,
     heights: Vec<(u64, Vec<f32>)>,
-    started: Option<std::time::Instant>,
     wall_s: f64,
     physics_s: f64,
     worker_call_s: f64,
@@ -324,9 +323,6 @@ pub fn run_population(
             let rows: Vec<NoiseRow> = batch.iter().map(|s| NoiseRow { model: s.cell, seed: streams[s.cell], episode: s.episode }).collect();
             let noise = SensorNoise::rows(models.clone(), &rows)?;
             controllers[g].begin(cells, batch);
-            for s in batch {
-                tally[s.cell].started.get_or_insert(tr);
-            }
             let kept: Vec<(usize, Vec<f32>)> = batch
                 .iter()
                 .enumerate()
@@ -344,18 +340,18 @@ pub fn run_population(
             }
             live.push((g, batch, o, noise, vec![0.0f32; batch.len() * ad], kept, delays));
         }
-        let round_n = live.iter().map(|l| l.1.len()).sum::<usize>() as f64;
+        let round_n = live.iter().map(|l| l.1.len()).sum::<usize>();
         let (mut physics_s, mut worker_call_s, mut controller_s, mut ahead_s) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
         let reset_s = tr.elapsed().as_secs_f64();
-        let first_round = next == live.iter().map(|l| l.1.len()).sum::<usize>();
+        let before = next - round_n;
+        let first_round = before == 0;
         if !first_round {
             times.reset_s += reset_s;
         }
-        let before = next - round_n as usize;
         for t in 0..steps {
             if t > 0 && t % 10 == 0 {
                 // the round's episodes counted by the share of their steps taken
-                progress(before + (round_n as usize * t) / steps, total);
+                progress(before + (round_n * t) / steps, total);
             }
             for (k, (g, _, o, noise, actions, kept, delays)) in live.iter_mut().enumerate() {
                 if t > 0 {
@@ -417,10 +413,10 @@ pub fn run_population(
         }
         // the round's time, shared among its cells by their environments
         let round_s = tr.elapsed().as_secs_f64();
+        let share = 1.0 / round_n as f64;
         for (_, batch, ..) in &live {
             for s in batch.iter() {
                 let k = &mut tally[s.cell];
-                let share = 1.0 / round_n;
                 k.wall_s += round_s * share;
                 k.physics_s += physics_s * share;
                 k.worker_call_s += worker_call_s * share;
@@ -430,11 +426,10 @@ pub fn run_population(
             }
         }
         progress(next, total);
-        let finished: Vec<usize> = (0..cells.len()).filter(|&c| tally[c].done == cells[c].episodes && tally[c].started.is_some()).collect();
+        // a reported cell's tally is taken (done 0 again), so it is reported once
+        let finished: Vec<usize> = (0..cells.len()).filter(|&c| tally[c].done == cells[c].episodes).collect();
         for c in finished {
             let mut k = std::mem::take(&mut tally[c]);
-            k.started = None;
-            k.done = usize::MAX; // reported
             let records: Vec<StepRecord> = controllers.iter_mut().filter_map(|ctl| ctl.take_record(c)).collect();
             let record = (!records.is_empty()).then(|| StepRecord::merge(records));
             let invalid = k.per_episode.iter().filter(|&&b| b == b'x').count();
@@ -533,30 +528,28 @@ impl StepRecord {
     /// over every recorded sensed entry (summed episode by episode in episode order); None where
     /// none was recorded.
     pub fn recovery_errors(&self) -> Option<(f64, f64)> {
-        let mut by_episode = self.episode_errors.clone();
-        by_episode.sort_by_key(|(e, _)| *e);
-        let mut m = [0.0; 3];
-        for (_, em) in by_episode {
-            for k in 0..3 {
-                m[k] += em[k];
-            }
-        }
+        let m = sum_in_episode_order(&self.episode_errors);
         (m[0] > 0.0).then(|| ((m[1] / m[0]).sqrt(), (m[2] / m[0]).sqrt()))
     }
 
     /// The moments of (alea, epis) over every recorded step, summed episode by episode in
     /// episode order.
     pub fn moments(&self) -> [f64; 6] {
-        let mut by_episode = self.episode_moments.clone();
-        by_episode.sort_by_key(|(e, _)| *e);
-        let mut m = [0.0; 6];
-        for (_, em) in by_episode {
-            for k in 0..6 {
-                m[k] += em[k];
-            }
-        }
-        m
+        sum_in_episode_order(&self.episode_moments)
     }
+}
+
+/// Per-episode sums added up in episode order: the same bits whatever order the episodes ran in.
+fn sum_in_episode_order<const N: usize>(per_episode: &[(u64, [f64; N])]) -> [f64; N] {
+    let mut by_episode = per_episode.to_vec();
+    by_episode.sort_by_key(|(e, _)| *e);
+    let mut m = [0.0; N];
+    for (_, em) in by_episode {
+        for (a, b) in m.iter_mut().zip(em) {
+            *a += b;
+        }
+    }
+    m
 }
 
 /// The TRIAGE loop (DESIGN.md's order of operations) on a scoring backend with a method's gates
@@ -654,11 +647,6 @@ impl<'a> TriageController<'a> {
             moments: vec![],
             errors: vec![],
         }
-    }
-
-    /// The record of a run of one cell (empty before any).
-    pub fn record(&self) -> StepRecord {
-        self.records.first().cloned().unwrap_or_default()
     }
 }
 

@@ -6,22 +6,14 @@
 use crate::evaluate::{Cell, Experiment};
 use crate::method::Method;
 use crate::perturb::{Condition, Family};
-use crate::report::Curve;
+use crate::report::{pct, Curve};
 use std::fmt::Write;
-
-/// The neutral severity of a family (the nominal condition's place on its axis).
-pub fn neutral(f: &Family) -> f32 {
-    match f.name {
-        "mass" | "friction" | "gravity" | "gain" | "ood" | "blur" => 1.0,
-        _ => 0.0,
-    }
-}
 
 /// How far a severity takes a family from nominal: |ln k| for the families that scale a
 /// quantity (neutral 1: friction 0.1 is further than 0.5, gain 0.5 and 2 are as far), k for
 /// the others.
 fn deviation(f: &Family, k: f32) -> f32 {
-    if neutral(f) == 1.0 && f.name != "blur" {
+    if f.multiplies {
         k.ln().abs()
     } else {
         k
@@ -48,8 +40,9 @@ pub fn families(exp: &Experiment) -> Vec<(&'static Family, Vec<(f32, String)>)> 
     out
 }
 
+/// The paper's form's cell of a method, condition and alpha.
 fn cell<'a>(cells: &'a [Cell], m: Method, cond: &str, alpha: f32) -> Option<&'a Cell> {
-    cells.iter().find(|x| x.key.variant == "paper" && x.key.method == m && x.key.condition == cond && (x.key.alpha - alpha).abs() < 1e-6)
+    crate::report::find(cells, "paper", m, cond, alpha)
 }
 
 /// A family's curve for a method: the nominal point (where the experiment has it) and each
@@ -58,7 +51,7 @@ fn curve<'a>(exp: &Experiment, cells: &'a [Cell], f: &Family, pts: &[(f32, Strin
     let alpha = exp.alphas[0];
     let mut out = Vec::new();
     if let Some(c) = cell(cells, m, "nominal", alpha) {
-        out.push((neutral(f), c));
+        out.push((f.neutral, c));
     }
     for (k, name) in pts {
         if let Some(c) = cell(cells, m, name, alpha) {
@@ -113,10 +106,6 @@ pub fn plots(exp: &Experiment, cells: &[Cell]) -> Vec<(String, String)> {
             (format!("severity_{}.svg", f.name), crate::report::curve_plot(&title, f.parameter, &curves))
         })
         .collect()
-}
-
-fn pct(x: f64) -> String {
-    format!("{:.1}", 100.0 * x)
 }
 
 /// The suite's sections of summary.md; empty where the experiment has no perturbation family.

@@ -168,8 +168,7 @@ fn step_gates_recovery_and_dampening(device: Device) {
                 let gates = Gates { recover: r, dampen: d, tau_alea: ta, tau_epis: te, alpha: 0.3 };
                 let held_rows: Vec<RowGates> = held.iter().map(|&h| RowGates::new(&gates, h)).collect();
                 let own_rows: Vec<RowGates> = own.iter().map(|(g, h)| RowGates::new(g, *h)).collect();
-                let plans: [(&[RowGates], Box<dyn Fn(usize) -> (Gates, u8)>); 3] =
-                    [(&[], Box::new(|_| (gates, 0))), (&held_rows, Box::new(|i| (gates, held[i]))), (&own_rows, Box::new(|i| own[i]))];
+                let plans: [Plan<'_>; 3] = [(&[], Box::new(|_| (gates, 0))), (&held_rows, Box::new(|i| (gates, held[i]))), (&own_rows, Box::new(|i| own[i]))];
                 // each row's own gates ignore the method's: once per has_prev
                 let first = r == GateRule::Never && d == GateRule::Never;
                 for (rows, plan) in plans.into_iter().take(if first { 3 } else { 2 }) {
