@@ -6,7 +6,7 @@
 
 use crate::bench::Repeats;
 use crate::error::{Result, TriageError};
-use crate::gpu::{bind, map_for_reading, open_device, pipeline, select_adapter, summary, GpuOptions, ShaderBuild};
+use crate::gpu::{bind, map_for_reading, open_device, pipeline, select_adapter, summary, Faults, GpuOptions, ShaderBuild};
 use serde::Serialize;
 use std::time::Instant;
 
@@ -125,6 +125,7 @@ fn grid(groups: u64) -> (u32, u32) {
 struct Gpu {
     device: wgpu::Device,
     queue: wgpu::Queue,
+    faults: Faults,
     /// Timestamp queries and the buffer they resolve into (None without timestamps).
     stamps: Option<(wgpu::QuerySet, wgpu::Buffer, f64)>,
     /// Where the two timestamps are read back.
@@ -135,7 +136,7 @@ impl Gpu {
     /// Maps `buf` (MAP_READ) and returns its floats.
     fn read(&self, buf: &wgpu::Buffer, bytes: u64) -> Result<Vec<f32>> {
         let slice = buf.slice(0..bytes);
-        map_for_reading(&self.device, &slice, false)?;
+        map_for_reading(&self.device, &self.faults, &slice, false)?;
         let out = {
             let view = slice.get_mapped_range().map_err(|e| TriageError::Gpu(format!("readback: {e}")))?;
             bytemuck::cast_slice::<u8, f32>(&view).to_vec()
@@ -198,7 +199,7 @@ pub fn bench_memory(opts: &GpuOptions, sizes_mib: &[u64], probes: &[Probe], rep:
     }
     let timestamps = adapter.features().contains(wgpu::Features::TIMESTAMP_QUERY);
     let features = if timestamps { wgpu::Features::TIMESTAMP_QUERY } else { wgpu::Features::empty() };
-    let (device, queue) = open_device(&adapter, &info, features)?;
+    let (device, queue, faults) = open_device(&adapter, &info, features)?;
     let buffer = |device: &wgpu::Device, label: &str, size: u64, usage: wgpu::BufferUsages| {
         device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: false })
     };
@@ -208,7 +209,7 @@ pub fn bench_memory(opts: &GpuOptions, sizes_mib: &[u64], probes: &[Probe], rep:
         (set, resolve, queue.get_timestamp_period() as f64)
     });
     let stamp_read = buffer(&device, "stamps read", 16, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST);
-    let gpu = Gpu { device, queue, stamps, stamp_read };
+    let gpu = Gpu { device, queue, faults, stamps, stamp_read };
     let build = ShaderBuild { unchecked: !opts.checked_shaders };
     let pipe = |entry: &str| pipeline(&gpu.device, BANDWIDTH_WGSL, entry, build);
     let (p_write, p_read, p_copy, p_tile) = (pipe("probe_write"), pipe("probe_read"), pipe("probe_copy"), pipe("probe_tile_store"));

@@ -15,6 +15,12 @@ pub enum TriageError {
     NoAdapter(String),
     #[error("GPU error: {0}")]
     Gpu(String),
+    /// The GPU device stopped answering: a driver reset, a GPU removed or hung.
+    #[error(
+        "the GPU device was lost ({0}): rerun with `--backend cpu`, or `--backend auto` (a GPU where one opens, \
+         else the CPU); `evaluate --resume` keeps the cells already finished. `triage adapters` lists the GPUs this machine sees"
+    )]
+    DeviceLost(String),
     #[error("batch of {requested} environments exceeds the backend's capacity of {capacity}; create the backend with a larger capacity")]
     Capacity { requested: usize, capacity: usize },
     #[error("worker error: {0}")]

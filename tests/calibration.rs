@@ -243,6 +243,32 @@ fn bundle_round_trip_and_refusals() {
     assert_eq!(alea, a2);
     assert_eq!(epis, e2);
 
+    // on a machine without a GPU (the Vulkan loader pointed at no driver): `--backend gpu` is
+    // an error that suggests `--backend cpu`, never a panic; `--backend auto` scores on the CPU
+    let no_gpu = |backend: &str, out: &std::path::Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_triage"))
+            .args(["score", "--backend", backend, "--batch", "16", "--bundle"])
+            .arg(&dir)
+            .arg("--input")
+            .arg(&input)
+            .arg("--out")
+            .arg(out)
+            .env("VK_ICD_FILENAMES", dir.join("no-such-driver.json"))
+            .env("VK_DRIVER_FILES", dir.join("no-such-driver.json"))
+            .env_remove("WGPU_BACKEND")
+            .output()
+            .unwrap()
+    };
+    let refused = no_gpu("gpu", &dir.join("never.safetensors"));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && err.contains("no GPU adapter") && err.contains("--backend cpu") && !err.contains("panicked"), "{err}");
+    assert!(!dir.join("never.safetensors").exists());
+    let auto_out = dir.join("auto.safetensors");
+    let auto = no_gpu("auto", &auto_out);
+    let said = String::from_utf8_lossy(&auto.stderr);
+    assert!(auto.status.success() && said.contains("backend auto: using the CPU"), "{said}");
+    assert_eq!(std::fs::read(&auto_out).unwrap(), bytes, "auto on the CPU scores as --backend cpu");
+
     // `triage bench kernels --bundle` times this bundle's models (its active dims and G)
     let json = dir.join("kernels.json");
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_triage"))

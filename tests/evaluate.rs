@@ -448,3 +448,94 @@ fn a_population_of_cells_equals_the_cells_run_one_by_one() {
     assert!(distinct.len() > 40, "{} distinct cells of 84", distinct.len());
     assert!(alone.iter().any(|c| c.dampening_rate > 0.0 && c.dampening_rate < 1.0 && c.recovery_rate > 0.0));
 }
+
+/// The GPU backend whose device is destroyed (what a driver reset or a GPU taken away does)
+/// before its `steps`-th control step.
+struct LosesItsDevice {
+    gpu: triage::gpu::GpuBackend,
+    steps: usize,
+}
+
+impl triage::backend::Instrumented for LosesItsDevice {}
+
+impl triage::ScoringBackend for LosesItsDevice {
+    fn name(&self) -> String {
+        self.gpu.name()
+    }
+    fn spec(&self) -> &triage::model::EngineSpec {
+        self.gpu.spec()
+    }
+    fn capacity(&self) -> usize {
+        self.gpu.capacity()
+    }
+    fn aleatoric(&mut self, obs: &[f32], alea: &mut [f32]) -> triage::Result<()> {
+        self.gpu.aleatoric(obs, alea)
+    }
+    fn epistemic(&mut self, prev_obs: &[f32], prev_act: &[f32], obs: &[f32], epis: &mut [f32], pred: Option<&mut [f32]>) -> triage::Result<()> {
+        self.gpu.epistemic(prev_obs, prev_act, obs, epis, pred)
+    }
+    fn policy(&mut self, obs: &[f32], actions: &mut [f32]) -> triage::Result<()> {
+        self.gpu.policy(obs, actions)
+    }
+    fn step(&mut self, input: &triage::backend::StepInput<'_>, out: &mut triage::backend::StepOutput) -> triage::Result<()> {
+        self.steps = self.steps.saturating_sub(1);
+        if self.steps == 0 {
+            self.gpu.destroy_device();
+        }
+        self.gpu.step(input, out)
+    }
+}
+
+/// A GPU device lost in the middle of an experiment (destroyed through wgpu, on lavapipe in
+/// CI): the run stops with an error that says the device was lost and suggests `--backend cpu`
+/// and `--backend auto` (no panic, no hang); the cell finished before is kept, no partial cell
+/// file is left; `--resume` on the CPU backend finishes the experiment and keeps that cell's
+/// file byte for byte.
+#[test]
+fn a_lost_gpu_device_stops_the_run_with_the_fix_and_keeps_finished_cells() {
+    let (_, b) = bundle();
+    let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
+    let exp: Experiment =
+        toml::from_str("name = 'lost'\nmethods = ['vanilla', 'decomposed']\nconditions = ['sensor']\nepisodes = 8\nenvs = 8\nsteps = 20\nseed = 4\n").unwrap();
+    exp.validate().unwrap();
+    let opts = triage::gpu::GpuOptions { allow_software: true, ..Default::default() };
+    let gpu = match triage::gpu::GpuBackend::new(b.spec(&pol.mlp), 8, &opts) {
+        Ok(g) => g,
+        Err(triage::TriageError::NoAdapter(why)) if std::env::var("TRIAGE_REQUIRE_GPU").as_deref() != Ok("1") => {
+            eprintln!("SKIPPED: no GPU adapter ({why})");
+            return;
+        }
+        Err(e) => panic!("GPU backend: {e}"),
+    };
+    let root = std::env::temp_dir().join(format!("triage-lost-device-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let mut w = triage::worker::Worker::spawn(&triage::worker::WorkerOptions::for_policy(&pol)).unwrap();
+    let run = |bes: &mut Vec<Box<dyn triage::ScoringBackend>>, resume: bool, w: &mut triage::worker::Worker| {
+        let opts = triage::evaluate::RunOptions { results: root.clone(), resume, shard: None, machine: "test".into() };
+        triage::evaluate::run_experiment(&exp, &b.manifest.thresholds, bes, &mut [w], &opts)
+    };
+    // 8 environments: the first cell's 8 episodes, then the second's; the device goes in its 6th step
+    let mut lost: Vec<Box<dyn triage::ScoringBackend>> = vec![Box::new(LosesItsDevice { gpu, steps: exp.steps + 6 })];
+    let t = std::time::Instant::now();
+    let err = run(&mut lost, false, &mut w).expect_err("a lost device must stop the run").to_string();
+    eprintln!("the lost device gave: {err}");
+    assert!(t.elapsed().as_secs() < 120, "the run hung on the lost device");
+    assert!(err.contains("device was lost") && err.contains("--backend cpu") && err.contains("--backend auto"), "{err}");
+    let cdir = triage::evaluate::results_dir(&root, &exp).join("cells");
+    let files = |d: &Path| {
+        let mut v: Vec<String> = std::fs::read_dir(d).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        v.sort();
+        v
+    };
+    let keys = exp.cells();
+    assert_eq!(files(&cdir), vec![keys[0].file_name()], "only the finished cell, and no partial file");
+    let kept = std::fs::read(cdir.join(keys[0].file_name())).unwrap();
+    drop(lost);
+    let mut cpu = vec![triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), 8, &Default::default()).unwrap()];
+    let mut w = triage::worker::Worker::spawn(&triage::worker::WorkerOptions::for_policy(&pol)).unwrap();
+    let done = run(&mut cpu, true, &mut w).unwrap();
+    assert_eq!(done.cells, 2);
+    assert_eq!(std::fs::read(cdir.join(keys[0].file_name())).unwrap(), kept, "the finished cell was rewritten");
+    assert!(cdir.join(keys[1].file_name()).exists());
+    let _ = std::fs::remove_dir_all(&root);
+}

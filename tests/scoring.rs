@@ -451,6 +451,32 @@ fn an_adapter_is_found_when_required() {
     }
 }
 
+/// A lost device (destroyed through wgpu, what a driver reset does): every later call returns
+/// `DeviceLost`, whose message suggests the CPU and auto backends; none panics or hangs.
+#[test]
+fn every_call_after_a_lost_device_is_an_error_naming_the_fix() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("lost_device"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let n = 64;
+    let Some(mut gpu) = common::gpu(spec.clone(), n) else { return };
+    let obs = rows(&mut rng, n, spec.obs_dim, 0.5);
+    let act = rows(&mut rng, n, spec.act_dim, 1.0);
+    let (mut alea, mut epis, mut actions) = (vec![0.0; n], vec![0.0; n], vec![0.0; n * spec.act_dim]);
+    gpu.aleatoric(&obs, &mut alea).unwrap();
+    gpu.destroy_device();
+    let lost = |r: triage::Result<()>, what: &str| match r {
+        Err(TriageError::DeviceLost(why)) => {
+            let text = TriageError::DeviceLost(why).to_string();
+            assert!(text.contains("--backend cpu") && text.contains("--backend auto"), "{what}: {text}");
+        }
+        other => panic!("{what} after the device was lost: {other:?}"),
+    };
+    lost(gpu.aleatoric(&obs, &mut alea), "aleatoric");
+    lost(gpu.epistemic(&obs, &act, &obs, &mut epis, None), "epistemic");
+    lost(gpu.policy(&obs, &mut actions), "policy");
+    lost(gpu.round_trip(), "a round trip");
+}
+
 /// The GPU timestamps of a call: present where the adapter has them, positive, and no longer
 /// than the call's wall time (a wrong tick period or swapped timestamps would show).
 #[test]

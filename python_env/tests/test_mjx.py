@@ -205,6 +205,29 @@ def test_warp_takes_per_environment_mass_and_friction():
 
 
 @pytest.mark.parametrize("name", ["mjx-jax", "mjx-warp"])
+def test_a_heavier_cube_rests_as_on_mujoco(name):
+    """A cube of 1, 3 and 10 times the mass rests on the floor at MuJoCo's height within 2e-5 m
+    after 10 control steps: MJX's model carries the constants mj_setConst derives from each mass
+    (with the nominal ones, the contact is too soft for the heavy cube, which sinks 2.2e-4 m
+    deeper on MuJoCo itself)."""
+    from triage_worker import backends, task
+
+    if name == "mjx-warp":
+        _warp_or_skip()
+    n = 3
+    mass = np.array([1.0, 3.0, 10.0])
+    z = {}
+    for b in ("mujoco", name):
+        ph = backends.make(b)
+        ph.reset(n, 1, mass, np.ones(n), np.zeros(n, dtype=np.uint64))
+        for _ in range(10):
+            ph.step(np.zeros((n, task.ACT_DIM), np.float32))
+        q = ph.qpos if b == "mujoco" else np.asarray(ph.d.qpos, np.float64)
+        z[b] = q[:, task.CUBE_QPOS + 2].copy()
+    assert np.abs(z[name] - z["mujoco"]).max() < 2e-5, z
+
+
+@pytest.mark.parametrize("name", ["mjx-jax", "mjx-warp"])
 def test_gravity_scale_doubles_a_free_falling_cubes_acceleration(name):
     """As on MuJoCo (test_task.py): a cube dropped from rest falls twice as far in one control
     step at gravity x2 (float32 state: within 1e-3 of the ratio)."""

@@ -1,9 +1,11 @@
 """The lift-cube task on the mujoco backend: layout, resets, dynamics shifts, success, episodes."""
 
+import copy
 import io
 import os
 import struct
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -65,6 +67,36 @@ def test_per_environment_mass_and_friction_applied(phys):
     assert np.allclose(phys.model_field("geom_friction")[:, phys.cube_geom, 0], f0 * fric)
     # other bodies untouched
     assert np.allclose(phys.model_field("body_mass")[:, phys.cube_body - 1], phys.model.body_mass[phys.cube_body - 1])
+
+
+def test_mjx_takes_the_constants_mujoco_derives_from_each_environments_masses(phys):
+    """MJX's batched model gets the constants mj_setConst derives from a cube's mass (the
+    contacts' and the free joint's inverse weights, the subtree masses): the worker's
+    derived_constants against what mujoco.batch's set_const gives each simulation, on random
+    masses and servo gains; and every field set_const changes is among them or unread by the
+    step."""
+    rng = np.random.default_rng()
+    n = 7
+    mass = np.round(rng.uniform(0.3, 12.0, n), 1)
+    mass[3] = mass[1]  # a repeated scale takes the same constants
+    phys.reset(n, 1, mass, np.ones(n), gain=rng.uniform(0.5, 2.0, n))
+    got = backends.derived_constants(phys.model, mass, phys.cube_body)
+    for name in backends.DERIVED_FIELDS:
+        want = phys.model_field(name)
+        if want is None:  # set_const left it shared: every simulation has the model's own
+            want = np.broadcast_to(getattr(phys.model, name), (n,) + getattr(phys.model, name).shape)
+        assert got[name].shape == want.shape, name
+        np.testing.assert_allclose(got[name], want, rtol=1e-12, atol=0, err_msg=name)
+    assert not np.allclose(got["body_invweight0"][0], got["body_invweight0"][2]) or mass[0] == mass[2]
+    # which fields mj_setConst writes for a heavier cube, found by comparing the model before and after
+    m = copy.copy(phys.model)
+    m.body_mass[phys.cube_body] *= 10.0
+    m.body_inertia[phys.cube_body] *= 10.0
+    before = {k: np.array(getattr(m, k)) for k in dir(m) if isinstance(getattr(m, k, None), np.ndarray)}
+    mujoco.mj_setConst(m, mujoco.MjData(m))
+    changed = {k for k, v in before.items() if not np.array_equal(v, getattr(m, k))}
+    assert "body_invweight0" in changed
+    assert changed <= set(backends.DERIVED_FIELDS) | {"dof_M0", "light_poscom0"}, changed
 
 
 def test_free_fall_is_mass_independent(phys):

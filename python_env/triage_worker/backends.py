@@ -5,6 +5,7 @@ Both keep the episode's bookkeeping (target command, previous action, highest cu
 `Episode` and assemble observations with `task.assemble_obs`.
 """
 
+import copy
 import os
 import sys
 import time
@@ -113,6 +114,31 @@ def gravity_forces(model, body_mass, gravity):
     f = np.zeros((body_mass.shape[0], model.nbody, 6))
     f[:, :, :3] = (gravity[:, None, None] - 1.0) * body_mass[:, :, None] * np.asarray(model.opt.gravity)[None, None, :]
     return f
+
+
+# The model constants MuJoCo derives from the masses when it compiles a model (mj_setConst) that
+# MJX's step reads: the constraint solver's regularisation scales each contact and joint row by
+# its bodies' and dofs' inverse weights, so a cube of 10x the mass with the nominal weights
+# is held by contacts 10x too soft. mj_setConst also writes dof_M0 and light_poscom0, which the
+# step does not read.
+DERIVED_FIELDS = ("body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0")
+
+
+def derived_constants(model, mass_scale, cube_body):
+    """DERIVED_FIELDS for environments whose cube has `mass_scale` times its mass and inertia,
+    as MuJoCo's mj_setConst computes them (what mujoco.batch's set_const gives each
+    simulation): a dict of arrays with a leading axis of len(mass_scale), one mj_setConst per
+    distinct scale."""
+    scales, which = np.unique(np.asarray(mass_scale, dtype=np.float64), return_inverse=True)
+    per_scale = {name: [] for name in DERIVED_FIELDS}
+    for k in scales:
+        m = copy.copy(model)
+        m.body_mass[cube_body] = model.body_mass[cube_body] * k
+        m.body_inertia[cube_body] = model.body_inertia[cube_body] * k
+        mujoco.mj_setConst(m, mujoco.MjData(m))
+        for name in DERIVED_FIELDS:
+            per_scale[name].append(np.array(getattr(m, name)))
+    return {name: np.stack(v)[which] for name, v in per_scale.items()}
 
 
 # the arm's seven position actuators: their gain (kp) and bias (-kp, -kv) scaled by `gain`
@@ -405,13 +431,14 @@ class MjxBackend:
                 data = jax.eval_shape(self.mjx.make_data, self.mx)
             data_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(data))
             m = self.model
-            fields = 8 * (m.body_mass.size + m.body_inertia.size + m.geom_friction.size + m.actuator_gainprm.size + m.actuator_biasprm.size)
+            fields = 8 * sum(getattr(m, f).size for f in ("body_mass", "body_inertia", "geom_friction", "actuator_gainprm", "actuator_biasprm") + DERIVED_FIELDS)
             self._per_env = 2 * data_bytes + fields + 4 * (task.OBS_DIM + 1)
         return self._per_env
 
     def _axes(self):
         axes = self.jax.tree_util.tree_map(lambda _: None, self.mx)
-        return axes.tree_replace({"body_mass": 0, "body_inertia": 0, "geom_friction": 0, "actuator_gainprm": 0, "actuator_biasprm": 0})
+        batched = ("body_mass", "body_inertia", "geom_friction", "actuator_gainprm", "actuator_biasprm") + DERIVED_FIELDS
+        return axes.tree_replace({name: 0 for name in batched})
 
     def reset(self, n, seed, mass_scale, friction_scale, episodes=None, gravity=None, gain=None, init=None):
         jnp = self.jnp
@@ -441,6 +468,9 @@ class MjxBackend:
             "actuator_gainprm": jnp.asarray(gp),
             "actuator_biasprm": jnp.asarray(bp),
         }
+        # the constants MuJoCo derives from these masses, as its own backend's set_const does
+        for name, v in derived_constants(self.model, mass_scale, self.cube_body).items():
+            self.fields[name] = jnp.asarray(v)
         self.mb = self.mx.tree_replace(self.fields)
         cube, target = task.sample_reset(n, seed, episodes, init)
         qpos = jnp.asarray(task.initial_qpos(self.model.qpos0, cube))

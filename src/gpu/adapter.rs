@@ -3,7 +3,7 @@
 
 use super::GpuOptions;
 use crate::error::{Result, TriageError};
-use std::sync::mpsc;
+use std::sync::{mpsc, Arc, Mutex};
 
 /// What was found: one line per adapter.
 #[derive(Debug, Clone)]
@@ -197,21 +197,83 @@ pub fn select_adapter(opts: &GpuOptions) -> Result<wgpu::Adapter> {
     })
 }
 
-/// Opens a device on `adapter` (described by `info`) with its own limits and `features`.
-pub(crate) fn open_device(adapter: &wgpu::Adapter, info: &AdapterSummary, features: wgpu::Features) -> Result<(wgpu::Device, wgpu::Queue)> {
-    pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+/// What wgpu reports of a device outside any call's result: its loss (a driver reset, a GPU
+/// removed or hung, [`wgpu::Device::destroy`]) and errors no error scope caught. wgpu's own
+/// handler panics on the second; these are kept here instead, and the next readback returns
+/// them. The first fault stays: a device that failed once is not trusted again.
+#[derive(Clone, Default)]
+pub(crate) struct Faults(Arc<Mutex<Option<Fault>>>);
+
+#[derive(Clone)]
+enum Fault {
+    Lost(String),
+    Error(String),
+}
+
+impl Faults {
+    fn record(&self, fault: Fault) {
+        let mut slot = self.0.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        if slot.is_none() {
+            *slot = Some(fault);
+        }
+    }
+
+    /// The first fault recorded, as the error a caller returns; Ok where there is none.
+    pub(crate) fn check(&self) -> Result<()> {
+        match &*self.0.lock().unwrap_or_else(|poisoned| poisoned.into_inner()) {
+            None => Ok(()),
+            Some(Fault::Lost(why)) => Err(TriageError::DeviceLost(why.clone())),
+            Some(Fault::Error(why)) => Err(TriageError::Gpu(format!("{why} (a fault of this program: please report it with the command that gave it)"))),
+        }
+    }
+
+    /// Sends `device`'s loss and uncaptured errors here.
+    fn watch(&self, device: &wgpu::Device, info: &AdapterSummary) {
+        let (lost, name) = (self.clone(), info.name.clone());
+        device.set_device_lost_callback(move |reason, msg| {
+            let why = match msg.trim() {
+                "" => format!("{name}: {reason:?}"),
+                m => format!("{name}: {reason:?}, {m}"),
+            };
+            lost.record(Fault::Lost(why));
+        });
+        let errors = self.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            // an operation on a lost device fails with the loss as its cause: the loss is what to report
+            let text = e.to_string();
+            errors.record(if text.to_ascii_lowercase().contains("lost") { Fault::Lost(text) } else { Fault::Error(text) });
+        }));
+    }
+}
+
+/// Opens a device on `adapter` (described by `info`) with its own limits and `features`, its
+/// loss and uncaptured errors sent to the [`Faults`] returned with it.
+pub(crate) fn open_device(adapter: &wgpu::Adapter, info: &AdapterSummary, features: wgpu::Features) -> Result<(wgpu::Device, wgpu::Queue, Faults)> {
+    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
         label: Some("triage"),
         required_limits: adapter.limits(),
         required_features: features,
         ..Default::default()
     }))
-    .map_err(|e| TriageError::Gpu(format!("could not open a device on {info}: {e}")))
+    .map_err(|e| TriageError::Gpu(format!("could not open a device on {info}: {e}")))?;
+    let faults = Faults::default();
+    faults.watch(&device, info);
+    Ok((device, queue, faults))
 }
 
 /// Maps `slice` of a MAP_READ buffer and waits until it is mapped: blocking, or with `spin`
 /// polling in a busy loop (no sleep and wake-up of this thread between the GPU finishing and
-/// the host reading; costs a busy core).
-pub(crate) fn map_for_reading(device: &wgpu::Device, slice: &wgpu::BufferSlice<'_>, spin: bool) -> Result<()> {
+/// the host reading; costs a busy core). A fault of the device (`faults`), before or during
+/// the wait, is the error returned.
+pub(crate) fn map_for_reading(device: &wgpu::Device, faults: &Faults, slice: &wgpu::BufferSlice<'_>, spin: bool) -> Result<()> {
+    // a lost device never maps: its fault is the answer, not a wait for a callback
+    faults.check()?;
+    let mapped = wait_mapped(device, slice, spin);
+    faults.check()?;
+    mapped
+}
+
+fn wait_mapped(device: &wgpu::Device, slice: &wgpu::BufferSlice<'_>, spin: bool) -> Result<()> {
     let (tx, rx) = mpsc::channel();
     slice.map_async(wgpu::MapMode::Read, move |r| {
         let _ = tx.send(r);

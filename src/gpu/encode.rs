@@ -230,7 +230,7 @@ impl GpuBackend {
         }
         let end = if timer.is_some() { ts_off + stamp_bytes } else { bytes };
         let slice = self.staging.slice(0..end);
-        map_for_reading(&self.device, &slice, self.spin_wait)?;
+        map_for_reading(&self.device, &self.faults, &slice, self.spin_wait)?;
         let t_read = std::time::Instant::now();
         {
             let view = slice.get_mapped_range().map_err(|e| TriageError::Gpu(format!("readback: {e}")))?;

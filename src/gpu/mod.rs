@@ -22,7 +22,7 @@ mod pipelines;
 mod shared;
 
 pub use adapter::{gpu_devices, gpu_devices_from, list_adapters, normalise_pci_bus_id, select_adapter, AdapterSummary, GpuDevice, VENDOR_NVIDIA};
-pub(crate) use adapter::{map_for_reading, open_device, summary};
+pub(crate) use adapter::{map_for_reading, open_device, summary, Faults};
 pub use kernels::{Tiles, AUTO_VEC4_ROWS, HEAD_BCAST_ROWS_FROM_SOFTWARE, MAHAL_ROWS_FROM};
 pub(crate) use pipelines::{bind, pipeline, ShaderBuild};
 pub use shared::SharedTap;
@@ -163,6 +163,8 @@ pub struct GpuBackend {
     adapter: AdapterSummary,
     device: wgpu::Device,
     queue: wgpu::Queue,
+    /// The device's loss and uncaptured errors, returned by the next readback.
+    faults: Faults,
     mahalanobis: wgpu::ComputePipeline,
     mahal_lanes: wgpu::ComputePipeline,
     /// Batches of at least this many rows take `mahalanobis`, smaller ones `mahal_lanes`.
@@ -269,7 +271,7 @@ impl GpuBackend {
             }
             features |= inside;
         }
-        let (device, queue) = open_device(&adapter, &info, features)?;
+        let (device, queue, faults) = open_device(&adapter, &info, features)?;
         let stamps = if opts.profile { MAX_MARKS + 1 } else { 2 };
         let timer = timestamps.then(|| Timer {
             set: device.create_query_set(&wgpu::QuerySetDescriptor { label: Some("pass time"), ty: wgpu::QueryType::Timestamp, count: stamps }),
@@ -515,6 +517,7 @@ impl GpuBackend {
             adapter: info,
             device,
             queue,
+            faults,
             mahalanobis: mahal_pipe,
             mahal_lanes: mahal_lanes_pipe,
             mahal_rows_from,
@@ -580,6 +583,12 @@ impl GpuBackend {
     /// Bytes of weights and of all device buffers (weights included).
     pub fn memory(&self) -> (u64, u64) {
         (self.weight_bytes, self.buffer_bytes)
+    }
+
+    /// Destroys the device, as a driver reset or a GPU taken away would: every later call returns
+    /// [`TriageError::DeviceLost`] (the fault tests).
+    pub fn destroy_device(&self) {
+        self.device.destroy();
     }
 
     /// Fills every intermediate and output buffer with NaN (tests: a value not written shows).

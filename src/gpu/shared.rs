@@ -79,6 +79,7 @@ impl GpuBackend {
         Some(SharedTap {
             device: self.device.clone(),
             queue: self.queue.clone(),
+            faults: self.faults.clone(),
             phys: io.phys.clone(),
             act: io.act.clone(),
             staging,
@@ -95,6 +96,7 @@ impl GpuBackend {
 pub struct SharedTap {
     device: wgpu::Device,
     queue: wgpu::Queue,
+    faults: super::Faults,
     phys: wgpu::Buffer,
     act: wgpu::Buffer,
     staging: wgpu::Buffer,
@@ -122,7 +124,7 @@ impl SharedTap {
         enc.copy_buffer_to_buffer(&self.act, 0, &self.staging, 0, bytes);
         self.queue.submit([enc.finish()]);
         let slice = self.staging.slice(0..bytes);
-        map_for_reading(&self.device, &slice, false)?;
+        map_for_reading(&self.device, &self.faults, &slice, false)?;
         let v = bytemuck::cast_slice(&slice.get_mapped_range().map_err(|e| TriageError::Gpu(format!("readback: {e}")))?).to_vec();
         self.staging.unmap();
         Ok(v)
