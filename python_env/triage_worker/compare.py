@@ -28,6 +28,34 @@ def trajectory(name, n, steps, seed, actions, mass, fric):
     return np.stack(qs), time.perf_counter() - t
 
 
+def saturated_substeps(n, steps, seed, actions):
+    """How many substeps of MuJoCo's run of `trajectory` (the same reset and actions, nominal
+    model) end with an arm actuator at its force limit. There MJX's JAX implementation and
+    MuJoCo integrate differently: MuJoCo's implicitfast drops a clamped actuator's velocity
+    derivative (its force no longer depends on the velocity), JAX's keeps it; Warp's drops it
+    as MuJoCo does."""
+    import mujoco
+
+    phys = backends.make("mujoco")
+    phys.reset(n, seed, np.ones(n), np.ones(n), np.arange(n, dtype=np.uint64))
+    m = phys.model
+    limit = m.actuator_forcerange[: task.N_ARM]
+    count = 0
+    for i in range(n):
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:], d.ctrl[:], d.userdata[:] = phys.qpos[i], phys.qvel[i], phys.ctrl[i], phys.base[i]
+        mujoco.mj_forward(m, d)
+        base = phys.base[i : i + 1].copy()
+        for k in range(steps):
+            ctrl, base = task.action_to_ctrl(np, actions[k, i : i + 1].astype(np.float64), base, phys.action_mode)
+            d.ctrl[:] = ctrl[0]
+            for _ in range(task.SUBSTEPS):
+                mujoco.mj_step(m, d)
+                f = d.actuator_force[: task.N_ARM]
+                count += int(np.any((f <= limit[:, 0] + 1e-9) | (f >= limit[:, 1] - 1e-9)))
+    return count
+
+
 def actions_for(n, steps, seed):
     """A smooth random action sequence (a moving arm), the gripper closing half way through."""
     rng = np.random.default_rng(seed)
