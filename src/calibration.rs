@@ -415,7 +415,7 @@ pub fn calibrate(
     out: &Path,
 ) -> Result<Bundle> {
     let (od, ad) = (physics.info().obs_dim, physics.info().act_dim);
-    std::fs::create_dir_all(out).map_err(|e| TriageError::Io { path: out.display().to_string(), source: e })?;
+    std::fs::create_dir_all(out).map_err(|e| TriageError::Io { path: out.display().to_string(), reason: e })?;
     let mut seconds = BTreeMap::new();
     let clock = std::time::Instant::now();
 
@@ -466,7 +466,7 @@ pub fn calibrate(
     sigma.extend(std::iter::repeat_n(0.0, ad));
     let dx = active.len() + ad;
     let tmp = out.join("tmp");
-    std::fs::create_dir_all(&tmp).map_err(|e| TriageError::Io { path: tmp.display().to_string(), source: e })?;
+    std::fs::create_dir_all(&tmp).map_err(|e| TriageError::Io { path: tmp.display().to_string(), reason: e })?;
     let (xt, yt) = ensemble_xy(&train, &active, od, ad);
     let (xv, yv) = ensemble_xy(&val, &active, od, ad);
     epistemic::write_split(&tmp.join("train.safetensors"), xt, yt, sigma.clone(), dx, active.len())?;
@@ -601,7 +601,7 @@ pub fn calibrate(
     manifest.decisions = decision_record(&written).into_iter().filter_map(|(f, h)| h.map(|h| (f, h))).collect();
     let mp = out.join("manifest.json");
     std::fs::write(&mp, serde_json::to_string_pretty(&manifest).expect("serialisable"))
-        .map_err(|e| TriageError::Io { path: mp.display().to_string(), source: e })?;
+        .map_err(|e| TriageError::Io { path: mp.display().to_string(), reason: e })?;
     Ok(Bundle { manifest, obs_model, ensemble })
 }
 

@@ -25,12 +25,10 @@ pub enum TriageError {
     Capacity { requested: usize, capacity: usize },
     #[error("worker error: {0}")]
     Worker(String),
-    #[error("I/O error on {path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
+    /// The OS's reason is in the message, and not also the error's `source`: a chain printed in
+    /// full (`{:#}`) would give it twice.
+    #[error("I/O error on {path}: {reason}")]
+    Io { path: String, reason: std::io::Error },
     /// An error with what was being done when it happened (the inner error's message follows).
     #[error("{what}: {inner}")]
     During { what: String, inner: Box<TriageError> },

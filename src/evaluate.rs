@@ -176,7 +176,7 @@ pub fn check_name(name: &str) -> Result<()> {
 
 /// Reads a TOML experiment file and checks it with `validate`; errors name the file.
 pub fn load_toml<T: serde::de::DeserializeOwned>(path: &Path, validate: impl FnOnce(&T) -> Result<()>) -> Result<T> {
-    let text = std::fs::read_to_string(path).map_err(|e| TriageError::Io { path: path.display().to_string(), source: e })?;
+    let text = std::fs::read_to_string(path).map_err(|e| TriageError::Io { path: path.display().to_string(), reason: e })?;
     let e: T = toml::from_str(&text).map_err(|e| TriageError::Config(format!("{}: {e}", path.display())))?;
     validate(&e).map_err(|err| TriageError::Config(format!("{}: {err}", path.display())))?;
     Ok(e)
@@ -549,14 +549,14 @@ pub struct ResultsLock {
 impl ResultsLock {
     /// Takes `dir`'s lock, or refuses where another live run holds it.
     pub fn acquire(dir: &Path) -> Result<ResultsLock> {
-        std::fs::create_dir_all(dir).map_err(|e| TriageError::Io { path: dir.display().to_string(), source: e })?;
+        std::fs::create_dir_all(dir).map_err(|e| TriageError::Io { path: dir.display().to_string(), reason: e })?;
         let path = dir.join(".lock");
         let me = format!("pid {} host {}\n", std::process::id(), host_name());
         for _ in 0..2 {
             match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
                 Ok(mut f) => {
                     use std::io::Write;
-                    f.write_all(me.as_bytes()).map_err(|e| TriageError::Io { path: path.display().to_string(), source: e })?;
+                    f.write_all(me.as_bytes()).map_err(|e| TriageError::Io { path: path.display().to_string(), reason: e })?;
                     return Ok(ResultsLock { path });
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
@@ -578,7 +578,7 @@ impl ResultsLock {
                     eprintln!("evaluate: removing the lock file {} of a run that is gone ({})", path.display(), holder.trim());
                     let _ = std::fs::remove_file(&path);
                 }
-                Err(e) => return Err(TriageError::Io { path: path.display().to_string(), source: e }),
+                Err(e) => return Err(TriageError::Io { path: path.display().to_string(), reason: e }),
             }
         }
         Err(TriageError::Config(format!("could not take the lock file {}; remove it if no run is writing {}", path.display(), dir.display())))
@@ -635,7 +635,7 @@ pub fn run_experiment(
     let dir = results_dir(&opts.results, exp);
     let _lock = ResultsLock::acquire(&dir)?;
     let cdir = dir.join("cells");
-    std::fs::create_dir_all(&cdir).map_err(|e| TriageError::Io { path: cdir.display().to_string(), source: e })?;
+    std::fs::create_dir_all(&cdir).map_err(|e| TriageError::Io { path: cdir.display().to_string(), reason: e })?;
     let all = cells_to_run(exp, &opts.results, false, opts.shard).len();
     let keys = cells_to_run(exp, &opts.results, opts.resume, opts.shard);
     if keys.len() < all {
@@ -720,8 +720,8 @@ pub fn run_experiment(
 /// Writes `value` as JSON to `path` atomically (temp file, then rename).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(|e| TriageError::Io { path: tmp.display().to_string(), source: e })?;
-    std::fs::rename(&tmp, path).map_err(|e| TriageError::Io { path: path.display().to_string(), source: e })
+    std::fs::write(&tmp, bytes).map_err(|e| TriageError::Io { path: tmp.display().to_string(), reason: e })?;
+    std::fs::rename(&tmp, path).map_err(|e| TriageError::Io { path: path.display().to_string(), reason: e })
 }
 
 /// The output folder of an experiment.
@@ -744,7 +744,7 @@ pub fn load_cells(dir: &Path, exp: &Experiment) -> Vec<Cell> {
 pub fn merge_shards(exp: &Experiment, roots: &[PathBuf], out: &Path) -> Result<Vec<Cell>> {
     let _lock = ResultsLock::acquire(&results_dir(out, exp))?;
     let odir = results_dir(out, exp).join("cells");
-    std::fs::create_dir_all(&odir).map_err(|e| TriageError::Io { path: odir.display().to_string(), source: e })?;
+    std::fs::create_dir_all(&odir).map_err(|e| TriageError::Io { path: odir.display().to_string(), reason: e })?;
     let mut cells = Vec::new();
     let mut missing = Vec::new();
     for k in exp.cells() {

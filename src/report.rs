@@ -459,7 +459,7 @@ fn write(path: &Path, text: &str) -> Result<()> {
 
 /// Writes summary.md, cells.csv, metrics.json and the plots into `dir`.
 pub fn write_all(dir: &Path, exp: &Experiment, cells: &[Cell], machine: &str) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|e| TriageError::Io { path: dir.display().to_string(), source: e })?;
+    std::fs::create_dir_all(dir).map_err(|e| TriageError::Io { path: dir.display().to_string(), reason: e })?;
     write(&dir.join("summary.md"), &summary(exp, cells, machine))?;
     write(&dir.join("cells.csv"), &csv(cells))?;
     let per_condition: serde_json::Map<String, serde_json::Value> =

@@ -217,7 +217,7 @@ pub fn csv(rows: &[Measured]) -> String {
 
 /// Writes robustness.json, robustness.csv, summary.md and one SVG per axis into `dir`.
 pub fn write_all(dir: &Path, exp: &RobustnessExperiment, rows: &[Measured], machine: &str, command: &str) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|e| TriageError::Io { path: dir.display().to_string(), source: e })?;
+    std::fs::create_dir_all(dir).map_err(|e| TriageError::Io { path: dir.display().to_string(), reason: e })?;
     let write = |name: &str, text: &str| crate::evaluate::write_atomic(&dir.join(name), text.as_bytes());
     let json = serde_json::json!({ "experiment": exp, "machine": machine, "date": crate::report::utc_date(), "command": command, "points": rows });
     write("robustness.json", &serde_json::to_string_pretty(&json).expect("serialisable"))?;

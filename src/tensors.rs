@@ -7,7 +7,7 @@ use std::path::Path;
 
 /// The bytes of a file, with the path in the error.
 pub fn read_bytes(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|e| TriageError::Io { path: path.display().to_string(), source: e })
+    std::fs::read(path).map_err(|e| TriageError::Io { path: path.display().to_string(), reason: e })
 }
 
 /// An f32 tensor's values and shape from a parsed file.

@@ -139,7 +139,7 @@ pub fn resolve_python(explicit: Option<&Path>) -> Result<PathBuf> {
     }
     let setup = dir.join("setup.sh");
     eprintln!("worker: no Python environment at {}; creating it with {} (first use, a few minutes)", venv.display(), setup.display());
-    let status = Command::new("bash").arg(&setup).status().map_err(|e| TriageError::Io { path: setup.display().to_string(), source: e })?;
+    let status = Command::new("bash").arg(&setup).status().map_err(|e| TriageError::Io { path: setup.display().to_string(), reason: e })?;
     if !status.success() || !venv.exists() {
         return Err(TriageError::Worker(format!(
             "creating the Python environment failed ({status}); run `bash {}` by hand, or point --python / TRIAGE_PYTHON at an interpreter with mujoco installed",

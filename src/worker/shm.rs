@@ -25,7 +25,7 @@ impl SharedFile {
             .write(true)
             .create_new(true)
             .open(&path)
-            .map_err(|source| TriageError::Io { path: path.display().to_string(), source })?;
+            .map_err(|reason| TriageError::Io { path: path.display().to_string(), reason })?;
         Ok(SharedFile { path, file, map: None })
     }
 
@@ -34,7 +34,7 @@ impl SharedFile {
         if self.map.as_ref().is_some_and(|m| m.len() >= bytes) {
             return Ok(());
         }
-        let io = |source| TriageError::Io { path: self.path.display().to_string(), source };
+        let io = |reason| TriageError::Io { path: self.path.display().to_string(), reason };
         self.map = None;
         self.file.set_len(bytes as u64).map_err(io)?;
         // SAFETY: the file is this process's own (created above, removed on drop); the worker
