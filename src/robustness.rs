@@ -100,7 +100,9 @@ impl RobustnessExperiment {
                 self.episodes, self.envs, self.steps
             )));
         }
-        let checks: [(&str, &[f32], fn(f32) -> bool, &str); 4] = [
+        // (key, values, the test each must pass, what it must be)
+        type Check<'a> = (&'a str, &'a [f32], fn(f32) -> bool, &'a str);
+        let checks: [Check<'_>; 4] = [
             ("sensor", &self.sensor, |k| k.is_finite() && k >= 0.0, "finite and at least 0"),
             ("alpha", &self.alpha, |a| (0.0..1.0).contains(&a), "in [0, 1)"),
             ("mass", &self.mass, |k| k.is_finite() && k > 0.0, "finite and above 0"),
@@ -282,7 +284,8 @@ path = "a.safetensors"
 
     #[test]
     fn bad_values_name_their_key() {
-        let cases: [(fn(&mut RobustnessExperiment), &str); 5] = [
+        type Case = (fn(&mut RobustnessExperiment), &'static str);
+        let cases: [Case; 5] = [
             (|e| e.alpha = vec![1.0], "alpha = 1"),
             (|e| e.mass = vec![0.0], "mass = 0"),
             (|e| e.sensor = vec![-1.0], "sensor = -1"),
