@@ -147,14 +147,14 @@ def _warp_or_skip():
         pytest.skip("MJX's Warp implementation needs warp-lang and a CUDA GPU")
 
 
-def _short_horizon(backends_, scale):
-    """Each backend's positions under moving-arm actions (`scale` times the comparison's random
-    walk; the gripper open, the cube not yet touched) from the same 32 resets over 10 control
-    steps; and the count of MuJoCo's substeps with an arm actuator at its force limit."""
+def _short_horizon(backends_):
+    """Each backend's positions under moving-arm actions (the comparison's random walk; the
+    gripper open, the cube not yet touched) from the same 32 resets over 10 control steps; and
+    the count of MuJoCo's substeps with an arm actuator at its force limit."""
     from triage_worker import compare
 
     n, steps = 32, 10
-    actions = (compare.actions_for(n, steps, 4) * scale).astype(np.float32)
+    actions = compare.actions_for(n, steps, 4)
     actions[:, :, 7] = 1.0
     ones = np.ones(n)
     runs = {b: compare.trajectory(b, n, steps, 4, actions, ones, ones)[0] for b in backends_}
@@ -172,38 +172,19 @@ def _far_apart(runs, pairs):
     return {k: (d["max_abs_arm_joint_rad"], d["max_abs_cube_pos_m"]) for k, d in diffs.items() if d["max_abs_arm_joint_rad"] >= 1e-3 or d["max_abs_cube_pos_m"] >= 1e-4}
 
 
-def test_warp_and_mujoco_agree_over_a_short_horizon_with_the_wrist_at_its_force_limit():
-    """MJX's Warp implementation and MuJoCo's C engine, under actions that drive a wrist
-    actuator to its force limit: within the tolerances of `_far_apart`."""
-    _warp_or_skip()
-    runs, saturated = _short_horizon(("mujoco", "mjx-warp"), 1.0)
-    assert np.abs(runs["mujoco"][-1] - runs["mujoco"][0]).max() > 1e-2, "the arm moved"
-    assert saturated > 0, "these actions are meant to reach a force limit"
-    far = _far_apart(runs, [("mujoco", "mjx-warp")])
-    assert not far, far
-
-
-def test_jax_warp_and_mujoco_agree_over_a_short_horizon_inside_the_force_limits():
-    """MJX's two implementations and MuJoCo under smaller actions, which leave every arm
-    actuator inside its force range (checked): within the tolerances of `_far_apart`."""
+def test_jax_warp_and_mujoco_agree_over_a_short_horizon_with_the_wrist_at_its_force_limit():
+    """MJX's two implementations and MuJoCo's C engine under actions that drive a wrist actuator
+    to its force limit (checked), within the tolerances of `_far_apart`. MJX's JAX
+    implementation meets them with the worker's correction of its implicit step
+    (`backends.drop_clamped_actuators_from_jax_implicit`): without it, it parts from MuJoCo by
+    3.6e-3 rad within four control steps of the first clamped substep."""
     from triage_worker import backends
 
     names = ("mujoco", "mjx-jax") + (("mjx-warp",) if backends.warp_available() else ())
-    runs, saturated = _short_horizon(names, 0.5)
+    runs, saturated = _short_horizon(names)
     assert np.abs(runs["mujoco"][-1] - runs["mujoco"][0]).max() > 1e-2, "the arm moved"
-    assert saturated == 0, f"{saturated} substeps at a force limit"
-    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
-    far = _far_apart(runs, pairs)
-    assert not far, far
-
-
-@pytest.mark.xfail(reason="MJX's JAX implementation keeps a force-clamped actuator's velocity derivative in implicitfast, MuJoCo drops it: measured 3.6e-3 rad apart 4 control steps after a wrist actuator reaches its limit (float64)", strict=False)
-def test_jax_and_mujoco_agree_with_the_wrist_at_its_force_limit():
-    """The case MJX's JAX implementation integrates differently from MuJoCo (see the mark):
-    kept so that a release that fixes it shows as XPASS."""
-    runs, saturated = _short_horizon(("mujoco", "mjx-jax"), 1.0)
-    assert saturated > 0
-    far = _far_apart(runs, [("mujoco", "mjx-jax")])
+    assert saturated > 0, "these actions are meant to reach a force limit"
+    far = _far_apart(runs, [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]])
     assert not far, far
 
 

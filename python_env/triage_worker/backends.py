@@ -313,6 +313,37 @@ def use_compilation_caches(jax):
         pass
 
 
+def drop_clamped_actuators_from_jax_implicit():
+    """Makes MJX's JAX implementation integrate a force-clamped actuator as MuJoCo does. MuJoCo's
+    implicitfast leaves an actuator whose force sits at its forcerange bound out of the velocity
+    derivative (its force no longer depends on the velocity), and so does MuJoCo Warp; MJX's JAX
+    implementation (mujoco-mjx 3.17.0) keeps it, and from the first clamped substep its
+    trajectories leave MuJoCo's (3.6e-3 rad within four control steps, float64). This wraps
+    MJX's derivative to take those actuators' terms out again; applied once per process."""
+    from mujoco.mjx._src import derivative
+    from mujoco.mjx._src.types import BiasType, DisableBit, DynType, GainType
+
+    original = derivative.deriv_smooth_vel
+    if getattr(original, "drops_clamped_actuators", False):
+        return
+    import jax.numpy as jp
+
+    def deriv_smooth_vel(m, d):
+        qderiv = original(m, d)
+        if qderiv is None or m.opt.disableflags & DisableBit.ACTUATION or not np.any(m.actuator_forcelimited):
+            return qderiv
+        # the velocity gain each actuator added (affine bias and gain terms), kept only where clamped
+        ctrl = d.ctrl.at[m.actuator_dyntype != DynType.NONE].set(d.act)
+        vel = m.actuator_biasprm[:, 2] * (m.actuator_biastype == BiasType.AFFINE) + m.actuator_gainprm[:, 2] * (m.actuator_gaintype == GainType.AFFINE) * ctrl
+        lo, hi = m.actuator_forcerange[:, 0], m.actuator_forcerange[:, 1]
+        clamped = m.actuator_forcelimited & ((d.actuator_force <= lo) | (d.actuator_force >= hi))
+        moment = d._impl.actuator_moment
+        return qderiv - moment.T @ (moment * jp.where(clamped, vel, 0.0)[:, None])
+
+    deriv_smooth_vel.drops_clamped_actuators = True
+    derivative.deriv_smooth_vel = deriv_smooth_vel
+
+
 class MjxBackend:
     """MJX: one jit-compiled, vmapped control step (a loop of 4 substeps) with per-environment masses
     and frictions as batched model fields, on JAX's implementation or on Warp's (`impl`:
@@ -329,6 +360,8 @@ class MjxBackend:
             impl = "warp" if warp_available() else "jax"
         if impl not in ("jax", "warp"):
             raise ValueError(f"unknown MJX implementation '{impl}': use jax or warp")
+        if impl == "jax":
+            drop_clamped_actuators_from_jax_implicit()
         self.impl = impl
         self.name = f"mjx-{impl}"
         self.jax, self.jnp, self.mjx = jax, jnp, mjx

@@ -30,10 +30,8 @@ def trajectory(name, n, steps, seed, actions, mass, fric):
 
 def saturated_substeps(n, steps, seed, actions):
     """How many substeps of MuJoCo's run of `trajectory` (the same reset and actions, nominal
-    model) end with an arm actuator at its force limit. There MJX's JAX implementation and
-    MuJoCo integrate differently: MuJoCo's implicitfast drops a clamped actuator's velocity
-    derivative (its force no longer depends on the velocity), JAX's keeps it; Warp's drops it
-    as MuJoCo does."""
+    model) end with an arm actuator at its force limit: where MJX's JAX implementation, left to
+    itself, integrates differently from MuJoCo (backends.drop_clamped_actuators_from_jax_implicit)."""
     import mujoco
 
     phys = backends.make("mujoco")
