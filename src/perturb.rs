@@ -390,8 +390,9 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(rand::random());
         for _ in 0..20 {
             let k: f32 = (rng.gen_range(0.0f32..3.0) * 100.0).round() / 100.0;
-            type Group = (&'static str, fn(usize) -> bool);
-            let groups: [Group; 4] = [
+            // a family's prefix and which observation entries it perturbs
+            type Members = (&'static str, fn(usize) -> bool);
+            let groups: [Members; 4] = [
                 ("sensor", |_| true),
                 ("sensor-arm", |j| j < 7 || (9..16).contains(&j)),
                 ("sensor-fingers", |j| (7..9).contains(&j) || (16..18).contains(&j)),

@@ -1,6 +1,8 @@
 //! End to end through the real worker: a small calibration, cells of a few methods, identical
 //! reruns, and `--resume` after an interrupted run.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use triage::calibration::{calibrate, load_bundle, Bundle, CalibrationConfig};
@@ -498,15 +500,7 @@ fn a_lost_gpu_device_stops_the_run_with_the_fix_and_keeps_finished_cells() {
     let exp: Experiment =
         toml::from_str("name = 'lost'\nmethods = ['vanilla', 'decomposed']\nconditions = ['sensor']\nepisodes = 8\nenvs = 8\nsteps = 20\nseed = 4\n").unwrap();
     exp.validate().unwrap();
-    let opts = triage::gpu::GpuOptions { allow_software: true, ..Default::default() };
-    let gpu = match triage::gpu::GpuBackend::new(b.spec(&pol.mlp), 8, &opts) {
-        Ok(g) => g,
-        Err(triage::TriageError::NoAdapter(why)) if std::env::var("TRIAGE_REQUIRE_GPU").as_deref() != Ok("1") => {
-            eprintln!("SKIPPED: no GPU adapter ({why})");
-            return;
-        }
-        Err(e) => panic!("GPU backend: {e}"),
-    };
+    let Some(gpu) = common::gpu(b.spec(&pol.mlp), 8) else { return };
     let root = std::env::temp_dir().join(format!("triage-lost-device-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let mut w = triage::worker::Worker::spawn(&triage::worker::WorkerOptions::for_policy(&pol)).unwrap();

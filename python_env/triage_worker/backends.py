@@ -122,6 +122,9 @@ def gravity_forces(model, body_mass, gravity):
 # is held by contacts 10x too soft. mj_setConst also writes dof_M0 and light_poscom0, which the
 # step does not read.
 DERIVED_FIELDS = ("body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0")
+# every model field MJX's batched model takes per environment: the condition's own, then the
+# constants derived from them
+BATCHED_FIELDS = ("body_mass", "body_inertia", "geom_friction", "actuator_gainprm", "actuator_biasprm") + DERIVED_FIELDS
 
 
 def derived_constants(model, mass_scale, cube_body):
@@ -464,14 +467,13 @@ class MjxBackend:
                 data = jax.eval_shape(self.mjx.make_data, self.mx)
             data_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(data))
             m = self.model
-            fields = 8 * sum(getattr(m, f).size for f in ("body_mass", "body_inertia", "geom_friction", "actuator_gainprm", "actuator_biasprm") + DERIVED_FIELDS)
+            fields = 8 * sum(getattr(m, f).size for f in BATCHED_FIELDS)
             self._per_env = 2 * data_bytes + fields + 4 * (task.OBS_DIM + 1)
         return self._per_env
 
     def _axes(self):
         axes = self.jax.tree_util.tree_map(lambda _: None, self.mx)
-        batched = ("body_mass", "body_inertia", "geom_friction", "actuator_gainprm", "actuator_biasprm") + DERIVED_FIELDS
-        return axes.tree_replace({name: 0 for name in batched})
+        return axes.tree_replace({name: 0 for name in BATCHED_FIELDS})
 
     def reset(self, n, seed, mass_scale, friction_scale, episodes=None, gravity=None, gain=None, init=None):
         jnp = self.jnp
