@@ -1,5 +1,6 @@
 // The device transport's two ends of a step, on the buffers shared with the physics worker.
-//   sense: o_raw = o + n_raw and (where the recovery gate can fire) o_rec = o + n_rec, from
+//   sense: o_raw = o + n_raw and (where the host gave recovery's offsets: a recovery gate,
+//          global or of any row, can fire) o_rec = o + n_rec, from
 //          the worker's rows [o (obs_dim), cube height] and the host's sensor offsets (raw's
 //          n x obs_dim, then recovery's), so that the observation never reaches the host
 //   emit:  the applied actions a' of the step's packed record, into the worker's action buffer
@@ -20,7 +21,7 @@ fn sense(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups)
   for (var e = gid.x; e < total; e += nwg.x * 64u) {
     let o = phys[(e / m.obs_dim) * (m.obs_dim + 1u) + e % m.obs_dim];
     obs_raw[e] = o + noise[e];
-    if (m.recover_rule != 0u) {
+    if (m.has_rec != 0u) {
       obs_rec[e] = o + noise[total + e];
     }
   }

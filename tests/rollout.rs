@@ -95,6 +95,34 @@ impl Physics for Toy {
     }
 }
 
+/// The middle of `v`'s values (thresholds there make each gate fire on about half the steps).
+fn median(v: &[f32]) -> f32 {
+    let mut s = v.to_vec();
+    s.sort_by(f32::total_cmp);
+    s[s.len() / 2]
+}
+
+/// Cells of two conditions, each with every method at two alphas, one of them with gate
+/// hysteresis: a population whose environments carry different gates.
+fn mixed_cells(ta: f32, te: f32) -> Vec<triage::rollout::PopCell> {
+    use triage::method::{Hysteresis, Method};
+    let hyst = Some(Hysteresis::new(3, 2, 1).unwrap());
+    let mut cells = vec![];
+    for c in ["sensor-cube2", "compound"] {
+        for m in Method::ALL {
+            for (alpha, h) in [(0.3, None), (0.5, hyst)] {
+                cells.push(triage::rollout::PopCell {
+                    condition: Condition::parse(c).unwrap(),
+                    episodes: 5,
+                    gates: Some((m.gates(ta, te, alpha), h)),
+                    trajectories: 1,
+                });
+            }
+        }
+    }
+    cells
+}
+
 #[test]
 fn device_path_loop_gives_the_host_paths_decisions_and_records() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("device_path_loop"));
@@ -109,11 +137,6 @@ fn device_path_loop_gives_the_host_paths_decisions_and_records() {
     // thresholds inside the scores' range, so that both gates fire and not everywhere
     let mut probe = TriageController::new(&mut host_be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
     let probed = run_episodes(&mut Toy::new(None), &mut probe, &cond, n, n, 3, seed, |_, _| {}).unwrap().record.unwrap();
-    let median = |v: &[f32]| {
-        let mut s = v.to_vec();
-        s.sort_by(f32::total_cmp);
-        s[s.len() / 2]
-    };
     let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: median(&probed.alea), tau_epis: median(&probed.epis), alpha: 0.3 };
     drop(probe);
     let run = |be: &mut dyn triage::ScoringBackend, tap: Option<SharedTap>| {
@@ -225,7 +248,6 @@ fn methods_of_a_condition_see_the_same_initial_states_and_noise() {
 /// the toy physics.
 #[test]
 fn a_population_makes_each_cells_decisions() {
-    use triage::method::{Hysteresis, Method};
     use triage::rollout::{run_population, PopCell};
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("population_decisions"));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
@@ -235,21 +257,8 @@ fn a_population_makes_each_cells_decisions() {
     let cond = Condition::parse("compound").unwrap();
     let mut probe = TriageController::new(&mut probe_be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
     let probed = run_episodes(&mut Toy::new(None), &mut probe, &cond, 64, 64, 3, seed, |_, _| {}).unwrap().record.unwrap();
-    let median = |v: &[f32]| {
-        let mut s = v.to_vec();
-        s.sort_by(f32::total_cmp);
-        s[s.len() / 2]
-    };
     let (ta, te) = (median(&probed.alea), median(&probed.epis));
-    let hyst = Some(Hysteresis::new(3, 2, 1).unwrap());
-    let mut cells = vec![];
-    for c in ["sensor-cube2", "compound"] {
-        for m in Method::ALL {
-            for (alpha, h) in [(0.3, None), (0.5, hyst)] {
-                cells.push(PopCell { condition: Condition::parse(c).unwrap(), episodes: 5, gates: Some((m.gates(ta, te, alpha), h)), trajectories: 1 });
-            }
-        }
-    }
+    let cells = mixed_cells(ta, te);
     let run = |be: &mut dyn triage::ScoringBackend, cells: &[PopCell], envs: usize| {
         let mut ctl = TriageController::new(be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
         let mut out = vec![None; cells.len()];
@@ -293,4 +302,63 @@ fn a_population_makes_each_cells_decisions() {
         let fired = together.iter().filter(|o| o.record.as_ref().unwrap().dampened > 0).count();
         assert!(fired > 5 && fired < together.len(), "{device:?}: dampening fired in {fired} of {} cells", together.len());
     }
+}
+
+/// A population of cells with their own gates (every method, with and without hysteresis) on
+/// the device transport's path makes the decisions and records of the same population on the
+/// host's path, to the bit, with the sensor offsets staged ahead.
+#[test]
+fn device_path_population_gives_the_host_paths_decisions() {
+    use triage::rollout::run_population;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("device_path_population"));
+    let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
+    let seed: u64 = rng.gen();
+    let n = 40;
+    let Some(mut host_be) = common::gpu(spec.clone(), n) else { return };
+    let Some(mut dev_be) = common::gpu(spec.clone(), n) else { return };
+    dev_be.share_locally().unwrap();
+    let tap = dev_be.shared_tap().expect("made");
+    let cond = Condition::parse("compound").unwrap();
+    let mut probe = TriageController::new(&mut host_be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
+    let probed = run_episodes(&mut Toy::new(None), &mut probe, &cond, n, n, 3, seed, |_, _| {}).unwrap().record.unwrap();
+    drop(probe);
+    let (ta, te) = (median(&probed.alea), median(&probed.epis));
+    let cells = mixed_cells(ta, te);
+    let run = |be: &mut dyn triage::ScoringBackend, tap: Option<SharedTap>| {
+        let mut ctl = TriageController::new(be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
+        ctl.draw_ahead = Some(true);
+        let mut out = vec![None; cells.len()];
+        run_population(
+            &mut [&mut Toy::new(tap)],
+            &mut [&mut ctl],
+            &cells,
+            n,
+            6,
+            seed,
+            |c, o| {
+                out[c] = Some(o);
+                Ok(())
+            },
+            |_, _| {},
+        )
+        .unwrap();
+        out.into_iter().map(|o| o.unwrap()).collect::<Vec<_>>()
+    };
+    let host = run(&mut host_be, None);
+    let dev = run(&mut dev_be, Some(tap));
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (k, (h, d)) in host.iter().zip(&dev).enumerate() {
+        let (hr, dr) = (h.record.as_ref().unwrap(), d.record.as_ref().unwrap());
+        assert_eq!(h.per_episode, d.per_episode, "cell {k}: successes");
+        assert_eq!(
+            (hr.steps, hr.recovered, hr.dampened, hr.alea_fired, hr.epis_fired),
+            (dr.steps, dr.recovered, dr.dampened, dr.alea_fired, dr.epis_fired),
+            "cell {k}: decisions"
+        );
+        assert_eq!(bits(&hr.alea), bits(&dr.alea), "cell {k}: alea");
+        assert_eq!(bits(&hr.epis), bits(&dr.epis), "cell {k}: epis");
+        assert_eq!(h.heights, d.heights, "cell {k}: heights");
+    }
+    let fired = host.iter().filter(|o| o.record.as_ref().unwrap().dampened > 0).count();
+    assert!(fired > 5 && fired < host.len(), "dampening fired in {fired} of {} cells", host.len());
 }

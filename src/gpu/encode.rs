@@ -42,11 +42,14 @@ impl GpuBackend {
         self.last_n = n;
     }
 
-    pub(super) fn write_misc(&self, n: usize, has_prev: bool, gates: Option<&crate::method::Gates>, has_rows: bool) {
+    /// The step's parameter block; `has_rec`: the shared step's recovered sensor offsets were
+    /// given (its `sense` kernel then writes o_rec, whichever gates, global or per row, use it).
+    pub(super) fn write_misc(&self, n: usize, has_prev: bool, gates: Option<&crate::method::Gates>, has_rows: bool, has_rec: bool) {
         let mut m = self.misc_template;
         m.n = n as u32;
         m.has_prev = has_prev as u32;
         m.has_rows = has_rows as u32;
+        m.has_rec = has_rec as u32;
         if let Some(g) = gates {
             m.recover_rule = g.recover.code();
             m.dampen_rule = g.dampen.code();
@@ -84,7 +87,7 @@ impl GpuBackend {
     /// longer holds the last step's).
     pub(super) fn stage_epistemic(&mut self, prev_obs: &[f32], prev_act: &[f32], obs: &[f32], n: usize) {
         self.set_batch(n);
-        self.write_misc(n, true, None, false);
+        self.write_misc(n, true, None, false, false);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
         self.carried = None;
         self.pack_ens_in(prev_obs, prev_act, n);

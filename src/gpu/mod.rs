@@ -655,7 +655,7 @@ impl ScoringBackend for GpuBackend {
 
     fn aleatoric(&mut self, obs: &[f32], alea: &mut [f32]) -> Result<()> {
         let n = check_aleatoric(&self.spec, obs, alea, self.capacity)?;
-        self.write_misc(n, false, None, false);
+        self.write_misc(n, false, None, false, false);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(obs));
         self.run_and_read(|p| self.encode_mahalanobis(p, n), &self.alea, alea)
     }
@@ -700,7 +700,7 @@ impl ScoringBackend for GpuBackend {
         let t_upload = std::time::Instant::now();
         self.set_batch(n);
         let has_rows = self.upload_rows(input.rows, n)?;
-        self.write_misc(n, input.has_prev, Some(&input.gates), has_rows);
+        self.write_misc(n, input.has_prev, Some(&input.gates), has_rows, false);
         self.queue.write_buffer(&self.obs_raw, 0, bytemuck::cast_slice(input.obs_raw));
         if crate::backend::may_recover(&input.gates, input.rows) {
             // read only where the recovery gate fires
@@ -746,10 +746,10 @@ impl ScoringBackend for GpuBackend {
             Some(_) => {}
             None => return Err(TriageError::Config(format!("a shared step of {n} environments said its sensor offsets were staged, and they were not"))),
         }
-        self.staged_noise = None;
+        let has_rec = self.staged_noise.take().is_some_and(|(_, rec)| rec);
         self.set_batch(n);
         let has_rows = self.upload_rows(input.rows, n)?;
-        self.write_misc(n, input.has_prev, Some(&input.gates), has_rows);
+        self.write_misc(n, input.has_prev, Some(&input.gates), has_rows, has_rec);
         self.carried = None;
         let upload_s = t_upload.elapsed().as_secs_f64();
         self.run_step(n, input.has_prev, true, upload_s, out)

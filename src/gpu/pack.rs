@@ -61,7 +61,8 @@ pub(super) struct MiscParams {
     pub out_stride: u32,
     /// 1 where the step's per-row gates were uploaded (a population, or gate hysteresis).
     pub has_rows: u32,
-    pub _pad1: u32,
+    /// 1 where the shared step's recovered sensor offsets were given (`sense` writes o_rec).
+    pub has_rec: u32,
 }
 
 /// The ensemble head's parameter block (`Head` in head.wgsl), fixed for the run.
