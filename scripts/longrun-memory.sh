@@ -2,7 +2,9 @@
 # Long-run memory: the host's and the worker's resident memory, and the GPU's used memory where
 # there is an NVIDIA card, while the frozen policy runs BATCHES x 250 control steps (20 by
 # default: 5000 steps) on ENVS environments (1024), sampled every second. Writes OUT.csv
-# (seconds, host MiB, worker MiB, GPU MiB) and OUT.md (growth after the first tenth of the run).
+# (seconds, host MiB, worker MiB, GPU MiB, stepping: 1 once the rollout printed its first
+# progress line) and OUT.md (growth after the 500th control step: the stepping's start, after
+# the compile, taken from that line, and the steps from the run's mean rate after it).
 # Usage: [ENVS=N] [BATCHES=B] [BACKEND=cpu|gpu] [PHYSICS=mujoco|mjx-warp|...] \
 #   bash scripts/longrun-memory.sh OUT [extra triage rollout flags]
 set -euo pipefail
@@ -21,11 +23,12 @@ log=$(mktemp)
 host=$!
 rss() { awk '/^VmRSS/ {print $2 / 1024}' "/proc/$1/status" 2>/dev/null || echo 0; }
 gpu_mib() { [ -n "$gpu" ] && nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits | head -1 || echo 0; }
-echo "seconds,host_mib,worker_mib,gpu_mib" >"$out.csv"
+echo "seconds,host_mib,worker_mib,gpu_mib,stepping" >"$out.csv"
 t0=$SECONDS
 while kill -0 "$host" 2>/dev/null; do
   worker=$(pgrep -P "$host" | head -1 || true)
-  echo "$((SECONDS - t0)),$(rss "$host"),$( [ -n "$worker" ] && rss "$worker" || echo 0),$(gpu_mib)" >>"$out.csv"
+  stepping=$(grep -qE '/[0-9]+ episodes' "$log" && echo 1 || echo 0)
+  echo "$((SECONDS - t0)),$(rss "$host"),$( [ -n "$worker" ] && rss "$worker" || echo 0),$(gpu_mib),$stepping" >>"$out.csv"
   sleep 1
 done
 wait "$host" || { cat "$log" >&2; exit 1; }
@@ -36,14 +39,17 @@ import csv, datetime, sys
 out, envs, batches, physics, backend, machine = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5], sys.argv[6]
 rows = [r for r in csv.DictReader(open(out + ".csv")) if float(r["host_mib"]) > 0]
 total = float(rows[-1]["seconds"])
-# the first tenth of the run (the first 500 of 5000 steps) is the warm-up; growth is measured after it
-after = [r for r in rows if float(r["seconds"]) >= 0.1 * total]
+# the warm-up: the start (compiles, the first reset) and the first 500 control steps, at the
+# mean rate from the first progress line to the end
+start = next((float(r["seconds"]) for r in rows if r["stepping"] == "1"), 0.0)
+warm = start + (total - start) * 500 / (batches * 250)
+after = [r for r in rows if float(r["seconds"]) >= warm]
 def growth(key):
     v = [float(r[key]) for r in after]
     return v[0], max(v), 100.0 * (max(v) - v[0]) / max(v[0], 1e-9)
 lines = [f"# Long-run memory: {envs} environments, {batches * 250} control steps, {physics} physics, {backend} backend\n",
-         f"Made by `bash scripts/longrun-memory.sh` on {machine}, {datetime.datetime.now(datetime.timezone.utc).date()}; samples every second in `{out.split('/')[-1]}.csv`; {total:.0f} s.\n",
-         "| process | after the first 10% (MiB) | largest after it (MiB) | growth |", "|---|---:|---:|---:|"]
+         f"Made by `bash scripts/longrun-memory.sh` on {machine}, {datetime.datetime.now(datetime.timezone.utc).date()}; samples every second in `{out.split('/')[-1]}.csv`; {total:.0f} s, stepping from {start:.0f} s, the 500th step at {warm:.0f} s.\n",
+         "| process | at the 500th step (MiB) | largest after it (MiB) | growth |", "|---|---:|---:|---:|"]
 names = [("host_mib", "triage (host), resident"), ("worker_mib", "python worker, resident")]
 if any(float(r["gpu_mib"]) > 0 for r in after):
     names.append(("gpu_mib", "GPU memory used (the card's)"))

@@ -321,7 +321,8 @@ pub struct Cell {
     pub env_steps_per_s: f64,
     pub tau_alea: f32,
     pub tau_epis: f32,
-    /// Each episode's result in episode order (`1` success, `0` failure, `x` invalid); the
+    /// Each episode's result in episode order (`1` success, `0` failure, `x` invalid: a
+    /// non-finite state or action, `e` invalid: the cube thrown by the solver); the
     /// methods of one condition ran the same episodes, so their strings pair up
     /// ([`crate::report::paired`]).
     #[serde(default)]

@@ -180,10 +180,24 @@ pub fn summary(exp: &Experiment, cells: &[Cell], machine: &str) -> String {
     // episodes the simulator could not carry on: left out of the success rates, and said here
     let invalid: Vec<&Cell> = cells.iter().filter(|c| c.invalid > 0).collect();
     if !invalid.is_empty() {
-        let _ = writeln!(s, "\n## Invalid episodes: a non-finite simulator state or action (the environment stopped there; left out of the success rates)\n");
-        let _ = writeln!(s, "| method | condition | alpha | invalid of episodes |\n|---|---|---:|---:|");
+        let _ = writeln!(
+            s,
+            "\n## Invalid episodes: the simulation failed there (the environment stopped; left out of the success rates), by reason: a non-finite state or action, or the cube thrown by the solver (moved faster than the scene allows)\n"
+        );
+        let _ = writeln!(s, "| method | condition | alpha | invalid of episodes | non-finite | cube thrown |\n|---|---|---:|---:|---:|---:|");
         for c in invalid {
-            let _ = writeln!(s, "| {} | {} | {} | {} of {} |", c.key.method.label(), c.key.condition, c.key.alpha, c.invalid, c.episodes);
+            let count = |b: u8| c.per_episode.bytes().filter(|x| *x == b).count();
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} of {} | {} | {} |",
+                c.key.method.label(),
+                c.key.condition,
+                c.key.alpha,
+                c.invalid,
+                c.episodes,
+                count(b'x'),
+                count(b'e')
+            );
         }
     }
     let _ = writeln!(s, "\n## Pearson r between sigma_alea and sigma_epis (all steps t >= 1), per variant\n");

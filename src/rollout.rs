@@ -137,8 +137,8 @@ pub struct Outcome {
     /// Seconds of the batches' resets (the worker's reset and the controllers' set-up), which
     /// bare stepping benchmarks leave out of their time.
     pub reset_s: f64,
-    /// Each episode's result, in episode order: `1` success, `0` failure, `x` invalid (a
-    /// non-finite state or action). Episode e of every method of a condition starts from the
+    /// Each episode's result, in episode order: `1` success, `0` failure, invalid: `x` (a
+    /// non-finite state or action) or `e` (the solver threw the cube). Episode e of every method of a condition starts from the
     /// same state and sees the same sensor noise, so two methods' strings pair up.
     pub per_episode: String,
     /// The cube's height per step of the first episodes (the cell's `trajectories`).
@@ -401,6 +401,7 @@ pub fn run_population(
             controllers[*g].end(&o.obs, &o.valid);
             for (i, s) in batch.iter().enumerate() {
                 tally[s.cell].per_episode[s.episode as usize] = match (o.valid[i], o.success[i]) {
+                    (false, _) if o.thrown.get(i).copied().unwrap_or(false) => b'e',
                     (false, _) => b'x',
                     (true, true) => b'1',
                     (true, false) => b'0',
@@ -432,7 +433,7 @@ pub fn run_population(
             let mut k = std::mem::take(&mut tally[c]);
             let records: Vec<StepRecord> = controllers.iter_mut().filter_map(|ctl| ctl.take_record(c)).collect();
             let record = (!records.is_empty()).then(|| StepRecord::merge(records));
-            let invalid = k.per_episode.iter().filter(|&&b| b == b'x').count();
+            let invalid = k.per_episode.iter().filter(|&&b| b == b'x' || b == b'e').count();
             let successes = k.per_episode.iter().filter(|&&b| b == b'1').count();
             let episodes = cells[c].episodes;
             let valid = episodes - invalid;

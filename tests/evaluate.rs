@@ -103,12 +103,17 @@ fn small_run_is_sane_and_a_rerun_is_identical() {
     for (x, y) in a.iter().zip(&b) {
         assert_eq!(strip(x), strip(y), "rerun of {:?} differs", x.key);
     }
-    // the summary lists invalid episodes (non-finite states), and only where there are some
+    // the summary lists invalid episodes with their reasons (non-finite, cube thrown), and only
+    // where there are some
     assert!(!triage::report::summary(&exp, &a, "test").contains("Invalid episodes"));
     let mut c = a.clone();
     c[1].invalid = 3;
+    c[1].per_episode.replace_range(..3, "xee");
     let s = triage::report::summary(&exp, &c, "test");
-    assert!(s.contains("## Invalid episodes") && s.contains(&format!("| {} | {} | 0.3 | 3 of 24 |", c[1].key.method.label(), c[1].key.condition)), "{s}");
+    assert!(
+        s.contains("## Invalid episodes") && s.contains(&format!("| {} | {} | 0.3 | 3 of 24 | 1 | 2 |", c[1].key.method.label(), c[1].key.condition)),
+        "{s}"
+    );
 }
 
 #[test]

@@ -22,6 +22,10 @@ struct Toy {
     state: Vec<f32>,
     n: usize,
     pending: Vec<f32>,
+    /// From step 3 of every episode, this environment of a batch reports its cube thrown (as
+    /// the worker does once the solver throws it), invalid for the rest of the episode.
+    throws: Option<usize>,
+    steps: u32,
 }
 
 impl Toy {
@@ -32,7 +36,7 @@ impl Toy {
             "action_scale": 1.0, "q_default": []
         }))
         .unwrap();
-        Toy { hello, tap, state: vec![], n: 0, pending: vec![] }
+        Toy { hello, tap, state: vec![], n: 0, pending: vec![], throws: None, steps: 0 }
     }
 
     fn observe(&self, step: u32) -> Result<Observation> {
@@ -46,7 +50,9 @@ impl Toy {
         let success = height.iter().map(|h| *h > 0.3).collect();
         // the device transport's observations after the reset stay on the device
         let obs = if on_device && step > 0 { vec![] } else { self.state.clone() };
-        Ok(Observation { n, step, physics_seconds: 0.0, obs, height, success, valid: vec![true; n], on_device })
+        let thrown: Vec<bool> = (0..n).map(|i| self.throws == Some(i) && step >= 3).collect();
+        let valid = thrown.iter().map(|t| !t).collect();
+        Ok(Observation { n, step, physics_seconds: 0.0, obs, height, success, valid, thrown, on_device })
     }
 
     fn advance(&mut self, actions: &[f32]) {
@@ -66,6 +72,7 @@ impl Physics for Toy {
     }
     fn reset(&mut self, seed: u64, episodes: &[u64], params: &[triage::perturb::EnvParams]) -> Result<Observation> {
         self.n = params.len();
+        self.steps = 0;
         // each episode's own start, as the worker's
         self.state = episodes
             .iter()
@@ -88,7 +95,8 @@ impl Physics for Toy {
     fn recv_step(&mut self) -> Result<Observation> {
         let a = std::mem::take(&mut self.pending);
         self.advance(&a);
-        self.observe(1)
+        self.steps += 1;
+        self.observe(self.steps)
     }
     fn invalid_count(&self) -> usize {
         0
@@ -361,4 +369,31 @@ fn device_path_population_gives_the_host_paths_decisions() {
     }
     let fired = host.iter().filter(|o| o.record.as_ref().unwrap().dampened > 0).count();
     assert!(fired > 5 && fired < host.len(), "dampening fired in {fired} of {} cells", host.len());
+}
+
+/// An environment whose cube the solver throws (the worker's flag) ends its episode as invalid
+/// with that reason (`e` in the cell's episode string), counted in `invalid` and left out of
+/// the success rate; the other environments of its batch are untouched.
+#[test]
+fn a_thrown_cube_makes_its_episode_invalid_with_the_reason() {
+    let seed = common::seed("thrown_cube");
+    let run = |throws: Option<usize>| {
+        let mut p = NoiseProbe { recovers: false, ahead: false, initial: vec![], offsets: vec![] };
+        let mut toy = Toy::new(None);
+        toy.throws = throws;
+        run_episodes(&mut toy, &mut p, &Condition::parse("nominal").unwrap(), 12, 4, 6, seed, |_, _| {}).unwrap()
+    };
+    let (plain, thrown) = (run(None), run(Some(1)));
+    assert_eq!(plain.invalid, 0);
+    // batches of 4: environment 1 of each is episode 1, 5 and 9
+    assert_eq!(thrown.invalid, 3);
+    for (e, (a, b)) in plain.per_episode.bytes().zip(thrown.per_episode.bytes()).enumerate() {
+        if e % 4 == 1 {
+            assert_eq!(b, b'e', "episode {e}: {}", thrown.per_episode);
+        } else {
+            assert_eq!(a, b, "episode {e}");
+        }
+    }
+    let valid_successes = thrown.per_episode.bytes().filter(|b| *b == b'1').count();
+    assert_eq!(thrown.success_rate, valid_successes as f64 / 9.0);
 }

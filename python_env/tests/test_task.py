@@ -374,3 +374,26 @@ def test_what_native_code_prints_to_stdout_stays_off_the_frames():
     frame = protocol.read_frame(io.BytesIO(p.stdout))
     assert frame is not None and frame[0] == protocol.HELLO, (p.stdout[:80], p.stderr[-300:])
     assert b"linesearch" in p.stderr
+
+
+def test_a_cube_the_solver_throws_is_flagged_and_a_fast_real_one_is_not():
+    """task.exploded against its closed form (displacement over a control step beyond
+    MAX_CUBE_SPEED), and on MuJoCo's backend: a cube launched at 3x the bound is flagged after
+    one control step, one at 0.4x (faster than anything the arm does) and one at rest are not."""
+    from triage_worker import backends, task
+
+    rng = np.random.default_rng()
+    before = rng.standard_normal((500, 3))
+    step = rng.uniform(0.0, 2.0, 500) * task.MAX_CUBE_SPEED * task.CONTROL_DT
+    way = rng.standard_normal((500, 3))
+    after = before + way / np.linalg.norm(way, axis=1, keepdims=True) * step[:, None]
+    assert np.array_equal(task.exploded(np, before, after), step > task.MAX_CUBE_SPEED * task.CONTROL_DT)
+    assert not task.exploded(np, before[:1], np.full((1, 3), np.nan))[0], "non-finite is caught as such"
+    ph = backends.make("mujoco", nthread=1)
+    n = 3
+    ph.reset(n, 4, np.ones(n), np.ones(n))
+    assert not ph.exploded.any()
+    ph.qvel[1, task.CUBE_QVEL + 2] = 3.0 * task.MAX_CUBE_SPEED
+    ph.qvel[2, task.CUBE_QVEL + 2] = 0.4 * task.MAX_CUBE_SPEED
+    ph.step(np.zeros((n, task.ACT_DIM), np.float32))
+    assert ph.exploded.tolist() == [False, True, False], ph.exploded

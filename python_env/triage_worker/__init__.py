@@ -4,4 +4,4 @@ The worker only does physics and observation assembly; every decision of the met
 the Rust host, which drives this process over the binary protocol in `protocol.py`.
 """
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4

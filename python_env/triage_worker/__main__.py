@@ -99,7 +99,7 @@ def main(argv=None):
                 (obs, height, success), dt = backends.timed(
                     lambda: phys.reset(n, seed, p["mass"], p["friction"], episodes, gravity=p["gravity"], gain=p["gain"], init=p["init"])
                 )
-                protocol.obs_frame(out, 0, dt, obs, height, success, shared)
+                protocol.obs_frame(out, 0, dt, obs, height, protocol.obs_flags(success, phys.exploded), shared)
             elif kind in (protocol.STEP, protocol.STEP_SHM):
                 if kind == protocol.STEP:
                     actions = protocol.parse_step(payload, task.ACT_DIM)
@@ -111,7 +111,7 @@ def main(argv=None):
                         f"{None if phys.episode is None else phys.episode.n} (send RESET first)"
                     )
                 (obs, height, success), dt = backends.timed(phys.step, actions)
-                protocol.obs_frame(out, phys.episode.step, dt, obs, height, success, shared)
+                protocol.obs_frame(out, phys.episode.step, dt, obs, height, protocol.obs_flags(success, phys.exploded), shared)
             elif kind == protocol.STEP_DEV:
                 n = protocol.parse_step_dev(payload)
                 on = getattr(phys, "shared", None) is not None

@@ -221,6 +221,7 @@ class MujocoBackend:
         self.base[:] = self.ctrl0[: task.N_ARM]
         b.forward()
         self.episode = Episode(n, target)
+        self.exploded = np.zeros(n, bool)
         return self.episode.observe(self.qpos, self.qvel)
 
     def step(self, actions):
@@ -228,7 +229,9 @@ class MujocoBackend:
         if ep is None:
             raise RuntimeError("step before reset")
         self.ctrl[:], self.base[:] = task.action_to_ctrl(np, actions.astype(np.float64), self.base, self.action_mode)
+        cube = self.qpos[:, task.CUBE_QPOS:task.CUBE_QPOS + 3].copy()
         self.batch.step(nstep=task.SUBSTEPS, stage=mujoco.mjtStage.mjSTAGE_VEL)
+        self.exploded = task.exploded(np, cube, self.qpos[:, task.CUBE_QPOS:task.CUBE_QPOS + 3])
         ep.prev_action = actions.astype(np.float64)
         ep.step += 1
         return ep.observe(self.qpos, self.qvel)
@@ -258,16 +261,19 @@ def _observed_steps(jnp, stepped):
 
     def step_shared(m, d, actions, target, max_h, valid):
         # the device transport's step: the host's checks of the pipe transports done here
-        # (an environment whose actions or state are not finite is invalid for the episode,
-        # steps on zero actions and reports a zero row), and the episode's success
+        # (an environment whose actions or state are not finite, or whose cube the solver threw
+        # (task.exploded), is invalid for the episode, steps on zero actions and reports a zero
+        # row), and the episode's success
         valid = valid & jnp.all(jnp.isfinite(actions), axis=1)
         actions = jnp.where(valid[:, None], actions, 0.0)
+        cube = d.qpos[:, task.CUBE_QPOS:task.CUBE_QPOS + 3]
         d, packed = step_and_observe(m, d, actions, target)
-        valid = valid & jnp.all(jnp.isfinite(packed), axis=1)
+        thrown = task.exploded(jnp, cube, d.qpos[:, task.CUBE_QPOS:task.CUBE_QPOS + 3])
+        valid = valid & jnp.all(jnp.isfinite(packed), axis=1) & ~thrown
         packed = jnp.where(valid[:, None], packed, 0.0)
         max_h = jnp.maximum(max_h, packed[:, task.OBS_DIM].astype(max_h.dtype))
         success = valid & (max_h > task.SUCCESS_HEIGHT)
-        flags = success.astype(jnp.float32) + 2.0 * valid.astype(jnp.float32)
+        flags = success.astype(jnp.float32) + 2.0 * valid.astype(jnp.float32) + 4.0 * thrown.astype(jnp.float32)
         # what crosses to the host on the device transport: the flags, then the heights
         info = jnp.concatenate([flags, packed[:, task.OBS_DIM]])
         return d, packed, max_h, valid, info
@@ -512,6 +518,7 @@ class MjxBackend:
         self.d = self._init(self.mb, qpos, jnp.asarray(gravity_forces(self.model, bm, gravity), dtype=qpos.dtype))
         self.n = n
         self.episode = Episode(n, target)
+        self.exploded = np.zeros(n, bool)
         self.target = jnp.asarray(target, dtype=self.d.qpos.dtype)
         obs, height, success = self.episode.observe(np.asarray(self.d.qpos, dtype=np.float64), np.asarray(self.d.qvel, dtype=np.float64))
         self.all_valid = jnp.ones(n, bool)
@@ -557,13 +564,15 @@ class MjxBackend:
         dtype = self.d.qpos.dtype
         # the device transport's program, its validity and success left to the host here: both
         # transports then step one compiled program, to the bit
-        self.d, packed, _, _, _ = self.program()(self.d, self.jnp.asarray(actions, dtype=dtype), self.target, self.max_h, self.all_valid)
+        self.d, packed, _, _, info = self.program()(self.d, self.jnp.asarray(actions, dtype=dtype), self.target, self.max_h, self.all_valid)
         # the observation's copy to the host queued behind the step at once, not when numpy
         # asks for it below
         packed.copy_to_host_async()
+        info.copy_to_host_async()
         ep.prev_action = actions.astype(np.float64)
         ep.step += 1
         packed = np.asarray(packed)
+        self.exploded = (np.asarray(info[: self.n]).astype(np.int32) & 4) != 0
         return ep.observed(packed[:, :task.OBS_DIM], packed[:, task.OBS_DIM])
 
 

@@ -10,14 +10,15 @@ host -> worker: RESET (u32 n, u64 seed, u64[n] episode index, then per environme
                 STEP_SHM (u32 n; the actions are in the shared file),
                 STEP_DEV (u32 n; the actions are in the host's GPU buffer).
 worker -> host: HELLO (UTF-8 JSON handshake), OBS (u32 n, u32 step, f32 physics seconds,
-                f32[n*obs] observations, f32[n] cube height, f32[n] success), BYE,
+                f32[n*obs] observations, f32[n] cube height, f32[n] flags: 1 success, 4 the
+                cube thrown by the solver (task.exploded)), BYE,
                 ERROR (UTF-8 message),
                 OBS_SHM (the OBS header only; the arrays are in the shared file),
-                OBS_DEV (the OBS header, then f32[n] flags: 1 success, 2 valid, then
+                OBS_DEV (the OBS header, then f32[n] flags: 1 success, 2 valid, 4 thrown, then
                 f32[n] cube heights; the observation rows are in the host's GPU buffer).
 
 With `--shm PATH` (the `shm` transport) the host's file at PATH holds, as float32, the
-`n x act` actions, then the `n x obs` observations, `n` heights and `n` success flags; the host
+`n x act` actions, then the `n x obs` observations, `n` heights and `n` OBS flags; the host
 sizes it before each RESET, and each side touches it only between the frames that hand it over.
 
 With `--device-buffers` (the `device` transport, MJX only) the host's two Vulkan buffers on the
@@ -113,7 +114,13 @@ def parse_step(payload, act_dim):
     return np.frombuffer(payload, dtype="<f4", offset=4).reshape(n, act_dim)
 
 
-def obs_frame(stream, step, seconds, obs, height, success, shared=None):
+def obs_flags(success, thrown):
+    """OBS's per-environment flags: 1 where the episode succeeded, 4 where the cube was thrown
+    this step."""
+    return np.asarray(success, np.float32) + 4.0 * np.asarray(thrown, np.float32)
+
+
+def obs_frame(stream, step, seconds, obs, height, flags, shared=None):
     """An OBS frame, or with `shared` (a SharedArrays) the arrays written there and an OBS_SHM
     frame with the header."""
     n = obs.shape[0]
@@ -122,11 +129,11 @@ def obs_frame(stream, step, seconds, obs, height, success, shared=None):
         _, o, h, s = shared.views(n)
         np.copyto(o, obs, casting="same_kind")
         np.copyto(h, height, casting="same_kind")
-        np.copyto(s, success, casting="unsafe")
+        np.copyto(s, flags, casting="unsafe")
         write_frame(stream, OBS_SHM, head)
         return
     f4 = lambda a: np.ascontiguousarray(a, dtype="<f4")
-    write_frame(stream, OBS, head, f4(obs), f4(height), f4(success))
+    write_frame(stream, OBS, head, f4(obs), f4(height), f4(flags))
 
 
 class SharedArrays:
@@ -147,7 +154,7 @@ class SharedArrays:
             ) from e
 
     def views(self, n):
-        """(actions, observations, heights, success) for `n` environments."""
+        """(actions, observations, heights, OBS flags) for `n` environments."""
         a, o = n * self.act_dim, n * (self.act_dim + self.obs_dim)
         if self.buf is None or self.buf.size < o + 2 * n:
             raise ProtocolError(

@@ -34,6 +34,8 @@ ACT_DIM = 8
 N_ARM = 7
 N_JOINTS = 9  # 7 arm + 2 fingers
 SUBSTEPS = 4  # 4 x 5 ms = 20 ms: 50 Hz control
+TIMESTEP = 0.005  # s, the model's physics step
+CONTROL_DT = SUBSTEPS * TIMESTEP
 CONTROL_DT = SUBSTEPS * 0.005
 EPISODE_STEPS = 250
 ACTION_SCALE = 0.5  # the absolute mode's offset: target = q_default + 0.5 a
@@ -49,6 +51,12 @@ INTEGRAL_I = 0.05  # ... with the base moved by 0.05 a (rad) each control step
 ACTION_MODES = ("integral", "absolute")
 DEFAULT_ACTION_MODE = "integral"
 SUCCESS_HEIGHT = 0.2
+# The fastest the cube can move in this scene, doubled: the larger of the hand's top speed (the
+# Panda's 1.7 m/s) and a fall from the arm's highest reach (about 1.2 m: 4.9 m/s). A cube
+# displaced faster than this over a control step was thrown by the solver, not by the arm (an
+# unstable contact, such as a cube squeezed out of a low-friction grasp): the simulation has
+# exploded there, and the environment is invalid for the rest of its episode.
+MAX_CUBE_SPEED = 10.0  # m/s
 CUBE_QPOS = 9  # the cube's free joint starts after the 9 robot joints
 CUBE_QVEL = 9
 CUBE_REST = np.array([0.5, 0.0, 0.03])
@@ -203,7 +211,7 @@ def handshake(backend, nthread, transport="pipe", action_mode=DEFAULT_ACTION_MOD
         "act_dim": ACT_DIM,
         "layout": [{"name": n, "start": s, "width": w} for n, s, w in LAYOUT],
         "substeps": SUBSTEPS,
-        "timestep": 0.005,
+        "timestep": TIMESTEP,
         "episode_steps": EPISODE_STEPS,
         "success_height": SUCCESS_HEIGHT,
         "action_mode": action_mode,
@@ -211,3 +219,11 @@ def handshake(backend, nthread, transport="pipe", action_mode=DEFAULT_ACTION_MOD
         "q_default": Q_DEFAULT.tolist(),
         "transport": transport,
     }
+
+
+def exploded(xp, before, after):
+    """Per environment: the cube's centre moved faster than MAX_CUBE_SPEED over the control
+    step from `before` to `after` (n x 3 positions; numpy or jax.numpy as `xp`). A non-finite
+    position gives False: non-finite states are caught as such."""
+    d = after - before
+    return xp.sum(d * d, axis=1) > (MAX_CUBE_SPEED * CONTROL_DT) ** 2

@@ -74,8 +74,12 @@ pub struct Observation {
     pub height: Vec<f32>,
     /// Highest cube height of the episode exceeded the success height.
     pub success: Vec<bool>,
-    /// False once an environment produced a NaN or infinite value in this episode.
+    /// False once an environment produced a NaN or infinite value in this episode, or its
+    /// cube was thrown by the solver (below).
     pub valid: Vec<bool>,
+    /// True where the environment became invalid because the solver threw its cube (faster
+    /// than the scene allows: the worker's `task.MAX_CUBE_SPEED`), not a non-finite value.
+    pub thrown: Vec<bool>,
     /// The observation (and the height) are in the buffer shared with the scoring backend on
     /// the GPU, not in `obs` (the `device` transport): step with `send_step_shared`.
     pub on_device: bool,
@@ -161,6 +165,8 @@ pub struct Worker {
     timeout: Duration,
     n: usize,
     valid: Vec<bool>,
+    /// Why an invalid environment became so: its cube thrown (true) or a non-finite value.
+    thrown: Vec<bool>,
     /// The `shm` transport's file (None: the arrays go through the pipes).
     shared: Option<SharedFile>,
     /// The device transport's capacity in environments (None: another transport).
@@ -293,6 +299,7 @@ impl Worker {
             timeout: opts.timeout,
             n: 0,
             valid: vec![],
+            thrown: vec![],
             shared,
             device,
         };
@@ -477,22 +484,38 @@ impl Worker {
         let mut success = vec![false; n];
         for (i, f) in flags.iter().enumerate() {
             let f = *f as u32;
-            self.valid[i] &= f & 2 != 0;
+            if self.valid[i] && f & 2 == 0 {
+                self.valid[i] = false;
+                self.thrown[i] = f & 4 != 0;
+            }
             success[i] = self.valid[i] && f & 1 != 0;
             if !self.valid[i] {
                 height[i] = 0.0;
             }
         }
-        Ok(Observation { n, step, physics_seconds: secs, obs: vec![], height, success, valid: self.valid.clone(), on_device: true })
+        Ok(Observation {
+            n,
+            step,
+            physics_seconds: secs,
+            obs: vec![],
+            height,
+            success,
+            valid: self.valid.clone(),
+            thrown: self.thrown.clone(),
+            on_device: true,
+        })
     }
 
-    /// Marks environments with non-finite values invalid for the episode and zeroes their rows.
+    /// Marks environments with non-finite values, or whose cube the solver threw, invalid for
+    /// the episode (with the reason) and zeroes their rows.
     fn mark_invalid(&mut self, o: &mut Observation) {
         let d = self.hello.obs_dim;
         for i in 0..o.n {
             let row = &mut o.obs[i * d..(i + 1) * d];
-            if !row.iter().all(|v| v.is_finite()) || !o.height[i].is_finite() {
+            let finite = row.iter().all(|v| v.is_finite()) && o.height[i].is_finite();
+            if self.valid[i] && (!finite || o.thrown[i]) {
                 self.valid[i] = false;
+                self.thrown[i] = finite;
             }
             if !self.valid[i] {
                 row.fill(0.0);
@@ -501,6 +524,7 @@ impl Worker {
             }
         }
         o.valid.clone_from(&self.valid);
+        o.thrown.clone_from(&self.thrown);
     }
 
     /// Sends CLOSE and waits for the worker to exit.
@@ -563,6 +587,7 @@ impl Physics for Worker {
         }
         self.n = n;
         self.valid = vec![true; n];
+        self.thrown = vec![false; n];
         self.request_obs(encode_frame(RESET, &p))
     }
 

@@ -9,7 +9,7 @@ use serde::Deserialize;
 use std::io::Read;
 
 /// Protocol version this host speaks.
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;
 pub const RESET: u8 = 0x01;
 pub const STEP: u8 = 0x02;
 pub const CLOSE: u8 = 0x03;
@@ -213,8 +213,11 @@ pub(super) fn parse_obs_from(payload: &[u8], shared: Option<&[u8]>, obs_dim: usi
     }
     let obs = f32s(&body[..4 * n * obs_dim]);
     let height = f32s(&body[4 * n * obs_dim..4 * n * (obs_dim + 1)]);
-    let success = f32s(&body[4 * n * (obs_dim + 1)..]).into_iter().map(|v| v > 0.5).collect();
-    Ok(Observation { n, step, physics_seconds: secs, obs, height, success, valid: vec![true; n], on_device: false })
+    // the flags: 1 the episode succeeded, 4 the cube was thrown by the solver this step
+    let flags: Vec<u32> = f32s(&body[4 * n * (obs_dim + 1)..]).into_iter().map(|v| if v.is_finite() && v >= 0.0 { v as u32 } else { 0 }).collect();
+    let success = flags.iter().map(|f| f & 1 != 0).collect();
+    let thrown = flags.iter().map(|f| f & 4 != 0).collect();
+    Ok(Observation { n, step, physics_seconds: secs, obs, height, success, valid: vec![true; n], thrown, on_device: false })
 }
 
 #[cfg(test)]
@@ -251,5 +254,20 @@ mod tests {
         assert!(parse_obs(&p, d + 1, n).is_err());
         assert!(parse_obs(&p, d, n + 1).is_err());
         assert!(parse_obs(&p[..5], d, n).is_err());
+    }
+
+    #[test]
+    fn obs_flags_carry_success_and_a_thrown_cube() {
+        let (n, d) = (6usize, 2usize);
+        let mut p = Vec::new();
+        p.extend_from_slice(&(n as u32).to_le_bytes());
+        p.extend_from_slice(&1u32.to_le_bytes());
+        p.extend_from_slice(&0.0f32.to_le_bytes());
+        p.extend_from_slice(bytemuck::cast_slice(&vec![0.0f32; n * (d + 1)]));
+        // success alone, thrown alone, both, neither, and two malformed values read as neither
+        p.extend_from_slice(bytemuck::cast_slice(&[1.0f32, 4.0, 5.0, 0.0, f32::NAN, -4.0]));
+        let o = parse_obs(&p, d, n).unwrap();
+        assert_eq!(o.success, vec![true, false, true, false, false, false]);
+        assert_eq!(o.thrown, vec![false, true, true, false, false, false]);
     }
 }
