@@ -103,6 +103,37 @@ impl Physics for Toy {
     }
 }
 
+/// Each cell's outcome of `cells` run as one population of `envs` environments over 6 steps on
+/// the toy physics (through `tap` on the device transport's path), the controller's gates per
+/// cell, its draws ahead as `draw_ahead` says.
+fn population(
+    be: &mut dyn triage::ScoringBackend,
+    tap: Option<SharedTap>,
+    draw_ahead: Option<bool>,
+    cells: &[triage::rollout::PopCell],
+    envs: usize,
+    seed: u64,
+) -> Vec<triage::rollout::Outcome> {
+    let mut ctl = TriageController::new(be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
+    ctl.draw_ahead = draw_ahead;
+    let mut out = vec![None; cells.len()];
+    triage::rollout::run_population(
+        &mut [&mut Toy::new(tap)],
+        &mut [&mut ctl],
+        cells,
+        envs,
+        6,
+        seed,
+        |c, o| {
+            out[c] = Some(o);
+            Ok(())
+        },
+        |_, _| {},
+    )
+    .unwrap();
+    out.into_iter().map(|o| o.unwrap()).collect()
+}
+
 /// The middle of `v`'s values (thresholds there make each gate fire on about half the steps).
 fn median(v: &[f32]) -> f32 {
     let mut s = v.to_vec();
@@ -256,7 +287,7 @@ fn methods_of_a_condition_see_the_same_initial_states_and_noise() {
 /// the toy physics.
 #[test]
 fn a_population_makes_each_cells_decisions() {
-    use triage::rollout::{run_population, PopCell};
+    use triage::rollout::PopCell;
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("population_decisions"));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
     let seed: u64 = rng.gen();
@@ -267,25 +298,7 @@ fn a_population_makes_each_cells_decisions() {
     let probed = run_episodes(&mut Toy::new(None), &mut probe, &cond, 64, 64, 3, seed, |_, _| {}).unwrap().record.unwrap();
     let (ta, te) = (median(&probed.alea), median(&probed.epis));
     let cells = mixed_cells(ta, te);
-    let run = |be: &mut dyn triage::ScoringBackend, cells: &[PopCell], envs: usize| {
-        let mut ctl = TriageController::new(be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
-        let mut out = vec![None; cells.len()];
-        run_population(
-            &mut [&mut Toy::new(None)],
-            &mut [&mut ctl],
-            cells,
-            envs,
-            6,
-            seed,
-            |c, o| {
-                out[c] = Some(o);
-                Ok(())
-            },
-            |_, _| {},
-        )
-        .unwrap();
-        out.into_iter().map(|o| o.unwrap()).collect::<Vec<_>>()
-    };
+    let run = |be: &mut dyn triage::ScoringBackend, cells: &[PopCell], envs: usize| population(be, None, None, cells, envs, seed);
     let decisions = |o: &triage::rollout::Outcome| {
         let r = o.record.as_ref().unwrap();
         (o.per_episode.clone(), r.steps, r.recovered, r.dampened, r.alea_fired, r.epis_fired, o.heights.clone())
@@ -317,7 +330,6 @@ fn a_population_makes_each_cells_decisions() {
 /// host's path, to the bit, with the sensor offsets staged ahead.
 #[test]
 fn device_path_population_gives_the_host_paths_decisions() {
-    use triage::rollout::run_population;
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("device_path_population"));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
     let seed: u64 = rng.gen();
@@ -332,28 +344,8 @@ fn device_path_population_gives_the_host_paths_decisions() {
     drop(probe);
     let (ta, te) = (median(&probed.alea), median(&probed.epis));
     let cells = mixed_cells(ta, te);
-    let run = |be: &mut dyn triage::ScoringBackend, tap: Option<SharedTap>| {
-        let mut ctl = TriageController::new(be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
-        ctl.draw_ahead = Some(true);
-        let mut out = vec![None; cells.len()];
-        run_population(
-            &mut [&mut Toy::new(tap)],
-            &mut [&mut ctl],
-            &cells,
-            n,
-            6,
-            seed,
-            |c, o| {
-                out[c] = Some(o);
-                Ok(())
-            },
-            |_, _| {},
-        )
-        .unwrap();
-        out.into_iter().map(|o| o.unwrap()).collect::<Vec<_>>()
-    };
-    let host = run(&mut host_be, None);
-    let dev = run(&mut dev_be, Some(tap));
+    let host = population(&mut host_be, None, Some(true), &cells, n, seed);
+    let dev = population(&mut dev_be, Some(tap), Some(true), &cells, n, seed);
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     for (k, (h, d)) in host.iter().zip(&dev).enumerate() {
         let (hr, dr) = (h.record.as_ref().unwrap(), d.record.as_ref().unwrap());
