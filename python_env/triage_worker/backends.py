@@ -572,8 +572,16 @@ class MjxBackend:
         ep.prev_action = actions.astype(np.float64)
         ep.step += 1
         packed = np.asarray(packed)
-        self.exploded = (np.asarray(info[: self.n]).astype(np.int32) & 4) != 0
-        return ep.observed(packed[:, :task.OBS_DIM], packed[:, task.OBS_DIM])
+        flags = np.asarray(info[: self.n]).astype(np.int32)
+        self.exploded = (flags & 4) != 0
+        obs, height = packed[:, :task.OBS_DIM], packed[:, task.OBS_DIM]
+        # the program zeroes a non-finite environment's row; the host learns of it as on
+        # MuJoCo's backend, from a non-finite row, and marks the environment invalid
+        broken = (flags & 6) == 0
+        if broken.any():
+            obs, height = obs.copy(), height.copy()
+            obs[broken], height[broken] = np.nan, np.nan
+        return ep.observed(obs, height)
 
 
 BACKENDS = {
