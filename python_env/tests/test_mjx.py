@@ -264,3 +264,24 @@ def test_gravity_scale_doubles_a_free_falling_cubes_acceleration(name):
     ph.step(np.zeros((n, task.ACT_DIM), np.float32))
     drop = 0.3 - np.asarray(ph.d.qpos, np.float64)[:, task.CUBE_QPOS + 2]
     assert drop[0] > 1e-3 and abs(drop[1] / drop[0] - 2.0) < 1e-3, drop
+
+
+@pytest.mark.parametrize("name", ["mjx-jax", "mjx-warp"])
+def test_a_thrown_cube_and_a_non_finite_state_reach_the_host_as_such(name):
+    """As on MuJoCo's backend (test_task.py): a cube launched at 3x task.MAX_CUBE_SPEED is
+    flagged thrown after one control step; an environment whose state turned non-finite comes
+    back as a non-finite row (the host marks it invalid), not as the program's zeroed one."""
+    from triage_worker import backends, task
+
+    if name == "mjx-warp":
+        _warp_or_skip()
+    ph = backends.make(name)
+    n = 2
+    ph.reset(n, 3, np.ones(n), np.ones(n))
+    q = np.asarray(ph.d.qvel).copy()
+    q[0, 0] = np.nan
+    q[1, task.CUBE_QVEL + 2] = 3.0 * task.MAX_CUBE_SPEED
+    ph.d = ph.d.replace(qvel=ph.jnp.asarray(q, ph.d.qvel.dtype))
+    obs, height, _ = ph.step(np.zeros((n, task.ACT_DIM), np.float32))
+    assert ph.exploded.tolist() == [False, True]
+    assert np.isfinite(obs).all(axis=1).tolist() == [False, True] and np.isnan(height[0])
