@@ -158,7 +158,8 @@ pub fn summary(exp: &RobustnessExperiment, rows: &[Measured], machine: &str, com
     let _ = writeln!(
         s,
         "Made by `{command}` on {machine}, {}, {} episodes a point ({} parallel environments, {} steps, seed {}). Success %, \
-         with the 95% Wilson interval; Vanilla, except on the alpha axis (Dampen-only, nominal physics).\n",
+         with the 95% Wilson interval, over the episodes the simulation carried (those it failed, a non-finite state or a cube the \
+         solver threw, are counted after the interval); Vanilla, except on the alpha axis (Dampen-only, nominal physics).\n",
         crate::report::utc_date(),
         exp.episodes,
         exp.envs,
@@ -181,7 +182,8 @@ pub fn summary(exp: &RobustnessExperiment, rows: &[Measured], machine: &str, com
             for p in &exp.policies {
                 match rows.iter().find(|r| r.policy == p.label && r.point == *pt) {
                     Some(r) => {
-                        let _ = write!(s, " {:.1} [{:.1}, {:.1}] |", 100.0 * r.success_rate, 100.0 * r.ci95.0, 100.0 * r.ci95.1);
+                        let _ = write!(s, " {:.1} [{:.1}, {:.1}]", 100.0 * r.success_rate, 100.0 * r.ci95.0, 100.0 * r.ci95.1);
+                        let _ = write!(s, "{} |", if r.invalid > 0 { format!(", {} invalid", r.invalid) } else { String::new() });
                     }
                     None => s.push_str(" - |"),
                 }
@@ -280,6 +282,31 @@ path = "a.safetensors"
             [("nominal".to_string(), 0.0), ("sensor0.45".into(), 0.0), ("nominal".into(), 0.3), ("mass5".into(), 0.0), ("friction0.2".into(), 0.0)]
         );
         assert_eq!(e.points().len(), 7);
+    }
+
+    #[test]
+    fn the_summary_counts_the_episodes_the_simulation_failed() {
+        let e = exp();
+        let rows: Vec<Measured> = e
+            .points()
+            .iter()
+            .map(|p| {
+                let invalid = if p.axis == "friction" { 4 } else { 0 };
+                Measured {
+                    policy: "a".into(),
+                    point: p.clone(),
+                    episodes: 10,
+                    successes: 3,
+                    invalid,
+                    success_rate: 0.5,
+                    ci95: (0.2, 0.8),
+                    env_steps_per_s: 1.0,
+                }
+            })
+            .collect();
+        let s = summary(&e, &rows, "m", "c");
+        assert!(s.contains("| 0.2 | 50.0 [20.0, 80.0], 4 invalid |"), "{s}");
+        assert_eq!(s.matches("invalid |").count(), 1, "{s}");
     }
 
     #[test]
