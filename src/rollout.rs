@@ -401,7 +401,7 @@ pub fn run_population(
             controllers[*g].end(&o.obs, &o.valid);
             for (i, s) in batch.iter().enumerate() {
                 tally[s.cell].per_episode[s.episode as usize] = match (o.valid[i], o.success[i]) {
-                    (false, _) if o.thrown.get(i).copied().unwrap_or(false) => b'e',
+                    (false, _) if o.thrown[i] => b'e',
                     (false, _) => b'x',
                     (true, true) => b'1',
                     (true, false) => b'0',

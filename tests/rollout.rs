@@ -134,11 +134,29 @@ fn population(
     out.into_iter().map(|o| o.unwrap()).collect()
 }
 
-/// The middle of `v`'s values (thresholds there make each gate fire on about half the steps).
+/// The middle of `v`'s values.
 fn median(v: &[f32]) -> f32 {
     let mut s = v.to_vec();
     s.sort_by(f32::total_cmp);
     s[s.len() / 2]
+}
+
+/// (tau_alea, tau_epis) at the medians of Vanilla's scores over `n` episodes of 3 steps under
+/// the compound condition on the toy physics: gates there fire on about half the steps.
+fn median_thresholds(be: &mut dyn triage::ScoringBackend, n: usize, seed: u64) -> (f32, f32) {
+    let mut probe = TriageController::new(be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
+    let r = run_episodes(&mut Toy::new(None), &mut probe, &Condition::parse("compound").unwrap(), n, n, 3, seed, |_, _| {}).unwrap().record.unwrap();
+    (median(&r.alea), median(&r.epis))
+}
+
+/// Two GPU backends of `spec` for `n` environments, the second with buffers shared with the
+/// physics (the device transport's, mapped locally) and its tap; None without a GPU adapter.
+fn host_and_device(spec: &EngineSpec, n: usize) -> Option<(triage::gpu::GpuBackend, triage::gpu::GpuBackend, SharedTap)> {
+    let host = common::gpu(spec.clone(), n)?;
+    let mut dev = common::gpu(spec.clone(), n)?;
+    dev.share_locally().unwrap();
+    let tap = dev.shared_tap().expect("made");
+    Some((host, dev, tap))
 }
 
 /// Cells of two conditions, each with every method at two alphas, one of them with gate
@@ -167,17 +185,12 @@ fn device_path_loop_gives_the_host_paths_decisions_and_records() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("device_path_loop"));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
     let n = 48;
-    let Some(mut host_be) = common::gpu(spec.clone(), n) else { return };
-    let Some(mut dev_be) = common::gpu(spec.clone(), n) else { return };
-    dev_be.share_locally().unwrap();
-    let tap = dev_be.shared_tap().expect("made");
+    let Some((mut host_be, mut dev_be, tap)) = host_and_device(&spec, n) else { return };
     let cond = Condition::parse("compound").unwrap();
     let seed = rng.gen();
     // thresholds inside the scores' range, so that both gates fire and not everywhere
-    let mut probe = TriageController::new(&mut host_be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
-    let probed = run_episodes(&mut Toy::new(None), &mut probe, &cond, n, n, 3, seed, |_, _| {}).unwrap().record.unwrap();
-    let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea: median(&probed.alea), tau_epis: median(&probed.epis), alpha: 0.3 };
-    drop(probe);
+    let (tau_alea, tau_epis) = median_thresholds(&mut host_be, n, seed);
+    let gates = Gates { recover: GateRule::AleaAbove, dampen: GateRule::EpisAbove, tau_alea, tau_epis, alpha: 0.3 };
     let run = |be: &mut dyn triage::ScoringBackend, tap: Option<SharedTap>| {
         let mut ctl = TriageController::new(be, gates, Recovery::Oracle { samples: 3 });
         // draws ahead on both paths (the device path then stages the offsets on the GPU)
@@ -291,12 +304,8 @@ fn a_population_makes_each_cells_decisions() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(common::seed("population_decisions"));
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
     let seed: u64 = rng.gen();
-    // thresholds at the scores' medians under the compound condition
     let Some(mut probe_be) = common::gpu(spec.clone(), 64) else { return };
-    let cond = Condition::parse("compound").unwrap();
-    let mut probe = TriageController::new(&mut probe_be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
-    let probed = run_episodes(&mut Toy::new(None), &mut probe, &cond, 64, 64, 3, seed, |_, _| {}).unwrap().record.unwrap();
-    let (ta, te) = (median(&probed.alea), median(&probed.epis));
+    let (ta, te) = median_thresholds(&mut probe_be, 64, seed);
     let cells = mixed_cells(ta, te);
     let run = |be: &mut dyn triage::ScoringBackend, cells: &[PopCell], envs: usize| population(be, None, None, cells, envs, seed);
     let decisions = |o: &triage::rollout::Outcome| {
@@ -334,15 +343,8 @@ fn device_path_population_gives_the_host_paths_decisions() {
     let spec = EngineSpec::random(&SpecShape::default(), &mut rng);
     let seed: u64 = rng.gen();
     let n = 40;
-    let Some(mut host_be) = common::gpu(spec.clone(), n) else { return };
-    let Some(mut dev_be) = common::gpu(spec.clone(), n) else { return };
-    dev_be.share_locally().unwrap();
-    let tap = dev_be.shared_tap().expect("made");
-    let cond = Condition::parse("compound").unwrap();
-    let mut probe = TriageController::new(&mut host_be, Gates::vanilla(), Recovery::Oracle { samples: 3 });
-    let probed = run_episodes(&mut Toy::new(None), &mut probe, &cond, n, n, 3, seed, |_, _| {}).unwrap().record.unwrap();
-    drop(probe);
-    let (ta, te) = (median(&probed.alea), median(&probed.epis));
+    let Some((mut host_be, mut dev_be, tap)) = host_and_device(&spec, n) else { return };
+    let (ta, te) = median_thresholds(&mut host_be, n, seed);
     let cells = mixed_cells(ta, te);
     let host = population(&mut host_be, None, Some(true), &cells, n, seed);
     let dev = population(&mut dev_be, Some(tap), Some(true), &cells, n, seed);

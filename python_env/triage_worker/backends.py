@@ -572,7 +572,8 @@ class MjxBackend:
         ep.prev_action = actions.astype(np.float64)
         ep.step += 1
         packed = np.asarray(packed)
-        flags = np.asarray(info[: self.n]).astype(np.int32)
+        # (the flags from the copy already on its way, not a slice taken on the device)
+        flags = np.asarray(info)[: self.n].astype(np.int32)
         self.exploded = (flags & 4) != 0
         obs, height = packed[:, :task.OBS_DIM], packed[:, task.OBS_DIM]
         # the program zeroes a non-finite environment's row; the host learns of it as on

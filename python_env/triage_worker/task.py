@@ -36,7 +36,6 @@ N_JOINTS = 9  # 7 arm + 2 fingers
 SUBSTEPS = 4  # 4 x 5 ms = 20 ms: 50 Hz control
 TIMESTEP = 0.005  # s, the model's physics step
 CONTROL_DT = SUBSTEPS * TIMESTEP
-CONTROL_DT = SUBSTEPS * 0.005
 EPISODE_STEPS = 250
 ACTION_SCALE = 0.5  # the absolute mode's offset: target = q_default + 0.5 a
 INTEGRAL_P = 0.5  # the integral mode's offset: target = base + 0.5 a ...
