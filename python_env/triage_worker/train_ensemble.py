@@ -13,6 +13,7 @@ and data order; each stops early on the validation loss. The members are trained
 
 import argparse
 import json
+import struct
 import sys
 import time
 
@@ -20,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from safetensors.numpy import load_file, save_file
+from safetensors.numpy import load_file
 
 ACTIVATIONS = {"silu": jax.nn.silu, "elu": jax.nn.elu, "relu": jax.nn.relu, "tanh": jnp.tanh}
 
@@ -126,7 +127,23 @@ def save(path, params, stats, widths, act_name):
             t[f"members.{k}.layers.{i}.weight"] = np.asarray(layer["w"][k], np.float32)
             t[f"members.{k}.layers.{i}.bias"] = np.asarray(layer["b"][k], np.float32)
     meta = {"members": str(members), "widths": ",".join(map(str, widths)), "activation": act_name}
-    save_file(t, path, metadata=meta)
+    save_reproducible(t, path, meta)
+
+
+def save_reproducible(tensors, path, metadata):
+    """Writes float32 `tensors` as a safetensors file whose bytes depend only on its contents:
+    the header's keys in sorted order (the safetensors package's writer orders the metadata as
+    a hash map does, so two trainings of the same numbers gave files of different checksums)."""
+    header, blobs, offset = {"__metadata__": dict(sorted(metadata.items()))}, [], 0
+    for name in sorted(tensors):
+        a = np.ascontiguousarray(tensors[name], dtype="<f4")
+        header[name] = {"dtype": "F32", "shape": list(a.shape), "data_offsets": [offset, offset + a.nbytes]}
+        blobs.append(a.tobytes())
+        offset += a.nbytes
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)  # the data starts 8-byte aligned
+    with open(path, "wb") as f:
+        f.write(struct.pack("<Q", len(text)) + text + b"".join(blobs))
 
 
 def main(argv=None):
