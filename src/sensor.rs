@@ -713,10 +713,12 @@ mod tests {
         (cleans, raws)
     }
 
-    /// Whether k of n lies in the 99.9% normal interval of a binomial(n, p).
+    /// Whether k of n lies within five standard deviations of a binomial(n, p)'s mean: a
+    /// correct rate fails it about once in 1.7 million checks (at 3.3 standard deviations,
+    /// once in 1000, and the suite makes several such checks a run).
     fn within_binomial(k: usize, n: usize, p: f64) -> bool {
         let (mean, sd) = (n as f64 * p, (n as f64 * p * (1.0 - p)).sqrt());
-        (k as f64 - mean).abs() <= 3.3 * sd
+        (k as f64 - mean).abs() <= 5.0 * sd
     }
 
     #[test]
