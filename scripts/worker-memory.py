@@ -17,11 +17,6 @@ import numpy as np
 from triage_worker import backends, task
 
 
-def resident_mib():
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) / 1024 for line in f if line.startswith("VmRSS:"))
-
-
 def warp_graphs():
     """CUDA graphs cached by Warp's JAX calls (None where Warp is not loaded)."""
     ffi = sys.modules.get("warp._src.jax.ffi")
@@ -46,8 +41,9 @@ def main():
         if args.trace and b == 1:
             tracemalloc.start(10)
             start = tracemalloc.take_snapshot()
+        resident = backends._proc_kb("/proc/self/status", "VmRSS:") / 2**20
         traced = tracemalloc.get_traced_memory()[0] / 2**20 if start is not None else 0.0
-        print(f"{b},{time.time() - t0:.1f},{resident_mib():.1f},{traced:.3f},{warp_graphs()}", flush=True)
+        print(f"{b},{time.time() - t0:.1f},{resident:.1f},{traced:.3f},{warp_graphs()}", flush=True)
     if start is not None:
         for stat in tracemalloc.take_snapshot().compare_to(start, "traceback")[:6]:
             print(stat, *stat.traceback.format()[-4:], sep="\n    ")
