@@ -371,6 +371,10 @@ class MjxBackend:
             raise ValueError(f"unknown MJX implementation '{impl}': use jax or warp")
         if impl == "jax":
             drop_clamped_actuators_from_jax_implicit()
+            # XLA multiplies float32 matrices in TF32 on an NVIDIA GPU by default: the arm's
+            # joints then part from MuJoCo's by 1.16e-3 rad over the short-horizon test on an
+            # H200, and by 6.7e-7 rad in full float32 (docs/method.md, "The physics backends")
+            jax.config.update("jax_default_matmul_precision", "highest")
         self.impl = impl
         self.name = f"mjx-{impl}"
         self.jax, self.jnp, self.mjx = jax, jnp, mjx
@@ -486,6 +490,14 @@ class MjxBackend:
         mass_scale, friction_scale, gravity, gain, init = _check_scales(n, mass_scale, friction_scale, gravity, gain, init)
         # the old batch goes before the new one is made
         self.d = self.mb = self.fields = self.episode = None
+        if self.impl == "warp":
+            # On a GPU, Warp replays a CUDA graph per set of buffer addresses a call was given,
+            # and keeps the last 32 a call: a new batch's buffers are new addresses, so each
+            # reset added a graph that no later step replays (the worker grew 8% over 20
+            # batches to a plateau, docs/reliability.md). The old batch's graphs go with it.
+            import warp
+
+            warp.clear_jax_callable_graph_cache()
         stats = _device_memory_stats(self.jax)
         per, what = self.bytes_per_env(), "MJX's simulations"
         if stats:
