@@ -188,6 +188,29 @@ def test_jax_warp_and_mujoco_agree_over_a_short_horizon_with_the_wrist_at_its_fo
     assert not far, far
 
 
+def test_warp_graphs_do_not_pile_up_over_resets():
+    """On a GPU, Warp keeps a CUDA graph per set of buffer addresses a call was given, and each
+    reset's batch comes at new addresses: the worker empties those caches at each reset, so the
+    count after a batch does not grow from one batch to the next (before, it grew by one a
+    reset, the worker's memory with it)."""
+    import sys
+
+    from triage_worker import backends, task
+
+    _warp_or_skip()
+    n = 64
+    ph = backends.make("mjx-warp")
+    counts = []
+    for b in range(5):
+        ph.reset(n, b, np.ones(n), np.ones(n), np.arange(n, dtype=np.uint64) + b * n)
+        for _ in range(4):
+            ph.step(np.zeros((n, task.ACT_DIM), np.float32))
+        ffi = sys.modules["warp._src.jax.ffi"]
+        counts.append(sum(len(c.captures) for c in ffi._FFI_CALLABLE_REGISTRY.values()))
+    assert counts[0] > 0, "Warp's calls are meant to capture graphs on a GPU"
+    assert max(counts[2:]) <= counts[1], counts
+
+
 def test_warp_takes_per_environment_mass_and_friction():
     """Per-environment cube masses and frictions on the Warp path as on the JAX one. An upward
     force of 1.5 times the nominal cube's weight lifts the cubes of mass x1 and x1.2 and leaves
