@@ -8,19 +8,12 @@ PYTHONPATH=python_env python3 scripts/worker-memory.py mjx-warp 16384 40 250 [--
 """
 
 import argparse
-import sys
 import time
 import tracemalloc
 
 import numpy as np
 
 from triage_worker import backends, task
-
-
-def warp_graphs():
-    """CUDA graphs cached by Warp's JAX calls (None where Warp is not loaded)."""
-    ffi = sys.modules.get("warp._src.jax.ffi")
-    return None if ffi is None else sum(len(c.captures) for c in ffi._FFI_CALLABLE_REGISTRY.values())
 
 
 def main():
@@ -43,7 +36,7 @@ def main():
             start = tracemalloc.take_snapshot()
         resident = backends._proc_kb("/proc/self/status", "VmRSS:") / 2**20
         traced = tracemalloc.get_traced_memory()[0] / 2**20 if start is not None else 0.0
-        print(f"{b},{time.time() - t0:.1f},{resident:.1f},{traced:.3f},{warp_graphs()}", flush=True)
+        print(f"{b},{time.time() - t0:.1f},{resident:.1f},{traced:.3f},{backends.warp_graph_count()}", flush=True)
     if start is not None:
         for stat in tracemalloc.take_snapshot().compare_to(start, "traceback")[:6]:
             print(stat, *stat.traceback.format()[-4:], sep="\n    ")

@@ -193,8 +193,6 @@ def test_warp_graphs_do_not_pile_up_over_resets():
     reset's batch comes at new addresses: the worker empties those caches at each reset, so the
     count after a batch does not grow from one batch to the next (before, it grew by one a
     reset, the worker's memory with it)."""
-    import sys
-
     from triage_worker import backends, task
 
     _warp_or_skip()
@@ -205,8 +203,7 @@ def test_warp_graphs_do_not_pile_up_over_resets():
         ph.reset(n, b, np.ones(n), np.ones(n), np.arange(n, dtype=np.uint64) + b * n)
         for _ in range(4):
             ph.step(np.zeros((n, task.ACT_DIM), np.float32))
-        ffi = sys.modules["warp._src.jax.ffi"]
-        counts.append(sum(len(c.captures) for c in ffi._FFI_CALLABLE_REGISTRY.values()))
+        counts.append(backends.warp_graph_count())
     assert counts[0] > 0, "Warp's calls are meant to capture graphs on a GPU"
     assert max(counts[2:]) <= counts[1], counts
 

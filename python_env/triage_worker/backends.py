@@ -300,6 +300,13 @@ def warp_available():
         return False
 
 
+def warp_graph_count():
+    """The CUDA graphs Warp's JAX calls hold in their caches (MJX's Warp implementation on a
+    GPU; the worker empties them at each reset); None where Warp is not loaded."""
+    ffi = sys.modules.get("warp._src.jax.ffi")
+    return None if ffi is None else sum(len(c.captures) for c in ffi._FFI_CALLABLE_REGISTRY.values())
+
+
 def cache_dir(kind):
     """The persistent compilation cache of `kind` (xla, warp): $XDG_CACHE_HOME/triage/<kind>,
     ~/.cache/triage/<kind> by default."""
@@ -373,7 +380,8 @@ class MjxBackend:
             drop_clamped_actuators_from_jax_implicit()
             # XLA multiplies float32 matrices in TF32 on an NVIDIA GPU by default: the arm's
             # joints then part from MuJoCo's by 1.16e-3 rad over the short-horizon test on an
-            # H200, and by 6.7e-7 rad in full float32 (docs/method.md, "The physics backends")
+            # H200 (tolerance 1e-3), and in full float32 the test passes there
+            # (docs/method.md, "The physics backends")
             jax.config.update("jax_default_matmul_precision", "highest")
         self.impl = impl
         self.name = f"mjx-{impl}"
