@@ -19,7 +19,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 pub const BUNDLE_FORMAT: &str = "triage-bundle";
-pub const BUNDLE_VERSION: u32 = 2;
+pub const BUNDLE_VERSION: u32 = 3;
 const ALEATORIC_FILE: &str = "aleatoric.safetensors";
 const ENSEMBLE_FILE: &str = "ensemble.safetensors";
 const DATA_FILE: &str = "data.safetensors";
@@ -216,6 +216,8 @@ pub struct BundleManifest {
     pub sensor_sigma: Vec<f32>,
     pub policy_sha256: String,
     pub policy_path: String,
+    /// The task model the calibration ran on; a run on another refuses the bundle.
+    pub task_model: crate::worker::TaskModel,
     pub data_sha256: String,
     pub transitions: usize,
     pub ensemble: EnsembleTraining,
@@ -230,7 +232,8 @@ pub struct BundleManifest {
 
 /// The manifest's fields (JSON pointers) whose values decide the interventions: the active dims,
 /// the dims' R^2 and G, lambda, the sensor model, the multipliers, percentiles and thresholds.
-pub const DECISION_FIELDS: [&str; 13] = [
+pub const DECISION_FIELDS: [&str; 14] = [
+    "/task_model",
     "/active",
     "/dims",
     "/reliable",
@@ -404,6 +407,25 @@ pub fn ensure_bundle(
     Ok(b)
 }
 
+/// Refuses a worker whose task model (the model file, the solver's iteration counts) is not
+/// the one the bundle at `dir` was calibrated on: its thresholds would not hold.
+pub fn check_task_model(dir: &Path, m: &BundleManifest, worker: &crate::worker::Handshake) -> Result<()> {
+    match &worker.model {
+        Some(w) if *w == m.task_model => Ok(()),
+        Some(w) => Err(TriageError::Config(format!(
+            "{} was calibrated on the task model with {}, and the {} worker loaded {w}; recalibrate with `triage calibrate --out {}` (or unset TRIAGE_SOLVER_ITERATIONS)",
+            dir.display(),
+            m.task_model,
+            worker.backend,
+            dir.display()
+        ))),
+        None => Err(TriageError::Worker(format!(
+            "the {} worker does not say which task model it loaded: python_env/ is older than this triage; update it",
+            worker.backend
+        ))),
+    }
+}
+
 /// Runs a whole calibration and writes the bundle to `out`.
 #[allow(clippy::too_many_arguments)]
 pub fn calibrate(
@@ -415,6 +437,12 @@ pub fn calibrate(
     out: &Path,
 ) -> Result<Bundle> {
     let (od, ad) = (physics.info().obs_dim, physics.info().act_dim);
+    let task_model = physics.info().model.clone().ok_or_else(|| {
+        TriageError::Worker(format!(
+            "the {} worker does not say which task model it loaded: python_env/ is older than this triage; update it",
+            physics.info().backend
+        ))
+    })?;
     std::fs::create_dir_all(out).map_err(|e| TriageError::Io { path: out.display().to_string(), reason: e })?;
     let mut seconds = BTreeMap::new();
     let clock = std::time::Instant::now();
@@ -588,6 +616,7 @@ pub fn calibrate(
         sensor_sigma: sensor.sigma,
         policy_sha256: policy.sha256.clone(),
         policy_path: policy.weights_path.display().to_string(),
+        task_model,
         data_sha256: files[DATA_FILE].clone(),
         transitions: n,
         ensemble: cfg.ensemble.clone(),
@@ -683,6 +712,7 @@ pub fn describe(dir: &Path, b: &Bundle) -> String {
         &m.python_requirements_sha256[..12.min(m.python_requirements_sha256.len())]
     ));
     s.push_str(&format!("  policy {} (sha256 {})\n", m.policy_path, m.policy_sha256));
+    s.push_str(&format!("  task model: {}\n", m.task_model));
     let slim = if dir.join(DATA_FILE).exists() { "" } else { "; the file is absent from this copy" };
     s.push_str(&format!("  data: {} nominal transitions (sha256 {}){slim}\n", m.transitions, m.data_sha256));
     s.push_str(&format!("  observation {} dims, action {} dims; active dims A ({}): {:?}\n", m.obs_dim, m.act_dim, m.active.len(), m.active));

@@ -350,6 +350,9 @@ fn run() -> Result<()> {
                 .with_context(|| format!("the bundle {}", bundle.display()))?;
             let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), population, &gpu.options(), &wopts)
                 .context("creating the groups' backends and workers")?;
+            for w in &ws {
+                triage::calibration::check_task_model(&bundle, &b.manifest, triage::worker::Physics::info(w))?;
+            }
             eprintln!("evaluate: {} physics", physics.as_str());
             let opts = triage::evaluate::RunOptions { results, resume, shard, machine };
             let mut wrefs: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();

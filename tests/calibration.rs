@@ -295,8 +295,38 @@ fn bundle_round_trip_and_refusals() {
     v["format_version"] = 7.into();
     std::fs::write(&mp, serde_json::to_vec(&v).unwrap()).unwrap();
     let m = msg(load_bundle(&dir, 36, 8, None));
-    assert!(m.contains("format version 7, this triage reads version 2"), "{m}");
+    assert!(m.contains("format version 7, this triage reads version 3"), "{m}");
     std::fs::write(&mp, &orig).unwrap();
+    // the task model: the model file's sha256 and the solver counts it sets, read here from the file
+    let xml_path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("python_env/triage_worker/model/panda_lift.xml");
+    let xml = std::fs::read(&xml_path).unwrap();
+    let tm = &back.manifest.task_model;
+    assert_eq!(tm.sha256, triage::tensors::sha256_hex(&xml));
+    let text = String::from_utf8(xml).unwrap();
+    let attr = |name: &str| -> u32 {
+        let at = text.find(&format!(" {name}=\"")).unwrap() + name.len() + 3;
+        text[at..].split('"').next().unwrap().parse().unwrap()
+    };
+    assert_eq!((tm.iterations, tm.ls_iterations), (attr("iterations"), attr("ls_iterations")));
+    let hello = |model: Option<triage::worker::TaskModel>| -> triage::worker::Handshake {
+        let mut v = serde_json::json!({
+            "protocol": 3, "task": "franka_lift_cube", "backend": "mujoco", "threads": 1, "obs_dim": 36, "act_dim": 8,
+            "layout": [], "substeps": 4, "timestep": 0.005, "episode_steps": 250, "success_height": 0.1,
+            "action_scale": 1.0, "q_default": []
+        });
+        if let Some(m) = model {
+            v["model"] = serde_json::to_value(m).unwrap();
+        }
+        serde_json::from_value(v).unwrap()
+    };
+    let check = |h: &triage::worker::Handshake| triage::calibration::check_task_model(&dir, &back.manifest, h).err().map(|e| e.to_string()).unwrap_or_default();
+    assert_eq!(check(&hello(Some(tm.clone()))), "");
+    let fewer = triage::worker::TaskModel { iterations: tm.iterations / 2, ..tm.clone() };
+    let m = check(&hello(Some(fewer)));
+    assert!(m.contains("recalibrate") && m.contains(&format!("{} iterations", tm.iterations / 2)), "{m}");
+    let edited = triage::worker::TaskModel { sha256: "0".repeat(64), ..tm.clone() };
+    assert!(check(&hello(Some(edited))).contains("sha256 000000000000"));
+    assert!(check(&hello(None)).contains("older than this triage"));
     // every number that decides an intervention is covered: an edit of any one is refused, with
     // the field named; a threshold edited together with its record still breaks its formula
     for (field, edit) in [

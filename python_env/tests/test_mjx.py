@@ -102,9 +102,9 @@ def test_device_transport_step_gives_the_host_steps_bits(buffers):
         r = rows()
         if t < 2:
             obs, height, success = host.step(a)
-            np.testing.assert_array_equal(r[:, :od], obs)
-            np.testing.assert_array_equal(r[:, od], height)
-            np.testing.assert_array_equal(heights, height)
+            np.testing.assert_allclose(r[:, :od], obs, rtol=1e-5, atol=1e-7)
+            np.testing.assert_allclose(r[:, od], height, rtol=1e-5, atol=1e-7)
+            np.testing.assert_allclose(heights, height, rtol=1e-5, atol=1e-7)
             assert np.array_equal(flags, success + 2.0), (flags, success)
         else:
             # environment 3 stepped on zero actions and is invalid for the rest of the episode

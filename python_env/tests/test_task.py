@@ -344,14 +344,29 @@ def test_an_episode_starts_where_its_block_of_the_reset_stream_says():
 
 def test_the_solver_budget_can_be_raised_and_bad_values_are_refused(monkeypatch):
     m = task.load_model()
-    assert (m.opt.iterations, m.opt.ls_iterations) == (5, 8)
-    monkeypatch.setenv("TRIAGE_SOLVER_ITERATIONS", "20,16")
+    assert (m.opt.iterations, m.opt.ls_iterations) == (20, 8)
+    monkeypatch.setenv("TRIAGE_SOLVER_ITERATIONS", "5,16")
     m = task.load_model()
-    assert (m.opt.iterations, m.opt.ls_iterations) == (20, 16)
+    assert (m.opt.iterations, m.opt.ls_iterations) == (5, 16)
     for bad in ["20", "a,b", "0,8"]:
         monkeypatch.setenv("TRIAGE_SOLVER_ITERATIONS", bad)
         with pytest.raises(ValueError, match="TRIAGE_SOLVER_ITERATIONS"):
             task.load_model()
+
+
+def test_the_handshake_names_the_model_file_and_the_solver_budget_in_effect(monkeypatch):
+    import hashlib
+    import re
+
+    with open(task.MODEL_PATH, "rb") as f:
+        raw = f.read()
+    want_it = int(re.search(rb' iterations="(\d+)"', raw).group(1))
+    want_ls = int(re.search(rb' ls_iterations="(\d+)"', raw).group(1))
+    rec = task.handshake("mujoco", 1)["model"]
+    assert rec == {"sha256": hashlib.sha256(raw).hexdigest(), "iterations": want_it, "ls_iterations": want_ls}
+    monkeypatch.setenv("TRIAGE_SOLVER_ITERATIONS", "7,9")
+    assert task.handshake("mujoco", 1)["model"]["iterations"] == 7
+    assert task.handshake("mujoco", 1)["model"]["ls_iterations"] == 9
 
 
 def test_what_native_code_prints_to_stdout_stays_off_the_frames():

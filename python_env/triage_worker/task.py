@@ -13,7 +13,7 @@ MODEL_PATH = os.path.join(os.path.dirname(__file__), "model", "panda_lift.xml")
 
 def load_model():
     """The task's MuJoCo model. `TRIAGE_SOLVER_ITERATIONS=I,L` overrides the model's solver
-    iterations and line-search iterations (5 and 8): to measure whether the solver's budget
+    iterations and line-search iterations (20 and 8): to measure whether the solver's budget
     changes an outcome (docs/performance.md)."""
     import mujoco
 
@@ -28,6 +28,17 @@ def load_model():
             raise ValueError(f"TRIAGE_SOLVER_ITERATIONS={override!r}: both counts must be at least 1")
         m.opt.iterations, m.opt.ls_iterations = it, ls
     return m
+
+
+def model_record():
+    """The task model as loaded: the model file's sha256 and the solver's iteration counts in
+    effect. The host keeps it in a calibration bundle and refuses a worker with another."""
+    import hashlib
+
+    m = load_model()
+    with open(MODEL_PATH, "rb") as f:
+        sha = hashlib.sha256(f.read()).hexdigest()
+    return {"sha256": sha, "iterations": int(m.opt.iterations), "ls_iterations": int(m.opt.ls_iterations)}
 
 OBS_DIM = 36
 ACT_DIM = 8
@@ -217,6 +228,7 @@ def handshake(backend, nthread, transport="pipe", action_mode=DEFAULT_ACTION_MOD
         "action_scale": INTEGRAL_P if action_mode == "integral" else ACTION_SCALE,
         "q_default": Q_DEFAULT.tolist(),
         "transport": transport,
+        "model": model_record(),
     }
 
 

@@ -295,6 +295,7 @@ impl Worker {
                 q_default: vec![],
                 action_mode: ActionMode::Absolute,
                 transport: Transport::Pipe,
+                model: None,
             },
             timeout: opts.timeout,
             n: 0,

@@ -114,6 +114,22 @@ pub struct LayoutEntry {
     pub width: usize,
 }
 
+/// The task model a worker loaded: its file's sha256 and the constraint solver's iteration
+/// counts in effect (the file's, or `TRIAGE_SOLVER_ITERATIONS`'s). A bundle records the one it
+/// was calibrated on.
+#[derive(Debug, Clone, Deserialize, serde::Serialize, PartialEq, Eq)]
+pub struct TaskModel {
+    pub sha256: String,
+    pub iterations: u32,
+    pub ls_iterations: u32,
+}
+
+impl std::fmt::Display for TaskModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "sha256 {}, solver {} iterations / {} line-search", &self.sha256[..12.min(self.sha256.len())], self.iterations, self.ls_iterations)
+    }
+}
+
 /// The worker's handshake.
 #[derive(Debug, Clone, Deserialize, serde::Serialize)]
 pub struct Handshake {
@@ -136,6 +152,9 @@ pub struct Handshake {
     /// The transport the worker serves.
     #[serde(default = "pipe")]
     pub transport: Transport,
+    /// The task model it loaded (workers that do not say give None).
+    #[serde(default)]
+    pub model: Option<TaskModel>,
 }
 
 fn pipe() -> Transport {

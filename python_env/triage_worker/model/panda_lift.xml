@@ -16,13 +16,16 @@
     12 mm), and at 350 the grip (7 N a finger) cannot hold a cube of 5x its mass (16%). At 1e3: 100%
     at 9 mm, 98% at 12 mm, 98% at 10x the mass (128 episodes each, mujoco);
   - joint damping 0.1 and armature 0.1 keep the explicit PD stable at 5 ms (Isaac's joints have none);
-  - solver options: timestep 5 ms, implicitfast, 5 iterations, 8 line-search iterations;
+  - solver options: timestep 5 ms, implicitfast, 20 iterations, 8 line-search iterations. At 5
+    iterations MuJoCo's C solver stops short on a slippery grasp (cube friction x0.2): it threw
+    43% of the cubes and lifted 60% of the rest, where MuJoCo Warp lifted 96%; at 20 both give
+    96.4% and more iterations change nothing (experiments/results/physics/solver-iterations-cpu.md);
   - the cube has priority 1 so that its friction (not the max with the finger pads) governs its
     contacts: a friction shift of the cube geom then really changes the grasp.
 -->
 <mujoco model="triage_panda_lift">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.005" iterations="5" ls_iterations="8" integrator="implicitfast">
+  <option timestep="0.005" iterations="20" ls_iterations="8" integrator="implicitfast">
     <flag eulerdamp="disable"/>
   </option>
   <!-- userdata: the arm's base targets of the "integral" action mode (task.action_to_ctrl) -->
