@@ -116,6 +116,35 @@ fn small_run_is_sane_and_a_rerun_is_identical() {
     );
 }
 
+/// A worker whose task model differs from the bundle's (here the solver's iterations, through
+/// the worker's override) is refused before any cell runs, with the fix named.
+#[test]
+fn a_worker_on_another_task_model_is_refused_before_any_cell() {
+    let (bdir, b) = bundle();
+    let root = std::env::temp_dir().join(format!("triage-model-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let expf = root.join("m.toml");
+    std::fs::write(&expf, "name = 'm'\nmethods = ['vanilla']\nconditions = ['nominal']\nepisodes = 4\nenvs = 4\nsteps = 5\nseed = 1\n").unwrap();
+    let tm = &b.manifest.task_model;
+    let other = format!("{},{}", tm.iterations + 1, tm.ls_iterations);
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_triage"))
+        .args(["evaluate", "--backend", "cpu", "--experiment"])
+        .arg(&expf)
+        .arg("--bundle")
+        .arg(bdir)
+        .arg("--results")
+        .arg(root.join("r"))
+        .env("TRIAGE_SOLVER_ITERATIONS", &other)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("recalibrate") && err.contains(&format!("solver {} iterations", tm.iterations + 1)), "{err}");
+    assert!(!root.join("r/m/cells").exists() || std::fs::read_dir(root.join("r/m/cells")).unwrap().next().is_none());
+    let _ = std::fs::remove_dir_all(&root);
+}
+
 #[test]
 fn resume_after_an_interruption_gives_the_same_results() {
     let (bdir, _) = bundle();
