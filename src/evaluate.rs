@@ -714,7 +714,9 @@ pub fn run_experiment(
         return Ok(RunSummary { dir, cells: keys.len(), wall_s, reported: false, times });
     }
     let cells = load_cells(&dir, exp);
+    let written = std::time::Instant::now();
     crate::report::write_all(&dir, exp, &cells, &format!("{}, scoring on {scoring}", opts.machine))?;
+    eprintln!("  reports written in {:.1} s", written.elapsed().as_secs_f64());
     Ok(RunSummary { dir, cells: cells.len(), wall_s, reported: true, times })
 }
 

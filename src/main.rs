@@ -342,6 +342,7 @@ fn run() -> Result<()> {
             let places = place.placements()?;
             let to_run = triage::evaluate::cells_to_run(&exp, &results, resume, shard).len();
             let population = triage::evaluate::population(&exp, to_run, places.len());
+            let setup = std::time::Instant::now();
             let pol = load_policy(&policy)?;
             let wopts = worker.options(physics, pol.action_mode());
             let aware = exp.calibration == "aware";
@@ -353,7 +354,12 @@ fn run() -> Result<()> {
             for w in &ws {
                 triage::calibration::check_task_model(&bundle, &b.manifest, triage::worker::Physics::info(w))?;
             }
-            eprintln!("evaluate: {} physics", physics.as_str());
+            eprintln!(
+                "evaluate: {} physics; the bundle, {} worker(s) and scoring backend(s) ready in {:.1} s",
+                physics.as_str(),
+                ws.len(),
+                setup.elapsed().as_secs_f64()
+            );
             let opts = triage::evaluate::RunOptions { results, resume, shard, machine };
             let mut wrefs: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();
             let run = triage::evaluate::run_experiment(&exp, &b.manifest.thresholds, &mut bes, &mut wrefs, &opts)?;
