@@ -410,20 +410,24 @@ pub fn ensure_bundle(
 /// Refuses a worker whose task model (the model file, the solver's iteration counts) is not
 /// the one the bundle at `dir` was calibrated on: its thresholds would not hold.
 pub fn check_task_model(dir: &Path, m: &BundleManifest, worker: &crate::worker::Handshake) -> Result<()> {
-    match &worker.model {
-        Some(w) if *w == m.task_model => Ok(()),
-        Some(w) => Err(TriageError::Config(format!(
-            "{} was calibrated on the task model with {}, and the {} worker loaded {w}; recalibrate with `triage calibrate --out {}` (or unset TRIAGE_SOLVER_ITERATIONS)",
-            dir.display(),
-            m.task_model,
-            worker.backend,
-            dir.display()
-        ))),
-        None => Err(TriageError::Worker(format!(
-            "the {} worker does not say which task model it loaded: python_env/ is older than this triage; update it",
-            worker.backend
-        ))),
+    let w = task_model(worker)?;
+    if *w == m.task_model {
+        return Ok(());
     }
+    Err(TriageError::Config(format!(
+        "{} was calibrated on the task model with {}, and the {} worker loaded {w}; recalibrate with `triage calibrate --out {}` (or unset TRIAGE_SOLVER_ITERATIONS)",
+        dir.display(),
+        m.task_model,
+        worker.backend,
+        dir.display()
+    )))
+}
+
+/// The task model a worker reports; an error for a worker too old to report it.
+fn task_model(worker: &crate::worker::Handshake) -> Result<&crate::worker::TaskModel> {
+    worker.model.as_ref().ok_or_else(|| {
+        TriageError::Worker(format!("the {} worker does not say which task model it loaded: python_env/ is older than this triage; update it", worker.backend))
+    })
 }
 
 /// Runs a whole calibration and writes the bundle to `out`.
@@ -437,12 +441,7 @@ pub fn calibrate(
     out: &Path,
 ) -> Result<Bundle> {
     let (od, ad) = (physics.info().obs_dim, physics.info().act_dim);
-    let task_model = physics.info().model.clone().ok_or_else(|| {
-        TriageError::Worker(format!(
-            "the {} worker does not say which task model it loaded: python_env/ is older than this triage; update it",
-            physics.info().backend
-        ))
-    })?;
+    let task_model = task_model(physics.info())?.clone();
     std::fs::create_dir_all(out).map_err(|e| TriageError::Io { path: out.display().to_string(), reason: e })?;
     let mut seconds = BTreeMap::new();
     let clock = std::time::Instant::now();

@@ -40,6 +40,7 @@ def model_record():
         sha = hashlib.sha256(f.read()).hexdigest()
     return {"sha256": sha, "iterations": int(m.opt.iterations), "ls_iterations": int(m.opt.ls_iterations)}
 
+
 OBS_DIM = 36
 ACT_DIM = 8
 N_ARM = 7
