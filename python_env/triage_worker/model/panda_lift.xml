@@ -18,8 +18,8 @@
   - joint damping 0.1 and armature 0.1 keep the explicit PD stable at 5 ms (Isaac's joints have none);
   - solver options: timestep 5 ms, implicitfast, 20 iterations, 8 line-search iterations. At 5
     iterations MuJoCo's C solver stops short on a slippery grasp (cube friction x0.2): it threw
-    43% of the cubes and lifted 60% of the rest, where MuJoCo Warp lifted 96%; at 20 both give
-    96.4% and more iterations change nothing (experiments/results/physics/solver-iterations-cpu.md);
+    43% of the cubes and lifted 60% of the rest, where MuJoCo Warp lifted 96%; at 20 it lifts
+    96.4% too, and more iterations change nothing (experiments/results/physics/solver-iterations-cpu.md);
   - the cube has priority 1 so that its friction (not the max with the finger pads) governs its
     contacts: a friction shift of the cube geom then really changes the grasp.
 -->
