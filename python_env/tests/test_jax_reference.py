@@ -56,7 +56,7 @@ def _bundle(tmp_path, rng, active, widths, reliable):
             ens[f"members.{k}.layers.{i}.bias"] = rng.normal(size=widths[i + 1]).astype(np.float32) * 0.1
     save_file(ens, str(tmp_path / "ensemble.safetensors"), metadata={"members": "2", "widths": ",".join(map(str, widths)), "activation": "tanh"})
     manifest = {
-        "format": "triage-bundle", "format_version": 2, "reliable": reliable,
+        "format": "triage-bundle", "format_version": ref.BUNDLE_VERSION, "reliable": reliable,
         "thresholds": {"tau_alea": 3.0, "tau_epis": 0.5}, "sensor_sigma": [0.05] * OD,
         "files": {f: _sha(tmp_path / f) for f in ("aleatoric.safetensors", "ensemble.safetensors")},
     }
@@ -136,7 +136,7 @@ def test_bundle_checks_refuse_other_formats_versions_and_modified_files(tmp_path
     mp.write_text(json.dumps(m))
     with pytest.raises(ref.ReferenceError, match="format version 9"):
         ref.load_bundle(str(tmp_path))
-    m["format_version"], m["format"] = 2, "other"
+    m["format_version"], m["format"] = ref.BUNDLE_VERSION, "other"
     mp.write_text(json.dumps(m))
     with pytest.raises(ref.ReferenceError, match="not a TRIAGE calibration bundle"):
         ref.load_bundle(str(tmp_path))

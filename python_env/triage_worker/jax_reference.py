@@ -25,7 +25,7 @@ import time
 import numpy as np
 
 BUNDLE_FORMAT = "triage-bundle"
-BUNDLE_VERSION = 2
+BUNDLE_VERSION = 3
 POLICY_FORMAT = "triage-policy"
 POLICY_VERSIONS = (1, 2)  # 2 names the action mode
 # Gate rule codes, as in the Rust host's controller module.
