@@ -116,16 +116,23 @@ fn small_run_is_sane_and_a_rerun_is_identical() {
     );
 }
 
+/// A fresh scratch folder `triage-<tag>-<pid>` under the temp dir, with the experiment file
+/// `exp.toml` written into it: (the folder, the file).
+fn experiment_file(tag: &str, toml: &str) -> (PathBuf, PathBuf) {
+    let root = std::env::temp_dir().join(format!("triage-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let expf = root.join("exp.toml");
+    std::fs::write(&expf, toml).unwrap();
+    (root, expf)
+}
+
 /// A worker whose task model differs from the bundle's (here the solver's iterations, through
 /// the worker's override) is refused before any cell runs, with the fix named.
 #[test]
 fn a_worker_on_another_task_model_is_refused_before_any_cell() {
     let (bdir, b) = bundle();
-    let root = std::env::temp_dir().join(format!("triage-model-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    std::fs::create_dir_all(&root).unwrap();
-    let expf = root.join("m.toml");
-    std::fs::write(&expf, "name = 'm'\nmethods = ['vanilla']\nconditions = ['nominal']\nepisodes = 4\nenvs = 4\nsteps = 5\nseed = 1\n").unwrap();
+    let (root, expf) = experiment_file("model", "name = 'm'\nmethods = ['vanilla']\nconditions = ['nominal']\nepisodes = 4\nenvs = 4\nsteps = 5\nseed = 1\n");
     let tm = &b.manifest.task_model;
     let other = format!("{},{}", tm.iterations + 1, tm.ls_iterations);
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_triage"))
@@ -148,15 +155,10 @@ fn a_worker_on_another_task_model_is_refused_before_any_cell() {
 #[test]
 fn resume_after_an_interruption_gives_the_same_results() {
     let (bdir, _) = bundle();
-    let root = std::env::temp_dir().join(format!("triage-resume-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    std::fs::create_dir_all(&root).unwrap();
-    let expf = root.join("small.toml");
-    std::fs::write(
-        &expf,
+    let (root, expf) = experiment_file(
+        "resume",
         "name = 'small'\nmethods = ['vanilla', 'decomposed']\nconditions = ['nominal', 'sensor']\nepisodes = 16\nenvs = 16\nsteps = 30\nseed = 4\n",
-    )
-    .unwrap();
+    );
     let run = |results: &Path, resume: bool| {
         let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_triage"));
         cmd.args(["evaluate", "--backend", "cpu", "--experiment"]).arg(&expf).arg("--bundle").arg(bdir).arg("--results").arg(results);
@@ -191,15 +193,10 @@ fn resume_after_an_interruption_gives_the_same_results() {
 #[test]
 fn shards_run_at_once_and_merged_equal_the_unsharded_run() {
     let (bdir, _) = bundle();
-    let root = std::env::temp_dir().join(format!("triage-shard-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    std::fs::create_dir_all(&root).unwrap();
-    let expf = root.join("sh.toml");
-    std::fs::write(
-        &expf,
+    let (root, expf) = experiment_file(
+        "shard",
         "name = 'sh'\nmethods = ['vanilla', 'total_u', 'decomposed']\nconditions = ['nominal', 'compound']\nepisodes = 16\nenvs = 16\nsteps = 30\nseed = 6\n",
-    )
-    .unwrap();
+    );
     let cmd = |args: &[&str], results: &Path| {
         let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_triage"));
         c.args(args).arg("--experiment").arg(&expf).arg("--results").arg(results);
@@ -361,12 +358,8 @@ fn children(parent: u32) -> Vec<u32> {
 fn faults_mid_cell_lose_no_finished_cell_and_resume_gives_the_same_numbers() {
     use std::io::BufRead;
     let (bdir, _) = bundle();
-    let root = std::env::temp_dir().join(format!("triage-faults-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    std::fs::create_dir_all(&root).unwrap();
-    let expf = root.join("f.toml");
-    std::fs::write(&expf, "name = 'f'\nmethods = ['vanilla', 'decomposed']\nconditions = ['sensor']\nepisodes = 96\nenvs = 16\nsteps = 60\nseed = 8\n")
-        .unwrap();
+    let (root, expf) =
+        experiment_file("faults", "name = 'f'\nmethods = ['vanilla', 'decomposed']\nconditions = ['sensor']\nepisodes = 96\nenvs = 16\nsteps = 60\nseed = 8\n");
     let eval = |results: &Path, resume: bool| {
         let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_triage"));
         c.args(["evaluate", "--backend", "cpu", "--threads", "1", "--experiment"]).arg(&expf).arg("--bundle").arg(bdir).arg("--results").arg(results);

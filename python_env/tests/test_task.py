@@ -362,11 +362,11 @@ def test_the_handshake_names_the_model_file_and_the_solver_budget_in_effect(monk
         raw = f.read()
     want_it = int(re.search(rb' iterations="(\d+)"', raw).group(1))
     want_ls = int(re.search(rb' ls_iterations="(\d+)"', raw).group(1))
-    rec = task.handshake("mujoco", 1)["model"]
+    rec = task.handshake("mujoco", 1, task.load_model())["model"]
     assert rec == {"sha256": hashlib.sha256(raw).hexdigest(), "iterations": want_it, "ls_iterations": want_ls}
     monkeypatch.setenv("TRIAGE_SOLVER_ITERATIONS", "7,9")
-    assert task.handshake("mujoco", 1)["model"]["iterations"] == 7
-    assert task.handshake("mujoco", 1)["model"]["ls_iterations"] == 9
+    assert task.handshake("mujoco", 1, task.load_model())["model"]["iterations"] == 7
+    assert task.handshake("mujoco", 1, task.load_model())["model"]["ls_iterations"] == 9
 
 
 def test_what_native_code_prints_to_stdout_stays_off_the_frames():

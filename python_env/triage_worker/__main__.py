@@ -79,7 +79,7 @@ def main(argv=None):
             protocol.error(out, f"could not map the host's GPU buffers (device transport): {e}")
             return 2
         transport = "device"
-    info = task.handshake(phys.name, args.threads or os.cpu_count(), transport, args.action_mode)
+    info = task.handshake(phys.name, args.threads or os.cpu_count(), phys.model, transport, args.action_mode)
     protocol.hello(out, info)
     print(f"triage_worker: ready, backend {phys.name}, pid {os.getpid()}", file=sys.stderr, flush=True)
     while True:

@@ -30,12 +30,12 @@ def load_model():
     return m
 
 
-def model_record():
-    """The task model as loaded: the model file's sha256 and the solver's iteration counts in
-    effect. The host keeps it in a calibration bundle and refuses a worker with another."""
+def model_record(m):
+    """The task model `m` (as `load_model` gave it) for the host: the model file's sha256 and the
+    solver's iteration counts in effect. The host keeps it in a calibration bundle and refuses a
+    worker with another."""
     import hashlib
 
-    m = load_model()
     with open(MODEL_PATH, "rb") as f:
         sha = hashlib.sha256(f.read()).hexdigest()
     return {"sha256": sha, "iterations": int(m.opt.iterations), "ls_iterations": int(m.opt.ls_iterations)}
@@ -209,8 +209,9 @@ def initial_qpos(model_qpos0, cube):
     return qpos
 
 
-def handshake(backend, nthread, transport="pipe", action_mode=DEFAULT_ACTION_MODE):
-    """The worker's self-description, sent as the first frame."""
+def handshake(backend, nthread, model, transport="pipe", action_mode=DEFAULT_ACTION_MODE):
+    """The worker's self-description, sent as the first frame; `model` is the MuJoCo model the
+    backend steps."""
     from . import PROTOCOL_VERSION
 
     return {
@@ -229,7 +230,7 @@ def handshake(backend, nthread, transport="pipe", action_mode=DEFAULT_ACTION_MOD
         "action_scale": INTEGRAL_P if action_mode == "integral" else ACTION_SCALE,
         "q_default": Q_DEFAULT.tolist(),
         "transport": transport,
-        "model": model_record(),
+        "model": model_record(model),
     }
 
 
