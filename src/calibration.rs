@@ -414,8 +414,10 @@ pub fn check_task_model(dir: &Path, m: &BundleManifest, worker: &crate::worker::
     if *w == m.task_model {
         return Ok(());
     }
+    // only the solver's counts differ: the override may be what changed them
+    let hint = if w.sha256 == m.task_model.sha256 { " (or unset TRIAGE_SOLVER_ITERATIONS, which overrides the model's solver)" } else { "" };
     Err(TriageError::Config(format!(
-        "{} was calibrated on the task model with {}, and the {} worker loaded {w}; recalibrate with `triage calibrate --out {}` (or unset TRIAGE_SOLVER_ITERATIONS)",
+        "{} was calibrated on the task model with {}, and the {} worker loaded {w}; recalibrate with `triage calibrate --out {}`{hint}",
         dir.display(),
         m.task_model,
         worker.backend,

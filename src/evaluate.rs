@@ -603,6 +603,17 @@ pub struct RunOptions {
     pub shard: Option<(usize, usize)>,
     /// The machine's label in the reports.
     pub machine: String,
+    /// The process's set-up before the run (bundle, backends, workers), for `timing.json`.
+    pub setup: Option<Setup>,
+}
+
+/// Where a run's set-up went: when the process began it, and its stages in seconds.
+#[derive(Debug, Clone)]
+pub struct Setup {
+    pub began: std::time::Instant,
+    /// The stages as a JSON object (`bundle_s`, `scoring_backends_s`, `workers`: each worker's
+    /// [`Worker::startup`](crate::worker::Worker::startup), `total_s`).
+    pub stages: serde_json::Value,
 }
 
 /// What [`run_experiment`] did: the results folder, the cells it ran (or kept), and whether it
@@ -681,15 +692,18 @@ pub fn run_experiment(
             },
         )?;
         eprintln!(
-            "  {total} episodes in {:.1} s: start-up (the first reset and step, MJX's compile) {:.1} s, later resets {:.1} s, stepping {:.1} s at {:.0} env-steps/s",
+            "  {total} episodes in {:.1} s: start-up (the first reset and step, MJX's compile) {:.1} s (reset {:.1} s, of it the workers' {:.1} s; the workers' first step {:.1} s), later resets {:.1} s, stepping {:.1} s at {:.0} env-steps/s",
             t.wall_s,
             t.startup_s,
+            t.first_reset_s,
+            t.first_reset_worker_s,
+            t.first_step_worker_s,
             t.reset_s,
             t.stepping_s,
             t.stepping_rate()
         );
-        let timing = serde_json::json!({
-            "what": "the wall time of the run that made this folder's cells (`triage evaluate`), split by stage",
+        let mut timing = serde_json::json!({
+            "what": "the wall time of the run that made this folder's cells (`triage evaluate`), split by stage; setup: before the run; end_to_end_s: from the set-up to the reports written",
             "date": crate::report::utc_date(),
             "machine": opts.machine,
             "scoring": scoring,
@@ -701,23 +715,41 @@ pub fn run_experiment(
             "env_steps": total * exp.steps,
             "wall_s": t.wall_s,
             "startup_s": t.startup_s,
+            "startup": {
+                "first_reset_s": t.first_reset_s,
+                "first_reset_worker_s": t.first_reset_worker_s,
+                "first_step_worker_s": t.first_step_worker_s,
+            },
             "later_resets_s": t.reset_s,
             "stepping_s": t.stepping_s,
             "stepping_env_steps_per_s": t.stepping_rate(),
             "env_steps_per_s": (total * exp.steps) as f64 / t.wall_s.max(1e-12),
         });
+        if let Some(s) = &opts.setup {
+            timing["setup"] = s.stages.clone();
+        }
         write_atomic(&dir.join("timing.json"), serde_json::to_string_pretty(&timing).unwrap_or_default().as_bytes())?;
-        times = Some(t);
+        times = Some((t, timing));
     }
     let wall_s = t0.elapsed().as_secs_f64();
     if opts.shard.is_some() {
-        return Ok(RunSummary { dir, cells: keys.len(), wall_s, reported: false, times });
+        return Ok(RunSummary { dir, cells: keys.len(), wall_s, reported: false, times: times.map(|t| t.0) });
     }
     let cells = load_cells(&dir, exp);
     let written = std::time::Instant::now();
-    crate::report::write_all(&dir, exp, &cells, &format!("{}, scoring on {scoring}", opts.machine))?;
-    eprintln!("  reports written in {:.1} s", written.elapsed().as_secs_f64());
-    Ok(RunSummary { dir, cells: cells.len(), wall_s, reported: true, times })
+    let stepped = physics.first().map(|p| format!(", physics {}", p.info().backend)).unwrap_or_default();
+    crate::report::write_all(&dir, exp, &cells, &format!("{}, scoring on {scoring}{stepped}", opts.machine))?;
+    let reports_s = written.elapsed().as_secs_f64();
+    eprintln!("  reports written in {reports_s:.1} s");
+    if let Some((_, mut timing)) = times.clone() {
+        // the whole process to here: set-up, the run and the reports
+        timing["reports_s"] = reports_s.into();
+        if let Some(s) = &opts.setup {
+            timing["end_to_end_s"] = s.began.elapsed().as_secs_f64().into();
+        }
+        write_atomic(&dir.join("timing.json"), serde_json::to_string_pretty(&timing).unwrap_or_default().as_bytes())?;
+    }
+    Ok(RunSummary { dir, cells: cells.len(), wall_s, reported: true, times: times.map(|t| t.0) })
 }
 
 /// Writes `value` as JSON to `path` atomically (temp file, then rename).

@@ -349,24 +349,46 @@ fn run() -> Result<()> {
             let bundle = bundle.unwrap_or_else(|| if aware { triage::calibration::aware_bundle_dir() } else { triage::calibration::default_bundle_dir() });
             let b = triage::calibration::ensure_bundle(&bundle, &pol, aware, backend, &gpu.options(), &wopts)
                 .with_context(|| format!("the bundle {}", bundle.display()))?;
+            let bundle_s = setup.elapsed().as_secs_f64();
             let (mut bes, mut ws) = triage::placement::spawn_groups(&places, backend, &b.spec(&pol.mlp), population, &gpu.options(), &wopts)
                 .context("creating the groups' backends and workers")?;
             for w in &ws {
                 triage::calibration::check_task_model(&bundle, &b.manifest, triage::worker::Physics::info(w))?;
             }
+            let total_s = setup.elapsed().as_secs_f64();
+            let workers: Vec<_> = ws.iter().map(|w| w.startup()).collect();
+            let workers_s: f64 = workers.iter().map(|w| w["total_s"]).sum();
+            let stages = serde_json::json!({
+                "total_s": total_s,
+                "bundle_s": bundle_s,
+                "scoring_backends_s": (total_s - bundle_s - workers_s).max(0.0),
+                "workers": workers,
+            });
+            let parts = |m: &std::collections::BTreeMap<String, f64>| {
+                m.iter()
+                    .filter(|(k, _)| *k != "total_s")
+                    .map(|(k, v)| format!("{} {v:.1} s", k.trim_end_matches("_s").replace('_', " ")))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
             eprintln!(
-                "evaluate: {} physics; the bundle, {} worker(s) and scoring backend(s) ready in {:.1} s",
+                "evaluate: {} physics; ready in {total_s:.1} s: the bundle {bundle_s:.1} s, {} scoring backend(s) {:.1} s, {} worker(s) {workers_s:.1} s ({})",
                 physics.as_str(),
+                bes.len(),
+                stages["scoring_backends_s"].as_f64().unwrap_or(0.0),
                 ws.len(),
-                setup.elapsed().as_secs_f64()
+                workers.iter().map(parts).collect::<Vec<_>>().join("; ")
             );
-            let opts = triage::evaluate::RunOptions { results, resume, shard, machine };
+            let setup = Some(triage::evaluate::Setup { began: setup, stages });
+            let opts = triage::evaluate::RunOptions { results, resume, shard, machine, setup };
             let mut wrefs: Vec<&mut dyn triage::worker::Physics> = ws.iter_mut().map(|w| w as &mut dyn triage::worker::Physics).collect();
             let run = triage::evaluate::run_experiment(&exp, &b.manifest.thresholds, &mut bes, &mut wrefs, &opts)?;
             drop(wrefs);
+            let closing = std::time::Instant::now();
             for w in ws {
                 w.close().context("closing a worker")?;
             }
+            eprintln!("evaluate: worker(s) closed in {:.1} s", closing.elapsed().as_secs_f64());
             if let Some((i, n)) = shard {
                 eprintln!(
                     "evaluate: shard {i}/{n} wrote {} cells to {} in {:.0} s; combine the shards with `triage merge`",

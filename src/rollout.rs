@@ -261,6 +261,11 @@ pub struct PopulationTimes {
     pub wall_s: f64,
     /// The first round's reset and first control step (MJX compiles its programs there).
     pub startup_s: f64,
+    /// Of the start-up: the first round's reset (host and workers), the workers' own part of
+    /// it, and the workers' own time of the first control step (the compile or its cache's load).
+    pub first_reset_s: f64,
+    pub first_reset_worker_s: f64,
+    pub first_step_worker_s: f64,
     /// The later rounds' resets.
     pub reset_s: f64,
     /// The rest: stepping (physics, scoring, policy and bookkeeping), and the env-steps in it.
@@ -311,6 +316,7 @@ pub fn run_population(
         // one round: up to one batch per group
         let tr = std::time::Instant::now();
         let mut live = Vec::new();
+        let first_round = next == 0;
         for g in 0..groups {
             let batch = &slots[next..(next + envs).min(slots.len())];
             if batch.is_empty() {
@@ -320,6 +326,9 @@ pub fn run_population(
             let params: Vec<EnvParams> = batch.iter().map(|s| cells[s.cell].condition.env_params()).collect();
             let episodes: Vec<u64> = batch.iter().map(|s| s.episode).collect();
             let o = physics[g].reset(seed, &episodes, &params)?;
+            if first_round {
+                times.first_reset_worker_s += o.physics_seconds as f64;
+            }
             let rows: Vec<NoiseRow> = batch.iter().map(|s| NoiseRow { model: s.cell, seed: streams[s.cell], episode: s.episode }).collect();
             let noise = SensorNoise::rows(models.clone(), &rows)?;
             controllers[g].begin(cells, batch);
@@ -344,8 +353,9 @@ pub fn run_population(
         let (mut physics_s, mut worker_call_s, mut controller_s, mut ahead_s) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
         let reset_s = tr.elapsed().as_secs_f64();
         let before = next - round_n;
-        let first_round = before == 0;
-        if !first_round {
+        if first_round {
+            times.first_reset_s = reset_s;
+        } else {
             times.reset_s += reset_s;
         }
         for t in 0..steps {
@@ -359,6 +369,9 @@ pub fn run_population(
                     *o = physics[*g].recv_step()?;
                     worker_call_s += tw.elapsed().as_secs_f64();
                     physics_s += o.physics_seconds as f64;
+                    if t == 1 && first_round {
+                        times.first_step_worker_s += o.physics_seconds as f64;
+                    }
                     if t == 1 && k == 0 && first_round {
                         times.startup_s = tr.elapsed().as_secs_f64();
                     } else {

@@ -323,9 +323,10 @@ fn bundle_round_trip_and_refusals() {
     assert_eq!(check(&hello(Some(tm.clone()))), "");
     let fewer = triage::worker::TaskModel { iterations: tm.iterations / 2, ..tm.clone() };
     let m = check(&hello(Some(fewer)));
-    assert!(m.contains("recalibrate") && m.contains(&format!("{} iterations", tm.iterations / 2)), "{m}");
+    assert!(m.contains("recalibrate") && m.contains(&format!("{} iterations", tm.iterations / 2)) && m.contains("TRIAGE_SOLVER_ITERATIONS"), "{m}");
     let edited = triage::worker::TaskModel { sha256: "0".repeat(64), ..tm.clone() };
-    assert!(check(&hello(Some(edited))).contains("sha256 000000000000"));
+    let m = check(&hello(Some(edited)));
+    assert!(m.contains("sha256 000000000000") && !m.contains("TRIAGE_SOLVER_ITERATIONS"), "{m}");
     assert!(check(&hello(None)).contains("older than this triage"));
     // every number that decides an intervention is covered: an edit of any one is refused, with
     // the field named; a threshold edited together with its record still breaks its formula

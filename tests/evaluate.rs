@@ -152,6 +152,51 @@ fn a_worker_on_another_task_model_is_refused_before_any_cell() {
     let _ = std::fs::remove_dir_all(&root);
 }
 
+/// `timing.json` accounts for the whole process: its set-up stages add up to the set-up, the
+/// worker's phases to its start, the start-up's parts fit inside it, and the end-to-end time
+/// covers set-up, run and reports while fitting inside the command's wall time as this test
+/// measures it; the summary names the physics.
+#[test]
+fn timing_accounts_for_the_process_stage_by_stage() {
+    let (bdir, _) = bundle();
+    let (root, expf) =
+        experiment_file("timing", "name = 't'\nmethods = ['vanilla', 'decomposed']\nconditions = ['nominal', 'sensor']\nepisodes = 3\nsteps = 6\nseed = 3\n");
+    let began = std::time::Instant::now();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_triage"))
+        .args(["evaluate", "--backend", "cpu", "--experiment"])
+        .arg(&expf)
+        .arg("--bundle")
+        .arg(bdir)
+        .arg("--results")
+        .arg(root.join("r"))
+        .output()
+        .unwrap();
+    let command_s = began.elapsed().as_secs_f64();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("ready in") && err.contains("closed in"), "{err}");
+    let t: serde_json::Value = serde_json::from_slice(&std::fs::read(root.join("r/t/timing.json")).unwrap()).unwrap();
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"));
+    let setup = &t["setup"];
+    let workers = setup["workers"].as_array().unwrap();
+    assert_eq!(workers.len(), 1);
+    let w = workers[0].as_object().unwrap();
+    let phases: f64 = w.iter().filter(|(k, _)| *k != "total_s").map(|(_, v)| f(v)).sum();
+    assert!(w.contains_key("python_start_s") && w.contains_key("backend_s"), "{w:?}");
+    assert!((phases - f(&w["total_s"])).abs() < 1e-9, "{w:?}");
+    let stages = f(&setup["bundle_s"]) + f(&setup["scoring_backends_s"]) + f(&w["total_s"]);
+    assert!((stages - f(&setup["total_s"])).abs() < 1e-6, "{setup}");
+    let st = &t["startup"];
+    assert!(f(&st["first_reset_worker_s"]) > 0.0 && f(&st["first_reset_worker_s"]) <= f(&st["first_reset_s"]), "{st}");
+    assert!(f(&st["first_reset_s"]) + f(&st["first_step_worker_s"]) <= f(&t["startup_s"]), "{t}");
+    assert!((f(&t["startup_s"]) + f(&t["later_resets_s"]) + f(&t["stepping_s"]) - f(&t["wall_s"])).abs() < 1e-6, "{t}");
+    let e2e = f(&t["end_to_end_s"]);
+    assert!(e2e >= f(&setup["total_s"]) + f(&t["wall_s"]) + f(&t["reports_s"]) && e2e <= command_s, "{t} in a command of {command_s} s");
+    let summary = std::fs::read_to_string(root.join("r/t/summary.md")).unwrap();
+    assert!(summary.contains("physics mujoco"), "{summary}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
 #[test]
 fn resume_after_an_interruption_gives_the_same_results() {
     let (bdir, _) = bundle();
@@ -314,7 +359,7 @@ fn the_library_runs_an_experiment() {
     let pol = triage::policy::load(&policy_path(), 36, 8).unwrap();
     let mut bes = vec![triage::make_backend(triage::BackendKind::Cpu, b.spec(&pol.mlp), exp.envs.unwrap(), &Default::default()).unwrap()];
     let mut w = triage::worker::Worker::spawn(&triage::worker::WorkerOptions::for_policy(&pol)).unwrap();
-    let opts = triage::evaluate::RunOptions { results: root.clone(), resume: false, shard: None, machine: "test".into() };
+    let opts = triage::evaluate::RunOptions { results: root.clone(), resume: false, shard: None, machine: "test".into(), setup: None };
     let run = triage::evaluate::run_experiment(&exp, &b.manifest.thresholds, &mut bes, &mut [&mut w], &opts).unwrap();
     assert!(run.reported && run.cells == 2, "{run:?}");
     for f in ["summary.md", "cells.csv", "metrics.json"] {
@@ -532,7 +577,7 @@ fn a_lost_gpu_device_stops_the_run_with_the_fix_and_keeps_finished_cells() {
     let _ = std::fs::remove_dir_all(&root);
     let mut w = triage::worker::Worker::spawn(&triage::worker::WorkerOptions::for_policy(&pol)).unwrap();
     let run = |bes: &mut Vec<Box<dyn triage::ScoringBackend>>, resume: bool, w: &mut triage::worker::Worker| {
-        let opts = triage::evaluate::RunOptions { results: root.clone(), resume, shard: None, machine: "test".into() };
+        let opts = triage::evaluate::RunOptions { results: root.clone(), resume, shard: None, machine: "test".into(), setup: None };
         triage::evaluate::run_experiment(&exp, &b.manifest.thresholds, bes, &mut [w], &opts)
     };
     // 8 environments: the first cell's 8 episodes, then the second's; the device goes in its 6th step

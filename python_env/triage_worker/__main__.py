@@ -4,6 +4,7 @@ import argparse
 import os
 import struct
 import sys
+import time
 import traceback
 
 import numpy as np
@@ -65,21 +66,27 @@ def main(argv=None):
     inp = sys.stdin.buffer
     sys.stdout = sys.stderr
     grow_pipes(out, inp)
+    started = time.perf_counter()
     try:
         phys = backends.make(args.backend, args.threads, args.action_mode)
     except Exception as e:  # noqa: BLE001 - reported to the host
         protocol.error(out, f"could not start the {args.backend} backend: {e!r}")
         return 2
+    # the backend's start-up by phase where it tells them (MJX), else as one
+    startup = dict(getattr(phys, "startup", None) or {"backend_s": time.perf_counter() - started})
     shared = None if args.shm is None else protocol.SharedArrays(args.shm, task.OBS_DIM, task.ACT_DIM)
     transport = "pipe" if shared is None else "shm"
     if args.device_buffers is not None:
+        mark = time.perf_counter()
         try:
             attach_device(phys, args)
         except Exception as e:  # noqa: BLE001 - reported to the host
             protocol.error(out, f"could not map the host's GPU buffers (device transport): {e}")
             return 2
         transport = "device"
+        startup["device_map_s"] = time.perf_counter() - mark
     info = task.handshake(phys.name, args.threads or os.cpu_count(), phys.model, transport, args.action_mode)
+    info["startup"] = startup
     protocol.hello(out, info)
     print(f"triage_worker: ready, backend {phys.name}, pid {os.getpid()}", file=sys.stderr, flush=True)
     while True:
@@ -125,7 +132,12 @@ def main(argv=None):
                 protocol.write_frame(out, protocol.OBS_DEV, struct.pack("<IIf", n, phys.episode.step, dt), np.ascontiguousarray(info, dtype="<f4"))
             elif kind == protocol.CLOSE:
                 protocol.write_frame(out, protocol.BYE)
-                return 0
+                # out now: the interpreter's teardown (JAX's and Warp's CUDA state, every
+                # module) took about 3 s after an MJX run on an H200, and there is nothing left
+                # to write (the compilation caches are written as the programs compile)
+                out.flush()
+                sys.stderr.flush()
+                os._exit(0)
             else:
                 raise protocol.ProtocolError(f"unknown frame kind 0x{kind:02x}")
         except protocol.ProtocolError as e:

@@ -366,14 +366,26 @@ class MjxBackend:
     `jax`, `warp`, or `auto`, Warp's where warp-lang and a CUDA GPU are found)."""
 
     def __init__(self, nthread=0, action_mode=task.DEFAULT_ACTION_MODE, impl="auto"):
+        mark = time.perf_counter()
         import jax
         import jax.numpy as jnp
 
         use_compilation_caches(jax)
         from mujoco import mjx
 
+        # where the start-up goes, reported in the handshake: the imports, the GPU's start, the model's upload
+        self.startup = {"imports_s": time.perf_counter() - mark}
+        mark = time.perf_counter()
+        jax.devices()
         if impl == "auto":
             impl = "warp" if warp_available() else "jax"
+        self.startup["gpu_start_s"] = time.perf_counter() - mark
+        if impl == "warp":
+            import warp
+
+            mark = time.perf_counter()
+            warp.init()
+            self.startup["warp_init_s"] = time.perf_counter() - mark
         if impl not in ("jax", "warp"):
             raise ValueError(f"unknown MJX implementation '{impl}': use jax or warp")
         if impl == "jax":
@@ -386,8 +398,10 @@ class MjxBackend:
         self.impl = impl
         self.name = f"mjx-{impl}"
         self.jax, self.jnp, self.mjx = jax, jnp, mjx
+        mark = time.perf_counter()
         self.model = task.load_model()
         self.mx = mjx.put_model(self.model, impl=impl)
+        self.startup["model_upload_s"] = time.perf_counter() - mark
         self.cube_body = self.model.body("cube").id
         self.cube_geom = self.model.geom("cube").id
         self.episode = None

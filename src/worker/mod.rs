@@ -171,6 +171,8 @@ pub struct Worker {
     shared: Option<SharedFile>,
     /// The device transport's capacity in environments (None: another transport).
     device: Option<usize>,
+    /// Seconds from the process's launch to its handshake.
+    start_s: f64,
 }
 
 impl Worker {
@@ -242,6 +244,7 @@ impl Worker {
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
+        let launched = std::time::Instant::now();
         let mut child = cmd
             .spawn()
             .map_err(|e| TriageError::Worker(format!("could not start the worker with '{}': {e}; set --python or TRIAGE_PYTHON", python.display())))?;
@@ -296,6 +299,7 @@ impl Worker {
                 action_mode: ActionMode::Absolute,
                 transport: Transport::Pipe,
                 model: None,
+                startup: Default::default(),
             },
             timeout: opts.timeout,
             n: 0,
@@ -303,6 +307,7 @@ impl Worker {
             thrown: vec![],
             shared,
             device,
+            start_s: 0.0,
         };
         let (kind, payload) = w.recv()?;
         if kind != HELLO {
@@ -331,7 +336,19 @@ impl Worker {
             return Err(TriageError::Worker(format!("asked for the {} transport but the worker serves {}", asked.as_str(), hello.transport.as_str())));
         }
         w.hello = hello;
+        w.start_s = launched.elapsed().as_secs_f64();
         Ok(w)
+    }
+
+    /// Where the worker's start-up went, in seconds: `total_s` from launch to handshake, the
+    /// phases the worker measured, and `python_start_s`, the rest (the interpreter and the
+    /// worker's own imports).
+    pub fn startup(&self) -> std::collections::BTreeMap<String, f64> {
+        let mut m = self.hello.startup.clone();
+        let parts: f64 = m.values().sum();
+        m.insert("python_start_s".into(), (self.start_s - parts).max(0.0));
+        m.insert("total_s".into(), self.start_s);
+        m
     }
 
     /// The transport in use.

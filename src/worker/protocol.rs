@@ -155,6 +155,10 @@ pub struct Handshake {
     /// The task model it loaded (workers that do not say give None).
     #[serde(default)]
     pub model: Option<TaskModel>,
+    /// Seconds of the worker's start-up by phase, as it measured them (MJX: `imports_s`,
+    /// `gpu_start_s`, `model_upload_s`, `device_map_s`; MuJoCo: `backend_s`).
+    #[serde(default)]
+    pub startup: std::collections::BTreeMap<String, f64>,
 }
 
 fn pipe() -> Transport {
