@@ -127,6 +127,13 @@ fn experiment_file(tag: &str, toml: &str) -> (PathBuf, PathBuf) {
     (root, expf)
 }
 
+/// `triage evaluate` on the CPU backend: the experiment file, the bundle and the results root.
+fn evaluate_command(experiment: &Path, bundle: &Path, results: &Path) -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_triage"));
+    c.args(["evaluate", "--backend", "cpu", "--experiment"]).arg(experiment).arg("--bundle").arg(bundle).arg("--results").arg(results);
+    c
+}
+
 /// A worker whose task model differs from the bundle's (here the solver's iterations, through
 /// the worker's override) is refused before any cell runs, with the fix named.
 #[test]
@@ -135,16 +142,7 @@ fn a_worker_on_another_task_model_is_refused_before_any_cell() {
     let (root, expf) = experiment_file("model", "name = 'm'\nmethods = ['vanilla']\nconditions = ['nominal']\nepisodes = 4\nenvs = 4\nsteps = 5\nseed = 1\n");
     let tm = &b.manifest.task_model;
     let other = format!("{},{}", tm.iterations + 1, tm.ls_iterations);
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_triage"))
-        .args(["evaluate", "--backend", "cpu", "--experiment"])
-        .arg(&expf)
-        .arg("--bundle")
-        .arg(bdir)
-        .arg("--results")
-        .arg(root.join("r"))
-        .env("TRIAGE_SOLVER_ITERATIONS", &other)
-        .output()
-        .unwrap();
+    let out = evaluate_command(&expf, bdir, &root.join("r")).env("TRIAGE_SOLVER_ITERATIONS", &other).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{err}");
     assert!(err.contains("recalibrate") && err.contains(&format!("solver {} iterations", tm.iterations + 1)), "{err}");
@@ -162,15 +160,7 @@ fn timing_accounts_for_the_process_stage_by_stage() {
     let (root, expf) =
         experiment_file("timing", "name = 't'\nmethods = ['vanilla', 'decomposed']\nconditions = ['nominal', 'sensor']\nepisodes = 3\nsteps = 6\nseed = 3\n");
     let began = std::time::Instant::now();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_triage"))
-        .args(["evaluate", "--backend", "cpu", "--experiment"])
-        .arg(&expf)
-        .arg("--bundle")
-        .arg(bdir)
-        .arg("--results")
-        .arg(root.join("r"))
-        .output()
-        .unwrap();
+    let out = evaluate_command(&expf, bdir, &root.join("r")).output().unwrap();
     let command_s = began.elapsed().as_secs_f64();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
