@@ -132,9 +132,9 @@ def main(argv=None):
                 protocol.write_frame(out, protocol.OBS_DEV, struct.pack("<IIf", n, phys.episode.step, dt), np.ascontiguousarray(info, dtype="<f4"))
             elif kind == protocol.CLOSE:
                 protocol.write_frame(out, protocol.BYE)
-                # out now: the interpreter's teardown (JAX's and Warp's CUDA state, every
-                # module) took about 3 s after an MJX run on an H200, and there is nothing left
-                # to write (the compilation caches are written as the programs compile)
+                # out now, without the interpreter's teardown (JAX's and Warp's CUDA state,
+                # every module: an MJX worker's exit took 0.51 s on a 2-core CPU, this 0.05 s);
+                # nothing is left to write (the compilation caches are written as programs compile)
                 out.flush()
                 sys.stderr.flush()
                 os._exit(0)

@@ -156,7 +156,7 @@ pub struct Handshake {
     #[serde(default)]
     pub model: Option<TaskModel>,
     /// Seconds of the worker's start-up by phase, as it measured them (MJX: `imports_s`,
-    /// `gpu_start_s`, `model_upload_s`, `device_map_s`; MuJoCo: `backend_s`).
+    /// `gpu_start_s`, `warp_init_s`, `model_upload_s`, `device_map_s`; MuJoCo: `backend_s`).
     #[serde(default)]
     pub startup: std::collections::BTreeMap<String, f64>,
 }
