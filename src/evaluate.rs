@@ -728,7 +728,7 @@ pub fn run_experiment(
         if let Some(s) = &opts.setup {
             timing["setup"] = s.stages.clone();
         }
-        write_atomic(&dir.join("timing.json"), serde_json::to_string_pretty(&timing).unwrap_or_default().as_bytes())?;
+        write_timing(&dir, &timing)?;
         times = Some((t, timing));
     }
     let wall_s = t0.elapsed().as_secs_f64();
@@ -741,15 +741,20 @@ pub fn run_experiment(
     crate::report::write_all(&dir, exp, &cells, &format!("{}, scoring on {scoring}{stepped}", opts.machine))?;
     let reports_s = written.elapsed().as_secs_f64();
     eprintln!("  reports written in {reports_s:.1} s");
-    if let Some((_, mut timing)) = times.clone() {
-        // the whole process to here: set-up, the run and the reports
+    if let Some((_, timing)) = times.as_mut() {
+        // written again with the whole process to here: set-up, the run and the reports
         timing["reports_s"] = reports_s.into();
         if let Some(s) = &opts.setup {
             timing["end_to_end_s"] = s.began.elapsed().as_secs_f64().into();
         }
-        write_atomic(&dir.join("timing.json"), serde_json::to_string_pretty(&timing).unwrap_or_default().as_bytes())?;
+        write_timing(&dir, timing)?;
     }
     Ok(RunSummary { dir, cells: cells.len(), wall_s, reported: true, times: times.map(|t| t.0) })
+}
+
+/// Writes a run's `timing.json` into its results folder `dir`.
+fn write_timing(dir: &Path, timing: &serde_json::Value) -> Result<()> {
+    write_atomic(&dir.join("timing.json"), serde_json::to_string_pretty(timing).unwrap_or_default().as_bytes())
 }
 
 /// Writes `value` as JSON to `path` atomically (temp file, then rename).

@@ -358,10 +358,12 @@ fn run() -> Result<()> {
             let total_s = setup.elapsed().as_secs_f64();
             let workers: Vec<_> = ws.iter().map(|w| w.startup()).collect();
             let workers_s: f64 = workers.iter().map(|w| w["total_s"]).sum();
+            // the backends are what the groups' set-up spent outside the workers' starts
+            let backends_s = (total_s - bundle_s - workers_s).max(0.0);
             let stages = serde_json::json!({
                 "total_s": total_s,
                 "bundle_s": bundle_s,
-                "scoring_backends_s": (total_s - bundle_s - workers_s).max(0.0),
+                "scoring_backends_s": backends_s,
                 "workers": workers,
             });
             let parts = |m: &std::collections::BTreeMap<String, f64>| {
@@ -372,10 +374,9 @@ fn run() -> Result<()> {
                     .join(", ")
             };
             eprintln!(
-                "evaluate: {} physics; ready in {total_s:.1} s: the bundle {bundle_s:.1} s, {} scoring backend(s) {:.1} s, {} worker(s) {workers_s:.1} s ({})",
+                "evaluate: {} physics; ready in {total_s:.1} s: the bundle {bundle_s:.1} s, {} scoring backend(s) {backends_s:.1} s, {} worker(s) {workers_s:.1} s ({})",
                 physics.as_str(),
                 bes.len(),
-                stages["scoring_backends_s"].as_f64().unwrap_or(0.0),
                 ws.len(),
                 workers.iter().map(parts).collect::<Vec<_>>().join("; ")
             );
